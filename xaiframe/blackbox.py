@@ -1,0 +1,162 @@
+"""BlackBox: the policy being explained, as a validated, batched float64 function.
+
+Every explainer talks to the agent through this one type. It takes states of
+shape ``(n, n_features)`` (a single state ``(n_features,)`` is promoted) and
+returns actions ``(n, n_outputs)`` in physical units. Input is checked before
+the model sees it, so a wrong width, NaN or inf fails with a message that
+names the feature and the row instead of silently producing garbage.
+"""
+from __future__ import annotations
+
+from typing import Any, Callable, Sequence
+
+import numpy as np
+
+__all__ = ["BlackBox", "validate_states"]
+
+
+def validate_states(X: Any, feature_names: Sequence[str], what: str = "states") -> np.ndarray:
+    """Return ``X`` as a C-contiguous float64 ``(n, n_features)`` array or raise ``ValueError``."""
+    n_features = len(feature_names)
+    try:
+        arr = np.asarray(X, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{what} must be numeric, got {type(X).__name__}: {exc}") from None
+    if arr.ndim == 1:
+        arr = arr[None, :]
+    if arr.ndim != 2:
+        raise ValueError(f"{what} must have shape (n, {n_features}), got {arr.shape}")
+    if arr.shape[1] != n_features:
+        raise ValueError(
+            f"{what} must have {n_features} features ({', '.join(feature_names)}), got width {arr.shape[1]}"
+        )
+    bad = ~np.isfinite(arr)
+    if bad.any():
+        row, col = np.argwhere(bad)[0]
+        raise ValueError(
+            f"{what} contain a non-finite value ({arr[row, col]}) in feature "
+            f"'{feature_names[col]}' at row {row}"
+        )
+    return np.ascontiguousarray(arr)
+
+
+class BlackBox:
+    """A batched function states -> actions with feature and output names.
+
+    Build one with :meth:`from_callable`, :meth:`from_torch` or :meth:`from_sb3`.
+    ``n_calls`` and ``n_evaluations`` count model calls and states evaluated,
+    which explainers and benchmarks report.
+    """
+
+    def __init__(
+        self,
+        fn: Callable[[np.ndarray], np.ndarray],
+        feature_names: Sequence[str],
+        output_names: Sequence[str],
+        name: str = "black box",
+    ) -> None:
+        self._fn = fn
+        self.feature_names = tuple(feature_names)
+        self.output_names = tuple(output_names)
+        self.name = name
+        self.n_calls = 0
+        self.n_evaluations = 0
+        if len(set(self.feature_names)) != len(self.feature_names):
+            raise ValueError(f"feature names must be unique, got {self.feature_names}")
+        if len(set(self.output_names)) != len(self.output_names):
+            raise ValueError(f"output names must be unique, got {self.output_names}")
+
+    @property
+    def n_features(self) -> int:
+        return len(self.feature_names)
+
+    @property
+    def n_outputs(self) -> int:
+        return len(self.output_names)
+
+    def __call__(self, X: Any) -> np.ndarray:
+        arr = validate_states(X, self.feature_names)
+        out = np.asarray(self._fn(arr), dtype=np.float64)
+        if out.ndim == 1 and self.n_outputs == 1 and out.shape[0] == arr.shape[0]:
+            out = out[:, None]
+        if out.shape != (arr.shape[0], self.n_outputs):
+            raise ValueError(
+                f"{self.name} returned shape {out.shape}, expected {(arr.shape[0], self.n_outputs)}"
+            )
+        self.n_calls += 1
+        self.n_evaluations += arr.shape[0]
+        return out
+
+    predict = __call__
+
+    def __repr__(self) -> str:
+        return f"BlackBox({self.name!r}, features={list(self.feature_names)}, outputs={list(self.output_names)})"
+
+    # ------------------------------------------------------------------ adapters
+    @classmethod
+    def from_callable(
+        cls,
+        fn: Callable[[np.ndarray], np.ndarray],
+        feature_names: Sequence[str],
+        output_names: Sequence[str],
+        name: str = "callable",
+    ) -> "BlackBox":
+        """Wrap a plain Python function of a ``(n, n_features)`` float64 array."""
+        return cls(fn, feature_names, output_names, name=name)
+
+    @classmethod
+    def from_torch(
+        cls,
+        module: Any,
+        feature_names: Sequence[str],
+        output_names: Sequence[str],
+        output_transform: Callable[[np.ndarray], np.ndarray] | None = None,
+        name: str = "torch module",
+    ) -> "BlackBox":
+        """Wrap a ``torch.nn.Module`` (evaluated in float32 under ``no_grad``).
+
+        ``output_transform`` post-processes the network output in NumPy, e.g.
+        clipping to [-1, 1] and scaling to physical units.
+        """
+        import torch
+
+        module.eval()
+        try:
+            dtype = next(module.parameters()).dtype
+        except StopIteration:
+            dtype = torch.float32
+
+        def fn(X: np.ndarray) -> np.ndarray:
+            with torch.no_grad():
+                out = module(torch.as_tensor(X, dtype=dtype)).double().numpy()
+            return output_transform(out) if output_transform is not None else out
+
+        return cls(fn, feature_names, output_names, name=name)
+
+    @classmethod
+    def from_sb3(
+        cls,
+        model: Any,
+        feature_names: Sequence[str] | None = None,
+        output_names: Sequence[str] | None = None,
+        scale: Callable[[np.ndarray], np.ndarray] | None = None,
+        name: str = "stable-baselines3 policy",
+    ) -> "BlackBox":
+        """Wrap a stable-baselines3 model: its deterministic action, clipped to the action space.
+
+        ``scale`` maps the clipped action to physical units (for xaiframe
+        environments, ``env.scale_action``); default names are ``s0..`` / ``a0..``.
+        """
+        space = model.action_space
+        low, high = np.asarray(space.low, dtype=np.float64), np.asarray(space.high, dtype=np.float64)
+        n_out = int(np.prod(space.shape))
+        n_in = int(np.prod(model.observation_space.shape))
+        feature_names = tuple(feature_names or (f"s{i}" for i in range(n_in)))
+        output_names = tuple(output_names or (f"a{i}" for i in range(n_out)))
+
+        def fn(X: np.ndarray) -> np.ndarray:
+            action, _ = model.predict(X.astype(np.float32), deterministic=True)
+            action = np.clip(np.asarray(action, dtype=np.float64).reshape(len(X), n_out), low, high)
+            return scale(action) if scale is not None else action
+
+        return cls(fn, feature_names, output_names, name=name)

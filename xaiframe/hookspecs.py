@@ -1,0 +1,33 @@
+"""The hooks a plugin implements (pluggy), each in ``register_*(register)`` style.
+
+A plugin module (found through the ``xaiframe`` entry-point group) defines any
+of these functions decorated with ``xaiframe.hookimpl`` and calls ``register``
+once per thing it provides::
+
+    import xaiframe
+
+    @xaiframe.hookimpl
+    def register_explainers(register):
+        register(MyExplainer)          # a subclass of xaiframe.Explainer
+"""
+from __future__ import annotations
+
+from typing import Callable
+
+import pluggy
+
+from .environment import EnvSpec
+from .explainer import Explainer
+
+hookspec = pluggy.HookspecMarker("xaiframe")
+hookimpl = pluggy.HookimplMarker("xaiframe")
+
+
+@hookspec
+def register_explainers(register: Callable[[type[Explainer]], None]) -> None:
+    """Register explainer classes: ``register(cls)``; ``cls.name`` is the name users type."""
+
+
+@hookspec
+def register_environments(register: Callable[[EnvSpec], None]) -> None:
+    """Register environments: ``register(EnvSpec(name=..., make_env=..., load_agent=...))``."""

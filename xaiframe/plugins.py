@@ -1,0 +1,183 @@
+"""The one plugin manager: loads ``xaiframe`` entry points and collects what they register.
+
+Built-in plugins are entry points of the ``xaiframe`` distribution itself and
+are loaded exactly like third-party ones. Environment variables:
+
+``XAIFRAME_DISABLE_PLUGIN_AUTOLOAD=1``
+    load no entry points at all (plugins can still be registered by hand with
+    ``get_plugin_manager().register(module)``).
+``XAIFRAME_PLUGINS=name1,name2``
+    load only the entry points with these names.
+
+A plugin that fails to import or to register is reported in
+:func:`plugin_errors` and skipped; the others still load.
+"""
+from __future__ import annotations
+
+import importlib.metadata as md
+import os
+from dataclasses import dataclass
+from typing import Any
+
+import pluggy
+
+from . import hookspecs
+from .environment import EnvSpec
+from .explainer import Explainer
+
+__all__ = [
+    "ENTRY_POINT_GROUP",
+    "PluginInfo",
+    "get_plugin_manager",
+    "reset_plugin_manager",
+    "explainers",
+    "environments",
+    "get_explainer",
+    "get_environment",
+    "plugin_errors",
+    "UnknownPluginError",
+]
+
+ENTRY_POINT_GROUP = "xaiframe"
+DISABLE_ENV = "XAIFRAME_DISABLE_PLUGIN_AUTOLOAD"
+ONLY_ENV = "XAIFRAME_PLUGINS"
+
+
+class UnknownPluginError(KeyError):
+    """An explainer or environment name that no loaded plugin provides."""
+
+    def __str__(self) -> str:  # KeyError quotes its message; keep it readable
+        return str(self.args[0])
+
+
+@dataclass(frozen=True)
+class PluginInfo:
+    """One registered explainer or environment and where it came from."""
+
+    name: str
+    type: str  # "explainer" | "environment"
+    kind: str  # explainer kind, or "environment"
+    plugin: str  # entry-point name (or module name when registered by hand)
+    distribution: str | None
+    version: str | None
+    obj: Any
+
+
+_pm: pluggy.PluginManager | None = None
+_errors: list[str] = []
+_dist_of: dict[str, tuple[str | None, str | None]] = {}
+_registry: dict[str, dict[str, PluginInfo]] | None = None
+
+
+def get_plugin_manager() -> pluggy.PluginManager:
+    """The process-wide plugin manager, loading entry points on first use."""
+    global _pm
+    if _pm is None:
+        pm = pluggy.PluginManager("xaiframe")
+        pm.add_hookspecs(hookspecs)
+        if os.environ.get(DISABLE_ENV, "").strip() not in ("", "0", "false", "no"):
+            pass
+        else:
+            only = {s.strip() for s in os.environ.get(ONLY_ENV, "").split(",") if s.strip()}
+            for ep in md.entry_points(group=ENTRY_POINT_GROUP):
+                if only and ep.name not in only:
+                    continue
+                if pm.get_plugin(ep.name) is not None:
+                    continue
+                try:
+                    module = ep.load()
+                    pm.register(module, name=ep.name)
+                except Exception as exc:  # a broken plugin must not take the others down
+                    _errors.append(f"plugin {ep.name!r} ({ep.value}) failed to load: {type(exc).__name__}: {exc}")
+                    continue
+                dist = getattr(ep, "dist", None)
+                _dist_of[ep.name] = (dist.metadata["Name"] if dist else None, dist.version if dist else None)
+        _pm = pm
+    return _pm
+
+
+def reset_plugin_manager() -> None:
+    """Forget loaded plugins (tests use this after changing the environment variables)."""
+    global _pm, _registry
+    _pm = None
+    _registry = None
+    _errors.clear()
+    _dist_of.clear()
+
+
+def _collect() -> dict[str, dict[str, PluginInfo]]:
+    global _registry
+    pm = get_plugin_manager()
+    if _registry is not None:
+        return _registry
+    found: dict[str, dict[str, PluginInfo]] = {"explainer": {}, "environment": {}}
+    for plugin in pm.get_plugins():
+        pname = pm.get_name(plugin) or getattr(plugin, "__name__", repr(plugin))
+        dist, version = _dist_of.get(pname, (None, None))
+
+        def reg_explainer(cls: type[Explainer], _p: str = pname, _d=dist, _v=version) -> None:
+            if not (isinstance(cls, type) and issubclass(cls, Explainer)) or not cls.name:
+                raise TypeError(f"plugin {_p!r} registered {cls!r}, which is not a named xaiframe.Explainer subclass")
+            if cls.name in found["explainer"]:
+                _errors.append(f"explainer {cls.name!r} from plugin {_p!r} is already provided by "
+                               f"{found['explainer'][cls.name].plugin!r}; ignored")
+                return
+            found["explainer"][cls.name] = PluginInfo(cls.name, "explainer", cls.tags.kind, _p, _d, _v, cls)
+
+        def reg_env(spec: EnvSpec, _p: str = pname, _d=dist, _v=version) -> None:
+            if not isinstance(spec, EnvSpec):
+                raise TypeError(f"plugin {_p!r} registered {spec!r}, which is not an xaiframe.EnvSpec")
+            if spec.name in found["environment"]:
+                _errors.append(f"environment {spec.name!r} from plugin {_p!r} is already provided; ignored")
+                return
+            found["environment"][spec.name] = PluginInfo(spec.name, "environment", "environment", _p, _d, _v, spec)
+
+        for hook, reg in (("register_explainers", reg_explainer), ("register_environments", reg_env)):
+            impl = getattr(plugin, hook, None)
+            if impl is None:
+                continue
+            try:
+                impl(register=reg)
+            except Exception as exc:
+                _errors.append(f"plugin {pname!r} failed in {hook}: {type(exc).__name__}: {exc}")
+    _registry = found
+    return found
+
+
+def explainers() -> dict[str, PluginInfo]:
+    """Registered explainers by name."""
+    return dict(_collect()["explainer"])
+
+
+def environments() -> dict[str, PluginInfo]:
+    """Registered environments by name."""
+    return dict(_collect()["environment"])
+
+
+def plugin_errors() -> list[str]:
+    """Messages of plugins that failed to load or register."""
+    _collect()
+    return list(_errors)
+
+
+def get_explainer(name: str) -> type[Explainer]:
+    """The explainer class registered as ``name``, or :class:`UnknownPluginError`."""
+    found = explainers()
+    if name not in found:
+        raise UnknownPluginError(
+            f"unknown explainer {name!r}; installed: {', '.join(sorted(found)) or 'none'}"
+        )
+    return found[name].obj
+
+
+def get_environment(name: str) -> EnvSpec:
+    """The environment registered as ``name`` (or by its gymnasium id), or :class:`UnknownPluginError`."""
+    found = environments()
+    if name in found:
+        return found[name].obj
+    for info in found.values():
+        if info.obj.gym_id == name:
+            return info.obj
+    raise UnknownPluginError(
+        f"unknown environment {name!r}; installed: {', '.join(sorted(found)) or 'none'}"
+    )
