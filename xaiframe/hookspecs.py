@@ -31,3 +31,13 @@ def register_explainers(register: Callable[[type[Explainer]], None]) -> None:
 @hookspec
 def register_environments(register: Callable[[EnvSpec], None]) -> None:
     """Register environments: ``register(EnvSpec(name=..., make_env=..., load_agent=...))``."""
+
+
+@hookspec
+def register_commands(register: Callable[..., None]) -> None:
+    """Register extra CLI subcommands: ``register(name, help, configure, run)``.
+
+    ``configure(parser)`` adds arguments to an ``argparse`` subparser;
+    ``run(args) -> int`` executes the command and returns the exit code. Raise
+    ``xaiframe.cli_errors.UsageError`` for bad input (printed as one line, exit 2).
+    """
