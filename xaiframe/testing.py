@@ -1,0 +1,185 @@
+"""``check_explainer``: the compliance suite a plugin author runs in their own tests.
+
+Like scikit-learn's ``check_estimator``, it checks the conventions the runner
+and the CLI rely on, with messages that say which one broke::
+
+    from xaiframe.testing import check_explainer
+
+    def test_my_explainer_complies(black_box, data):
+        check_explainer(MyExplainer(random_state=0), black_box, data)
+
+Checks: parameters stored untouched in ``__init__`` and round-tripping through
+``get_params``; no fitted (``_``-suffixed) attributes before ``fit``;
+``NotFittedError`` before ``fit``; ``fit`` returns ``self``; explanation types,
+shapes, names and finiteness match the black box; ``explain_batch`` agrees
+with ``explain``; bad input (wrong width, NaN) raises ``ValueError``; seeded
+determinism when tagged deterministic; efficiency (attributions sum to
+``prediction - base_values``, prediction equal to the black box's) when tagged;
+counterfactual actions are the black box's own.
+"""
+from __future__ import annotations
+
+import copy
+from typing import Any
+
+import numpy as np
+
+from .blackbox import BlackBox
+from .explainer import Explainer, FitData, NotFittedError
+from .explanation import AttributionExplanation, CounterfactualExplanation
+
+__all__ = ["check_explainer", "ComplianceError"]
+
+
+class ComplianceError(AssertionError):
+    """An explainer broke one of the conventions ``check_explainer`` verifies."""
+
+
+def _fail(explainer: Explainer, check: str, detail: str) -> None:
+    raise ComplianceError(f"{type(explainer).__name__} fails {check}: {detail}")
+
+
+def _same(a: Any, b: Any) -> bool:
+    if a is b:
+        return True
+    try:
+        if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+            return bool(np.array_equal(a, b))
+        return bool(a == b)
+    except Exception:
+        return False
+
+
+def _clone(explainer: Explainer) -> Explainer:
+    return type(explainer)(**copy.deepcopy(explainer.get_params()))
+
+
+def _check_explanation(explainer: Explainer, expl: Any, black_box: BlackBox, x: np.ndarray,
+                       efficiency_atol: float) -> None:
+    tags = explainer.tags
+    names = (black_box.feature_names, black_box.output_names)
+    if tags.kind == "attribution":
+        if not isinstance(expl, AttributionExplanation):
+            _fail(explainer, "explanation type", f"kind 'attribution' must return AttributionExplanation, got {type(expl).__name__}")
+        if expl.attributions.shape != (black_box.n_outputs, black_box.n_features):
+            _fail(explainer, "attribution shape", f"{expl.attributions.shape} != {(black_box.n_outputs, black_box.n_features)}")
+        if (expl.feature_names, expl.output_names) != names:
+            _fail(explainer, "names", f"explanation names {(expl.feature_names, expl.output_names)} != black box {names}")
+        if not (np.all(np.isfinite(expl.attributions)) and np.all(np.isfinite(expl.base_values))):
+            _fail(explainer, "finiteness", "attributions or base values contain NaN/inf")
+        if tags.efficiency:
+            if expl.prediction is None:
+                _fail(explainer, "efficiency", "tagged efficiency=True but the explanation has no prediction")
+            fx = black_box(x)[0]
+            if not np.allclose(expl.prediction, fx, atol=efficiency_atol, rtol=0):
+                _fail(explainer, "efficiency", f"prediction {expl.prediction} is not the black box's {fx}")
+            gap = expl.attributions.sum(axis=1) - (expl.prediction - expl.base_values)
+            if np.max(np.abs(gap)) > efficiency_atol:
+                _fail(explainer, "efficiency", f"attributions miss prediction - base_values by {np.max(np.abs(gap)):.3g}")
+    elif tags.kind == "counterfactual":
+        if not isinstance(expl, CounterfactualExplanation):
+            _fail(explainer, "explanation type", f"kind 'counterfactual' must return CounterfactualExplanation, got {type(expl).__name__}")
+        if (expl.feature_names, expl.output_names) != names:
+            _fail(explainer, "names", f"explanation names {(expl.feature_names, expl.output_names)} != black box {names}")
+        if not np.allclose(expl.action, black_box(x)[0]):
+            _fail(explainer, "factual action", "the explanation's action is not the black box's action at the state")
+        if not expl.found and not expl.message:
+            _fail(explainer, "explicit failure", "found=False needs a message saying why")
+        if expl.found and not any(c.valid for c in expl.counterfactuals):
+            _fail(explainer, "found flag", "found=True but no counterfactual is valid")
+        for c in expl.counterfactuals:
+            if c.cf_state.shape != (black_box.n_features,) or c.cf_action.shape != (black_box.n_outputs,):
+                _fail(explainer, "counterfactual shape", f"{c.cf_state.shape}, {c.cf_action.shape}")
+            if not np.allclose(c.cf_action, black_box(c.cf_state)[0]):
+                _fail(explainer, "black-box confirmation", "cf_action is not the black box's action at cf_state")
+            if not (np.allclose(c.delta_state, c.cf_state - expl.state) and np.allclose(c.delta_action, c.cf_action - expl.action)):
+                _fail(explainer, "deltas", "delta_state/delta_action do not equal the differences")
+    else:
+        _fail(explainer, "tags", f"unknown kind {tags.kind!r}")
+
+
+def _explanations_equal(a: Any, b: Any) -> bool:
+    if isinstance(a, AttributionExplanation):
+        return np.allclose(a.attributions, b.attributions, atol=1e-9) and np.allclose(a.base_values, b.base_values, atol=1e-9)
+    if isinstance(a, CounterfactualExplanation):
+        return a.found == b.found and len(a.counterfactuals) == len(b.counterfactuals) and all(
+            np.allclose(c.cf_state, d.cf_state, atol=1e-9) for c, d in zip(a.counterfactuals, b.counterfactuals))
+    return False
+
+
+def check_explainer(explainer: Explainer, black_box: BlackBox, data: FitData, n_states: int = 3,
+                    seed: int = 0, efficiency_atol: float = 1e-6) -> None:
+    """Run every compliance check on an unfitted ``explainer``; raises :class:`ComplianceError`.
+
+    ``explainer`` is used as a template (it is cloned from ``get_params``), so
+    pass the configuration you want checked, e.g. a small ``nsamples`` for speed.
+    """
+    if not isinstance(explainer, Explainer):
+        raise ComplianceError(f"{type(explainer).__name__} is not a subclass of xaiframe.Explainer")
+    if not type(explainer).name:
+        _fail(explainer, "name", "the class attribute `name` is empty")
+
+    # parameters: stored untouched, round trip, nothing fitted yet
+    params = explainer.get_params()
+    rebuilt = type(explainer)(**params)
+    for k, v in params.items():
+        if not _same(getattr(rebuilt, k), v):
+            _fail(explainer, "parameter storage", f"__init__ changed parameter {k!r} ({v!r} -> {getattr(rebuilt, k)!r})")
+    fitted_attrs = [a for a in vars(rebuilt) if a.endswith("_") and not a.startswith("_")]
+    if fitted_attrs:
+        _fail(explainer, "no fitted attributes before fit", f"__init__ set {fitted_attrs}")
+
+    rng = np.random.default_rng(seed)
+    X = np.atleast_2d(data.domain.sample_states(n_states, rng))
+
+    # not fitted
+    fresh = _clone(explainer)
+    try:
+        fresh.explain(X[0])
+    except NotFittedError:
+        pass
+    except Exception as exc:  # noqa: BLE001
+        _fail(explainer, "not-fitted error", f"explain before fit raised {type(exc).__name__}, expected NotFittedError")
+    else:
+        _fail(explainer, "not-fitted error", "explain before fit did not raise")
+
+    # fit returns self, parameters unchanged by fit
+    est = _clone(explainer)
+    before = copy.deepcopy(est.get_params())
+    returned = est.fit(black_box, data)
+    if returned is not est:
+        _fail(explainer, "fit returns self", f"fit returned {type(returned).__name__}")
+    for k, v in before.items():
+        if not _same(getattr(est, k), v):
+            _fail(explainer, "parameters untouched by fit", f"fit changed parameter {k!r}")
+
+    # explanations
+    single = [est.explain(x) for x in X]
+    for x, expl in zip(X, single):
+        _check_explanation(explainer, expl, black_box, x, efficiency_atol)
+    batch = est.explain_batch(X)
+    if len(batch) != len(X):
+        _fail(explainer, "explain_batch", f"returned {len(batch)} explanations for {len(X)} states")
+    for x, b in zip(X, batch):
+        _check_explanation(explainer, b, black_box, x, efficiency_atol)
+
+    # bad input
+    for bad, what in ((np.zeros(black_box.n_features + 1), "a state of the wrong width"),
+                      (np.where(np.arange(black_box.n_features) == 0, np.nan, X[0]), "a state with NaN")):
+        try:
+            est.explain(bad)
+        except ValueError:
+            pass
+        except Exception as exc:  # noqa: BLE001
+            _fail(explainer, "bad input", f"{what} raised {type(exc).__name__}, expected ValueError")
+        else:
+            _fail(explainer, "bad input", f"{what} was accepted")
+
+    # determinism
+    if explainer.tags.deterministic:
+        if not all(_explanations_equal(a, b) for a, b in zip(single, batch)):
+            _fail(explainer, "determinism", "explain and explain_batch disagree on the same states")
+        again = _clone(explainer).fit(black_box, data)
+        repeat = [again.explain(x) for x in X]
+        if not all(_explanations_equal(a, b) for a, b in zip(single, repeat)):
+            _fail(explainer, "seeded determinism", "two fits with the same parameters gave different explanations")
