@@ -1,0 +1,91 @@
+"""Comparison metrics computed from a run's records: latency, deadline misses, smoothness.
+
+Smoothness is measured on L1-normalised attributions (each output's row
+divided by the sum of its absolute values, Paper A eq. 8 form), so methods
+whose raw attributions have different scales are comparable:
+
+``mean_abs_change``
+    mean over consecutive steps (within an episode) of
+    ``sum_f |phi_t - phi_{t-1}|``, averaged over outputs; 0 = constant
+    explanation, 2 = a complete flip of every output's attribution.
+``lipschitz_median``
+    median over consecutive steps of ``||Delta phi||_2 / ||Delta state||_2``
+    (``phi`` flattened over outputs; steps where the state did not move are
+    skipped): how much the explanation moves per unit of state change.
+"""
+from __future__ import annotations
+
+from typing import Any, Sequence
+
+import numpy as np
+import pandas as pd
+
+__all__ = ["latency_stats", "smoothness", "summarize_method"]
+
+
+def latency_stats(latency_s: np.ndarray) -> dict[str, float]:
+    lat = np.asarray(latency_s, dtype=np.float64)
+    lat = lat[np.isfinite(lat)]
+    if lat.size == 0:
+        return {k: float("nan") for k in ("mean", "p50", "p95", "p99", "max")}
+    return {
+        "mean": float(lat.mean()),
+        "p50": float(np.percentile(lat, 50)),
+        "p95": float(np.percentile(lat, 95)),
+        "p99": float(np.percentile(lat, 99)),
+        "max": float(lat.max()),
+    }
+
+
+def _normalised(attr: np.ndarray) -> np.ndarray:
+    """(n, n_outputs, n_features) -> rows divided by their L1 norm (zero rows stay zero)."""
+    norm = np.abs(attr).sum(axis=2, keepdims=True)
+    return np.divide(attr, norm, out=np.zeros_like(attr), where=norm > 0)
+
+
+def smoothness(episodes: np.ndarray, states: np.ndarray, attributions: np.ndarray) -> dict[str, float]:
+    """Smoothness of attributions ``(n, n_outputs, n_features)`` over ordered steps of ``episodes``."""
+    phi = _normalised(np.asarray(attributions, dtype=np.float64))
+    ep = np.asarray(episodes)
+    same = ep[1:] == ep[:-1]
+    if phi.shape[0] < 2 or not same.any():
+        return {"mean_abs_change": float("nan"), "lipschitz_median": float("nan")}
+    d_phi = (phi[1:] - phi[:-1])[same]
+    d_state = (np.asarray(states)[1:] - np.asarray(states)[:-1])[same]
+    l1 = np.abs(d_phi).sum(axis=2).mean(axis=1)
+    num = np.sqrt((d_phi.reshape(len(d_phi), -1) ** 2).sum(axis=1))
+    den = np.sqrt((d_state ** 2).sum(axis=1))
+    moved = den > 0
+    return {
+        "mean_abs_change": float(l1.mean()),
+        "lipschitz_median": float(np.median(num[moved] / den[moved])) if moved.any() else float("nan"),
+    }
+
+
+def summarize_method(df: pd.DataFrame, kind: str, feature_names: Sequence[str], output_names: Sequence[str],
+                     control_period_s: float) -> dict[str, Any]:
+    """One method's ``summary.json`` entry from its records."""
+    ok = df["ok"].astype(int) == 1
+    good = df[ok].sort_values(["episode", "step"])
+    lat = good["latency_s"].to_numpy(dtype=np.float64)
+    entry: dict[str, Any] = {
+        "kind": kind,
+        "n": int(ok.sum()),
+        "errors": int((~ok).sum()),
+        "latency_s": latency_stats(lat),
+        "deadline_miss_rate": float(np.mean(lat > control_period_s)) if lat.size else float("nan"),
+    }
+    if kind == "attribution":
+        cols = [f"attr.{o}.{f}" for o in output_names for f in feature_names]
+        attr = good[cols].to_numpy(dtype=np.float64).reshape(len(good), len(output_names), len(feature_names))
+        states = good[[f"state.{f}" for f in feature_names]].to_numpy(dtype=np.float64)
+        entry["smoothness"] = smoothness(good["episode"].to_numpy(), states, attr)
+    else:
+        found = good["found"].astype(float).to_numpy() if len(good) else np.zeros(0)
+        feas = good["feasible"].astype(float).to_numpy() if len(good) else np.zeros(0)
+        entry["found_rate"] = float(found.mean()) if found.size else float("nan")
+        entry["validity_rate"] = float(good["valid"].astype(float).mean()) if len(good) else float("nan")
+        entry["feasibility_rate"] = float(feas[found > 0].mean()) if (found > 0).any() else float("nan")
+        ls = pd.to_numeric(good["leaves_searched"], errors="coerce")
+        entry["leaves_searched"] = float(ls.mean()) if ls.notna().any() else float("nan")
+    return entry
