@@ -29,6 +29,7 @@ __all__ = [
     "ENTRY_POINT_GROUP",
     "PluginInfo",
     "get_plugin_manager",
+    "register_plugin",
     "reset_plugin_manager",
     "explainers",
     "environments",
@@ -94,6 +95,13 @@ def get_plugin_manager() -> pluggy.PluginManager:
                 _dist_of[ep.name] = (dist.metadata["Name"] if dist else None, dist.version if dist else None)
         _pm = pm
     return _pm
+
+
+def register_plugin(module: Any, name: str | None = None) -> None:
+    """Register a plugin object by hand (no entry point), e.g. in tests or notebooks."""
+    global _registry
+    get_plugin_manager().register(module, name=name)
+    _registry = None
 
 
 def reset_plugin_manager() -> None:

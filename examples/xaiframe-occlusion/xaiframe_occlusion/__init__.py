@@ -1,0 +1,1 @@
+"""Example xaiframe plugin: occlusion (leave-one-feature-out) attributions."""
