@@ -1,0 +1,109 @@
+"""Plugin discovery through the ``xaiframe`` entry-point group, for built-ins and an external plugin."""
+import json
+import os
+import subprocess
+import sys
+import types
+from pathlib import Path
+
+import pytest
+import toy
+
+import xaiframe
+from xaiframe import plugins
+
+ROOT = Path(__file__).resolve().parents[1]
+BUILTIN_EXPLAINERS = {"shap_kernel", "lime", "lmt", "cfe"}
+
+
+def run_cli(*args, env=None, check=True):
+    full_env = {**os.environ, **(env or {})}
+    proc = subprocess.run([sys.executable, "-m", "xaiframe", *args], capture_output=True, text=True, env=full_env,
+                          timeout=300)
+    if check:
+        assert proc.returncode == 0, proc.stderr
+    return proc
+
+
+@pytest.fixture
+def fresh_plugins(monkeypatch):
+    plugins.reset_plugin_manager()
+    yield monkeypatch
+    plugins.reset_plugin_manager()
+
+
+def test_builtins_come_from_entry_points():
+    rows = json.loads(run_cli("plugins", "--json").stdout)
+    explainers = {r["name"]: r for r in rows if r["type"] == "explainer"}
+    assert BUILTIN_EXPLAINERS <= set(explainers)
+    for name in BUILTIN_EXPLAINERS:
+        assert explainers[name]["distribution"] == "xaiframe"
+        assert explainers[name]["plugin"] == name  # the entry-point name
+    assert explainers["cfe"]["kind"] == "counterfactual" and explainers["lime"]["kind"] == "attribution"
+    envs = {r["name"] for r in rows if r["type"] == "environment"}
+    assert "pendulum" in envs
+
+
+def test_core_never_imports_a_plugin_by_name():
+    for path in (ROOT / "xaiframe").glob("*.py"):
+        text = path.read_text()
+        for pkg in ("xaiframe_lmt", "xaiframe_cfe", "xaiframe_shap", "xaiframe_lime", "xaiframe_envs"):
+            assert f"import {pkg}" not in text and f"from {pkg}" not in text, f"{path.name} imports {pkg}"
+
+
+def test_disable_autoload(fresh_plugins):
+    fresh_plugins.setenv("XAIFRAME_DISABLE_PLUGIN_AUTOLOAD", "1")
+    assert plugins.explainers() == {} and plugins.environments() == {}
+    plugins.register_plugin(toy, name="toy")  # hand registration still works
+    assert set(plugins.explainers()) == {"toy_exact", "toy_flaky"}
+    assert plugins.get_environment("toycart").name == "toycart"
+
+
+def test_restrict_to_named_plugins(fresh_plugins):
+    fresh_plugins.setenv("XAIFRAME_PLUGINS", "lime,envs")
+    assert set(plugins.explainers()) == {"lime"}
+    assert "pendulum" in plugins.environments()
+
+
+def test_broken_plugin_is_reported_and_others_load(fresh_plugins):
+    fresh_plugins.setenv("XAIFRAME_DISABLE_PLUGIN_AUTOLOAD", "1")
+    broken = types.ModuleType("broken_plugin")
+
+    @xaiframe.hookimpl
+    def register_explainers(register):
+        raise RuntimeError("boom")
+
+    broken.register_explainers = register_explainers
+    plugins.register_plugin(broken, name="broken")
+    plugins.register_plugin(toy, name="toy")
+    assert "toy_exact" in plugins.explainers()
+    assert any("broken" in e and "boom" in e for e in plugins.plugin_errors())
+
+
+def test_unknown_names_say_what_is_installed(fresh_plugins):
+    fresh_plugins.setenv("XAIFRAME_DISABLE_PLUGIN_AUTOLOAD", "1")
+    plugins.register_plugin(toy, name="toy")
+    with pytest.raises(plugins.UnknownPluginError, match="unknown explainer 'nope'; installed: toy_exact, toy_flaky"):
+        plugins.get_explainer("nope")
+
+
+def test_external_example_plugin_installs_and_loads(tmp_path, toy_bb, toy_data):
+    """pip-install examples/xaiframe-occlusion into a folder and load it through its entry point."""
+    target = tmp_path / "site"
+    proc = subprocess.run([sys.executable, "-m", "pip", "install", "--quiet", "--no-deps", "--no-build-isolation",
+                           "--target", str(target), str(ROOT / "examples" / "xaiframe-occlusion")],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    rows = json.loads(run_cli("plugins", "--json", env={"PYTHONPATH": str(target)}).stdout)
+    occ = [r for r in rows if r["name"] == "occlusion"]
+    assert occ and occ[0]["distribution"] == "xaiframe-occlusion" and occ[0]["kind"] == "attribution"
+    # and the example itself passes the compliance suite
+    sys.path.insert(0, str(target))
+    try:
+        from xaiframe_occlusion.explainer import OcclusionExplainer
+
+        from xaiframe.testing import check_explainer
+
+        check_explainer(OcclusionExplainer(n_background=50), toy_bb, toy_data)
+    finally:
+        sys.path.remove(str(target))
