@@ -130,3 +130,10 @@ class EnvSpec:
     train_agent: Callable[..., dict] | None = None
     #: optional extra keys for evaluate-agent, ``episode_info(env, info, terminated, truncated) -> dict``
     episode_metrics: Callable[..., dict] | None = None
+    #: compressed features for the operator view: group name -> feature names (SPEC §3, Table 4)
+    feature_groups: dict[str, list[str]] = field(default_factory=dict)
+    #: optional scene drawing for operator views:
+    #: ``draw_scene(ax, states, actions, step, overlay=None) -> None`` draws the system at ``states[step]``
+    #: (with the path ``states[:step+1]`` where that means something) on a matplotlib Axes; ``overlay``
+    #: is an optional ``(state, action)`` drawn in a second colour (counterfactual views).
+    draw_scene: Callable[..., None] | None = None
