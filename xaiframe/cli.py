@@ -433,6 +433,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_explain)
 
+    try:
+        from .viz import commands as viz_commands
+    except ModuleNotFoundError as exc:  # viz not written yet / matplotlib missing
+        if exc.name not in ("xaiframe.viz.commands", "xaiframe.viz", "matplotlib"):
+            raise
+    else:
+        p = sub.add_parser("report", help="write a self-contained HTML report of a run folder")
+        viz_commands.configure_report(p)
+        p.set_defaults(func=viz_commands.run_report)
+        _PLUGIN_COMMANDS["report"] = viz_commands.run_report
+        p = sub.add_parser("animate", help="render a run's episode as an animated GIF")
+        viz_commands.configure_animate(p)
+        p.set_defaults(func=viz_commands.run_animate)
+
     def register(name: str, help: str, configure: Callable[[argparse.ArgumentParser], None],
                  run: Callable[[argparse.Namespace], int]) -> None:
         if name in sub.choices:
