@@ -433,12 +433,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_explain)
 
-    try:
+    import importlib.util
+
+    if importlib.util.find_spec("xaiframe.viz.commands") is not None:
         from .viz import commands as viz_commands
-    except ModuleNotFoundError as exc:  # viz not written yet / matplotlib missing
-        if exc.name not in ("xaiframe.viz.commands", "xaiframe.viz", "matplotlib"):
-            raise
-    else:
+
         p = sub.add_parser("report", help="write a self-contained HTML report of a run folder")
         viz_commands.configure_report(p)
         p.set_defaults(func=viz_commands.run_report)
