@@ -1,0 +1,126 @@
+"""Pendulum swing-up as an xaiframe environment: gymnasium's ``Pendulum-v1`` with explainer metadata.
+
+The dynamics, reward and rendering are gymnasium's own (the wrapped
+``gymnasium.envs.classic_control.PendulumEnv``); this class adds what the
+explainers need (thesis Paper E, SPEC §6): feature and action names and units,
+the policy's ``[-1, 1]`` action space scaled to the physical torque
+``[-2, 2]`` N·m, valid state ranges, and :meth:`PendulumEnv.sample_states`,
+which draws *feasible* states (``x² + y² = 1``) by sampling the angle rather
+than ``x`` and ``y`` independently.
+"""
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+from gymnasium.envs.classic_control.pendulum import PendulumEnv as _GymPendulum
+
+from xaiframe.environment import XaiEnv
+
+__all__ = ["PendulumEnv", "MAX_EPISODE_STEPS"]
+
+#: gymnasium's time limit for Pendulum-v1 (applied here, so ``make_env`` needs no TimeLimit wrapper)
+MAX_EPISODE_STEPS = 200
+
+
+class PendulumEnv(XaiEnv):
+    """gymnasium ``Pendulum-v1`` with observation ``[x, y, theta_dot]`` and a normalised torque action.
+
+    ``x = cos θ`` and ``y = sin θ`` are the tip coordinates of the 1 m
+    pendulum (θ = 0 is upright), ``theta_dot`` its angular velocity. The action
+    ``a ∈ [-1, 1]`` is the torque ``2a`` N·m. Episodes are truncated after
+    ``max_episode_steps`` steps (200, as in gymnasium). ``g`` and
+    ``render_mode`` are passed to gymnasium's environment.
+    """
+
+    metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 30}
+
+    feature_names = ("x", "y", "theta_dot")
+    feature_units = ("m", "m", "rad/s")
+    action_names = ("torque",)
+    action_units = ("N·m",)
+    action_low = np.array([-2.0])
+    action_high = np.array([2.0])
+    state_low = np.array([-1.0, -1.0, -8.0])
+    state_high = np.array([1.0, 1.0, 8.0])
+    control_period_s = 0.05
+
+    def __init__(self, render_mode: str | None = None, g: float = 10.0,
+                 max_episode_steps: int = MAX_EPISODE_STEPS) -> None:
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None, got {render_mode!r}")
+        if not (isinstance(max_episode_steps, (int, np.integer)) and max_episode_steps > 0):
+            raise ValueError(f"max_episode_steps must be a positive int, got {max_episode_steps!r}")
+        self._inner = _GymPendulum(render_mode=render_mode, g=g)
+        self.render_mode = render_mode
+        self.max_episode_steps = int(max_episode_steps)
+        # the physical bounds come from gymnasium's env so they cannot drift apart
+        self.action_low = -np.array([self._inner.max_torque], dtype=np.float64)
+        self.action_high = np.array([self._inner.max_torque], dtype=np.float64)
+        self.state_low = np.array([-1.0, -1.0, -self._inner.max_speed], dtype=np.float64)
+        self.state_high = np.array([1.0, 1.0, self._inner.max_speed], dtype=np.float64)
+        self.control_period_s = float(self._inner.dt)
+        self.observation_space = self._inner.observation_space
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
+        self._obs: np.ndarray | None = None
+        self._steps = 0
+
+    # ------------------------------------------------------------- gymnasium
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        """Reset to θ ~ U[-π, π], θ̇ ~ U[-1, 1] (gymnasium's start distribution; ``options`` as gymnasium's)."""
+        super().reset(seed=seed)
+        obs, info = self._inner.reset(seed=seed, options=options)
+        self._obs = obs
+        self._steps = 0
+        return obs, info
+
+    def step(self, action: Any):
+        if self._obs is None:
+            raise RuntimeError("call reset() before step()")
+        a = np.asarray(action, dtype=np.float64).reshape(-1)
+        if a.shape != (1,):
+            raise ValueError(f"action must have one entry (torque), got shape {np.shape(action)}")
+        if not np.isfinite(a).all():
+            raise ValueError(f"action must be finite, got {a}")
+        torque = self.scale_action(a).astype(np.float32)
+        obs, reward, terminated, truncated, info = self._inner.step(torque)
+        self._obs = obs
+        self._steps += 1
+        truncated = bool(truncated) or self._steps >= self.max_episode_steps
+        return obs, float(reward), bool(terminated), truncated, info
+
+    def render(self):
+        """gymnasium's rendering (needs ``pygame``: ``pip install "gymnasium[classic_control]"``)."""
+        return self._inner.render()
+
+    def close(self) -> None:
+        self._inner.close()
+
+    # --------------------------------------------------------------- xaiframe
+    @property
+    def theta(self) -> float:
+        """The current angle in radians (unnormalised, as gymnasium integrates it)."""
+        if self._obs is None:
+            raise RuntimeError("call reset() first")
+        return float(self._inner.state[0])
+
+    def current_state(self) -> np.ndarray:
+        """The last observation ``[x, y, theta_dot]`` as float64 (exactly what the agent saw)."""
+        if self._obs is None:
+            raise RuntimeError("call reset() first")
+        return np.asarray(self._obs, dtype=np.float64).copy()
+
+    def sample_states(self, n: int, rng: np.random.Generator) -> np.ndarray:
+        """``n`` feasible states: θ ~ U[-π, π], θ̇ ~ U[-8, 8], returned as ``(cos θ, sin θ, θ̇)``."""
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 0:
+            raise ValueError(f"n must be a non-negative int, got {n!r}")
+        theta = rng.uniform(-np.pi, np.pi, size=int(n))
+        theta_dot = rng.uniform(self.state_low[2], self.state_high[2], size=int(n))
+        return np.column_stack([np.cos(theta), np.sin(theta), theta_dot])
+
+    @staticmethod
+    def states_from_angles(theta: np.ndarray, theta_dot: np.ndarray) -> np.ndarray:
+        """Observations ``(cos θ, sin θ, θ̇)`` for angles and angular velocities (for plots and counterfactuals)."""
+        theta, theta_dot = np.broadcast_arrays(np.asarray(theta, dtype=np.float64), np.asarray(theta_dot, dtype=np.float64))
+        return np.stack([np.cos(theta), np.sin(theta), theta_dot], axis=-1)
