@@ -1,0 +1,112 @@
+"""The built-in environment plugin: registers the Pendulum (and, once installed, Docking) EnvSpecs.
+
+Heavy imports (torch for the agent, stable-baselines3 for training) happen
+only when an agent is loaded or trained, so listing plugins stays fast.
+
+To add an environment, append its ``(module, attribute)`` to
+:data:`OPTIONAL_SPECS` (or its spec to :data:`SPECS` if it can always be
+imported). An optional spec whose *own module* is missing is skipped; any
+other error inside it propagates, after the always-available specs have been
+registered, so the plugin manager reports it in ``plugin_errors()`` instead of
+hiding it.
+"""
+from __future__ import annotations
+
+import importlib
+import json
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+import xaiframe
+from xaiframe.environment import EnvSpec
+
+from .pendulum import PendulumEnv
+from .registration import PENDULUM_ID, register_gym_envs
+
+__all__ = ["PENDULUM_SPEC", "SPECS", "OPTIONAL_SPECS", "load_optional_spec", "register_environments"]
+
+_AGENT_DIR = Path(__file__).parent / "agents"  # == xaiframe_envs.agent.AGENT_DIR, without importing torch
+PENDULUM_AGENT = _AGENT_DIR / "pendulum"
+
+
+def _load_pendulum_agent():
+    """The shipped PPO actor as a BlackBox in N·m (loaded from npz + JSON, offline)."""
+    from .agent import policy_black_box
+
+    return policy_black_box(PENDULUM_AGENT, PendulumEnv(), name="pendulum PPO")
+
+
+def _train_pendulum_agent(out_dir: Any = None, seed: int = 0, total_timesteps: int | None = None,
+                          progress: bool = True) -> dict:
+    from .train_pendulum import train_pendulum_agent
+
+    return train_pendulum_agent(out_dir, seed, total_timesteps, progress)
+
+
+def _pendulum_episode_metrics(env: PendulumEnv, info: dict, terminated: bool, truncated: bool) -> dict:
+    """How upright the pendulum ended: final angle from upright (degrees) and angular velocity."""
+    inner_state = np.asarray(env.unwrapped._inner.state, dtype=np.float64)
+    angle = (inner_state[0] + np.pi) % (2 * np.pi) - np.pi
+    return {"final_angle_deg": float(np.degrees(angle)), "final_theta_dot": float(inner_state[1])}
+
+
+def _agent_description() -> str:
+    js = PENDULUM_AGENT.with_suffix(".json")
+    try:
+        meta = json.loads(js.read_text())
+        ev = meta["evaluation"]
+        hidden = "x".join(str(o) for _, o in meta["layers"][:-1])
+        return (f"PPO (stable-baselines3, gSDE), {hidden} {meta['activation']} actor, seed {meta['seed']}, "
+                f"{meta['total_timesteps']} steps; mean return {ev['mean_return']:.1f} ± {ev['std_return']:.1f} "
+                f"over {ev['n_episodes']} seeded episodes")
+    except (OSError, ValueError, KeyError, TypeError):
+        return "PPO (stable-baselines3); no shipped weights found"
+
+
+PENDULUM_SPEC = EnvSpec(
+    name="pendulum",
+    make_env=PendulumEnv,
+    load_agent=_load_pendulum_agent,
+    gym_id=PENDULUM_ID,
+    description=("gymnasium Pendulum-v1 swing-up: state [x, y, theta_dot] = (cos θ, sin θ, θ̇), "
+                 "torque in [-2, 2] N·m, 200 steps of 0.05 s"),
+    agent_description=_agent_description(),
+    train_agent=_train_pendulum_agent,
+    episode_metrics=_pendulum_episode_metrics,
+)
+
+#: specs that are always importable
+SPECS: list[EnvSpec] = [PENDULUM_SPEC]
+#: (module, attribute) of specs that may not be installed yet
+OPTIONAL_SPECS: list[tuple[str, str]] = [
+    ("xaiframe_envs.docking.spec", "DOCKING_SPEC"),
+]
+
+
+def load_optional_spec(module: str, attribute: str) -> EnvSpec | None:
+    """``module.attribute``, or ``None`` if ``module`` itself (or a parent package) does not exist.
+
+    A ``ModuleNotFoundError`` for anything else (a dependency the module
+    imports) and any other error are real bugs and propagate.
+    """
+    try:
+        mod = importlib.import_module(module)
+    except ModuleNotFoundError as exc:
+        missing = exc.name or ""
+        if missing and (module == missing or module.startswith(missing + ".")):
+            return None
+        raise
+    return getattr(mod, attribute)
+
+
+@xaiframe.hookimpl
+def register_environments(register: Callable[[EnvSpec], None]) -> None:
+    register_gym_envs()
+    for spec in SPECS:
+        register(spec)
+    for module, attribute in OPTIONAL_SPECS:
+        spec = load_optional_spec(module, attribute)
+        if spec is not None:
+            register(spec)
