@@ -1,0 +1,446 @@
+"""``LinearModelTree``: the heuristic linear model tree builder (H-LMT, Paper D Algorithm 1).
+
+Univariate binary splits ``x_F <= t``, a ridge-stabilised least-squares linear
+function per output in every node, grown best-first to ``max_leaves`` leaves:
+
+1. split the root with the full search (``n_thresholds`` = ``T_s`` thresholds
+   per feature, eq. 6-8);
+2. for every new leaf estimate its *potential split value* with
+   ``n_thresholds_psv`` = ``T_psv`` thresholds; the next leaf to split is the
+   one with the largest potential value times ``(1 + r)``, ``|r| <= jitter``
+   (eq. 9); that leaf is split with the full ``T_s`` search;
+3. a split is valid when both children get ``min_samples_leaf`` samples and
+   the loss drops by more than ``min_loss_decrease``; growth stops at
+   ``max_leaves`` or when no leaf has a valid split.
+
+The leaf's full search is computed in the same statistics pass as its
+potential value (see ``splitting.py``); it does not change which tree is
+built, only saves a second pass over the data.
+
+Several outputs share one tree (H-LMT; outputs normalised, loss = mean over
+outputs) or get one tree each (``multi_output="separate"``, "sep. H-LMT").
+``n_trees`` randomised trees from different seeds are built (in parallel with
+``n_jobs``) and the best on a validation set is kept (Paper D §2.3).
+"""
+from __future__ import annotations
+
+import heapq
+import sys
+import time
+from typing import Any, Sequence
+
+import numpy as np
+
+from .ofs import OFSSpec, features_at, parse_ofs, resolve_features
+from .splitting import Split, search_node
+from .structure import TreeArrays
+
+__all__ = ["LinearModelTree", "structure_stats"]
+
+_MODES = ("joint", "separate")
+
+
+def structure_stats(trees: Sequence[TreeArrays]) -> dict[str, int]:
+    """Leaves, min/max leaf depth, prediction functions (leaves x outputs) and nodes over ``trees``."""
+    leaves = [t.leaves for t in trees]
+    depths = np.concatenate([t.depth[lv] for t, lv in zip(trees, leaves)])
+    return {
+        "leaves": int(sum(lv.size for lv in leaves)),
+        "min_depth": int(depths.min()),
+        "max_depth": int(depths.max()),
+        "prediction_functions": int(sum(lv.size * t.n_outputs for t, lv in zip(trees, leaves))),
+        "nodes": int(sum(t.n_nodes for t in trees)),
+    }
+
+
+def _same_value(a: Any, b: Any) -> bool:
+    try:
+        return bool(a is b or a == b)
+    except Exception:  # noqa: BLE001 - arrays and odd types: treat as changed
+        return False
+
+
+def _seed_ints(random_state: Any, n: int) -> list[int]:
+    """``n`` independent integer seeds derived from ``random_state`` (int, None or Generator)."""
+    if isinstance(random_state, np.random.Generator):
+        base = int(random_state.integers(2**63 - 1))
+    elif random_state is None:
+        base = None
+    elif isinstance(random_state, (int, np.integer)) and not isinstance(random_state, bool):
+        base = int(random_state)
+    else:
+        raise ValueError(f"random_state must be None, an int or a numpy Generator, got {random_state!r}")
+    ss = np.random.SeedSequence(base)
+    return [int(c.generate_state(1, dtype=np.uint64)[0] >> np.uint64(1)) for c in ss.spawn(n)]
+
+
+def _grow(X: np.ndarray, Y: np.ndarray, cfg: dict[str, Any], seed: int, progress: bool,
+          desc: str) -> TreeArrays:
+    """Algorithm 1 on normalised outputs ``Y``; returns the tree with coefficients in those units."""
+    rng = np.random.default_rng(seed)
+    n_total, _ = X.shape
+    reg, split_default, ofs = cfg["reg"], cfg["split"], cfg["ofs"]
+    M, ridge, jitter = cfg["min_samples_leaf"], cfg["ridge"], cfg["jitter"]
+    grids = [cfg["n_thresholds"], cfg["n_thresholds_psv"]]
+    # a split must reduce the mean normalised MSE by more than this
+    tol = max(cfg["min_loss_decrease"], 1e-10) * n_total
+
+    feature: list[int] = []
+    threshold: list[float] = []
+    left: list[int] = []
+    right: list[int] = []
+    parent: list[int] = []
+    depth: list[int] = []
+    coef: list[np.ndarray] = []
+    intercept: list[np.ndarray] = []
+    n_samples: list[int] = []
+    pending: dict[int, tuple[np.ndarray, Split]] = {}  # splittable leaves: samples and their full split
+    heap: list[tuple[float, int]] = []
+
+    def add_node(idx: np.ndarray, par: int, d: int) -> int:
+        node = len(feature)
+        feats = features_at(ofs, d, split_default)
+        res = search_node(X[idx], Y[idx], reg, feats, grids, M, ridge, rng, jitter)
+        feature.append(-1)
+        threshold.append(np.nan)
+        left.append(-1)
+        right.append(-1)
+        parent.append(par)
+        depth.append(d)
+        coef.append(res.coef)
+        intercept.append(res.intercept)
+        n_samples.append(idx.size)
+        full, psv = res.best
+        if full is not None and full.improvement > tol:
+            potential = psv.improvement if (psv is not None and psv.improvement > tol) else full.improvement
+            if jitter > 0:
+                potential *= 1.0 + rng.uniform(-jitter, jitter)
+            pending[node] = (idx, full)
+            heapq.heappush(heap, (-potential, node))
+        return node
+
+    add_node(np.arange(n_total), -1, 0)
+    n_leaves = 1
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=cfg["max_leaves"], initial=1, desc=desc, unit="leaf", file=sys.stderr, leave=False)
+    try:
+        while n_leaves < cfg["max_leaves"] and heap:
+            _, node = heapq.heappop(heap)
+            idx, split = pending.pop(node)
+            go_left = X[idx, split.feature] <= split.threshold
+            feature[node] = split.feature
+            threshold[node] = split.threshold
+            d = depth[node] + 1
+            left[node] = add_node(idx[go_left], node, d)
+            right[node] = add_node(idx[~go_left], node, d)
+            n_leaves += 1
+            if bar is not None:
+                bar.update(1)
+    finally:
+        if bar is not None:
+            bar.close()
+    return TreeArrays(
+        feature=np.array(feature, dtype=np.int64),
+        threshold=np.array(threshold, dtype=np.float64),
+        left=np.array(left, dtype=np.int64),
+        right=np.array(right, dtype=np.int64),
+        parent=np.array(parent, dtype=np.int64),
+        depth=np.array(depth, dtype=np.int64),
+        coef=np.stack(coef).astype(np.float64),
+        intercept=np.stack(intercept).astype(np.float64),
+        n_samples=np.array(n_samples, dtype=np.int64),
+    )
+
+
+def _denormalise(tree: TreeArrays, mean: np.ndarray, scale: np.ndarray) -> TreeArrays:
+    """Normalised-output coefficients -> physical units: ``y = mean + scale * y_n``."""
+    return TreeArrays(tree.feature, tree.threshold, tree.left, tree.right, tree.parent, tree.depth,
+                      tree.coef * scale[None, :, None], tree.intercept * scale[None, :] + mean[None, :],
+                      tree.n_samples)
+
+
+def _build_one(X, Yn, cfg, seed, progress, desc, mean, scale) -> TreeArrays:
+    return _denormalise(_grow(X, Yn, cfg, seed, progress, desc), mean, scale)
+
+
+class LinearModelTree:
+    """Heuristic linear model tree (H-LMT), scikit-learn style: ``fit(X, Y)``, ``predict(X)``.
+
+    Parameters (stored untouched; validated in ``fit``):
+
+    max_leaves: maximum number of leaves ``N`` (per tree in separate mode).
+    min_samples_leaf: minimum samples per leaf ``M``.
+    min_loss_decrease: a split must reduce the training loss (mean over outputs
+        of the normalised MSE over all training samples) by more than this.
+    n_thresholds: ``T_s``, grid size of the real split search (eq. 8).
+    n_thresholds_psv: ``T_psv``, grid size for a new leaf's potential split value.
+    jitter: ``r`` range of eq. 8 (in grid steps) and eq. 9; 0 turns randomness off.
+    ofs: ordered feature splitting, depth -> allowed features (see ``ofs.py``).
+    exclude_features: features never used, neither in splits nor in leaf functions.
+    multi_output: ``"joint"`` (one tree, H-LMT) or ``"separate"`` (one tree per output).
+    ridge: ridge penalty (times the node's sample count, on standardised
+        features) that keeps leaf solves stable with constant or collinear features.
+    n_trees: randomised trees built from different seeds; the best on validation data is kept.
+    n_jobs: parallel jobs for ``n_trees`` (joblib).
+    validation_fraction: share of the data held out to pick the best tree
+        when ``n_trees > 1`` and no ``X_val``/``Y_val`` is passed to ``fit``.
+    feature_names, output_names: names (default ``x0..``, ``y0..``; a pandas
+        DataFrame's columns are used when given).
+    random_state: int, None or numpy Generator.
+    progress: show a tqdm bar on stderr.
+
+    Fitted attributes: ``tree_`` (:class:`TreeArrays`, joint mode; ``None`` in
+    separate mode), ``trees_`` (list of one-output trees, separate mode; the
+    single tree in joint mode), ``feature_names_``, ``output_names_``,
+    ``n_features_in_``, ``n_outputs_``, ``validation_scores_``, ``fit_time_s_``.
+    """
+
+    def __init__(self, max_leaves: int = 64, min_samples_leaf: int = 20, min_loss_decrease: float = 0.0,
+                 n_thresholds: int = 64, n_thresholds_psv: int = 16, jitter: float = 0.02,
+                 ofs: OFSSpec | None = None, exclude_features: Sequence[Any] | None = None,
+                 multi_output: str = "joint", ridge: float = 1e-8, n_trees: int = 1, n_jobs: int | None = 1,
+                 validation_fraction: float = 0.2, feature_names: Sequence[str] | None = None,
+                 output_names: Sequence[str] | None = None, random_state: Any = None,
+                 progress: bool = False) -> None:
+        self.max_leaves = max_leaves
+        self.min_samples_leaf = min_samples_leaf
+        self.min_loss_decrease = min_loss_decrease
+        self.n_thresholds = n_thresholds
+        self.n_thresholds_psv = n_thresholds_psv
+        self.jitter = jitter
+        self.ofs = ofs
+        self.exclude_features = exclude_features
+        self.multi_output = multi_output
+        self.ridge = ridge
+        self.n_trees = n_trees
+        self.n_jobs = n_jobs
+        self.validation_fraction = validation_fraction
+        self.feature_names = feature_names
+        self.output_names = output_names
+        self.random_state = random_state
+        self.progress = progress
+
+    # ---------------------------------------------------------------- params
+    _PARAMS = ("max_leaves", "min_samples_leaf", "min_loss_decrease", "n_thresholds", "n_thresholds_psv",
+               "jitter", "ofs", "exclude_features", "multi_output", "ridge", "n_trees", "n_jobs",
+               "validation_fraction", "feature_names", "output_names", "random_state", "progress")
+
+    def get_params(self, deep: bool = True) -> dict[str, Any]:
+        return {k: getattr(self, k) for k in self._PARAMS}
+
+    def set_params(self, **params: Any) -> "LinearModelTree":
+        for k, v in params.items():
+            if k not in self._PARAMS:
+                raise ValueError(f"LinearModelTree has no parameter {k!r}; valid: {sorted(self._PARAMS)}")
+            setattr(self, k, v)
+        return self
+
+    def __repr__(self) -> str:
+        defaults = type(self)().get_params()
+        changed = {k: v for k, v in self.get_params().items() if not _same_value(v, defaults[k])}
+        return f"LinearModelTree({', '.join(f'{k}={v!r}' for k, v in changed.items())})"
+
+    def _validate(self, n: int) -> None:
+        def pos_int(name: str, minimum: int = 1) -> None:
+            v = getattr(self, name)
+            if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < minimum:
+                raise ValueError(f"{name} must be an integer >= {minimum}, got {v!r}")
+
+        pos_int("max_leaves")
+        pos_int("min_samples_leaf")
+        pos_int("n_thresholds", 2)
+        pos_int("n_thresholds_psv", 2)
+        pos_int("n_trees")
+        for name, lo, hi in (("jitter", 0.0, 0.5), ("ridge", 0.0, np.inf), ("min_loss_decrease", 0.0, np.inf)):
+            v = getattr(self, name)
+            if not isinstance(v, (int, float, np.floating)) or isinstance(v, bool) or not lo <= v <= hi:
+                raise ValueError(f"{name} must be a number in [{lo}, {hi}], got {v!r}")
+        if not (isinstance(self.validation_fraction, (int, float)) and 0.0 < self.validation_fraction < 1.0):
+            raise ValueError(f"validation_fraction must be in (0, 1), got {self.validation_fraction!r}")
+        if self.multi_output not in _MODES:
+            raise ValueError(f"multi_output must be one of {_MODES}, got {self.multi_output!r}")
+        if n < 2 * self.min_samples_leaf and self.max_leaves > 1:
+            pass  # allowed: the tree is then a single leaf
+
+    # ------------------------------------------------------------------- fit
+    @staticmethod
+    def _as_xy(X: Any, Y: Any, what: str = "X/Y") -> tuple[np.ndarray, np.ndarray]:
+        try:
+            Xa = np.asarray(X, dtype=np.float64)
+            Ya = np.asarray(Y, dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"{what} must be numeric: {exc}") from None
+        if Ya.ndim == 1:
+            Ya = Ya[:, None]
+        if Xa.ndim != 2 or Ya.ndim != 2:
+            raise ValueError(f"{what}: X must be 2-D (n, n_features) and Y 1-D or 2-D, got {Xa.shape} and {Ya.shape}")
+        if Xa.shape[0] != Ya.shape[0]:
+            raise ValueError(f"{what}: X has {Xa.shape[0]} rows but Y has {Ya.shape[0]}")
+        if Xa.shape[0] == 0:
+            raise ValueError(f"{what}: no samples")
+        for name, a in (("X", Xa), ("Y", Ya)):
+            if not np.all(np.isfinite(a)):
+                r, c = np.argwhere(~np.isfinite(a))[0]
+                raise ValueError(f"{what}: {name} has a non-finite value at row {r}, column {c}")
+        return np.ascontiguousarray(Xa), np.ascontiguousarray(Ya)
+
+    def fit(self, X: Any, Y: Any, X_val: Any = None, Y_val: Any = None) -> "LinearModelTree":
+        """Build the tree(s) on ``X`` (n, F) and ``Y`` (n, O) or (n,); returns ``self``.
+
+        With ``n_trees > 1`` the trees are scored on ``X_val``/``Y_val`` (or a
+        ``validation_fraction`` hold-out of ``X``) and the best is kept.
+        """
+        t0 = time.perf_counter()
+        cols = getattr(X, "columns", None)
+        ycols = getattr(Y, "columns", None)
+        Xa, Ya = self._as_xy(X, Y)
+        self._validate(len(Xa))
+        n, F = Xa.shape
+        O = Ya.shape[1]
+        fnames = tuple(self.feature_names) if self.feature_names is not None else (
+            tuple(map(str, cols)) if cols is not None else tuple(f"x{i}" for i in range(F)))
+        onames = tuple(self.output_names) if self.output_names is not None else (
+            tuple(map(str, ycols)) if ycols is not None else tuple(f"y{i}" for i in range(O)))
+        if len(fnames) != F:
+            raise ValueError(f"feature_names has {len(fnames)} names but X has {F} columns")
+        if len(onames) != O:
+            raise ValueError(f"output_names has {len(onames)} names but Y has {O} columns")
+        excluded = resolve_features(list(self.exclude_features or ()), fnames, "exclude_features")
+        reg = np.array([i for i in range(F) if i not in set(excluded)], dtype=np.int64)
+        ofs = parse_ofs(self.ofs, fnames, excluded)
+
+        if X_val is not None or Y_val is not None:
+            if X_val is None or Y_val is None:
+                raise ValueError("pass both X_val and Y_val, or neither")
+            Xv, Yv = self._as_xy(X_val, Y_val, "X_val/Y_val")
+            if Xv.shape[1] != F or Yv.shape[1] != O:
+                raise ValueError(f"X_val/Y_val have shapes {Xv.shape}/{Yv.shape}, expected (m, {F})/(m, {O})")
+            Xt, Yt = Xa, Ya
+        elif self.n_trees > 1:
+            rng = np.random.default_rng(_seed_ints(self.random_state, 1)[0])
+            perm = rng.permutation(n)
+            n_val = max(1, int(round(self.validation_fraction * n)))
+            Xv, Yv, Xt, Yt = Xa[perm[:n_val]], Ya[perm[:n_val]], Xa[perm[n_val:]], Ya[perm[n_val:]]
+        else:
+            Xv = Yv = None
+            Xt, Yt = Xa, Ya
+
+        mean = Yt.mean(axis=0)
+        scale = Yt.std(axis=0)
+        scale = np.where(scale > 1e-12 * np.maximum(1.0, np.abs(mean)), scale, 1.0)
+        Yn = (Yt - mean) / scale
+        cfg = {"reg": reg, "split": reg, "ofs": ofs, "min_samples_leaf": int(self.min_samples_leaf),
+               "ridge": float(self.ridge), "jitter": float(self.jitter), "n_thresholds": int(self.n_thresholds),
+               "n_thresholds_psv": int(self.n_thresholds_psv), "min_loss_decrease": float(self.min_loss_decrease),
+               "max_leaves": int(self.max_leaves)}
+        seeds = _seed_ints(self.random_state, self.n_trees)
+        outputs = [list(range(O))] if self.multi_output == "joint" else [[o] for o in range(O)]
+        jobs = [(s, outs) for outs in outputs for s in seeds]
+
+        def job_args(s: int, outs: list[int], show: bool):
+            desc = "LMT" if len(outputs) == 1 else f"LMT {onames[outs[0]]}"
+            return (Xt, Yn[:, outs], cfg, s, show, desc, mean[outs], scale[outs])
+
+        n_jobs = 1 if self.n_jobs is None else int(self.n_jobs)
+        if n_jobs != 1 and len(jobs) > 1:
+            from joblib import Parallel, delayed
+
+            built = Parallel(n_jobs=n_jobs)(delayed(_build_one)(*job_args(s, o, False)) for s, o in jobs)
+        else:
+            built = [_build_one(*job_args(s, o, bool(self.progress))) for s, o in jobs]
+
+        chosen: list[TreeArrays] = []
+        self.validation_scores_ = []
+        for g, outs in enumerate(outputs):
+            cands = built[g * len(seeds):(g + 1) * len(seeds)]
+            if len(cands) == 1:
+                chosen.append(cands[0])
+                continue
+            scores = [float(np.mean(((t.predict(Xv) - Yv[:, outs]) / scale[outs]) ** 2)) for t in cands]
+            self.validation_scores_.append(scores)
+            chosen.append(cands[int(np.argmin(scores))])
+        self._set_fitted(chosen, fnames, onames, self.multi_output == "separate")
+        self.fit_time_s_ = time.perf_counter() - t0
+        return self
+
+    def _set_fitted(self, trees: list[TreeArrays], fnames: tuple[str, ...], onames: tuple[str, ...],
+                    separate: bool) -> None:
+        self.feature_names_ = fnames
+        self.output_names_ = onames
+        self.n_features_in_ = len(fnames)
+        self.n_outputs_ = len(onames)
+        self.trees_ = trees
+        self.tree_ = None if separate else trees[0]
+        if not hasattr(self, "validation_scores_"):
+            self.validation_scores_ = []
+
+    @classmethod
+    def from_arrays(cls, arrays: TreeArrays | Sequence[TreeArrays], feature_names: Sequence[str] | None = None,
+                    output_names: Sequence[str] | None = None, **params: Any) -> "LinearModelTree":
+        """A fitted estimator around existing tree arrays (one multi-output tree, or one tree per output)."""
+        trees = [arrays] if isinstance(arrays, TreeArrays) else list(arrays)
+        if not trees or not all(isinstance(t, TreeArrays) for t in trees):
+            raise ValueError("from_arrays needs a TreeArrays or a non-empty list of them")
+        F = trees[0].n_features
+        if any(t.n_features != F for t in trees):
+            raise ValueError("all trees must have the same number of features")
+        if len(trees) > 1 and any(t.n_outputs != 1 for t in trees):
+            raise ValueError("several trees must be one-output trees (separate mode)")
+        O = trees[0].n_outputs if len(trees) == 1 else len(trees)
+        fnames = tuple(feature_names) if feature_names is not None else tuple(f"x{i}" for i in range(F))
+        onames = tuple(output_names) if output_names is not None else tuple(f"y{i}" for i in range(O))
+        if len(fnames) != F or len(onames) != O:
+            raise ValueError(f"names ({len(fnames)} features, {len(onames)} outputs) do not match the tree "
+                             f"({F} features, {O} outputs)")
+        if len(trees) > 1:
+            params.setdefault("multi_output", "separate")
+        est = cls(feature_names=fnames, output_names=onames, **params)
+        est._set_fitted(trees, fnames, onames, est.multi_output == "separate")
+        return est
+
+    # --------------------------------------------------------------- predict
+    def _check_fitted(self) -> None:
+        if not hasattr(self, "trees_"):
+            from xaiframe.explainer import NotFittedError
+
+            raise NotFittedError("LinearModelTree is not fitted yet: call fit(X, Y) first")
+
+    def _check_X(self, X: Any) -> np.ndarray:
+        self._check_fitted()
+        try:
+            Xa = np.asarray(X, dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"X must be numeric: {exc}") from None
+        if Xa.ndim == 1:
+            Xa = Xa[None, :]
+        if Xa.ndim != 2 or Xa.shape[1] != self.n_features_in_:
+            raise ValueError(f"X must have shape (n, {self.n_features_in_}), got {Xa.shape}")
+        if not np.all(np.isfinite(Xa)):
+            raise ValueError("X contains NaN or inf")
+        return Xa
+
+    def predict(self, X: Any) -> np.ndarray:
+        """Tree outputs ``(n, n_outputs)``."""
+        Xa = self._check_X(X)
+        if self.tree_ is not None:
+            return self.tree_.predict(Xa)
+        return np.concatenate([t.predict(Xa) for t in self.trees_], axis=1)
+
+    def apply(self, X: Any) -> np.ndarray:
+        """Leaf ids ``(n,)`` in joint mode, ``(n, n_outputs)`` (one per tree) in separate mode."""
+        Xa = self._check_X(X)
+        if self.tree_ is not None:
+            return self.tree_.apply(Xa)
+        return np.stack([t.apply(Xa) for t in self.trees_], axis=1)
+
+    def structure(self) -> dict[str, int]:
+        """Number of leaves, min/max leaf depth, number of prediction functions, nodes."""
+        self._check_fitted()
+        return structure_stats(self.trees_)
+
+    @property
+    def n_leaves_(self) -> int:
+        return self.structure()["leaves"]
