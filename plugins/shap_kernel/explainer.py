@@ -1,0 +1,172 @@
+"""Kernel SHAP on a k-means summarised background (Paper B §3.3; SPEC §4).
+
+``shap.KernelExplainer`` estimates Shapley values by a weighted linear
+regression over feature coalitions, "removing" a feature by replacing it with
+background values. The background is ``n_background_states`` states drawn
+with ``data.domain.sample_states`` (uniform over the valid ranges, the same
+kind of background LIME gets) and summarised by ``shap.kmeans`` into
+``n_background`` weighted centres, as in Paper B, to keep the cost at
+``nsamples × n_background`` black-box evaluations per explanation.
+
+Agent trajectory states (``data.trajectory_states``) are *not* used by
+default: the base value ``E[f]`` should not depend on which episodes happened
+to be run, and Paper B's background is "states inside the valid ranges". Set
+``use_trajectory_states=True`` to add them to the states being summarised.
+
+All outputs are explained by one ``shap_values`` call. With ``M`` features
+Kernel SHAP enumerates all ``2^M - 2`` coalitions once ``nsamples`` reaches
+that number (``"auto"`` = ``2M + 2048`` does for M ≤ 11: the pendulum's 3 and
+docking's 9 features), and the result is then the exact Shapley value of the
+background-marginalised game. Efficiency holds in every case:
+attributions sum to ``f(x) - E[f]``.
+
+Seeding: shap samples coalitions with NumPy's global generator. Each
+explanation seeds it from ``(random_state, x)`` and restores the previous
+global state afterwards, so an explanation depends only on the state and the
+parameters, not on call order (``explain`` and ``explain_batch`` agree).
+"""
+from __future__ import annotations
+
+import hashlib
+import re
+import warnings
+from typing import Any
+
+import numpy as np
+
+from xaiframe.blackbox import BlackBox
+from xaiframe.explainer import Explainer, ExplainerTags, FitData
+from xaiframe.explanation import AttributionExplanation
+
+__all__ = ["KernelShapExplainer"]
+
+_NUM_FEATURES = re.compile(r"^num_features\((\d+)\)$")
+
+
+def _is_int(v: Any) -> bool:
+    return isinstance(v, (int, np.integer)) and not isinstance(v, (bool, np.bool_))
+
+
+def _state_seed(random_state: int, x: np.ndarray) -> int:
+    """A 32-bit seed from the explainer's seed and the exact bytes of the state."""
+    digest = hashlib.blake2b(np.ascontiguousarray(x, dtype=np.float64).tobytes(), digest_size=8).digest()
+    words = np.frombuffer(digest, dtype=np.uint32)
+    return int(np.random.SeedSequence([int(random_state), *map(int, words)]).generate_state(1)[0])
+
+
+class KernelShapExplainer(Explainer):
+    """Kernel SHAP attributions ``(n_outputs, n_features)`` relative to ``E[f]`` over a k-means background.
+
+    Parameters
+    ----------
+    n_background:
+        ``k`` of ``shap.kmeans``: number of weighted background centres (100 in Paper B).
+    n_background_states:
+        states drawn with ``sample_states`` and summarised by k-means.
+    use_trajectory_states:
+        also summarise ``data.trajectory_states`` when given (default off, see the module docstring).
+    nsamples:
+        ``"auto"`` or a positive int: coalitions evaluated per explanation (capped by shap at ``2^M - 2``).
+    l1_reg:
+        shap's feature selection: ``False``/``0`` (none; the default, as with full enumeration it is
+        unnecessary and would bias the estimate), ``"num_features(k)"``, ``"aic"``, ``"bic"`` or a
+        positive float (Lasso alpha).
+    random_state:
+        ``None`` or a non-negative int; seeds background sampling and coalition sampling.
+    """
+
+    name = "shap_kernel"
+    tags = ExplainerTags(kind="attribution", needs_background=True, deterministic=True,
+                         model_agnostic=True, efficiency=True, surrogate=False)
+
+    def __init__(self, n_background: int = 100, n_background_states: int = 2000,
+                 use_trajectory_states: bool = False, nsamples: int | str = "auto",
+                 l1_reg: bool | float | str = False, random_state: int | None = None) -> None:
+        self.n_background = n_background
+        self.n_background_states = n_background_states
+        self.use_trajectory_states = use_trajectory_states
+        self.nsamples = nsamples
+        self.l1_reg = l1_reg
+        self.random_state = random_state
+
+    # ------------------------------------------------------------ validation
+    def _validate_params(self) -> None:
+        if not _is_int(self.n_background) or self.n_background < 1:
+            raise ValueError(f"n_background must be a positive int (k of shap.kmeans), got {self.n_background!r}")
+        if not _is_int(self.n_background_states) or self.n_background_states < 1:
+            raise ValueError(f"n_background_states must be a positive int, got {self.n_background_states!r}")
+        if self.n_background > self.n_background_states:
+            raise ValueError(f"n_background={self.n_background} must not exceed "
+                             f"n_background_states={self.n_background_states} (k-means needs k <= n)")
+        if not isinstance(self.use_trajectory_states, (bool, np.bool_)):
+            raise ValueError(f"use_trajectory_states must be a bool, got {self.use_trajectory_states!r}")
+        if not (self.nsamples == "auto" or (_is_int(self.nsamples) and self.nsamples >= 1)):
+            raise ValueError(f"nsamples must be 'auto' or a positive int, got {self.nsamples!r}")
+        l1 = self.l1_reg
+        ok = (l1 is False or (isinstance(l1, str) and (l1 in ("aic", "bic") or _NUM_FEATURES.match(l1)))
+              or (isinstance(l1, (int, float, np.floating, np.integer)) and not isinstance(l1, (bool, np.bool_))
+                  and np.isfinite(l1) and l1 >= 0))
+        if not ok:
+            raise ValueError(f"l1_reg must be False, 0, 'aic', 'bic', 'num_features(k)' or a non-negative "
+                             f"float, got {l1!r}")
+        if self.random_state is not None and (not _is_int(self.random_state) or self.random_state < 0):
+            raise ValueError(f"random_state must be None or a non-negative int, got {self.random_state!r}")
+
+    # ---------------------------------------------------------------- fitting
+    def _fit(self, black_box: BlackBox, data: FitData) -> None:
+        import shap
+
+        rng = np.random.default_rng(self.random_state)
+        states = np.asarray(data.domain.sample_states(self.n_background_states, rng), dtype=np.float64)
+        if self.use_trajectory_states and data.trajectory_states is not None:
+            traj = np.asarray(data.trajectory_states, dtype=np.float64).reshape(-1, black_box.n_features)
+            states = np.concatenate([states, traj])
+        if not np.all(np.isfinite(states)):
+            raise ValueError("background states contain NaN or inf")
+        self.background_states_ = states
+        self.background_ = shap.kmeans(states, int(self.n_background))
+        self.explainer_ = shap.KernelExplainer(black_box, self.background_, link="identity")
+        self.expected_value_ = np.atleast_1d(np.asarray(self.explainer_.expected_value, dtype=np.float64))
+        self.n_features_ = black_box.n_features
+        self.max_coalitions_ = 2 ** self.n_features_ - 2
+
+    # -------------------------------------------------------------- explaining
+    def _coalitions(self) -> int:
+        wanted = 2 * self.n_features_ + 2048 if self.nsamples == "auto" else int(self.nsamples)
+        return min(wanted, self.max_coalitions_)
+
+    def _explain(self, x: np.ndarray) -> AttributionExplanation:
+        saved = np.random.get_state()
+        try:
+            if self.random_state is not None:
+                np.random.seed(_state_seed(self.random_state, x))
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", category=DeprecationWarning)
+                phi = self.explainer_.shap_values(x, nsamples=self.nsamples, l1_reg=self.l1_reg, silent=True)
+        finally:
+            np.random.set_state(saved)
+        phi = np.asarray(phi, dtype=np.float64).reshape(self.n_features_, -1)  # (features, outputs)
+        prediction = self.black_box_(x)[0]
+        # shap drops features equal to every background value; M is what it actually explained
+        m = int(getattr(self.explainer_, "M", self.n_features_))
+        coalitions = int(self.explainer_.nsamples) if m > 1 else 0
+        exact = m <= 1 or coalitions >= 2 ** m - 2
+        return AttributionExplanation(
+            method=self.name,
+            state=x,
+            attributions=phi.T,
+            base_values=self.expected_value_,
+            feature_names=self.feature_names_,
+            output_names=self.output_names_,
+            prediction=prediction,
+            extras={"nsamples": coalitions, "exact_enumeration": exact, "n_varying_features": m,
+                    "n_background": int(self.n_background)},
+        )
+
+    def summary_extras(self) -> dict[str, Any]:
+        if not hasattr(self, "explainer_"):
+            return {}
+        return {"n_background": int(self.n_background), "n_background_states": int(len(self.background_states_)),
+                "coalitions_per_explanation": self._coalitions(),
+                "exact_enumeration": self._coalitions() >= self.max_coalitions_,
+                "expected_value": self.expected_value_.tolist()}

@@ -1,0 +1,13 @@
+"""Registers the Kernel SHAP explainer (``shap_kernel``) with xaiframe; shap itself is imported on ``fit``."""
+from __future__ import annotations
+
+from typing import Callable
+
+import xaiframe
+
+from .explainer import KernelShapExplainer
+
+
+@xaiframe.hookimpl
+def register_explainers(register: Callable[[type], None]) -> None:
+    register(KernelShapExplainer)
