@@ -1,0 +1,137 @@
+"""The tree as an explanation: leaf, decision path, leaf functions and their attributions.
+
+For output ``a`` in the leaf of ``x`` with function ``y_a = w_a . x + c_a``
+(Paper A eq. 7-8, Paper C eq. 11)::
+
+    I_{a,F} = w_{a,F} x_F / sum_f |w_{a,f} x_f|
+
+The constant ``c_a`` is not attributed. A leaf whose function is constant
+(all ``w_a = 0``) has no attribution: the row is zeros and ``constant_leaf``
+says so; the same zeros (flag ``zero_attribution``) appear when every term
+``w_{a,f} x_f`` vanishes at this ``x``. Never NaN. Combined over outputs
+(operator view, Paper C eq. 12): ``I^F = sum_a |I_{a,F}|``. Feature groups
+(Paper C Table 4) sum the attributions of their members.
+
+:class:`CompiledTree` keeps the arrays as Python lists for a lean scalar
+traversal (one step in microseconds); :func:`explain_arrays` is the
+vectorised batch form.
+"""
+from __future__ import annotations
+
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+
+from .ofs import resolve_features
+from .structure import TreeArrays
+
+__all__ = ["leaf_attributions", "combined_attributions", "FeatureGroups", "CompiledTree", "explain_arrays"]
+
+
+def leaf_attributions(coef: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Eq. 8 for leaf coefficients ``coef`` (O, F) at ``x`` (F,) -> ``(I (O, F), zero (O,) bool)``."""
+    contrib = coef * x
+    denom = np.abs(contrib).sum(axis=-1)
+    zero = denom <= 0.0
+    if zero.any():
+        safe = np.where(zero, 1.0, denom)
+        return contrib / safe[..., None] * ~zero[..., None], zero
+    return contrib / denom[..., None], zero
+
+
+def combined_attributions(I: np.ndarray) -> np.ndarray:
+    """Eq. 12: ``sum_a |I_{a,F}|`` over the output axis (-2)."""
+    return np.abs(I).sum(axis=-2)
+
+
+class FeatureGroups:
+    """User-defined feature groups (Paper C Table 4): ``{"Distance": ["x~", "y~"], ...}``.
+
+    ``apply(I)`` sums the signed per-output attributions of each group's
+    members, ``apply_combined(I_comb)`` the combined ones.
+    """
+
+    def __init__(self, groups: Mapping[str, Sequence[Any]], feature_names: Sequence[str]) -> None:
+        if not isinstance(groups, Mapping) or not groups:
+            raise ValueError(f"feature_groups must be a non-empty mapping name -> features, got {groups!r}")
+        self.names = tuple(str(k) for k in groups)
+        F = len(feature_names)
+        self.matrix = np.zeros((F, len(self.names)))
+        for g, (name, members) in enumerate(groups.items()):
+            if isinstance(members, str) or not isinstance(members, Sequence) or not members:
+                raise ValueError(f"feature group {name!r} must list at least one feature, got {members!r}")
+            for i in resolve_features(list(members), feature_names, f"feature group {name!r}"):
+                self.matrix[i, g] = 1.0
+
+    def apply(self, I: np.ndarray) -> np.ndarray:
+        """Group attributions ``(..., O, G)`` from ``(..., O, F)``."""
+        return I @ self.matrix
+
+    def apply_combined(self, comb: np.ndarray) -> np.ndarray:
+        return comb @ self.matrix
+
+
+class CompiledTree:
+    """One :class:`TreeArrays` prepared for fast single-state explanations."""
+
+    def __init__(self, tree: TreeArrays, feature_names: Sequence[str]) -> None:
+        self.tree = tree
+        self.feature_names = tuple(feature_names)
+        self._feature = tree.feature.tolist()
+        self._threshold = [float(t) for t in tree.threshold.tolist()]
+        self._left = tree.left.tolist()
+        self._right = tree.right.tolist()
+        self.coef = tree.coef
+        self.intercept = tree.intercept
+        self.constant = ~np.any(tree.coef != 0.0, axis=2)  # (n_nodes, O)
+        self._paths: dict[int, list[dict[str, Any]]] = {}
+
+    def leaf(self, x: Sequence[float]) -> int:
+        """Leaf id of one state (``x`` a list or 1-D array)."""
+        feature, threshold, left, right = self._feature, self._threshold, self._left, self._right
+        node = 0
+        f = feature[0]
+        while f >= 0:
+            node = left[node] if x[f] <= threshold[node] else right[node]
+            f = feature[node]
+        return node
+
+    def path(self, leaf: int) -> list[dict[str, Any]]:
+        """Root -> leaf decisions as dicts ``node, feature, feature_index, threshold, went_left`` (a fresh list)."""
+        steps = self._paths.get(leaf)
+        if steps is None:
+            steps = [{"node": s.node, "feature": self.feature_names[s.feature], "feature_index": s.feature,
+                      "threshold": s.threshold, "went_left": s.went_left} for s in self.tree.path(leaf)]
+            self._paths[leaf] = steps
+        return [dict(s) for s in steps]
+
+
+def explain_arrays(trees: Sequence[TreeArrays], X: np.ndarray) -> dict[str, np.ndarray]:
+    """Vectorised explanation of every row of ``X`` (n, F).
+
+    ``trees`` is one multi-output tree or one tree per output. Returns
+    ``leaf`` (n, n_trees), ``prediction`` (n, O), ``base_values`` (n, O),
+    ``attributions`` (n, O, F), ``combined`` (n, F), ``zero_attribution`` and
+    ``constant_leaf`` (n, O).
+    """
+    X = np.asarray(X, dtype=np.float64)
+    leaves, coefs, inters = [], [], []
+    for t in trees:
+        lf = t.apply(X)
+        leaves.append(lf)
+        coefs.append(t.coef[lf])
+        inters.append(t.intercept[lf])
+    coef = np.concatenate(coefs, axis=1)  # (n, O, F)
+    base = np.concatenate(inters, axis=1)
+    contrib = coef * X[:, None, :]
+    pred = contrib.sum(axis=2) + base
+    I, zero = leaf_attributions(coef, X[:, None, :])
+    return {
+        "leaf": np.stack(leaves, axis=1),
+        "prediction": pred,
+        "base_values": base,
+        "attributions": I,
+        "combined": combined_attributions(I),
+        "zero_attribution": zero,
+        "constant_leaf": ~np.any(coef != 0.0, axis=2),
+    }

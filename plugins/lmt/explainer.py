@@ -1,0 +1,393 @@
+"""``LMTExplainer``: the linear model tree as a real-time explainer (plugin name ``lmt``).
+
+``fit`` samples states from the environment (``sample_states``) and mixes in
+states from the agent's own trajectories (Paper D §5.2: 80 % random, 20 %
+trajectory), labels them with the black box and builds the tree (optionally
+iteratively, Paper C Algorithm 2, and/or as the best of several seeded
+trees). It then measures held-out fidelity (Paper C Table 7 form) on fresh
+states and on trajectory states not used for training. ``explain`` reads one
+state's leaf, decision path, leaf functions and eq. 8 / eq. 12 attributions
+straight off the tree: microseconds per step.
+
+A saved tree can be used instead of fitting (``tree_path``). For an
+environment that ships a tree (``trees/<env>.json``) built with this class's
+default parameters for the very agent being explained (checked with a
+fingerprint of the agent's actions on probe states), the default ``fit``
+loads it instead of rebuilding.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, ClassVar, Mapping, Sequence
+
+import numpy as np
+
+from xaiframe.blackbox import BlackBox
+from xaiframe.explainer import Explainer, ExplainerTags, FitData
+from xaiframe.explanation import AttributionExplanation
+
+from .attributions import CompiledTree, FeatureGroups, explain_arrays
+from .fidelity import fidelity_table, format_fidelity
+from .serialize import load_tree
+from .tree import LinearModelTree
+
+__all__ = ["LMTExplainer", "SHIPPED_TREE_DIR", "TREE_AFFECTING_PARAMS", "agent_fingerprint", "fingerprint_matches"]
+
+SHIPPED_TREE_DIR = Path(__file__).parent / "trees"
+#: parameters that change which tree ``fit`` builds (the shipped tree must match them)
+TREE_AFFECTING_PARAMS = ("max_leaves", "min_samples_leaf", "n_samples", "ofs", "exclude_features", "iterations",
+                         "n_trees", "random_state", "n_thresholds", "n_thresholds_psv", "jitter", "multi_output",
+                         "trajectory_fraction", "test_fraction")
+_FINGERPRINT_SEED = 20240601
+_FINGERPRINT_N = 64
+
+
+def agent_fingerprint(black_box: BlackBox, domain: Any) -> dict[str, Any]:
+    """Probe states (fixed seed) and the black box's actions there: identifies an agent without its files."""
+    X = np.atleast_2d(domain.sample_states(_FINGERPRINT_N, np.random.default_rng(_FINGERPRINT_SEED)))
+    return {"states": X.tolist(), "actions": black_box(X).tolist()}
+
+
+def fingerprint_matches(fp: Any, black_box: BlackBox, atol: float = 1e-5) -> bool:
+    try:
+        X = np.asarray(fp["states"], dtype=np.float64)
+        A = np.asarray(fp["actions"], dtype=np.float64)
+        return bool(X.ndim == 2 and X.shape[1] == black_box.n_features and
+                    np.allclose(black_box(X), A, atol=atol, rtol=0))
+    except (KeyError, TypeError, ValueError):
+        return False
+
+
+class LMTExplainer(Explainer):
+    """Linear model tree surrogate; attributions from the leaf functions (Paper A eq. 8, Paper C eq. 11-12).
+
+    Parameters: ``tree_path`` (load a saved tree instead of fitting),
+    ``max_leaves``, ``min_samples_leaf``, ``n_samples`` (random states drawn
+    with ``sample_states``; trajectory states are added on top to make up
+    ``trajectory_fraction`` of the training data), ``ofs`` (ordered feature
+    splitting, feature names allowed, see ``xaiframe_lmt.ofs``),
+    ``exclude_features``, ``iterations`` (Algorithm 2 rounds; 1 = build once),
+    ``n_trees`` (seeded trees, best on validation kept), ``n_jobs``,
+    ``random_state``, ``feature_groups`` (``{"Distance": ["x~", "y~"]}``),
+    ``n_thresholds`` / ``n_thresholds_psv`` (``T_s`` / ``T_psv``), ``jitter``,
+    ``multi_output`` (``"joint"`` / ``"separate"``), ``test_fraction``
+    (held-out test states relative to ``n_samples``), ``use_shipped`` (allow
+    the shipped tree for default parameters), ``progress``.
+    """
+
+    name: ClassVar[str] = "lmt"
+    tags: ClassVar[ExplainerTags] = ExplainerTags(kind="attribution", surrogate=True, model_agnostic=True,
+                                                   deterministic=True, efficiency=False)
+
+    def __init__(self, tree_path: str | None = None, max_leaves: int = 128, min_samples_leaf: int = 20,
+                 n_samples: int = 40_000, ofs: Any = None, exclude_features: Sequence[str] | None = None,
+                 iterations: int = 1, n_trees: int = 1, n_jobs: int | None = 1, random_state: int | None = 0,
+                 feature_groups: Mapping[str, Sequence[str]] | None = None, n_thresholds: int = 64,
+                 n_thresholds_psv: int = 16, jitter: float = 0.02, multi_output: str = "joint",
+                 trajectory_fraction: float = 0.2, test_fraction: float = 0.2, use_shipped: bool = True,
+                 progress: bool = False) -> None:
+        self.tree_path = tree_path
+        self.max_leaves = max_leaves
+        self.min_samples_leaf = min_samples_leaf
+        self.n_samples = n_samples
+        self.ofs = ofs
+        self.exclude_features = exclude_features
+        self.iterations = iterations
+        self.n_trees = n_trees
+        self.n_jobs = n_jobs
+        self.random_state = random_state
+        self.feature_groups = feature_groups
+        self.n_thresholds = n_thresholds
+        self.n_thresholds_psv = n_thresholds_psv
+        self.jitter = jitter
+        self.multi_output = multi_output
+        self.trajectory_fraction = trajectory_fraction
+        self.test_fraction = test_fraction
+        self.use_shipped = use_shipped
+        self.progress = progress
+
+    # ------------------------------------------------------------ params
+    def _validate_params(self) -> None:
+        for name, lo in (("n_samples", 1), ("iterations", 1), ("n_trees", 1), ("max_leaves", 1),
+                         ("min_samples_leaf", 1)):
+            v = getattr(self, name)
+            if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < lo:
+                raise ValueError(f"lmt: {name} must be an integer >= {lo}, got {v!r}")
+        for name in ("trajectory_fraction", "test_fraction"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, float)) or isinstance(v, bool) or not 0.0 <= v < 1.0:
+                raise ValueError(f"lmt: {name} must be in [0, 1), got {v!r}")
+        if self.tree_path is not None and not isinstance(self.tree_path, (str, Path)):
+            raise ValueError(f"lmt: tree_path must be a path, got {self.tree_path!r}")
+        if self.random_state is not None and (not isinstance(self.random_state, (int, np.integer))
+                                              or isinstance(self.random_state, bool)):
+            raise ValueError(f"lmt: random_state must be an int or None, got {self.random_state!r}")
+
+    def make_tree(self, feature_names: Sequence[str], output_names: Sequence[str], seed: int | None) -> LinearModelTree:
+        """The unfitted builder with this explainer's tree parameters."""
+        return LinearModelTree(max_leaves=self.max_leaves, min_samples_leaf=self.min_samples_leaf,
+                               n_thresholds=self.n_thresholds, n_thresholds_psv=self.n_thresholds_psv,
+                               jitter=self.jitter, ofs=self.ofs, exclude_features=self.exclude_features,
+                               multi_output=self.multi_output, n_trees=self.n_trees, n_jobs=self.n_jobs,
+                               feature_names=feature_names, output_names=output_names, random_state=seed,
+                               progress=self.progress)
+
+    def _default_params(self) -> bool:
+        defaults = type(self)().get_params()
+        mine = self.get_params()
+        return all(_same(mine[k], defaults[k]) for k in TREE_AFFECTING_PARAMS)
+
+    # --------------------------------------------------------------- data
+    def _datasets(self, black_box: BlackBox, data: FitData, rng: np.random.Generator) -> dict[str, np.ndarray]:
+        """Train / validation / test states (random + trajectory mix) labelled by the black box."""
+        dom = data.domain
+        n_rand = int(self.n_samples)
+        traj = data.trajectory_states
+        traj = np.zeros((0, black_box.n_features)) if traj is None else np.atleast_2d(np.asarray(traj, dtype=np.float64))
+        # the last test_fraction of the trajectory states (later episodes) is held out for testing
+        n_traj_test = int(round(len(traj) * self.test_fraction)) if len(traj) > 1 else 0
+        traj_train, traj_test = traj[:len(traj) - n_traj_test], traj[len(traj) - n_traj_test:]
+        frac = float(self.trajectory_fraction)
+        want = int(round(n_rand * frac / (1.0 - frac))) if frac > 0 else 0
+        if len(traj_train) > want:
+            traj_train = traj_train[np.sort(rng.choice(len(traj_train), want, replace=False))]
+        X_train = np.concatenate([np.atleast_2d(dom.sample_states(n_rand, rng)), traj_train])
+        n_test = max(1, int(round(n_rand * self.test_fraction))) if self.test_fraction > 0 else max(1, n_rand // 5)
+        want_t = int(round(n_test * frac / (1.0 - frac))) if frac > 0 else 0
+        if len(traj_test) > want_t:
+            traj_test = traj_test[np.sort(rng.choice(len(traj_test), want_t, replace=False))]
+        X_test = np.concatenate([np.atleast_2d(dom.sample_states(n_test, rng)), traj_test])
+        out = {"X_train": X_train, "X_test": X_test}
+        if self.iterations > 1 or self.n_trees > 1:
+            out["X_val"] = np.atleast_2d(dom.sample_states(n_test, rng))
+        for k in list(out):
+            out["Y" + k[1:]] = black_box(out[k])
+        return out
+
+    # ---------------------------------------------------------------- fit
+    def _fit(self, black_box: BlackBox, data: FitData) -> None:
+        rng = np.random.default_rng(self.random_state)
+        fn, on = black_box.feature_names, black_box.output_names
+        self.source_ = "fitted"
+        self.history_ = []
+        tree = None
+        if self.tree_path is not None:
+            tree, meta = load_tree(self.tree_path, with_metadata=True)
+            self.source_ = "loaded"
+        elif self.use_shipped and data.env_name and self._default_params():
+            tree, meta = self._shipped(black_box, data)
+        if tree is not None:
+            if tuple(tree.feature_names_) != fn or tuple(tree.output_names_) != on:
+                raise ValueError(f"lmt: tree {self.tree_path or self.shipped_path_} has features "
+                                 f"{tree.feature_names_} -> {tree.output_names_}, but the black box has {fn} -> {on}")
+            self.tree_metadata_ = meta
+            sets = self._datasets_test_only(black_box, data, rng)
+        else:
+            self.tree_metadata_ = {}
+            sets = self._datasets(black_box, data, rng)
+            seed = None if self.random_state is None else int(self.random_state)
+            if self.iterations > 1:
+                from .iterative import build_iteratively
+
+                env = None
+                if data.env_name:
+                    try:
+                        from xaiframe.plugins import get_environment
+
+                        env = get_environment(data.env_name).make_env()
+                    except Exception:  # noqa: BLE001 - rollouts are optional
+                        env = None
+                res = build_iteratively(black_box, data.domain, lambda: self.make_tree(fn, on, seed),
+                                        sets["X_train"], sets["Y_train"], sets["X_val"], sets["Y_val"],
+                                        int(self.iterations), max(1, int(self.n_samples) // 4), rng, env=env,
+                                        rollouts=3 if env is not None else 0, progress=self.progress)
+                tree = res.best
+                self.history_ = [vars(r) for r in res.history]
+                self.best_iteration_ = res.best_iteration
+            elif self.n_trees > 1:
+                tree = self.make_tree(fn, on, seed).fit(sets["X_train"], sets["Y_train"], sets["X_val"], sets["Y_val"])
+            else:
+                tree = self.make_tree(fn, on, seed).fit(sets["X_train"], sets["Y_train"])
+        self.tree_model_ = tree
+        self.n_train_ = int(len(sets.get("X_train", ())))
+        dom = data.domain
+        self.fidelity_ = fidelity_table(sets["Y_test"], tree.predict(sets["X_test"]), on, dom.action_low,
+                                        dom.action_high, tree.structure())
+        self._compile()
+
+    def _datasets_test_only(self, black_box: BlackBox, data: FitData, rng: np.random.Generator) -> dict[str, np.ndarray]:
+        n_test = max(1, int(round(int(self.n_samples) * (self.test_fraction or 0.2))))
+        X = [np.atleast_2d(data.domain.sample_states(n_test, rng))]
+        if data.trajectory_states is not None and len(data.trajectory_states):
+            traj = np.atleast_2d(np.asarray(data.trajectory_states, dtype=np.float64))
+            frac = float(self.trajectory_fraction)
+            want = int(round(n_test * frac / (1.0 - frac))) if frac > 0 else 0
+            if len(traj) > want:
+                traj = traj[np.sort(rng.choice(len(traj), want, replace=False))]
+            X.append(traj)
+        X_test = np.concatenate(X)
+        return {"X_test": X_test, "Y_test": black_box(X_test)}
+
+    def _shipped(self, black_box: BlackBox, data: FitData) -> tuple[LinearModelTree | None, dict[str, Any]]:
+        path = SHIPPED_TREE_DIR / f"{data.env_name}.json"
+        if not path.is_file():
+            return None, {}
+        tree, meta = load_tree(path, with_metadata=True)
+        params = meta.get("explainer_params", {})
+        mine = self.get_params()
+        if not all(_same(params.get(k), _json_roundtrip(mine[k])) for k in TREE_AFFECTING_PARAMS):
+            return None, {}
+        if not fingerprint_matches(meta.get("agent_fingerprint"), black_box):
+            return None, {}
+        self.source_ = "shipped"
+        self.shipped_path_ = str(path)
+        return tree, meta
+
+    def _compile(self) -> None:
+        tree = self.tree_model_
+        self.trees_ = list(tree.trees_)
+        self._joint = tree.tree_ is not None
+        self._compiled = [CompiledTree(t, tree.feature_names_) for t in self.trees_]
+        self._groups = FeatureGroups(self.feature_groups, tree.feature_names_) if self.feature_groups else None
+        self._n_features = len(tree.feature_names_)
+
+    # ----------------------------------------------------------- explain
+    def _explain(self, x: np.ndarray) -> AttributionExplanation:
+        xl = x.tolist()
+        if self._joint:
+            ct = self._compiled[0]
+            leaf = ct.leaf(xl)
+            W = ct.coef[leaf]
+            b = ct.intercept[leaf]
+            const = ct.constant[leaf]
+            leaf_out: Any = leaf
+            path: Any = ct.path(leaf)
+        else:
+            leaves = [ct.leaf(xl) for ct in self._compiled]
+            W = np.concatenate([ct.coef[lf] for ct, lf in zip(self._compiled, leaves)])
+            b = np.concatenate([ct.intercept[lf] for ct, lf in zip(self._compiled, leaves)])
+            const = np.concatenate([ct.constant[lf] for ct, lf in zip(self._compiled, leaves)])
+            leaf_out = leaves
+            path = [ct.path(lf) for ct, lf in zip(self._compiled, leaves)]
+        contrib = W * x
+        denom = np.abs(contrib).sum(axis=1)
+        zero = denom <= 0.0
+        if zero.any():
+            I = contrib / np.where(zero, 1.0, denom)[:, None] * ~zero[:, None]
+        else:
+            I = contrib / denom[:, None]
+        comb = np.abs(I).sum(axis=0)
+        extras: dict[str, Any] = {"leaf": leaf_out, "path": path, "coef": W, "intercept": b, "combined": comb,
+                                  "constant_leaf": const.tolist(), "zero_attribution": zero.tolist(),
+                                  "prediction_source": "lmt"}
+        if self._groups is not None:
+            extras["groups"] = {"names": list(self._groups.names), "attributions": self._groups.apply(I),
+                                "combined": self._groups.apply_combined(comb)}
+        return AttributionExplanation(self.name, x, I, b, self.feature_names_, self.output_names_,
+                                      prediction=contrib.sum(axis=1) + b, extras=extras)
+
+    def explain_arrays(self, X: Any) -> dict[str, np.ndarray]:
+        """Vectorised explanation of many states as arrays (leaf, prediction, attributions, combined, ...)."""
+        from xaiframe.blackbox import validate_states
+
+        self._check_fitted()
+        arr = validate_states(X, self.feature_names_)
+        out = explain_arrays(self.trees_, arr)
+        if self._groups is not None:
+            out["group_attributions"] = self._groups.apply(out["attributions"])
+            out["group_combined"] = self._groups.apply_combined(out["combined"])
+        return out
+
+    def explain_batch(self, X: Any) -> list[AttributionExplanation]:
+        """Explain each row of ``X``: the tree work is vectorised, then one record per state."""
+        from xaiframe.blackbox import validate_states
+
+        self._check_fitted()
+        arr = validate_states(X, self.feature_names_)
+        a = explain_arrays(self.trees_, arr)
+        out = []
+        for i in range(len(arr)):
+            lf = a["leaf"][i]
+            if self._joint:
+                leaf: Any = int(lf[0])
+                path: Any = self._compiled[0].path(leaf)
+            else:
+                leaf = [int(v) for v in lf]
+                path = [ct.path(v) for ct, v in zip(self._compiled, leaf)]
+            I = a["attributions"][i]
+            extras: dict[str, Any] = {
+                "leaf": leaf, "path": path, "coef": np.concatenate([ct.coef[v] for ct, v in zip(self._compiled, lf)]),
+                "intercept": a["base_values"][i], "combined": a["combined"][i],
+                "constant_leaf": a["constant_leaf"][i].tolist(), "zero_attribution": a["zero_attribution"][i].tolist(),
+                "prediction_source": "lmt"}
+            if self._groups is not None:
+                extras["groups"] = {"names": list(self._groups.names), "attributions": self._groups.apply(I),
+                                    "combined": self._groups.apply_combined(a["combined"][i])}
+            out.append(AttributionExplanation(self.name, arr[i], I, a["base_values"][i], self.feature_names_,
+                                              self.output_names_, prediction=a["prediction"][i], extras=extras))
+        return out
+
+    # ---------------------------------------------------------- reporting
+    def summary_extras(self) -> dict[str, Any]:
+        self._check_fitted()
+        info: dict[str, Any] = {"source": self.source_, "n_train": self.n_train_}
+        if self.source_ == "loaded":
+            info["path"] = str(self.tree_path)
+        elif self.source_ == "shipped":
+            info["path"] = self.shipped_path_
+        else:
+            info["fit_time_s"] = float(getattr(self.tree_model_, "fit_time_s_", float("nan")))
+        if self.history_:
+            info["iterations"] = self.history_
+        return {"fidelity": self.fidelity_, "tree": info}
+
+    def surrogate_black_box(self) -> BlackBox:
+        """The tree as a BlackBox, so it can drive the system itself (``evaluate-agent --driver lmt``)."""
+        self._check_fitted()
+        return BlackBox.from_callable(self.tree_model_.predict, self.feature_names_, self.output_names_, name="LMT")
+
+    def fidelity_text(self) -> str:
+        self._check_fitted()
+        return format_fidelity(self.fidelity_)
+
+    @staticmethod
+    def format_explanation(expl: AttributionExplanation, env: Any = None) -> str:
+        """Developer view of one explanation: state, path, leaf functions and attributions."""
+        from .rules import leaf_function_text
+
+        ex = expl.extras
+        lines = ["state: " + ", ".join(f"{f}={v:.4g}" for f, v in zip(expl.feature_names, expl.state))]
+        paths = ex["path"] if isinstance(ex["leaf"], list) else [ex["path"]]
+        leaves = ex["leaf"] if isinstance(ex["leaf"], list) else [ex["leaf"]]
+        for lf, path in zip(leaves, paths):
+            steps = " -> ".join(f"{s['feature']} {'<=' if s['went_left'] else '>'} {s['threshold']:.4g}" for s in path)
+            lines.append(f"leaf {lf}: root -> {steps or '(root is the leaf)'}")
+        for o, name in enumerate(expl.output_names):
+            lines.append(leaf_function_text(np.asarray(ex["coef"])[o], float(expl.base_values[o]), expl.feature_names,
+                                            name, 4) + f"   (= {expl.prediction[o]:.4g})")
+            if ex["constant_leaf"][o]:
+                lines.append(f"  {name}: constant leaf function - no feature attribution")
+            else:
+                lines.append(f"  {name} attributions: " + ", ".join(
+                    f"{f} {v:+.3f}" for f, v in zip(expl.feature_names, expl.attributions[o])))
+        lines.append("combined (eq. 12): " + ", ".join(f"{f} {v:.3f}" for f, v in zip(expl.feature_names, ex["combined"])))
+        if "groups" in ex:
+            lines.append("groups: " + ", ".join(f"{g} {v:.3f}" for g, v in zip(ex["groups"]["names"],
+                                                                              ex["groups"]["combined"])))
+        return "\n".join(lines)
+
+
+def _json_roundtrip(v: Any) -> Any:
+    import json
+
+    try:
+        return json.loads(json.dumps(v))
+    except (TypeError, ValueError):
+        return repr(v)
+
+
+def _same(a: Any, b: Any) -> bool:
+    try:
+        return bool(a is b or a == b)
+    except Exception:  # noqa: BLE001
+        return False

@@ -1,0 +1,20 @@
+"""Entry point of the ``lmt`` plugin: the LMT explainer and the ``build-tree`` command."""
+from __future__ import annotations
+
+from typing import Callable
+
+import xaiframe
+
+from .explainer import LMTExplainer
+
+
+@xaiframe.hookimpl
+def register_explainers(register: Callable) -> None:
+    register(LMTExplainer)
+
+
+@xaiframe.hookimpl
+def register_commands(register: Callable) -> None:
+    from .cli import HELP, configure, run
+
+    register("build-tree", HELP, configure, run)
