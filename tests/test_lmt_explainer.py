@@ -1,0 +1,180 @@
+"""The ``lmt`` explainer plugin: compliance, fidelity in the summary, saved and shipped trees, CLI."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from xaiframe import BlackBox, BoxDomain, FitData
+from xaiframe.cli import main as cli_main
+from xaiframe.plugins import get_explainer
+from xaiframe.testing import check_explainer
+from xaiframe_lmt import explainer as lmt_explainer
+from xaiframe_lmt.explainer import LMTExplainer, agent_fingerprint, fingerprint_matches
+from xaiframe_lmt.serialize import load_tree, save_tree
+from xaiframe_lmt.tree import LinearModelTree
+
+FEATURES = ("a", "b", "c")
+
+
+def _f(X: np.ndarray) -> np.ndarray:
+    return np.stack([np.abs(X[:, 0]) + 2 * np.maximum(X[:, 1], 0) - X[:, 2], np.full(len(X), 3.0)], axis=1)
+
+
+@pytest.fixture(scope="module")
+def bb():
+    return BlackBox.from_callable(_f, FEATURES, ("y", "k"), name="pl")
+
+
+@pytest.fixture(scope="module")
+def data():
+    dom = BoxDomain(FEATURES, ("y", "k"), [-1.0] * 3, [1.0] * 3, [-3.0, 0.0], [4.0, 5.0])
+    traj = np.random.default_rng(9).uniform(-0.2, 0.2, (500, 3))
+    return FitData(dom, trajectory_states=traj)
+
+
+def small(**kw):
+    return LMTExplainer(n_samples=3000, max_leaves=8, **kw)
+
+
+def test_registered_through_entry_point():
+    assert get_explainer("lmt") is LMTExplainer
+    tags = LMTExplainer.tags
+    assert tags.kind == "attribution" and tags.surrogate and tags.model_agnostic and tags.deterministic
+
+
+def test_check_explainer_passes(bb, data):
+    check_explainer(small(feature_groups={"AB": ["a", "b"], "C": ["c"]}), bb, data)
+    check_explainer(small(multi_output="separate"), bb, data)
+
+
+def test_explanation_content(bb, data):
+    e = small(feature_groups={"AB": ["a", "b"], "C": ["c"]}).fit(bb, data)
+    x = np.array([0.5, -0.3, 0.2])
+    ex = e.explain(x)
+    # leaf function of the region a > 0, b <= 0 is y = a - c: eq. 8 gives 0.5/0.7 and -0.2/0.7
+    np.testing.assert_allclose(ex.attributions[0], [0.5 / 0.7, 0.0, -0.2 / 0.7], atol=1e-5)
+    np.testing.assert_array_equal(ex.attributions[1], [0.0, 0.0, 0.0])
+    assert ex.extras["constant_leaf"] == [False, True]
+    np.testing.assert_allclose(ex.prediction, _f(x[None])[0], atol=1e-5)
+    np.testing.assert_allclose(ex.base_values, ex.extras["intercept"])
+    np.testing.assert_allclose(ex.extras["combined"], np.abs(ex.attributions).sum(axis=0))
+    np.testing.assert_allclose(ex.extras["groups"]["attributions"][0], [0.5 / 0.7, -0.2 / 0.7], atol=1e-5)
+    path = ex.extras["path"]
+    assert path and set(path[0]) >= {"node", "feature", "threshold", "went_left"}
+    for step in path:  # the state really satisfies every decision on its path
+        v = x[FEATURES.index(step["feature"])]
+        assert (v <= step["threshold"]) == step["went_left"]
+    assert path[-1]["node"] == e.trees_[0].parent[ex.extras["leaf"]]
+    json.dumps(ex.as_dict())  # records are JSON-serialisable
+    assert "constant leaf function" in LMTExplainer.format_explanation(ex)
+
+
+def test_explain_batch_and_arrays_agree_with_explain(bb, data):
+    e = small().fit(bb, data)
+    X = data.domain.sample_states(50, np.random.default_rng(3))
+    batch = e.explain_batch(X)
+    arr = e.explain_arrays(X)
+    for i in (0, 17, 49):
+        one = e.explain(X[i])
+        np.testing.assert_allclose(batch[i].attributions, one.attributions)
+        np.testing.assert_allclose(arr["attributions"][i], one.attributions)
+        assert batch[i].extras["leaf"] == one.extras["leaf"] == arr["leaf"][i, 0]
+        assert batch[i].extras["path"] == one.extras["path"]
+
+
+def test_summary_has_fidelity_and_structure(bb, data):
+    e = small().fit(bb, data)
+    s = e.summary_extras()
+    fid = s["fidelity"]
+    assert set(fid["outputs"]) == {"y", "k"}
+    for v in fid["outputs"].values():
+        assert set(v) >= {"mae", "mae_pct", "std", "std_pct"}
+    y = fid["outputs"]["y"]
+    assert y["mae"] < 0.01 and y["mae_pct"] == pytest.approx(100 * y["mae"] / 7.0)
+    assert fid["leaves"] == e.tree_model_.structure()["leaves"] and fid["min_depth"] <= fid["max_depth"]
+    assert s["tree"]["source"] == "fitted"
+    # training data: 3000 random states plus trajectory states up to the 80/20 mix
+    assert e.n_train_ == 3000 + 400
+
+
+def test_fidelity_is_measured_not_assumed(bb, data):
+    bad = LMTExplainer(n_samples=3000, max_leaves=1).fit(bb, data)  # one linear function cannot fit |a|
+    good = small().fit(bb, data)
+    assert bad.fidelity_["outputs"]["y"]["mae"] > 10 * good.fidelity_["outputs"]["y"]["mae"]
+
+
+def test_tree_path_loads_saved_tree(tmp_path, bb, data):
+    fitted = small().fit(bb, data)
+    p = save_tree(tmp_path / "t.json", fitted.tree_model_)
+    loaded = LMTExplainer(tree_path=str(p)).fit(bb, data)
+    assert loaded.summary_extras()["tree"]["source"] == "loaded"
+    x = np.array([0.1, 0.2, -0.3])
+    np.testing.assert_array_equal(loaded.explain(x).attributions, fitted.explain(x).attributions)
+    other = BlackBox.from_callable(lambda X: X[:, :2], ("p", "q", "r"), ("y", "k"))
+    dom = BoxDomain(("p", "q", "r"), ("y", "k"), [-1] * 3, [1] * 3, [-1, -1], [1, 1])
+    with pytest.raises(ValueError, match="features"):
+        LMTExplainer(tree_path=str(p)).fit(other, FitData(dom))
+
+
+def test_shipped_tree_used_only_for_matching_agent_and_defaults(tmp_path, monkeypatch, bb, data):
+    monkeypatch.setattr(lmt_explainer, "SHIPPED_TREE_DIR", tmp_path)
+    data_named = FitData(data.domain, data.trajectory_states, env_name="toy")
+    fitted = LMTExplainer(n_samples=3000).fit(bb, data_named)
+    params = {k: v for k, v in LMTExplainer().get_params().items()}
+    save_tree(tmp_path / "toy.json", fitted.tree_model_,
+              metadata={"agent_fingerprint": agent_fingerprint(bb, data.domain), "explainer_params": params})
+    e = LMTExplainer().fit(bb, data_named)
+    assert e.source_ == "shipped"
+    assert LMTExplainer(max_leaves=7).fit(bb, data_named).source_ == "fitted"  # other parameters: rebuild
+    assert LMTExplainer(use_shipped=False).fit(bb, data_named).source_ == "fitted"
+    other = BlackBox.from_callable(lambda X: _f(X) * 2, FEATURES, ("y", "k"))
+    assert not fingerprint_matches(agent_fingerprint(bb, data.domain), other)
+    assert LMTExplainer().fit(other, data_named).source_ == "fitted"  # default parameters, other agent: rebuild
+
+
+@pytest.mark.parametrize("params, match", [({"n_samples": 0}, "n_samples"), ({"iterations": 0}, "iterations"),
+                                           ({"ofs": {0: ["zz"]}}, "unknown feature 'zz'"),
+                                           ({"feature_groups": {"G": ["zz"]}}, "unknown feature 'zz'"),
+                                           ({"test_fraction": 1.5}, "test_fraction")])
+def test_bad_parameters(bb, data, params, match):
+    with pytest.raises(ValueError, match=match):
+        LMTExplainer(**{"n_samples": 500, **params}).fit(bb, data)
+
+
+def test_iterative_building_keeps_best_on_validation(bb, data):
+    e = LMTExplainer(n_samples=1500, max_leaves=6, iterations=3).fit(bb, data)
+    hist = e.history_
+    assert len(hist) == 3 and e.best_iteration_ == int(np.argmin([h["score"] for h in hist]))
+    assert hist[1]["n_train"] == hist[0]["n_train"] + hist[0]["added_disagreement"] + hist[0]["added_rollout"]
+    assert hist[0]["added_disagreement"] > 0
+    assert e.summary_extras()["tree"]["iterations"] == hist
+
+
+def test_surrogate_black_box_is_the_tree(bb, data):
+    e = small().fit(bb, data)
+    sb = e.surrogate_black_box()
+    X = data.domain.sample_states(20, np.random.default_rng(0))
+    np.testing.assert_array_equal(sb(X), e.tree_model_.predict(X))
+
+
+@pytest.mark.slow
+def test_build_tree_cli_on_pendulum(tmp_path, capsys):
+    out = tmp_path / "p.json"
+    code = cli_main(["build-tree", "--env", "pendulum", "--leaves", "12", "--samples", "2000", "--episodes", "1",
+                     "--out", str(out), "--no-progress"])
+    assert code == 0
+    text = capsys.readouterr().out
+    assert "torque" in text and "12 leaves" in text and "saved" in text
+    est, meta = load_tree(out, with_metadata=True)
+    assert est.structure()["leaves"] == 12 and meta["env"] == "pendulum"
+    assert meta["explainer_params"]["max_leaves"] == 12 and "agent_fingerprint" in meta
+
+
+def test_build_tree_cli_bad_input(capsys):
+    assert cli_main(["build-tree", "--env", "nope"]) == 2
+    assert "unknown environment" in capsys.readouterr().err
+    assert cli_main(["build-tree", "--leaves", "0"]) == 2
+    assert cli_main(["build-tree", "--ofs", "0:nope", "--samples", "100", "--episodes", "1", "--no-progress"]) == 2
+    assert "unknown feature 'nope'" in capsys.readouterr().err
