@@ -1,0 +1,78 @@
+"""Animated GIF of an episode: the operator view redrawn step by step, or the developer view with a moving cursor.
+
+Frames are written with matplotlib's pillow writer one by one (the whole
+animation never sits in memory) with a tqdm progress bar on stderr.
+"""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from .data import RunView, load_run
+from .developer import developer_view
+from .operator import draw_operator_frame
+from .style import new_figure
+
+__all__ = ["animate_episode", "VIEWS"]
+
+VIEWS = ("operator", "developer")
+
+
+def _frame_steps(rv: RunView, method: str, episode: int, every: int | None, max_frames: int) -> np.ndarray:
+    df = rv.method_rows(method, episode)
+    steps = df["step"].to_numpy(dtype=np.int64)
+    if steps.size == 0:
+        raise ValueError(f"{method} has no successful explanations in episode {episode} to animate")
+    stride = every if every is not None else max(1, int(np.ceil(len(steps) / max_frames)))
+    return steps[::stride]
+
+
+def animate_episode(run: str | Path | RunView, method: str, out: str | Path, *, view: str = "operator",
+                    episode: int = 0, every: int | None = None, max_frames: int = 150, fps: float | None = None,
+                    dpi: float = 80.0, progress: bool = True) -> Path:
+    """Render ``episode`` explained by ``method`` as a GIF at ``out``; returns the path.
+
+    ``every`` takes every n-th step (default: as many as keep at most
+    ``max_frames`` frames); ``fps`` defaults to real time (one frame per
+    control period times the stride), capped at 20 frames per second.
+    """
+    from matplotlib.animation import PillowWriter
+    from tqdm.auto import tqdm
+
+    if view not in VIEWS:
+        raise ValueError(f"view must be one of {VIEWS}, got {view!r}")
+    if every is not None and every < 1:
+        raise ValueError(f"every must be at least 1, got {every}")
+    if max_frames < 1:
+        raise ValueError(f"max_frames must be at least 1, got {max_frames}")
+    rv = load_run(run)
+    rv._check_method(method, "attribution")
+    frames = _frame_steps(rv, method, episode, every, max_frames)
+    stride = int(frames[1] - frames[0]) if len(frames) > 1 else 1
+    if fps is None:
+        fps = min(20.0, 1.0 / max(rv.control_period_s * stride, 1e-3))
+    out = Path(out)
+    if out.suffix.lower() != ".gif":
+        raise ValueError(f"the animation is written as a GIF; give an output path ending in .gif, got {out}")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    if view == "operator":
+        fig = new_figure(10.0, 5.0, dpi)
+        axes = None
+    else:
+        fig = developer_view(rv, rv.methods("attribution"), episode=episode, cursor_step=int(frames[0]), dpi=dpi)
+    writer = PillowWriter(fps=fps)
+    bar = tqdm(total=len(frames), desc=f"animating {method}", unit="frame", file=sys.stderr, disable=not progress,
+               leave=False)
+    with writer.saving(fig, str(out), dpi):
+        for step in frames:
+            if view == "operator":
+                axes = draw_operator_frame(fig, rv, method, episode, int(step), axes)
+            else:
+                for line in fig.xai_cursors:
+                    line.set_xdata([step * rv.control_period_s] * 2)
+            writer.grab_frame()
+            bar.update(1)
+    bar.close()
+    return out

@@ -1,0 +1,155 @@
+"""Comparison figures of the methods in a run: latency, smoothness, surrogate fidelity.
+
+* Latency: every explanation's latency per method on a log axis, the control
+  period marked (Paper B Table 3's point: only the LMT keeps up).
+* Smoothness: the per-step change of the normalised attributions
+  (``sum_f |phi_t - phi_{t-1}|`` averaged over outputs, the runner's
+  ``mean_abs_change``), as a distribution per method with its mean marked.
+* Fidelity: per action, the surrogate's mean absolute error in % of the
+  action's range, on this run's states (``|action - pred|``) and, when the
+  method reported it at fit time, on its held-out data.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from matplotlib.figure import Figure
+
+from .data import RunView, load_run, normalise_attributions
+from .style import NEGATIVE, OVERLAY, POSITIVE, new_figure
+
+__all__ = ["latency_figure", "smoothness_figure", "fidelity_figure", "step_changes", "run_fidelity"]
+
+
+def _fmt_s(v: float) -> str:
+    return f"{v * 1e6:.0f} µs" if v < 1e-3 else (f"{v * 1e3:.1f} ms" if v < 1 else f"{v:.2f} s")
+
+
+def latency_figure(run: str | Path | RunView, *, dpi: float = 100.0) -> Figure:
+    """Latency per explanation, one box per method (log axis), the control period as a dashed line."""
+    rv = load_run(run)
+    methods = rv.methods()
+    if not methods:
+        raise ValueError(f"{rv.path} has no records")
+    lats = []
+    for m in methods:
+        df = rv.records[m]
+        lat = df.loc[df["ok"].astype(int) == 1, "latency_s"].to_numpy(dtype=np.float64)
+        lats.append(lat[np.isfinite(lat) & (lat > 0)])
+    fig = new_figure(8.0, 0.55 * len(methods) + 1.6, dpi)
+    ax = fig.add_subplot()
+    y = np.arange(len(methods))[::-1]
+    ax.boxplot([l if l.size else np.array([np.nan]) for l in lats], positions=y, vert=False, widths=0.55,
+               showfliers=True, patch_artist=True, boxprops=dict(facecolor="#DCEAF5", edgecolor=POSITIVE),
+               medianprops=dict(color=POSITIVE, lw=2), flierprops=dict(marker=".", markersize=3, alpha=0.5))
+    ax.set_yticks(y, methods, fontsize=10)
+    ax.set_xscale("log")
+    period = rv.control_period_s
+    finite = np.concatenate([l for l in lats if l.size] or [np.array([period])])
+    ax.set_xlim(min(finite.min(), period) / 3.0, max(finite.max(), period) * 6.0)
+    from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
+
+    ax.xaxis.set_major_locator(LogLocator(base=10.0))
+    ax.xaxis.set_major_formatter(FuncFormatter(lambda v, _: _fmt_s(v).replace(".0 ", " ")))
+    ax.xaxis.set_minor_formatter(NullFormatter())
+    ax.axvline(period, color=NEGATIVE, ls="--", lw=2)
+    ax.text(period, len(methods) - 0.45, f" control period {_fmt_s(period)}", color="#A05A00", fontsize=9,
+            va="bottom")
+    for yi, l in zip(y, lats):
+        if l.size:
+            ax.text(l.max() * 1.15, yi, f"p50 {_fmt_s(float(np.median(l)))}", va="center", fontsize=9)
+    ax.set_xlabel("latency per explanation (log scale)")
+    ax.set_ylim(-0.6, len(methods) - 0.1)
+    ax.set_title("How long each explanation took", fontsize=11, loc="left")
+    ax.grid(axis="x", which="both", alpha=0.25)
+    fig.tight_layout()
+    return fig
+
+
+def step_changes(rv: RunView, method: str) -> np.ndarray:
+    """Per consecutive pair of steps (within episodes): mean over outputs of ``sum_f |Δ phi|``, normalised phi."""
+    out = []
+    for ep in rv.episodes:
+        steps, attr = rv.attributions(method, ep)
+        if len(steps) < 2:
+            continue
+        phi = normalise_attributions(attr)
+        out.append(np.abs(np.diff(phi, axis=0)).sum(axis=2).mean(axis=1))
+    return np.concatenate(out) if out else np.zeros(0)
+
+
+def smoothness_figure(run: str | Path | RunView, *, dpi: float = 100.0) -> Figure:
+    """Distribution of the per-step attribution change per method (0 = constant, 2 = full flip), mean marked."""
+    rv = load_run(run)
+    methods = rv.methods("attribution")
+    if not methods:
+        raise ValueError(f"{rv.path} has no attribution records to compare smoothness on")
+    changes = [step_changes(rv, m) for m in methods]
+    fig = new_figure(8.0, 0.55 * len(methods) + 1.6, dpi)
+    ax = fig.add_subplot()
+    y = np.arange(len(methods))[::-1]
+    ax.boxplot([c if c.size else np.array([np.nan]) for c in changes], positions=y, vert=False, widths=0.55,
+               patch_artist=True, boxprops=dict(facecolor="#DCEAF5", edgecolor=POSITIVE),
+               medianprops=dict(color=POSITIVE, lw=2), flierprops=dict(marker=".", markersize=3, alpha=0.5))
+    means = [float(c.mean()) if c.size else np.nan for c in changes]
+    ax.plot(means, y, "D", color=OVERLAY, markersize=8, label="mean (summary's Δφ mean)", zorder=5)
+    ax.set_yticks(y, methods, fontsize=10)
+    ax.set_xlim(left=0)
+    ax.set_xlabel("change of the normalised attributions from one step to the next (lower = smoother)")
+    ax.set_ylim(-0.6, len(methods) - 0.1)
+    ax.legend(loc="lower right", fontsize=8, frameon=False)
+    ax.set_title("How smooth each method's explanations are", fontsize=11, loc="left")
+    ax.grid(axis="x", alpha=0.25)
+    fig.tight_layout()
+    fig.xai_means = dict(zip(methods, means))
+    return fig
+
+
+def run_fidelity(rv: RunView, method: str) -> np.ndarray:
+    """Mean |agent action - surrogate prediction| per action over the run, in % of each action's range."""
+    err = []
+    for ep in rv.episodes:
+        steps, pred = rv.predictions(method, ep)
+        df = rv.method_rows(method, ep, "attribution")
+        act = df[[f"action.{a}" for a in rv.action_names]].to_numpy(dtype=np.float64)
+        err.append(np.abs(act - pred))
+    e = np.vstack(err)
+    span = np.where(rv.action_high > rv.action_low, rv.action_high - rv.action_low, 1.0)
+    return 100.0 * np.nanmean(e, axis=0) / span
+
+
+def fidelity_figure(run: str | Path | RunView, *, dpi: float = 100.0) -> Figure:
+    """Per action: each surrogate's error in % of the action's range, on the run and on its held-out data."""
+    rv = load_run(run)
+    methods = [m for m in rv.methods("attribution") if rv.is_surrogate(m)]
+    if not methods:
+        raise ValueError(f"{rv.path} has no surrogate method (e.g. lmt): there is no surrogate fidelity to show")
+    acts = rv.action_names
+    bars = []
+    for m in methods:
+        bars.append((f"{m}: this episode", run_fidelity(rv, m), POSITIVE, None))
+        fid = rv.meta["methods"][m].get("extras", {}).get("fidelity")
+        if isinstance(fid, dict) and isinstance(fid.get("outputs"), dict):
+            held = np.array([float(fid["outputs"].get(a, {}).get("mae_pct", np.nan)) for a in acts])
+            bars.append((f"{m}: held-out data", held, NEGATIVE, "//"))
+    fig = new_figure(max(5.0, 1.1 * len(acts) * max(1, len(bars)) / 2 + 2.5), 3.6, dpi)
+    ax = fig.add_subplot()
+    x = np.arange(len(acts))
+    w = 0.8 / len(bars)
+    for k, (label, vals, colour, hatch) in enumerate(bars):
+        pos = x - 0.4 + w * (k + 0.5)
+        ax.bar(pos, vals, width=w, color=colour if hatch is None else "white", edgecolor=colour, hatch=hatch,
+               label=label, lw=1.5)
+        for p, v in zip(pos, vals):
+            if np.isfinite(v):
+                ax.text(p, v, f"{v:.2g}", ha="center", va="bottom", fontsize=8)
+    ax.set_xticks(x, acts, fontsize=10)
+    ax.set_ylabel("mean absolute error\n[% of the action's range]")
+    ax.legend(fontsize=8, frameon=False)
+    ax.set_title("How closely the surrogate follows the agent", fontsize=11, loc="left")
+    ax.grid(axis="y", alpha=0.25)
+    for side in ("top", "right"):
+        ax.spines[side].set_visible(False)
+    fig.tight_layout()
+    return fig

@@ -1,0 +1,249 @@
+"""A run folder as the views need it: arrays per method and episode, the environment's drawing hooks.
+
+Everything is read through :func:`xaiframe.records.read_run`, so a folder
+that is missing files or holds another format version fails with
+:class:`xaiframe.records.RunFolderError` before anything is drawn. The
+environment's ``feature_groups`` and ``draw_scene`` come from its
+:class:`xaiframe.EnvSpec` when that environment is installed; both can be
+given explicitly instead (and must be, for environments that are not).
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import pandas as pd
+
+from ..records import RunFolderError, read_run
+
+__all__ = ["RunView", "load_run", "RunFolderError", "normalise_attributions", "compress_attributions"]
+
+
+def normalise_attributions(attr: np.ndarray) -> np.ndarray:
+    """``(..., n_outputs, n_features)`` divided by each output's L1 norm (Paper A eq. 8 form); zero rows stay 0.
+
+    Methods report attributions on different scales (SHAP and LIME in action
+    units, the LMT already normalised); this makes them comparable on shared
+    axes, and is the same normalisation the runner's smoothness metric uses.
+    """
+    a = np.asarray(attr, dtype=np.float64)
+    norm = np.abs(a).sum(axis=-1, keepdims=True)
+    return np.divide(a, norm, out=np.zeros_like(a), where=norm > 0)
+
+
+def compress_attributions(attr: np.ndarray, feature_names: list[str],
+                          groups: dict[str, list[str]]) -> np.ndarray:
+    """Operator-view shares ``(..., n_groups)``: eq. 12 ``sum_a |I_a,F|`` summed over each group's features.
+
+    Each output is normalised first and the result divided by the number of
+    outputs, so the shares of all features add up to 1 (100 %) whenever every
+    output has a non-zero attribution.
+    """
+    a = np.abs(normalise_attributions(attr))
+    combined = a.sum(axis=-2) / a.shape[-2]
+    idx = {f: i for i, f in enumerate(feature_names)}
+    cols = []
+    for name, members in groups.items():
+        missing = [m for m in members if m not in idx]
+        if missing:
+            raise ValueError(f"feature group {name!r} names unknown features {missing}; features are {feature_names}")
+        cols.append(combined[..., [idx[m] for m in members]].sum(axis=-1))
+    return np.stack(cols, axis=-1)
+
+
+def _spec_hooks(env_name: str) -> tuple[dict[str, list[str]], Callable[..., None] | None]:
+    try:
+        from ..plugins import get_environment
+
+        spec = get_environment(env_name)
+    except Exception:  # noqa: BLE001 - an environment that is not installed just has no hooks
+        return {}, None
+    return dict(spec.feature_groups or {}), spec.draw_scene
+
+
+@dataclass
+class RunView:
+    """A loaded run folder. Build it with :func:`load_run`."""
+
+    path: Path
+    meta: dict[str, Any]
+    trajectory: pd.DataFrame
+    records: dict[str, pd.DataFrame]
+    summary: dict[str, Any]
+    feature_groups: dict[str, list[str]] = field(default_factory=dict)
+    draw_scene: Callable[..., None] | None = None
+
+    # ------------------------------------------------------------------ names
+    @property
+    def env(self) -> str:
+        return str(self.meta.get("env", "?"))
+
+    @property
+    def feature_names(self) -> list[str]:
+        return list(self.meta["feature_names"])
+
+    @property
+    def feature_units(self) -> list[str]:
+        return list(self.meta.get("feature_units") or [""] * len(self.feature_names))
+
+    @property
+    def action_names(self) -> list[str]:
+        return list(self.meta["action_names"])
+
+    @property
+    def action_units(self) -> list[str]:
+        return list(self.meta.get("action_units") or [""] * len(self.action_names))
+
+    @property
+    def control_period_s(self) -> float:
+        return float(self.meta["control_period_s"])
+
+    @property
+    def action_low(self) -> np.ndarray:
+        return np.asarray(self.meta["action_low"], dtype=np.float64)
+
+    @property
+    def action_high(self) -> np.ndarray:
+        return np.asarray(self.meta["action_high"], dtype=np.float64)
+
+    @property
+    def state_low(self) -> np.ndarray:
+        return np.asarray(self.meta["state_low"], dtype=np.float64)
+
+    @property
+    def state_high(self) -> np.ndarray:
+        return np.asarray(self.meta["state_high"], dtype=np.float64)
+
+    @property
+    def episodes(self) -> list[int]:
+        return sorted(int(e) for e in self.trajectory["episode"].unique())
+
+    def groups(self) -> dict[str, list[str]]:
+        """The operator view's compressed features; one group per feature when the environment defines none."""
+        return self.feature_groups or {f: [f] for f in self.feature_names}
+
+    # ---------------------------------------------------------------- methods
+    def methods(self, kind: str | None = None) -> list[str]:
+        """Methods with records (fitted ones), optionally only those of ``kind``."""
+        return [m for m in self.records if kind is None or self.kind(m) == kind]
+
+    def kind(self, method: str) -> str:
+        self._check_method(method)
+        return str(self.meta["methods"][method]["kind"])
+
+    def is_surrogate(self, method: str) -> bool:
+        """True when the method's ``pred.*`` columns are a surrogate's prediction (not the black box's)."""
+        self._check_method(method)
+        return bool(self.meta["methods"][method].get("tags", {}).get("surrogate", False))
+
+    def _check_method(self, method: str, kind: str | None = None) -> None:
+        if method not in self.records:
+            failed = {m for m, i in self.meta.get("methods", {}).items() if i.get("fit_error")}
+            why = " (it failed to fit)" if method in failed else ""
+            raise ValueError(f"method {method!r} has no records in {self.path}{why}; methods with records: "
+                             f"{', '.join(self.records) or 'none'}")
+        if kind is not None and self.meta["methods"][method]["kind"] != kind:
+            raise ValueError(f"method {method!r} gives {self.meta['methods'][method]['kind']} explanations, "
+                             f"not {kind} ones")
+
+    def _check_episode(self, episode: int) -> None:
+        if episode not in self.episodes:
+            raise ValueError(f"episode {episode} is not in {self.path}; episodes: {self.episodes}")
+
+    # ------------------------------------------------------------------- data
+    def episode(self, episode: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(steps, states, actions)`` of the agent's own trajectory in ``episode``, ordered by step."""
+        self._check_episode(episode)
+        t = self.trajectory[self.trajectory["episode"] == episode].sort_values("step")
+        states = t[self.feature_names].to_numpy(dtype=np.float64)
+        actions = t[[f"action.{a}" for a in self.action_names]].to_numpy(dtype=np.float64)
+        return t["step"].to_numpy(dtype=np.int64), states, actions
+
+    def method_rows(self, method: str, episode: int = 0, kind: str | None = None) -> pd.DataFrame:
+        """The successful (``ok``) records of ``method`` in ``episode``, ordered by step."""
+        self._check_method(method, kind)
+        self._check_episode(episode)
+        df = self.records[method]
+        df = df[(df["episode"] == episode) & (df["ok"].astype(int) == 1)].sort_values("step")
+        return df
+
+    def attributions(self, method: str, episode: int = 0) -> tuple[np.ndarray, np.ndarray]:
+        """``(steps, attributions (n, n_outputs, n_features))`` as recorded (not normalised)."""
+        df = self.method_rows(method, episode, "attribution")
+        cols = [f"attr.{o}.{f}" for o in self.action_names for f in self.feature_names]
+        attr = df[cols].to_numpy(dtype=np.float64).reshape(len(df), len(self.action_names), len(self.feature_names))
+        return df["step"].to_numpy(dtype=np.int64), attr
+
+    def predictions(self, method: str, episode: int = 0) -> tuple[np.ndarray, np.ndarray]:
+        """``(steps, pred (n, n_outputs))``: the method's ``pred.*`` columns (a surrogate's output for the LMT)."""
+        df = self.method_rows(method, episode, "attribution")
+        return (df["step"].to_numpy(dtype=np.int64),
+                df[[f"pred.{o}" for o in self.action_names]].to_numpy(dtype=np.float64))
+
+    def row(self, method: str, episode: int, step: int) -> pd.Series:
+        """One record; a clear error when that step has no successful explanation."""
+        df = self.method_rows(method, episode)
+        hit = df[df["step"] == step]
+        if hit.empty:
+            steps = df["step"].to_numpy()
+            rng = f"{steps.min()}–{steps.max()}" if len(steps) else "none"
+            raise ValueError(f"{method} has no successful explanation for step {step} of episode {episode} "
+                             f"(steps with explanations: {rng})")
+        return hit.iloc[0]
+
+    def extras(self, method: str, episode: int, step: int) -> dict[str, Any]:
+        """The record's ``extras`` JSON as a dict (``{}`` when empty)."""
+        text = self.row(method, episode, step).get("extras", "")
+        if not isinstance(text, str) or not text.strip():
+            return {}
+        try:
+            return json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise RunFolderError(f"{self.path}: records/{method}.csv has corrupt extras at step {step}: {exc}") from None
+
+    def step_index(self, step: int | None, episode: int = 0) -> int:
+        """A step number of ``episode`` (``None`` = the last one), checked."""
+        steps, _, _ = self.episode(episode)
+        if len(steps) == 0:
+            raise ValueError(f"episode {episode} of {self.path} has no steps")
+        if step is None:
+            return int(steps[-1])
+        if step < 0:
+            step = int(steps[-1]) + 1 + step
+        if step not in set(steps.tolist()):
+            raise ValueError(f"step {step} is not in episode {episode} (steps {steps[0]}–{steps[-1]})")
+        return int(step)
+
+
+def load_run(run_dir: str | Path | RunView, *, feature_groups: dict[str, list[str]] | None = None,
+             draw_scene: Callable[..., None] | None = None) -> RunView:
+    """Read a run folder for plotting; ``feature_groups``/``draw_scene`` override the environment's own."""
+    if isinstance(run_dir, RunView):
+        return run_dir
+    path = Path(run_dir)
+    meta, trajectory, records = read_run(path)
+    needed = {"episode", "step", *meta["feature_names"], *(f"action.{a}" for a in meta["action_names"])}
+    missing = sorted(needed - set(trajectory.columns))
+    if missing:
+        raise RunFolderError(f"{path}: trajectory.csv lacks columns {missing}")
+    for method, df in records.items():
+        for col in ("episode", "step", "ok", "latency_s"):
+            if col not in df.columns:
+                raise RunFolderError(f"{path}: records/{method}.csv lacks column {col!r}")
+    summary_path = path / "summary.json"
+    if summary_path.is_file():
+        try:
+            summary = json.loads(summary_path.read_text())
+        except json.JSONDecodeError as exc:
+            raise RunFolderError(f"{summary_path} is corrupt: {exc}") from None
+    else:  # an interrupted run: summarise what is there
+        from ..runner import summarize_run
+
+        summary = summarize_run(path)
+    groups, scene = _spec_hooks(str(meta.get("env", "")))
+    return RunView(path=path, meta=meta, trajectory=trajectory, records=records, summary=summary,
+                   feature_groups=dict(feature_groups) if feature_groups is not None else groups,
+                   draw_scene=draw_scene if draw_scene is not None else scene)

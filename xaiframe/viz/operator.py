@@ -1,0 +1,97 @@
+"""The operator view (Paper C Fig. 6, Paper B Fig. 4): the system as it looks, and a few large bars.
+
+Left, the environment's own scene (``EnvSpec.draw_scene``: the vessel in the
+harbour with its thruster forces, or the pendulum's rod and torque); right,
+the compressed attributions of the step: eq. 12 (``sum_a |I_a,F|`` over the
+actions) summed over the environment's feature groups (docking: Distance,
+Heading, Obstacle, Velocity, SPEC §3), shown as shares of the whole decision
+so the bars read the same for every method. Little text, readable at a glance.
+Environments without a scene get a panel of their state within its valid range.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from matplotlib.figure import Figure
+
+from .data import RunView, compress_attributions, load_run
+from .style import POSITIVE, label_with_unit, new_figure
+
+__all__ = ["operator_view", "draw_operator_frame", "draw_state_panel"]
+
+
+def draw_state_panel(ax: Any, rv: RunView, state: np.ndarray, overlay: np.ndarray | None = None) -> None:
+    """Fallback scene: each state feature as a marker within its valid range (for environments without a scene)."""
+    feats = rv.feature_names
+    span = np.where(rv.state_high > rv.state_low, rv.state_high - rv.state_low, 1.0)
+    pos = np.clip((np.asarray(state) - rv.state_low) / span, -0.05, 1.05)
+    y = np.arange(len(feats))[::-1]
+    ax.hlines(y, 0, 1, color="#DDDDDD", lw=6)
+    ax.plot(pos, y, "o", color=POSITIVE, markersize=11)
+    if overlay is not None:
+        opos = np.clip((np.asarray(overlay) - rv.state_low) / span, -0.05, 1.05)
+        ax.plot(opos, y, "D", color="#CC79A7", markersize=9, mfc="none", mew=2)
+    ax.set_yticks(y, [f"{label_with_unit(f, u)} = {v:.3g}" for f, u, v in zip(feats, rv.feature_units, state)],
+                  fontsize=10)
+    ax.set_xlim(-0.1, 1.1)
+    ax.set_xticks([0, 1], ["low", "high"])
+    ax.set_title("state within its valid range", fontsize=10)
+
+
+def _scene(ax: Any, rv: RunView, states: np.ndarray, actions: np.ndarray, idx: int,
+           overlay: tuple[np.ndarray, np.ndarray] | None = None) -> None:
+    if rv.draw_scene is not None:
+        rv.draw_scene(ax, states, actions, idx, overlay=overlay)
+    else:
+        draw_state_panel(ax, rv, states[idx], None if overlay is None else overlay[0])
+
+
+def _compressed_row(rv: RunView, method: str, episode: int, step: int) -> np.ndarray:
+    row = rv.row(method, episode, step)
+    attr = np.array([[row[f"attr.{o}.{f}"] for f in rv.feature_names] for o in rv.action_names], dtype=np.float64)
+    return compress_attributions(attr, rv.feature_names, rv.groups())
+
+
+def draw_operator_frame(fig: Figure, rv: RunView, method: str, episode: int, step: int,
+                        axes: tuple[Any, Any] | None = None) -> tuple[Any, Any]:
+    """Draw (or redraw, for animations) the operator view of ``step`` into ``fig``; returns the two axes."""
+    steps, states, actions = rv.episode(episode)
+    idx = int(np.searchsorted(steps, step))
+    shares = _compressed_row(rv, method, episode, step)
+    if axes is None:
+        gs = fig.add_gridspec(1, 2, width_ratios=(1.0, 1.0), wspace=0.42, left=0.02, right=0.96, top=0.88,
+                              bottom=0.11)
+        axes = (fig.add_subplot(gs[0, 0]), fig.add_subplot(gs[0, 1]))
+    sax, bax = axes
+    sax.clear()
+    bax.clear()
+    _scene(sax, rv, states, actions, idx)
+    names = list(rv.groups())
+    y = np.arange(len(names))[::-1]
+    bax.barh(y, 100.0 * shares, color=POSITIVE, height=0.62)
+    bax.set_xlim(0, 100)
+    bax.set_yticks(y, names, fontsize=15)
+    bax.tick_params(axis="x", labelsize=10)
+    bax.set_xlabel("share of the decision [%]", fontsize=11)
+    for yi, v in zip(y, shares):
+        bax.text(min(100.0 * v + 2.0, 86.0), yi, f"{100.0 * v:.0f} %", va="center", fontsize=14,
+                 fontweight="bold", color="#222222")
+    for side in ("top", "right"):
+        bax.spines[side].set_visible(False)
+    bax.set_title("what the decision rests on", fontsize=12)
+    t = float(rv.row(method, episode, step)["sim_time_s"])
+    fig.suptitle(f"t = {t:.1f} s    ·    {method}", fontsize=13, x=0.02, ha="left")
+    return axes
+
+
+def operator_view(run: str | Path | RunView, method: str, step: int | None = None, *, episode: int = 0,
+                  dpi: float = 100.0) -> Figure:
+    """The operator's picture of one step (default: the last) explained by ``method``."""
+    rv = load_run(run)
+    rv._check_method(method, "attribution")
+    step = rv.step_index(step, episode)
+    fig = new_figure(10.0, 5.0, dpi)
+    draw_operator_frame(fig, rv, method, episode, step)
+    return fig

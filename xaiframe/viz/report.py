@@ -1,0 +1,199 @@
+"""One self-contained HTML file per run: configuration, comparison table and every figure, images embedded.
+
+The page needs no network and no other file: images are PNG data URIs, the
+style sheet is inline and there is no script. Figures that do not apply to
+a run (fidelity without a surrogate, counterfactual views without a
+counterfactual method) are left out with a one-line note saying why.
+"""
+from __future__ import annotations
+
+import base64
+import html
+import math
+import sys
+from pathlib import Path
+from typing import Any, Callable
+
+from matplotlib.figure import Figure
+
+from .bars import attribution_bars
+from .comparison import fidelity_figure, latency_figure, smoothness_figure
+from .counterfactual import counterfactual_view
+from .data import RunView, load_run
+from .developer import developer_view
+from .operator import operator_view
+from .style import figure_png
+from .tree import has_tree_path, tree_path_view
+
+__all__ = ["write_report", "report_html"]
+
+_CSS = """
+body{font-family:system-ui,-apple-system,"Segoe UI",Roboto,"DejaVu Sans",sans-serif;margin:0;background:#fafafa;
+color:#222;line-height:1.45}
+main{max-width:1180px;margin:0 auto;padding:18px 24px 60px;background:#fff}
+h1{font-size:1.6em;margin:.2em 0}h2{font-size:1.25em;margin-top:1.8em;border-bottom:1px solid #ddd;padding-bottom:.2em}
+h3{font-size:1.05em;margin:1.2em 0 .4em}
+table{border-collapse:collapse;font-size:.9em;margin:.4em 0}th,td{padding:3px 9px;border-bottom:1px solid #e4e4e4;
+text-align:right}th{background:#f0f0f0}td:first-child,th:first-child{text-align:left}
+tr:nth-child(even) td{background:#fbfbfb}
+figure{margin:1em 0 1.6em}figure img{max-width:100%;height:auto;border:1px solid #eee}
+figcaption{font-size:.88em;color:#555;max-width:900px}
+.note{color:#8a5a00;font-size:.9em}.meta{color:#555}code{font-size:.9em}
+"""
+
+
+def _png_uri(fig: Figure, dpi: float) -> str:
+    return "data:image/png;base64," + base64.b64encode(figure_png(fig, dpi)).decode("ascii")
+
+
+def _fmt_s(v: Any) -> str:
+    if not isinstance(v, (int, float)) or (isinstance(v, float) and math.isnan(v)):
+        return "–"
+    return f"{v * 1e6:.0f} µs" if v < 1e-3 else (f"{v * 1e3:.1f} ms" if v < 1 else f"{v:.2f} s")
+
+
+def _fmt(v: Any, spec: str = ".3g") -> str:
+    if isinstance(v, bool) or v is None:
+        return "–" if v is None else str(v)
+    if isinstance(v, (int, float)):
+        return "–" if isinstance(v, float) and math.isnan(v) else format(v, spec)
+    return html.escape(str(v))
+
+
+def _table(head: list[str], rows: list[list[str]]) -> str:
+    h = "".join(f"<th>{html.escape(c)}</th>" for c in head)
+    body = "".join("<tr>" + "".join(f"<td>{c}</td>" for c in r) + "</tr>" for r in rows)
+    return f"<table><thead><tr>{h}</tr></thead><tbody>{body}</tbody></table>"
+
+
+def _config_section(rv: RunView) -> str:
+    m = rv.meta
+    s = rv.summary
+    out = ["<h2>Run</h2>", _table(["", ""], [
+        ["environment", _fmt(m.get("env"))], ["agent", _fmt(m.get("agent"))],
+        ["episodes × steps", f"{s.get('episodes', '–')} episode(s), {s.get('steps', '–')} steps"],
+        ["control period", _fmt_s(rv.control_period_s)], ["seed", _fmt(m.get("seed"))],
+        ["started", _fmt(m.get("started_at"))],
+        ["finished", "yes" if m.get("finished") else "<span class='note'>no (interrupted run)</span>"],
+    ])]
+    out.append("<h3>State features and actions</h3>")
+    rows = [[html.escape(f), html.escape(u or ""), f"{lo:.4g} … {hi:.4g}", "state"]
+            for f, u, lo, hi in zip(rv.feature_names, rv.feature_units, rv.state_low, rv.state_high)]
+    rows += [[html.escape(a), html.escape(u or ""), f"{lo:.4g} … {hi:.4g}", "action"]
+             for a, u, lo, hi in zip(rv.action_names, rv.action_units, rv.action_low, rv.action_high)]
+    out.append(_table(["name", "unit", "valid range", ""], rows))
+    out.append("<h3>Methods</h3>")
+    rows = []
+    for name, info in m.get("methods", {}).items():
+        params = ", ".join(f"{k}={v}" for k, v in info.get("params", {}).items())
+        fit = (f"<span class='note'>failed: {html.escape(info['fit_error'])}</span>" if info.get("fit_error")
+               else _fmt_s(info.get("fit_time_s")))
+        rows.append([html.escape(name), html.escape(info.get("kind", "")), fit, f"<code>{html.escape(params)}</code>"])
+    out.append(_table(["method", "kind", "fit time", "parameters"], rows))
+    return "\n".join(out)
+
+
+def _comparison_section(rv: RunView) -> str:
+    rows = []
+    for name, e in rv.summary.get("methods", {}).items():
+        if e.get("fit_error"):
+            rows.append([html.escape(name), html.escape(e.get("kind", "")), "0", "–", "failed to fit", "", "", "", "",
+                         "", ""])
+            continue
+        lat = e.get("latency_s", {})
+        sm = e.get("smoothness", {})
+        miss = e.get("deadline_miss_rate", float("nan"))
+        extra = ""
+        if e.get("kind") == "counterfactual":
+            extra = (f"found {_fmt(100 * e.get('found_rate', float('nan')), '.0f')} %, "
+                     f"valid {_fmt(100 * e.get('validity_rate', float('nan')), '.0f')} %")
+        rows.append([html.escape(name), html.escape(e.get("kind", "")), _fmt(e.get("n")), _fmt(e.get("errors")),
+                     _fmt_s(lat.get("mean")), _fmt_s(lat.get("p50")), _fmt_s(lat.get("p95")), _fmt_s(lat.get("p99")),
+                     "–" if not isinstance(miss, (int, float)) or math.isnan(miss) else f"{100 * miss:.0f} %",
+                     _fmt(sm.get("mean_abs_change", float("nan"))) if sm else extra, _fmt(sm.get("lipschitz_median"))
+                     if sm else ""])
+    head = ["method", "kind", "n", "errors", "mean", "p50", "p95", "p99", "over period", "Δφ mean", "Lip. median"]
+    return ("<h2>Comparison</h2>" + _table(head, rows)
+            + "<p class='meta'>Latency per explanation; <em>over period</em>: share of explanations slower than the "
+              "control period; Δφ mean: mean change of the normalised attributions per step (0 = constant, 2 = full "
+              "flip); Lip. median: median ‖Δφ‖ / ‖Δstate‖. Counterfactual methods show their found/valid rates.</p>")
+
+
+def report_html(run: str | Path | RunView, *, episode: int = 0, dpi: float = 80.0, progress: bool = False) -> str:
+    """The report page as a string (see :func:`write_report`)."""
+    from tqdm.auto import tqdm
+
+    rv = load_run(run)
+    attr = rv.methods("attribution")
+    cf = rv.methods("counterfactual")
+    steps = rv.episode(episode)[0] if episode in rv.episodes else []
+    mid = int(steps[len(steps) // 2]) if len(steps) else None
+    jobs: list[tuple[str, str, Callable[[], Figure]]] = [
+        ("Latency", "Every explanation's latency per method on a log axis; the dashed line is the control period: "
+                    "a method right of it cannot keep up with the system.", lambda: latency_figure(rv, dpi=dpi)),
+    ]
+    if attr:
+        jobs.append(("Smoothness", "How much the normalised attributions change from one step to the next; smooth "
+                                   "explanations of a smoothly moving system stay low.",
+                     lambda: smoothness_figure(rv, dpi=dpi)))
+    jobs.append(("Surrogate fidelity", "Error of each surrogate's prediction against the agent's action, in % of "
+                                       "the action's range.", lambda: fidelity_figure(rv, dpi=dpi)))
+    if attr and len(steps):
+        jobs.append((f"Developer view, episode {episode}",
+                     "Per action (rows): each method's attributions over time on shared axes, the action itself "
+                     "(agent vs surrogate, gap shaded), and the states scaled to their valid ranges.",
+                     lambda: developer_view(rv, episode=episode, dpi=dpi)))
+        for m in attr:
+            jobs.append((f"Operator view · {m} · step {mid}",
+                         "The system as the operator sees it and the compressed attributions: which group of "
+                         "features the decision rests on.", lambda m=m: operator_view(rv, m, mid, episode=episode,
+                                                                                      dpi=dpi)))
+            jobs.append((f"Attributions · {m} · step {mid}",
+                         "Each feature's contribution to each action at this step (blue: pushes the action up; "
+                         "orange: pushes it down).", lambda m=m: attribution_bars(rv, m, mid, episode=episode,
+                                                                                    dpi=dpi)))
+            if has_tree_path(rv, m):
+                jobs.append((f"Decision path · {m} · step {mid}",
+                             "The surrogate tree's decisions from the root to this step's leaf, and the leaf's "
+                             "linear function per action.", lambda m=m: tree_path_view(rv, m, mid, episode=episode,
+                                                                                          dpi=dpi)))
+    for m in cf:
+        jobs.append((f"Counterfactual · {m}", "The counterfactual state and the black box's action there (second "
+                                              "colour, dashed) over the actual ones, with the Δ table and the "
+                                              "sentence form.", lambda m=m: counterfactual_view(rv, m, episode=episode,
+                                                                                               dpi=dpi)))
+    parts = [f"<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'>"
+             f"<meta name='viewport' content='width=device-width, initial-scale=1'>"
+             f"<title>xaiframe report · {html.escape(rv.env)} · {html.escape(rv.path.name)}</title>"
+             f"<style>{_CSS}</style></head><body><main>",
+             f"<h1>xaiframe report: {html.escape(rv.env)}</h1>",
+             f"<p class='meta'>Run folder <code>{html.escape(str(rv.path))}</code></p>",
+             _config_section(rv), _comparison_section(rv), "<h2>Figures</h2>"]
+    for title, caption, make in tqdm(jobs, desc="report figures", unit="fig", file=sys.stderr,
+                                     disable=not progress, leave=False):
+        try:
+            fig = make()
+        except ValueError as exc:
+            parts.append(f"<h3>{html.escape(title)}</h3><p class='note'>Not shown: {html.escape(str(exc))}</p>")
+            continue
+        uri = _png_uri(fig, dpi)
+        fig.clear()
+        parts.append(f"<figure><h3>{html.escape(title)}</h3><img src='{uri}' alt='{html.escape(title)}'>"
+                     f"<figcaption>{html.escape(caption)}</figcaption></figure>")
+    parts.append("<p class='meta'>Written by xaiframe.</p></main></body></html>")
+    return "\n".join(parts)
+
+
+def write_report(run: str | Path | RunView, out: str | Path | None = None, *, episode: int = 0, dpi: float = 80.0,
+                 progress: bool = True) -> Path:
+    """Write the report (default ``RUN_DIR/report.html``); returns its path."""
+    rv = load_run(run)
+    path = Path(out) if out is not None else rv.path / "report.html"
+    if path.suffix.lower() not in (".html", ".htm"):
+        raise ValueError(f"the report is an HTML file; give an output path ending in .html, got {path}")
+    text = report_html(rv, episode=episode, dpi=dpi, progress=progress)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(text, encoding="utf-8")
+    tmp.replace(path)
+    return path
