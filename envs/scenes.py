@@ -45,10 +45,12 @@ def _row(states: Any, step: int) -> np.ndarray:
 
 # --------------------------------------------------------------------------- pendulum
 def _pendulum_tip(state: np.ndarray) -> tuple[float, float]:
-    """Plot coordinates of the tip: upright (theta = 0) is up, positive theta turns counter-clockwise."""
-    x, y = float(state[0]), float(state[1])
-    r = math.hypot(x, y) or 1.0
-    return -y / r, x / r
+    """Plot coordinates of the tip: upright (theta = 0) is up, positive theta turns counter-clockwise.
+
+    Not projected onto the unit circle: an infeasible counterfactual (x² + y² ≠ 1, Paper E §4) shows as a
+    rod that is too long or too short against the dotted circle.
+    """
+    return -float(state[1]), float(state[0])
 
 
 def _torque_arc(ax: Any, torque: float, max_torque: float, radius: float, colour: str, style: str = "-",

@@ -60,7 +60,7 @@ def attribution_bars(run: str | Path | RunView, method: str, step: int | None = 
     n = len(outputs)
     cols = 1 if n == 1 else min(n, 3)
     rows = int(np.ceil(n / cols))
-    fig = new_figure(4.6 * cols, 0.42 * len(feats) * rows + 1.0 * rows + 0.4, dpi)
+    fig = new_figure(max(6.0, 4.6 * cols), 0.42 * len(feats) * rows + 1.0 * rows + 0.9, dpi)
     axes = fig.subplots(rows, cols, squeeze=False)
     for i, o in enumerate(outputs):
         ax = axes.flat[i]
@@ -72,8 +72,8 @@ def attribution_bars(run: str | Path | RunView, method: str, step: int | None = 
         ax.set_visible(False)
     fig.suptitle(f"{method}: contributions at step {step} (t = {row['sim_time_s']:.1f} s)", fontsize=10,
                  x=0.02, ha="left")
-    sign_legend(fig)
-    fig.tight_layout(rect=(0, 0, 1, 0.97))
+    sign_legend(fig, loc="lower center")
+    fig.tight_layout(rect=(0, 0.5 / fig.get_figheight(), 1, 1 - 0.35 / fig.get_figheight()))
     return fig
 
 

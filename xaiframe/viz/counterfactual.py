@@ -92,6 +92,10 @@ def counterfactual_view(run: str | Path | RunView, method: str, step: int | None
         message = rv.extras(method, episode, step).get("message") or "no counterfactual found"
         tax.text(0.02, 0.5, _wrap(f"No counterfactual for this step: {message}", 60), fontsize=12, va="center")
         return fig
+    flags = [("valid" if float(row["valid"] or 0) > 0 else "not valid"),
+             ("feasible" if float(row["feasible"] or 0) > 0 else "not feasible")]
+    fig.suptitle(f"counterfactual · {method} · step {step} (t = {float(row['sim_time_s']):.1f} s) · "
+                 + " · ".join(flags), fontsize=12, x=0.02, ha="left")
     cf_state = np.array([row[f"cf_state.{f}"] for f in feats], dtype=np.float64)
     cf_action = np.array([row[f"cf_action.{a}"] for a in acts], dtype=np.float64)
     _scene(sax, rv, states, actions, idx, overlay=(cf_state, cf_action))

@@ -76,11 +76,16 @@ def draw_operator_frame(fig: Figure, rv: RunView, method: str, episode: int, ste
     bax.tick_params(axis="x", labelsize=10)
     bax.set_xlabel("share of the decision [%]", fontsize=11)
     for yi, v in zip(y, shares):
-        bax.text(min(100.0 * v + 2.0, 86.0), yi, f"{100.0 * v:.0f} %", va="center", fontsize=14,
-                 fontweight="bold", color="#222222")
+        inside = 100.0 * v > 80.0
+        bax.text(100.0 * v - 2.0 if inside else 100.0 * v + 2.0, yi, f"{100.0 * v:.0f} %", va="center",
+                 ha="right" if inside else "left", fontsize=14, fontweight="bold",
+                 color="white" if inside else "#222222")
     for side in ("top", "right"):
         bax.spines[side].set_visible(False)
     bax.set_title("what the decision rests on", fontsize=12)
+    if not np.any(shares > 0):
+        bax.text(50, np.mean(y), "no attribution at this step\n(the explanation is constant here)", ha="center",
+                 va="center", fontsize=12, color="#555555")
     t = float(rv.row(method, episode, step)["sim_time_s"])
     fig.suptitle(f"t = {t:.1f} s    ·    {method}", fontsize=13, x=0.02, ha="left")
     return axes

@@ -38,7 +38,8 @@ text-align:right}th{background:#f0f0f0}td:first-child,th:first-child{text-align:
 tr:nth-child(even) td{background:#fbfbfb}
 figure{margin:1em 0 1.6em}figure img{max-width:100%;height:auto;border:1px solid #eee}
 figcaption{font-size:.88em;color:#555;max-width:900px}
-.note{color:#8a5a00;font-size:.9em}.meta{color:#555}code{font-size:.9em}
+.note{color:#8a5a00;font-size:.9em}.toc{font-size:.88em;margin:.6em 0 1em;line-height:1.8}
+.toc a{color:#0a5c99;text-decoration:none;white-space:nowrap}.meta{color:#555}code{font-size:.9em}
 """
 
 
@@ -66,30 +67,32 @@ def _table(head: list[str], rows: list[list[str]]) -> str:
     return f"<table><thead><tr>{h}</tr></thead><tbody>{body}</tbody></table>"
 
 
+def _run_line(rv: RunView) -> str:
+    m, s = rv.meta, rv.summary
+    finished = "finished" if m.get("finished") else "<span class='note'>interrupted run (records up to the last step)</span>"
+    return (f"<p class='meta'><b>{html.escape(str(m.get('env')))}</b> · agent: {html.escape(str(m.get('agent')))} · "
+            f"{s.get('episodes', '–')} episode(s), {s.get('steps', '–')} steps · control period "
+            f"{_fmt_s(rv.control_period_s)} · seed {_fmt(m.get('seed'))} · started {_fmt(m.get('started_at'))} · "
+            f"{finished}<br>run folder <code>{html.escape(str(rv.path))}</code></p>")
+
+
 def _config_section(rv: RunView) -> str:
     m = rv.meta
-    s = rv.summary
-    out = ["<h2>Run</h2>", _table(["", ""], [
-        ["environment", _fmt(m.get("env"))], ["agent", _fmt(m.get("agent"))],
-        ["episodes × steps", f"{s.get('episodes', '–')} episode(s), {s.get('steps', '–')} steps"],
-        ["control period", _fmt_s(rv.control_period_s)], ["seed", _fmt(m.get("seed"))],
-        ["started", _fmt(m.get("started_at"))],
-        ["finished", "yes" if m.get("finished") else "<span class='note'>no (interrupted run)</span>"],
-    ])]
+    out = ["<h2 id='configuration'>Configuration</h2>", "<h3>Methods</h3>"]
+    rows = []
+    for name, info in m.get("methods", {}).items():
+        params = ", ".join(f"{k}={v}" for k, v in info.get("params", {}).items())
+        fit = (f"<span class='note'>failed: {html.escape(info['fit_error'])}</span>" if info.get("fit_error")
+               else _fmt_s(info.get("fit_time_s")))
+        rows.append([html.escape(name), html.escape(info.get("kind", "")), html.escape(info.get("class", "")), fit,
+                     f"<code>{html.escape(params)}</code>"])
+    out.append(_table(["method", "kind", "class", "fit time", "parameters"], rows))
     out.append("<h3>State features and actions</h3>")
     rows = [[html.escape(f), html.escape(u or ""), f"{lo:.4g} … {hi:.4g}", "state"]
             for f, u, lo, hi in zip(rv.feature_names, rv.feature_units, rv.state_low, rv.state_high)]
     rows += [[html.escape(a), html.escape(u or ""), f"{lo:.4g} … {hi:.4g}", "action"]
              for a, u, lo, hi in zip(rv.action_names, rv.action_units, rv.action_low, rv.action_high)]
     out.append(_table(["name", "unit", "valid range", ""], rows))
-    out.append("<h3>Methods</h3>")
-    rows = []
-    for name, info in m.get("methods", {}).items():
-        params = ", ".join(f"{k}={v}" for k, v in info.get("params", {}).items())
-        fit = (f"<span class='note'>failed: {html.escape(info['fit_error'])}</span>" if info.get("fit_error")
-               else _fmt_s(info.get("fit_time_s")))
-        rows.append([html.escape(name), html.escape(info.get("kind", "")), fit, f"<code>{html.escape(params)}</code>"])
-    out.append(_table(["method", "kind", "fit time", "parameters"], rows))
     return "\n".join(out)
 
 
@@ -113,7 +116,7 @@ def _comparison_section(rv: RunView) -> str:
                      _fmt(sm.get("mean_abs_change", float("nan"))) if sm else extra, _fmt(sm.get("lipschitz_median"))
                      if sm else ""])
     head = ["method", "kind", "n", "errors", "mean", "p50", "p95", "p99", "over period", "Δφ mean", "Lip. median"]
-    return ("<h2>Comparison</h2>" + _table(head, rows)
+    return ("<h2 id='comparison'>Comparison</h2>" + _table(head, rows)
             + "<p class='meta'>Latency per explanation; <em>over period</em>: share of explanations slower than the "
               "control period; Δφ mean: mean change of the normalised attributions per step (0 = constant, 2 = full "
               "flip); Lip. median: median ‖Δφ‖ / ‖Δstate‖. Counterfactual methods show their found/valid rates.</p>")
@@ -166,21 +169,27 @@ def report_html(run: str | Path | RunView, *, episode: int = 0, dpi: float = 80.
              f"<meta name='viewport' content='width=device-width, initial-scale=1'>"
              f"<title>xaiframe report · {html.escape(rv.env)} · {html.escape(rv.path.name)}</title>"
              f"<style>{_CSS}</style></head><body><main>",
-             f"<h1>xaiframe report: {html.escape(rv.env)}</h1>",
-             f"<p class='meta'>Run folder <code>{html.escape(str(rv.path))}</code></p>",
-             _config_section(rv), _comparison_section(rv), "<h2>Figures</h2>"]
-    for title, caption, make in tqdm(jobs, desc="report figures", unit="fig", file=sys.stderr,
-                                     disable=not progress, leave=False):
+             f"<h1>xaiframe report: {html.escape(rv.env)}</h1>", _run_line(rv), "{toc}",
+             _comparison_section(rv), "<h2 id='figures'>Figures</h2>"]
+    toc = []
+    for k, (title, caption, make) in enumerate(tqdm(jobs, desc="report figures", unit="fig", file=sys.stderr,
+                                                    disable=not progress, leave=False)):
+        toc.append(f"<a href='#fig{k}'>{html.escape(title)}</a>")
         try:
             fig = make()
         except ValueError as exc:
-            parts.append(f"<h3>{html.escape(title)}</h3><p class='note'>Not shown: {html.escape(str(exc))}</p>")
+            parts.append(f"<h3 id='fig{k}'>{html.escape(title)}</h3><p class='note'>Not shown: "
+                         f"{html.escape(str(exc))}</p>")
             continue
         uri = _png_uri(fig, dpi)
         fig.clear()
-        parts.append(f"<figure><h3>{html.escape(title)}</h3><img src='{uri}' alt='{html.escape(title)}'>"
+        parts.append(f"<figure><h3 id='fig{k}'>{html.escape(title)}</h3><img src='{uri}' alt='{html.escape(title)}'>"
                      f"<figcaption>{html.escape(caption)}</figcaption></figure>")
-    parts.append("<p class='meta'>Written by xaiframe.</p></main></body></html>")
+    parts.append(_config_section(rv))
+    parts.append("<p class='meta'>Written by xaiframe; this file is self-contained (images embedded).</p>"
+                 "</main></body></html>")
+    toc.append("<a href='#configuration'>Configuration</a>")
+    parts[parts.index("{toc}")] = "<nav class='toc'>" + " · ".join(toc) + "</nav>"
     return "\n".join(parts)
 
 

@@ -18,7 +18,10 @@ from matplotlib.figure import Figure
 from matplotlib.patches import FancyBboxPatch
 
 from .data import RunView, load_run
-from .style import NEGATIVE, POSITIVE, new_figure
+from .style import POSITIVE, new_figure
+
+#: text colour of "no, right" (a darker orange than the bars, readable on white)
+_RIGHT_TEXT = "#A65E00"
 
 __all__ = ["tree_path_view", "leaf_function_text", "has_tree_path"]
 
@@ -56,9 +59,43 @@ def _feature_name(step: dict[str, Any], feature_names: list[str]) -> str:
     return str(f)
 
 
+def _draw_path(ax: Any, y: float, path: list[dict[str, Any]], leaf: Any, fn_lines: list[str], feats: list[str],
+               units: list[str], state: np.ndarray, leaf_title: str) -> float:
+    """Draw one root-to-leaf chain starting at height ``y`` (inches from the top); returns the next free ``y``."""
+    n = len(path)
+    for k, p in enumerate(path):
+        f = _feature_name(p, feats)
+        i = feats.index(f)
+        thr = float(p["threshold"])
+        left = bool(p["went_left"])
+        unit = units[i] if units[i] not in ("", "-") else ""
+        colour = POSITIVE if left else _RIGHT_TEXT
+        x0 = 0.4 + 0.15 * min(k, 5)
+        ax.add_patch(FancyBboxPatch((x0, y - 0.22), 3.0, 0.44, boxstyle="round,pad=0.02,rounding_size=0.08",
+                                    fc="#F5F5F5", ec="#999999", lw=1))
+        ax.text(x0 + 0.12, y, f"node {p.get('node', '?')}:  {f} ≤ {thr:.4g} {unit}", fontsize=10, va="center")
+        ax.text(x0 + 3.12, y, f"{f} = {state[i]:.4g} {unit}  →  {'yes, left' if left else 'no, right'}",
+                fontsize=9.5, va="center", color=colour, fontweight="bold")
+        ax.annotate("", xy=(x0 + 0.35, y + 0.4), xytext=(x0 + 0.35, y + 0.22),
+                    arrowprops=dict(arrowstyle="-|>", color="#777777", lw=1.2))
+        y += 0.62
+    lx = 0.4 + 0.15 * min(n, 5)
+    box_h = 0.5 + 0.3 * len(fn_lines)
+    ax.add_patch(FancyBboxPatch((lx, y - 0.22), 7.3 - lx, box_h, boxstyle="round,pad=0.02,rounding_size=0.08",
+                                fc="#E8F1F8", ec=POSITIVE, lw=1.5))
+    ax.text(lx + 0.12, y + 0.03, f"leaf {leaf}" + leaf_title, fontsize=10, fontweight="bold", va="center")
+    for j, line in enumerate(fn_lines):
+        ax.text(lx + 0.3, y + 0.33 + 0.3 * j, line, fontsize=9, va="center", family="monospace")
+    return y + box_h + 0.35
+
+
 def tree_path_view(run: str | Path | RunView, method: str, step: int | None = None, *, episode: int = 0,
                    dpi: float = 100.0) -> Figure:
-    """Root-to-leaf decisions of one step (default: the last) and the leaf's linear functions."""
+    """Root-to-leaf decisions of one step (default: the last) and the leaf's linear functions.
+
+    A surrogate with one tree per output (``path`` a list of paths, ``leaf`` a
+    list) gets one chain per output, each with that output's function.
+    """
     rv = load_run(run)
     step = rv.step_index(step, episode)
     extras = rv.extras(method, episode, step)
@@ -66,15 +103,20 @@ def tree_path_view(run: str | Path | RunView, method: str, step: int | None = No
     if not isinstance(path, list):
         raise ValueError(f"{method}'s records have no decision path in extras (is it a tree surrogate?)")
     row = rv.row(method, episode, step)
-    feats, units = rv.feature_names, rv.feature_units
+    feats, units, outs = rv.feature_names, rv.feature_units, rv.action_names
     state = np.array([row[f"state.{f}"] for f in feats], dtype=np.float64)
     coef = np.asarray(extras.get("coef", []), dtype=np.float64)
     icpt = np.asarray(extras.get("intercept", []), dtype=np.float64).reshape(-1)
-    has_fn = coef.shape == (len(rv.action_names), len(feats)) and icpt.shape == (len(rv.action_names),)
-
-    n = len(path)
-    n_fn = len(rv.action_names) if has_fn else 0
-    height = 1.0 + 0.62 * n + 0.6 + 0.3 * n_fn
+    has_fn = coef.shape == (len(outs), len(feats)) and icpt.shape == (len(outs),)
+    fns = [leaf_function_text(o, coef[j], float(icpt[j]), feats, state) for j, o in enumerate(outs)] if has_fn else []
+    separate = bool(path) and isinstance(path[0], list)
+    if separate:
+        leaves = extras.get("leaf") if isinstance(extras.get("leaf"), list) else ["?"] * len(path)
+        chains = [(p, lf, fns[j:j + 1] if fns else [], f" ({outs[j]}'s tree)" if j < len(outs) else "")
+                  for j, (p, lf) in enumerate(zip(path, leaves))]
+    else:
+        chains = [(path, extras.get("leaf", "?"), fns, ": linear function per action" if fns else "")]
+    height = 0.9 + sum(0.62 * len(c[0]) + 0.85 + 0.3 * len(c[2]) for c in chains)
     fig = new_figure(8.0, height, dpi)
     ax = fig.add_axes((0, 0, 1, 1))
     ax.set_xlim(0, 8.0)
@@ -83,32 +125,6 @@ def tree_path_view(run: str | Path | RunView, method: str, step: int | None = No
     ax.text(0.25, 0.45, f"{method} · decision path at step {step} (t = {float(row['sim_time_s']):.1f} s)",
             fontsize=12, va="center")
     y = 1.0
-    for k, p in enumerate(path):
-        f = _feature_name(p, feats)
-        i = feats.index(f)
-        thr = float(p["threshold"])
-        left = bool(p["went_left"])
-        unit = units[i] if units[i] not in ("", "-") else ""
-        colour = POSITIVE if left else NEGATIVE
-        x0 = 0.5 + 0.18 * min(k, 6)
-        box = FancyBboxPatch((x0, y - 0.22), 3.3, 0.44, boxstyle="round,pad=0.02,rounding_size=0.08", fc="#F5F5F5",
-                             ec="#999999", lw=1)
-        ax.add_patch(box)
-        ax.text(x0 + 0.12, y, f"node {p.get('node', '?')}:  {f} ≤ {thr:.4g} {unit}", fontsize=10, va="center")
-        ax.text(x0 + 3.45, y, f"{f} = {state[i]:.4g} {unit}  →  {'yes, left' if left else 'no, right'}",
-                fontsize=10, va="center", color=colour, fontweight="bold")
-        ax.annotate("", xy=(x0 + 0.35, y + 0.4), xytext=(x0 + 0.35, y + 0.22),
-                    arrowprops=dict(arrowstyle="-|>", color="#777777", lw=1.2))
-        y += 0.62
-    leaf = extras.get("leaf", "?")
-    lx = 0.5 + 0.18 * min(n, 6)
-    box_h = 0.5 + 0.3 * n_fn
-    ax.add_patch(FancyBboxPatch((lx, y - 0.22), 7.3 - lx, box_h, boxstyle="round,pad=0.02,rounding_size=0.08",
-                                fc="#E8F1F8", ec=POSITIVE, lw=1.5))
-    ax.text(lx + 0.12, y + 0.03, f"leaf {leaf}" + (": linear function per action" if has_fn else ""),
-            fontsize=10, fontweight="bold", va="center")
-    for j in range(n_fn):
-        ax.text(lx + 0.3, y + 0.33 + 0.3 * j,
-                leaf_function_text(rv.action_names[j], coef[j], float(icpt[j]), feats, state), fontsize=9,
-                va="center", family="monospace")
+    for p, lf, lines, title in chains:
+        y = _draw_path(ax, y, p, lf, lines, feats, units, state, title)
     return fig
