@@ -4,6 +4,8 @@ import json
 import pytest
 from test_plugins import run_cli
 
+from xaiframe.cli import main
+
 
 @pytest.mark.parametrize("args,message", [
     (["compare", "--env", "nope"], "unknown environment 'nope'; installed:"),
@@ -19,13 +21,19 @@ from test_plugins import run_cli
     (["explain", "--method", "lime", "--state", "1,2"], "--state must have 3 values"),
     (["frobnicate"], "invalid choice"),
 ])
-def test_bad_input_is_one_line_exit_2(args, message):
-    proc = run_cli(*args, check=False)
-    assert proc.returncode == 2, proc.stderr
-    lines = [ln for ln in proc.stderr.strip().splitlines() if not ln.startswith("warning:")]
-    assert len(lines) == 1, proc.stderr
+def test_bad_input_is_one_line_exit_2(args, message, capsys):
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    lines = [ln for ln in err.strip().splitlines() if not ln.startswith("warning:")]
+    assert len(lines) == 1, err
     assert message in lines[0]
-    assert "Traceback" not in proc.stderr
+    assert "Traceback" not in err
+
+
+def test_bad_input_from_the_real_command_line():
+    proc = run_cli("compare", "--env", "nope", check=False)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    assert proc.stderr.strip().splitlines()[-1].startswith("xaiframe: error: unknown environment 'nope'")
 
 
 def test_bad_explainer_parameter_is_one_line(tmp_path):
