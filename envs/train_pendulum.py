@@ -14,6 +14,11 @@ every 4 steps), which explores smoothly enough for a torque-limited swing-up.
 The policy is SB3's default for PPO: separate 2×64 tanh actor and critic. The
 shipped (deterministic) agent is the actor's mean action clipped to [-1, 1].
 
+400k steps rather than the recipe's 1–2e5: after 200k steps (seed 0) the
+deterministic policy scored -178 on the 20 evaluation episodes but failed to
+swing up at all in 3–10 % of 100-episode checks (returns near -1500: it
+stalls against gravity at full torque); after 400k it swung up in all 300.
+
 Training uses one torch thread and is deterministic for a given seed on a given
 machine; evaluation uses episode seeds (:data:`EVAL_SEED` onwards) that
 training never used.
@@ -59,7 +64,7 @@ HYPERPARAMS: dict[str, Any] = {
     "net_arch": [64, 64],
     "activation": "tanh",
 }
-DEFAULT_TIMESTEPS = 200_000
+DEFAULT_TIMESTEPS = 400_000
 DEFAULT_SEED = 0
 #: evaluation episodes use seeds EVAL_SEED, EVAL_SEED + 1, ...; training envs use seed .. seed + n_envs - 1
 EVAL_SEED = 10_000
