@@ -39,6 +39,7 @@ import numpy as np
 import torch
 from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.distributions import StateDependentNoiseDistribution
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.policies import ActorCriticPolicy
 from stable_baselines3.common.utils import set_random_seed
@@ -72,6 +73,9 @@ HYPERPARAMS: dict[str, Any] = {
     "critic": [256, 256],
     "activation": "relu",
     "clip_obs": 10.0,
+    "use_sde": True,
+    "sde_sample_freq": 16,
+    "log_std_init": -2.0,
     "curriculum_start_m": 100.0,
     "curriculum_end_fraction": 0.4,
 }
@@ -82,6 +86,8 @@ class TanhMeanPolicy(ActorCriticPolicy):
 
     def _get_action_dist_from_latent(self, latent_pi: torch.Tensor):
         mean_actions = torch.tanh(self.action_net(latent_pi))
+        if isinstance(self.action_dist, StateDependentNoiseDistribution):
+            return self.action_dist.proba_distribution(mean_actions, self.log_std, latent_pi)
         return self.action_dist.proba_distribution(mean_actions, self.log_std)
 
 
@@ -168,14 +174,17 @@ def _make_env(rank: int, seed: int):
 
 def train_docking_agent(out_dir: str | Path | None = None, seed: int = DEFAULT_SEED,
                         total_timesteps: int | None = None, progress: bool = True,
-                        command: str | None = None) -> dict[str, Any]:
+                        command: str | None = None, hyperparams: dict[str, Any] | None = None) -> dict[str, Any]:
     """Train from ``seed``, export the best validated actor to ``out_dir/docking.{npz,json}``, return its metadata."""
     total = int(total_timesteps or DEFAULT_TIMESTEPS)
     if total < 1:
         raise ValueError(f"total_timesteps must be >= 1, got {total}")
     out = Path(out_dir) if out_dir is not None else AGENT_DIR
     out.mkdir(parents=True, exist_ok=True)
-    hp = dict(HYPERPARAMS)
+    unknown = set(hyperparams or {}) - set(HYPERPARAMS)
+    if unknown:
+        raise ValueError(f"unknown hyperparameters {sorted(unknown)}; known: {sorted(HYPERPARAMS)}")
+    hp = {**HYPERPARAMS, **(hyperparams or {})}
     torch.set_num_threads(1)
     set_random_seed(seed)
     t0 = time.time()
@@ -186,8 +195,10 @@ def train_docking_agent(out_dir: str | Path | None = None, seed: int = DEFAULT_S
         TanhMeanPolicy, vecnorm, n_steps=hp["n_steps"], batch_size=hp["batch_size"], n_epochs=hp["n_epochs"],
         gamma=hp["gamma"], gae_lambda=hp["gae_lambda"], learning_rate=hp["learning_rate"],
         clip_range=hp["clip_range"], ent_coef=hp["ent_coef"], vf_coef=hp["vf_coef"],
-        max_grad_norm=hp["max_grad_norm"], seed=seed, device="cpu", verbose=0,
-        policy_kwargs=dict(net_arch=dict(pi=hp["actor"], vf=hp["critic"]), activation_fn=torch.nn.ReLU),
+        max_grad_norm=hp["max_grad_norm"], use_sde=hp["use_sde"], sde_sample_freq=hp["sde_sample_freq"],
+        seed=seed, device="cpu", verbose=0,
+        policy_kwargs=dict(net_arch=dict(pi=hp["actor"], vf=hp["critic"]), activation_fn=torch.nn.ReLU,
+                           log_std_init=hp["log_std_init"]),
     )
     log: list[dict] = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -228,9 +239,18 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--timesteps", type=int, default=DEFAULT_TIMESTEPS)
     p.add_argument("--out", default=None, help="folder for docking.npz/json (default: the package's agents/)")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--hp", action="append", default=[], metavar="KEY=JSON",
+                   help="override a hyperparameter, e.g. --hp n_epochs=10 (recorded in the metadata)")
     args = p.parse_args(argv)
+    hps = {}
+    for item in args.hp:
+        key, sep, val = item.partition("=")
+        if not sep:
+            p.error(f"--hp expects KEY=JSON, got {item!r}")
+        hps[key] = json.loads(val)
     cmd = "python -m xaiframe_envs.docking.train " + " ".join(sys.argv[1:] if argv is None else argv)
-    res = train_docking_agent(args.out, args.seed, args.timesteps, not args.no_progress, command=cmd.strip())
+    res = train_docking_agent(args.out, args.seed, args.timesteps, not args.no_progress, command=cmd.strip(),
+                              hyperparams=hps)
     print(json.dumps(res, indent=2, default=float))
     return 0
 

@@ -1,0 +1,69 @@
+"""``DOCKING_SPEC``: how the xaiframe plugin system knows the docking environment and its shipped agent."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+from xaiframe.environment import EnvSpec
+
+from .env import DockingEnv
+from .evaluate import episode_metrics
+
+__all__ = ["DOCKING_SPEC", "DOCKING_AGENT", "DOCKING_OFS", "load_docking_agent"]
+
+DOCKING_AGENT = Path(__file__).resolve().parent.parent / "agents" / "docking"
+
+#: Ordered feature splitting for docking (Paper C §3.2): splits near the root use the pose relative to
+#: the berth only; the obstacle features join from depth 2 and the velocities from depth 4 (the groups
+#: are cumulative, so deep nodes can still refine the pose). The contact flag ``l`` is never used.
+DOCKING_OFS: dict[int, list[str]] = {
+    0: ["x~", "y~", "psi~"],
+    2: ["x~", "y~", "psi~", "d_obs", "psi~_obs"],
+    4: ["x~", "y~", "psi~", "d_obs", "psi~_obs", "u", "v", "r"],
+}
+
+
+def load_docking_agent():
+    """The shipped PPO actor as a BlackBox in physical units (kN, deg), loaded offline from npz + JSON."""
+    from ..agent import policy_black_box
+
+    return policy_black_box(DOCKING_AGENT, DockingEnv(), name="docking PPO")
+
+
+def _train(out_dir: Any = None, seed: int = 0, total_timesteps: int | None = None, progress: bool = True) -> dict:
+    from .train import train_docking_agent
+
+    cmd = f"xaiframe train-agent --env docking --seed {seed}" + (f" --timesteps {total_timesteps}"
+                                                                  if total_timesteps else "")
+    return train_docking_agent(out_dir, seed, total_timesteps, progress, command=cmd)
+
+
+def _agent_description() -> str:
+    try:
+        meta = json.loads(DOCKING_AGENT.with_suffix(".json").read_text())
+        ev = meta["evaluation"]
+        return (f"PPO (stable-baselines3), 2x400 ReLU actor with tanh output, seed {meta['seed']}, "
+                f"{meta['total_timesteps']} steps; success {100 * ev['success_rate']:.0f} %, contact "
+                f"{100 * ev['contact_rate']:.0f} % over {ev['episodes']} held-out starts")
+    except (OSError, ValueError, KeyError, TypeError):
+        return "PPO (stable-baselines3); no shipped weights found"
+
+
+DOCKING_SPEC = EnvSpec(
+    name="docking",
+    make_env=DockingEnv,
+    load_agent=load_docking_agent,
+    gym_id="xaiframe/Docking-v0",
+    description=("supply vessel (76.2 m, 6000 t) docking at a quay from up to 400 m: state "
+                 "[x~, y~, psi~, u, v, r, l, d_obs, psi~_obs], actions [f1, f2, f3, a1, a2] (kN, deg), 1 s steps"),
+    agent_description=_agent_description(),
+    train_agent=_train,
+    episode_metrics=episode_metrics,
+    explainer_defaults={
+        "lmt": {"ofs": DOCKING_OFS, "exclude_features": ["l"]},
+        # Paper B §3.2–3.5: k-means-100 summary of 2000 background states; LIME: 5000 samples, 2000 states
+        "shap_kernel": {"n_background": 100, "n_background_states": 2000, "use_trajectory_states": True},
+        "lime": {"num_samples": 5000, "n_background": 2000, "use_trajectory_states": True},
+    },
+)
