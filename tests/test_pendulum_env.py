@@ -175,6 +175,14 @@ def test_shipped_agent_reproduces_its_recorded_quality(agent):
     assert meta["meets_bar"] and meta["export_max_abs_action_gap"] < 1e-5
 
 
+def test_agent_swings_up_from_every_start(agent):
+    """No stall against gravity (a -1500 return) on 50 further episodes (the failure the 200k-step agent had)."""
+    env = PendulumEnv()
+    returns = np.array([run_episode(env, agent, seed=20_000 + i).ret for i in range(50)])
+    assert returns.min() > -600, np.sort(returns)[:5]
+
+
+@pytest.mark.slow
 def test_training_is_seeded_and_exports_loadable_agent(tmp_path):
     from xaiframe_envs.agent import load_policy
     from xaiframe_envs.train_pendulum import train_pendulum_agent
