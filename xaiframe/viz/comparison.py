@@ -22,6 +22,14 @@ from .style import NEGATIVE, OVERLAY, POSITIVE, new_figure
 __all__ = ["latency_figure", "smoothness_figure", "fidelity_figure", "step_changes", "run_fidelity"]
 
 
+def _horizontal() -> dict[str, object]:
+    """``boxplot`` keyword for horizontal boxes (``vert`` is deprecated from matplotlib 3.10 on)."""
+    import matplotlib
+
+    major, minor = (int(v) for v in matplotlib.__version__.split(".")[:2])
+    return {"orientation": "horizontal"} if (major, minor) >= (3, 10) else {"vert": False}
+
+
 def _fmt_s(v: float) -> str:
     return f"{v * 1e6:.0f} µs" if v < 1e-3 else (f"{v * 1e3:.1f} ms" if v < 1 else f"{v:.2f} s")
 
@@ -40,7 +48,7 @@ def latency_figure(run: str | Path | RunView, *, dpi: float = 100.0) -> Figure:
     fig = new_figure(8.0, 0.55 * len(methods) + 1.6, dpi)
     ax = fig.add_subplot()
     y = np.arange(len(methods))[::-1]
-    ax.boxplot([l if l.size else np.array([np.nan]) for l in lats], positions=y, vert=False, widths=0.55,
+    ax.boxplot([l if l.size else np.array([np.nan]) for l in lats], positions=y, widths=0.55, **_horizontal(),
                showfliers=True, patch_artist=True, boxprops=dict(facecolor="#DCEAF5", edgecolor=POSITIVE),
                medianprops=dict(color=POSITIVE, lw=2), flierprops=dict(marker=".", markersize=3, alpha=0.5))
     ax.set_yticks(y, methods, fontsize=10)
@@ -89,7 +97,7 @@ def smoothness_figure(run: str | Path | RunView, *, dpi: float = 100.0) -> Figur
     fig = new_figure(8.0, 0.55 * len(methods) + 1.6, dpi)
     ax = fig.add_subplot()
     y = np.arange(len(methods))[::-1]
-    ax.boxplot([c if c.size else np.array([np.nan]) for c in changes], positions=y, vert=False, widths=0.55,
+    ax.boxplot([c if c.size else np.array([np.nan]) for c in changes], positions=y, widths=0.55, **_horizontal(),
                patch_artist=True, boxprops=dict(facecolor="#DCEAF5", edgecolor=POSITIVE),
                medianprops=dict(color=POSITIVE, lw=2), flierprops=dict(marker=".", markersize=3, alpha=0.5))
     means = [float(c.mean()) if c.size else np.nan for c in changes]
