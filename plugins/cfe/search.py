@@ -1,0 +1,321 @@
+"""Algorithm 1 of Paper E: search the leaves in tree-distance order, confirm every candidate with the black box.
+
+:class:`LeafIndex` holds what is computed once per tree: the leaf ordering
+(:mod:`.ordering`), every leaf's box (region on its path intersected with the
+input bounds, right branches nudged past their threshold so the box's points
+really reach the leaf), its linear function, and which action bounds can be
+active in it (a leaf whose outputs stay within the action bounds over its
+whole box needs no output faces, the common case) or whether the bounds
+exclude it entirely.
+
+:meth:`LeafIndex.search` walks the ordered leaves in growing batches (4, 8,
+16, ...), solves every leaf of a batch exactly (:mod:`.solver`; the box
+corners of all leaves of a batch in one vectorised step), optionally pushes
+the candidates onto user constraints, keeps the best few per leaf and sends
+them to the black box in *one* call. It stops as soon as ``num_exp`` leaves
+gave a valid counterfactual or ``max_leaves`` leaves were searched.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from .ordering import LeafOrder
+from .solver import Objective, box_vertex_choices, face_candidates
+
+__all__ = ["LeafIndex", "Evaluation", "SearchResult"]
+
+#: leaves solved before the first black-box call; later batches double
+FIRST_BATCH = 4
+
+
+@dataclass
+class Evaluation:
+    """What the caller's black-box step returns for a batch of candidate (tree-space) states."""
+
+    states: np.ndarray  # (n, n_features) in the black box's space
+    actions: np.ndarray  # (n, n_outputs) the black box's actions there
+    valid: np.ndarray  # (n,) bool
+    cost: np.ndarray  # (n,) objective with the black box's action in place of the leaf's
+    change: np.ndarray  # (n,) how far the black box moved, as a fraction (for messages)
+
+
+@dataclass
+class SearchResult:
+    """Per leaf searched: the best candidate's data; ``best`` indexes the chosen valid ones, best first."""
+
+    leaf: list[int] = field(default_factory=list)
+    level: list[int] = field(default_factory=list)
+    tree_state: list[np.ndarray] = field(default_factory=list)
+    surrogate_action: list[np.ndarray] = field(default_factory=list)
+    surrogate_cost: list[float] = field(default_factory=list)
+    state: list[np.ndarray] = field(default_factory=list)
+    action: list[np.ndarray] = field(default_factory=list)
+    valid: list[bool] = field(default_factory=list)
+    cost: list[float] = field(default_factory=list)
+    change: list[float] = field(default_factory=list)
+    leaves_searched: int = 0
+    leaves_with_candidates: int = 0
+    black_box_states: int = 0
+
+    def ranked(self, num_exp: int) -> list[int]:
+        """Indices of the ``num_exp`` best valid entries (lowest black-box cost first)."""
+        idx = [i for i, v in enumerate(self.valid) if v]
+        return sorted(idx, key=lambda i: (self.cost[i], i))[:num_exp]
+
+
+class LeafIndex:
+    """A fitted tree prepared for counterfactual search within the given input and action bounds."""
+
+    def __init__(self, tree, in_low: np.ndarray, in_high: np.ndarray, out_low: np.ndarray,
+                 out_high: np.ndarray) -> None:
+        self.tree = tree
+        self.in_low = np.asarray(in_low, dtype=np.float64)
+        self.in_high = np.asarray(in_high, dtype=np.float64)
+        self.out_low = np.asarray(out_low, dtype=np.float64)
+        self.out_high = np.asarray(out_high, dtype=np.float64)
+        m, n_out = tree.n_features, tree.n_outputs
+        if self.in_low.shape != (m,) or self.in_high.shape != (m,):
+            raise ValueError(f"input bounds must have {m} entries (the tree's features), got {self.in_low.shape}")
+        if self.out_low.shape != (n_out,) or self.out_high.shape != (n_out,):
+            raise ValueError(f"action bounds must have {n_out} entries (the tree's outputs), got {self.out_low.shape}")
+        self.order = LeafOrder.from_tree(tree)
+        self.W = np.asarray(tree.coef, dtype=np.float64)
+        self.b = np.asarray(tree.intercept, dtype=np.float64)
+        self.out_tol = 1e-9 * np.maximum(self.out_high - self.out_low, 1.0)
+        n = tree.n_nodes
+        self.lo = np.full((n, m), np.nan)
+        self.hi = np.full((n, m), np.nan)
+        self.usable = np.zeros(n, dtype=bool)
+        self.ymin = np.full((n, n_out), np.nan)  # leaf function's range over the leaf's box
+        self.ymax = np.full((n, n_out), np.nan)
+        self.bound_up = np.zeros((n, n_out), dtype=bool)  # the upper action bound can be active in the leaf
+        self.bound_down = np.zeros((n, n_out), dtype=bool)
+        for leaf in tree.leaves:
+            self._prepare_leaf(int(leaf))
+
+    def _prepare_leaf(self, leaf: int) -> None:
+        lo_r, hi_r = self.tree.region(leaf)
+        # x_f > t on right branches: the smallest float above t still reaches the leaf
+        lo = np.where(np.isfinite(lo_r), np.nextafter(lo_r, np.inf), -np.inf)
+        lo = np.maximum(lo, self.in_low)
+        hi = np.minimum(hi_r, self.in_high)
+        self.lo[leaf], self.hi[leaf] = lo, hi
+        if np.any(lo > hi):
+            return  # the region lies outside the input bounds
+        W, b = self.W[leaf], self.b[leaf]
+        ymin = b + np.minimum(W * lo, W * hi).sum(axis=1)
+        ymax = b + np.maximum(W * lo, W * hi).sum(axis=1)
+        if np.any(ymin > self.out_high + self.out_tol) or np.any(ymax < self.out_low - self.out_tol):
+            return  # the leaf's function cannot produce an admissible action anywhere in its box
+        self.usable[leaf] = True
+        self.ymin[leaf], self.ymax[leaf] = ymin, ymax
+        self.bound_up[leaf] = ymax > self.out_high + self.out_tol
+        self.bound_down[leaf] = ymin < self.out_low - self.out_tol
+
+    @property
+    def n_leaves(self) -> int:
+        return self.order.n_leaves
+
+    def leaf_of(self, z: np.ndarray) -> int:
+        return int(self.tree.apply(np.asarray(z, dtype=np.float64)[None, :])[0])
+
+    # ------------------------------------------------------------ candidates
+    def candidates(self, z: np.ndarray, leaves: np.ndarray, y_ref: np.ndarray, y_fact: np.ndarray,
+                   objective: Objective, max_changed: int
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Feasible candidate states of ``leaves`` with their leaf position and surrogate cost.
+
+        Returns ``(Z, pos, cost, predicted_valid, used)``: ``used`` are the
+        usable ones of ``leaves``, ``Z`` (n, m) candidates inside their leaf's
+        box and the action bounds, ``pos`` the index into ``used``, ``cost``
+        eq. 1/2 with the leaf's prediction, ``predicted_valid`` whether the
+        leaf function predicts a valid change there. The unchanged state
+        itself is excluded.
+        """
+        m = len(z)
+        leaves = np.asarray(leaves, dtype=np.int64)
+        leaves = leaves[self.usable[leaves]] if len(leaves) else leaves
+        pos_of = {int(l): i for i, l in enumerate(leaves)}
+        Zs, Ps = [], []
+        if len(leaves):
+            C = box_vertex_choices(m, max_changed)  # (V, m)
+            lo, hi = self.lo[leaves], self.hi[leaves]  # (L, m)
+            Zc = np.where(C[None] == 1, lo[:, None, :], np.where(C[None] == 2, hi[:, None, :], z))  # (L, V, m)
+            outside = ((z < lo) | (z > hi)).astype(np.float64)  # (L, m): features that must change
+            keeps_outside = (C == 0).astype(np.float64) @ outside.T  # (V, L)
+            ok = keeps_outside.T < 0.5
+            Li, Vi = np.nonzero(ok)
+            Zs.append(Zc[Li, Vi])
+            Ps.append(Li)
+        if len(leaves):
+            Zf, Pf = self._face_candidates(z, leaves, y_fact, y_ref, objective, max_changed)
+            Zs.append(Zf)
+            Ps.append(Pf)
+        if not Zs:
+            return np.zeros((0, m)), np.zeros(0, dtype=np.int64), np.zeros(0), np.zeros(0, dtype=bool), leaves
+        Z = np.concatenate(Zs)
+        P = np.concatenate(Ps).astype(np.int64)
+        return (*self._admissible(Z, P, leaves, z, y_ref, y_fact, objective), leaves)
+
+    def _face_candidates(self, z, leaves, y_fact, y_ref, objective: Objective, max_changed: int):
+        """Solve the faces of all ``leaves`` at once, grouped by which hyperplanes can be active in them.
+
+        Hyperplanes (in ``d = x' - z``): the action bounds that the leaf's
+        function can cross, and the validity rows (eq. 1: ``y'_o = y_o +-
+        tau * range_o``; eq. 2: progress ``tau`` towards the target) that
+        cross the leaf's box.
+        """
+        m, n_out, L = len(z), len(y_fact), len(leaves)
+        W, b = self.W[leaves], self.b[leaves]  # (L, n_out, m), (L, n_out)
+        c0 = np.einsum("lom,m->lo", W, z) + b
+        lo, hi = self.lo[leaves], self.hi[leaves]
+        tau = objective.output_change_fraction
+        rows = [W, W]
+        rhs = [self.out_high - c0, self.out_low - c0]
+        active = [self.bound_up[leaves], self.bound_down[leaves]]
+        group = [np.arange(n_out), np.arange(n_out)]
+        validity = [np.zeros(2 * n_out, dtype=bool)]
+        if not objective.contrast:
+            for sign in (1.0, -1.0):
+                v = y_fact + sign * tau * objective.out_scale
+                rows.append(W)
+                rhs.append(v - c0)
+                active.append((v > self.ymin[leaves]) & (v < self.ymax[leaves])
+                              & (v >= self.out_low) & (v <= self.out_high))
+                group.append(np.arange(n_out))
+            validity.append(np.ones(2 * n_out, dtype=bool))
+        else:
+            u = objective.direction(y_fact, y_ref) / objective.out_scale
+            row = np.einsum("o,lom->lm", u, W)  # progress is row @ d + u @ (c0 - y)
+            val = tau - (c0 - y_fact) @ u
+            span_lo = np.minimum(row * (lo - z), row * (hi - z)).sum(axis=1)
+            span_hi = np.maximum(row * (lo - z), row * (hi - z)).sum(axis=1)
+            rows.append(row[:, None, :])
+            rhs.append(val[:, None])
+            active.append(((span_lo < val) & (val < span_hi))[:, None])
+            group.append(np.array([-1]))
+            validity.append(np.ones(1, dtype=bool))
+        rows_all = np.concatenate(rows, axis=1)  # (L, F, m)
+        rhs_all = np.concatenate(rhs, axis=1)
+        act = np.concatenate(active, axis=1)
+        grp_all = np.concatenate(group)
+        val_all = np.concatenate(validity)
+        required = (z < lo) | (z > hi)
+        Zs, Ps = [np.zeros((0, m))], [np.zeros(0, dtype=np.int64)]
+        union = act.any(axis=0)
+        if union.sum() <= 4:
+            # few hyperplanes (always so for one action): one call for all leaves; rows a leaf does not have
+            # get a NaN right-hand side, so their solutions are dropped
+            if union.any() or not objective.vertices_only:
+                rhs_m = np.where(act, rhs_all, np.nan)
+                Zf, lf = face_candidates(z, lo, hi, W, c0, y_ref, objective, max_changed, rows_all[:, union],
+                                         rhs_m[:, union], grp_all[union], val_all[union], required.all(axis=0))
+                good = np.all(np.isfinite(Zf), axis=1)
+                Zs.append(Zf[good])
+                Ps.append(lf[good])
+            return np.concatenate(Zs), np.concatenate(Ps)
+        # many hyperplanes (several actions): group leaves by which of them they have
+        keys, inverse = np.unique(np.concatenate([act, required], axis=1), axis=0, return_inverse=True)
+        for kidx, key in enumerate(keys):
+            faces = key[:act.shape[1]]
+            if not faces.any() and objective.vertices_only:
+                continue  # box corners only, enumerated elsewhere
+            members = np.flatnonzero(inverse.reshape(-1) == kidx)
+            Zf, lf = face_candidates(z, lo[members], hi[members], W[members], c0[members], y_ref, objective,
+                                     max_changed, rows_all[members][:, faces], rhs_all[members][:, faces],
+                                     grp_all[faces], val_all[faces], key[act.shape[1]:])
+            Zs.append(Zf)
+            Ps.append(members[lf])
+        return np.concatenate(Zs), np.concatenate(Ps)
+
+    def _admissible(self, Z, P, leaves, z, y_ref, y_fact, objective):
+        """Keep candidates inside their box and the action bounds (clamped against rounding), with costs."""
+        lo, hi = self.lo[leaves[P]], self.hi[leaves[P]]
+        span = np.maximum(self.in_high - self.in_low, 1e-12)
+        tol = 1e-9 * span
+        inside = np.all((Z >= lo - tol) & (Z <= hi + tol), axis=1)
+        Z = np.clip(Z, lo, hi)
+        Yc = self.predict_in(Z, leaves[P])
+        within = np.all((Yc >= self.out_low - self.out_tol) & (Yc <= self.out_high + self.out_tol), axis=1)
+        D = Z - z
+        moved = objective.n_changed(D) > 0
+        keep = inside & within & moved
+        Z, P, D, Yc = Z[keep], P[keep], D[keep], Yc[keep]
+        predicted_valid = objective.valid(Yc, y_fact, y_ref, rtol=1e-9)
+        return Z, P, objective.cost(D, Yc, y_ref, y_fact), predicted_valid
+
+    def predict_in(self, Z: np.ndarray, leaves: np.ndarray) -> np.ndarray:
+        """Leaf-function outputs of rows ``Z`` using the given leaves' functions (not ``apply``)."""
+        return np.einsum("nof,nf->no", self.W[leaves], Z) + self.b[leaves]
+
+    # ---------------------------------------------------------------- search
+    def search(self, z: np.ndarray, y_fact: np.ndarray, y_ref: np.ndarray, objective: Objective,
+               evaluate: Callable[[np.ndarray], Evaluation], num_exp: int, max_leaves: int,
+               max_changed: int, candidates_per_leaf: int,
+               enforce: Callable[[np.ndarray, np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]] | None = None,
+               ) -> SearchResult:
+        """Algorithm 1: ordered leaves, exact per-leaf solve, black-box confirmation, until ``num_exp`` valid."""
+        res = SearchResult()
+        leaf0 = self.leaf_of(z)
+        order, levels = self.order.order(leaf0, max_leaves)
+        level_of = dict(zip(order.tolist(), levels.tolist()))
+        pos, batch, n_valid_leaves = 0, FIRST_BATCH, 0
+        while pos < len(order) and n_valid_leaves < num_exp:
+            chunk = order[pos:pos + batch]
+            pos += len(chunk)
+            batch *= 2
+            res.leaves_searched += len(chunk)
+            Z, P, cost, pv, leaves = self.candidates(z, chunk, y_ref, y_fact, objective, max_changed)
+            if enforce is not None and len(Z):
+                Z, ok = enforce(Z, self.lo[leaves[P]], self.hi[leaves[P]])
+                Z, P = Z[ok], P[ok]
+                D = Z - z
+                moved = objective.n_changed(D) > 0
+                Z, P, D = Z[moved], P[moved], D[moved]
+                Yc = self.predict_in(Z, leaves[P])
+                cost = objective.cost(D, Yc, y_ref, y_fact)
+                pv = objective.valid(Yc, y_fact, y_ref, rtol=1e-9)
+            if not len(Z):
+                continue
+            sel = _top_per_group(P, cost, Z, candidates_per_leaf, pv)
+            Z, P, cost = Z[sel], P[sel], cost[sel]
+            ev = evaluate(Z)
+            res.black_box_states += len(Z)
+            surrogate = self.predict_in(Z, leaves[P])
+            # one entry per leaf: its best valid candidate, else (for the report) its best one
+            for p in np.unique(P):
+                rows = np.flatnonzero(P == p)
+                valid_rows = rows[ev.valid[rows]]
+                pick = valid_rows if len(valid_rows) else rows
+                i = pick[np.lexsort((pick, ev.cost[pick]))[0]] if len(valid_rows) else pick[np.argmax(ev.change[pick])]
+                leaf = int(leaves[p])
+                res.leaf.append(leaf)
+                res.level.append(int(level_of[leaf]))
+                res.tree_state.append(Z[i])
+                res.surrogate_action.append(surrogate[i])
+                res.surrogate_cost.append(float(cost[i]))
+                res.state.append(ev.states[i])
+                res.action.append(ev.actions[i])
+                res.valid.append(bool(ev.valid[i]))
+                res.cost.append(float(ev.cost[i]))
+                res.change.append(float(ev.change[i]))
+                res.leaves_with_candidates += 1
+                n_valid_leaves += bool(ev.valid[i])
+        return res
+
+
+def _top_per_group(group: np.ndarray, cost: np.ndarray, Z: np.ndarray, k: int,
+                   preferred: np.ndarray | None = None) -> np.ndarray:
+    """Indices of the ``k`` best distinct rows of every group: ``preferred`` rows first, then by cost."""
+    pref = np.zeros(len(cost), dtype=bool) if preferred is None else preferred
+    order = np.lexsort((np.arange(len(cost)), cost, ~pref, group))
+    g, Zs = group[order], Z[order]
+    same_group = np.r_[False, g[1:] == g[:-1]]
+    duplicate = same_group & np.r_[False, np.all(np.abs(Zs[1:] - Zs[:-1]) <= 1e-12 * (1 + np.abs(Zs[1:])), axis=1)]
+    order, g = order[~duplicate], g[~duplicate]
+    starts = np.r_[0, np.flatnonzero(g[1:] != g[:-1]) + 1]
+    rank = np.arange(len(g)) - np.repeat(starts, np.diff(np.r_[starts, len(g)]))
+    return order[rank < k]
