@@ -15,7 +15,7 @@ def configure_report(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("run_dir", help="a run folder written by 'xaiframe compare'")
     parser.add_argument("--out", help="HTML file to write (default RUN_DIR/report.html)")
     parser.add_argument("--episode", type=int, default=0, help="episode shown in the episode views (default 0)")
-    parser.add_argument("--dpi", type=float, default=80.0, help="resolution of the embedded figures (default 80)")
+    parser.add_argument("--dpi", type=float, default=100.0, help="resolution of the embedded figures (default 100)")
     parser.add_argument("--no-progress", action="store_true")
 
 
@@ -24,7 +24,7 @@ def run_report(args: argparse.Namespace) -> int:
 
     try:
         path = write_report(args.run_dir, getattr(args, "out", None), episode=getattr(args, "episode", 0),
-                            dpi=getattr(args, "dpi", 80.0), progress=not getattr(args, "no_progress", False))
+                            dpi=getattr(args, "dpi", 100.0), progress=not getattr(args, "no_progress", False))
     except (RunFolderError, ValueError) as exc:
         raise UsageError(str(exc)) from None
     print(f"report written to {path}", file=sys.stderr)

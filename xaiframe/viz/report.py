@@ -122,7 +122,7 @@ def _comparison_section(rv: RunView) -> str:
               "flip); Lip. median: median ‖Δφ‖ / ‖Δstate‖. Counterfactual methods show their found/valid rates.</p>")
 
 
-def report_html(run: str | Path | RunView, *, episode: int = 0, dpi: float = 80.0, progress: bool = False) -> str:
+def report_html(run: str | Path | RunView, *, episode: int = 0, dpi: float = 100.0, progress: bool = False) -> str:
     """The report page as a string (see :func:`write_report`)."""
     from tqdm.auto import tqdm
 
@@ -193,7 +193,7 @@ def report_html(run: str | Path | RunView, *, episode: int = 0, dpi: float = 80.
     return "\n".join(parts)
 
 
-def write_report(run: str | Path | RunView, out: str | Path | None = None, *, episode: int = 0, dpi: float = 80.0,
+def write_report(run: str | Path | RunView, out: str | Path | None = None, *, episode: int = 0, dpi: float = 100.0,
                  progress: bool = True) -> Path:
     """Write the report (default ``RUN_DIR/report.html``); returns its path."""
     rv = load_run(run)
