@@ -24,6 +24,7 @@ from xaiframe.environment import EnvSpec
 
 from .pendulum import PendulumEnv
 from .registration import PENDULUM_ID, register_gym_envs
+from .scenes import PENDULUM_GROUPS, draw_pendulum
 
 __all__ = ["PENDULUM_SPEC", "SPECS", "OPTIONAL_SPECS", "load_optional_spec", "register_environments"]
 
@@ -75,6 +76,8 @@ PENDULUM_SPEC = EnvSpec(
     agent_description=_agent_description(),
     train_agent=_train_pendulum_agent,
     episode_metrics=_pendulum_episode_metrics,
+    feature_groups=PENDULUM_GROUPS,
+    draw_scene=draw_pendulum,
 )
 
 #: specs that are always importable

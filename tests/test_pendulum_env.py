@@ -126,6 +126,8 @@ def test_environment_plugin_discovered_through_entry_points():
     assert not [e for e in plugins.plugin_errors() if "'envs'" in e]
     spec = envs["pendulum"].obj
     assert isinstance(spec.make_env(), PendulumEnv) and spec.train_agent is not None
+    assert sorted(f for group in spec.feature_groups.values() for f in group) == ["theta_dot", "x", "y"]
+    assert callable(spec.draw_scene)
 
 
 def test_optional_spec_skips_only_its_own_missing_module(tmp_path, monkeypatch):
