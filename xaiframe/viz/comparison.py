@@ -141,12 +141,12 @@ def fidelity_figure(run: str | Path | RunView, *, dpi: float = 100.0) -> Figure:
         if isinstance(fid, dict) and isinstance(fid.get("outputs"), dict):
             held = np.array([float(fid["outputs"].get(a, {}).get("mae_pct", np.nan)) for a in acts])
             bars.append((f"{m}: held-out data", held, NEGATIVE, "//"))
-    fig = new_figure(max(5.0, 1.1 * len(acts) * max(1, len(bars)) / 2 + 2.5), 3.6, dpi)
+    fig = new_figure(max(6.5, 0.9 * len(acts) * max(1, len(bars)) / 2 + 4.5), 3.6, dpi)
     ax = fig.add_subplot()
     x = np.arange(len(acts))
-    w = 0.8 / len(bars)
+    w = min(0.8 / len(bars), 0.3)
     for k, (label, vals, colour, hatch) in enumerate(bars):
-        pos = x - 0.4 + w * (k + 0.5)
+        pos = x - w * len(bars) / 2 + w * (k + 0.5)
         ax.bar(pos, vals, width=w, color=colour if hatch is None else "white", edgecolor=colour, hatch=hatch,
                label=label, lw=1.5)
         for p, v in zip(pos, vals):
@@ -154,7 +154,7 @@ def fidelity_figure(run: str | Path | RunView, *, dpi: float = 100.0) -> Figure:
                 ax.text(p, v, f"{v:.2g}", ha="center", va="bottom", fontsize=8)
     ax.set_xticks(x, acts, fontsize=10)
     ax.set_ylabel("mean absolute error\n[% of the action's range]")
-    ax.legend(fontsize=8, frameon=False)
+    ax.legend(fontsize=8, frameon=False, loc="upper left", bbox_to_anchor=(1.0, 1.0))
     ax.set_title("How closely the surrogate follows the agent", fontsize=11, loc="left")
     ax.grid(axis="y", alpha=0.25)
     for side in ("top", "right"):

@@ -33,8 +33,8 @@ color:#222;line-height:1.45}
 main{max-width:1180px;margin:0 auto;padding:18px 24px 60px;background:#fff}
 h1{font-size:1.6em;margin:.2em 0}h2{font-size:1.25em;margin-top:1.8em;border-bottom:1px solid #ddd;padding-bottom:.2em}
 h3{font-size:1.05em;margin:1.2em 0 .4em}
-table{border-collapse:collapse;font-size:.9em;margin:.4em 0}th,td{padding:3px 9px;border-bottom:1px solid #e4e4e4;
-text-align:right}th{background:#f0f0f0}td:first-child,th:first-child{text-align:left}
+table{border-collapse:collapse;font-size:.9em;margin:.4em 0}th,td{padding:3px 9px;border-bottom:1px solid #e4e4e4}
+th{background:#f0f0f0}.n{text-align:right}.t{text-align:left}
 tr:nth-child(even) td{background:#fbfbfb}
 figure{margin:1em 0 1.6em}figure img{max-width:100%;height:auto;border:1px solid #eee}
 figcaption{font-size:.88em;color:#555;max-width:900px}
@@ -61,9 +61,16 @@ def _fmt(v: Any, spec: str = ".3g") -> str:
     return html.escape(str(v))
 
 
+def _is_number(cell: str) -> bool:
+    return bool(cell) and (cell[0].isdigit() or cell[0] in "-–+.") and not cell.startswith("<")
+
+
 def _table(head: list[str], rows: list[list[str]]) -> str:
-    h = "".join(f"<th>{html.escape(c)}</th>" for c in head)
-    body = "".join("<tr>" + "".join(f"<td>{c}</td>" for c in r) + "</tr>" for r in rows)
+    """An HTML table; numeric columns (judged by the first row) right-aligned, text left-aligned."""
+    numeric = [all(_is_number(r[j]) or r[j] in ("", "–") for r in rows) if rows else False for j in range(len(head))]
+    h = "".join(f"<th class='{'n' if n else 't'}'>{html.escape(c)}</th>" for c, n in zip(head, numeric))
+    body = "".join("<tr>" + "".join(f"<td class='{'n' if n else 't'}'>{c}</td>" for c, n in zip(r, numeric))
+                   + "</tr>" for r in rows)
     return f"<table><thead><tr>{h}</tr></thead><tbody>{body}</tbody></table>"
 
 
