@@ -606,6 +606,30 @@ def test_cli_report_and_animate(pend_dir, tmp_path, capsys):
     assert "method 'nope' has no records" in capsys.readouterr().err
 
 
+def test_compare_report_writes_the_report(tmp_path, capsys):
+    from xaiframe.cli import main
+
+    out = tmp_path / "run"
+    assert main(["compare", "--explainers", "shap_kernel", "--steps", "4", "--set", "shap_kernel.n_background=10",
+                 "--out", str(out), "--report", "--no-progress"]) == 0
+    text = (out / "report.html").read_text()
+    assert "shap_kernel" in text and text.count("<img ") >= 4
+
+
+def test_interrupted_run_is_reported(pend_dir, tmp_path):
+    from xaiframe.viz import load_run, report_html
+
+    run = tmp_path / "cut"
+    shutil.copytree(pend_dir, run)
+    (run / "summary.json").unlink()
+    meta = json.loads((run / "run.json").read_text())
+    meta["finished"] = False
+    (run / "run.json").write_text(json.dumps(meta))
+    rv = load_run(run)
+    assert rv.summary["methods"]["occlusion"]["n"] == len(rv.records["occlusion"])  # summarised from the records
+    assert "interrupted run" in report_html(rv, dpi=20)
+
+
 # --------------------------------------------------------------------------- broken run folders
 def _broken(src: Path, tmp: Path, how: str) -> Path:
     dst = tmp / how
