@@ -135,7 +135,7 @@ def search_node(X: np.ndarray, Y: np.ndarray, reg: np.ndarray, split_features: n
     if not grids or feats.size == 0 or n < 2 * min_samples_leaf:
         return NodeSearch(coef, intercept, sse0, [None] * len(grids))
 
-    # threshold grids per feature (eq. 8), sorted union, and which grid each came from
+    # threshold grids per feature (eq. 8): t_n = lo + (n + r_n)(hi - lo)/N, n = 0..N, per grid
     lo = X[:, feats].min(axis=0)
     hi = X[:, feats].max(axis=0)
     usable = hi > lo
@@ -143,25 +143,38 @@ def search_node(X: np.ndarray, Y: np.ndarray, reg: np.ndarray, split_features: n
     if feats.size == 0:
         return NodeSearch(coef, intercept, sse0, [None] * len(grids))
     Fa = feats.size
-    pos = np.concatenate([np.arange(N + 1, dtype=np.float64) / N for N in grids])
+    span = hi - lo
+    per_grid = []
+    for N in grids:
+        pos = np.arange(N + 1, dtype=np.float64)[None, :]
+        if jitter > 0 and rng is not None:
+            pos = pos + rng.uniform(-jitter, jitter, size=(Fa, N + 1))
+        t = lo[:, None] + pos * (span / N)[:, None]
+        # padded with +inf so that index N + 1 is always safe in the binning below
+        per_grid.append(np.concatenate([t, np.full((Fa, 1), np.inf)], axis=1))
+    thr = np.concatenate([t[:, :-1] for t in per_grid], axis=1)
     gid = np.concatenate([np.full(N + 1, g) for g, N in enumerate(grids)])
-    K = pos.size
-    if jitter > 0 and rng is not None:
-        steps = np.concatenate([np.full(N + 1, 1.0 / N) for N in grids])
-        pos = pos[None, :] + rng.uniform(-jitter, jitter, size=(Fa, K)) * steps[None, :]
-    else:
-        pos = np.broadcast_to(pos, (Fa, K))
-    thr = lo[:, None] + pos * (hi - lo)[:, None]
     order = np.argsort(thr, axis=1, kind="stable")
     thr = np.take_along_axis(thr, order, axis=1)
     gid = gid[order]  # (Fa, K)
+    K = thr.shape[1]
     B = K + 1
 
-    # bin of every sample per feature: bin b of feature j holds thr[j, b-1] < x <= thr[j, b];
-    # stored (n, Fa) so that each chunk's rows are one contiguous block
-    rows = np.empty((n, Fa), dtype=np.int32)
+    # bin of every sample per feature = number of (union) thresholds below it, so bin b of
+    # feature j holds thr[j, b-1] < x <= thr[j, b]. Per grid, with |r| < 1/2 only thresholds
+    # m and m + 1 (m = floor of the grid coordinate) can lie on either side of x, so two
+    # exact comparisons replace a binary search. Stored (n, Fa): each chunk's rows are contiguous.
+    rows = np.empty((n, Fa), dtype=np.int64)
     for j, f in enumerate(feats):
-        rows[:, j] = np.searchsorted(thr[j], X[:, f], side="left") + j * B
+        x = X[:, f]
+        cnt = np.full(n, j * B, dtype=np.int64)
+        for N, t in zip(grids, per_grid):
+            m = np.minimum(((x - lo[j]) * (N / span[j])).astype(np.int64), N)
+            tj = t[j]
+            cnt += m
+            cnt += x > tj[m]
+            cnt += x > tj[m + 1]
+        rows[:, j] = cnt
 
     # per-bin moments, chunked: S[j*B + b] = sum over the bin of [triu(z z^T), z y^T];
     # the binning matrix is built column-per-sample (CSC), so no sorting is needed
