@@ -110,7 +110,7 @@ def explain_arrays(trees: Sequence[TreeArrays], X: np.ndarray) -> dict[str, np.n
     """Vectorised explanation of every row of ``X`` (n, F).
 
     ``trees`` is one multi-output tree or one tree per output. Returns
-    ``leaf`` (n, n_trees), ``prediction`` (n, O), ``base_values`` (n, O),
+    ``leaf`` (n, n_trees), ``coef`` (n, O, F) leaf coefficients, ``prediction`` (n, O), ``base_values`` (n, O),
     ``attributions`` (n, O, F), ``combined`` (n, F), ``zero_attribution`` and
     ``constant_leaf`` (n, O).
     """
@@ -128,6 +128,7 @@ def explain_arrays(trees: Sequence[TreeArrays], X: np.ndarray) -> dict[str, np.n
     I, zero = leaf_attributions(coef, X[:, None, :])
     return {
         "leaf": np.stack(leaves, axis=1),
+        "coef": coef,
         "prediction": pred,
         "base_values": base,
         "attributions": I,

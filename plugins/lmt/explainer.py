@@ -305,26 +305,30 @@ class LMTExplainer(Explainer):
         self._check_fitted()
         arr = validate_states(X, self.feature_names_)
         a = explain_arrays(self.trees_, arr)
+        leaves = a["leaf"].tolist()
+        consts = a["constant_leaf"].tolist()
+        zeros = a["zero_attribution"].tolist()
+        if self._groups is not None:
+            g_att = self._groups.apply(a["attributions"])
+            g_comb = self._groups.apply_combined(a["combined"])
+            g_names = list(self._groups.names)
         out = []
         for i in range(len(arr)):
-            lf = a["leaf"][i]
             if self._joint:
-                leaf: Any = int(lf[0])
+                leaf: Any = leaves[i][0]
                 path: Any = self._compiled[0].path(leaf)
             else:
-                leaf = [int(v) for v in lf]
+                leaf = leaves[i]
                 path = [ct.path(v) for ct, v in zip(self._compiled, leaf)]
-            I = a["attributions"][i]
             extras: dict[str, Any] = {
-                "leaf": leaf, "path": path, "coef": np.concatenate([ct.coef[v] for ct, v in zip(self._compiled, lf)]),
-                "intercept": a["base_values"][i], "combined": a["combined"][i],
-                "constant_leaf": a["constant_leaf"][i].tolist(), "zero_attribution": a["zero_attribution"][i].tolist(),
+                "leaf": leaf, "path": path, "coef": a["coef"][i], "intercept": a["base_values"][i],
+                "combined": a["combined"][i], "constant_leaf": consts[i], "zero_attribution": zeros[i],
                 "prediction_source": "lmt"}
             if self._groups is not None:
-                extras["groups"] = {"names": list(self._groups.names), "attributions": self._groups.apply(I),
-                                    "combined": self._groups.apply_combined(a["combined"][i])}
-            out.append(AttributionExplanation(self.name, arr[i], I, a["base_values"][i], self.feature_names_,
-                                              self.output_names_, prediction=a["prediction"][i], extras=extras))
+                extras["groups"] = {"names": list(g_names), "attributions": g_att[i], "combined": g_comb[i]}
+            out.append(AttributionExplanation(self.name, arr[i], a["attributions"][i], a["base_values"][i],
+                                              self.feature_names_, self.output_names_, prediction=a["prediction"][i],
+                                              extras=extras))
         return out
 
     # ---------------------------------------------------------- reporting
