@@ -7,7 +7,7 @@ the point of Paper B Table 2, ``(x_d, y_d) = (800, 517.8)``, with berth heading
 
 Obstacles (all convex, so distances and contact are exact and cheap):
 
-* ``quay``: the berth quay, 400 m long, sticking 60 m out of the shore;
+* ``quay``: the berth quay, 400 m long, its face 15 m seaward of the shore line;
 * ``shore``: the coast the quay belongs to, east of the harbour basin;
 * ``south_mole``: a breakwater closing the basin to the south-east.
 
@@ -38,6 +38,8 @@ BERTH_PSI = 0.0
 BERTH_CLEARANCE = 6.0
 
 _HL, _HB = VESSEL_LENGTH / 2.0, VESSEL_BEAM / 2.0
+#: how far the quay face stands out of the shore line [m]
+_QUAY_DEPTH = 15.0
 #: hull outline in the body frame (x forward, y starboard) [m]: transom, parallel body, pointed bow; convex
 HULL_OUTLINE = np.array([[-_HL, -_HB], [22.0, -_HB], [_HL, 0.0], [22.0, _HB], [-_HL, _HB]])
 
@@ -150,7 +152,9 @@ def default_harbour() -> Harbour:
     """The docking harbour: quay with the berth, the shore behind it and a breakwater to the south-east."""
     yq = BERTH_Y + _HB + BERTH_CLEARANCE  # quay face
     return Harbour(obstacles={
-        "quay": np.array([[600.0, yq], [1000.0, yq], [1000.0, yq + 60.0], [600.0, yq + 60.0]]),
-        "shore": np.array([[-200.0, yq + 60.0], [1800.0, yq + 60.0], [1800.0, yq + 1000.0], [-200.0, yq + 1000.0]]),
-        "south_mole": np.array([[300.0, yq - 150.0], [330.0, yq - 150.0], [330.0, yq + 60.0], [300.0, yq + 60.0]]),
+        "quay": np.array([[600.0, yq], [1000.0, yq], [1000.0, yq + _QUAY_DEPTH], [600.0, yq + _QUAY_DEPTH]]),
+        "shore": np.array([[-200.0, yq + _QUAY_DEPTH], [1800.0, yq + _QUAY_DEPTH], [1800.0, yq + 1000.0],
+                           [-200.0, yq + 1000.0]]),
+        "south_mole": np.array([[300.0, yq - 150.0], [330.0, yq - 150.0], [330.0, yq + _QUAY_DEPTH],
+                                [300.0, yq + _QUAY_DEPTH]]),
     })

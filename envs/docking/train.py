@@ -15,15 +15,21 @@ Recipe (:data:`HYPERPARAMS`):
 * 8 environments in one process (``DummyVecEnv``), ``VecNormalize`` on
   observations (clip 10) and rewards; rollouts of 8 x 512 steps, minibatch
   512, 5 epochs, gamma 0.99, GAE lambda 0.95, learning rate 3e-4, clip 0.2;
+* exploration by generalised state-dependent noise (gSDE, log std -2, resampled every
+  16 steps): a 6000 t vessel low-pass filters white action noise, so smooth noise
+  explores better, and the deterministic policy then behaves like the stochastic one
+  it was trained as (with white Gaussian noise the mean policy crashed in pilots);
 * curriculum on the start distance: starts at most 100 m from the berth at
-  first, growing linearly to the full 400 m by 40 % of the training steps;
+  first, growing linearly to the full 400 m by 30 % of the requested steps;
 * the best checkpoint by success rate on 40 validation starts (seeds
   :data:`VALIDATION_SEED` onwards, evaluated every ~5 % of training once the
   full start distance is reached) is exported; the shipped figures come
   from 100 further starts (:data:`HELD_OUT_SEED` onwards) never used in training
   or model selection.
 
-One torch thread; deterministic for a given seed on a given machine.
+Training stops early when it exceeds ``max_wall_minutes`` (80) of wall time, so it fits the
+machine budget; one torch thread; deterministic for a given seed on a given machine (apart from
+where the wall budget cuts it).
 """
 from __future__ import annotations
 
@@ -54,7 +60,7 @@ __all__ = ["HYPERPARAMS", "DEFAULT_TIMESTEPS", "DEFAULT_SEED", "VALIDATION_SEED"
            "train_docking_agent", "main"]
 
 DEFAULT_SEED = 0
-DEFAULT_TIMESTEPS = 6_000_000
+DEFAULT_TIMESTEPS = 10_000_000
 VALIDATION_SEED = 2_000_000
 N_VALIDATION = 40
 HYPERPARAMS: dict[str, Any] = {
@@ -77,7 +83,8 @@ HYPERPARAMS: dict[str, Any] = {
     "sde_sample_freq": 16,
     "log_std_init": -2.0,
     "curriculum_start_m": 100.0,
-    "curriculum_end_fraction": 0.4,
+    "curriculum_end_fraction": 0.3,
+    "max_wall_minutes": 80.0,
 }
 
 
@@ -109,6 +116,7 @@ class _Progress(BaseCallback):
         self.eval_every = max(total // 20, 1)
         self.start_distance = hp["curriculum_start_m"]
         self.t0 = time.time()
+        self.stopped_early = False
 
     def _curriculum(self) -> float:
         frac = min(self.num_timesteps / (self.hp["curriculum_end_fraction"] * self.total), 1.0)
@@ -117,10 +125,6 @@ class _Progress(BaseCallback):
     def _on_rollout_start(self) -> None:
         self.start_distance = self._curriculum()
         self.training_env.env_method("set_start_distance", self.start_distance)
-
-    def _on_step(self) -> bool:
-        self.bar.update(self.training_env.num_envs)
-        return True
 
     def _controller(self):
         model, vecnorm = self.model, self.vecnorm
@@ -148,12 +152,21 @@ class _Progress(BaseCallback):
             if key > self.best:
                 self.best = key
                 row["saved"] = True
-                export_sb3_policy(self.model, self.export_dir / "best", metadata={"squash": True},
-                                  obs_rms=self.vecnorm.obs_rms, clip_obs=self.hp["clip_obs"])
+                export_sb3_policy(self.model, self.export_dir / "best",
+                                  metadata={"squash": True, "timesteps": int(self.num_timesteps),
+                                            "validation": ev}, obs_rms=self.vecnorm.obs_rms,
+                                  clip_obs=self.hp["clip_obs"])
         self.log.append(row)
         self.bar.set_postfix(d=f"{self.start_distance:.0f}", ret=row["ep_return"], succ=row["train_success"],
                              val=row.get("val_success"))
         print(json.dumps(row), file=sys.stderr, flush=True)
+        budget = self.hp.get("max_wall_minutes")
+        if budget and time.time() - self.t0 > 60.0 * budget:
+            self.stopped_early = True
+
+    def _on_step(self) -> bool:
+        self.bar.update(self.training_env.num_envs)
+        return not self.stopped_early
 
     def _on_training_end(self) -> None:
         self.bar.close()
@@ -201,7 +214,8 @@ def train_docking_agent(out_dir: str | Path | None = None, seed: int = DEFAULT_S
                            log_std_init=hp["log_std_init"]),
     )
     log: list[dict] = []
-    with tempfile.TemporaryDirectory() as tmp:
+    # the best validated checkpoint is kept on disk while training runs (inspectable, survives interruption)
+    with tempfile.TemporaryDirectory(prefix="docking_ckpt_", dir=out) as tmp:
         cb = _Progress(total, progress, vecnorm, Path(tmp), log, hp)
         model.learn(total_timesteps=total, callback=cb)
         train_s = time.time() - t0
@@ -218,7 +232,9 @@ def train_docking_agent(out_dir: str | Path | None = None, seed: int = DEFAULT_S
         "env": "docking",
         "command": command or f"xaiframe train-agent --env docking --seed {seed} --timesteps {total}",
         "seed": int(seed),
-        "total_timesteps": total,
+        "total_timesteps": int(model.num_timesteps),
+        "requested_timesteps": total,
+        "stopped_by_wall_budget": bool(cb.stopped_early),
         "wall_time_s": round(train_s, 1),
         "torch_threads": 1,
         "hyperparameters": hp,

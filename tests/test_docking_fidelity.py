@@ -1,0 +1,64 @@
+"""Docking fidelity helpers: forces/moment MAE (eq. 13–15) and the path comparison (issue 5)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from xaiframe_envs.docking import DockingEnv
+from xaiframe_envs.docking.evaluate import episode_metrics, evaluate_controller
+from xaiframe_envs.docking.fidelity import force_moment_errors, path_comparison, path_distance
+
+
+def _ahead(X: np.ndarray) -> np.ndarray:
+    """Both azimuths push ahead with 50 kN, tunnel off: a simple deterministic controller."""
+    out = np.zeros((len(X), 5))
+    out[:, :2] = 50.0
+    return out
+
+
+def _turning(X: np.ndarray) -> np.ndarray:
+    out = _ahead(X)
+    out[:, 2] = 40.0  # tunnel thruster on: the bow swings to starboard
+    return out
+
+
+def test_force_moment_errors_by_hand():
+    X = DockingEnv().sample_states(30, np.random.default_rng(0))
+    same = force_moment_errors(_ahead, _ahead, X)
+    assert same["Fx"]["mae"] == 0.0 and same["Fy"]["mae"] == 0.0 and same["T"]["mae"] == 0.0
+    diff = force_moment_errors(_ahead, _turning, X)
+    # 40 kN of tunnel force at l_x = 30 m: Fx unchanged, Fy off by 40 kN, T by 1200 kN m
+    assert diff["Fx"]["mae"] == pytest.approx(0.0)
+    assert diff["Fy"]["mae"] == pytest.approx(40.0)
+    assert diff["T"]["mae"] == pytest.approx(1200.0)
+    assert diff["n_states"] == 30 and diff["T"]["unit"] == "kN m"
+    with pytest.raises(ValueError, match="states"):
+        force_moment_errors(_ahead, _ahead, np.zeros((0, 9)))
+
+
+def test_path_distance_by_hand():
+    a = np.array([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0]])
+    b = a + [0.0, 3.0]
+    d = path_distance(a, b)
+    assert d["mean_closest_m"] == pytest.approx(3.0) and d["mean_timewise_m"] == pytest.approx(3.0)
+    assert path_distance(a, a[:2])["mean_timewise_m"] == 0.0
+    assert path_distance(a, a[:2])["final_m"] == pytest.approx(1.0)
+
+
+def test_path_comparison_same_controller_gives_identical_paths():
+    env = DockingEnv(max_steps=60)
+    res = path_comparison(_ahead, _ahead, episodes=3, seed=5, env=env)
+    assert res["episodes"] == 3 and res["mean_path_distance_m"] == 0.0 and res["mean_timewise_distance_m"] == 0.0
+    assert res["agent_mean_return"] == res["tree_mean_return"]
+    res2 = path_comparison(_ahead, _turning, episodes=3, seed=5, env=env)
+    assert res2["mean_path_distance_m"] > 1.0  # the turning vessel leaves the straight path
+    assert len(res2["per_episode"]) == 3
+
+
+def test_evaluate_controller_counts_outcomes():
+    env = DockingEnv(max_steps=30)
+    ev = evaluate_controller(_ahead, episodes=4, seed=0, env=env)
+    assert ev["episodes"] == 4 and ev["success_rate"] == 0.0
+    assert ev["timeout_rate"] + ev["contact_rate"] + ev["out_of_area_rate"] == pytest.approx(1.0)
+    m = episode_metrics(env, {"success": True, "contact": False, "distance": 2.0}, True, False)
+    assert m["success"] and not m["contact"] and not m["timeout"] and m["final_distance_m"] == 2.0
