@@ -149,17 +149,59 @@ def _thruster_arrows(ax: Any, pose: np.ndarray, action: np.ndarray, positions: n
         if abs(f) * metres_per_kn < 1e-6:
             continue
         ax.annotate("", xy=(ey, ex), xytext=(oy, ox), zorder=6,
-                    arrowprops=dict(arrowstyle="-|>,head_width=0.4,head_length=0.8", color=colour, lw=2.5,
+                    arrowprops=dict(arrowstyle="-|>,head_width=0.3,head_length=0.6", color=colour, lw=2.5,
                                     ls=style, shrinkA=0, shrinkB=0))
 
 
+def _close_up(ax: Any, harbour: Any, poses: np.ndarray, action: np.ndarray, positions: np.ndarray, tunnel: float,
+              view: tuple[float, float, float], overlay: tuple[Any, Any] | None, half_m: float = 60.0) -> None:
+    """An inset around the vessel (north up, 120 m wide) where the thruster arrows are large enough to read.
+
+    It goes into the corner of the view farthest from both the vessel and the berth.
+    """
+    from matplotlib.patches import Polygon
+
+    cx, cy, half = view
+    x, y = poses[-1, 0], poses[-1, 1]
+    corners = {(0, 0): (cy - half, cx - half), (1, 0): (cy + half, cx - half), (0, 1): (cy - half, cx + half),
+               (1, 1): (cy + half, cx + half)}
+    keep = [(y, x), (harbour.berth[1], harbour.berth[0])]  # never hide the vessel or the berth
+    (ix, iy), _ = max(corners.items(), key=lambda kv: min(math.hypot(kv[1][0] - e, kv[1][1] - n) for e, n in keep))
+    size = 0.46
+    ins = ax.inset_axes((0.02 + ix * (0.96 - size), 0.02 + iy * (0.96 - size), size, size))
+    ins.set_facecolor(_WATER)
+    for poly in harbour.obstacles.values():
+        ins.add_patch(Polygon(poly[:, ::-1], closed=True, fc=_LAND, ec="#8C7F66", lw=1))
+    ins.plot(poses[:, 1], poses[:, 0], color=_PATH, lw=2)
+    ins.add_patch(Polygon(harbour.hull_world(*poses[-1])[:, ::-1], closed=True, fc=_ROD, ec="black", lw=1,
+                          alpha=0.9, zorder=4))
+    _thruster_arrows(ins, poses[-1], action, positions, tunnel, 0.5, _FORCE)  # 100 kN = 50 m
+    if overlay is not None:
+        cpose = docking_pose(np.asarray(overlay[0], dtype=np.float64)[:3], harbour.berth)
+        ins.add_patch(Polygon(harbour.hull_world(*cpose)[:, ::-1], closed=True, fill=False, ec=_OVERLAY, lw=2,
+                              ls="--", zorder=5))
+        _thruster_arrows(ins, cpose, np.asarray(overlay[1], dtype=np.float64).reshape(-1), positions, tunnel, 0.5,
+                         _OVERLAY, style="--")
+    ins.set_xlim(y - half_m, y + half_m)
+    ins.set_ylim(x - half_m, x + half_m)
+    ins.set_aspect("equal")
+    ins.set_xticks([])
+    ins.set_yticks([])
+    for s in ins.spines.values():
+        s.set_edgecolor("#555555")
+    ins.text(0.03, 0.97, "thrust · 100 kN = 50 m", transform=ins.transAxes, fontsize=7, va="top",
+             color="#333333")
+
+
 def draw_docking(ax: Any, states: Any, actions: Any, step: int, overlay: tuple[Any, Any] | None = None,
-                 margin_m: float = 120.0) -> None:
+                 margin_m: float = 120.0, inset: bool = True) -> None:
     """The harbour from above (north up): quay and shore, the berth, the path so far, the hull and its thrusters.
 
     Thruster forces are arrows from each thruster along its thrust direction,
-    scaled so 100 kN is 12 % of the view width (so they stay visible at any
-    zoom); a 100 m scale bar replaces axis ticks.
+    scaled so 100 kN is 12 % of the view width; with ``inset`` (default) they
+    are drawn instead in a close-up of the vessel (120 m wide, 100 kN = 50 m)
+    in the corner farthest from it, where they are large enough to read. A
+    100 m scale bar replaces axis ticks.
     """
     from matplotlib.patches import Polygon
 
@@ -185,18 +227,22 @@ def draw_docking(ax: Any, states: Any, actions: Any, step: int, overlay: tuple[A
     ax.add_patch(Polygon(harbour.hull_world(*pose)[:, ::-1], closed=True, fc=_ROD, ec="black", lw=1, zorder=4,
                          alpha=0.9))
     scale = 0.12 * 2 * half / 100.0
-    _thruster_arrows(ax, pose, a, positions, tunnel, scale, _FORCE)
+    if not inset:  # with the close-up the arrows are drawn there, where they can be read
+        _thruster_arrows(ax, pose, a, positions, tunnel, scale, _FORCE)
     if overlay is not None:
         cpose = docking_pose(np.asarray(overlay[0], dtype=np.float64)[:3], harbour.berth)
         ax.add_patch(Polygon(harbour.hull_world(*cpose)[:, ::-1], closed=True, fill=False, ec=_OVERLAY, lw=2.5,
                              ls="--", zorder=5))
-        _thruster_arrows(ax, cpose, np.asarray(overlay[1], dtype=np.float64).reshape(-1), positions, tunnel, scale,
-                         _OVERLAY, style="--")
+        if not inset:
+            _thruster_arrows(ax, cpose, np.asarray(overlay[1], dtype=np.float64).reshape(-1), positions, tunnel,
+                             scale, _OVERLAY, style="--")
     ax.set_aspect("equal")
     ax.set_xlim(cy - half, cy + half)
     ax.set_ylim(cx - half, cx + half)
     ax.set_xticks([])
     ax.set_yticks([])
+    if inset:
+        _close_up(ax, harbour, poses, a, positions, tunnel, (cx, cy, half), overlay)
     # 100 m scale bar, bottom left
     bx0, by0 = cy - half + 0.06 * half, cx - half + 0.08 * half
     ax.plot([bx0, bx0 + 100.0], [by0, by0], color="black", lw=3, zorder=7)

@@ -366,14 +366,16 @@ def test_docking_scene_draws_hull_at_the_recorded_pose(dock):
     assert any(np.allclose(p, hull) for p in polys)
     path = sax.lines[0]
     assert len(path.get_xdata()) == 13  # the path so far: steps 0..12
-    # one arrow per thruster, from its position on the hull along its thrust direction
+    # one arrow per thruster, from its position on the hull along its thrust direction, in the close-up
     from matplotlib.text import Annotation
 
     from xaiframe_envs.docking.dynamics import THRUSTER_POSITIONS
 
     _, _, actions = dock.episode(0)
     a = actions[12]
-    arrows = [t for t in sax.texts if isinstance(t, Annotation)]
+    assert not [t for t in sax.texts if isinstance(t, Annotation)]  # drawn in the close-up, where they are readable
+    (close_up,) = sax.child_axes
+    arrows = [t for t in close_up.texts if isinstance(t, Annotation)]
     assert len(arrows) == int(np.sum(np.abs(a[:3]) > 0))
     c, s = math.cos(psi), math.sin(psi)
     starts = [(y + s * lx + c * ly, x + c * lx - s * ly) for lx, ly in THRUSTER_POSITIONS]
@@ -383,6 +385,14 @@ def test_docking_scene_draws_hull_at_the_recorded_pose(dock):
         bx, by = f * math.cos(ang), f * math.sin(ang)  # body frame thrust
         want = np.array([s * bx + c * by, c * bx - s * by])
         assert np.allclose(np.array([dx, dy]) / np.hypot(dx, dy), want / np.hypot(*want))
+
+
+def test_spec_hooks_are_found_through_the_plugin(pend_dir):
+    from xaiframe.viz import load_run
+    from xaiframe_envs import scenes
+
+    rv = load_run(pend_dir)  # no explicit hooks: the pendulum EnvSpec supplies them
+    assert rv.draw_scene is scenes.draw_pendulum and rv.groups() == scenes.PENDULUM_GROUPS
 
 
 def test_pendulum_scene_rod_matches_state(pend):

@@ -33,8 +33,10 @@ def draw_state_panel(ax: Any, rv: RunView, state: np.ndarray, overlay: np.ndarra
     if overlay is not None:
         opos = np.clip((np.asarray(overlay) - rv.state_low) / span, -0.05, 1.05)
         ax.plot(opos, y, "D", color="#CC79A7", markersize=9, mfc="none", mew=2)
-    ax.set_yticks(y, [f"{label_with_unit(f, u)} = {v:.3g}" for f, u, v in zip(feats, rv.feature_units, state)],
-                  fontsize=10)
+    for yi, f, u, v in zip(y, feats, rv.feature_units, state):  # labels inside, so no layout can clip them
+        ax.text(0.0, yi + 0.28, f"{label_with_unit(f, u)} = {v:.4g}", fontsize=9, va="bottom", color="#333333")
+    ax.set_yticks([])
+    ax.set_ylim(-0.6, len(feats) - 0.1)
     ax.set_xlim(-0.1, 1.1)
     ax.set_xticks([0, 1], ["low", "high"])
     ax.set_title("state within its valid range", fontsize=10)
