@@ -178,3 +178,15 @@ def test_build_tree_cli_bad_input(capsys):
     assert cli_main(["build-tree", "--leaves", "0"]) == 2
     assert cli_main(["build-tree", "--ofs", "0:nope", "--samples", "100", "--episodes", "1", "--no-progress"]) == 2
     assert "unknown feature 'nope'" in capsys.readouterr().err
+
+
+def test_shipped_pendulum_tree_matches_the_shipped_agent():
+    """If this fails, the pendulum agent changed: rebuild the tree with
+    ``xaiframe build-tree --env pendulum --out plugins/lmt/trees/pendulum.json``."""
+    from xaiframe.plugins import get_environment
+
+    spec = get_environment("pendulum")
+    env = spec.make_env()
+    e = LMTExplainer().fit(spec.load_agent(), FitData(env, None, env_name="pendulum"))
+    assert e.source_ == "shipped", "the shipped pendulum tree is stale (agent fingerprint or defaults changed)"
+    assert e.fidelity_["outputs"]["torque"]["mae_pct"] < 2.0
