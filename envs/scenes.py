@@ -153,20 +153,26 @@ def _thruster_arrows(ax: Any, pose: np.ndarray, action: np.ndarray, positions: n
                                     ls=style, shrinkA=0, shrinkB=0))
 
 
-def _close_up(ax: Any, harbour: Any, poses: np.ndarray, action: np.ndarray, positions: np.ndarray, tunnel: float,
-              view: tuple[float, float, float], overlay: tuple[Any, Any] | None, half_m: float = 60.0) -> None:
-    """An inset around the vessel (north up, 120 m wide) where the thruster arrows are large enough to read.
+def _inset_corner(view: tuple[float, float, float], keep: np.ndarray) -> tuple[int, int]:
+    """The view corner ``(right?, top?)`` farthest from every point of ``keep`` (north, east rows)."""
+    cx, cy, half = view
+    best, corner = -1.0, (1, 1)
+    for ix in (0, 1):
+        for iy in (0, 1):
+            e, n = cy + (2 * ix - 1) * half * 0.55, cx + (2 * iy - 1) * half * 0.55  # the inset's centre
+            d = float(np.min(np.hypot(keep[:, 1] - e, keep[:, 0] - n)))
+            if d > best:
+                best, corner = d, (ix, iy)
+    return corner
 
-    It goes into the corner of the view farthest from both the vessel and the berth.
-    """
+
+def _close_up(ax: Any, harbour: Any, poses: np.ndarray, action: np.ndarray, positions: np.ndarray, tunnel: float,
+              corner: tuple[int, int], overlay: tuple[Any, Any] | None, half_m: float = 60.0) -> None:
+    """An inset around the vessel (north up, 120 m wide) where the thruster arrows are large enough to read."""
     from matplotlib.patches import Polygon
 
-    cx, cy, half = view
     x, y = poses[-1, 0], poses[-1, 1]
-    corners = {(0, 0): (cy - half, cx - half), (1, 0): (cy + half, cx - half), (0, 1): (cy - half, cx + half),
-               (1, 1): (cy + half, cx + half)}
-    keep = [(y, x), (harbour.berth[1], harbour.berth[0])]  # never hide the vessel or the berth
-    (ix, iy), _ = max(corners.items(), key=lambda kv: min(math.hypot(kv[1][0] - e, kv[1][1] - n) for e, n in keep))
+    ix, iy = corner
     size = 0.46
     ins = ax.inset_axes((0.02 + ix * (0.96 - size), 0.02 + iy * (0.96 - size), size, size))
     ins.set_facecolor(_WATER)
@@ -200,8 +206,9 @@ def draw_docking(ax: Any, states: Any, actions: Any, step: int, overlay: tuple[A
     Thruster forces are arrows from each thruster along its thrust direction,
     scaled so 100 kN is 12 % of the view width; with ``inset`` (default) they
     are drawn instead in a close-up of the vessel (120 m wide, 100 kN = 50 m)
-    in the corner farthest from it, where they are large enough to read. A
-    100 m scale bar replaces axis ticks.
+    in the corner farthest from the episode's path and the berth, where they
+    are large enough to read. The view frames the whole episode, so the frames
+    of an animation share one map. A 100 m scale bar replaces axis ticks.
     """
     from matplotlib.patches import Polygon
 
@@ -209,9 +216,11 @@ def draw_docking(ax: Any, states: Any, actions: Any, step: int, overlay: tuple[A
     all_states = np.asarray(states, dtype=np.float64)
     _row(all_states, step)
     a = np.asarray(actions, dtype=np.float64).reshape(len(all_states), -1)[step]
-    poses = docking_pose(all_states[: step + 1, :3], harbour.berth)
+    # the view frames the whole episode (and the berth), so an animation's frames share one map
+    episode_poses = docking_pose(all_states[:, :3], harbour.berth)
+    poses = episode_poses[: step + 1]
     pose = poses[-1]
-    pts = [poses[:, :2], np.array([harbour.berth[:2]])]
+    pts = [episode_poses[:, :2], np.array([harbour.berth[:2]])]
     if overlay is not None:
         pts.append(docking_pose(np.asarray(overlay[0], dtype=np.float64)[None, :3], harbour.berth)[:, :2])
     allp = np.vstack(pts)
@@ -241,10 +250,15 @@ def draw_docking(ax: Any, states: Any, actions: Any, step: int, overlay: tuple[A
     ax.set_ylim(cx - half, cx + half)
     ax.set_xticks([])
     ax.set_yticks([])
+    corner = _inset_corner((cx, cy, half), np.vstack(pts)) if inset else (1, 1)
     if inset:
-        _close_up(ax, harbour, poses, a, positions, tunnel, (cx, cy, half), overlay)
-    # 100 m scale bar, bottom left
-    bx0, by0 = cy - half + 0.06 * half, cx - half + 0.08 * half
+        _close_up(ax, harbour, poses, a, positions, tunnel, corner, overlay)
+    # 100 m scale bar at the bottom and the north arrow at the top, on the side the close-up leaves free
+    left = not (corner == (0, 0))
+    bx0 = cy - half + 0.06 * half if left else cy + half - 0.06 * half - 100.0
+    by0 = cx - half + 0.08 * half
     ax.plot([bx0, bx0 + 100.0], [by0, by0], color="black", lw=3, zorder=7)
     ax.text(bx0 + 50.0, by0 + 0.04 * half, "100 m", ha="center", va="bottom", fontsize=9, zorder=7)
-    ax.text(cy + half - 0.06 * half, cx + half - 0.1 * half, "N ↑", ha="right", va="top", fontsize=10, zorder=7)
+    right = not (corner == (1, 1))
+    ax.text(cy + half - 0.06 * half if right else cy - half + 0.06 * half, cx + half - 0.1 * half, "N ↑",
+            ha="right" if right else "left", va="top", fontsize=10, zorder=7)

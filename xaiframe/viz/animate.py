@@ -35,8 +35,8 @@ def animate_episode(run: str | Path | RunView, method: str, out: str | Path, *, 
     """Render ``episode`` explained by ``method`` as a GIF at ``out``; returns the path.
 
     ``every`` takes every n-th step (default: as many as keep at most
-    ``max_frames`` frames); ``fps`` defaults to real time (one frame per
-    control period times the stride), capped at 20 frames per second.
+    ``max_frames`` frames); ``fps`` defaults to playing the episode in about
+    15 s (5 to 20 frames per second); every frame shows its simulated time.
     """
     from matplotlib.animation import PillowWriter
     from tqdm.auto import tqdm
@@ -50,9 +50,10 @@ def animate_episode(run: str | Path | RunView, method: str, out: str | Path, *, 
     rv = load_run(run)
     rv._check_method(method, "attribution")
     frames = _frame_steps(rv, method, episode, every, max_frames)
-    stride = int(frames[1] - frames[0]) if len(frames) > 1 else 1
-    if fps is None:
-        fps = min(20.0, 1.0 / max(rv.control_period_s * stride, 1e-3))
+    if fps is None:  # the whole episode in about 15 s: a docking episode in real time would take many minutes
+        fps = min(20.0, max(5.0, len(frames) / 15.0))
+    if fps <= 0:
+        raise ValueError(f"fps must be positive, got {fps}")
     out = Path(out)
     if out.suffix.lower() != ".gif":
         raise ValueError(f"the animation is written as a GIF; give an output path ending in .gif, got {out}")

@@ -40,7 +40,7 @@ def configure_animate(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--episode", type=int, default=0)
     parser.add_argument("--every", type=int, default=None, help="use every n-th step (default: at most --max-frames)")
     parser.add_argument("--max-frames", type=int, default=150)
-    parser.add_argument("--fps", type=float, default=None, help="frames per second (default: real time, at most 20)")
+    parser.add_argument("--fps", type=float, default=None, help="frames per second (default: the episode in about 15 s, 5-20 fps)")
     parser.add_argument("--dpi", type=float, default=80.0)
     parser.add_argument("--no-progress", action="store_true")
 
