@@ -215,7 +215,7 @@ def test_constant_output_gives_constant_leaf():
     ({"max_leaves": 0}, "max_leaves"), ({"min_samples_leaf": 0}, "min_samples_leaf"),
     ({"n_thresholds": 1}, "n_thresholds"), ({"jitter": -0.1}, "jitter"), ({"multi_output": "both"}, "multi_output"),
     ({"ofs": {0: ["nope"]}}, "unknown feature 'nope'"), ({"exclude_features": [9]}, "out of range"),
-    ({"ofs": "0 x"}, "DEPTH:feature"), ({"random_state": "x"}, "random_state"),
+    ({"ofs": "0 x"}, "DEPTH:feature"), ({"random_state": "x"}, "random_state"), ({"n_jobs": 0}, "n_jobs"),
 ])
 def test_bad_parameters_raise_clear_value_errors(params, match):
     X = np.zeros((10, 2))

@@ -162,7 +162,9 @@ def _denormalise(tree: TreeArrays, mean: np.ndarray, scale: np.ndarray) -> TreeA
                       tree.n_samples)
 
 
-def _build_one(X, Yn, cfg, seed, progress, desc, mean, scale) -> TreeArrays:
+def _build_one(X: np.ndarray, Yn: np.ndarray, cfg: dict[str, Any], seed: int, progress: bool, desc: str,
+               mean: np.ndarray, scale: np.ndarray) -> TreeArrays:
+    """One tree (run in a joblib worker when ``n_jobs != 1``), coefficients in physical units."""
     return _denormalise(_grow(X, Yn, cfg, seed, progress, desc), mean, scale)
 
 
@@ -243,7 +245,7 @@ class LinearModelTree:
         changed = {k: v for k, v in self.get_params().items() if not _same_value(v, defaults[k])}
         return f"LinearModelTree({', '.join(f'{k}={v!r}' for k, v in changed.items())})"
 
-    def _validate(self, n: int) -> None:
+    def _validate(self) -> None:
         def pos_int(name: str, minimum: int = 1) -> None:
             v = getattr(self, name)
             if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < minimum:
@@ -262,8 +264,9 @@ class LinearModelTree:
             raise ValueError(f"validation_fraction must be in (0, 1), got {self.validation_fraction!r}")
         if self.multi_output not in _MODES:
             raise ValueError(f"multi_output must be one of {_MODES}, got {self.multi_output!r}")
-        if n < 2 * self.min_samples_leaf and self.max_leaves > 1:
-            pass  # allowed: the tree is then a single leaf
+        if self.n_jobs is not None and (not isinstance(self.n_jobs, (int, np.integer)) or isinstance(self.n_jobs, bool)
+                                        or self.n_jobs == 0):
+            raise ValueError(f"n_jobs must be None or a non-zero integer (joblib convention), got {self.n_jobs!r}")
 
     # ------------------------------------------------------------------- fit
     @staticmethod
@@ -297,7 +300,7 @@ class LinearModelTree:
         cols = getattr(X, "columns", None)
         ycols = getattr(Y, "columns", None)
         Xa, Ya = self._as_xy(X, Y)
-        self._validate(len(Xa))
+        self._validate()
         n, F = Xa.shape
         O = Ya.shape[1]
         fnames = tuple(self.feature_names) if self.feature_names is not None else (
