@@ -481,6 +481,34 @@ def test_tree_path_view_shows_path_and_leaf_function(dock):
         assert any(t.startswith(f"{o} = {icpt:.3g}") for t in texts)
 
 
+def test_tree_path_view_one_tree_per_output(dock_dir, tmp_path):
+    import pandas as pd
+
+    from xaiframe.viz import load_run, tree_path_view
+
+    run = tmp_path / "sep"
+    shutil.copytree(dock_dir, run)
+    csv = run / "records" / "tinytree.csv"
+    df = pd.read_csv(csv, keep_default_na=False)
+
+    def separate(text):  # the LMT's separate-trees form: one path and one leaf per output
+        ex = json.loads(text)
+        ex["path"] = [ex["path"][: 1 + k % 2] for k in range(5)]
+        ex["leaf"] = [ex["leaf"] + k for k in range(5)]
+        return json.dumps(ex)
+
+    df["extras"] = df["extras"].map(separate)
+    df.to_csv(csv, index=False)
+    rv = load_run(run)
+    fig = tree_path_view(rv, "tinytree", 4, dpi=40)
+    texts = [t.get_text() for t in fig.axes[0].texts]
+    leaf0 = rv.extras("tinytree", 0, 4)["leaf"][0]
+    for k, o in enumerate(rv.action_names):
+        assert f"leaf {leaf0 + k} ({o}'s tree)" in texts
+        assert sum(t.startswith(f"{o} = ") for t in texts) == 1
+    assert sum(t.startswith("node ") for t in texts) == sum(1 + k % 2 for k in range(5))
+
+
 def test_leaf_function_text_orders_terms_by_contribution():
     from xaiframe.viz.tree import leaf_function_text
 
