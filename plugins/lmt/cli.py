@@ -71,7 +71,10 @@ def build_tree(env_name: str, params: dict[str, Any], episodes: int, seed: int, 
     if spec.load_agent is None:
         raise UsageError(f"environment {spec.name!r} ships no agent to explain")
     env = spec.make_env()
-    agent = spec.load_agent()
+    try:
+        agent = spec.load_agent()
+    except (OSError, ValueError) as exc:
+        raise UsageError(f"cannot load the {spec.name} agent: {exc}") from None
     kwargs = {**spec.explainer_defaults.get("lmt", {}), **params, "use_shipped": False, "progress": progress}
     try:
         explainer = LMTExplainer(**kwargs)
