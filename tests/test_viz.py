@@ -668,6 +668,23 @@ def test_interrupted_run_is_reported(pend_dir, tmp_path):
     assert "interrupted run" in report_html(rv, dpi=20)
 
 
+def test_report_with_failed_steps_and_failed_fit(tmp_path):
+    from toy import BrokenFitExplainer, FlakyExplainer, ToyCartEnv, toy_policy
+
+    from xaiframe.viz import developer_view, report_html
+
+    run = tmp_path / "toy"
+    run_explained(ToyCartEnv(horizon=22), toy_policy(), {"flaky": FlakyExplainer(), "broken": BrokenFitExplainer()},
+                  run, progress=False, log=lambda m: None)
+    html = report_html(run, dpi=30)
+    # step 11 (the middle) failed for 'flaky': the views use the nearest explained step instead
+    assert "Operator view · flaky · step 10" in html and "step 11" not in html
+    assert "failed: RuntimeError: cannot fit on purpose" in html
+    fig = developer_view(run, dpi=30)
+    line = [ln for ln in fig.axes[0].lines if ln.get_label() == "p"][0]
+    assert 11 * 0.1 not in np.round(line.get_xdata(), 9)  # error rows are not drawn
+
+
 # --------------------------------------------------------------------------- broken run folders
 def _broken(src: Path, tmp: Path, how: str) -> Path:
     dst = tmp / how

@@ -14,6 +14,7 @@ import sys
 from pathlib import Path
 from typing import Any, Callable
 
+import numpy as np
 from matplotlib.figure import Figure
 
 from .bars import attribution_bars
@@ -136,8 +137,9 @@ def report_html(run: str | Path | RunView, *, episode: int = 0, dpi: float = 100
     rv = load_run(run)
     attr = rv.methods("attribution")
     cf = rv.methods("counterfactual")
-    steps = rv.episode(episode)[0] if episode in rv.episodes else []
-    mid = int(steps[len(steps) // 2]) if len(steps) else None
+    if episode not in rv.episodes:
+        raise ValueError(f"episode {episode} is not in {rv.path}; episodes: {rv.episodes}")
+    steps = rv.episode(episode)[0]
     jobs: list[tuple[str, str, Callable[[], Figure]]] = [
         ("Latency", "Every explanation's latency per method on a log axis; the dashed line is the control period: "
                     "a method right of it cannot keep up with the system.", lambda: latency_figure(rv, dpi=dpi)),
@@ -154,19 +156,23 @@ def report_html(run: str | Path | RunView, *, episode: int = 0, dpi: float = 100
                      "(agent vs surrogate, gap shaded), and the states scaled to their valid ranges.",
                      lambda: developer_view(rv, episode=episode, dpi=dpi)))
         for m in attr:
+            ok_steps = rv.method_rows(m, episode)["step"].to_numpy()
+            if not len(ok_steps):
+                continue
+            mid = int(ok_steps[np.argmin(np.abs(ok_steps - steps[len(steps) // 2]))])  # nearest explained step
             jobs.append((f"Operator view · {m} · step {mid}",
                          "The system as the operator sees it and the compressed attributions: which group of "
-                         "features the decision rests on.", lambda m=m: operator_view(rv, m, mid, episode=episode,
-                                                                                      dpi=dpi)))
+                         "features the decision rests on.", lambda m=m, s=mid: operator_view(rv, m, s, episode=episode,
+                                                                                             dpi=dpi)))
             jobs.append((f"Attributions · {m} · step {mid}",
                          "Each feature's contribution to each action at this step (blue: pushes the action up; "
-                         "orange: pushes it down).", lambda m=m: attribution_bars(rv, m, mid, episode=episode,
-                                                                                    dpi=dpi)))
+                         "orange: pushes it down).", lambda m=m, s=mid: attribution_bars(rv, m, s, episode=episode,
+                                                                                           dpi=dpi)))
             if has_tree_path(rv, m):
                 jobs.append((f"Decision path · {m} · step {mid}",
                              "The surrogate tree's decisions from the root to this step's leaf, and the leaf's "
-                             "linear function per action.", lambda m=m: tree_path_view(rv, m, mid, episode=episode,
-                                                                                          dpi=dpi)))
+                             "linear function per action.", lambda m=m, s=mid: tree_path_view(rv, m, s, episode=episode,
+                                                                                                 dpi=dpi)))
     for m in cf:
         jobs.append((f"Counterfactual · {m}", "The counterfactual state and the black box's action there (second "
                                               "colour, dashed) over the actual ones, with the Δ table and the "
