@@ -204,14 +204,22 @@ def search_node(X: np.ndarray, Y: np.ndarray, reg: np.ndarray, split_features: n
     nL = np.rint(left[..., count_col]).astype(np.int64)
     nR = np.rint(right[..., count_col]).astype(np.int64)
     valid = (nL >= min_samples_leaf) & (nR >= min_samples_leaf)
-    # distinct thresholds only (duplicates give identical children)
+    # neighbouring thresholds with no sample between them give the same children: solve each
+    # distinct partition once (its representative is the first threshold of the run)
+    same = np.zeros_like(valid)
+    same[:, 1:] = nL[:, 1:] == nL[:, :-1]
+    k_idx = np.broadcast_to(np.arange(K), (Fa, K))
+    rep = np.maximum.accumulate(np.where(same, 0, k_idx), axis=1)  # (Fa, K) representative of each k
     fj, kk = np.nonzero(valid)
     best: list[Split | None] = [None] * len(grids)
     if fj.size == 0:
         return NodeSearch(coef, intercept, sse0, best)
+    key = fj * K + rep[fj, kk]
+    uniq, inverse = np.unique(key, return_inverse=True)
+    uj, uk = uniq // K, uniq % K
 
-    stats = np.concatenate([left[fj, kk], right[fj, kk]])  # (2V, Cn)
-    counts = np.concatenate([nL[fj, kk], nR[fj, kk]]).astype(np.float64)
+    stats = np.concatenate([left[uj, uk], right[uj, uk]])  # (2U, Cn)
+    counts = np.concatenate([nL[uj, uk], nR[uj, uk]]).astype(np.float64)
     V2 = stats.shape[0]
     G = np.empty((V2, p, p))
     G[:, iu0, iu1] = stats[:, :nt]
@@ -222,9 +230,8 @@ def search_node(X: np.ndarray, Y: np.ndarray, reg: np.ndarray, split_features: n
     G[:, idx, idx] += lam
     beta = _solve(G, Cxy)
     expl = np.einsum("vpo,vpo->v", Cxy, beta) + np.einsum("vp,vpo->v", lam, beta * beta)
-    V = fj.size
-    sse_children = yy - expl[:V] - expl[V:]
-    improvement = sse0 - sse_children
+    U = uniq.size
+    improvement = (sse0 - (yy - expl[:U] - expl[U:]))[inverse.ravel()]
     g_of = gid[fj, kk]
     for g in range(len(grids)):
         sel = np.flatnonzero(g_of == g)
