@@ -163,13 +163,16 @@ def test_surrogate_black_box_is_the_tree(bb, data):
 def test_build_tree_cli_on_pendulum(tmp_path, capsys):
     out = tmp_path / "p.json"
     code = cli_main(["build-tree", "--env", "pendulum", "--leaves", "12", "--samples", "2000", "--episodes", "1",
-                     "--out", str(out), "--no-progress"])
+                     "--iterations", "2", "--seeds", "2", "--ofs", "0:theta_dot;1:x,y,theta_dot", "--out", str(out),
+                     "--no-progress"])
     assert code == 0
     text = capsys.readouterr().out
     assert "torque" in text and "12 leaves" in text and "saved" in text
     est, meta = load_tree(out, with_metadata=True)
     assert est.structure()["leaves"] == 12 and meta["env"] == "pendulum"
     assert meta["explainer_params"]["max_leaves"] == 12 and "agent_fingerprint" in meta
+    assert len(meta["history"]) == 2 and meta["explainer_params"]["n_trees"] == 2
+    assert est.tree_.feature[0] == 2  # OFS: only theta_dot at the root
 
 
 def test_build_tree_cli_bad_input(capsys):
