@@ -292,3 +292,23 @@ def test_pendulum_angle_map_round_trips_onto_the_circle():
     np.testing.assert_allclose(Xi[:, 0] ** 2 + Xi[:, 1] ** 2, 1.0, atol=1e-12)
     with pytest.raises(ValueError, match="needs feature"):
         PendulumAngleMap().bind(("a", "b"), np.zeros(2), np.ones(2))
+
+
+def test_support_pruning_never_drops_a_best_candidate():
+    # growing supports stops once a leaf's best ones beat a bound on any larger support: same best costs
+    rng = np.random.default_rng(5)
+    for _ in range(5):
+        tree = random_tree(rng, 30, m=4, n_out=3)
+        out_lo, out_hi = np.full(3, -2.0), np.full(3, 2.0)
+        idx = LeafIndex(tree, np.zeros(4), np.ones(4), out_lo, out_hi)
+        z = rng.uniform(0, 1, 4)
+        y = np.clip(tree.predict(z[None])[0], out_lo, out_hi)
+        obj = Objective(1.0, 1.0, 0.2, "l1", np.ones(4), out_hi - out_lo, output_change_fraction=0.1)
+        order, _ = idx.order.order(idx.leaf_of(z), 12)
+        pruned = idx.candidates(z, order, y, y, obj, max_changed=3, keep_best=2)
+        full = idx.candidates(z, order, y, y, obj, max_changed=3, keep_best=10 ** 9)
+        assert len(pruned[0]) <= len(full[0])
+        for p in np.unique(full[1]):
+            best_full = np.sort(full[2][(full[1] == p) & full[3]])[:2]
+            best_pruned = np.sort(pruned[2][(pruned[1] == p) & pruned[3]])[:2]
+            np.testing.assert_allclose(best_pruned, best_full, atol=1e-12)

@@ -23,7 +23,7 @@ from typing import Callable
 import numpy as np
 
 from .ordering import LeafOrder
-from .solver import Objective, box_vertex_choices, face_candidates
+from .solver import Objective, box_vertex_choices, canonical_groups, face_candidates
 
 __all__ = ["LeafIndex", "Evaluation", "SearchResult"]
 
@@ -124,7 +124,7 @@ class LeafIndex:
 
     # ------------------------------------------------------------ candidates
     def candidates(self, z: np.ndarray, leaves: np.ndarray, y_ref: np.ndarray, y_fact: np.ndarray,
-                   objective: Objective, max_changed: int
+                   objective: Objective, max_changed: int, keep_best: int = 1
                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Feasible candidate states of ``leaves`` with their leaf position and surrogate cost.
 
@@ -134,41 +134,85 @@ class LeafIndex:
         eq. 1/2 with the leaf's prediction, ``predicted_valid`` whether the
         leaf function predicts a valid change there. The unchanged state
         itself is excluded.
+
+        Supports are enumerated by size, smallest first. A leaf stops growing
+        its supports once it has ``keep_best`` predicted-valid candidates
+        cheaper than a lower bound on any candidate with one more changed
+        feature (``sparsity_weight * size`` + the distance to the box on the
+        features that must change - the largest output term the leaf can
+        reach); what is skipped could never rank among its best ``keep_best``.
         """
         m = len(z)
         leaves = np.asarray(leaves, dtype=np.int64)
         leaves = leaves[self.usable[leaves]] if len(leaves) else leaves
-        pos_of = {int(l): i for i, l in enumerate(leaves)}
-        Zs, Ps = [], []
-        if len(leaves):
-            C = box_vertex_choices(m, max_changed)  # (V, m)
-            lo, hi = self.lo[leaves], self.hi[leaves]  # (L, m)
-            Zc = np.where(C[None] == 1, lo[:, None, :], np.where(C[None] == 2, hi[:, None, :], z))  # (L, V, m)
-            outside = ((z < lo) | (z > hi)).astype(np.float64)  # (L, m): features that must change
-            keeps_outside = (C == 0).astype(np.float64) @ outside.T  # (V, L)
-            ok = keeps_outside.T < 0.5
-            Li, Vi = np.nonzero(ok)
-            Zs.append(Zc[Li, Vi])
-            Ps.append(Li)
-        if len(leaves):
-            Zf, Pf = self._face_candidates(z, leaves, y_fact, y_ref, objective, max_changed)
-            Zs.append(Zf)
-            Ps.append(Pf)
-        if not Zs:
-            return np.zeros((0, m)), np.zeros(0, dtype=np.int64), np.zeros(0), np.zeros(0, dtype=bool), leaves
-        Z = np.concatenate(Zs)
-        P = np.concatenate(Ps).astype(np.int64)
-        return (*self._admissible(Z, P, leaves, z, y_ref, y_fact, objective), leaves)
+        empty = (np.zeros((0, m)), np.zeros(0, dtype=np.int64), np.zeros(0), np.zeros(0, dtype=bool), leaves)
+        if not len(leaves):
+            return empty
+        L = len(leaves)
+        lo, hi = self.lo[leaves], self.hi[leaves]
+        required = (z < lo) | (z > hi)  # (L, m): features that must change to enter the leaf
+        n_req = required.sum(axis=1)
+        faces = self._faces(z, leaves, y_fact, y_ref, objective)
+        bound = self._cost_bound(z, leaves, y_fact, y_ref, objective)  # (L,) without the sparsity term
+        C = box_vertex_choices(m, max_changed)
+        size = (C > 0).sum(axis=1)
+        alive = np.ones(L, dtype=bool)
+        out = [[] for _ in range(4)]
+        for s in range(1, min(max_changed, m) + 1):
+            idx = np.flatnonzero(alive & (n_req <= s))
+            if len(idx):
+                Cs = C[size == s]
+                Zc = np.where(Cs[None] == 1, lo[idx, None, :], np.where(Cs[None] == 2, hi[idx, None, :], z))
+                misses = (Cs == 0).astype(np.float64) @ required[idx].T.astype(np.float64)  # (V_s, |idx|)
+                Li, Vi = np.nonzero(misses.T < 0.5)
+                Zs, Ps = [Zc[Li, Vi]], [idx[Li]]
+                Zf, Pf = self._face_candidates(z, leaves, idx, faces, y_ref, objective, s)
+                Zs.append(Zf)
+                Ps.append(Pf)
+                Zn, Pn, cn, vn = self._admissible(np.concatenate(Zs), np.concatenate(Ps), leaves, z, y_ref, y_fact,
+                                                  objective)
+                for lst, v in zip(out, (Zn, Pn, cn, vn)):
+                    lst.append(v)
+            if s == min(max_changed, m):
+                break
+            # prune: the keep_best-th best predicted-valid cost per leaf against the next size's bound
+            P_all, c_all, v_all = (np.concatenate(out[i]) if out[i] else np.zeros(0) for i in (1, 2, 3))
+            kth = np.full(L, np.inf)
+            if len(P_all):
+                P_all = P_all.astype(np.int64)
+                v_all = v_all.astype(bool)
+                for p in np.unique(P_all[v_all]):
+                    cs = np.sort(c_all[v_all & (P_all == p)])
+                    if len(cs) >= keep_best:
+                        kth[p] = cs[keep_best - 1]
+            alive &= ~(bound + objective.sparsity_weight * (s + 1) > kth)
+            if not alive.any():
+                break
+        if not out[0]:
+            return empty
+        Z, P, cost, pv = (np.concatenate(v) for v in out)
+        return Z, P.astype(np.int64), cost, pv.astype(bool), leaves
 
-    def _face_candidates(self, z, leaves, y_fact, y_ref, objective: Objective, max_changed: int):
-        """Solve the faces of all ``leaves`` at once, grouped by which hyperplanes can be active in them.
+    def _cost_bound(self, z, leaves, y_fact, y_ref, objective: Objective) -> np.ndarray:
+        """A lower bound on any candidate's cost in each leaf, before the sparsity term."""
+        lo, hi = self.lo[leaves], self.hi[leaves]
+        gap = np.maximum(lo - z, 0.0) + np.maximum(z - hi, 0.0)  # distance to the box, per feature
+        dist = objective.distance(gap)
+        if objective.contrast:
+            return objective.distance_weight * dist  # the output and output-sparsity terms are >= 0
+        ymax = np.minimum(self.ymax[leaves], self.out_high)
+        ymin = np.maximum(self.ymin[leaves], self.out_low)
+        reach = np.maximum(np.abs(ymax - y_fact), np.abs(ymin - y_fact)) / objective.out_scale
+        return objective.distance_weight * dist - objective.output_weight * np.square(reach).sum(axis=1)
 
-        Hyperplanes (in ``d = x' - z``): the action bounds that the leaf's
-        function can cross, and the validity rows (eq. 1: ``y'_o = y_o +-
-        tau * range_o``; eq. 2: progress ``tau`` towards the target) that
-        cross the leaf's box.
+    def _faces(self, z, leaves, y_fact, y_ref, objective: Objective) -> dict:
+        """Hyperplanes (in ``d = x' - z``) that can bound each leaf's problem, as padded arrays.
+
+        The action bounds that the leaf's function can cross, and the validity
+        rows (eq. 1: ``y'_o = y_o +- tau * range_o``; eq. 2: progress ``tau``
+        towards the target) that cross the leaf's box.
         """
-        m, n_out, L = len(z), len(y_fact), len(leaves)
+        n_out = len(y_fact)
         W, b = self.W[leaves], self.b[leaves]  # (L, n_out, m), (L, n_out)
         c0 = np.einsum("lom,m->lo", W, z) + b
         lo, hi = self.lo[leaves], self.hi[leaves]
@@ -198,37 +242,45 @@ class LeafIndex:
             active.append(((span_lo < val) & (val < span_hi))[:, None])
             group.append(np.array([-1]))
             validity.append(np.ones(1, dtype=bool))
-        rows_all = np.concatenate(rows, axis=1)  # (L, F, m)
-        rhs_all = np.concatenate(rhs, axis=1)
-        act = np.concatenate(active, axis=1)
-        grp_all = np.concatenate(group)
-        val_all = np.concatenate(validity)
+        return {"W": W, "c0": c0, "rows": np.concatenate(rows, axis=1), "rhs": np.concatenate(rhs, axis=1),
+                "active": np.concatenate(active, axis=1), "group": np.concatenate(group),
+                "validity": np.concatenate(validity)}
+
+    def _face_candidates(self, z, leaves, idx, faces: dict, y_ref, objective: Objective, s: int):
+        """Face solutions with supports of size ``s`` for leaves ``leaves[idx]``, grouped by their hyperplanes."""
+        m = len(z)
+        lo, hi = self.lo[leaves], self.hi[leaves]
+        act = faces["active"]
         required = (z < lo) | (z > hi)
         Zs, Ps = [np.zeros((0, m))], [np.zeros(0, dtype=np.int64)]
-        union = act.any(axis=0)
-        if union.sum() <= 4:
-            # few hyperplanes (always so for one action): one call for all leaves; rows a leaf does not have
-            # get a NaN right-hand side, so their solutions are dropped
-            if union.any() or not objective.vertices_only:
-                rhs_m = np.where(act, rhs_all, np.nan)
-                Zf, lf = face_candidates(z, lo, hi, W, c0, y_ref, objective, max_changed, rows_all[:, union],
-                                         rhs_m[:, union], grp_all[union], val_all[union], required.all(axis=0))
+        n_f = act.shape[1]
+        # leaves that must change the same features share supports; within such a group, one call over the
+        # union of their hyperplanes (rows a leaf does not have get a NaN right-hand side, so their solutions
+        # are dropped) unless the union makes too many patterns, then one call per exact set of hyperplanes
+        rkeys, rinv = np.unique(required[idx], axis=0, return_inverse=True)
+        for r, rkey in enumerate(rkeys):
+            members = idx[np.flatnonzero(rinv.reshape(-1) == r)]
+            union = act[members].any(axis=0)
+            if not union.any() and objective.vertices_only:
+                continue  # box corners only, enumerated elsewhere
+            n_patterns = sum(len(g.fix_state) for g in canonical_groups(
+                s, faces["group"][union], faces["validity"][union], objective.vertices_only,
+                objective.norm == "l1")[0])
+            if n_patterns * len(members) <= 2000 or len(members) == 1:
+                parts = [(members, union)]
+            else:
+                keys, inv = np.unique(act[members], axis=0, return_inverse=True)
+                parts = [(members[np.flatnonzero(inv.reshape(-1) == k)], key) for k, key in enumerate(keys)]
+            for mem, sel in parts:
+                if not sel.any() and objective.vertices_only:
+                    continue
+                rhs_m = np.where(act[mem][:, sel], faces["rhs"][mem][:, sel], np.nan)
+                Zf, lf = face_candidates(z, lo[mem], hi[mem], faces["W"][mem], faces["c0"][mem], y_ref, objective,
+                                         s, faces["rows"][mem][:, sel], rhs_m, faces["group"][sel],
+                                         faces["validity"][sel], rkey, sizes=(s,))
                 good = np.all(np.isfinite(Zf), axis=1)
                 Zs.append(Zf[good])
-                Ps.append(lf[good])
-            return np.concatenate(Zs), np.concatenate(Ps)
-        # many hyperplanes (several actions): group leaves by which of them they have
-        keys, inverse = np.unique(np.concatenate([act, required], axis=1), axis=0, return_inverse=True)
-        for kidx, key in enumerate(keys):
-            faces = key[:act.shape[1]]
-            if not faces.any() and objective.vertices_only:
-                continue  # box corners only, enumerated elsewhere
-            members = np.flatnonzero(inverse.reshape(-1) == kidx)
-            Zf, lf = face_candidates(z, lo[members], hi[members], W[members], c0[members], y_ref, objective,
-                                     max_changed, rows_all[members][:, faces], rhs_all[members][:, faces],
-                                     grp_all[faces], val_all[faces], key[act.shape[1]:])
-            Zs.append(Zf)
-            Ps.append(members[lf])
+                Ps.append(mem[lf[good]])
         return np.concatenate(Zs), np.concatenate(Ps)
 
     def _admissible(self, Z, P, leaves, z, y_ref, y_fact, objective):
@@ -249,7 +301,16 @@ class LeafIndex:
 
     def predict_in(self, Z: np.ndarray, leaves: np.ndarray) -> np.ndarray:
         """Leaf-function outputs of rows ``Z`` using the given leaves' functions (not ``apply``)."""
-        return np.einsum("nof,nf->no", self.W[leaves], Z) + self.b[leaves]
+        leaves = np.asarray(leaves, dtype=np.int64)
+        out = np.empty((len(Z), self.W.shape[1]))
+        if len(Z) <= 64:
+            return np.einsum("nof,nf->no", self.W[leaves], Z, out=out) + self.b[leaves]
+        order = np.argsort(leaves, kind="stable")
+        cuts = np.flatnonzero(np.diff(leaves[order])) + 1
+        for idx in np.split(order, cuts):  # one matrix product per leaf
+            leaf = leaves[idx[0]]
+            out[idx] = Z[idx] @ self.W[leaf].T + self.b[leaf]
+        return out
 
     # ---------------------------------------------------------------- search
     def search(self, z: np.ndarray, y_fact: np.ndarray, y_ref: np.ndarray, objective: Objective,
@@ -268,7 +329,8 @@ class LeafIndex:
             pos += len(chunk)
             batch *= 2
             res.leaves_searched += len(chunk)
-            Z, P, cost, pv, leaves = self.candidates(z, chunk, y_ref, y_fact, objective, max_changed)
+            Z, P, cost, pv, leaves = self.candidates(z, chunk, y_ref, y_fact, objective, max_changed,
+                                                     keep_best=candidates_per_leaf)
             if enforce is not None and len(Z):
                 Z, ok = enforce(Z, self.lo[leaves[P]], self.hi[leaves[P]])
                 Z, P = Z[ok], P[ok]

@@ -66,7 +66,7 @@ from typing import Sequence
 
 import numpy as np
 
-__all__ = ["Objective", "box_vertex_choices", "supports", "face_candidates", "NORMS"]
+__all__ = ["Objective", "box_vertex_choices", "supports", "face_candidates", "canonical_groups", "NORMS"]
 
 NORMS = ("l1", "l2sq")
 
@@ -192,6 +192,39 @@ class _Group:
     face_sel: np.ndarray  # (P, k) indices into the leaf's list of output faces
     sigma: np.ndarray  # (P, f) sign of each free change (L1 orthant), 0 when not needed
 
+    @property
+    def selector(self) -> np.ndarray:
+        """``(P, f, s)``: one-hot rows picking each pattern's free positions out of the support."""
+        sel = self.__dict__.get("_selector")
+        if sel is None:
+            (P, f), s = self.free_pos.shape, self.fix_state.shape[1]
+            sel = np.zeros((P, f, s))
+            if f:
+                sel[np.repeat(np.arange(P), f), np.tile(np.arange(f), P), self.free_pos.ravel()] = 1.0
+            object.__setattr__(self, "_selector", sel)
+        return sel
+
+
+def canonical_groups(s: int, face_group: Sequence[int], face_validity: Sequence[bool], vertices_only: bool,
+                     l1: bool) -> tuple[tuple["_Group", ...], np.ndarray]:
+    """:func:`_groups` for hyperplanes in any order: ``(groups, perm)``, ``perm[face_sel]`` are row indices.
+
+    The patterns only depend on how many bound and validity rows each output
+    has, not on which output it is, so rows are put in a canonical order
+    (outputs sorted by that signature) before the cached enumeration.
+    """
+    g = np.asarray(face_group, dtype=np.int64).reshape(-1)
+    v = np.asarray(face_validity, dtype=bool).reshape(-1)
+    if not len(g):
+        return _groups(s, (), (), vertices_only, l1), np.zeros(0, dtype=np.int64)
+    outs, inv = np.unique(g, return_inverse=True)
+    n_val = np.bincount(inv, weights=v, minlength=len(outs))
+    n_all = np.bincount(inv, minlength=len(outs))
+    perm = np.lexsort((v, inv, n_val[inv], n_all[inv]))
+    gs = inv[perm]
+    labels = np.cumsum(np.r_[0, gs[1:] != gs[:-1]])
+    return _groups(s, tuple(int(x) for x in labels), tuple(bool(x) for x in v[perm]), vertices_only, l1), perm
+
 
 @lru_cache(maxsize=4096)
 def _groups(s: int, face_outputs: tuple[int, ...], face_validity: tuple[bool, ...], vertices_only: bool,
@@ -274,19 +307,11 @@ def _solve_small(M: np.ndarray, r: np.ndarray, rel_tol: float = 1e-10) -> tuple[
 
 
 # ------------------------------------------------------------------- the engine
-@lru_cache(maxsize=64)
-def _onehot(m: int, s: int) -> np.ndarray:
-    """``(n_sup, s, m)``: position ``i`` of each support of size ``s`` as a one-hot row."""
-    sup = supports(m, s)
-    E = np.zeros((len(sup), s, m))
-    E[np.repeat(np.arange(len(sup)), s), np.tile(np.arange(s), len(sup)), sup.ravel()] = 1.0
-    return E
-
-
 def face_candidates(z: np.ndarray, lo: np.ndarray, hi: np.ndarray, W: np.ndarray, c0: np.ndarray,
                     y_ref: np.ndarray, objective: Objective, max_changed: int, face_rows: np.ndarray,
                     face_rhs: np.ndarray, face_group: Sequence[int], face_validity: Sequence[bool],
-                    required: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+                    required: np.ndarray | None = None, sizes: Sequence[int] | None = None
+                    ) -> tuple[np.ndarray, np.ndarray]:
     """Candidate states from every face except the box corners (those: :func:`box_vertex_choices`).
 
     Vectorised over ``L`` leaves that share the same kind of faces: ``z`` is
@@ -297,7 +322,8 @@ def face_candidates(z: np.ndarray, lo: np.ndarray, hi: np.ndarray, W: np.ndarray
     bounds and, flagged by ``face_validity``, validity thresholds. Rows of the
     same ``face_group`` are parallel (never active together). ``required``
     (m,) marks features that must change (the state lies outside the boxes
-    there); only supports containing them are enumerated. Returns
+    there); only supports containing them are enumerated; ``sizes`` limits
+    the support sizes (default ``1..max_changed``). Returns
     ``(Z, leaf)``: candidate states (n, m), not yet checked against box and
     bounds (the caller does that), and the index of their leaf in ``0..L-1``.
     """
@@ -306,54 +332,75 @@ def face_candidates(z: np.ndarray, lo: np.ndarray, hi: np.ndarray, W: np.ndarray
     Wf = np.asarray(face_rows, dtype=np.float64).reshape(L, -1, m)
     beta = np.asarray(face_rhs, dtype=np.float64).reshape(L, -1)
     lo_d, hi_d = lo - z, hi - z
-    key_out = tuple(int(o) for o in face_group)
-    key_val = tuple(bool(v) for v in face_validity)
+    slack_all = 1e-9 * (hi - lo + 1.0)
     if not objective.vertices_only:
         H = np.empty((L, m, m))
         g = np.empty((L, m))
         for i in range(L):
             H[i], g[i] = objective.quadratic(W[i], c0[i] - y_ref)
     Zs, Ls = [], []
-    for s in range(max(1, len(req)), min(max_changed, m) + 1):
-        sup, E = supports(m, s), _onehot(m, s)  # (n_sup, s), (n_sup, s, m)
+    for s in (range(1, min(max_changed, m) + 1) if sizes is None else sizes):
+        if s < max(1, len(req)) or s > m:
+            continue
+        sup = supports(m, s)  # (n_sup, s)
         if len(req):
-            keep = _membership(m, s)[:, req].all(axis=1)
-            sup, E = sup[keep], E[keep]
+            sup = sup[_membership(m, s)[:, req].all(axis=1)]
             if not len(sup):
                 continue
-        lo_s, hi_s = lo_d[:, sup][:, :, None, :], hi_d[:, sup][:, :, None, :]  # (L, n_sup, 1, s)
-        for grp in _groups(s, key_out, key_val, objective.vertices_only, objective.norm == "l1"):
+        # everything below works in support coordinates (s <= 3 columns instead of m)
+        lo_s, hi_s = lo_d[:, sup], hi_d[:, sup]  # (L, n_sup, s)
+        slack_s = slack_all[:, sup]
+        R = np.moveaxis(Wf[:, :, sup], 1, 2)  # (L, n_sup, F, s): the hyperplanes on the support's columns
+        # a hyperplane can only be active on a support whose box it crosses
+        r_lo = np.minimum(R * lo_s[:, :, None, :], R * hi_s[:, :, None, :]).sum(axis=-1)
+        r_hi = np.maximum(R * lo_s[:, :, None, :], R * hi_s[:, :, None, :]).sum(axis=-1)
+        crosses = (r_lo <= beta[:, None, :]) & (beta[:, None, :] <= r_hi)  # (L, n_sup, F); NaN rows: False
+        groups, perm = canonical_groups(s, face_group, face_validity, objective.vertices_only, objective.norm == "l1")
+        for grp in groups:
             k, f = grp.k, grp.f
-            # fixed coordinates at their box ends, as full-width changes
-            d_fix = np.where(grp.fix_state == 1, lo_s, np.where(grp.fix_state == 2, hi_s, 0.0))  # (L, n_sup, P, s)
-            d_full = np.einsum("lnps,nsm->lnpm", d_fix, E)
-            Efree = E[:, grp.free_pos]  # (n_sup, P, f, m)
+            face_sel = perm[grp.face_sel]  # (P, k) row indices
+            alive = crosses[:, :, face_sel].all(axis=-1) if k else np.ones((L, len(sup), len(grp.fix_state)),
+                                                                                  dtype=bool)
+            lq, nq, pq = np.nonzero(alive)  # only (leaf, support, pattern) triples whose rows can be active
+            if not len(lq):
+                continue
+            sel = grp.selector[pq]  # (Q, f, s) one-hot of the free positions
+            state = grp.fix_state[pq]
+            lo_q, hi_q = lo_s[lq, nq], hi_s[lq, nq]  # (Q, s)
+            d_fix = np.where(state == 1, lo_q, np.where(state == 2, hi_q, 0.0))
             if k:
-                Wsel = Wf[:, grp.face_sel]  # (L, P, k, m)
-                N = np.einsum("lpkm,npfm->lnpkf", Wsel, Efree)
-                r_out = beta[:, grp.face_sel][:, None] - np.einsum("lpkm,lnpm->lnpk", Wsel, d_full)
+                Rk = R[lq, nq][np.arange(len(lq))[:, None], face_sel[pq]]  # (Q, k, s)
+                N = np.einsum("qks,qfs->qkf", Rk, sel)
+                r_out = beta[lq[:, None], face_sel[pq]] - np.einsum("qks,qs->qk", Rk, d_fix)
             if k == f:  # a vertex: the active hyperplanes fix the free coordinates
                 sol, ok = _solve_small(N, r_out)
             else:  # a face: stationary point of the quadratic on its affine hull (KKT system)
-                gfree = sup[:, grp.free_pos]  # (n_sup, P, f) feature ids
-                Hff = H[:, gfree[..., :, None], gfree[..., None, :]]  # (L, n_sup, P, f, f)
-                grad = g[:, gfree] + np.einsum("lnpq,npfq->lnpf", np.einsum("lnpm,lmq->lnpq", d_full, H), Efree)
+                gfree = sup[nq[:, None], grp.free_pos[pq]]  # (Q, f) feature ids
+                Hff = H[lq[:, None, None], gfree[:, :, None], gfree[:, None, :]]  # (Q, f, f)
+                Hfs = H[lq[:, None, None], gfree[:, :, None], sup[nq][:, None, :]]  # (Q, f, s)
+                grad = g[lq[:, None], gfree] + np.einsum("qfs,qs->qf", Hfs, d_fix)
                 if objective.norm == "l1":
-                    grad = grad + objective.distance_weight * grp.sigma / objective.in_scale[gfree]
+                    grad = grad + objective.distance_weight * grp.sigma[pq] / objective.in_scale[gfree]
                 if k:
                     top = np.concatenate([Hff, np.swapaxes(N, -1, -2)], axis=-1)
-                    bot = np.concatenate([N, np.zeros(N.shape[:-1] + (k,))], axis=-1)
+                    bot = np.concatenate([N, np.zeros((len(lq), k, k))], axis=-1)
                     M = np.concatenate([top, bot], axis=-2)
                     rhs = np.concatenate([-grad, r_out], axis=-1)
                 else:
                     M, rhs = Hff, -grad
                 sol, ok = _solve_small(M, rhs)
                 sol = sol[..., :f]
+            # the fixed coordinates sit on the box by construction: only the solved ones can leave it
+            d_s = d_fix + np.einsum("qf,qfs->qs", sol, sel)
+            free = sel.sum(axis=1) > 0  # (Q, s)
+            inside = (d_s >= lo_q - slack_s[lq, nq]) & (d_s <= hi_q + slack_s[lq, nq])
+            ok &= np.all(inside | ~free, axis=-1)
             if not ok.any():
                 continue
-            li, ni, pi = np.nonzero(ok)
-            Zs.append(z + d_full[li, ni, pi] + np.einsum("qf,qfm->qm", sol[li, ni, pi], Efree[ni, pi]))
-            Ls.append(li)
+            Zq = np.repeat(z[None, :], int(ok.sum()), axis=0)
+            Zq[np.arange(len(Zq))[:, None], sup[nq[ok]]] += d_s[ok]
+            Zs.append(Zq)
+            Ls.append(lq[ok])
     if not Zs:
         return np.zeros((0, m)), np.zeros(0, dtype=np.int64)
     return np.concatenate(Zs), np.concatenate(Ls)
