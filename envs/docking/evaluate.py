@@ -67,3 +67,29 @@ def evaluate_controller(controller: Callable[[np.ndarray], np.ndarray], episodes
         "mean_length": float(np.mean([ep.length for ep, _ in runs])),
         "mean_final_distance_m": float(np.mean([m["final_distance_m"] for m in mets])),
     }
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m xaiframe_envs.docking.evaluate``: the shipped agent on seeded held-out starts, as JSON."""
+    import argparse
+    import json
+
+    import torch
+
+    p = argparse.ArgumentParser(description="evaluate the shipped docking agent on seeded starts")
+    p.add_argument("--episodes", type=int, default=100)
+    p.add_argument("--seed", type=int, default=HELD_OUT_SEED)
+    p.add_argument("--agent", default=None, help="agent files (path without suffix); default: the shipped agent")
+    p.add_argument("--no-progress", action="store_true")
+    args = p.parse_args(argv)
+    torch.set_num_threads(1)
+    from ..agent import policy_black_box
+    from .spec import DOCKING_AGENT
+
+    agent = policy_black_box(args.agent or DOCKING_AGENT, DockingEnv(), name="docking PPO")
+    print(json.dumps(evaluate_controller(agent, args.episodes, args.seed, progress=not args.no_progress)))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

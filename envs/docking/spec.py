@@ -10,7 +10,7 @@ from xaiframe.environment import EnvSpec
 from .env import DockingEnv
 from .evaluate import episode_metrics
 
-__all__ = ["DOCKING_SPEC", "DOCKING_AGENT", "DOCKING_OFS", "load_docking_agent"]
+__all__ = ["DOCKING_SPEC", "DOCKING_AGENT", "DOCKING_OFS", "DOCKING_FEATURE_GROUPS", "load_docking_agent"]
 
 DOCKING_AGENT = Path(__file__).resolve().parent.parent / "agents" / "docking"
 
@@ -21,6 +21,12 @@ DOCKING_OFS: dict[int, list[str]] = {
     0: ["x~", "y~", "psi~"],
     2: ["x~", "y~", "psi~", "d_obs", "psi~_obs"],
     4: ["x~", "y~", "psi~", "d_obs", "psi~_obs", "u", "v", "r"],
+}
+
+
+#: compressed features for the operator view (Paper C Table 4)
+DOCKING_FEATURE_GROUPS: dict[str, list[str]] = {
+    "Distance": ["x~", "y~"], "Heading": ["psi~"], "Obstacle": ["d_obs", "psi~_obs"], "Velocity": ["u", "v", "r"],
 }
 
 
@@ -61,7 +67,9 @@ DOCKING_SPEC = EnvSpec(
     train_agent=_train,
     episode_metrics=episode_metrics,
     explainer_defaults={
-        "lmt": {"ofs": DOCKING_OFS, "exclude_features": ["l"]},
+        # Paper C: OFS, no contact flag, at most ~300 leaves (their best had 312); Table 4's operator groups
+        "lmt": {"ofs": DOCKING_OFS, "exclude_features": ["l"], "max_leaves": 300, "n_samples": 100_000,
+                "feature_groups": DOCKING_FEATURE_GROUPS},
         # Paper B §3.2–3.5: k-means-100 summary of 2000 background states; LIME: 5000 samples, 2000 states
         "shap_kernel": {"n_background": 100, "n_background_states": 2000, "use_trajectory_states": True},
         "lime": {"num_samples": 5000, "n_background": 2000, "use_trajectory_states": True},
