@@ -84,6 +84,7 @@ class CompiledTree:
         self.coef = tree.coef
         self.intercept = tree.intercept
         self.constant = ~np.any(tree.coef != 0.0, axis=2)  # (n_nodes, O)
+        self.constant_lists = self.constant.tolist()
         self._paths: dict[int, list[dict[str, Any]]] = {}
 
     def leaf(self, x: Sequence[float]) -> int:

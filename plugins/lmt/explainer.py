@@ -253,38 +253,43 @@ class LMTExplainer(Explainer):
 
     # ----------------------------------------------------------- explain
     def _explain(self, x: np.ndarray) -> AttributionExplanation:
+        # lean on purpose: a handful of small NumPy calls per step (see benchmarks/bench_lmt_explain.py)
         xl = x.tolist()
         if self._joint:
             ct = self._compiled[0]
             leaf = ct.leaf(xl)
             W = ct.coef[leaf]
             b = ct.intercept[leaf]
-            const = ct.constant[leaf]
+            const = ct.constant_lists[leaf]
             leaf_out: Any = leaf
             path: Any = ct.path(leaf)
         else:
             leaves = [ct.leaf(xl) for ct in self._compiled]
             W = np.concatenate([ct.coef[lf] for ct, lf in zip(self._compiled, leaves)])
             b = np.concatenate([ct.intercept[lf] for ct, lf in zip(self._compiled, leaves)])
-            const = np.concatenate([ct.constant[lf] for ct, lf in zip(self._compiled, leaves)])
+            const = [c for ct, lf in zip(self._compiled, leaves) for c in ct.constant_lists[lf]]
             leaf_out = leaves
             path = [ct.path(lf) for ct, lf in zip(self._compiled, leaves)]
         contrib = W * x
-        denom = np.abs(contrib).sum(axis=1)
-        zero = denom <= 0.0
-        if zero.any():
-            I = contrib / np.where(zero, 1.0, denom)[:, None] * ~zero[:, None]
-        else:
+        mag = np.abs(contrib)
+        denom = _add_reduce(mag, 1)
+        if denom.all():
             I = contrib / denom[:, None]
-        comb = np.abs(I).sum(axis=0)
+            comb = _add_reduce(mag / denom[:, None], 0)
+            zero = [False] * len(const)
+        else:
+            nz = denom > 0.0
+            I = contrib / np.where(nz, denom, 1.0)[:, None] * nz[:, None]
+            comb = _add_reduce(np.abs(I), 0)
+            zero = (~nz).tolist()
         extras: dict[str, Any] = {"leaf": leaf_out, "path": path, "coef": W, "intercept": b, "combined": comb,
-                                  "constant_leaf": const.tolist(), "zero_attribution": zero.tolist(),
+                                  "constant_leaf": list(const), "zero_attribution": zero,
                                   "prediction_source": "lmt"}
         if self._groups is not None:
             extras["groups"] = {"names": list(self._groups.names), "attributions": self._groups.apply(I),
                                 "combined": self._groups.apply_combined(comb)}
         return AttributionExplanation(self.name, x, I, b, self.feature_names_, self.output_names_,
-                                      prediction=contrib.sum(axis=1) + b, extras=extras)
+                                      prediction=_add_reduce(contrib, 1) + b, extras=extras)
 
     def explain_arrays(self, X: Any) -> dict[str, np.ndarray]:
         """Vectorised explanation of many states as arrays (leaf, prediction, attributions, combined, ...)."""
@@ -379,6 +384,9 @@ class LMTExplainer(Explainer):
             lines.append("groups: " + ", ".join(f"{g} {v:.3f}" for g, v in zip(ex["groups"]["names"],
                                                                               ex["groups"]["combined"])))
         return "\n".join(lines)
+
+
+_add_reduce = np.add.reduce
 
 
 def _json_roundtrip(v: Any) -> Any:
