@@ -1,7 +1,11 @@
 """Animated GIF of an episode: the operator view redrawn step by step, or the developer view with a moving cursor.
 
-Frames are written with matplotlib's pillow writer one by one (the whole
-animation never sits in memory) with a tqdm progress bar on stderr.
+Frames are rendered on the Agg canvas and written as a GIF by pillow, with a
+tqdm progress bar on stderr. Frames are kept as palette images (one byte per
+pixel, all on the first frame's palette, so the GIF stores only what changed)
+until the file is written. The developer view is drawn
+once and only its cursor lines are redrawn per frame (blitting), so long
+episodes animate quickly.
 """
 from __future__ import annotations
 
@@ -38,7 +42,6 @@ def animate_episode(run: str | Path | RunView, method: str, out: str | Path, *, 
     ``max_frames`` frames); ``fps`` defaults to playing the episode in about
     15 s (5 to 20 frames per second); every frame shows its simulated time.
     """
-    from matplotlib.animation import PillowWriter
     from tqdm.auto import tqdm
 
     if view not in VIEWS:
@@ -58,22 +61,36 @@ def animate_episode(run: str | Path | RunView, method: str, out: str | Path, *, 
     if out.suffix.lower() != ".gif":
         raise ValueError(f"the animation is written as a GIF; give an output path ending in .gif, got {out}")
     out.parent.mkdir(parents=True, exist_ok=True)
+    from PIL import Image
+
     if view == "operator":
         fig = new_figure(10.0, 5.0, dpi)
         axes = None
     else:
         fig = developer_view(rv, rv.methods("attribution"), episode=episode, cursor_step=int(frames[0]), dpi=dpi)
-    writer = PillowWriter(fps=fps)
+        for line in fig.xai_cursors:
+            line.set_animated(True)  # left out of the background, drawn per frame
+        fig.canvas.draw()
+        background = fig.canvas.copy_from_bbox(fig.bbox)
+    images = []
     bar = tqdm(total=len(frames), desc=f"animating {method}", unit="frame", file=sys.stderr, disable=not progress,
                leave=False)
-    with writer.saving(fig, str(out), dpi):
-        for step in frames:
-            if view == "operator":
-                axes = draw_operator_frame(fig, rv, method, episode, int(step), axes)
-            else:
-                for line in fig.xai_cursors:
-                    line.set_xdata([step * rv.control_period_s] * 2)
-            writer.grab_frame()
-            bar.update(1)
+    for step in frames:
+        if view == "operator":
+            axes = draw_operator_frame(fig, rv, method, episode, int(step), axes)
+            fig.canvas.draw()
+        else:
+            fig.canvas.restore_region(background)
+            for line in fig.xai_cursors:
+                line.set_xdata([step * rv.control_period_s] * 2)
+                line.axes.draw_artist(line)
+        rgba = np.asarray(fig.canvas.buffer_rgba())
+        frame = Image.fromarray(rgba[..., :3].copy())
+        # one palette for all frames (taken from the first): pillow then stores only what changed between frames
+        images.append(frame.quantize(colors=255, method=Image.Quantize.MEDIANCUT) if not images
+                      else frame.quantize(palette=images[0], dither=Image.Dither.NONE))
+        bar.update(1)
     bar.close()
+    images[0].save(out, save_all=True, append_images=images[1:], duration=int(round(1000.0 / fps)), loop=0,
+                   optimize=False)
     return out
