@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 
 from xaiframe import (AttributionExplanation, BlackBox, Counterfactual, CounterfactualExplanation, Explainer,
-                      ExplainerTags, FitData)
+                      ExplainerTags)
 from xaiframe.runner import run_explained
 
 matplotlib = pytest.importorskip("matplotlib")

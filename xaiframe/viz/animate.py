@@ -51,7 +51,7 @@ def animate_episode(run: str | Path | RunView, method: str, out: str | Path, *, 
     if max_frames < 1:
         raise ValueError(f"max_frames must be at least 1, got {max_frames}")
     rv = load_run(run)
-    rv._check_method(method, "attribution")
+    rv.check_method(method, "attribution")
     frames = _frame_steps(rv, method, episode, every, max_frames)
     if fps is None:  # the whole episode in about 15 s: a docking episode in real time would take many minutes
         fps = min(20.0, max(5.0, len(frames) / 15.0))

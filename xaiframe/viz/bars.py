@@ -50,7 +50,7 @@ def attribution_bars(run: str | Path | RunView, method: str, step: int | None = 
     rv = load_run(run)
     step = rv.step_index(step, episode)
     row = rv.row(method, episode, step)
-    rv._check_method(method, "attribution")
+    rv.check_method(method, "attribution")
     outputs = rv.action_names if output is None else [output]
     if output is not None and output not in rv.action_names:
         raise ValueError(f"output {output!r} is not an action of this run; actions: {rv.action_names}")

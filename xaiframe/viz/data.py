@@ -131,15 +131,15 @@ class RunView:
         return [m for m in self.records if kind is None or self.kind(m) == kind]
 
     def kind(self, method: str) -> str:
-        self._check_method(method)
+        self.check_method(method)
         return str(self.meta["methods"][method]["kind"])
 
     def is_surrogate(self, method: str) -> bool:
         """True when the method's ``pred.*`` columns are a surrogate's prediction (not the black box's)."""
-        self._check_method(method)
+        self.check_method(method)
         return bool(self.meta["methods"][method].get("tags", {}).get("surrogate", False))
 
-    def _check_method(self, method: str, kind: str | None = None) -> None:
+    def check_method(self, method: str, kind: str | None = None) -> None:
         if method not in self.records:
             failed = {m for m, i in self.meta.get("methods", {}).items() if i.get("fit_error")}
             why = " (it failed to fit)" if method in failed else ""
@@ -164,7 +164,7 @@ class RunView:
 
     def method_rows(self, method: str, episode: int = 0, kind: str | None = None) -> pd.DataFrame:
         """The successful (``ok``) records of ``method`` in ``episode``, ordered by step."""
-        self._check_method(method, kind)
+        self.check_method(method, kind)
         self._check_episode(episode)
         df = self.records[method]
         df = df[(df["episode"] == episode) & (df["ok"].astype(int) == 1)].sort_values("step")

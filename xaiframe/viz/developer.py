@@ -41,7 +41,7 @@ def developer_view(run: str | Path | RunView, methods: Sequence[str] | None = No
     if not methods:
         raise ValueError(f"{rv.path} has no attribution records to draw a developer view from")
     for m in methods:
-        rv._check_method(m, "attribution")
+        rv.check_method(m, "attribution")
     steps, states, actions = rv.episode(episode)
     dt = rv.control_period_s
     outs, feats = rv.action_names, rv.feature_names

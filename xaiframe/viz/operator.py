@@ -97,7 +97,7 @@ def operator_view(run: str | Path | RunView, method: str, step: int | None = Non
                   dpi: float = 100.0) -> Figure:
     """The operator's picture of one step (default: the last) explained by ``method``."""
     rv = load_run(run)
-    rv._check_method(method, "attribution")
+    rv.check_method(method, "attribution")
     step = rv.step_index(step, episode)
     fig = new_figure(10.0, 5.0, dpi)
     draw_operator_frame(fig, rv, method, episode, step)

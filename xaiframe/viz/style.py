@@ -55,11 +55,6 @@ def label_with_unit(name: str, unit: str) -> str:
     return f"{name} [{unit}]" if unit and unit != "-" else name
 
 
-def labels_with_units(names: Sequence[str], units: Sequence[str]) -> list[str]:
-    units = list(units) + [""] * (len(names) - len(units))
-    return [label_with_unit(n, u) for n, u in zip(names, units)]
-
-
 def figure_png(fig: Figure, dpi: float | None = None) -> bytes:
     """The figure as PNG bytes (for the HTML report and ``docs/``)."""
     buf = io.BytesIO()
