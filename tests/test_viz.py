@@ -444,6 +444,7 @@ def test_counterfactual_view_docking_table(dock):
     from xaiframe.viz import counterfactual_view
 
     fig = counterfactual_view(dock, "nudge", 3, dpi=50)
+    _assert_image(fig, 12.0, 5.6)
     row = dock.row("nudge", 0, 3)
     table = fig.axes[1].tables[0]
     cells = table.get_celld()
@@ -465,19 +466,19 @@ def test_counterfactual_view_rejects_attribution_methods(pend):
 
 
 # --------------------------------------------------------------------------- tree path
-def test_tree_path_view_shows_path_and_leaf_function(dock):
+def test_tree_path_view_shows_path_and_leaf_function(run):
     from xaiframe.viz import tree_path_view
 
-    fig = tree_path_view(dock, "tinytree", 6, dpi=50)
-    _assert_image(fig)
-    ex = dock.extras("tinytree", 0, 6)
+    fig = tree_path_view(run, "tinytree", 6, dpi=50)
+    _assert_image(fig, 8.0)
+    ex = run.extras("tinytree", 0, 6)
     texts = [t.get_text() for t in fig.axes[0].texts]
     for p in ex["path"]:
         assert any(f"{p['feature']} ≤ {p['threshold']:.4g}" in t for t in texts)
         side = "yes, left" if p["went_left"] else "no, right"
         assert any(t.startswith(f"{p['feature']} = ") and t.endswith(side) for t in texts)
     assert any(t.startswith(f"leaf {ex['leaf']}") for t in texts)
-    for o, icpt in zip(dock.action_names, ex["intercept"]):
+    for o, icpt in zip(run.action_names, ex["intercept"]):
         assert any(t.startswith(f"{o} = {icpt:.3g}") for t in texts)
 
 
@@ -525,21 +526,21 @@ def test_tree_path_view_needs_a_path(pend):
 
 
 # --------------------------------------------------------------------------- comparison figures
-def test_latency_figure_medians_and_control_period(pend):
+def test_latency_figure_medians_and_control_period(run):
     from xaiframe.viz import latency_figure
 
-    fig = latency_figure(pend, dpi=50)
+    fig = latency_figure(run, dpi=50)
     _assert_image(fig)
     ax = fig.axes[0]
     assert ax.get_xscale() == "log"
-    assert any(np.allclose(ln.get_xdata(), pend.control_period_s) for ln in ax.lines)
+    assert any(np.allclose(ln.get_xdata(), run.control_period_s) for ln in ax.lines)
     from xaiframe.viz.style import POSITIVE
 
     medians = sorted(ln.get_xdata()[0] for ln in ax.lines
                      if matplotlib.colors.to_hex(ln.get_color()) == POSITIVE.lower() and ln.get_linewidth() == 2)
-    want = sorted(float(np.median(pend.records[m]["latency_s"])) for m in pend.methods())
+    want = sorted(float(np.median(run.records[m]["latency_s"])) for m in run.methods())
     assert np.allclose(medians, want)
-    assert sum("p50" in t.get_text() for t in ax.texts) == len(pend.methods())
+    assert sum("p50" in t.get_text() for t in ax.texts) == len(run.methods())
 
 
 def test_smoothness_means_equal_summary(run):
