@@ -287,7 +287,8 @@ class CounterfactualExplainer(Explainer):
                                float(self.constraint_tol), self._box_tol)
 
         res = self.index_.search(z, y, y_ref, objective, evaluate, int(self.num_exp), int(self.max_leaves_searched),
-                                 int(self.max_features_changed), int(self.candidates_per_leaf), enforce=project)
+                                 int(self.max_features_changed), int(self.candidates_per_leaf), enforce=project,
+                                 leaf0=extras["factual_leaf"])
         chosen = res.ranked(int(self.num_exp))
         found = bool(chosen)
         if not found and res.leaf:
@@ -350,7 +351,6 @@ class CounterfactualExplainer(Explainer):
             "validity_rate": s["found"] / n if n else float("nan"),
             "feasibility_rate": s["feasible"] / s["found"] if s["found"] else float("nan"),
             "leaves_searched": s["leaves"] / n if n else float("nan"),
-            "n_explanations": n,
             "tree_leaves": int(self.index_.n_leaves),
         }
 

@@ -23,7 +23,7 @@ from typing import Callable
 import numpy as np
 
 from .ordering import LeafOrder
-from .solver import Objective, box_vertex_choices, canonical_groups, face_candidates
+from .solver import Objective, box_vertex_choices, face_candidates
 
 __all__ = ["LeafIndex", "Evaluation", "SearchResult"]
 
@@ -179,12 +179,14 @@ class LeafIndex:
             P_all, c_all, v_all = (np.concatenate(out[i]) if out[i] else np.zeros(0) for i in (1, 2, 3))
             kth = np.full(L, np.inf)
             if len(P_all):
-                P_all = P_all.astype(np.int64)
                 v_all = v_all.astype(bool)
-                for p in np.unique(P_all[v_all]):
-                    cs = np.sort(c_all[v_all & (P_all == p)])
-                    if len(cs) >= keep_best:
-                        kth[p] = cs[keep_best - 1]
+                Pv, cv = P_all[v_all].astype(np.int64), c_all[v_all]
+                order = np.lexsort((cv, Pv))
+                Pv, cv = Pv[order], cv[order]
+                starts = np.r_[0, np.flatnonzero(Pv[1:] != Pv[:-1]) + 1]
+                rank = np.arange(len(Pv)) - np.repeat(starts, np.diff(np.r_[starts, len(Pv)]))
+                at = rank == keep_best - 1
+                kth[Pv[at]] = cv[at]
             alive &= ~(bound + objective.sparsity_weight * (s + 1) > kth)
             if not alive.any():
                 break
@@ -247,40 +249,24 @@ class LeafIndex:
                 "validity": np.concatenate(validity)}
 
     def _face_candidates(self, z, leaves, idx, faces: dict, y_ref, objective: Objective, s: int):
-        """Face solutions with supports of size ``s`` for leaves ``leaves[idx]``, grouped by their hyperplanes."""
+        """Face solutions with supports of size ``s`` for leaves ``leaves[idx]``."""
         m = len(z)
         lo, hi = self.lo[leaves], self.hi[leaves]
         act = faces["active"]
         required = (z < lo) | (z > hi)
         Zs, Ps = [np.zeros((0, m))], [np.zeros(0, dtype=np.int64)]
-        n_f = act.shape[1]
-        # leaves that must change the same features share supports; within such a group, one call over the
-        # union of their hyperplanes (rows a leaf does not have get a NaN right-hand side, so their solutions
-        # are dropped) unless the union makes too many patterns, then one call per exact set of hyperplanes
-        rkeys, rinv = np.unique(required[idx], axis=0, return_inverse=True)
-        for r, rkey in enumerate(rkeys):
-            members = idx[np.flatnonzero(rinv.reshape(-1) == r)]
-            union = act[members].any(axis=0)
-            if not union.any() and objective.vertices_only:
-                continue  # box corners only, enumerated elsewhere
-            n_patterns = sum(len(g.fix_state) for g in canonical_groups(
-                s, faces["group"][union], faces["validity"][union], objective.vertices_only,
-                objective.norm == "l1")[0])
-            if n_patterns * len(members) <= 2000 or len(members) == 1:
-                parts = [(members, union)]
-            else:
-                keys, inv = np.unique(act[members], axis=0, return_inverse=True)
-                parts = [(members[np.flatnonzero(inv.reshape(-1) == k)], key) for k, key in enumerate(keys)]
-            for mem, sel in parts:
-                if not sel.any() and objective.vertices_only:
-                    continue
-                rhs_m = np.where(act[mem][:, sel], faces["rhs"][mem][:, sel], np.nan)
-                Zf, lf = face_candidates(z, lo[mem], hi[mem], faces["W"][mem], faces["c0"][mem], y_ref, objective,
-                                         s, faces["rows"][mem][:, sel], rhs_m, faces["group"][sel],
-                                         faces["validity"][sel], rkey, sizes=(s,))
-                good = np.all(np.isfinite(Zf), axis=1)
-                Zs.append(Zf[good])
-                Ps.append(mem[lf[good]])
+        # one call for all leaves over the union of their hyperplanes: rows a leaf does not have get a NaN
+        # right-hand side and never count as crossing, so no pattern uses them for that leaf
+        union = act[idx].any(axis=0)
+        if not union.any() and objective.vertices_only:
+            return np.concatenate(Zs), np.concatenate(Ps)
+        rhs_m = np.where(act[idx][:, union], faces["rhs"][idx][:, union], np.nan)
+        Zf, lf = face_candidates(z, lo[idx], hi[idx], faces["W"][idx], faces["c0"][idx], y_ref, objective, s,
+                                 faces["rows"][idx][:, union], rhs_m, faces["group"][union], faces["validity"][union],
+                                 required[idx], sizes=(s,))
+        good = np.all(np.isfinite(Zf), axis=1)
+        Zs.append(Zf[good])
+        Ps.append(idx[lf[good]])
         return np.concatenate(Zs), np.concatenate(Ps)
 
     def _admissible(self, Z, P, leaves, z, y_ref, y_fact, objective):
@@ -317,10 +303,10 @@ class LeafIndex:
                evaluate: Callable[[np.ndarray], Evaluation], num_exp: int, max_leaves: int,
                max_changed: int, candidates_per_leaf: int,
                enforce: Callable[[np.ndarray, np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]] | None = None,
-               ) -> SearchResult:
+               leaf0: int | None = None) -> SearchResult:
         """Algorithm 1: ordered leaves, exact per-leaf solve, black-box confirmation, until ``num_exp`` valid."""
         res = SearchResult()
-        leaf0 = self.leaf_of(z)
+        leaf0 = self.leaf_of(z) if leaf0 is None else int(leaf0)
         order, levels = self.order.order(leaf0, max_leaves)
         level_of = dict(zip(order.tolist(), levels.tolist()))
         pos, batch, n_valid_leaves = 0, FIRST_BATCH, 0

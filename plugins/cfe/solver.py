@@ -215,6 +215,21 @@ def canonical_groups(s: int, face_group: Sequence[int], face_validity: Sequence[
     """
     g = np.asarray(face_group, dtype=np.int64).reshape(-1)
     v = np.asarray(face_validity, dtype=bool).reshape(-1)
+    key = (s, g.tobytes(), v.tobytes(), vertices_only, l1)
+    hit = _CANONICAL.get(key)
+    if hit is not None:
+        return hit
+    if len(_CANONICAL) > 8192:
+        _CANONICAL.clear()
+    _CANONICAL[key] = out = _canonical_groups(s, g, v, vertices_only, l1)
+    return out
+
+
+_CANONICAL: dict = {}
+
+
+def _canonical_groups(s: int, g: np.ndarray, v: np.ndarray, vertices_only: bool,
+                      l1: bool) -> tuple[tuple["_Group", ...], np.ndarray]:
     if not len(g):
         return _groups(s, (), (), vertices_only, l1), np.zeros(0, dtype=np.int64)
     outs, inv = np.unique(g, return_inverse=True)
@@ -321,14 +336,17 @@ def face_candidates(z: np.ndarray, lo: np.ndarray, hi: np.ndarray, W: np.ndarray
     are the linear constraints that can be active besides the box: action
     bounds and, flagged by ``face_validity``, validity thresholds. Rows of the
     same ``face_group`` are parallel (never active together). ``required``
-    (m,) marks features that must change (the state lies outside the boxes
-    there); only supports containing them are enumerated; ``sizes`` limits
+    (L, m) or (m,) marks features that must change (the state lies outside the boxes
+    there), one row per leaf or one for all; only supports containing them
+    are enumerated; ``sizes`` limits
     the support sizes (default ``1..max_changed``). Returns
     ``(Z, leaf)``: candidate states (n, m), not yet checked against box and
     bounds (the caller does that), and the index of their leaf in ``0..L-1``.
     """
     L, m = lo.shape
-    req = np.flatnonzero(required) if required is not None else np.zeros(0, dtype=np.int64)
+    required = np.zeros((L, m), dtype=bool) if required is None else np.broadcast_to(required, (L, m))
+    common = np.flatnonzero(required.all(axis=0))  # features every leaf needs changed
+    n_req = required.sum(axis=1)
     Wf = np.asarray(face_rows, dtype=np.float64).reshape(L, -1, m)
     beta = np.asarray(face_rhs, dtype=np.float64).reshape(L, -1)
     lo_d, hi_d = lo - z, hi - z
@@ -340,13 +358,16 @@ def face_candidates(z: np.ndarray, lo: np.ndarray, hi: np.ndarray, W: np.ndarray
             H[i], g[i] = objective.quadratic(W[i], c0[i] - y_ref)
     Zs, Ls = [], []
     for s in (range(1, min(max_changed, m) + 1) if sizes is None else sizes):
-        if s < max(1, len(req)) or s > m:
+        if s < max(1, int(n_req.min())) or s > m:
             continue
-        sup = supports(m, s)  # (n_sup, s)
-        if len(req):
-            sup = sup[_membership(m, s)[:, req].all(axis=1)]
+        sup, member = supports(m, s), _membership(m, s)  # (n_sup, s), (n_sup, m)
+        if len(common):
+            keep = member[:, common].all(axis=1)
+            sup, member = sup[keep], member[keep]
             if not len(sup):
                 continue
+        # a leaf's supports must contain the features it needs changed
+        sup_ok = (required.astype(np.float64) @ (~member).T.astype(np.float64)) < 0.5  # (L, n_sup)
         # everything below works in support coordinates (s <= 3 columns instead of m)
         lo_s, hi_s = lo_d[:, sup], hi_d[:, sup]  # (L, n_sup, s)
         slack_s = slack_all[:, sup]
@@ -361,6 +382,7 @@ def face_candidates(z: np.ndarray, lo: np.ndarray, hi: np.ndarray, W: np.ndarray
             face_sel = perm[grp.face_sel]  # (P, k) row indices
             alive = crosses[:, :, face_sel].all(axis=-1) if k else np.ones((L, len(sup), len(grp.fix_state)),
                                                                                   dtype=bool)
+            alive &= sup_ok[:, :, None]
             lq, nq, pq = np.nonzero(alive)  # only (leaf, support, pattern) triples whose rows can be active
             if not len(lq):
                 continue

@@ -1,0 +1,150 @@
+"""Counterfactual explanations (``cfe``, Paper E): latency, validity and feasibility against the issue's targets.
+
+Pendulum (the shipped PPO agent; trees of ``--leaves`` leaves, 220 as in the
+thesis) in three set-ups: the tree on engineered features ``(theta,
+theta_dot)`` (feature map ``pendulum_angle``), the tree on ``(x, y,
+theta_dot)`` with the circle constraint enforced, and the same tree with the
+constraint only checked. The states explained are drawn from the agent's own
+trajectories (seeds not used for fitting). A docking-shaped case: a 300-leaf
+tree over 9 features and 5 outputs fitted to the random 9-400-400-5 MLP of
+``bench_lmt_data.py`` (standing in for the docking policy), explaining states
+drawn uniformly in its box.
+
+Figures per set-up: wall-clock latency per ``explain(x)`` with one valid
+counterfactual requested (p50/p95/p99/max over the states, after a warm-up;
+everything included: black-box calls, search, record), the CPU time's p50
+(the machine is shared, see the load average printed), leaves searched,
+validity share (default threshold: 10 % of the action range), feasibility
+share (``x^2 + y^2 = 1`` within 1e-6), and whether every reported
+counterfactual action equals the black box's at the counterfactual state.
+Thesis reference (Paper E Table 1): 0.21 s (pendulum, 220 leaves) and
+0.036 s (docking, 312 leaves) per counterfactual on an i9-9980HK.
+
+    python benchmarks/bench_cfe.py [--states 200] [--leaves 220]
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).parent))
+from bench_lmt_data import random_mlp  # noqa: E402  (sets the single-thread variables)
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+torch.set_num_threads(1)
+
+from xaiframe import BlackBox, BoxDomain, FitData  # noqa: E402
+from xaiframe.plugins import get_environment  # noqa: E402
+from xaiframe.rollout import rollout_states  # noqa: E402
+from xaiframe_cfe import CounterfactualExplainer  # noqa: E402
+
+TARGET_P50_MS, TARGET_P95_MS, TARGET_VALIDITY = 5.0, 20.0, 0.95
+
+
+def run(est: CounterfactualExplainer, black_box: BlackBox, X: np.ndarray, warmup: int = 20) -> dict:
+    for x in X[:warmup]:
+        est.explain(x)
+    wall, cpu, found, feasible, leaves, own, on_circle, moves_tip = [], [], [], [], [], [], [], []
+    for x in X:
+        t0, c0 = time.perf_counter(), time.process_time()
+        ex = est.explain(x)
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+        found.append(ex.found)
+        leaves.append(ex.extras["leaves_searched"])
+        for c in ex.counterfactuals:
+            own.append(np.allclose(c.cf_action, black_box(c.cf_state)[0], rtol=1e-5, atol=1e-6))
+        if ex.found:
+            feasible.append(ex.best.feasible)
+            if black_box.n_features == 3:
+                s = ex.best.cf_state
+                on_circle.append(abs(s[0] ** 2 + s[1] ** 2 - 1.0) <= 1e-6)
+                moves_tip.append(bool(np.any(np.abs(ex.best.delta_state[:2]) > 1e-9)))
+    wall_ms = np.array(wall) * 1e3
+    return {"p50": np.percentile(wall_ms, 50), "p95": np.percentile(wall_ms, 95), "p99": np.percentile(wall_ms, 99),
+            "max": wall_ms.max(), "cpu_p50": np.percentile(np.array(cpu) * 1e3, 50), "validity": np.mean(found),
+            "feasibility": np.mean(feasible) if feasible else float("nan"),
+            "on_circle": np.mean(on_circle) if on_circle else float("nan"), "leaves": np.mean(leaves),
+            "moves_tip": np.mean(moves_tip) if moves_tip else float("nan"),
+            "tip_on_circle": (np.mean(np.array(on_circle)[np.array(moves_tip)]) if any(moves_tip) else float("nan")),
+            "black_box_own": bool(all(own)), "n": len(X), "n_cf": len(own)}
+
+
+def report(name: str, r: dict, n_leaves: int, check_latency: bool = True) -> list[tuple[str, bool]]:
+    print(f"\n{name}  (tree: {n_leaves} leaves)")
+    print(f"  latency per counterfactual: p50 {r['p50']:.2f} ms, p95 {r['p95']:.2f} ms, p99 {r['p99']:.2f} ms, "
+          f"max {r['max']:.2f} ms (CPU p50 {r['cpu_p50']:.2f} ms) over {r['n']} states")
+    print(f"  leaves searched (mean) {r['leaves']:.2f}; valid {100 * r['validity']:.1f} %; "
+          f"feasible (flag) {100 * r['feasibility']:.1f} %"
+          + (f"; on the circle within 1e-6 {100 * r['on_circle']:.1f} %" if np.isfinite(r["on_circle"]) else ""))
+    print(f"  every reported counterfactual action is the black box's own: {r['black_box_own']} ({r['n_cf']} checked)")
+    checks = [(f"{name}: black-box actions", r["black_box_own"])]
+    if check_latency:
+        checks += [(f"{name}: p50 <= {TARGET_P50_MS:g} ms", r["p50"] <= TARGET_P50_MS),
+                   (f"{name}: p95 <= {TARGET_P95_MS:g} ms", r["p95"] <= TARGET_P95_MS)]
+    return checks
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--states", type=int, default=200)
+    ap.add_argument("--leaves", type=int, default=220)
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+    print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores (single-threaded run)")
+    checks: list[tuple[str, bool]] = []
+
+    # ---------------------------------------------------------------- pendulum
+    spec = get_environment("pendulum")
+    env, bb = spec.make_env(), spec.load_agent()
+    fit_traj = rollout_states(env, bb, 5, seed=100_000)
+    pool = rollout_states(env, bb, 10, seed=5_000)
+    X = pool[np.random.default_rng(args.seed).choice(len(pool), args.states, replace=False)]
+    data = FitData(env, fit_traj, "pendulum")
+    setups = [
+        ("pendulum, engineered features (theta, theta_dot)",
+         dict(feature_map="pendulum_angle", check_constraints="pendulum_circle")),
+        ("pendulum, (x, y, theta_dot) + circle constraint enforced", dict(constraints="pendulum_circle")),
+        ("pendulum, (x, y, theta_dot), constraint only checked", dict(check_constraints="pendulum_circle")),
+    ]
+    results = {}
+    for name, params in setups:
+        t0 = time.perf_counter()
+        est = CounterfactualExplainer(max_leaves=args.leaves, random_state=args.seed, **params).fit(bb, data)
+        fit_s = time.perf_counter() - t0
+        r = run(est, bb, X)
+        results[name] = r
+        checks += report(name + f", fit {fit_s:.1f} s", r, est.index_.n_leaves)
+        checks.append((f"{name}: validity >= {100 * TARGET_VALIDITY:g} %", r["validity"] >= TARGET_VALIDITY))
+    eng, con, raw = (results[n] for n, _ in setups)
+    checks.append(("pendulum feasibility 100 % with engineered features", eng["on_circle"] == 1.0))
+    checks.append(("pendulum feasibility 100 % with the constraint", con["on_circle"] == 1.0))
+    print(f"\n  infeasible share without map or constraint: {100 * (1 - raw['on_circle']):.1f} % of the "
+          f"counterfactuals; {100 * raw['moves_tip']:.1f} % of them move the tip (x or y), and of those "
+          f"{100 * (1 - raw['tip_on_circle']):.1f} % are infeasible (thesis: most are infeasible); the rest "
+          "change only theta_dot")
+
+    # ------------------------------------------------------- docking-shaped MLP
+    names, outs = tuple(f"s{i}" for i in range(9)), tuple(f"a{i}" for i in range(5))
+    mlp = BlackBox.from_callable(random_mlp(0), names, outs, name="random 9-400-400-5 MLP")
+    dom = BoxDomain(names, outs, -np.ones(9), np.ones(9), -np.ones(5), np.ones(5))
+    t0 = time.perf_counter()
+    est = CounterfactualExplainer(max_leaves=300, random_state=args.seed).fit(mlp, FitData(dom))
+    fit_s = time.perf_counter() - t0
+    Xm = dom.sample_states(args.states, np.random.default_rng(args.seed + 1))
+    r = run(est, mlp, Xm)
+    checks += report(f"9 -> 5 random MLP, fit {fit_s:.1f} s", r, est.index_.n_leaves)
+
+    print()
+    for what, ok in checks:
+        print(f"{'PASS' if ok else 'FAIL'}  {what}")
+    return 0 if all(ok for _, ok in checks) else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
