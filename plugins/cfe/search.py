@@ -3,14 +3,14 @@
 :class:`LeafIndex` holds what is computed once per tree: the leaf ordering
 (:mod:`.ordering`), every leaf's box (region on its path intersected with the
 input bounds, right branches nudged past their threshold so the box's points
-really reach the leaf), its linear function, and which action bounds can be
-active in it (a leaf whose outputs stay within the action bounds over its
-whole box needs no output faces, the common case) or whether the bounds
+really reach the leaf), its linear function and its range over the box,
+which action bounds can be active in it (a leaf whose outputs stay within
+the bounds over its whole box needs no output faces) or whether the bounds
 exclude it entirely.
 
 :meth:`LeafIndex.search` walks the ordered leaves in growing batches (4, 8,
-16, ...), solves every leaf of a batch exactly (:mod:`.solver`; the box
-corners of all leaves of a batch in one vectorised step), optionally pushes
+16, ...), solves every leaf of a batch exactly (:mod:`.solver`; all leaves of
+a batch together, one vectorised pass per support size), optionally pushes
 the candidates onto user constraints, keeps the best few per leaf and sends
 them to the black box in *one* call. It stops as soon as ``num_exp`` leaves
 gave a valid counterfactual or ``max_leaves`` leaves were searched.

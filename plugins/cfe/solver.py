@@ -26,10 +26,13 @@ KKT system per face and keeping the feasible points finds the global minimum
 -- no iterations, no local minima, no tolerances to tune, and all of it
 vectorised. In the default mode the quadratic is concave (``-||.||^2``), and
 only vertices can be minima, which shortens the list to the box corners plus
-the vertices where an action bound is active; box corners need no solve at
-all. Faces touching ``d_j = 0`` belong to a smaller support and are covered
-there. A generic NLP solver (SLSQP) would take milliseconds per leaf and can
-stop in a local minimum of the non-convex default objective.
+the vertices where an action bound or a validity hyperplane (below) is
+active; box corners need no solve at all. Faces touching ``d_j = 0`` belong
+to a smaller support and are covered there. A generic NLP solver (e.g.
+SLSQP) would iterate per leaf and can stop in a local minimum of the
+non-convex default objective. The one term outside the exact solve is eq.
+4's output sparsity in contrast mode: it is piecewise constant and only
+re-ranks the candidates.
 
 Validity as a constraint. Taken alone, eq. 1 is ill-posed for gentle leaf
 functions: when the distance term outweighs the output term near ``x``,
