@@ -78,6 +78,11 @@ PENDULUM_SPEC = EnvSpec(
     episode_metrics=_pendulum_episode_metrics,
     feature_groups=PENDULUM_GROUPS,
     draw_scene=draw_pendulum,
+    # Counterfactuals are searched on a tree over the engineered, independent
+    # features (theta, theta_dot) so every one is feasible (Paper E §4); the
+    # tip-on-the-circle constraint is still checked and reported.
+    explainer_defaults={"cfe": {"feature_map": "pendulum_angle", "check_constraints": ["pendulum_circle"],
+                                "max_leaves": 220}},
 )
 
 #: specs that are always importable

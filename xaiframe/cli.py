@@ -243,6 +243,10 @@ def _fmt_s(v: float | None) -> str:
     return f"{v:.2f} s"
 
 
+def _fmt_num(v: float | None) -> str:
+    return "-" if v is None or not isinstance(v, (int, float)) or math.isnan(v) else f"{v:.3f}"
+
+
 def format_table(summary: dict[str, Any]) -> str:
     """The comparison table printed by ``xaiframe compare``."""
     head = (f"{'method':<13}{'kind':<15}{'n':>5}{'err':>5}{'mean':>10}{'p50':>10}{'p95':>10}{'p99':>10}"
@@ -259,7 +263,7 @@ def format_table(summary: dict[str, Any]) -> str:
         lines.append(
             f"{name:<13}{m['kind']:<15}{m['n']:>5}{m['errors']:>5}{_fmt_s(lat['mean']):>10}{_fmt_s(lat['p50']):>10}"
             f"{_fmt_s(lat['p95']):>10}{_fmt_s(lat['p99']):>10}{'-' if math.isnan(miss) else f'{miss:.0%}':>7}"
-            f"{sm.get('mean_abs_change', float('nan')):>9.3f}{sm.get('lipschitz_median', float('nan')):>9.3f}"
+            f"{_fmt_num(sm.get('mean_abs_change')):>9}{_fmt_num(sm.get('lipschitz_median')):>9}"
         )
     extra = []
     for name, m in summary["methods"].items():
