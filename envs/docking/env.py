@@ -15,7 +15,9 @@ Action: five policy outputs in [-1, 1] scaled to ``[f1, f2, f3, a1, a2]``
 
 Reward (eq. 3, ``R = R_d + R_psi + R_obs + R_d~``), per step:
 
-* ``R_d = -0.05 min(d, 400)/400``, plus ``+0.1`` while inside the berth tolerances (closeness);
+* ``R_d = -0.01 - 0.05 min(d, 400)/400 + 0.1 exp(-d / 25 m)``, plus ``+0.1`` while inside the
+  berth tolerances (closeness: a time cost, a far-field slope and a near-berth pull, so that
+  hovering off the quay is never better than docking);
 * ``R_psi = -0.05 max(0, 1 - d/100) min(|psi~|/(pi/4), 1)`` (heading, weighted in once within 100 m);
 * ``R_obs = -0.1 exp(-d_obs / 5 m)`` (obstacle proximity);
 * ``R_d~ = 0.05 (min(dd, v_safe) - 2 max(0, dd - v_safe))`` with ``dd = d_prev - d`` the
@@ -24,7 +26,7 @@ Reward (eq. 3, ``R = R_d + R_psi + R_obs + R_d~``), per step:
   penalised, so the agent is neither afraid of the quay nor rams it.
 
 Termination: contact (``-50``), leaving the operating area (``d > 700 m``,
-``-50``) or success (``+20``): holding the berth pose — distance <= 5 m,
+``-50``) or success (``+50``): holding the berth pose — distance <= 5 m,
 ``|psi~|`` <= 5 deg, speed ``sqrt(u^2 + v^2)`` <= 0.2 m/s and ``|r|`` <= 0.01 rad/s —
 for 10 consecutive control periods. Truncation after ``max_steps`` (1000) steps.
 
@@ -56,11 +58,11 @@ SUCCESS_TOLERANCES = {"distance_m": 5.0, "heading_rad": math.radians(5.0), "spee
                       "yaw_rate_radps": 0.01, "hold_steps": 10}
 
 # reward weights (see module docstring)
-W_DIST, D_REF, W_IN = 0.05, 400.0, 0.1
+W_TIME, W_DIST, D_REF, W_NEAR, D_NEAR, W_IN = 0.01, 0.05, 400.0, 0.1, 25.0, 0.1
 W_HEAD, D_HEAD, PSI_REF = 0.05, 100.0, math.pi / 4
 W_OBS, D_OBS = 0.1, 5.0
 W_PROG, V_SAFE0, V_SAFE_SLOPE = 0.05, 0.2, 0.01
-CONTACT_PENALTY, OUT_PENALTY, SUCCESS_BONUS = 50.0, 50.0, 20.0
+CONTACT_PENALTY, OUT_PENALTY, SUCCESS_BONUS = 50.0, 50.0, 50.0
 MAX_DISTANCE = 700.0
 
 # Paper B Table 2 (relative to the berth) and the start clearance
@@ -238,7 +240,8 @@ class DockingEnv(XaiEnv):
         inside = (d <= tol["distance_m"] and abs(o[2]) <= tol["heading_rad"]
                   and u * u + v * v <= tol["speed_mps"] ** 2 and abs(r) <= tol["yaw_rate_radps"])
         self._hold = self._hold + 1 if inside else 0
-        r_d = -W_DIST * min(d, D_REF) / D_REF + (W_IN if inside else 0.0)
+        r_d = (-W_TIME - W_DIST * min(d, D_REF) / D_REF + W_NEAR * math.exp(-d / D_NEAR)
+               + (W_IN if inside else 0.0))
         r_psi = -W_HEAD * max(0.0, 1.0 - d / D_HEAD) * min(abs(o[2]) / PSI_REF, 1.0)
         r_obs = -W_OBS * math.exp(-o[7] / D_OBS)
         gain = d_prev - d
