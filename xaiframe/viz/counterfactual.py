@@ -123,6 +123,6 @@ def counterfactual_view(run: str | Path | RunView, method: str, step: int | None
             if c == 0:
                 cell.set_text_props(ha="left")
     sentence = counterfactual_sentence(feats, rv.feature_units, ds, sspan, acts, rv.action_units, da, aspan)
-    txt.text(0.01, 0.5, _wrap(sentence, 150), fontsize=12, va="center", color="#222222")
+    txt.text(0.01, 0.5, _wrap(sentence, 115), fontsize=12, va="center", color="#222222")
     fig.xai_sentence = sentence
     return fig
