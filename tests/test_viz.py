@@ -621,10 +621,13 @@ def test_report_is_self_contained(dock, tmp_path):
     text = path.read_text()
     srcs = re.findall(r"<img src='([^']*)'", text)
     assert len(srcs) >= 8
+    gifs = 0
     for s in srcs:
-        assert s.startswith("data:image/png;base64,")
+        assert s.startswith(("data:image/png;base64,", "data:image/gif;base64,"))
         with Image.open(io.BytesIO(base64.b64decode(s.split(",", 1)[1]))) as im:
             assert im.size[0] > 0 and im.size[1] > 0
+            gifs += im.format == "GIF" and im.n_frames > 1
+    assert gifs == 1  # the episode's animation
     assert not re.search(r"(src|href)=['\"]https?:", text)
     assert "tinytree" in text and "Decision path" in text and "Counterfactual · nudge" in text
     assert f"seed {dock.meta['seed']}" in text
@@ -635,7 +638,7 @@ def test_cli_report_and_animate(pend_dir, tmp_path, capsys):
 
     run = tmp_path / "copy"
     shutil.copytree(pend_dir, run)
-    assert main(["report", str(run), "--dpi", "30", "--no-progress"]) == 0  # default: RUN_DIR/report.html
+    assert main(["report", str(run), "--dpi", "30", "--no-animation", "--no-progress"]) == 0  # RUN_DIR/report.html
     assert (run / "report.html").stat().st_size > 10_000
     assert main(["animate", str(run), "--method", "tinytree", "--every", "8", "--dpi", "30",
                  "--out", str(tmp_path / "e.gif"), "--no-progress"]) == 0
@@ -666,7 +669,7 @@ def test_interrupted_run_is_reported(pend_dir, tmp_path):
     (run / "run.json").write_text(json.dumps(meta))
     rv = load_run(run)
     assert rv.summary["methods"]["occlusion"]["n"] == len(rv.records["occlusion"])  # summarised from the records
-    assert "interrupted run" in report_html(rv, dpi=20)
+    assert "interrupted run" in report_html(rv, dpi=20, animation=False)
 
 
 def test_report_with_failed_steps_and_failed_fit(tmp_path):
@@ -677,7 +680,7 @@ def test_report_with_failed_steps_and_failed_fit(tmp_path):
     run = tmp_path / "toy"
     run_explained(ToyCartEnv(horizon=22), toy_policy(), {"flaky": FlakyExplainer(), "broken": BrokenFitExplainer()},
                   run, progress=False, log=lambda m: None)
-    html = report_html(run, dpi=30)
+    html = report_html(run, dpi=30, animation=False)
     # step 11 (the middle) failed for 'flaky': the views use the nearest explained step instead
     assert "Operator view · flaky · step 10" in html and "step 11" not in html
     assert "failed: RuntimeError: cannot fit on purpose" in html

@@ -73,7 +73,7 @@ def test_report_loads_and_every_image_decodes(report):
     assert len(data["images"]) == n_img >= 8
     for im in data["images"]:
         assert im["complete"] and im["w"] > 0 and im["h"] > 0, f"image failed to decode: {im}"
-        assert im["src"].startswith("data:image/png;base64,")
+        assert im["src"].startswith(("data:image/png;base64,", "data:image/gif;base64,"))
     # nothing was fetched: every image is embedded, no style sheet or font comes from elsewhere
     assert data["resources"] == []
 

@@ -16,6 +16,7 @@ def configure_report(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", help="HTML file to write (default RUN_DIR/report.html)")
     parser.add_argument("--episode", type=int, default=0, help="episode shown in the episode views (default 0)")
     parser.add_argument("--dpi", type=float, default=100.0, help="resolution of the embedded figures (default 100)")
+    parser.add_argument("--no-animation", action="store_true", help="leave out the embedded GIF of the episode")
     parser.add_argument("--no-progress", action="store_true")
 
 
@@ -24,7 +25,8 @@ def run_report(args: argparse.Namespace) -> int:
 
     try:
         path = write_report(args.run_dir, getattr(args, "out", None), episode=getattr(args, "episode", 0),
-                            dpi=getattr(args, "dpi", 100.0), progress=not getattr(args, "no_progress", False))
+                            dpi=getattr(args, "dpi", 100.0), progress=not getattr(args, "no_progress", False),
+                            animation=not getattr(args, "no_animation", False))
     except (RunFolderError, ValueError) as exc:
         raise UsageError(str(exc)) from None
     print(f"report written to {path}", file=sys.stderr)

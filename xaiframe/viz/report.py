@@ -1,7 +1,7 @@
 """One self-contained HTML file per run: configuration, comparison table and every figure, images embedded.
 
-The page needs no network and no other file: images are PNG data URIs, the
-style sheet is inline and there is no script. Figures that do not apply to
+The page needs no network and no other file: images are PNG (and one GIF
+animation) data URIs, the style sheet is inline and there is no script. Figures that do not apply to
 a run (fidelity without a surrogate, counterfactual views without a
 counterfactual method) are left out with a one-line note saying why.
 """
@@ -11,6 +11,7 @@ import base64
 import html
 import math
 import sys
+import tempfile
 from pathlib import Path
 from typing import Any, Callable
 
@@ -130,7 +131,18 @@ def _comparison_section(rv: RunView) -> str:
               "flip); Lip. median: median ‖Δφ‖ / ‖Δstate‖. Counterfactual methods show their found/valid rates.</p>")
 
 
-def report_html(run: str | Path | RunView, *, episode: int = 0, dpi: float = 100.0, progress: bool = False) -> str:
+def _animation_uri(rv: RunView, method: str, episode: int, dpi: float, max_frames: int) -> str:
+    """The operator view of the episode as an embedded GIF (the explanation moving with the system)."""
+    from .animate import animate_episode
+
+    with tempfile.TemporaryDirectory() as tmp:
+        path = animate_episode(rv, method, Path(tmp) / "episode.gif", episode=episode, max_frames=max_frames,
+                               dpi=min(dpi, 60.0), progress=False)
+        return "data:image/gif;base64," + base64.b64encode(path.read_bytes()).decode("ascii")
+
+
+def report_html(run: str | Path | RunView, *, episode: int = 0, dpi: float = 100.0, progress: bool = False,
+                animation: bool = True, animation_frames: int = 40) -> str:
     """The report page as a string (see :func:`write_report`)."""
     from tqdm.auto import tqdm
 
@@ -140,7 +152,7 @@ def report_html(run: str | Path | RunView, *, episode: int = 0, dpi: float = 100
     if episode not in rv.episodes:
         raise ValueError(f"episode {episode} is not in {rv.path}; episodes: {rv.episodes}")
     steps = rv.episode(episode)[0]
-    jobs: list[tuple[str, str, Callable[[], Figure]]] = [
+    jobs: list[tuple[str, str, Callable[[], Figure | str]]] = [
         ("Latency", "Every explanation's latency per method on a log axis; the dashed line is the control period: "
                     "a method right of it cannot keep up with the system.", lambda: latency_figure(rv, dpi=dpi)),
     ]
@@ -173,6 +185,11 @@ def report_html(run: str | Path | RunView, *, episode: int = 0, dpi: float = 100
                              "The surrogate tree's decisions from the root to this step's leaf, and the leaf's "
                              "linear function per action.", lambda m=m, s=mid: tree_path_view(rv, m, s, episode=episode,
                                                                                                  dpi=dpi)))
+    if animation and attr and len(steps):
+        shown = ([m for m in attr if rv.is_surrogate(m)] or attr)[0]  # the real-time one (LMT) when there is one
+        jobs.append((f"Animation · {shown} · operator view",
+                     f"The operator view of episode {episode}, step by step ({animation_frames} frames at most).",
+                     lambda m=shown: _animation_uri(rv, m, episode, dpi, animation_frames)))
     for m in cf:
         jobs.append((f"Counterfactual · {m}", "The counterfactual state and the black box's action there (second "
                                               "colour, dashed) over the actual ones, with the Δ table and the "
@@ -194,8 +211,11 @@ def report_html(run: str | Path | RunView, *, episode: int = 0, dpi: float = 100
             parts.append(f"<h3 id='fig{k}'>{html.escape(title)}</h3><p class='note'>Not shown: "
                          f"{html.escape(str(exc))}</p>")
             continue
-        uri = _png_uri(fig, dpi)
-        fig.clear()
+        if isinstance(fig, str):  # already an embedded image (the animation)
+            uri = fig
+        else:
+            uri = _png_uri(fig, dpi)
+            fig.clear()
         parts.append(f"<figure><h3 id='fig{k}'>{html.escape(title)}</h3><img src='{uri}' alt='{html.escape(title)}'>"
                      f"<figcaption>{html.escape(caption)}</figcaption></figure>")
     parts.append(_config_section(rv))
@@ -207,13 +227,16 @@ def report_html(run: str | Path | RunView, *, episode: int = 0, dpi: float = 100
 
 
 def write_report(run: str | Path | RunView, out: str | Path | None = None, *, episode: int = 0, dpi: float = 100.0,
-                 progress: bool = True) -> Path:
-    """Write the report (default ``RUN_DIR/report.html``); returns its path."""
+                 progress: bool = True, animation: bool = True) -> Path:
+    """Write the report (default ``RUN_DIR/report.html``); returns its path.
+
+    ``animation`` embeds the episode's operator view as a GIF (a few seconds more to write).
+    """
     rv = load_run(run)
     path = Path(out) if out is not None else rv.path / "report.html"
     if path.suffix.lower() not in (".html", ".htm"):
         raise ValueError(f"the report is an HTML file; give an output path ending in .html, got {path}")
-    text = report_html(rv, episode=episode, dpi=dpi, progress=progress)
+    text = report_html(rv, episode=episode, dpi=dpi, progress=progress, animation=animation)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(path.suffix + ".tmp")
     tmp.write_text(text, encoding="utf-8")
