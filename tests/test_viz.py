@@ -395,6 +395,14 @@ def test_spec_hooks_are_found_through_the_plugin(pend_dir):
     assert rv.draw_scene is scenes.draw_pendulum and rv.groups() == scenes.PENDULUM_GROUPS
 
 
+def test_docking_spec_hooks(dock_dir):
+    from xaiframe.viz import load_run
+    from xaiframe_envs import scenes
+
+    rv = load_run(dock_dir)
+    assert rv.draw_scene is scenes.draw_docking and rv.groups() == scenes.DOCKING_GROUPS
+
+
 def test_pendulum_scene_rod_matches_state(pend):
     from xaiframe.viz import operator_view
 

@@ -7,6 +7,7 @@ from typing import Any
 
 from xaiframe.environment import EnvSpec
 
+from ..scenes import draw_docking
 from .env import DockingEnv
 from .evaluate import episode_metrics
 
@@ -66,6 +67,7 @@ DOCKING_SPEC = EnvSpec(
     agent_description=_agent_description(),
     train_agent=_train,
     episode_metrics=episode_metrics,
+    feature_groups=DOCKING_FEATURE_GROUPS, draw_scene=draw_docking,  # operator views (xaiframe.viz)
     explainer_defaults={
         # Paper C: OFS, no contact flag, at most ~300 leaves (their best had 312); Table 4's operator groups
         "lmt": {"ofs": DOCKING_OFS, "exclude_features": ["l"], "max_leaves": 300, "n_samples": 100_000,
