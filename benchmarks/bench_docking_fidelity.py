@@ -39,13 +39,19 @@ def main() -> None:
     p.add_argument("--tree", help="use this saved tree instead of fitting one")
     p.add_argument("--save-tree", help="save the fitted tree here (JSON)")
     p.add_argument("--json", help="also write the figures to this JSON file")
+    p.add_argument("--agent", help="agent files (path without suffix); default: the shipped agent")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args()
     torch.set_num_threads(1)
     from xaiframe_lmt.explainer import LMTExplainer
 
     env = DockingEnv()
-    agent = DOCKING_SPEC.load_agent()
+    if args.agent:
+        from xaiframe_envs.agent import policy_black_box
+
+        agent = policy_black_box(args.agent, env, name="docking PPO")
+    else:
+        agent = DOCKING_SPEC.load_agent()
     t0 = time.perf_counter()
     traj = rollout_states(env, agent, args.traj_episodes, seed=HELD_OUT_SEED + 100_000)
     params = {**DOCKING_SPEC.explainer_defaults["lmt"], "use_shipped": False, "progress": not args.no_progress}
