@@ -62,3 +62,26 @@ def test_evaluate_controller_counts_outcomes():
     assert ev["timeout_rate"] + ev["contact_rate"] + ev["out_of_area_rate"] == pytest.approx(1.0)
     m = episode_metrics(env, {"success": True, "contact": False, "distance": 2.0}, True, False)
     assert m["success"] and not m["contact"] and not m["timeout"] and m["final_distance_m"] == 2.0
+
+
+def test_spec_is_registered_and_its_explainer_defaults_are_valid():
+    from xaiframe.plugins import get_environment, get_explainer
+    from xaiframe_envs.docking.spec import DOCKING_OFS, DOCKING_SPEC
+    from xaiframe_lmt.ofs import parse_ofs
+
+    spec = get_environment("docking")
+    assert spec is DOCKING_SPEC and spec.gym_id == "xaiframe/Docking-v0"
+    env = spec.make_env()
+    names = env.feature_names
+    # OFS: pose first, obstacle features from depth 2, velocities from depth 4; the contact flag never
+    groups = parse_ofs(DOCKING_OFS, names, excluded=[names.index("l")])
+    assert [d for d, _ in groups] == [0, 2, 4]
+    assert [names[i] for i in groups[0][1]] == ["x~", "y~", "psi~"]
+    assert DOCKING_OFS[0] == ["x~", "y~", "psi~"]
+    assert set(DOCKING_OFS[2]) - set(DOCKING_OFS[0]) == {"d_obs", "psi~_obs"}
+    assert set(DOCKING_OFS[4]) - set(DOCKING_OFS[2]) == {"u", "v", "r"}
+    assert all("l" not in g for g in DOCKING_OFS.values()) and spec.explainer_defaults["lmt"]["exclude_features"] == ["l"]
+    for method, params in spec.explainer_defaults.items():
+        get_explainer(method)(**params)  # the parameters exist (construction only stores them)
+    m = spec.episode_metrics(env, {"success": False, "contact": True}, True, False)
+    assert m["contact"] is True and m["success"] is False
