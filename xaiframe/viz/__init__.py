@@ -4,21 +4,35 @@ Every function reads a run folder (or a :class:`RunView` from
 :func:`load_run`) and returns a :class:`matplotlib.figure.Figure` on the Agg
 canvas (no window is ever opened); ``animate_episode`` and ``write_report``
 write a GIF and a self-contained HTML file.
-"""
-from .animate import animate_episode
-from .bars import attribution_bars
-from .comparison import fidelity_figure, latency_figure, smoothness_figure
-from .counterfactual import counterfactual_sentence, counterfactual_view
-from .data import RunFolderError, RunView, compress_attributions, load_run, normalise_attributions
-from .developer import developer_view
-from .operator import operator_view
-from .report import report_html, write_report
-from .style import figure_png, figure_rgba
-from .tree import tree_path_view
 
-__all__ = [
-    "RunFolderError", "RunView", "load_run", "normalise_attributions", "compress_attributions",
-    "attribution_bars", "developer_view", "operator_view", "counterfactual_view", "counterfactual_sentence",
-    "tree_path_view", "latency_figure", "smoothness_figure", "fidelity_figure", "animate_episode",
-    "write_report", "report_html", "figure_png", "figure_rgba",
-]
+Names are imported on first use, so ``import xaiframe.viz.commands`` (done by
+every CLI start) does not pay for matplotlib.
+"""
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+_WHERE = {
+    "RunFolderError": "data", "RunView": "data", "load_run": "data", "normalise_attributions": "data",
+    "compress_attributions": "data",
+    "attribution_bars": "bars", "developer_view": "developer", "operator_view": "operator",
+    "counterfactual_view": "counterfactual", "counterfactual_sentence": "counterfactual",
+    "tree_path_view": "tree", "latency_figure": "comparison", "smoothness_figure": "comparison",
+    "fidelity_figure": "comparison", "animate_episode": "animate", "write_report": "report",
+    "report_html": "report", "figure_png": "style", "figure_rgba": "style",
+}
+
+__all__ = list(_WHERE)
+
+
+def __getattr__(name: str) -> Any:
+    if name in _WHERE:
+        value = getattr(importlib.import_module(f".{_WHERE[name]}", __name__), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))
