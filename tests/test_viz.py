@@ -448,6 +448,29 @@ def test_counterfactual_view_pendulum_overlay(pend):
     assert "theta_dot had been" in fig.xai_sentence and "torque would have been" in fig.xai_sentence
 
 
+def test_counterfactual_sentence_in_engineered_features(pend_dir, tmp_path):
+    import pandas as pd
+
+    from xaiframe.viz import counterfactual_view, load_run
+
+    run = tmp_path / "eng"
+    shutil.copytree(pend_dir, run)
+    csv = run / "records" / "nudge.csv"
+    df = pd.read_csv(csv, keep_default_na=False)
+
+    def engineered(text):  # as the cfe plugin records a search in (theta, theta_dot)
+        ex = json.loads(text) if text else {}
+        ex.update({"engineered_names": ["theta", "theta_dot"], "engineered_units": ["rad", "rad/s"],
+                   "engineered_factual": [0.5, 1.0], "details": [{"engineered_delta": [-0.25, 0.0]}]})
+        return json.dumps(ex)
+
+    df["extras"] = df["extras"].map(engineered)
+    df.to_csv(csv, index=False)
+    fig = counterfactual_view(load_run(run), "nudge", dpi=30)
+    assert fig.xai_engineered_sentence.startswith("If theta had been 0.25 rad lower, torque would have been")
+    assert "theta_dot" not in fig.xai_engineered_sentence
+
+
 def test_counterfactual_view_docking_table(dock):
     from xaiframe.viz import counterfactual_view
 

@@ -123,6 +123,32 @@ def counterfactual_view(run: str | Path | RunView, method: str, step: int | None
             if c == 0:
                 cell.set_text_props(ha="left")
     sentence = counterfactual_sentence(feats, rv.feature_units, ds, sspan, acts, rv.action_units, da, aspan)
-    txt.text(0.01, 0.5, _wrap(sentence, 115), fontsize=12, va="center", color="#222222")
+    engineered = _engineered_sentence(rv.extras(method, episode, step), acts, rv.action_units, da, aspan)
+    if engineered is None:
+        txt.text(0.01, 0.5, _wrap(sentence, 115), fontsize=12, va="center", color="#222222")
+    else:  # the surrogate searched in engineered features (e.g. the pendulum's angle): say it in those first
+        txt.text(0.01, 0.72, _wrap(engineered, 115), fontsize=12, va="center", color="#222222")
+        txt.text(0.01, 0.18, _wrap("In the black box's features: " + sentence, 140), fontsize=9.5, va="center",
+                 color="#555555")
     fig.xai_sentence = sentence
+    fig.xai_engineered_sentence = engineered
     return fig
+
+
+def _engineered_sentence(extras: dict, action_names: Sequence[str], action_units: Sequence[str], da: np.ndarray,
+                         action_span: np.ndarray) -> str | None:
+    """The sentence in the explainer's engineered features, when its ``extras`` record them.
+
+    Reads ``engineered_names``/``engineered_units`` and the best counterfactual's
+    ``details[0]["engineered_delta"]`` (as the counterfactual plugin records them).
+    """
+    names, details = extras.get("engineered_names"), extras.get("details")
+    if not names or not isinstance(details, list) or not details or not isinstance(details[0], dict):
+        return None
+    delta = details[0].get("engineered_delta")
+    if delta is None or len(delta) != len(names):
+        return None
+    units = list(extras.get("engineered_units") or [""] * len(names))
+    ref = np.abs(np.asarray(extras.get("engineered_factual", np.ones(len(names))), dtype=np.float64))
+    return counterfactual_sentence(names, units, np.asarray(delta, dtype=np.float64), np.maximum(ref, 1.0),
+                                   action_names, action_units, da, action_span)
