@@ -19,7 +19,9 @@ Reward (eq. 3, ``R = R_d + R_psi + R_obs + R_d~``), per step:
   berth tolerances (closeness: a time cost, a far-field slope and a near-berth pull, so that
   hovering off the quay is never better than docking);
 * ``R_psi = -0.05 max(0, 1 - d/100) min(|psi~|/(pi/4), 1)`` (heading, weighted in once within 100 m);
-* ``R_obs = -0.1 exp(-d_obs / 5 m)`` (obstacle proximity);
+* ``R_obs = -0.1 exp(-d_obs / 5 m) - 1.0 max(0, dd_obs - (0.05 + 0.02 d_obs/m) * 1 s)`` (obstacle
+  proximity, and closing in on an obstacle faster than a safe speed that shrinks with the
+  distance; ``dd_obs`` is the clearance lost this step), so the hull does not drift into the quay;
 * ``R_d~ = 0.05 (min(dd, v_safe) - 2 max(0, dd - v_safe))`` with ``dd = d_prev - d`` the
   distance gained this step and ``v_safe = (0.2 + d/100 m) * 1 s``: decreasing the distance is
   rewarded up to a safe approach speed that shrinks near the berth, and approaching faster is
@@ -61,6 +63,7 @@ SUCCESS_TOLERANCES = {"distance_m": 5.0, "heading_rad": math.radians(5.0), "spee
 W_TIME, W_DIST, D_REF, W_NEAR, D_NEAR, W_IN = 0.01, 0.05, 400.0, 0.1, 25.0, 0.1
 W_HEAD, D_HEAD, PSI_REF = 0.05, 100.0, math.pi / 4
 W_OBS, D_OBS = 0.1, 5.0
+W_CLOSE, V_OBS0, V_OBS_SLOPE = 1.0, 0.05, 0.02
 W_PROG, V_SAFE0, V_SAFE_SLOPE = 0.05, 0.2, 0.01
 CONTACT_PENALTY, OUT_PENALTY, SUCCESS_BONUS = 50.0, 50.0, 50.0
 MAX_DISTANCE = 700.0
@@ -229,6 +232,7 @@ class DockingEnv(XaiEnv):
         tau = self.model.tau_si(1e3 * f1, 1e3 * f2, 1e3 * f3, math.radians(a1), math.radians(a2))
         self._tau = tau
         d_prev = self._d
+        d_obs_prev = self._obs_cache[7]
         x, y, p, u, v, r = self.model.step(self._state, tau, self.control_period_s)
         self._state = (x, y, math.remainder(p, _TWO_PI), u, v, r)
         self._steps += 1
@@ -243,7 +247,8 @@ class DockingEnv(XaiEnv):
         r_d = (-W_TIME - W_DIST * min(d, D_REF) / D_REF + W_NEAR * math.exp(-d / D_NEAR)
                + (W_IN if inside else 0.0))
         r_psi = -W_HEAD * max(0.0, 1.0 - d / D_HEAD) * min(abs(o[2]) / PSI_REF, 1.0)
-        r_obs = -W_OBS * math.exp(-o[7] / D_OBS)
+        v_obs = (V_OBS0 + V_OBS_SLOPE * o[7]) * self.control_period_s
+        r_obs = -W_OBS * math.exp(-o[7] / D_OBS) - W_CLOSE * max(0.0, (d_obs_prev - o[7]) - v_obs)
         gain = d_prev - d
         v_safe = (V_SAFE0 + V_SAFE_SLOPE * d) * self.control_period_s
         r_prog = W_PROG * (min(gain, v_safe) - 2.0 * max(0.0, gain - v_safe))

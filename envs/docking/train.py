@@ -14,20 +14,22 @@ Recipe (:data:`HYPERPARAMS`):
   of the shipped agent);
 * 8 environments in one process (``DummyVecEnv``), ``VecNormalize`` on
   observations (clip 10) and rewards; rollouts of 8 x 512 steps, minibatch
-  512, 5 epochs, gamma 0.99, GAE lambda 0.95, learning rate 3e-4, clip 0.2;
+  512, 5 epochs, gamma 0.99, GAE lambda 0.95, clip 0.2, learning rate 3e-4 decaying linearly
+  to 3e-5 over the requested steps (a constant rate made the policy swing between docking
+  boldly and hitting the quay in an earlier run);
 * exploration by generalised state-dependent noise (gSDE, log std -2, resampled every
   16 steps): a 6000 t vessel low-pass filters white action noise, so smooth noise
   explores better, and the deterministic policy then behaves like the stochastic one
   it was trained as (with white Gaussian noise the mean policy crashed in pilots);
 * curriculum on the start distance: starts at most 100 m from the berth at
-  first, growing linearly to the full 400 m by 30 % of the requested steps;
-* the best checkpoint by success rate on 40 validation starts (seeds
+  first, growing linearly to the full 400 m by 25 % of the requested steps;
+* the best checkpoint by success minus contact rate on 50 validation starts (seeds
   :data:`VALIDATION_SEED` onwards, evaluated every ~5 % of training once the
   full start distance is reached) is exported; the shipped figures come
   from 100 further starts (:data:`HELD_OUT_SEED` onwards) never used in training
   or model selection.
 
-Training stops early when it exceeds ``max_wall_minutes`` (80) of wall time, so it fits the
+Training stops early when it exceeds ``max_wall_minutes`` (75) of wall time, so it fits the
 machine budget; one torch thread; deterministic for a given seed on a given machine (apart from
 where the wall budget cuts it).
 """
@@ -60,9 +62,9 @@ __all__ = ["HYPERPARAMS", "DEFAULT_TIMESTEPS", "DEFAULT_SEED", "VALIDATION_SEED"
            "train_docking_agent", "main"]
 
 DEFAULT_SEED = 0
-DEFAULT_TIMESTEPS = 10_000_000
+DEFAULT_TIMESTEPS = 12_000_000
 VALIDATION_SEED = 2_000_000
-N_VALIDATION = 40
+N_VALIDATION = 50
 HYPERPARAMS: dict[str, Any] = {
     "n_envs": 8,
     "n_steps": 512,
@@ -71,6 +73,7 @@ HYPERPARAMS: dict[str, Any] = {
     "gamma": 0.99,
     "gae_lambda": 0.95,
     "learning_rate": 3e-4,
+    "lr_final_fraction": 0.1,
     "clip_range": 0.2,
     "ent_coef": 0.0,
     "vf_coef": 0.5,
@@ -83,8 +86,8 @@ HYPERPARAMS: dict[str, Any] = {
     "sde_sample_freq": 16,
     "log_std_init": -2.0,
     "curriculum_start_m": 100.0,
-    "curriculum_end_fraction": 0.3,
-    "max_wall_minutes": 80.0,
+    "curriculum_end_fraction": 0.25,
+    "max_wall_minutes": 75.0,
 }
 
 
@@ -175,6 +178,12 @@ class _Progress(BaseCallback):
 _SCALE = DockingEnv().scale_action
 
 
+def _linear_lr(hp: dict[str, Any]):
+    """Learning rate decaying linearly from ``learning_rate`` to ``lr_final_fraction`` of it (calms late PPO updates)."""
+    lr0, fin = float(hp["learning_rate"]), float(hp["lr_final_fraction"])
+    return lambda progress_remaining: lr0 * (fin + (1.0 - fin) * progress_remaining)
+
+
 def _make_env(rank: int, seed: int):
     def thunk():
         env = Monitor(DockingEnv(), info_keywords=("is_success", "contact"))
@@ -206,7 +215,7 @@ def train_docking_agent(out_dir: str | Path | None = None, seed: int = DEFAULT_S
     vecnorm = VecNormalize(venv, norm_obs=True, norm_reward=True, clip_obs=hp["clip_obs"], gamma=hp["gamma"])
     model = PPO(
         TanhMeanPolicy, vecnorm, n_steps=hp["n_steps"], batch_size=hp["batch_size"], n_epochs=hp["n_epochs"],
-        gamma=hp["gamma"], gae_lambda=hp["gae_lambda"], learning_rate=hp["learning_rate"],
+        gamma=hp["gamma"], gae_lambda=hp["gae_lambda"], learning_rate=_linear_lr(hp),
         clip_range=hp["clip_range"], ent_coef=hp["ent_coef"], vf_coef=hp["vf_coef"],
         max_grad_norm=hp["max_grad_norm"], use_sde=hp["use_sde"], sde_sample_freq=hp["sde_sample_freq"],
         seed=seed, device="cpu", verbose=0,
