@@ -720,6 +720,32 @@ def test_report_with_failed_steps_and_failed_fit(tmp_path):
     assert 11 * 0.1 not in np.round(line.get_xdata(), 9)  # error rows are not drawn
 
 
+def test_views_read_the_real_plugins_records(tmp_path):
+    """The contract with the LMT and counterfactual plugins: their recorded extras draw as the views expect."""
+    from xaiframe.plugins import explainers, get_explainer
+    from xaiframe.viz import counterfactual_view, load_run, operator_view, tree_path_view
+    from xaiframe_envs.plugin import PENDULUM_SPEC
+
+    missing = {"lmt", "cfe"} - set(explainers())
+    if missing:
+        pytest.skip(f"plugins not installed: {sorted(missing)}")
+    made = {n: get_explainer(n)(**PENDULUM_SPEC.explainer_defaults.get(n, {})) for n in ("lmt", "cfe")}
+    run_explained(PENDULUM_SPEC.make_env(), PENDULUM_SPEC.load_agent(), made, tmp_path / "run", max_steps=6, seed=2,
+                  fit_episodes=1, env_name="pendulum", progress=False, log=lambda m: None)
+    rv = load_run(tmp_path / "run")
+    ex = rv.extras("lmt", 0, 3)
+    fig = tree_path_view(rv, "lmt", 3, dpi=30)
+    texts = [t.get_text() for t in fig.axes[0].texts]
+    assert sum(t.startswith("node ") for t in texts) == len(ex["path"]) > 0
+    assert any(t.startswith(f"leaf {ex['leaf']}") for t in texts)
+    _assert_image(operator_view(rv, "lmt", 3, dpi=30))
+    df = rv.method_rows("cfe")
+    assert (df["found"].astype(float) > 0).any()
+    fig = counterfactual_view(rv, "cfe", dpi=30)  # the first step with a counterfactual
+    assert fig.xai_sentence.startswith("If ")
+    assert [ln for ln in fig.axes[0].lines if ln.get_label() == "counterfactual"]
+
+
 # --------------------------------------------------------------------------- broken run folders
 def _broken(src: Path, tmp: Path, how: str) -> Path:
     dst = tmp / how
