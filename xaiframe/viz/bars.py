@@ -26,7 +26,7 @@ def draw_bars(ax: Any, values: np.ndarray, labels: Sequence[str], title: str = "
     span = (lim[1] - lim[0]) or 1.0
     ax.set_xlim(lim[0] - 0.28 * span, lim[1] + 0.28 * span)
     for yi, x in zip(y, v):
-        if np.isfinite(x):
+        if np.isfinite(x) and x != 0.0:  # exact zeros (features a method ignores) stay unlabelled
             ax.text(x + (0.02 * span if x >= 0 else -0.02 * span), yi, value_fmt.format(x), va="center",
                     ha="left" if x >= 0 else "right", fontsize=fontsize - 1)
     if title:
@@ -48,9 +48,9 @@ def attribution_bars(run: str | Path | RunView, method: str, step: int | None = 
     with its name, its value at that step and its unit.
     """
     rv = load_run(run)
+    rv.check_method(method, "attribution")
     step = rv.step_index(step, episode)
     row = rv.row(method, episode, step)
-    rv.check_method(method, "attribution")
     outputs = rv.action_names if output is None else [output]
     if output is not None and output not in rv.action_names:
         raise ValueError(f"output {output!r} is not an action of this run; actions: {rv.action_names}")
