@@ -60,7 +60,7 @@ def _torque_arc(ax: Any, torque: float, max_torque: float, radius: float, colour
     if frac < 1e-3:
         ax.plot([0], [-radius], marker="o", color=colour, markersize=4)
         return
-    span = math.radians(300.0) * frac
+    span = math.radians(270.0) * frac  # centred below the pivot: the upright rod stays in the gap
     start = -math.pi / 2 - math.copysign(span / 2, torque)
     t = start + np.linspace(0.0, math.copysign(span, torque), 60)
     xs, ys = radius * np.cos(t), radius * np.sin(t)
