@@ -192,6 +192,12 @@ def run_explained(
             w.close()
         traj_writer.close()
 
+    # extras that depend on the explanations made (e.g. a counterfactual explainer's validity) are final now
+    for name, explainer in fitted.items():
+        try:
+            meta["methods"][name]["extras"] = explainer.summary_extras()
+        except Exception as exc:  # noqa: BLE001
+            meta["methods"][name]["extras"] = {"summary_error": _error_text(exc)}
     meta["finished"] = True
     meta["finished_at"] = datetime.now(timezone.utc).isoformat()
     write_json(out / "run.json", meta)

@@ -24,7 +24,6 @@ state, not once per output).
 """
 from __future__ import annotations
 
-import hashlib
 from typing import Any
 
 import numpy as np
@@ -32,6 +31,7 @@ import numpy as np
 from xaiframe.blackbox import BlackBox
 from xaiframe.explainer import Explainer, ExplainerTags, FitData
 from xaiframe.explanation import AttributionExplanation
+from xaiframe.seeding import state_seed
 
 __all__ = ["LimeExplainer"]
 
@@ -41,12 +41,6 @@ _DISCRETIZERS = ("quartile", "decile", "entropy")
 def _is_int(v: Any) -> bool:
     return isinstance(v, (int, np.integer)) and not isinstance(v, (bool, np.bool_))
 
-
-def _state_seed(random_state: int, x: np.ndarray) -> int:
-    """A 32-bit seed from the explainer's seed and the exact bytes of the state."""
-    digest = hashlib.blake2b(np.ascontiguousarray(x, dtype=np.float64).tobytes(), digest_size=8).digest()
-    words = np.frombuffer(digest, dtype=np.uint32)
-    return int(np.random.SeedSequence([int(random_state), *map(int, words)]).generate_state(1)[0])
 
 
 class _SharedNeighbourhood:
@@ -153,7 +147,7 @@ class LimeExplainer(Explainer):
     # -------------------------------------------------------------- explaining
     def _explain(self, x: np.ndarray) -> AttributionExplanation:
         if self.random_state is not None:
-            self._rs.seed(_state_seed(self.random_state, x))
+            self._rs.seed(state_seed(self.random_state, x))
         else:
             self._rs.seed(np.random.SeedSequence().generate_state(1)[0])
         n_out, n_feat = len(self.output_names_), len(self.feature_names_)

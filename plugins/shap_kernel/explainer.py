@@ -27,7 +27,6 @@ parameters, not on call order (``explain`` and ``explain_batch`` agree).
 """
 from __future__ import annotations
 
-import hashlib
 import re
 import warnings
 from typing import Any
@@ -37,6 +36,7 @@ import numpy as np
 from xaiframe.blackbox import BlackBox
 from xaiframe.explainer import Explainer, ExplainerTags, FitData
 from xaiframe.explanation import AttributionExplanation
+from xaiframe.seeding import state_seed
 
 __all__ = ["KernelShapExplainer"]
 
@@ -46,12 +46,6 @@ _NUM_FEATURES = re.compile(r"^num_features\((\d+)\)$")
 def _is_int(v: Any) -> bool:
     return isinstance(v, (int, np.integer)) and not isinstance(v, (bool, np.bool_))
 
-
-def _state_seed(random_state: int, x: np.ndarray) -> int:
-    """A 32-bit seed from the explainer's seed and the exact bytes of the state."""
-    digest = hashlib.blake2b(np.ascontiguousarray(x, dtype=np.float64).tobytes(), digest_size=8).digest()
-    words = np.frombuffer(digest, dtype=np.uint32)
-    return int(np.random.SeedSequence([int(random_state), *map(int, words)]).generate_state(1)[0])
 
 
 class KernelShapExplainer(Explainer):
@@ -139,7 +133,7 @@ class KernelShapExplainer(Explainer):
         saved = np.random.get_state()
         try:
             if self.random_state is not None:
-                np.random.seed(_state_seed(self.random_state, x))
+                np.random.seed(state_seed(self.random_state, x))
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", category=DeprecationWarning)
                 phi = self.explainer_.shap_values(x, nsamples=self.nsamples, l1_reg=self.l1_reg, silent=True)
