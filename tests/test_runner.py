@@ -99,3 +99,17 @@ def test_smoothness_definitions():
     assert s["lipschitz_median"] == pytest.approx(np.sqrt(2) / 2)  # median of 0 and sqrt(2)/1
     # steps across episodes are not compared
     assert np.isnan(smoothness(np.array([0, 1]), states[:2], attr[:2])["mean_abs_change"])
+
+
+def test_comparison_is_reproducible_from_its_seed(tmp_path):
+    """compare() seeds every explainer that takes random_state from the run's seed."""
+    from xaiframe.runner import compare
+
+    runs = []
+    for i, seed in enumerate((7, 7, 8)):
+        _, run_dir = compare("pendulum", ["lime"], params={"lime": {"num_samples": 300}}, max_steps=3, seed=seed,
+                             out_dir=tmp_path / str(i), fit_episodes=1, progress=False, log=lambda m: None)
+        rec = read_run(run_dir)[2]["lime"]
+        runs.append(rec[[c for c in rec.columns if c.startswith("attr.")]].to_numpy())
+    assert np.array_equal(runs[0], runs[1])
+    assert not np.array_equal(runs[0], runs[2])

@@ -383,6 +383,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     parser = _Parser(prog="xaiframe", description=__doc__.splitlines()[0])
     parser.add_argument("--debug", action="store_true", help="show tracebacks")
+    parser.add_argument("--threads", type=_positive_int, default=1,
+                        help="torch intra-op threads for the agent (default 1: small policy networks explained "
+                             "step by step run fastest, and steadiest, on one thread)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
 
     p = sub.add_parser("plugins", help="list loaded plugins (explainers and environments)")
@@ -469,6 +472,15 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _set_threads(n: int) -> None:
+    """Pin torch's intra-op threads; with 2 threads on a loaded 2-core machine a 2x64 policy ran 30x slower."""
+    try:
+        import torch
+    except ImportError:  # pragma: no cover - torch is a dependency, but the core does not need it
+        return
+    torch.set_num_threads(n)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     debug = "--debug" in argv or os.environ.get("XAIFRAME_DEBUG")
@@ -478,6 +490,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if not getattr(args, "func", None):
             parser.print_help()
             return 2
+        _set_threads(args.threads)
         return int(args.func(args) or 0)
     except UsageError as exc:
         if debug:

@@ -223,7 +223,9 @@ def compare(
 
     ``explainers`` are plugin names (default: every installed explainer);
     ``params[name]`` are constructor keyword arguments, applied over the
-    environment's own defaults for that explainer. Returns ``(summary, run_dir)``.
+    environment's own defaults for that explainer; explainers that take a
+    ``random_state`` get ``seed`` unless one is given, so the whole comparison
+    is reproducible from ``seed``. Returns ``(summary, run_dir)``.
     """
     from .plugins import explainers as installed, get_environment, get_explainer
 
@@ -239,6 +241,8 @@ def compare(
     instances: dict[str, Explainer] = {}
     for n, cls in classes.items():
         kwargs = {**spec.explainer_defaults.get(n, {}), **params.get(n, {})}
+        if "random_state" in cls._param_names():
+            kwargs.setdefault("random_state", seed)  # a comparison is reproducible from its one seed
         try:
             instances[n] = cls(**kwargs)
         except TypeError as exc:
