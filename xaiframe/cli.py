@@ -17,7 +17,7 @@ import numpy as np
 
 from .cli_errors import UsageError
 
-__all__ = ["main", "build_parser"]
+__all__ = ["main", "build_parser", "positive_int"]
 
 
 # --------------------------------------------------------------------- parsing helpers
@@ -26,7 +26,8 @@ class _Parser(argparse.ArgumentParser):
         raise UsageError(f"{self.prog}: {message}")
 
 
-def _positive_int(text: str) -> int:
+def positive_int(text: str) -> int:
+    """argparse type for counts; plugin commands use it too."""
     try:
         v = int(text)
     except ValueError:
@@ -383,7 +384,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     parser = _Parser(prog="xaiframe", description=__doc__.splitlines()[0])
     parser.add_argument("--debug", action="store_true", help="show tracebacks")
-    parser.add_argument("--threads", type=_positive_int, default=1,
+    parser.add_argument("--threads", type=positive_int, default=1,
                         help="torch intra-op threads for the agent (default 1: small policy networks explained "
                              "step by step run fastest, and steadiest, on one thread)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
@@ -398,7 +399,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("evaluate-agent", help="run the shipped agent (or a surrogate) on seeded episodes")
     p.add_argument("--env", default="pendulum")
-    p.add_argument("--episodes", type=_positive_int, default=20)
+    p.add_argument("--episodes", type=positive_int, default=20)
     p.add_argument("--seed", type=_int, default=1000, help="first episode seed (default 1000, not used in training)")
     p.add_argument("--driver", default="agent", help="'agent' or a surrogate explainer name, e.g. lmt")
     p.add_argument("--tree", help="saved tree for --driver lmt")
@@ -409,7 +410,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("train-agent", help="train the environment's PPO agent from a fixed seed")
     p.add_argument("--env", default="pendulum")
     p.add_argument("--seed", type=_int, default=0)
-    p.add_argument("--timesteps", type=_positive_int, default=None, help="default: the recipe's own")
+    p.add_argument("--timesteps", type=positive_int, default=None, help="default: the recipe's own")
     p.add_argument("--out", help="folder for the weights (default: the package's agents/ folder)")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_train_agent)
@@ -417,8 +418,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("compare", help="explain an episode with several explainers and compare them")
     p.add_argument("--env", default="pendulum")
     p.add_argument("--explainers", type=_names, help="comma-separated (default: all installed)")
-    p.add_argument("--episodes", type=_positive_int, default=1)
-    p.add_argument("--steps", type=_positive_int, default=None, help="at most this many steps per episode")
+    p.add_argument("--episodes", type=positive_int, default=1)
+    p.add_argument("--steps", type=positive_int, default=None, help="at most this many steps per episode")
     p.add_argument("--seed", type=_int, default=0)
     p.add_argument("--out", help="run folder (default runs/ENV-TIMESTAMP)")
     p.add_argument("--set", action="append", metavar="METHOD.PARAM=VALUE", help="explainer parameter (repeatable)")

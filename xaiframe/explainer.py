@@ -59,6 +59,16 @@ class FitData:
     #: the environment's name when known, for messages and defaults
     env_name: str | None = None
 
+    def sample_background(self, n: int, rng: np.random.Generator, include_trajectories: bool = False) -> np.ndarray:
+        """``n`` states from ``domain.sample_states``, plus the trajectory states if asked; finite-checked."""
+        states = np.asarray(self.domain.sample_states(n, rng), dtype=np.float64)
+        if include_trajectories and self.trajectory_states is not None:
+            traj = np.asarray(self.trajectory_states, dtype=np.float64).reshape(-1, states.shape[1])
+            states = np.concatenate([states, traj])
+        if not np.all(np.isfinite(states)):
+            raise ValueError("background states contain NaN or inf")
+        return states
+
 
 class Explainer:
     """Base class for explainers; subclasses set ``name``/``tags`` and implement ``_fit``/``_explain``."""

@@ -126,12 +126,7 @@ class LimeExplainer(Explainer):
         from lime.lime_tabular import LimeTabularExplainer
 
         rng = np.random.default_rng(self.random_state)
-        states = np.asarray(data.domain.sample_states(self.n_background, rng), dtype=np.float64)
-        if self.use_trajectory_states and data.trajectory_states is not None:
-            traj = np.asarray(data.trajectory_states, dtype=np.float64).reshape(-1, black_box.n_features)
-            states = np.concatenate([states, traj])
-        if not np.all(np.isfinite(states)):
-            raise ValueError("background states contain NaN or inf")
+        states = data.sample_background(self.n_background, rng, include_trajectories=self.use_trajectory_states)
         self.background_ = states
         # one RandomState shared by LIME's sampler, discretizer and base; reseeded per explanation
         self._rs = np.random.RandomState(0)

@@ -19,6 +19,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
+from xaiframe.cli import positive_int
 from xaiframe.cli_errors import UsageError
 
 __all__ = ["HELP", "configure", "run", "build_tree"]
@@ -26,29 +27,20 @@ __all__ = ["HELP", "configure", "run", "build_tree"]
 HELP = "build a linear model tree of an environment's agent, print its fidelity and save it (JSON)"
 
 
-def _pos_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {v}")
-    return v
-
 
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--env", default="pendulum", help="environment name (default pendulum)")
-    parser.add_argument("--leaves", type=_pos_int, help="maximum number of leaves N")
-    parser.add_argument("--min-samples", type=_pos_int, help="minimum samples per leaf M")
-    parser.add_argument("--samples", type=_pos_int, help="random states sampled for training")
+    parser.add_argument("--leaves", type=positive_int, help="maximum number of leaves N")
+    parser.add_argument("--min-samples", type=positive_int, help="minimum samples per leaf M")
+    parser.add_argument("--samples", type=positive_int, help="random states sampled for training")
     parser.add_argument("--ofs", help="ordered feature splitting, e.g. '0:x,y;2:theta_dot' (group from that depth on)")
     parser.add_argument("--exclude", help="comma-separated features never used")
-    parser.add_argument("--iterations", type=_pos_int, help="iterative building rounds (Paper C Algorithm 2)")
-    parser.add_argument("--seeds", type=_pos_int, help="randomised trees to build; the best on validation is kept")
+    parser.add_argument("--iterations", type=positive_int, help="iterative building rounds (Paper C Algorithm 2)")
+    parser.add_argument("--seeds", type=positive_int, help="randomised trees to build; the best on validation is kept")
     parser.add_argument("--jobs", type=int, default=1, help="parallel jobs for --seeds (joblib; default 1)")
     parser.add_argument("--separate", action="store_true", help="one tree per output (sep. H-LMT)")
     parser.add_argument("--seed", type=int, default=0, help="random state (default 0)")
-    parser.add_argument("--episodes", type=_pos_int, default=20, help="agent episodes for trajectory states (default 20)")
+    parser.add_argument("--episodes", type=positive_int, default=20, help="agent episodes for trajectory states (default 20)")
     parser.add_argument("--out", help="where to save the tree (JSON); default: do not save")
     parser.add_argument("--rules", action="store_true", help="also print the tree's rules")
     parser.add_argument("--no-progress", action="store_true")

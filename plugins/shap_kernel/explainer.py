@@ -111,12 +111,7 @@ class KernelShapExplainer(Explainer):
         import shap
 
         rng = np.random.default_rng(self.random_state)
-        states = np.asarray(data.domain.sample_states(self.n_background_states, rng), dtype=np.float64)
-        if self.use_trajectory_states and data.trajectory_states is not None:
-            traj = np.asarray(data.trajectory_states, dtype=np.float64).reshape(-1, black_box.n_features)
-            states = np.concatenate([states, traj])
-        if not np.all(np.isfinite(states)):
-            raise ValueError("background states contain NaN or inf")
+        states = data.sample_background(self.n_background_states, rng, include_trajectories=self.use_trajectory_states)
         self.background_states_ = states
         self.background_ = shap.kmeans(states, int(self.n_background))
         self.explainer_ = shap.KernelExplainer(black_box, self.background_, link="identity")
