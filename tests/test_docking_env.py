@@ -73,7 +73,7 @@ def test_obstacle_distance_and_bearing_by_hand():
     env.reset(seed=0, options={"state": [0, 0, math.pi / 2, 0, 0, 0]})
     x = env.current_state()
     assert x[8] == pytest.approx(-math.pi / 2, abs=0.15)
-    assert x[7] == pytest.approx(HL + 25.0 - HB, abs=1e-6)  # starboard... port side faces it now
+    assert x[7] == pytest.approx(HL + 25.0 - HB, abs=1e-6)  # now the port side faces it
 
 
 def test_contact_is_detected_and_ends_the_episode_with_a_penalty():
