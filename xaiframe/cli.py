@@ -176,7 +176,7 @@ def _driver_black_box(spec, env, agent, driver: str, tree: str | None, seed: int
     if not explainer.tags.surrogate or not hasattr(explainer, "surrogate_black_box"):
         raise UsageError(f"--driver {driver}: that explainer has no surrogate model that could drive the system")
     print(f"fitting {driver} to drive the system ...", file=sys.stderr)
-    traj = None if tree else rollout_states(env, agent, 5, seed=seed + 100_000)
+    traj = None if tree else rollout_states(env, agent, spec.fit_episodes, seed=seed + 100_000)
     explainer.fit(agent, FitData(domain=env, trajectory_states=traj, env_name=spec.name))
     return explainer.surrogate_black_box()
 
@@ -301,7 +301,8 @@ def cmd_compare(args: argparse.Namespace) -> int:
         print(f"warning: {e}", file=sys.stderr)
     try:
         summary, run_dir = compare(spec.name, names, params=sets, episodes=args.episodes, max_steps=args.steps,
-                                   seed=args.seed, out_dir=out, progress=not args.no_progress)
+                                   seed=args.seed, out_dir=out, fit_episodes=args.fit_episodes,
+                                   progress=not args.no_progress)
     except (TypeError, ValueError) as exc:
         raise UsageError(str(exc)) from None
     print(format_table(summary))
@@ -347,7 +348,7 @@ def cmd_explain(args: argparse.Namespace) -> int:
     _apply_tree(sets, args.tree, [args.method])
     explainer = _make_explainer(spec, args.method, sets.get(args.method, {}))
     print(f"fitting {args.method} ...", file=sys.stderr)
-    traj_states = rollout_states(env, agent, 5, seed=args.seed + 100_000)
+    traj_states = rollout_states(env, agent, spec.fit_episodes, seed=args.seed + 100_000)
     try:
         explainer.fit(agent, FitData(domain=env, trajectory_states=traj_states, env_name=spec.name))
         expl = explainer.explain(x)
@@ -424,6 +425,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="run folder (default runs/ENV-TIMESTAMP)")
     p.add_argument("--set", action="append", metavar="METHOD.PARAM=VALUE", help="explainer parameter (repeatable)")
     p.add_argument("--tree", help="saved tree for the surrogate explainers (lmt, cfe)")
+    p.add_argument("--fit-episodes", type=positive_int, default=None,
+                   help="agent episodes mixed into the explainers' fitting data (default: the environment's)")
     p.add_argument("--report", action="store_true", help="also write report.html into the run folder")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_compare)

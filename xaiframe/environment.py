@@ -130,6 +130,8 @@ class EnvSpec:
     train_agent: Callable[..., dict] | None = None
     #: optional extra keys for evaluate-agent, ``episode_info(env, info, terminated, truncated) -> dict``
     episode_metrics: Callable[..., dict] | None = None
+    #: agent episodes whose states are mixed into explainers' fitting data (Paper D §5.2)
+    fit_episodes: int = 5
     #: compressed features for the operator view: group name -> feature names (SPEC §3, Table 4)
     feature_groups: dict[str, list[str]] = field(default_factory=dict)
     #: optional scene drawing for operator views:

@@ -215,7 +215,7 @@ def compare(
     max_steps: int | None = None,
     seed: int = 0,
     out_dir: str | Path | None = None,
-    fit_episodes: int = 5,
+    fit_episodes: int | None = None,
     progress: bool = True,
     log=None,
 ) -> tuple[dict[str, Any], Path]:
@@ -225,7 +225,8 @@ def compare(
     ``params[name]`` are constructor keyword arguments, applied over the
     environment's own defaults for that explainer; explainers that take a
     ``random_state`` get ``seed`` unless one is given, so the whole comparison
-    is reproducible from ``seed``. Returns ``(summary, run_dir)``.
+    is reproducible from ``seed``. ``fit_episodes`` defaults to the
+    environment's own (``EnvSpec.fit_episodes``). Returns ``(summary, run_dir)``.
     """
     from .plugins import explainers as installed, get_environment, get_explainer
 
@@ -251,6 +252,7 @@ def compare(
     black_box = spec.load_agent()
     run_dir = Path(out_dir) if out_dir is not None else default_out_dir(spec.name)
     summary = run_explained(environment, black_box, instances, run_dir, episodes=episodes, max_steps=max_steps,
-                            seed=seed, fit_episodes=fit_episodes, env_name=spec.name,
+                            seed=seed, fit_episodes=spec.fit_episodes if fit_episodes is None else fit_episodes,
+                            env_name=spec.name,
                             agent_name=spec.agent_description or black_box.name, progress=progress, log=log)
     return summary, run_dir

@@ -68,6 +68,8 @@ DOCKING_SPEC = EnvSpec(
     train_agent=_train,
     episode_metrics=episode_metrics,
     feature_groups=DOCKING_FEATURE_GROUPS, draw_scene=draw_docking,  # operator views (xaiframe.viz)
+    # ~20 % of the LMT's fitting data from the agent's own trajectories (Paper D §5.2): 60 episodes of ~400 steps
+    fit_episodes=60,
     explainer_defaults={
         # Paper C: OFS, no contact flag, at most ~300 leaves (their best had 312); Table 4's operator groups
         "lmt": {"ofs": DOCKING_OFS, "exclude_features": ["l"], "max_leaves": 300, "n_samples": 100_000,
