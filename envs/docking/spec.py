@@ -10,6 +10,7 @@ from xaiframe.environment import EnvSpec
 from ..scenes import draw_docking
 from .env import DockingEnv
 from .evaluate import episode_metrics
+from .feasibility import OBSTACLE_CONSISTENCY
 
 __all__ = ["DOCKING_SPEC", "DOCKING_AGENT", "DOCKING_OFS", "DOCKING_FEATURE_GROUPS", "load_docking_agent"]
 
@@ -77,5 +78,7 @@ DOCKING_SPEC = EnvSpec(
         # Paper B §3.2–3.5: k-means-100 summary of 2000 background states; LIME: 5000 samples, 2000 states
         "shap_kernel": {"n_background": 100, "n_background_states": 2000, "use_trajectory_states": True},
         "lime": {"num_samples": 5000, "n_background": 2000, "use_trajectory_states": True},
+        # d_obs follows from the pose: flag counterfactuals whose obstacle distance the harbour contradicts
+        "cfe": {"check_constraints": [OBSTACLE_CONSISTENCY]},
     },
 )
