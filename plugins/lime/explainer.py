@@ -32,15 +32,11 @@ from xaiframe.blackbox import BlackBox
 from xaiframe.explainer import Explainer, ExplainerTags, FitData
 from xaiframe.explanation import AttributionExplanation
 from xaiframe.seeding import state_seed
+from xaiframe.validation import check_random_state, is_int
 
 __all__ = ["LimeExplainer"]
 
 _DISCRETIZERS = ("quartile", "decile", "entropy")
-
-
-def _is_int(v: Any) -> bool:
-    return isinstance(v, (int, np.integer)) and not isinstance(v, (bool, np.bool_))
-
 
 
 class _SharedNeighbourhood:
@@ -104,9 +100,9 @@ class LimeExplainer(Explainer):
 
     # ------------------------------------------------------------ validation
     def _validate_params(self) -> None:
-        if not _is_int(self.num_samples) or self.num_samples < 2:
+        if not is_int(self.num_samples) or self.num_samples < 2:
             raise ValueError(f"num_samples must be an int >= 2, got {self.num_samples!r}")
-        if not _is_int(self.n_background) or self.n_background < 2:
+        if not is_int(self.n_background) or self.n_background < 2:
             raise ValueError(f"n_background must be an int >= 2, got {self.n_background!r}")
         for pname in ("use_trajectory_states", "discretize_continuous", "sample_around_instance"):
             v = getattr(self, pname)
@@ -118,8 +114,7 @@ class LimeExplainer(Explainer):
             raise ValueError(f"kernel_width must be None or a positive number, got {kw!r}")
         if self.discretizer not in _DISCRETIZERS:
             raise ValueError(f"discretizer must be one of {_DISCRETIZERS}, got {self.discretizer!r}")
-        if self.random_state is not None and (not _is_int(self.random_state) or self.random_state < 0):
-            raise ValueError(f"random_state must be None or a non-negative int, got {self.random_state!r}")
+        check_random_state(self.random_state)
 
     # ---------------------------------------------------------------- fitting
     def _fit(self, black_box: BlackBox, data: FitData) -> None:

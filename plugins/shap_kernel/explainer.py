@@ -37,15 +37,11 @@ from xaiframe.blackbox import BlackBox
 from xaiframe.explainer import Explainer, ExplainerTags, FitData
 from xaiframe.explanation import AttributionExplanation
 from xaiframe.seeding import state_seed
+from xaiframe.validation import check_random_state, is_int
 
 __all__ = ["KernelShapExplainer"]
 
 _NUM_FEATURES = re.compile(r"^num_features\((\d+)\)$")
-
-
-def _is_int(v: Any) -> bool:
-    return isinstance(v, (int, np.integer)) and not isinstance(v, (bool, np.bool_))
-
 
 
 class KernelShapExplainer(Explainer):
@@ -85,16 +81,16 @@ class KernelShapExplainer(Explainer):
 
     # ------------------------------------------------------------ validation
     def _validate_params(self) -> None:
-        if not _is_int(self.n_background) or self.n_background < 1:
+        if not is_int(self.n_background) or self.n_background < 1:
             raise ValueError(f"n_background must be a positive int (k of shap.kmeans), got {self.n_background!r}")
-        if not _is_int(self.n_background_states) or self.n_background_states < 1:
+        if not is_int(self.n_background_states) or self.n_background_states < 1:
             raise ValueError(f"n_background_states must be a positive int, got {self.n_background_states!r}")
         if self.n_background > self.n_background_states:
             raise ValueError(f"n_background={self.n_background} must not exceed "
                              f"n_background_states={self.n_background_states} (k-means needs k <= n)")
         if not isinstance(self.use_trajectory_states, (bool, np.bool_)):
             raise ValueError(f"use_trajectory_states must be a bool, got {self.use_trajectory_states!r}")
-        if not (self.nsamples == "auto" or (_is_int(self.nsamples) and self.nsamples >= 1)):
+        if not (self.nsamples == "auto" or (is_int(self.nsamples) and self.nsamples >= 1)):
             raise ValueError(f"nsamples must be 'auto' or a positive int, got {self.nsamples!r}")
         l1 = self.l1_reg
         ok = (l1 is False or (isinstance(l1, str) and (l1 in ("aic", "bic") or _NUM_FEATURES.match(l1)))
@@ -103,8 +99,7 @@ class KernelShapExplainer(Explainer):
         if not ok:
             raise ValueError(f"l1_reg must be False, 0, 'aic', 'bic', 'num_features(k)' or a non-negative "
                              f"float, got {l1!r}")
-        if self.random_state is not None and (not _is_int(self.random_state) or self.random_state < 0):
-            raise ValueError(f"random_state must be None or a non-negative int, got {self.random_state!r}")
+        check_random_state(self.random_state)
 
     # ---------------------------------------------------------------- fitting
     def _fit(self, black_box: BlackBox, data: FitData) -> None:
