@@ -193,3 +193,29 @@ def test_shipped_pendulum_tree_matches_the_shipped_agent():
     e = LMTExplainer().fit(spec.load_agent(), FitData(env, None, env_name="pendulum"))
     assert e.source_ == "shipped", "the shipped pendulum tree is stale (agent fingerprint or defaults changed)"
     assert e.fidelity_["outputs"]["torque"]["mae_pct"] < 2.0
+
+
+def test_predictions_are_clipped_to_the_action_range_and_flagged(bb, data):
+    narrow = BoxDomain(FEATURES, ("y", "k"), [-1.0] * 3, [1.0] * 3, [-3.0, 0.0], [2.0, 5.0])
+    fd = FitData(narrow, trajectory_states=data.trajectory_states)
+    x = np.array([0.9, 0.9, -0.5])  # y = 3.2, above the range's 2
+    e = small().fit(bb, fd)
+    ex = e.explain(x)
+    assert ex.prediction[0] == 2.0 and ex.extras["saturated"] == [True, False]
+    assert "clipped to the action range" in LMTExplainer.format_explanation(ex)
+    # the attributions still describe the leaf function that pushed y past the limit
+    np.testing.assert_allclose(ex.attributions[0], np.asarray(ex.extras["coef"])[0] * x
+                               / np.abs(np.asarray(ex.extras["coef"])[0] * x).sum())
+    assert e.explain_batch(x[None])[0].extras["saturated"] == [True, False]
+    arr = e.explain_arrays(x[None])
+    assert arr["prediction"][0, 0] == 2.0 and arr["saturated"][0].tolist() == [True, False]
+    np.testing.assert_array_equal(e.surrogate_black_box()(x[None]), arr["prediction"])
+    free = small(clip_to_action_range=False).fit(bb, fd).explain(x)
+    assert free.prediction[0] == pytest.approx(3.2, abs=1e-4) and free.extras["saturated"] == [False, False]
+
+
+def test_output_weights_by_name(bb, data):
+    e = small(output_weights={"y": 3.0}).fit(bb, data)
+    assert e.tree_model_.output_weights == [3.0, 1.0]
+    with pytest.raises(ValueError, match=r"output_weights names unknown outputs \['z'\]"):
+        small(output_weights={"z": 2.0}).fit(bb, data)

@@ -101,3 +101,20 @@ def test_not_an_object(saved):
     saved.write_text("[1, 2, 3]")
     with pytest.raises(ValueError, match="not a JSON object"):
         load_tree(saved)
+
+
+def test_output_bounds_survive_a_round_trip_and_are_checked(tmp_path, data):
+    X, Y = data
+    est = LinearModelTree(max_leaves=6, random_state=0, output_bounds=([-0.5, -np.inf], [0.5, 0.2])).fit(X, Y)
+    p = save_tree(tmp_path / "b.json", est)
+    back = load_tree(p)
+    np.testing.assert_array_equal(back.predict(X), est.predict(X))
+    assert back.predict(X)[:, 0].max() <= 0.5 and back.predict(X)[:, 1].max() <= 0.2
+    assert back.bounds()[0][1] == -np.inf
+
+    def invert(d):
+        d["params"]["output_bounds"] = [[1.0, 1.0], [0.0, 0.0]]
+
+    _edit(p, invert)
+    with pytest.raises(ValueError, match=r"tree file .*output_bounds"):
+        load_tree(p)

@@ -250,3 +250,39 @@ def test_init_stores_parameters_untouched_and_from_arrays():
     assert rebuilt.feature_names_ == ("p", "q") and rebuilt.structure() == fitted.structure()
     with pytest.raises(ValueError, match="names"):
         LinearModelTree.from_arrays(fitted.tree_, feature_names=["p"])
+
+
+def test_output_weights_decide_which_output_gets_the_splits():
+    # output 0 bends only along x0, output 1 only along x1; 3 leaves cannot serve both: the weight decides
+    g = np.linspace(-1, 1, 41)
+    X = np.array(np.meshgrid(g, g, indexing="ij")).reshape(2, -1).T
+    Y = np.stack([np.abs(X[:, 0]) + np.abs(X[:, 0] - 0.5), np.abs(X[:, 1]) + np.abs(X[:, 1] + 0.5)], axis=1)
+
+    def split_features(w):
+        est = LinearModelTree(max_leaves=3, jitter=0.0, output_weights=w).fit(X, Y)
+        return set(est.tree_.feature[est.tree_.feature >= 0].tolist()), np.abs(est.predict(X) - Y).mean(axis=0)
+
+    f0, err0 = split_features([50.0, 1.0])
+    f1, err1 = split_features([1.0, 50.0])
+    assert f0 == {0} and f1 == {1}
+    assert err0[0] < 0.2 * err1[0] and err1[1] < 0.2 * err0[1]
+
+
+@pytest.mark.parametrize("w", [[1.0], [1.0, -1.0], [1.0, np.nan], "ab"])
+def test_bad_output_weights_are_named(w):
+    with pytest.raises(ValueError, match="output_weights"):
+        LinearModelTree(output_weights=w).fit(np.zeros((10, 2)), np.zeros((10, 2)))
+
+
+def test_output_bounds_clip_predictions_outside_the_range_only():
+    # y = 10 x on [0, 1]; bounded to [0, 5] the tree predicts min(10 x, 5), also when extrapolating to x = 3
+    X = np.linspace(0, 1, 101)[:, None]
+    est = LinearModelTree(max_leaves=1, output_bounds=([0.0], [5.0])).fit(X, 10 * X[:, 0])
+    np.testing.assert_allclose(est.predict([[0.2], [0.5], [0.9], [3.0], [-1.0]])[:, 0], [2.0, 5.0, 5.0, 5.0, 0.0],
+                               atol=1e-9)
+    free = LinearModelTree(max_leaves=1).fit(X, 10 * X[:, 0])
+    np.testing.assert_allclose(free.predict([[3.0]])[:, 0], [30.0], atol=1e-9)
+    with pytest.raises(ValueError, match="output_bounds"):
+        LinearModelTree(output_bounds=([0.0, 1.0], [5.0, 0.0])).fit(np.zeros((10, 1)), np.zeros((10, 2)))
+    with pytest.raises(ValueError, match="output_bounds"):
+        LinearModelTree(output_bounds=([0.0], [5.0])).fit(np.zeros((10, 1)), np.zeros((10, 2)))

@@ -8,7 +8,10 @@ For output ``a`` in the leaf of ``x`` with function ``y_a = w_a . x + c_a``
 The constant ``c_a`` is not attributed. A leaf whose function is constant
 (all ``w_a = 0``) has no attribution: the row is zeros and ``constant_leaf``
 says so; the same zeros (flag ``zero_attribution``) appear when every term
-``w_{a,f} x_f`` vanishes at this ``x``. Never NaN. Combined over outputs
+``w_{a,f} x_f`` vanishes at this ``x``. Never NaN. When the tree has
+output bounds (the action range) and the leaf function exceeds them, the
+prediction is the bound and ``saturated`` says so; the attributions still
+describe the leaf function, i.e. what pushed the action to its limit. Combined over outputs
 (operator view, Paper C eq. 12): ``I^F = sum_a |I_{a,F}|``. Feature groups
 (Paper C Table 4) sum the attributions of their members.
 
@@ -107,13 +110,15 @@ class CompiledTree:
         return [dict(s) for s in steps]
 
 
-def explain_arrays(trees: Sequence[TreeArrays], X: np.ndarray) -> dict[str, np.ndarray]:
+def explain_arrays(trees: Sequence[TreeArrays], X: np.ndarray,
+                   bounds: tuple[np.ndarray, np.ndarray] | None = None) -> dict[str, np.ndarray]:
     """Vectorised explanation of every row of ``X`` (n, F).
 
-    ``trees`` is one multi-output tree or one tree per output. Returns
+    ``trees`` is one multi-output tree or one tree per output; ``bounds``
+    ``(low, high)`` clips the prediction (the tree's ``output_bounds``). Returns
     ``leaf`` (n, n_trees), ``coef`` (n, O, F) leaf coefficients, ``prediction`` (n, O), ``base_values`` (n, O),
-    ``attributions`` (n, O, F), ``combined`` (n, F), ``zero_attribution`` and
-    ``constant_leaf`` (n, O).
+    ``attributions`` (n, O, F), ``combined`` (n, F), ``zero_attribution``,
+    ``constant_leaf`` and ``saturated`` (n, O; the leaf function left the bounds and was clipped).
     """
     X = np.asarray(X, dtype=np.float64)
     leaves, coefs, inters = [], [], []
@@ -126,6 +131,12 @@ def explain_arrays(trees: Sequence[TreeArrays], X: np.ndarray) -> dict[str, np.n
     base = np.concatenate(inters, axis=1)
     contrib = coef * X[:, None, :]
     pred = contrib.sum(axis=2) + base
+    if bounds is not None:
+        clipped = np.clip(pred, bounds[0], bounds[1])
+        saturated = clipped != pred
+        pred = clipped
+    else:
+        saturated = np.zeros(pred.shape, dtype=bool)
     I, zero = leaf_attributions(coef, X[:, None, :])
     return {
         "leaf": np.stack(leaves, axis=1),
@@ -136,4 +147,5 @@ def explain_arrays(trees: Sequence[TreeArrays], X: np.ndarray) -> dict[str, np.n
         "combined": combined_attributions(I),
         "zero_attribution": zero,
         "constant_leaf": ~np.any(coef != 0.0, axis=2),
+        "saturated": saturated,
     }

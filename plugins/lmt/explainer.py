@@ -37,7 +37,7 @@ SHIPPED_TREE_DIR = Path(__file__).parent / "trees"
 #: parameters that change which tree ``fit`` builds (the shipped tree must match them)
 TREE_AFFECTING_PARAMS = ("max_leaves", "min_samples_leaf", "n_samples", "ofs", "exclude_features", "iterations",
                          "n_trees", "random_state", "n_thresholds", "n_thresholds_psv", "jitter", "multi_output",
-                         "trajectory_fraction", "test_fraction")
+                         "trajectory_fraction", "test_fraction", "output_weights")
 _FINGERPRINT_SEED = 20240601
 _FINGERPRINT_N = 64
 
@@ -71,8 +71,11 @@ class LMTExplainer(Explainer):
     ``random_state``, ``feature_groups`` (``{"Distance": ["x~", "y~"]}``),
     ``n_thresholds`` / ``n_thresholds_psv`` (``T_s`` / ``T_psv``), ``jitter``,
     ``multi_output`` (``"joint"`` / ``"separate"``), ``test_fraction``
-    (held-out test states relative to ``n_samples``), ``use_shipped`` (allow
-    the shipped tree for default parameters), ``progress``.
+    (held-out test states relative to ``n_samples``), ``output_weights``
+    (``{"a2": 4, ...}`` or one number per output: that output's share of the
+    joint split loss; unnamed outputs weigh 1), ``clip_to_action_range``
+    (predictions clipped to the environment's action bounds, default on),
+    ``use_shipped`` (allow the shipped tree for default parameters), ``progress``.
     """
 
     name: ClassVar[str] = "lmt"
@@ -84,8 +87,9 @@ class LMTExplainer(Explainer):
                  iterations: int = 1, n_trees: int = 1, n_jobs: int | None = 1, random_state: int | None = 0,
                  feature_groups: Mapping[str, Sequence[str]] | None = None, n_thresholds: int = 64,
                  n_thresholds_psv: int = 16, jitter: float = 0.02, multi_output: str = "joint",
-                 trajectory_fraction: float = 0.2, test_fraction: float = 0.2, use_shipped: bool = True,
-                 progress: bool = False) -> None:
+                 trajectory_fraction: float = 0.2, test_fraction: float = 0.2,
+                 output_weights: Mapping[str, float] | Sequence[float] | None = None,
+                 clip_to_action_range: bool = True, use_shipped: bool = True, progress: bool = False) -> None:
         self.tree_path = tree_path
         self.max_leaves = max_leaves
         self.min_samples_leaf = min_samples_leaf
@@ -103,6 +107,8 @@ class LMTExplainer(Explainer):
         self.multi_output = multi_output
         self.trajectory_fraction = trajectory_fraction
         self.test_fraction = test_fraction
+        self.output_weights = output_weights
+        self.clip_to_action_range = clip_to_action_range
         self.use_shipped = use_shipped
         self.progress = progress
 
@@ -117,15 +123,30 @@ class LMTExplainer(Explainer):
             v = getattr(self, name)
             if not isinstance(v, (int, float)) or isinstance(v, bool) or not 0.0 <= v < 1.0:
                 raise ValueError(f"lmt: {name} must be in [0, 1), got {v!r}")
+        if not isinstance(self.clip_to_action_range, (bool, np.bool_)):
+            raise ValueError(f"lmt: clip_to_action_range must be True or False, got {self.clip_to_action_range!r}")
         if self.tree_path is not None and not isinstance(self.tree_path, (str, Path)):
             raise ValueError(f"lmt: tree_path must be a path, got {self.tree_path!r}")
         if self.random_state is not None and (not isinstance(self.random_state, (int, np.integer))
                                               or isinstance(self.random_state, bool)):
             raise ValueError(f"lmt: random_state must be an int or None, got {self.random_state!r}")
 
-    def make_tree(self, feature_names: Sequence[str], output_names: Sequence[str], seed: int | None) -> LinearModelTree:
+    def _weights_for(self, output_names: Sequence[str]) -> list[float] | None:
+        w = self.output_weights
+        if w is None:
+            return None
+        if isinstance(w, Mapping):
+            unknown = sorted(set(map(str, w)) - set(output_names))
+            if unknown:
+                raise ValueError(f"lmt: output_weights names unknown outputs {unknown}; outputs: {list(output_names)}")
+            return [float(w.get(o, 1.0)) for o in output_names]
+        return list(w)
+
+    def make_tree(self, feature_names: Sequence[str], output_names: Sequence[str], seed: int | None,
+                  output_bounds: tuple[Any, Any] | None = None) -> LinearModelTree:
         """The unfitted builder with this explainer's tree parameters."""
-        return LinearModelTree(max_leaves=self.max_leaves, min_samples_leaf=self.min_samples_leaf,
+        return LinearModelTree(output_weights=self._weights_for(output_names), output_bounds=output_bounds,
+                               max_leaves=self.max_leaves, min_samples_leaf=self.min_samples_leaf,
                                n_thresholds=self.n_thresholds, n_thresholds_psv=self.n_thresholds_psv,
                                jitter=self.jitter, ofs=self.ofs, exclude_features=self.exclude_features,
                                multi_output=self.multi_output, n_trees=self.n_trees, n_jobs=self.n_jobs,
@@ -168,6 +189,8 @@ class LMTExplainer(Explainer):
     def _fit(self, black_box: BlackBox, data: FitData) -> None:
         rng = np.random.default_rng(self.random_state)
         fn, on = black_box.feature_names, black_box.output_names
+        self._weights_for(on)  # unknown output names fail before any work
+        bounds = self._action_bounds(data.domain, len(on))
         self.source_ = "fitted"
         self.history_ = []
         tree = None
@@ -197,7 +220,7 @@ class LMTExplainer(Explainer):
                         env = get_environment(data.env_name).make_env()
                     except Exception:  # noqa: BLE001 - rollouts are optional
                         env = None
-                res = build_iteratively(black_box, data.domain, lambda: self.make_tree(fn, on, seed),
+                res = build_iteratively(black_box, data.domain, lambda: self.make_tree(fn, on, seed, bounds),
                                         sets["X_train"], sets["Y_train"], sets["X_val"], sets["Y_val"],
                                         int(self.iterations), max(1, int(self.n_samples) // 4), rng, env=env,
                                         rollouts=3 if env is not None else 0, progress=self.progress)
@@ -205,15 +228,29 @@ class LMTExplainer(Explainer):
                 self.history_ = [vars(r) for r in res.history]
                 self.best_iteration_ = res.best_iteration
             elif self.n_trees > 1:
-                tree = self.make_tree(fn, on, seed).fit(sets["X_train"], sets["Y_train"], sets["X_val"], sets["Y_val"])
+                tree = self.make_tree(fn, on, seed, bounds).fit(sets["X_train"], sets["Y_train"], sets["X_val"],
+                                                                sets["Y_val"])
             else:
-                tree = self.make_tree(fn, on, seed).fit(sets["X_train"], sets["Y_train"])
+                tree = self.make_tree(fn, on, seed, bounds).fit(sets["X_train"], sets["Y_train"])
+        tree.set_params(output_bounds=bounds)  # a loaded tree follows this explainer's setting too
         self.tree_model_ = tree
         self.n_train_ = int(len(sets.get("X_train", ())))
         dom = data.domain
         self.fidelity_ = fidelity_table(sets["Y_test"], tree.predict(sets["X_test"]), on, dom.action_low,
                                         dom.action_high, tree.structure())
         self._compile()
+
+    def _action_bounds(self, domain: Any, n_outputs: int) -> tuple[np.ndarray, np.ndarray] | None:
+        """The environment's action range when clipping is on and the domain declares one."""
+        if not self.clip_to_action_range:
+            return None
+        low, high = getattr(domain, "action_low", None), getattr(domain, "action_high", None)
+        if low is None or high is None:
+            return None
+        low, high = np.asarray(low, dtype=np.float64), np.asarray(high, dtype=np.float64)
+        if low.shape != (n_outputs,) or high.shape != (n_outputs,):
+            return None
+        return low, high
 
     def _datasets_test_only(self, black_box: BlackBox, data: FitData, rng: np.random.Generator) -> dict[str, np.ndarray]:
         n_test = max(1, int(round(int(self.n_samples) * (self.test_fraction or 0.2))))
@@ -250,6 +287,8 @@ class LMTExplainer(Explainer):
         self._compiled = [CompiledTree(t, tree.feature_names_) for t in self.trees_]
         self._groups = FeatureGroups(self.feature_groups, tree.feature_names_) if self.feature_groups else None
         self._n_features = len(tree.feature_names_)
+        b = tree.bounds()
+        self._low, self._high = (None, None) if b is None else b
 
     # ----------------------------------------------------------- explain
     def _explain(self, x: np.ndarray) -> AttributionExplanation:
@@ -282,14 +321,21 @@ class LMTExplainer(Explainer):
             I = contrib / np.where(nz, denom, 1.0)[:, None] * nz[:, None]
             comb = _add_reduce(np.abs(I), 0)
             zero = (~nz).tolist()
+        pred = _add_reduce(contrib, 1) + b
+        if self._low is not None:
+            raw = pred
+            pred = _minimum(_maximum(raw, self._low), self._high)
+            saturated = (pred != raw).tolist()
+        else:
+            saturated = [False] * len(const)
         extras: dict[str, Any] = {"leaf": leaf_out, "path": path, "coef": W, "intercept": b, "combined": comb,
-                                  "constant_leaf": list(const), "zero_attribution": zero,
+                                  "constant_leaf": list(const), "zero_attribution": zero, "saturated": saturated,
                                   "prediction_source": "lmt"}
         if self._groups is not None:
             extras["groups"] = {"names": list(self._groups.names), "attributions": self._groups.apply(I),
                                 "combined": self._groups.apply_combined(comb)}
         return AttributionExplanation(self.name, x, I, b, self.feature_names_, self.output_names_,
-                                      prediction=_add_reduce(contrib, 1) + b, extras=extras)
+                                      prediction=pred, extras=extras)
 
     def explain_arrays(self, X: Any) -> dict[str, np.ndarray]:
         """Vectorised explanation of many states as arrays (leaf, prediction, attributions, combined, ...)."""
@@ -297,7 +343,7 @@ class LMTExplainer(Explainer):
 
         self._check_fitted()
         arr = validate_states(X, self.feature_names_)
-        out = explain_arrays(self.trees_, arr)
+        out = explain_arrays(self.trees_, arr, self.tree_model_.bounds())
         if self._groups is not None:
             out["group_attributions"] = self._groups.apply(out["attributions"])
             out["group_combined"] = self._groups.apply_combined(out["combined"])
@@ -309,8 +355,9 @@ class LMTExplainer(Explainer):
 
         self._check_fitted()
         arr = validate_states(X, self.feature_names_)
-        a = explain_arrays(self.trees_, arr)
+        a = explain_arrays(self.trees_, arr, self.tree_model_.bounds())
         leaves = a["leaf"].tolist()
+        sats = a["saturated"].tolist()
         consts = a["constant_leaf"].tolist()
         zeros = a["zero_attribution"].tolist()
         if self._groups is not None:
@@ -328,7 +375,7 @@ class LMTExplainer(Explainer):
             extras: dict[str, Any] = {
                 "leaf": leaf, "path": path, "coef": a["coef"][i], "intercept": a["base_values"][i],
                 "combined": a["combined"][i], "constant_leaf": consts[i], "zero_attribution": zeros[i],
-                "prediction_source": "lmt"}
+                "saturated": sats[i], "prediction_source": "lmt"}
             if self._groups is not None:
                 extras["groups"] = {"names": list(g_names), "attributions": g_att[i], "combined": g_comb[i]}
             out.append(AttributionExplanation(self.name, arr[i], a["attributions"][i], a["base_values"][i],
@@ -373,7 +420,8 @@ class LMTExplainer(Explainer):
             lines.append(f"leaf {lf}: root -> {steps or '(root is the leaf)'}")
         for o, name in enumerate(expl.output_names):
             lines.append(leaf_function_text(np.asarray(ex["coef"])[o], float(expl.base_values[o]), expl.feature_names,
-                                            name, 4) + f"   (= {expl.prediction[o]:.4g})")
+                                            name, 4) + f"   (= {expl.prediction[o]:.4g}"
+                         + (", clipped to the action range)" if ex.get("saturated", [False] * (o + 1))[o] else ")"))
             if ex["constant_leaf"][o]:
                 lines.append(f"  {name}: constant leaf function - no feature attribution")
             else:
@@ -387,6 +435,8 @@ class LMTExplainer(Explainer):
 
 
 _add_reduce = np.add.reduce
+_minimum = np.minimum
+_maximum = np.maximum
 
 
 def _json_roundtrip(v: Any) -> Any:

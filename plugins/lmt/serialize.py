@@ -6,7 +6,9 @@ Format ``xaiframe-lmt`` version 1, one JSON object::
       "format": "xaiframe-lmt", "format_version": 1,
       "mode": "joint" | "separate",          # one multi-output tree, or one tree per output
       "feature_names": [...], "output_names": [...],
-      "params": {...},                        # the builder's parameters (informative)
+      "params": {...},                        # the builder's parameters (informative, except
+                                              #   "output_bounds": [[low...], [high...]] or null,
+                                              #   the range predictions are clipped to)
       "metadata": {...},                      # free-form: env, agent fingerprint, fidelity, ...
       "checksum": "sha256:<hex>",             # of the canonical JSON of "trees"
       "trees": [{                             # one entry (joint) or one per output (separate)
@@ -189,11 +191,21 @@ def tree_from_dict(doc: Any, source: str = "<dict>") -> tuple[LinearModelTree, d
     params = doc.get("params") or {}
     keep = {k: params[k] for k in ("max_leaves", "min_samples_leaf", "min_loss_decrease", "n_thresholds",
                                    "n_thresholds_psv", "jitter", "ofs", "exclude_features", "ridge", "n_trees",
-                                   "validation_fraction", "random_state") if k in params}
+                                   "validation_fraction", "random_state", "output_weights", "output_bounds")
+            if k in params}
+    ob = keep.get("output_bounds")
+    if isinstance(ob, list) and len(ob) == 2 and all(isinstance(v, list) for v in ob):
+        # JSON has no infinity: an unbounded side was written as null
+        keep["output_bounds"] = ([-math.inf if v is None else v for v in ob[0]],
+                                 [math.inf if v is None else v for v in ob[1]])
     if not isinstance(keep.get("random_state"), (int, type(None))):
         keep.pop("random_state")
     est = LinearModelTree.from_arrays(arrays if mode == "separate" else arrays[0], feature_names=fnames,
                                       output_names=onames, multi_output=mode, **keep)
+    try:
+        est.bounds()
+    except ValueError as exc:
+        raise _fail(source, str(exc)) from None
     meta = doc.get("metadata") or {}
     return est, meta if isinstance(meta, dict) else {}
 

@@ -191,6 +191,14 @@ class LinearModelTree:
         when ``n_trees > 1`` and no ``X_val``/``Y_val`` is passed to ``fit``.
     feature_names, output_names: names (default ``x0..``, ``y0..``; a pandas
         DataFrame's columns are used when given).
+    output_weights: one positive weight per output in the joint loss (default
+        all 1): an output with weight 2 counts twice when splits are chosen,
+        so a hard output can take leaves from easy ones. No effect in separate mode.
+    output_bounds: ``(low, high)``, one value per output (``None``: unbounded).
+        Predictions are clipped to it: a surrogate of a policy with a bounded
+        action range (tanh-squashed, actuator limits) should never predict an
+        action the policy cannot take, and a leaf function extrapolating on a
+        state unlike its training data otherwise can. The fit is unchanged.
     random_state: int, None or numpy Generator.
     progress: show a tqdm bar on stderr.
 
@@ -205,8 +213,9 @@ class LinearModelTree:
                  ofs: OFSSpec | None = None, exclude_features: Sequence[Any] | None = None,
                  multi_output: str = "joint", ridge: float = 1e-8, n_trees: int = 1, n_jobs: int | None = 1,
                  validation_fraction: float = 0.2, feature_names: Sequence[str] | None = None,
-                 output_names: Sequence[str] | None = None, random_state: Any = None,
-                 progress: bool = False) -> None:
+                 output_names: Sequence[str] | None = None, output_weights: Sequence[float] | None = None,
+                 output_bounds: tuple[Sequence[float], Sequence[float]] | None = None,
+                 random_state: Any = None, progress: bool = False) -> None:
         self.max_leaves = max_leaves
         self.min_samples_leaf = min_samples_leaf
         self.min_loss_decrease = min_loss_decrease
@@ -222,13 +231,16 @@ class LinearModelTree:
         self.validation_fraction = validation_fraction
         self.feature_names = feature_names
         self.output_names = output_names
+        self.output_weights = output_weights
+        self.output_bounds = output_bounds
         self.random_state = random_state
         self.progress = progress
 
     # ---------------------------------------------------------------- params
     _PARAMS = ("max_leaves", "min_samples_leaf", "min_loss_decrease", "n_thresholds", "n_thresholds_psv",
                "jitter", "ofs", "exclude_features", "multi_output", "ridge", "n_trees", "n_jobs",
-               "validation_fraction", "feature_names", "output_names", "random_state", "progress")
+               "validation_fraction", "feature_names", "output_names", "output_weights", "output_bounds",
+               "random_state", "progress")
 
     def get_params(self, deep: bool = True) -> dict[str, Any]:
         return {k: getattr(self, k) for k in self._PARAMS}
@@ -268,6 +280,34 @@ class LinearModelTree:
                                         or self.n_jobs == 0):
             raise ValueError(f"n_jobs must be None or a non-zero integer (joblib convention), got {self.n_jobs!r}")
 
+    def _output_weights(self, n_outputs: int) -> np.ndarray:
+        if self.output_weights is None:
+            return np.ones(n_outputs)
+        try:
+            w = np.asarray(self.output_weights, dtype=np.float64)
+        except (TypeError, ValueError):
+            w = np.array([np.nan])
+        if w.shape != (n_outputs,) or not np.all(np.isfinite(w)) or np.any(w <= 0):
+            raise ValueError(f"output_weights must be {n_outputs} positive finite numbers (one per output), "
+                             f"got {self.output_weights!r}")
+        return w
+
+    def bounds(self, n_outputs: int | None = None) -> tuple[np.ndarray, np.ndarray] | None:
+        """``output_bounds`` checked and as arrays ``(low, high)``, or ``None``."""
+        if self.output_bounds is None:
+            return None
+        n = getattr(self, "n_outputs_", None) if n_outputs is None else n_outputs
+        try:
+            low, high = (np.asarray(v, dtype=np.float64) for v in self.output_bounds)
+        except (TypeError, ValueError):
+            raise ValueError(f"output_bounds must be (low, high) with one number per output, "
+                             f"got {self.output_bounds!r}") from None
+        if (low.ndim != 1 or low.shape != high.shape or (n is not None and low.shape != (n,))
+                or np.any(np.isnan(low)) or np.any(np.isnan(high)) or np.any(low > high)):
+            raise ValueError(f"output_bounds must be (low, high) with {n if n is not None else 'one'} number(s) "
+                             f"per output and low <= high, got {self.output_bounds!r}")
+        return low, high
+
     # ------------------------------------------------------------------- fit
     @staticmethod
     def _as_xy(X: Any, Y: Any, what: str = "X/Y") -> tuple[np.ndarray, np.ndarray]:
@@ -303,6 +343,8 @@ class LinearModelTree:
         self._validate()
         n, F = Xa.shape
         O = Ya.shape[1]
+        self._output_weights(O)
+        self.bounds(O)
         fnames = tuple(self.feature_names) if self.feature_names is not None else (
             tuple(map(str, cols)) if cols is not None else tuple(f"x{i}" for i in range(F)))
         onames = tuple(self.output_names) if self.output_names is not None else (
@@ -334,6 +376,7 @@ class LinearModelTree:
         mean = Yt.mean(axis=0)
         scale = Yt.std(axis=0)
         scale = np.where(scale > 1e-12 * np.maximum(1.0, np.abs(mean)), scale, 1.0)
+        scale = scale / np.sqrt(self._output_weights(O))  # a weight w multiplies that output's loss share
         Yn = (Yt - mean) / scale
         cfg = {"reg": reg, "split": reg, "ofs": ofs, "min_samples_leaf": int(self.min_samples_leaf),
                "ridge": float(self.ridge), "jitter": float(self.jitter), "n_thresholds": int(self.n_thresholds),
@@ -362,7 +405,9 @@ class LinearModelTree:
             if len(cands) == 1:
                 chosen.append(cands[0])
                 continue
-            scores = [float(np.mean(((t.predict(Xv) - Yv[:, outs]) / scale[outs]) ** 2)) for t in cands]
+            bounds = self.bounds(O)
+            clip = (lambda P: P) if bounds is None else (lambda P: np.clip(P, bounds[0][outs], bounds[1][outs]))
+            scores = [float(np.mean(((clip(t.predict(Xv)) - Yv[:, outs]) / scale[outs]) ** 2)) for t in cands]
             self.validation_scores_.append(scores)
             chosen.append(cands[int(np.argmin(scores))])
         self._set_fitted(chosen, fnames, onames, self.multi_output == "separate")
@@ -426,11 +471,14 @@ class LinearModelTree:
         return Xa
 
     def predict(self, X: Any) -> np.ndarray:
-        """Tree outputs ``(n, n_outputs)``."""
+        """Tree outputs ``(n, n_outputs)``, clipped to ``output_bounds`` when set."""
         Xa = self._check_X(X)
         if self.tree_ is not None:
-            return self.tree_.predict(Xa)
-        return np.concatenate([t.predict(Xa) for t in self.trees_], axis=1)
+            Y = self.tree_.predict(Xa)
+        else:
+            Y = np.concatenate([t.predict(Xa) for t in self.trees_], axis=1)
+        b = self.bounds()
+        return Y if b is None else np.clip(Y, b[0], b[1])
 
     def apply(self, X: Any) -> np.ndarray:
         """Leaf ids ``(n,)`` in joint mode, ``(n, n_outputs)`` (one per tree) in separate mode."""
