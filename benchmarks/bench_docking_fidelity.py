@@ -35,7 +35,11 @@ from xaiframe_envs.docking.spec import DOCKING_SPEC  # noqa: E402
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--episodes", type=int, default=100, help="held-out starts for the path comparison")
-    p.add_argument("--traj-episodes", type=int, default=20, help="agent episodes for trajectory states")
+    p.add_argument("--traj-episodes", type=int, default=DOCKING_SPEC.fit_episodes,
+                   help="agent episodes for trajectory states (default: the docking fit_episodes)")
+    p.add_argument("--unweighted", action="store_true", help="all outputs weigh 1 in the split loss")
+    p.add_argument("--traj-share", type=float, help="trajectory share of the training data (default: docking's)")
+    p.add_argument("--no-clip", action="store_true", help="do not clip tree actions to the action range")
     p.add_argument("--tree", help="use this saved tree instead of fitting one")
     p.add_argument("--save-tree", help="save the fitted tree here (JSON)")
     p.add_argument("--json", help="also write the figures to this JSON file")
@@ -55,6 +59,12 @@ def main() -> None:
     t0 = time.perf_counter()
     traj = rollout_states(env, agent, args.traj_episodes, seed=HELD_OUT_SEED + 100_000)
     params = {**DOCKING_SPEC.explainer_defaults["lmt"], "use_shipped": False, "progress": not args.no_progress}
+    if args.unweighted:
+        params["output_weights"] = None
+    if args.traj_share is not None:
+        params["trajectory_fraction"] = args.traj_share
+    if args.no_clip:
+        params["clip_to_action_range"] = False
     if args.tree:
         params["tree_path"] = args.tree
     lmt = LMTExplainer(**params).fit(agent, FitData(domain=env, trajectory_states=traj, env_name="docking"))

@@ -219,3 +219,11 @@ def test_output_weights_by_name(bb, data):
     assert e.tree_model_.output_weights == [3.0, 1.0]
     with pytest.raises(ValueError, match=r"output_weights names unknown outputs \['z'\]"):
         small(output_weights={"z": 2.0}).fit(bb, data)
+
+
+@pytest.mark.parametrize("share", [0.2, 0.5])
+def test_training_mix_follows_trajectory_fraction_test_mix_stays_80_20(bb, data, share):
+    traj = np.random.default_rng(4).uniform(-0.3, 0.3, (5000, 3))
+    e = small(trajectory_fraction=share).fit(bb, FitData(data.domain, trajectory_states=traj))
+    assert e.n_train_ == 3000 + round(3000 * share / (1 - share))
+    assert e.fidelity_["n_test"] == 600 + 150  # 600 random test states and a quarter of that from trajectories

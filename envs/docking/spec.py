@@ -69,11 +69,18 @@ DOCKING_SPEC = EnvSpec(
     train_agent=_train,
     episode_metrics=episode_metrics,
     feature_groups=DOCKING_FEATURE_GROUPS, draw_scene=draw_docking,  # operator views (xaiframe.viz)
-    # ~20 % of the LMT's fitting data from the agent's own trajectories (Paper D §5.2): 60 episodes of ~400 steps
-    fit_episodes=60,
+    # agent-trajectory states for fitting: 200 episodes of ~430 steps; the LMT trains on ~69 000 of them (the
+    # last 20 % of episodes are its test states) next to 150 000 random states
+    fit_episodes=200,
     explainer_defaults={
-        # Paper C: OFS, no contact flag, at most ~300 leaves (their best had 312); Table 4's operator groups
-        "lmt": {"ofs": DOCKING_OFS, "exclude_features": ["l"], "max_leaves": 300, "n_samples": 100_000,
+        # Paper C: OFS, no contact flag, at most ~300 leaves (their best had 312); Table 4's operator groups.
+        # Training data: a third from the agent's trajectories (Paper C built from agent runs only; with
+        # Paper D's 20 % the tree drives worse where the agent actually goes); the test mix stays 80/20.
+        # The azimuth angles switch steeply between their limits and get too few leaves from an unweighted
+        # joint loss (a2 MAE ~3.5 % of range vs ~1 % for the thrusts): weighting them 4x / 8x evens the
+        # errors out. benchmarks/bench_docking_fidelity.py --unweighted / --traj-share 0.2 show both effects.
+        "lmt": {"ofs": DOCKING_OFS, "exclude_features": ["l"], "max_leaves": 300, "n_samples": 150_000,
+                "trajectory_fraction": 1 / 3, "output_weights": {"a1": 4.0, "a2": 8.0},
                 "feature_groups": DOCKING_FEATURE_GROUPS},
         # Paper B §3.2–3.5: k-means-100 summary of 2000 background states; LIME: 5000 samples, 2000 states
         "shap_kernel": {"n_background": 100, "n_background_states": 2000, "use_trajectory_states": True},

@@ -38,8 +38,14 @@ SHIPPED_TREE_DIR = Path(__file__).parent / "trees"
 TREE_AFFECTING_PARAMS = ("max_leaves", "min_samples_leaf", "n_samples", "ofs", "exclude_features", "iterations",
                          "n_trees", "random_state", "n_thresholds", "n_thresholds_psv", "jitter", "multi_output",
                          "trajectory_fraction", "test_fraction", "output_weights")
+#: share of trajectory states in the fidelity test set, whatever the training mix (Paper D §5.2: 80 % random)
+TEST_TRAJECTORY_SHARE = 0.2
 _FINGERPRINT_SEED = 20240601
 _FINGERPRINT_N = 64
+
+
+def _test_trajectory_count(n_random: int) -> int:
+    return int(round(n_random * TEST_TRAJECTORY_SHARE / (1.0 - TEST_TRAJECTORY_SHARE)))
 
 
 def agent_fingerprint(black_box: BlackBox, domain: Any) -> dict[str, Any]:
@@ -64,7 +70,8 @@ class LMTExplainer(Explainer):
     Parameters: ``tree_path`` (load a saved tree instead of fitting),
     ``max_leaves``, ``min_samples_leaf``, ``n_samples`` (random states drawn
     with ``sample_states``; trajectory states are added on top to make up
-    ``trajectory_fraction`` of the training data), ``ofs`` (ordered feature
+    ``trajectory_fraction`` of the training data; the test data is always 80 %
+    random, 20 % trajectory), ``ofs`` (ordered feature
     splitting, feature names allowed, see ``xaiframe_lmt.ofs``),
     ``exclude_features``, ``iterations`` (Algorithm 2 rounds; 1 = build once),
     ``n_trees`` (seeded trees, best on validation kept), ``n_jobs``,
@@ -174,7 +181,7 @@ class LMTExplainer(Explainer):
             traj_train = traj_train[np.sort(rng.choice(len(traj_train), want, replace=False))]
         X_train = np.concatenate([np.atleast_2d(dom.sample_states(n_rand, rng)), traj_train])
         n_test = max(1, int(round(n_rand * self.test_fraction))) if self.test_fraction > 0 else max(1, n_rand // 5)
-        want_t = int(round(n_test * frac / (1.0 - frac))) if frac > 0 else 0
+        want_t = _test_trajectory_count(n_test) if frac > 0 else 0
         if len(traj_test) > want_t:
             traj_test = traj_test[np.sort(rng.choice(len(traj_test), want_t, replace=False))]
         X_test = np.concatenate([np.atleast_2d(dom.sample_states(n_test, rng)), traj_test])
@@ -257,8 +264,7 @@ class LMTExplainer(Explainer):
         X = [np.atleast_2d(data.domain.sample_states(n_test, rng))]
         if data.trajectory_states is not None and len(data.trajectory_states):
             traj = np.atleast_2d(np.asarray(data.trajectory_states, dtype=np.float64))
-            frac = float(self.trajectory_fraction)
-            want = int(round(n_test * frac / (1.0 - frac))) if frac > 0 else 0
+            want = _test_trajectory_count(n_test) if self.trajectory_fraction > 0 else 0
             if len(traj) > want:
                 traj = traj[np.sort(rng.choice(len(traj), want, replace=False))]
             X.append(traj)
