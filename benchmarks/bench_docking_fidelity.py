@@ -39,6 +39,7 @@ def main() -> None:
                    help="agent episodes for trajectory states (default: the docking fit_episodes)")
     p.add_argument("--unweighted", action="store_true", help="all outputs weigh 1 in the split loss")
     p.add_argument("--traj-share", type=float, help="trajectory share of the training data (default: docking's)")
+    p.add_argument("--random-state", type=int, help="the LMT's seed (default: docking's, 0)")
     p.add_argument("--no-clip", action="store_true", help="do not clip tree actions to the action range")
     p.add_argument("--tree", help="use this saved tree instead of fitting one")
     p.add_argument("--save-tree", help="save the fitted tree here (JSON)")
@@ -63,6 +64,8 @@ def main() -> None:
         params["output_weights"] = None
     if args.traj_share is not None:
         params["trajectory_fraction"] = args.traj_share
+    if args.random_state is not None:
+        params["random_state"] = args.random_state
     if args.no_clip:
         params["clip_to_action_range"] = False
     if args.tree:
