@@ -85,3 +85,25 @@ def test_spec_is_registered_and_its_explainer_defaults_are_valid():
         get_explainer(method)(**params)  # the parameters exist (construction only stores them)
     m = spec.episode_metrics(env, {"success": False, "contact": True}, True, False)
     assert m["contact"] is True and m["success"] is False
+
+
+def test_docking_lmt_defaults_fit_the_shipped_agent_weighted_and_clipped():
+    from xaiframe.explainer import FitData
+    from xaiframe.plugins import get_explainer
+    from xaiframe.rollout import rollout_states
+    from xaiframe_envs.docking.spec import DOCKING_SPEC
+
+    env = DOCKING_SPEC.make_env()
+    agent = DOCKING_SPEC.load_agent()
+    traj = rollout_states(env, agent, 1, seed=5, max_steps=150)
+    params = {**DOCKING_SPEC.explainer_defaults["lmt"], "n_samples": 3000, "max_leaves": 16}
+    lmt = get_explainer("lmt")(**params).fit(agent, FitData(env, trajectory_states=traj, env_name="docking"))
+    tree = lmt.tree_model_
+    assert tree.output_weights == [1.0, 1.0, 1.0, 4.0, 8.0]  # the azimuth angles a1, a2 weigh more
+    low, high = tree.bounds()
+    np.testing.assert_array_equal(low, env.action_low)
+    np.testing.assert_array_equal(high, env.action_high)
+    far = env.sample_states(500, np.random.default_rng(0)) * 3.0  # far outside the training ranges
+    pred = tree.predict(far)
+    assert np.all(pred >= env.action_low) and np.all(pred <= env.action_high)
+    assert lmt.n_train_ == 3000 + len(traj) - round(0.2 * len(traj))  # traj short of a third: all train ones used
