@@ -185,7 +185,7 @@ def test_build_tree_cli_bad_input(capsys):
 
 def test_shipped_pendulum_tree_matches_the_shipped_agent():
     """If this fails, the pendulum agent changed: rebuild the tree with
-    ``xaiframe build-tree --env pendulum --out plugins/lmt/trees/pendulum.json``."""
+    ``xaiframe build-tree --env pendulum --episodes 20 --out plugins/lmt/trees/pendulum.json``."""
     from xaiframe.plugins import get_environment
 
     spec = get_environment("pendulum")
@@ -227,3 +227,17 @@ def test_training_mix_follows_trajectory_fraction_test_mix_stays_80_20(bb, data,
     e = small(trajectory_fraction=share).fit(bb, FitData(data.domain, trajectory_states=traj))
     assert e.n_train_ == 3000 + round(3000 * share / (1 - share))
     assert e.fidelity_["n_test"] == 600 + 150  # 600 random test states and a quarter of that from trajectories
+
+
+def test_build_tree_cli_weights_share_and_clip_flags(tmp_path, capsys):
+    out = tmp_path / "w.json"
+    code = cli_main(["build-tree", "--env", "pendulum", "--leaves", "4", "--samples", "1000", "--episodes", "1",
+                     "--traj-share", "0.5", "--weights", "torque=2", "--no-clip", "--out", str(out), "--no-progress"])
+    assert code == 0, capsys.readouterr().err
+    est, meta = load_tree(out, with_metadata=True)
+    assert meta["explainer_params"]["output_weights"] == {"torque": 2.0}
+    assert meta["explainer_params"]["trajectory_fraction"] == 0.5 and est.output_bounds is None
+    for bad, msg in ((["--weights", "torque"], "OUTPUT=POSITIVE_NUMBER"), (["--weights", "torque=-1"], "POSITIVE"),
+                     (["--weights", "nope=2"], "unknown outputs"), (["--traj-share", "1.5"], "--traj-share")):
+        assert cli_main(["build-tree", "--samples", "200", "--episodes", "1", "--no-progress", *bad]) == 2
+        assert msg in capsys.readouterr().err

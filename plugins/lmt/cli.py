@@ -40,13 +40,36 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--jobs", type=int, default=1, help="parallel jobs for --seeds (joblib; default 1)")
     parser.add_argument("--separate", action="store_true", help="one tree per output (sep. H-LMT)")
     parser.add_argument("--seed", type=int, default=0, help="random state (default 0)")
-    parser.add_argument("--episodes", type=positive_int, default=20, help="agent episodes for trajectory states (default 20)")
+    parser.add_argument("--episodes", type=positive_int,
+                        help="agent episodes for trajectory states (default: the environment's fit_episodes)")
+    parser.add_argument("--traj-share", type=float, help="share of trajectory states in the training data (0-1)")
+    parser.add_argument("--weights", help="output weights in the split loss, e.g. 'a1=4,a2=8' (others weigh 1)")
+    parser.add_argument("--no-clip", action="store_true", help="do not clip tree actions to the action range")
     parser.add_argument("--out", help="where to save the tree (JSON); default: do not save")
     parser.add_argument("--rules", action="store_true", help="also print the tree's rules")
     parser.add_argument("--no-progress", action="store_true")
 
 
-def build_tree(env_name: str, params: dict[str, Any], episodes: int, seed: int, progress: bool):
+def parse_weights(text: str) -> dict[str, float]:
+    """``'a1=4,a2=8'`` -> ``{"a1": 4.0, "a2": 8.0}``; a clear error for anything else."""
+    out: dict[str, float] = {}
+    for part in (p.strip() for p in text.split(",")):
+        if not part:
+            continue
+        name, sep, value = part.partition("=")
+        try:
+            w = float(value)
+        except ValueError:
+            w = float("nan")
+        if not sep or not name.strip() or not w > 0 or w == float("inf"):
+            raise UsageError(f"--weights: {part!r} is not OUTPUT=POSITIVE_NUMBER (e.g. 'a1=4,a2=8')")
+        out[name.strip()] = w
+    if not out:
+        raise UsageError("--weights: give at least one OUTPUT=WEIGHT")
+    return out
+
+
+def build_tree(env_name: str, params: dict[str, Any], episodes: int | None, seed: int, progress: bool):
     """Fit an ``LMTExplainer`` (never from the shipped tree) on the environment's agent; returns it and the env."""
 
 
@@ -72,6 +95,7 @@ def build_tree(env_name: str, params: dict[str, Any], episodes: int, seed: int, 
         explainer = LMTExplainer(**kwargs)
     except TypeError as exc:
         raise UsageError(f"bad LMT parameters: {exc}") from None
+    episodes = spec.fit_episodes if episodes is None else episodes
     if progress:
         print(f"collecting {episodes} agent episodes on {spec.name} ...", file=sys.stderr)
     traj = rollout_states(env, agent, episodes, seed=seed + 100_000)
@@ -99,6 +123,14 @@ def run(args: argparse.Namespace) -> int:
         params["exclude_features"] = [s.strip() for s in args.exclude.split(",") if s.strip()]
     if args.separate:
         params["multi_output"] = "separate"
+    if args.weights:
+        params["output_weights"] = parse_weights(args.weights)
+    if args.traj_share is not None:
+        if not 0.0 <= args.traj_share < 1.0:
+            raise UsageError(f"--traj-share must be in [0, 1), got {args.traj_share}")
+        params["trajectory_fraction"] = args.traj_share
+    if args.no_clip:
+        params["clip_to_action_range"] = False
     out = Path(args.out) if args.out else None
     if out is not None and out.exists() and out.is_dir():
         raise UsageError(f"--out {out} is a folder; give a file name such as tree.json")
