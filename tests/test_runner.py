@@ -7,7 +7,7 @@ from toy import BrokenFitExplainer, ExactLinearExplainer, FlakyExplainer
 
 from xaiframe.records import RunFolderError, read_run
 from xaiframe.runner import run_explained, summarize_run
-from xaiframe.summary import smoothness
+from xaiframe.summary import action_change, smoothness
 
 SUMMARY_KEYS = {"env", "agent", "episodes", "steps", "control_period_s", "methods"}
 METHOD_KEYS = {"kind", "n", "errors", "latency_s", "deadline_miss_rate", "smoothness"}
@@ -38,6 +38,11 @@ def test_short_run_writes_records_and_summary(tmp_path, toy_env, toy_bb):
     e = ExactLinearExplainer().fit(toy_bb, __import__("xaiframe").FitData(domain=toy_env))
     assert np.allclose(rec[["attr.force.p", "attr.force.v"]].iloc[5], e.explain(states[5]).attributions[0])
     assert np.allclose(rec["sim_time_s"].iloc[:20], np.arange(20) * 0.1)
+    # the agent's own action change per step, within episodes, in fractions of the action range
+    a = traj["action.force"].to_numpy()
+    same = traj["episode"].to_numpy()[1:] == traj["episode"].to_numpy()[:-1]
+    span = meta["action_high"][0] - meta["action_low"][0]
+    assert summary["action_change"]["per_action"]["force"] == pytest.approx(np.abs(np.diff(a))[same].mean() / span)
 
 
 def test_failing_explainer_is_recorded_and_run_goes_on(tmp_path, toy_env, toy_bb):
@@ -84,6 +89,16 @@ def test_run_folder_errors_are_clear(tmp_path):
     (tmp_path / "run.json").write_text('{"format": "xaiframe-run", "format_ver')
     with pytest.raises(RunFolderError, match="corrupt"):
         read_run(tmp_path)
+
+
+def test_action_change_definition():
+    ep = np.array([0, 0, 0, 1, 1])
+    a = np.array([[0.0, 10.0], [1.0, 10.0], [0.0, 30.0], [5.0, 0.0], [5.0, 0.0]])
+    ac = action_change(ep, a, np.array([-1.0, 0.0]), np.array([1.0, 100.0]))
+    # steps 0->1, 1->2 and 3->4 (2->3 crosses an episode): |da| / range = (0.5, 0), (0.5, 0.2), (0, 0)
+    np.testing.assert_allclose(ac["per_action"], [1.0 / 3, 0.2 / 3])
+    assert ac["mean_abs_change"] == pytest.approx(0.5 * (1.0 / 3 + 0.2 / 3))
+    assert np.isnan(action_change(np.array([0]), a[:1], np.zeros(2), np.ones(2))["mean_abs_change"])
 
 
 def test_smoothness_definitions():

@@ -275,6 +275,11 @@ def format_table(summary: dict[str, Any]) -> str:
         if m.get("kind") == "counterfactual" and "validity_rate" in m:
             extra.append(f"{name}: valid {m['validity_rate']:.0%}, feasible {m.get('feasibility_rate', float('nan')):.0%}, "
                          f"leaves searched {m.get('leaves_searched', float('nan')):.1f}")
+    ac = summary.get("action_change")
+    if ac and not math.isnan(ac.get("mean_abs_change", float("nan"))):
+        extra.append(f"agent action change per step: {100 * ac['mean_abs_change']:.1f} % of range on average ("
+                     + ", ".join(f"{k} {100 * v:.1f} %" for k, v in ac["per_action"].items())
+                     + ") - read Δφ next to it")
     lines += [""] + extra if extra else []
     lines.append("Δφ mean: mean L1 change of normalised attributions per step; Lip med: median ‖Δφ‖/‖Δstate‖; "
                  "miss: latency over the control period")

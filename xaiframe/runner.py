@@ -24,7 +24,7 @@ from .environment import EnvSpec, XaiEnv
 from .explainer import Explainer, FitData
 from .records import RUN_FORMAT, RUN_FORMAT_VERSION, RecordWriter, TrajectoryWriter, read_run, write_json
 from .rollout import rollout_states
-from .summary import summarize_method
+from .summary import action_change, summarize_method
 
 __all__ = ["run_explained", "compare", "summarize_run", "default_out_dir"]
 
@@ -58,6 +58,13 @@ def summarize_run(run_dir: str | Path) -> dict[str, Any]:
         "finished": bool(meta.get("finished", False)),
         "methods": {},
     }
+    names = list(meta["action_names"])
+    if len(trajectory) and all(f"action.{n}" in trajectory for n in names):
+        ac = action_change(trajectory["episode"].to_numpy(), trajectory[[f"action.{n}" for n in names]].to_numpy(),
+                           np.asarray(meta["action_low"], dtype=np.float64),
+                           np.asarray(meta["action_high"], dtype=np.float64))
+        summary["action_change"] = {"mean_abs_change": ac["mean_abs_change"],
+                                    "per_action": dict(zip(names, ac["per_action"]))}
     for method, info in fit_info.items():
         if info.get("fit_error"):
             summary["methods"][method] = {"kind": info["kind"], "n": 0, "errors": 1, "fit_error": info["fit_error"]}

@@ -12,6 +12,10 @@ whose raw attributions have different scales are comparable:
     median over consecutive steps of ``||Delta phi||_2 / ||Delta state||_2``
     (``phi`` flattened over outputs; steps where the state did not move are
     skipped): how much the explanation moves per unit of state change.
+
+Read them next to how much the agent's action itself moves
+(:func:`action_change`): an explanation that faithfully follows a chattering
+policy is not smooth, and that is not the explainer's fault.
 """
 from __future__ import annotations
 
@@ -20,7 +24,7 @@ from typing import Any, Sequence
 import numpy as np
 import pandas as pd
 
-__all__ = ["latency_stats", "smoothness", "summarize_method"]
+__all__ = ["latency_stats", "smoothness", "action_change", "summarize_method"]
 
 
 def latency_stats(latency_s: np.ndarray) -> dict[str, float]:
@@ -60,6 +64,23 @@ def smoothness(episodes: np.ndarray, states: np.ndarray, attributions: np.ndarra
         "mean_abs_change": float(l1.mean()),
         "lipschitz_median": float(np.median(num[moved] / den[moved])) if moved.any() else float("nan"),
     }
+
+
+def action_change(episodes: np.ndarray, actions: np.ndarray, low: np.ndarray, high: np.ndarray) -> dict[str, Any]:
+    """Mean ``|a_t - a_{t-1}|`` over consecutive steps within an episode, in fractions of each action's range.
+
+    ``per_action`` per output, ``mean_abs_change`` their mean (0 = the action
+    never moves, 1 = it jumps across its whole range every step).
+    """
+    a = np.asarray(actions, dtype=np.float64)
+    ep = np.asarray(episodes)
+    span = np.asarray(high, dtype=np.float64) - np.asarray(low, dtype=np.float64)
+    span = np.where(np.isfinite(span) & (span > 0), span, 1.0)
+    same = ep[1:] == ep[:-1] if len(ep) > 1 else np.zeros(0, dtype=bool)
+    if a.ndim != 2 or not same.any():
+        return {"mean_abs_change": float("nan"), "per_action": [float("nan")] * (a.shape[1] if a.ndim == 2 else 0)}
+    d = (np.abs(a[1:] - a[:-1])[same] / span).mean(axis=0)
+    return {"mean_abs_change": float(d.mean()), "per_action": [float(v) for v in d]}
 
 
 def summarize_method(df: pd.DataFrame, kind: str, feature_names: Sequence[str], output_names: Sequence[str],
