@@ -9,6 +9,7 @@ Prints, for an LMT fitted with the docking defaults (or loaded with ``--tree``):
   ``--episodes`` held-out starts (target: tree success within 10 points of the agent's).
 
     OMP_NUM_THREADS=1 python benchmarks/bench_docking_fidelity.py [--episodes 100] [--tree tree.json] [--json out.json]
+        [--plot paths.png]
 """
 from __future__ import annotations
 
@@ -44,6 +45,7 @@ def main() -> None:
     p.add_argument("--tree", help="use this saved tree instead of fitting one")
     p.add_argument("--save-tree", help="save the fitted tree here (JSON)")
     p.add_argument("--json", help="also write the figures to this JSON file")
+    p.add_argument("--plot", help="draw agent and tree paths from the same starts into this PNG")
     p.add_argument("--agent", help="agent files (path without suffix); default: the shipped agent")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args()
@@ -87,7 +89,12 @@ def main() -> None:
     X = np.concatenate([env.sample_states(n_rand, rng), test_traj[pick]])
     forces = force_moment_errors(agent, tree, X)
     paths = path_comparison(agent, tree, episodes=args.episodes, seed=HELD_OUT_SEED, env=env,
-                            progress=not args.no_progress)
+                            progress=not args.no_progress, keep_paths=bool(args.plot))
+    if args.plot:
+        from xaiframe_envs.docking.fidelity import path_comparison_figure
+
+        path_comparison_figure(paths).savefig(args.plot)
+        paths.pop("paths")
     paths.pop("per_episode")
     res = {"lmt_structure": {k: lmt.fidelity_.get(k) for k in ("leaves", "min_depth", "max_depth")},
            "lmt_build_s": round(build_s, 1),

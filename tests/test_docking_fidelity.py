@@ -6,7 +6,7 @@ import pytest
 
 from xaiframe_envs.docking import DockingEnv
 from xaiframe_envs.docking.evaluate import episode_metrics, evaluate_controller
-from xaiframe_envs.docking.fidelity import force_moment_errors, path_comparison, path_distance
+from xaiframe_envs.docking.fidelity import force_moment_errors, path_comparison, path_comparison_figure, path_distance
 
 
 def _ahead(X: np.ndarray) -> np.ndarray:
@@ -53,6 +53,26 @@ def test_path_comparison_same_controller_gives_identical_paths():
     res2 = path_comparison(_ahead, _turning, episodes=3, seed=5, env=env)
     assert res2["mean_path_distance_m"] > 1.0  # the turning vessel leaves the straight path
     assert len(res2["per_episode"]) == 3
+
+
+def test_path_comparison_figure_draws_every_pair_and_marks_tree_failures():
+    env = DockingEnv(max_steps=40)
+    res = path_comparison(_ahead, _turning, episodes=3, seed=5, env=env, keep_paths=True)
+    assert len(res["paths"]) == 3
+    for pa, pt in res["paths"]:  # world states (x, y, psi, u, v, r) from the start to the last step
+        assert pa.shape[1] == 6 and 2 <= len(pa) <= 41 and 2 <= len(pt) <= 41
+        np.testing.assert_array_equal(pa[0], pt[0])  # the same start
+    fig = path_comparison_figure(res, max_episodes=2)
+    overview, close = fig.axes[:2]
+    # per drawn episode: agent path (solid), tree path (dashed), start marker; no controller docks in 40 steps,
+    # so both drawn tree paths are failures and end in a cross
+    dashed = [ln for ln in overview.lines if ln.get_linestyle() == "--"]
+    crosses = [ln for ln in overview.lines if ln.get_marker() == "x"]
+    assert len(dashed) == 2 and len(crosses) == 2
+    np.testing.assert_allclose(dashed[0].get_xydata(), res["paths"][0][1][:, [1, 0]])
+    assert "tree 0 %" in fig._suptitle.get_text()
+    with pytest.raises(ValueError, match="keep_paths"):
+        path_comparison_figure(path_comparison(_ahead, _ahead, episodes=1, seed=5, env=env))
 
 
 def test_evaluate_controller_counts_outcomes():

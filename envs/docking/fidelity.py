@@ -22,7 +22,7 @@ from .dynamics import thrust_to_tau
 from .env import DockingEnv
 from .evaluate import HELD_OUT_SEED, episode_metrics, run_episodes
 
-__all__ = ["force_moment_errors", "path_distance", "path_comparison"]
+__all__ = ["force_moment_errors", "path_distance", "path_comparison", "path_comparison_figure"]
 
 _TAU_NAMES = ("Fx", "Fy", "T")
 _TAU_UNITS = ("kN", "kN", "kN m")
@@ -68,8 +68,13 @@ def path_distance(path_a: np.ndarray, path_b: np.ndarray) -> dict[str, float]:
 
 def path_comparison(agent: Callable[[np.ndarray], np.ndarray], tree: Callable[[np.ndarray], np.ndarray],
                     episodes: int = 100, seed: int = HELD_OUT_SEED, env: DockingEnv | None = None,
-                    progress: bool = False) -> dict[str, Any]:
-    """Agent and tree each drive the vessel from the same seeded starts; compare outcomes and paths."""
+                    progress: bool = False, keep_paths: bool = False) -> dict[str, Any]:
+    """Agent and tree each drive the vessel from the same seeded starts; compare outcomes and paths.
+
+    With ``keep_paths`` the result also holds ``paths``: per episode the
+    agent's and the tree's world paths ``(T+1, 6)`` (for
+    :func:`path_comparison_figure`).
+    """
     env = env if env is not None else DockingEnv()
     runs_a = run_episodes(agent, episodes, seed, env=env, progress=progress)
     runs_t = run_episodes(tree, episodes, seed, env=env, progress=progress)
@@ -80,6 +85,7 @@ def path_comparison(agent: Callable[[np.ndarray], np.ndarray], tree: Callable[[n
                      "agent_contact": ma["contact"], "tree_contact": mt["contact"], "agent_return": ea.ret,
                      "tree_return": et.ret, **path_distance(pa, pt)})
     mean = lambda k: float(np.mean([r[k] for r in rows]))  # noqa: E731
+    extra = {"paths": [(pa, pt) for (_, pa), (_, pt) in zip(runs_a, runs_t)]} if keep_paths else {}
     return {
         "episodes": len(rows), "seed": int(seed),
         "agent_success_rate": mean("agent_success"), "tree_success_rate": mean("tree_success"),
@@ -90,4 +96,68 @@ def path_comparison(agent: Callable[[np.ndarray], np.ndarray], tree: Callable[[n
         "mean_timewise_distance_m": mean("mean_timewise_m"),
         "mean_final_distance_m": mean("final_m"),
         "per_episode": rows,
+        **extra,
     }
+
+
+def path_comparison_figure(result: dict[str, Any], max_episodes: int = 30, dpi: float = 100.0) -> Any:
+    """The harbour from above with agent paths (solid) and tree paths (dashed) from the same starts.
+
+    ``result`` is :func:`path_comparison`'s output with ``keep_paths=True``.
+    The first ``max_episodes`` pairs are drawn, every episode the tree failed
+    (contact or no berth) among them; a failed tree path ends in a cross.
+    Returns a matplotlib Figure.
+    """
+    from matplotlib.figure import Figure
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Polygon
+
+    from ..scenes import _BERTH, _FORCE, _LAND, _PATH, _ROD, _WATER, _docking_geometry
+
+    if "paths" not in result:
+        raise ValueError("path_comparison_figure needs path_comparison(..., keep_paths=True)")
+    rows, paths = result["per_episode"], result["paths"]
+    failed = [i for i, r in enumerate(rows) if not r["tree_success"]]
+    chosen = failed[:max_episodes]
+    chosen += [i for i in range(len(rows)) if i not in set(chosen)][: max(0, max_episodes - len(chosen))]
+    harbour = _docking_geometry()[0]
+    fig = Figure(figsize=(11.0, 6.5), dpi=dpi)
+    axes = fig.subplots(1, 2, gridspec_kw={"width_ratios": [1.0, 1.15]})
+    pts = [np.array([harbour.berth[:2]])] + [p[:, :2] for i in chosen for p in paths[i]]
+    allp = np.vstack(pts)
+    bx, by = float(harbour.berth[0]), float(harbour.berth[1])
+    views = [(allp.min(axis=0) - 40.0, allp.max(axis=0) + 40.0, "all drawn starts"),
+             (np.array([bx - 90.0, by - 110.0]), np.array([bx + 90.0, by + 30.0]), "at the berth")]
+    for ax, (lo, hi, what) in zip(axes, views):
+        ax.set_facecolor(_WATER)
+        for poly in harbour.obstacles.values():
+            ax.add_patch(Polygon(poly[:, ::-1], closed=True, fc=_LAND, ec="#8C7F66", lw=1, zorder=1))
+        ax.add_patch(Polygon(harbour.hull_world(*harbour.berth)[:, ::-1], closed=True, fill=False, ec=_BERTH,
+                             lw=2, ls="--", zorder=2))
+        for i in sorted(chosen):
+            pa, pt = paths[i]
+            bad = not rows[i]["tree_success"]
+            ax.plot(pa[:, 1], pa[:, 0], color=_PATH, lw=1.6, zorder=3)
+            ax.plot(pt[:, 1], pt[:, 0], color=_FORCE if bad else _ROD, lw=1.4 if bad else 1.0, ls="--", zorder=4)
+            ax.plot(pa[0, 1], pa[0, 0], marker="o", color="#333333", markersize=3, zorder=5)
+            if bad:
+                ax.add_patch(Polygon(harbour.hull_world(*pt[-1, :3])[:, ::-1], closed=True, fill=False,
+                                     ec=_FORCE, lw=1.2, zorder=6))
+                ax.plot(pt[-1, 1], pt[-1, 0], marker="x", color=_FORCE, markersize=7, mew=2, zorder=7)
+        ax.set_xlim(lo[1], hi[1])
+        ax.set_ylim(lo[0], hi[0])
+        ax.set_aspect("equal")
+        ax.set_xlabel("east [m]")
+        ax.set_ylabel("north [m]")
+        ax.set_title(what, fontsize=9)
+    handles = [Line2D([], [], color=_PATH, lw=1.6, label="agent"),
+               Line2D([], [], color=_ROD, lw=1.0, ls="--", label="tree (docked)"),
+               Line2D([], [], color=_FORCE, lw=1.4, ls="--", marker="x", label="tree (failed; hull where it ended)")]
+    axes[0].legend(handles=handles, loc="lower left", fontsize=8, framealpha=0.9)
+    n = len(rows)
+    fig.suptitle(f"agent and tree from the same starts ({len(chosen)} of {n} drawn, every tree failure among "
+                 f"them): agent {100 * result['agent_success_rate']:.0f} % docked, tree "
+                 f"{100 * result['tree_success_rate']:.0f} %; mean path distance {result['mean_path_distance_m']:.1f} m",
+                 fontsize=10)
+    fig.tight_layout()
+    return fig
