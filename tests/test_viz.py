@@ -662,6 +662,8 @@ def test_report_is_self_contained(dock, tmp_path):
     assert not re.search(r"(src|href)=['\"]https?:", text)
     assert "tinytree" in text and "Decision path" in text and "Counterfactual · nudge" in text
     assert f"seed {dock.meta['seed']}" in text
+    moved = dock.summary["action_change"]["mean_abs_change"]
+    assert f"The agent's own action moved {100 * moved:.1f} % of its range per step" in text
 
 
 def test_cli_report_and_animate(pend_dir, tmp_path, capsys):

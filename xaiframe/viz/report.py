@@ -125,10 +125,17 @@ def _comparison_section(rv: RunView) -> str:
                      _fmt(sm.get("mean_abs_change", float("nan"))) if sm else extra, _fmt(sm.get("lipschitz_median"))
                      if sm else ""])
     head = ["method", "kind", "n", "errors", "mean", "p50", "p95", "p99", "over period", "Δφ mean", "Lip. median"]
+    ac = rv.summary.get("action_change") or {}
+    moved = ac.get("mean_abs_change")
+    action_note = ("" if not isinstance(moved, (int, float)) or math.isnan(moved) else
+                   f" The agent's own action moved {100 * moved:.1f} % of its range per step on average ("
+                   + ", ".join(f"{html.escape(k)} {100 * v:.1f} %" for k, v in ac.get("per_action", {}).items())
+                   + "): an explanation that follows a jumpy action faithfully cannot be smooth.")
     return ("<h2 id='comparison'>Comparison</h2>" + _table(head, rows)
             + "<p class='meta'>Latency per explanation; <em>over period</em>: share of explanations slower than the "
               "control period; Δφ mean: mean change of the normalised attributions per step (0 = constant, 2 = full "
-              "flip); Lip. median: median ‖Δφ‖ / ‖Δstate‖. Counterfactual methods show their found/valid rates.</p>")
+              "flip); Lip. median: median ‖Δφ‖ / ‖Δstate‖. Counterfactual methods show their found/valid rates."
+            + action_note + "</p>")
 
 
 def _animation_uri(rv: RunView, method: str, episode: int, dpi: float, max_frames: int) -> str:
