@@ -293,10 +293,18 @@ class LinearModelTree:
         return w
 
     def bounds(self, n_outputs: int | None = None) -> tuple[np.ndarray, np.ndarray] | None:
-        """``output_bounds`` checked and as arrays ``(low, high)``, or ``None``."""
+        """``output_bounds`` checked and as arrays ``(low, high)``, or ``None``.
+
+        The checked arrays are kept for the ``output_bounds`` object they came
+        from, so ``predict`` (called every step when the tree drives) does not
+        check them again; ``set_params(output_bounds=...)`` gives a new object.
+        """
         if self.output_bounds is None:
             return None
         n = getattr(self, "n_outputs_", None) if n_outputs is None else n_outputs
+        cached = self.__dict__.get("_checked_bounds")
+        if cached is not None and cached[0] is self.output_bounds and cached[1] == n:
+            return cached[2]
         try:
             low, high = (np.asarray(v, dtype=np.float64) for v in self.output_bounds)
         except (TypeError, ValueError):
@@ -306,6 +314,7 @@ class LinearModelTree:
                 or np.any(np.isnan(low)) or np.any(np.isnan(high)) or np.any(low > high)):
             raise ValueError(f"output_bounds must be (low, high) with {n if n is not None else 'one'} number(s) "
                              f"per output and low <= high, got {self.output_bounds!r}")
+        self._checked_bounds = (self.output_bounds, n, (low, high))
         return low, high
 
     # ------------------------------------------------------------------- fit
@@ -400,12 +409,12 @@ class LinearModelTree:
 
         chosen: list[TreeArrays] = []
         self.validation_scores_ = []
+        bounds = self.bounds(O)
         for g, outs in enumerate(outputs):
             cands = built[g * len(seeds):(g + 1) * len(seeds)]
             if len(cands) == 1:
                 chosen.append(cands[0])
                 continue
-            bounds = self.bounds(O)
             clip = (lambda P: P) if bounds is None else (lambda P: np.clip(P, bounds[0][outs], bounds[1][outs]))
             scores = [float(np.mean(((clip(t.predict(Xv)) - Yv[:, outs]) / scale[outs]) ** 2)) for t in cands]
             self.validation_scores_.append(scores)
@@ -478,7 +487,7 @@ class LinearModelTree:
         else:
             Y = np.concatenate([t.predict(Xa) for t in self.trees_], axis=1)
         b = self.bounds()
-        return Y if b is None else np.clip(Y, b[0], b[1])
+        return Y if b is None else np.minimum(np.maximum(Y, b[0]), b[1])
 
     def apply(self, X: Any) -> np.ndarray:
         """Leaf ids ``(n,)`` in joint mode, ``(n, n_outputs)`` (one per tree) in separate mode."""
