@@ -490,8 +490,21 @@ def _set_threads(n: int) -> None:
     torch.set_num_threads(n)
 
 
+class _Terminated(KeyboardInterrupt):
+    """SIGTERM, turned into an interrupt so the runner closes its files the same way as on Ctrl-C."""
+
+
+def _on_sigterm(signum, frame) -> None:  # pragma: no cover - exercised through subprocess tests
+    raise _Terminated()
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    import signal
+    import threading
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, _on_sigterm)
     debug = "--debug" in argv or os.environ.get("XAIFRAME_DEBUG")
     try:
         parser = build_parser()
@@ -507,9 +520,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         msg = str(exc)
         print(msg if msg.startswith("xaiframe") else f"xaiframe: error: {msg}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print("xaiframe: interrupted (records written so far are kept)", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as exc:
+        what = "terminated" if isinstance(exc, _Terminated) else "interrupted"
+        print(f"xaiframe: {what} (records written so far are kept)", file=sys.stderr)
+        return 143 if isinstance(exc, _Terminated) else 130
 
 
 if __name__ == "__main__":  # pragma: no cover

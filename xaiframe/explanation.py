@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["AttributionExplanation", "Counterfactual", "CounterfactualExplanation", "Explanation"]
+__all__ = ["AttributionExplanation", "Counterfactual", "CounterfactualExplanation", "Explanation", "explanation_problem"]
 
 
 @dataclass
@@ -157,3 +157,50 @@ def _jsonable(obj: Any) -> Any:
     if isinstance(obj, np.generic):
         return obj.item()
     return obj
+
+
+def explanation_problem(expl: Any, kind: str, feature_names: tuple[str, ...] | list[str],
+                        output_names: tuple[str, ...] | list[str]) -> str | None:
+    """Why ``expl`` is not a usable explanation of ``kind`` for these names, or ``None`` when it is.
+
+    The runner records a step whose explanation has a problem as an error
+    (``ok = 0``) instead of writing garbage: ``None`` or a dict instead of an
+    explanation, the other kind, other feature/output names, wrong shapes,
+    non-finite attributions, or extras that JSON cannot hold.
+    """
+    import json
+    import math
+
+    want = AttributionExplanation if kind == "attribution" else CounterfactualExplanation
+    if not isinstance(expl, want):
+        return f"returned {type(expl).__name__}, expected {want.__name__}"
+    if tuple(expl.feature_names) != tuple(feature_names):
+        return f"explanation features {tuple(expl.feature_names)} are not the black box's {tuple(feature_names)}"
+    if tuple(expl.output_names) != tuple(output_names):
+        return f"explanation outputs {tuple(expl.output_names)} are not the black box's {tuple(output_names)}"
+    n_f, n_o = len(feature_names), len(output_names)
+    if isinstance(expl, AttributionExplanation):
+        if expl.attributions.shape != (n_o, n_f) or expl.base_values.shape != (n_o,):
+            return f"attributions/base values have shapes {expl.attributions.shape}/{expl.base_values.shape}"
+        if not (np.all(np.isfinite(expl.attributions)) and np.all(np.isfinite(expl.base_values))):
+            return "returned non-finite attributions or base values (NaN or inf)"
+        if expl.prediction is not None and (expl.prediction.shape != (n_o,) or not np.all(np.isfinite(expl.prediction))):
+            return f"prediction has shape {expl.prediction.shape} or non-finite values"
+    else:
+        if expl.action.shape != (n_o,):
+            return f"action has shape {expl.action.shape}, expected {(n_o,)}"
+        for i, c in enumerate(expl.counterfactuals):
+            if not isinstance(c, Counterfactual):
+                return f"counterfactual {i} is a {type(c).__name__}, not a Counterfactual"
+            if np.shape(c.cf_state) != (n_f,) or np.shape(c.cf_action) != (n_o,):
+                return f"counterfactual {i} has state/action shapes {np.shape(c.cf_state)}/{np.shape(c.cf_action)}"
+            if not (np.all(np.isfinite(np.asarray(c.cf_state, dtype=np.float64)))
+                    and np.all(np.isfinite(np.asarray(c.cf_action, dtype=np.float64)))):
+                return f"counterfactual {i} has non-finite values"
+    if not isinstance(expl.extras, dict):
+        return f"extras is a {type(expl.extras).__name__}, not a dict"
+    try:
+        json.dumps(_jsonable(expl.extras), allow_nan=True)
+    except (TypeError, ValueError) as exc:
+        return f"extras cannot be written as JSON: {exc}"
+    return None

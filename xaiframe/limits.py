@@ -1,0 +1,37 @@
+"""Upper bounds on the counts and numbers a user can ask for (CLI and library check the same ones).
+
+A count beyond these is a typo or a probe, not a plan: ``--episodes 10^30``
+would otherwise start and run without end. Every bound is printed in the
+``--help`` of the option it limits; raise one here if a real job needs more.
+"""
+from __future__ import annotations
+
+from typing import Any
+
+from .validation import is_int
+
+__all__ = ["MAX_SEED", "MAX_EPISODES", "MAX_STEPS", "MAX_FIT_EPISODES", "MAX_THREADS", "MAX_ITERATIONS",
+           "MAX_TREES", "MAX_LEAVES", "MAX_SAMPLES", "MAX_JOBS", "MAX_DPI", "MAX_FPS", "MAX_FRAMES",
+           "check_count"]
+
+#: seeds are non-negative and leave room for the runner's offsets (fit episodes use seed + 100000 + j)
+MAX_SEED = 2**31 - 1 - 1_000_000
+MAX_EPISODES = 100_000
+MAX_STEPS = 1_000_000
+MAX_FIT_EPISODES = 10_000
+MAX_THREADS = 256
+MAX_ITERATIONS = 100
+MAX_TREES = 1_000
+MAX_LEAVES = 100_000
+MAX_SAMPLES = 50_000_000
+MAX_JOBS = 256
+MAX_DPI = 1_000.0
+MAX_FPS = 100.0
+MAX_FRAMES = 10_000
+
+
+def check_count(value: Any, name: str, low: int, high: int) -> int:
+    """``value`` as an int in ``[low, high]``, else ``ValueError`` naming ``name`` and the range."""
+    if not is_int(value) or not low <= value <= high:
+        raise ValueError(f"{name} must be an integer from {low} to {high:,}, got {value!r}")
+    return int(value)
