@@ -80,3 +80,56 @@ def test_box_domain_validates_and_samples_inside():
     assert X.shape == (1000, 2) and np.all(X >= [0, -1]) and np.all(X <= [1, 1])
     with pytest.raises(ValueError, match="lower bound"):
         BoxDomain(("a",), ("o",), [1], [0], [0], [1])
+
+
+@pytest.mark.parametrize("bad,match", [
+    (np.array([[1.0 + 2.0j, 0.0]]), "complex"),
+    ([[1j, 0.0]], "complex"),
+    (np.array([["1.0", "2.0"]]), "numeric"),
+    (np.array([[None, 1.0]], dtype=object), "non-finite"),  # None becomes NaN, caught as such
+    (np.array([["2020-01-01", "2020-01-02"]], dtype="datetime64[D]"), "numeric"),
+    ([[1.0, 2.0], [3.0]], "numeric"),
+])
+def test_complex_and_non_numeric_input_rejected(bad, match):
+    seen = []
+    bb = BlackBox.from_callable(lambda X: seen.append(X) or X[:, :1], ("a", "b"), ("o",))
+    with pytest.raises(ValueError, match=match):
+        bb(bad)
+    assert not seen  # the model never saw it
+
+
+def test_numeric_object_and_int_input_accepted():
+    bb = BlackBox.from_callable(lambda X: X[:, :1], ("a", "b"), ("o",))
+    assert bb(np.array([[1, 2]], dtype=object)).tolist() == [[1.0]]
+    assert bb(np.array([[3, 4]], dtype=np.int32)).tolist() == [[3.0]]
+
+
+@pytest.mark.parametrize("value", [np.nan, np.inf, -np.inf])
+def test_non_finite_output_names_black_box_output_and_row(value):
+    def fn(X):
+        out = np.zeros((len(X), 2))
+        out[2, 1] = value
+        return out
+
+    bb = BlackBox.from_callable(fn, ("a",), ("o1", "o2"), name="agent_x")
+    with pytest.raises(ValueError, match=r"agent_x returned a non-finite value .* output 'o2' at row 2"):
+        bb(np.zeros((4, 1)))
+    assert bb.n_calls == 0
+
+
+def test_complex_output_rejected():
+    bb = BlackBox.from_callable(lambda X: X[:, :1] * 1j, ("a",), ("o",), name="cplx")
+    with pytest.raises(ValueError, match="cplx output must be real"):
+        bb(np.ones((1, 1)))
+
+
+def test_huge_finite_states_pass_but_nan_output_is_caught():
+    bb = BlackBox.from_callable(lambda X: X[:, :1] - X[:, 1:], ("a", "b"), ("o",))
+    assert bb(np.array([[1e308, 1e308]])).tolist() == [[0.0]]  # the input sum overflows; still finite
+    def overflowing(X):
+        with np.errstate(over="ignore", invalid="ignore"):
+            return (X[:, :1] + X[:, 1:]) - (X[:, :1] + X[:, 1:])
+
+    bad = BlackBox.from_callable(overflowing, ("a", "b"), ("o",))
+    with pytest.raises(ValueError, match="non-finite value"):
+        bad(np.array([[1e308, 1e308]]))  # inf - inf = nan

@@ -3,11 +3,14 @@
 Every explainer talks to the agent through this one type. It takes states of
 shape ``(n, n_features)`` (a single state ``(n_features,)`` is promoted) and
 returns actions ``(n, n_outputs)`` in physical units. Input is checked before
-the model sees it, so a wrong width, NaN or inf fails with a message that
-names the feature and the row instead of silently producing garbage.
+the model sees it, so a wrong width, NaN, inf, complex or non-numeric input
+fails with a message that names the feature and the row instead of silently
+producing garbage; the model's output is checked the same way (shape, and
+finite values, naming the output and the row).
 """
 from __future__ import annotations
 
+import math
 from typing import Any, Callable, Sequence
 
 import numpy as np
@@ -15,13 +18,52 @@ import numpy as np
 __all__ = ["BlackBox", "validate_states"]
 
 
+#: dtype kinds accepted as states or model outputs: float, signed/unsigned int, bool (and objects that convert)
+_NUMERIC_KINDS = "fiub"
+_F64 = np.dtype(np.float64)
+
+
+def _as_float_array(X: Any, what: str) -> np.ndarray:
+    """``X`` as a float64 array; complex, string, datetime and other non-numeric input raise ``ValueError``.
+
+    NumPy would otherwise drop a complex number's imaginary part with only a
+    warning, or parse an array of strings.
+    """
+    if type(X) is np.ndarray and X.dtype == _F64:  # the hot path: already float64
+        return X
+    arr = X if isinstance(X, np.ndarray) else None
+    if arr is None:
+        try:
+            arr = np.asarray(X)
+        except (TypeError, ValueError) as exc:  # ragged nested lists and the like
+            raise ValueError(f"{what} must be numeric, got {type(X).__name__}: {exc}") from None
+    kind = arr.dtype.kind
+    if kind == "c":
+        raise ValueError(f"{what} must be real numbers, got complex values ({arr.dtype}); "
+                         "take .real explicitly if the imaginary part is meant to be dropped")
+    if kind not in _NUMERIC_KINDS and kind != "O":
+        raise ValueError(f"{what} must be numeric, got {type(X).__name__} of dtype {arr.dtype}")
+    try:
+        out = np.asarray(arr, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{what} must be numeric, got {type(X).__name__}: {exc}") from None
+    return out
+
+
+_isfinite = math.isfinite
+
+
+def _all_finite(arr: np.ndarray) -> bool:
+    # a few values (one state, one action): plain Python is 3x faster than np.isfinite(arr).all()
+    if arr.size <= 64:
+        return all(map(_isfinite, arr.ravel().tolist()))
+    return bool(np.isfinite(arr).all())
+
+
 def validate_states(X: Any, feature_names: Sequence[str], what: str = "states") -> np.ndarray:
     """Return ``X`` as a C-contiguous float64 ``(n, n_features)`` array or raise ``ValueError``."""
     n_features = len(feature_names)
-    try:
-        arr = np.asarray(X, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"{what} must be numeric, got {type(X).__name__}: {exc}") from None
+    arr = _as_float_array(X, what)
     if arr.ndim == 1:
         arr = arr[None, :]
     if arr.ndim != 2:
@@ -30,9 +72,8 @@ def validate_states(X: Any, feature_names: Sequence[str], what: str = "states") 
         raise ValueError(
             f"{what} must have {n_features} features ({', '.join(feature_names)}), got width {arr.shape[1]}"
         )
-    bad = ~np.isfinite(arr)
-    if bad.any():
-        row, col = np.argwhere(bad)[0]
+    if not _all_finite(arr):
+        row, col = np.argwhere(~np.isfinite(arr))[0]
         raise ValueError(
             f"{what} contain a non-finite value ({arr[row, col]}) in feature "
             f"'{feature_names[col]}' at row {row}"
@@ -76,12 +117,18 @@ class BlackBox:
 
     def __call__(self, X: Any) -> np.ndarray:
         arr = validate_states(X, self.feature_names)
-        out = np.asarray(self._fn(arr), dtype=np.float64)
+        out = _as_float_array(self._fn(arr), f"{self.name} output")
         if out.ndim == 1 and self.n_outputs == 1 and out.shape[0] == arr.shape[0]:
             out = out[:, None]
         if out.shape != (arr.shape[0], self.n_outputs):
             raise ValueError(
                 f"{self.name} returned shape {out.shape}, expected {(arr.shape[0], self.n_outputs)}"
+            )
+        if not _all_finite(out):
+            row, col = np.argwhere(~np.isfinite(out))[0]
+            raise ValueError(
+                f"{self.name} returned a non-finite value ({out[row, col]}) for output "
+                f"'{self.output_names[col]}' at row {row}"
             )
         self.n_calls += 1
         self.n_evaluations += arr.shape[0]
