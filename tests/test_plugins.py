@@ -107,3 +107,40 @@ def test_external_example_plugin_installs_and_loads(tmp_path, toy_bb, toy_data):
         check_explainer(OcclusionExplainer(n_background=50), toy_bb, toy_data)
     finally:
         sys.path.remove(str(target))
+
+
+def test_bad_names_are_reported_and_skipped(fresh_plugins):
+    fresh_plugins.setenv("XAIFRAME_DISABLE_PLUGIN_AUTOLOAD", "1")
+    evil = types.ModuleType("evil_plugin")
+
+    class Escaping(toy.ExactLinearExplainer):
+        name = "../../escaped"
+
+    class Upper(toy.ExactLinearExplainer):
+        name = "Upper"
+
+    @xaiframe.hookimpl
+    def register_explainers(register):
+        register(Escaping)
+        register(Upper)
+
+    @xaiframe.hookimpl
+    def register_environments(register):
+        register(xaiframe.EnvSpec(name="../env", make_env=toy.ToyCartEnv))
+
+    evil.register_explainers = register_explainers
+    evil.register_environments = register_environments
+    plugins.register_plugin(evil, name="evil")
+    plugins.register_plugin(toy, name="toy")
+    assert set(plugins.explainers()) == {"toy_exact", "toy_flaky"}
+    assert set(plugins.environments()) == {"toycart"}
+    errors = plugins.plugin_errors()
+    for bad in ("../../escaped", "Upper", "../env"):
+        assert any(repr(bad) in e and "invalid name" in e and "'evil'" in e for e in errors), (bad, errors)
+
+
+def test_listings_are_sorted_by_name(fresh_plugins):
+    assert list(plugins.explainers()) == sorted(plugins.explainers())
+    assert list(plugins.environments()) == sorted(plugins.environments())
+    rows = [json.loads(run_cli("plugins", "--json").stdout) for _ in range(2)]
+    assert rows[0] == rows[1]

@@ -10,7 +10,11 @@ are loaded exactly like third-party ones. Environment variables:
     load only the entry points with these names.
 
 A plugin that fails to import or to register is reported in
-:func:`plugin_errors` and skipped; the others still load.
+:func:`plugin_errors` and skipped; the others still load. So is an explainer
+or environment whose name does not match :data:`xaiframe.names.NAME_PATTERN`
+(names become file names). Entry points load in sorted order and
+:func:`explainers` / :func:`environments` are sorted by name, so listings and
+the winner of a name clash never vary between calls.
 """
 from __future__ import annotations
 
@@ -24,6 +28,7 @@ import pluggy
 from . import hookspecs
 from .environment import EnvSpec
 from .explainer import Explainer
+from .names import NAME_PATTERN, is_valid_name
 
 __all__ = [
     "ENTRY_POINT_GROUP",
@@ -80,7 +85,8 @@ def get_plugin_manager() -> pluggy.PluginManager:
             pass
         else:
             only = {s.strip() for s in os.environ.get(ONLY_ENV, "").split(",") if s.strip()}
-            for ep in md.entry_points(group=ENTRY_POINT_GROUP):
+            # sorted, so which of two plugins providing one name wins (and the order of errors) never varies
+            for ep in sorted(md.entry_points(group=ENTRY_POINT_GROUP), key=lambda e: (e.name, e.value)):
                 if only and ep.name not in only:
                     continue
                 if pm.get_plugin(ep.name) is not None:
@@ -119,13 +125,18 @@ def _collect() -> dict[str, dict[str, PluginInfo]]:
     if _registry is not None:
         return _registry
     found: dict[str, dict[str, PluginInfo]] = {"explainer": {}, "environment": {}}
-    for plugin in pm.get_plugins():
+    # get_plugins() is a set: sort by plugin name so a duplicate name's winner is the same every time
+    for plugin in sorted(pm.get_plugins(), key=lambda p: str(pm.get_name(p) or getattr(p, "__name__", ""))):
         pname = pm.get_name(plugin) or getattr(plugin, "__name__", repr(plugin))
         dist, version = _dist_of.get(pname, (None, None))
 
         def reg_explainer(cls: type[Explainer], _p: str = pname, _d=dist, _v=version) -> None:
             if not (isinstance(cls, type) and issubclass(cls, Explainer)) or not cls.name:
                 raise TypeError(f"plugin {_p!r} registered {cls!r}, which is not a named xaiframe.Explainer subclass")
+            if not is_valid_name(cls.name):  # the name becomes records/<name>.csv: no '../', no odd characters
+                _errors.append(f"explainer {cls.name!r} from plugin {_p!r} has an invalid name (names must match "
+                               f"{NAME_PATTERN}); ignored")
+                return
             if cls.name in found["explainer"]:
                 _errors.append(f"explainer {cls.name!r} from plugin {_p!r} is already provided by "
                                f"{found['explainer'][cls.name].plugin!r}; ignored")
@@ -135,6 +146,10 @@ def _collect() -> dict[str, dict[str, PluginInfo]]:
         def reg_env(spec: EnvSpec, _p: str = pname, _d=dist, _v=version) -> None:
             if not isinstance(spec, EnvSpec):
                 raise TypeError(f"plugin {_p!r} registered {spec!r}, which is not an xaiframe.EnvSpec")
+            if not is_valid_name(spec.name):
+                _errors.append(f"environment {spec.name!r} from plugin {_p!r} has an invalid name (names must match "
+                               f"{NAME_PATTERN}); ignored")
+                return
             if spec.name in found["environment"]:
                 _errors.append(f"environment {spec.name!r} from plugin {_p!r} is already provided; ignored")
                 return
@@ -153,13 +168,13 @@ def _collect() -> dict[str, dict[str, PluginInfo]]:
 
 
 def explainers() -> dict[str, PluginInfo]:
-    """Registered explainers by name."""
-    return dict(_collect()["explainer"])
+    """Registered explainers by name, sorted by name."""
+    return dict(sorted(_collect()["explainer"].items()))
 
 
 def environments() -> dict[str, PluginInfo]:
-    """Registered environments by name."""
-    return dict(_collect()["environment"])
+    """Registered environments by name, sorted by name."""
+    return dict(sorted(_collect()["environment"].items()))
 
 
 def plugin_errors() -> list[str]:
