@@ -90,10 +90,10 @@ def test_wrong_shapes_and_missing_keys_fail(saved):
         d["trees"][0]["intercept"] = d["trees"][0]["intercept"][:-1]
 
     _edit(saved, drop)
-    with pytest.raises(ValueError, match="coef/intercept shapes"):
+    with pytest.raises(ValueError, match=r"trees\[0\]\.intercept: has shape"):
         load_tree(saved)
     _edit(saved, lambda d: d.pop("trees"))
-    with pytest.raises(ValueError, match="missing key 'trees'"):
+    with pytest.raises(ValueError, match="trees: required key is missing"):
         load_tree(saved)
 
 
@@ -116,5 +116,5 @@ def test_output_bounds_survive_a_round_trip_and_are_checked(tmp_path, data):
         d["params"]["output_bounds"] = [[1.0, 1.0], [0.0, 0.0]]
 
     _edit(p, invert)
-    with pytest.raises(ValueError, match=r"tree file .*output_bounds"):
+    with pytest.raises(ValueError, match=r"b\.json: params.*output_bounds"):
         load_tree(p)

@@ -22,19 +22,34 @@ Format ``xaiframe-lmt`` version 1, one JSON object::
 Node arrays follow :class:`TreeArrays` (node 0 is the root, leaves have
 ``feature == left == right == -1`` and ``threshold == null``). Floats are
 written with Python's shortest round-trip repr, so a loaded tree predicts
-bit-for-bit like the saved one. A missing, truncated, corrupt, edited
-(checksum) or wrong-version file raises ``ValueError`` naming the file and
-the problem.
+bit-for-bit like the saved one.
+
+Files are read through :mod:`xaiframe.artifacts`; every problem is an
+:class:`xaiframe.artifacts.ArtifactError` (a ``ValueError``) whose message is
+``"{file}: {field}: {problem}"``, e.g. ``tree.json: trees[0].coef[3][0][1]: is
+NaN, expected a finite number``. Rejected: a missing, unreadable, oversized
+(256 MiB), too deeply nested (64 levels), truncated or non-strict JSON file
+(NaN/Infinity); another ``format`` or a ``format_version`` that is not the
+integer 1 (``1.0`` and ``true`` are rejected); a missing or wrong
+``checksum`` (required); wrong types or shapes; numbers that are not finite
+or have ``|v| > 1e15`` (:data:`xaiframe.artifacts.MAX_ABS`); node indices out
+of range, negative ``n_samples``, a structure that is not a binary tree
+rooted at node 0; ``params`` of the wrong type or range. :func:`save_tree`
+checks the document with the same rules before writing (a NaN coefficient
+names the file and ``trees[i].coef[...]``), so every saved tree loads back,
+and writes atomically (temporary file + rename, removed on failure).
 """
 from __future__ import annotations
 
-import hashlib
-import json
 import math
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from xaiframe.artifacts import (MAX_ABS, ArtifactError, check_choice, check_dict, check_float, check_float_array,
+                                check_header, check_int, check_int_array, check_str_list, checksum, field,
+                                read_json_artifact, sub_field, verify_checksum, write_json_atomic)
 
 from .structure import TreeArrays
 from .tree import LinearModelTree
@@ -44,6 +59,10 @@ __all__ = ["TREE_FORMAT", "TREE_VERSION", "save_tree", "load_tree", "tree_to_dic
 TREE_FORMAT = "xaiframe-lmt"
 TREE_VERSION = 1
 _INT_FIELDS = ("feature", "left", "right", "parent", "depth", "n_samples")
+#: most nodes per tree and most features/outputs a tree file may describe
+MAX_NODES = 10_000_000
+MAX_NAMES = 100_000
+MAX_N_SAMPLES = 10**15
 
 
 def _jsonable(v: Any) -> Any:
@@ -54,7 +73,7 @@ def _jsonable(v: Any) -> Any:
     if isinstance(v, np.ndarray):
         return _jsonable(v.tolist())
     if isinstance(v, np.generic):
-        return v.item()
+        return _jsonable(v.item())
     if isinstance(v, float) and not math.isfinite(v):
         return None
     if v is None or isinstance(v, (bool, int, float, str)):
@@ -64,19 +83,13 @@ def _jsonable(v: Any) -> Any:
 
 def _tree_payload(t: TreeArrays) -> dict[str, Any]:
     d: dict[str, Any] = {k: np.asarray(getattr(t, k)).astype(np.int64).tolist() for k in _INT_FIELDS}
-    d["threshold"] = [None if not math.isfinite(x) else float(x) for x in t.threshold.tolist()]
-    d["coef"] = t.coef.tolist()
-    d["intercept"] = t.intercept.tolist()
+    d["threshold"] = [None if math.isnan(x) else float(x) for x in np.asarray(t.threshold, dtype=np.float64).tolist()]
+    d["coef"] = np.asarray(t.coef, dtype=np.float64).tolist()
+    d["intercept"] = np.asarray(t.intercept, dtype=np.float64).tolist()
     return d
 
 
-def _checksum(trees: list[dict[str, Any]]) -> str:
-    canon = json.dumps(trees, sort_keys=True, separators=(",", ":"), allow_nan=False)
-    return "sha256:" + hashlib.sha256(canon.encode()).hexdigest()
-
-
-def tree_to_dict(est: LinearModelTree, metadata: dict[str, Any] | None = None) -> dict[str, Any]:
-    """The JSON document of a fitted estimator (see the module docstring)."""
+def _tree_doc(est: LinearModelTree, metadata: dict[str, Any] | None, source: str) -> dict[str, Any]:
     est._check_fitted()
     trees = [_tree_payload(t) for t in est.trees_]
     return {
@@ -88,141 +101,165 @@ def tree_to_dict(est: LinearModelTree, metadata: dict[str, Any] | None = None) -
         "params": _jsonable({k: v for k, v in est.get_params().items()
                              if k not in ("feature_names", "output_names", "progress", "n_jobs")}),
         "metadata": _jsonable(metadata or {}),
-        "checksum": _checksum(trees),
+        "checksum": checksum(trees, path=source, name="trees"),
         "trees": trees,
     }
 
 
+def tree_to_dict(est: LinearModelTree, metadata: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The JSON document of a fitted estimator (see the module docstring).
+
+    A tree holding a value JSON cannot store (NaN or inf in a coefficient)
+    raises :class:`~xaiframe.artifacts.ArtifactError` naming the field.
+    """
+    return _tree_doc(est, metadata, "<tree>")
+
+
 def save_tree(path: str | Path, est: LinearModelTree, metadata: dict[str, Any] | None = None) -> Path:
-    """Write ``est`` to ``path`` as JSON (atomically: a temporary file is renamed); returns the path."""
+    """Write ``est`` to ``path`` as JSON (atomically: a temporary file is renamed); returns the path.
+
+    The document is checked with the loader's rules first, so a tree that
+    could not be loaded back (NaN, ``|v| > 1e15``, ...) is never written; the
+    error names ``path`` and the field.
+    """
     path = Path(path)
-    doc = tree_to_dict(est, metadata)
-    text = json.dumps(doc, allow_nan=False, separators=(",", ":"))
+    doc = _tree_doc(est, metadata, str(path))
+    tree_from_dict(doc, str(path))  # the same checks as load_tree: what is saved loads back
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text + "\n")
-    tmp.replace(path)
+    write_json_atomic(path, doc, allow_nan=False, separators=(",", ":"))
     return path
 
 
-def _fail(src: str, problem: str) -> ValueError:
-    return ValueError(f"tree file {src}: {problem}")
-
-
 def _arrays_from(d: Any, i: int, src: str, n_features: int, n_outputs: int) -> TreeArrays:
-    where = f"tree {i}"
-    if not isinstance(d, dict):
-        raise _fail(src, f"{where} is not an object")
-    missing = [k for k in (*_INT_FIELDS, "threshold", "coef", "intercept") if k not in d]
-    if missing:
-        raise _fail(src, f"{where} lacks {missing}")
-    try:
-        ints = {k: np.asarray(d[k], dtype=np.int64) for k in _INT_FIELDS}
-        thr = np.asarray([np.nan if v is None else v for v in d["threshold"]], dtype=np.float64)
-        coef = np.asarray(d["coef"], dtype=np.float64)
-        inter = np.asarray(d["intercept"], dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise _fail(src, f"{where} has malformed arrays: {exc}") from None
-    n = len(ints["feature"])
-    if n == 0:
-        raise _fail(src, f"{where} has no nodes")
-    if coef.shape != (n, n_outputs, n_features) or inter.shape != (n, n_outputs):
-        raise _fail(src, f"{where}: coef/intercept shapes {coef.shape}/{inter.shape}, expected "
-                         f"{(n, n_outputs, n_features)}/{(n, n_outputs)}")
+    where = f"trees[{i}]"
+    check_dict(d, src, where)
+    arr = {k: field(d, k, src, where) for k in (*_INT_FIELDS, "threshold", "coef", "intercept")}
+    first = arr["feature"]
+    if not isinstance(first, list) or not first:
+        raise ArtifactError(src, f"{where}.feature", "must be a non-empty list (one entry per node)")
+    n = len(first)
+    if n > MAX_NODES:
+        raise ArtifactError(src, f"{where}.feature", f"has {n:,} nodes, more than {MAX_NODES:,}")
+    # child indices get a loose bound here (a clean error for 10**30) and the exact one in _check_structure
+    ranges = {"feature": (-1, n_features - 1), "left": (-1, 2**62), "right": (-1, 2**62), "parent": (-1, n - 1),
+              "depth": (0, n - 1), "n_samples": (0, MAX_N_SAMPLES)}
+    ints = {k: check_int_array(arr[k], src, f"{where}.{k}", shape=(n,), low=lo, high=hi)
+            for k, (lo, hi) in ranges.items()}
+    thr = check_float_array(arr["threshold"], src, f"{where}.threshold", shape=(n,), allow_null=True)
+    coef = check_float_array(arr["coef"], src, f"{where}.coef", shape=(n, n_outputs, n_features))
+    inter = check_float_array(arr["intercept"], src, f"{where}.intercept", shape=(n, n_outputs))
     try:
         t = TreeArrays(threshold=thr, coef=coef, intercept=inter, **ints)
     except ValueError as exc:
-        raise _fail(src, f"{where}: {exc}") from None
+        raise ArtifactError(src, where, str(exc)) from None
     _check_structure(t, src, where)
     return t
 
 
 def _check_structure(t: TreeArrays, src: str, where: str) -> None:
+    def fail(fld: str, problem: str) -> ArtifactError:
+        return ArtifactError(src, f"{where}.{fld}" if fld else where, problem)
+
     n = t.n_nodes
     leaf = t.feature < 0
-    if np.any(t.feature >= t.n_features):
-        raise _fail(src, f"{where}: a split feature index is out of range")
     if np.any(leaf != (t.left < 0)) or np.any(leaf != (t.right < 0)):
-        raise _fail(src, f"{where}: leaves and children disagree (feature -1 must go with left = right = -1)")
+        raise fail("feature", "leaves and children disagree (feature -1 must go with left = right = -1)")
     inner = np.flatnonzero(~leaf)
     for arr, name in ((t.left, "left"), (t.right, "right")):
         c = arr[inner]
-        if np.any(c <= inner) or np.any(c >= n):
-            raise _fail(src, f"{where}: {name} child index out of range")
+        bad = (c <= inner) | (c >= n)
+        if np.any(bad):
+            k = int(inner[np.argmax(bad)])
+            raise fail(f"{name}[{k}]", f"child index out of range: node {k}'s child must come after it")
         if np.any(t.parent[c] != inner) or np.any(t.depth[c] != t.depth[inner] + 1):
-            raise _fail(src, f"{where}: parent/depth arrays do not match the children")
+            raise fail("parent", "parent/depth arrays do not match the children")
     children = np.concatenate([t.left[inner], t.right[inner]])
     if t.parent[0] != -1 or t.depth[0] != 0 or np.unique(children).size != n - 1 or 0 in set(children.tolist()):
-        raise _fail(src, f"{where}: not a binary tree rooted at node 0")
+        raise fail("", "not a binary tree rooted at node 0")
     if not np.all(np.isfinite(t.threshold[inner])) or not np.all(np.isnan(t.threshold[leaf])):
-        raise _fail(src, f"{where}: thresholds must be numbers at splits and null at leaves")
-    if not (np.all(np.isfinite(t.coef)) and np.all(np.isfinite(t.intercept))):
-        raise _fail(src, f"{where}: leaf functions contain non-finite numbers")
+        raise fail("threshold", "thresholds must be numbers at splits and null at leaves")
+
+
+# params read back into the estimator: name -> check of the JSON value (None = absent or null)
+def _int_param(low: int, high: int):
+    return lambda v, src, name: check_int(v, src, name, low, high)
+
+
+def _float_param(low: float, high: float):
+    return lambda v, src, name: check_float(v, src, name, low=low, high=high)
+
+
+def _any_json(v: Any, src: str, name: str) -> Any:
+    return v
+
+
+def _random_state(v: Any, src: str, name: str) -> Any:
+    return check_int(v, src, name, 0, 2**32 - 1)
+
+
+def _output_weights(v: Any, src: str, name: str) -> Any:
+    return check_float_array(v, src, name, ndim=1, max_abs=MAX_ABS).tolist()
+
+
+def _output_bounds(v: Any, src: str, name: str) -> Any:
+    # JSON has no infinity: an unbounded side was written as null
+    low_high = check_float_array(v, src, name, ndim=2, allow_null=True)
+    if low_high.shape[0] != 2:
+        raise ArtifactError(src, name, f"must be [[low...], [high...]], has shape {low_high.shape}")
+    low = np.where(np.isnan(low_high[0]), -math.inf, low_high[0])
+    high = np.where(np.isnan(low_high[1]), math.inf, low_high[1])
+    return (low.tolist(), high.tolist())
+
+
+_PARAMS = {
+    "max_leaves": _int_param(1, 10**7), "min_samples_leaf": _int_param(1, MAX_N_SAMPLES),
+    "min_loss_decrease": _float_param(0.0, MAX_ABS), "n_thresholds": _int_param(1, 10**7),
+    "n_thresholds_psv": _int_param(0, 10**7), "jitter": _float_param(0.0, MAX_ABS),
+    "ofs": _any_json, "exclude_features": _any_json, "ridge": _float_param(0.0, MAX_ABS),
+    "n_trees": _int_param(1, 10**6), "validation_fraction": _float_param(0.0, 1.0),
+    "random_state": _random_state, "output_weights": _output_weights, "output_bounds": _output_bounds,
+}
 
 
 def tree_from_dict(doc: Any, source: str = "<dict>") -> tuple[LinearModelTree, dict[str, Any]]:
-    """Rebuild a fitted estimator from a JSON document; returns ``(estimator, metadata)``."""
-    if not isinstance(doc, dict):
-        raise _fail(source, "top level is not a JSON object")
-    if doc.get("format") != TREE_FORMAT:
-        raise _fail(source, f"format is {doc.get('format')!r}, expected {TREE_FORMAT!r}")
-    if doc.get("format_version") != TREE_VERSION:
-        raise _fail(source, f"format version {doc.get('format_version')!r} is not supported (this xaiframe "
-                            f"reads version {TREE_VERSION})")
-    for k in ("mode", "feature_names", "output_names", "trees"):
-        if k not in doc:
-            raise _fail(source, f"missing key {k!r}")
-    fnames, onames, trees, mode = doc["feature_names"], doc["output_names"], doc["trees"], doc["mode"]
-    if not (isinstance(fnames, list) and all(isinstance(s, str) for s in fnames) and fnames):
-        raise _fail(source, "feature_names must be a non-empty list of strings")
-    if not (isinstance(onames, list) and all(isinstance(s, str) for s in onames) and onames):
-        raise _fail(source, "output_names must be a non-empty list of strings")
-    if mode not in ("joint", "separate"):
-        raise _fail(source, f"mode must be 'joint' or 'separate', got {mode!r}")
-    if not isinstance(trees, list) or not trees:
-        raise _fail(source, "trees must be a non-empty list")
+    """Rebuild a fitted estimator from a JSON document; returns ``(estimator, metadata)``.
+
+    Every problem raises :class:`~xaiframe.artifacts.ArtifactError` (a
+    ``ValueError``) naming ``source``, the field and the problem.
+    """
+    src = str(source)
+    check_header(doc, src, format=TREE_FORMAT, versions={TREE_VERSION})
+    mode = check_choice(field(doc, "mode", src), ("joint", "separate"), src, "mode")
+    fnames = check_str_list(field(doc, "feature_names", src), src, "feature_names", unique=True, max_items=MAX_NAMES)
+    onames = check_str_list(field(doc, "output_names", src), src, "output_names", unique=True, max_items=MAX_NAMES)
+    trees = field(doc, "trees", src, types=list)
     expected = 1 if mode == "joint" else len(onames)
     if len(trees) != expected:
-        raise _fail(source, f"mode {mode!r} with {len(onames)} outputs needs {expected} tree(s), found {len(trees)}")
-    if "checksum" in doc and doc["checksum"] != _checksum(trees):
-        raise _fail(source, "checksum mismatch: the trees were changed or damaged after saving")
+        raise ArtifactError(src, "trees", f"mode {mode!r} with {len(onames)} output(s) needs {expected} tree(s), "
+                                          f"found {len(trees)}")
+    stored = field(doc, "checksum", src, default=None)
     n_out = len(onames) if mode == "joint" else 1
-    arrays = [_arrays_from(t, i, source, len(fnames), n_out) for i, t in enumerate(trees)]
-    params = doc.get("params") or {}
-    keep = {k: params[k] for k in ("max_leaves", "min_samples_leaf", "min_loss_decrease", "n_thresholds",
-                                   "n_thresholds_psv", "jitter", "ofs", "exclude_features", "ridge", "n_trees",
-                                   "validation_fraction", "random_state", "output_weights", "output_bounds")
-            if k in params}
-    ob = keep.get("output_bounds")
-    if isinstance(ob, list) and len(ob) == 2 and all(isinstance(v, list) for v in ob):
-        # JSON has no infinity: an unbounded side was written as null
-        keep["output_bounds"] = ([-math.inf if v is None else v for v in ob[0]],
-                                 [math.inf if v is None else v for v in ob[1]])
-    if not isinstance(keep.get("random_state"), (int, type(None))):
-        keep.pop("random_state")
-    est = LinearModelTree.from_arrays(arrays if mode == "separate" else arrays[0], feature_names=fnames,
-                                      output_names=onames, multi_output=mode, **keep)
+    arrays = [_arrays_from(t, i, src, len(fnames), n_out) for i, t in enumerate(trees)]
+    verify_checksum(stored, trees, src, "checksum", covers="the trees")
+    params = field(doc, "params", src, types=dict, default=None) or {}
+    keep: dict[str, Any] = {}
+    for k, check in _PARAMS.items():
+        v = params.get(k)
+        if v is not None:
+            keep[k] = check(v, src, sub_field("params", k))
+    meta = field(doc, "metadata", src, types=dict, default=None) or {}
     try:
+        est = LinearModelTree.from_arrays(arrays if mode == "separate" else arrays[0], feature_names=fnames,
+                                          output_names=onames, multi_output=mode, **keep)
         est.bounds()
-    except ValueError as exc:
-        raise _fail(source, str(exc)) from None
-    meta = doc.get("metadata") or {}
-    return est, meta if isinstance(meta, dict) else {}
+    except (TypeError, ValueError, OverflowError) as exc:
+        raise ArtifactError(src, "params", str(exc)) from None
+    return est, meta
 
 
 def load_tree(path: str | Path, with_metadata: bool = False) -> Any:
     """Load a tree saved by :func:`save_tree`: the estimator, or ``(estimator, metadata)``."""
-    path = Path(path)
-    if not path.is_file():
-        raise _fail(str(path), "not found")
-    try:
-        text = path.read_text()
-    except (OSError, UnicodeDecodeError) as exc:
-        raise _fail(str(path), f"cannot be read: {exc}") from None
-    try:
-        doc = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise _fail(str(path), f"is not valid JSON (truncated or corrupt?): {exc}") from None
+    doc = read_json_artifact(path, what="tree file", format=TREE_FORMAT, versions={TREE_VERSION})
     est, meta = tree_from_dict(doc, str(path))
     return (est, meta) if with_metadata else est
 
