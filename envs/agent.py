@@ -9,10 +9,24 @@ the agent was trained and how well it does). :func:`load_policy` rebuilds the
 deterministic actor as a ``torch.nn.Module``; :func:`policy_black_box` wraps it
 as an xaiframe BlackBox in physical units (clip to [-1, 1], then the
 environment's ``scale_action``).
+
+Both files are checked through :mod:`xaiframe.artifacts` before a network is
+built; every problem is an :class:`xaiframe.artifacts.ArtifactError` (a
+``ValueError``) ``"{file}: {field}: {problem}"``. The JSON must be strict
+(no NaN), at most 256 MiB and 64 levels deep, format ``xaiframe-policy``
+version 1 (the integer); ``layers`` a non-empty list (at most
+:data:`MAX_LAYERS`) of ``[n_in, n_out]`` integer pairs from 1 to
+:data:`MAX_WIDTH` that chain (each layer's ``n_in`` is the previous
+``n_out``); ``activation`` one of ``relu``/``tanh``; ``squash`` and
+``normalize_obs`` booleans; ``clip_obs`` a positive finite number. The npz
+must be a readable archive (no pickled objects) holding exactly ``W{i}``
+``(n_out, n_in)`` and ``b{i}`` ``(n_out,)`` per layer, plus ``obs_mean`` and
+``obs_var`` ``(n_in,)`` (``obs_var >= 0``) when ``normalize_obs``; every
+number finite with ``|v| <= 1e15``.
 """
 from __future__ import annotations
 
-import json
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -20,6 +34,9 @@ import numpy as np
 import torch
 from torch import nn
 
+from xaiframe.artifacts import (MAX_BYTES, ArtifactError, check_bool, check_choice, check_file, check_float, check_int,
+                                check_str, check_type, field, read_json_artifact, sub_field, write_bytes_atomic,
+                                write_json_atomic)
 from xaiframe.blackbox import BlackBox
 
 __all__ = ["POLICY_FORMAT", "POLICY_VERSION", "AGENT_DIR", "PolicyNetwork", "export_sb3_policy",
@@ -29,6 +46,9 @@ POLICY_FORMAT = "xaiframe-policy"
 POLICY_VERSION = 1
 AGENT_DIR = Path(__file__).parent / "agents"
 _ACTIVATIONS = {"relu": nn.ReLU, "tanh": nn.Tanh}
+#: most layers and widest layer an agent file may describe
+MAX_LAYERS = 64
+MAX_WIDTH = 100_000
 
 
 class PolicyNetwork(nn.Module):
@@ -103,7 +123,11 @@ def export_sb3_policy(model: Any, path: str | Path, metadata: dict[str, Any] | N
     if obs_rms is not None:
         arrays["obs_mean"] = np.asarray(obs_rms.mean, dtype=np.float64)
         arrays["obs_var"] = np.asarray(obs_rms.var, dtype=np.float64)
-    np.savez(path.with_suffix(".npz"), **arrays)
+    import io
+
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    write_bytes_atomic(path.with_suffix(".npz"), buf.getvalue())
     meta = {
         "format": POLICY_FORMAT,
         "format_version": POLICY_VERSION,
@@ -114,43 +138,107 @@ def export_sb3_policy(model: Any, path: str | Path, metadata: dict[str, Any] | N
         "clip_obs": float(clip_obs),
         **(metadata or {}),
     }
-    path.with_suffix(".json").write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
+    write_json_atomic(path.with_suffix(".json"), meta, indent=2, sort_keys=True)
     return path.with_suffix(".npz")
 
 
-def load_policy(path: str | Path) -> tuple[PolicyNetwork, dict[str, Any]]:
-    """Rebuild an exported actor; a missing, corrupt or wrong-version file raises ``ValueError``."""
-    path = Path(path).with_suffix("")
-    npz, js = path.with_suffix(".npz"), path.with_suffix(".json")
-    for f in (npz, js):
-        if not f.is_file():
-            raise ValueError(f"agent file {f} not found")
-    try:
-        meta = json.loads(js.read_text())
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"agent metadata {js} is not valid JSON: {exc}") from None
-    if meta.get("format") != POLICY_FORMAT or meta.get("format_version") != POLICY_VERSION:
-        raise ValueError(
-            f"{js} holds format {meta.get('format')!r} version {meta.get('format_version')!r}; "
-            f"expected {POLICY_FORMAT!r} version {POLICY_VERSION}"
-        )
+def _check_meta(meta: Any, js: Path) -> list[list[int]]:
+    layers = field(meta, "layers", js, types=list)
+    if not layers:
+        raise ArtifactError(js, "layers", "must list at least one layer")
+    if len(layers) > MAX_LAYERS:
+        raise ArtifactError(js, "layers", f"has {len(layers)} layers, more than {MAX_LAYERS}")
+    sizes = []
+    for i, pair in enumerate(layers):
+        name = sub_field("layers", i)
+        check_type(pair, list, js, name)
+        if len(pair) != 2:
+            raise ArtifactError(js, name, f"must be [n_in, n_out], got {len(pair)} item(s)")
+        n_in, n_out = (check_int(v, js, sub_field(name, k), 1, MAX_WIDTH) for k, v in enumerate(pair))
+        if sizes and n_in != sizes[-1][1]:
+            raise ArtifactError(js, name, f"takes {n_in} inputs, but layer {i - 1} gives {sizes[-1][1]}")
+        sizes.append([n_in, n_out])
+    check_choice(field(meta, "activation", js), tuple(sorted(_ACTIVATIONS)), js, "activation")
+    for key in ("squash", "normalize_obs"):
+        v = field(meta, key, js, default=None)
+        if v is not None:
+            check_bool(v, js, key)
+    clip = field(meta, "clip_obs", js, default=None)
+    if clip is not None:
+        check_float(clip, js, "clip_obs", positive=True)
+    name = field(meta, "name", js, default=None)
+    if name is not None:
+        check_str(name, js, "name")
+    return sizes
+
+
+def _read_npz(npz: Path, expected: dict[str, tuple[int, ...]]) -> dict[str, np.ndarray]:
+    check_file(npz, what="agent weights file", max_bytes=MAX_BYTES)
+    arrays: dict[str, np.ndarray] = {}
     try:
         with np.load(npz, allow_pickle=False) as data:
-            arrays = {k: data[k] for k in data.files}
-    except Exception as exc:
-        raise ValueError(f"agent weights {npz} could not be read: {exc}") from None
-    n = len(meta["layers"])
+            names = list(data.files)
+            unknown = sorted(set(names) - set(expected))
+            if unknown:
+                raise ArtifactError(npz, None, f"holds arrays the metadata does not describe: {unknown}")
+            missing = [k for k in expected if k not in names]
+            if missing:
+                raise ArtifactError(npz, missing[0], "array is missing")
+            for k in expected:
+                info = data.zip.getinfo(k + ".npy")
+                if info.file_size > MAX_BYTES:
+                    raise ArtifactError(npz, k, f"is {info.file_size:,} bytes unpacked, more than {MAX_BYTES:,}")
+                arrays[k] = data[k]
+    except ArtifactError:
+        raise
+    except (zipfile.BadZipFile, ValueError, OSError, EOFError, KeyError, TypeError, RuntimeError,
+            NotImplementedError, MemoryError) as exc:
+        raise ArtifactError(npz, None, f"is not a readable .npz archive (corrupt or truncated?): "
+                                       f"{type(exc).__name__}: {exc}") from None
+    for k, shape in expected.items():
+        a = arrays[k]
+        if a.dtype.kind not in "fiu":
+            raise ArtifactError(npz, k, f"must hold numbers, holds {a.dtype}")
+        if a.shape != shape:
+            raise ArtifactError(npz, k, f"has shape {a.shape}, the metadata's layers say {shape}")
+        af = a.astype(np.float64)
+        bad = ~np.isfinite(af)
+        if bad.any():
+            i = tuple(int(v) for v in np.argwhere(bad)[0])
+            raise ArtifactError(npz, f"{k}{list(i)}", f"is {af[i]}, expected a finite number")
+        big = np.abs(af) > 1e15
+        if big.any():
+            i = tuple(int(v) for v in np.argwhere(big)[0])
+            raise ArtifactError(npz, f"{k}{list(i)}", f"|{af[i]:.6g}| is more than the limit of 1e+15")
+    if "obs_var" in arrays and np.any(arrays["obs_var"] < 0):
+        raise ArtifactError(npz, "obs_var", "variances must not be negative")
+    return arrays
+
+
+def load_policy(path: str | Path) -> tuple[PolicyNetwork, dict[str, Any]]:
+    """Rebuild an exported actor; any problem with either file raises ``ArtifactError`` (a ``ValueError``)."""
+    if not isinstance(path, (str, Path)):
+        raise ArtifactError(repr(path), None, f"an agent path must be a string or a path, got {type(path).__name__}")
     try:
-        weights = [(arrays[f"W{i}"], arrays[f"b{i}"]) for i in range(n)]
-    except KeyError as exc:
-        raise ValueError(f"agent weights {npz} lack array {exc}") from None
-    for i, (W, b) in enumerate(weights):
-        if list(W.shape[::-1]) != meta["layers"][i] or b.shape != (W.shape[0],):
-            raise ValueError(f"agent weights {npz}: layer {i} has shape {W.shape}, metadata says {meta['layers'][i]}")
-    net = PolicyNetwork(weights, activation=meta["activation"], squash=meta.get("squash", False),
-                        obs_mean=arrays.get("obs_mean") if meta.get("normalize_obs") else None,
-                        obs_var=arrays.get("obs_var") if meta.get("normalize_obs") else None,
-                        clip_obs=meta.get("clip_obs", 10.0))
+        path = Path(path).with_suffix("")
+        npz, js = path.with_suffix(".npz"), path.with_suffix(".json")
+    except ValueError as exc:  # e.g. a path with an empty name
+        raise ArtifactError(str(path), None, f"not a usable agent path: {exc}") from None
+    meta = read_json_artifact(js, what="agent metadata", format=POLICY_FORMAT, versions={POLICY_VERSION})
+    sizes = _check_meta(meta, js)
+    expected: dict[str, tuple[int, ...]] = {}
+    for i, (n_in, n_out) in enumerate(sizes):
+        expected[f"W{i}"] = (n_out, n_in)
+        expected[f"b{i}"] = (n_out,)
+    normalize = bool(meta.get("normalize_obs", False))
+    if normalize:
+        expected["obs_mean"] = expected["obs_var"] = (sizes[0][0],)
+    arrays = _read_npz(npz, expected)
+    weights = [(arrays[f"W{i}"], arrays[f"b{i}"]) for i in range(len(sizes))]
+    net = PolicyNetwork(weights, activation=meta["activation"], squash=bool(meta.get("squash", False)),
+                        obs_mean=arrays.get("obs_mean") if normalize else None,
+                        obs_var=arrays.get("obs_var") if normalize else None,
+                        clip_obs=float(meta.get("clip_obs", 10.0)))
     net.eval()
     return net, meta
 

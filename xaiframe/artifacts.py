@@ -48,7 +48,7 @@ from typing import Any, Collection, Iterable, Sequence
 import numpy as np
 
 __all__ = ["ArtifactError", "MAX_BYTES", "MAX_DEPTH", "MAX_ABS", "MAX_LIST", "read_json_artifact",
-           "read_bytes_artifact", "parse_json_text", "json_depth", "sub_field", "field", "check_type", "check_dict",
+           "read_bytes_artifact", "check_file", "check_header", "parse_json_text", "json_depth", "sub_field", "field", "check_type", "check_dict",
            "check_bool", "check_str", "check_int", "check_float", "check_str_list", "check_choice",
            "check_float_array", "check_int_array", "canonical_json", "checksum", "verify_checksum",
            "find_json_problem", "write_bytes_atomic", "write_text_atomic", "write_json_atomic"]
@@ -148,13 +148,20 @@ def _stat(p: Path, error: type[ArtifactError], what: str) -> os.stat_result:
     return st
 
 
-def read_bytes_artifact(path: Any, *, what: str = "file", max_bytes: int = MAX_BYTES,
-                        error: type[ArtifactError] = ArtifactError) -> bytes:
-    """The bytes of ``path``, with the path/presence/size checks of :func:`read_json_artifact`."""
+def check_file(path: Any, *, what: str = "file", max_bytes: int = MAX_BYTES,
+               error: type[ArtifactError] = ArtifactError) -> Path:
+    """``path`` as a ``Path`` once it is known to be a usable path to a regular file of at most ``max_bytes``."""
     p = _check_path(path, error)
     st = _stat(p, error, what)
     if st.st_size > max_bytes:
         raise error(p, None, f"{what} is {st.st_size:,} bytes, more than the limit of {max_bytes:,}")
+    return p
+
+
+def read_bytes_artifact(path: Any, *, what: str = "file", max_bytes: int = MAX_BYTES,
+                        error: type[ArtifactError] = ArtifactError) -> bytes:
+    """The bytes of ``path``, with the path/presence/size checks of :func:`read_json_artifact`."""
+    p = check_file(path, what=what, max_bytes=max_bytes, error=error)
     try:
         with open(p, "rb") as fh:
             data = fh.read(max_bytes + 1)
