@@ -9,13 +9,14 @@ from __future__ import annotations
 
 import inspect
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, ClassVar, Literal
 
 import numpy as np
 
 from .blackbox import BlackBox, validate_states
 from .environment import StateDomain
-from .explanation import Explanation
+from .explanation import AttributionExplanation, Explanation, explanation_problem
 
 __all__ = ["ExplainerTags", "FitData", "Explainer", "NotFittedError"]
 
@@ -108,15 +109,36 @@ class Explainer:
             raise ValueError(
                 f"data features {tuple(data.domain.feature_names)} do not match the black box's {black_box.feature_names}"
             )
-        self._validate_params()
+        self.validate_params()
         self.black_box_ = black_box
         self.feature_names_ = black_box.feature_names
         self.output_names_ = black_box.output_names
         self._fit(black_box, data)
         return self
 
+    def validate_params(self) -> None:
+        """Check the constructor parameters without fitting anything; ``ValueError`` naming method and parameter.
+
+        Called at the start of ``fit``; the CLI and the runner call it before
+        any work, so a typo in ``--set`` fails at once instead of after minutes
+        of fitting. Checks that need the black box (feature or output names
+        inside a parameter) are left to ``fit``. A plugin's ``_validate_params``
+        that raises ``TypeError`` (e.g. comparing a str with a number) is
+        reported as a ``ValueError`` too.
+        """
+        prefix = f"{self.name or type(self).__name__}: "
+        try:
+            self._validate_params()
+        except ValueError as exc:
+            msg = str(exc)
+            if msg.startswith(prefix):
+                raise
+            raise ValueError(prefix + msg) from None
+        except (TypeError, OverflowError) as exc:
+            raise ValueError(f"{prefix}invalid parameter value: {exc}") from None
+
     def _validate_params(self) -> None:
-        """Raise ``ValueError`` naming the bad parameter; called at the start of ``fit``."""
+        """Raise ``ValueError`` naming the bad parameter; called by ``validate_params`` (no fitting here)."""
 
     def _fit(self, black_box: BlackBox, data: FitData) -> None:  # pragma: no cover - abstract
         raise NotImplementedError
@@ -127,23 +149,82 @@ class Explainer:
 
     # ------------------------------------------------------------ explaining
     def explain(self, x: Any) -> Explanation:
-        """Explain one state of shape ``(n_features,)``."""
+        """Explain one state of shape ``(n_features,)``; ``ValueError`` if the explainer returns garbage."""
         self._check_fitted()
         arr = validate_states(x, self.feature_names_, what="state")
         if arr.shape[0] != 1:
             raise ValueError(f"explain takes one state, got {arr.shape[0]}; use explain_batch")
-        return self._explain(arr[0])
+        return self._checked(self._explain(arr[0]))
 
     def explain_batch(self, X: Any) -> list[Explanation]:
         """Explain each row of ``X``; subclasses may override with a vectorised version."""
         self._check_fitted()
         arr = validate_states(X, self.feature_names_)
-        return [self._explain(row) for row in arr]
+        return [self._checked(self._explain(row)) for row in arr]
+
+    def _checked(self, expl: Any) -> Any:
+        """``expl`` if it is a usable explanation of this explainer's kind, else ``ValueError(f"{name}: {problem}")``.
+
+        The problem is :func:`xaiframe.explanation.explanation_problem`'s. On
+        the hot path (an attribution of the exact class with this explainer's
+        names, shapes and finite numbers, a dict of extras) a quick test
+        passes it without that function's JSON probe of the extras, which
+        costs several times an LMT explanation; everything else gets the full
+        check.
+        """
+        if not self._quick_ok(expl):
+            problem = explanation_problem(expl, self.tags.kind, self.feature_names_, self.output_names_)
+            if problem is not None:
+                raise ValueError(f"{self.name}: {problem}")
+        return expl
+
+    def _quick_ok(self, expl: Any) -> bool:
+        """A cheap sufficient test for "no problem" (a few µs); ``False`` only means "check fully"."""
+        if type(expl) is not AttributionExplanation or self.tags.kind != "attribution":
+            return False
+        fn, on = self.feature_names_, self.output_names_
+        if not ((expl.feature_names is fn or expl.feature_names == fn)
+                and (expl.output_names is on or expl.output_names == on)):
+            return False
+        a, b, p = expl.attributions, expl.base_values, expl.prediction
+        n_o = len(on)
+        if a.shape != (n_o, len(fn)) or b.shape != (n_o,):
+            return False
+        if p is not None and p.shape != (n_o,):
+            return False
+        # a finite sum means every term is finite (NaN and inf propagate); an overflowing sum goes the slow way.
+        # Small arrays are summed as Python floats: several times cheaper than NumPy reductions at this size.
+        if a.size <= 64:
+            total = sum(map(sum, a.tolist())) + sum(b.tolist()) + (0.0 if p is None else sum(p.tolist()))
+        else:
+            total = float(_add_reduce(a, None)) + float(_add_reduce(b, None)) + (
+                0.0 if p is None else float(_add_reduce(p, None)))
+        return total - total == 0.0 and type(expl.extras) is dict
 
     def _explain(self, x: np.ndarray) -> Explanation:  # pragma: no cover - abstract
         raise NotImplementedError
+
+    # ------------------------------------------------------------- saving
+    def save_fitted(self, path_prefix: Path | str) -> dict[str, Any] | None:
+        """Save the fitted state next to ``path_prefix``; return constructor parameters that reload it, or ``None``.
+
+        Contract: called on a fitted explainer (``NotFittedError`` otherwise,
+        for explainers that save). It writes files whose names start with
+        ``path_prefix`` (e.g. ``f"{path_prefix}.tree.json"``, parent folders
+        created) and returns a JSON-serialisable dict of constructor
+        parameters; ``type(self)(**{**self.get_params(), **returned})``
+        fitted on the same black box and domain (trajectory states not
+        needed) explains every state as this explainer does, without the
+        original fitting work. Paths in it are absolute or as given; the
+        runner stores them relative to the run folder (``reload_params`` in
+        ``run.json``). ``None`` (this default) means "cannot be saved; refit".
+        """
+        return None
 
     # ----------------------------------------------------------- reporting
     def summary_extras(self) -> dict[str, Any]:
         """Extra entries for this method in ``summary.json`` (e.g. the LMT's fidelity)."""
         return {}
+
+
+_add_reduce = np.add.reduce

@@ -10,16 +10,23 @@ and the CLI rely on, with messages that say which one broke::
 
 Checks: parameters stored untouched in ``__init__`` and round-tripping through
 ``get_params``; no fitted (``_``-suffixed) attributes before ``fit``;
-``NotFittedError`` before ``fit``; ``fit`` returns ``self``; explanation types,
-shapes, names and finiteness match the black box; ``explain_batch`` agrees
-with ``explain``; bad input (wrong width, NaN) raises ``ValueError``; seeded
-determinism when tagged deterministic; efficiency (attributions sum to
-``prediction - base_values``, prediction equal to the black box's) when tagged;
-counterfactual actions are the black box's own.
+``validate_params()`` accepts the given parameters, returns ``None`` and fits
+nothing; ``NotFittedError`` before ``fit``; ``fit`` returns ``self``;
+``explain`` works on valid states and its explanation types, shapes, names and
+finiteness match the black box; ``explain_batch`` agrees with ``explain``; bad
+input (wrong width, NaN) raises ``ValueError``; seeded determinism when tagged
+deterministic; efficiency (attributions sum to ``prediction - base_values``,
+prediction equal to the black box's) when tagged; counterfactual actions are
+the black box's own; ``save_fitted`` returns ``None`` or JSON-serialisable
+parameters that reload an explainer explaining the same (checked in a
+temporary folder).
 """
 from __future__ import annotations
 
 import copy
+import json
+import tempfile
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -129,6 +136,17 @@ def check_explainer(explainer: Explainer, black_box: BlackBox, data: FitData, n_
     if fitted_attrs:
         _fail(explainer, "no fitted attributes before fit", f"__init__ set {fitted_attrs}")
 
+    # parameters validate without fitting
+    try:
+        res = rebuilt.validate_params()
+    except Exception as exc:  # noqa: BLE001
+        _fail(explainer, "validate_params", f"the given parameters were rejected: {type(exc).__name__}: {exc}")
+    if res is not None:
+        _fail(explainer, "validate_params", f"must return None, returned {type(res).__name__}")
+    fitted_attrs = [a for a in vars(rebuilt) if a.endswith("_") and not a.startswith("_")]
+    if fitted_attrs:
+        _fail(explainer, "validate_params", f"validate_params must not fit anything, but it set {fitted_attrs}")
+
     rng = np.random.default_rng(seed)
     X = np.atleast_2d(data.domain.sample_states(n_states, rng))
 
@@ -154,10 +172,13 @@ def check_explainer(explainer: Explainer, black_box: BlackBox, data: FitData, n_
             _fail(explainer, "parameters untouched by fit", f"fit changed parameter {k!r}")
 
     # explanations
-    single = [est.explain(x) for x in X]
+    try:
+        single = [est.explain(x) for x in X]
+        batch = est.explain_batch(X)
+    except ValueError as exc:
+        _fail(explainer, "explain on valid states", f"raised ValueError: {exc}")
     for x, expl in zip(X, single):
         _check_explanation(explainer, expl, black_box, x, efficiency_atol)
-    batch = est.explain_batch(X)
     if len(batch) != len(X):
         _fail(explainer, "explain_batch", f"returned {len(batch)} explanations for {len(X)} states")
     for x, b in zip(X, batch):
@@ -183,3 +204,35 @@ def check_explainer(explainer: Explainer, black_box: BlackBox, data: FitData, n_
         repeat = [again.explain(x) for x in X]
         if not all(_explanations_equal(a, b) for a, b in zip(single, repeat)):
             _fail(explainer, "seeded determinism", "two fits with the same parameters gave different explanations")
+
+    _check_save_fitted(explainer, est, black_box, data, X, single)
+
+
+def _check_save_fitted(explainer: Explainer, est: Explainer, black_box: BlackBox, data: FitData, X: np.ndarray,
+                       single: list[Any]) -> None:
+    """``save_fitted``: ``None``, or JSON-able parameters whose refit (no trajectory states) explains the same."""
+    with tempfile.TemporaryDirectory(prefix="xaiframe-check-") as tmp:
+        try:
+            params = est.save_fitted(Path(tmp) / "fitted" / type(explainer).name)
+        except Exception as exc:  # noqa: BLE001
+            _fail(explainer, "save_fitted", f"raised {type(exc).__name__}: {exc}")
+        if params is None:
+            return
+        if not isinstance(params, dict):
+            _fail(explainer, "save_fitted", f"must return a dict or None, got {type(params).__name__}")
+        try:
+            json.dumps(params, allow_nan=False)
+        except (TypeError, ValueError) as exc:
+            _fail(explainer, "save_fitted", f"returned parameters that JSON cannot hold: {exc}")
+        unknown = set(params) - set(explainer.get_params())
+        if unknown:
+            _fail(explainer, "save_fitted", f"returned unknown constructor parameters {sorted(unknown)}")
+        try:
+            reloaded = type(explainer)(**{**copy.deepcopy(explainer.get_params()), **params})
+            reloaded.fit(black_box, FitData(domain=data.domain, trajectory_states=None, env_name=data.env_name))
+            again = [reloaded.explain(x) for x in X]
+        except Exception as exc:  # noqa: BLE001
+            _fail(explainer, "save_fitted", f"refitting from the returned parameters failed: "
+                                            f"{type(exc).__name__}: {exc}")
+        if explainer.tags.deterministic and not all(_explanations_equal(a, b) for a, b in zip(single, again)):
+            _fail(explainer, "save_fitted", "the explainer reloaded from save_fitted explains differently")
