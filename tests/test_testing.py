@@ -146,7 +146,7 @@ class ReturnsUnwritableExtras(ExactLinearExplainer):
 
     def _explain(self, x):
         e = super()._explain(x)
-        e.extras = {"f": object()}
+        e.extras = [("f", 1.0)]
         return e
 
 
@@ -161,7 +161,7 @@ class HugeButFinite(ExactLinearExplainer):
 
 @pytest.mark.parametrize("cls,problem", [(ReturnsNaN, "returned non-finite attributions"),
                                          (ReturnsOtherKind, "returned dict, expected AttributionExplanation"),
-                                         (ReturnsUnwritableExtras, "extras cannot be written as JSON")])
+                                         (ReturnsUnwritableExtras, "extras is a list, not a dict")])
 def test_explain_and_explain_batch_reject_garbage(cls, problem, toy_bb, toy_data):
     e = cls(n_background=20).fit(toy_bb, toy_data)
     with pytest.raises(ValueError, match=f"^{cls.name}: {problem}"):
