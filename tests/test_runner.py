@@ -76,8 +76,11 @@ def test_interrupted_run_keeps_finished_steps(tmp_path, toy_env, toy_bb):
                       fit_episodes=0, progress=False, log=lambda m: None)
     summary = summarize_run(tmp_path)
     assert summary["finished"] is False
-    assert summary["methods"]["exact"]["n"] == 8 and summary["methods"]["interrupting"]["n"] == 7
+    # step 7 was in progress: "exact" had explained it, but it has no trajectory row, so it is not counted
     assert summary["steps"] == 7
+    assert summary["methods"]["exact"]["n"] == 7 and summary["methods"]["interrupting"]["n"] == 7
+    assert len(read_run(tmp_path)[2]["exact"]) == 8  # the record itself is kept on disk
+    assert not (tmp_path / ".lock").exists()  # the lock is released on KeyboardInterrupt too
 
 
 def test_run_folder_errors_are_clear(tmp_path):

@@ -4,12 +4,41 @@ The black box keeps control; explainers run beside it, one after another on
 the same state, each timed (wall-clock timestamps in ns since the epoch and a
 monotonic latency). Every explanation is streamed to the run folder as it is
 produced (format in :mod:`xaiframe.records`), so an interrupted run keeps
-everything up to its last step. An explainer that fails to fit is reported and
-left out; one that raises on a step gets an error record for that step and the
-run goes on.
+everything up to its last step.
+
+Faults and how they end:
+
+* an explainer that fails to fit is reported and left out; one that raises on
+  a step, returns something that is not a usable explanation of its kind
+  (``None``, a dict, the other kind, wrong names or shapes, NaN/inf, extras
+  JSON cannot hold; :func:`xaiframe.explanation.explanation_problem`), writes
+  into its input, or whose record the writer rejects gets an error record
+  (``ok = 0`` and the message) for that step and the run goes on. Each
+  explainer gets its own read-only copy of the state, so none can change the
+  trajectory or the next explainer's input;
+* the agent (black box) or the environment failing on a step stops the run
+  with a ``ValueError`` naming the episode and step;
+* a write to the run folder failing (disk full, file-size limit) stops the run
+  with :class:`RunStorageError` (an ``OSError``); every file is closed and
+  what was written before stays readable;
+* an interrupt (Ctrl-C, SIGTERM through the CLI) closes the files and
+  propagates; a SIGKILL loses at most the step in progress.
+
+Steps and records: a step's records are written before its trajectory row, so
+an interrupted step may leave records without a trajectory row. The summary
+counts only records whose ``(episode, step)`` is in ``trajectory.csv``, so
+``steps == n + errors`` for every fitted method, interrupted or not.
+
+The run folder: ``out_dir`` must be empty or absent, unless ``overwrite=True``,
+which first clears it - but only if it is an xaiframe run folder (``run.json``
+of format ``xaiframe-run``); any other non-empty folder is refused and left
+untouched. A run holds ``RUN/.lock`` (:mod:`xaiframe.run_lock`) while it
+writes; a second run into the same folder is refused.
 """
 from __future__ import annotations
 
+import json
+import shutil
 import sys
 import time
 import traceback
@@ -22,11 +51,43 @@ import numpy as np
 from .blackbox import BlackBox
 from .environment import EnvSpec, XaiEnv
 from .explainer import Explainer, FitData
+from .explanation import _jsonable, explanation_problem
+from .limits import MAX_EPISODES, MAX_FIT_EPISODES, MAX_SEED, MAX_STEPS, check_count
+from .names import check_name
 from .records import RUN_FORMAT, RUN_FORMAT_VERSION, RecordWriter, TrajectoryWriter, read_run, write_json
 from .rollout import rollout_states
-from .summary import action_change, summarize_method
+from .run_lock import LOCK_NAME, RunFolderBusyError, RunLock
+from .summary import action_change, records_in_trajectory, summarize_method
 
-__all__ = ["run_explained", "compare", "summarize_run", "default_out_dir"]
+__all__ = ["run_explained", "compare", "summarize_run", "default_out_dir", "RunStorageError",
+           "RunFolderNotEmptyError", "RunFolderBusyError", "AgentStepError"]
+
+KINDS = ("attribution", "counterfactual")
+
+
+class RunStorageError(OSError):
+    """Writing to the run folder failed (disk full, file-size limit, folder removed, ...); the run is stopped.
+
+    ``errno`` and ``filename`` are those of the failed write; the message says
+    where the run stopped and how many steps were written before.
+    """
+
+    def __init__(self, message: str, errno: int | None = None, filename: str | None = None) -> None:
+        super().__init__(message)
+        self.message = message
+        self.errno = errno
+        self.filename = filename
+
+    def __str__(self) -> str:
+        return self.message
+
+
+class RunFolderNotEmptyError(ValueError):
+    """``out_dir`` holds files and ``overwrite`` was not given, or it is not a run folder that may be cleared."""
+
+
+class AgentStepError(ValueError):
+    """The agent (black box) or the environment failed on a step; the run is stopped."""
 
 
 def _progress(total: int | None, enabled: bool, desc: str):
@@ -39,13 +100,158 @@ def _error_text(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {exc}".replace("\n", " ")[:500]
 
 
+def _reason(exc: OSError) -> str:
+    return exc.strerror or str(exc) or type(exc).__name__
+
+
+def _storage_error(out: Path, exc: OSError, where: str, steps_done: int | None) -> RunStorageError:
+    kept = ("" if steps_done is None else
+            f"; the {steps_done} step{'' if steps_done == 1 else 's'} written before {'are' if steps_done != 1 else 'is'} kept"
+            if steps_done else "; no step had been written")
+    return RunStorageError(f"cannot write to run folder {out}: {_reason(exc)} ({where}){kept}",
+                           errno=getattr(exc, "errno", None), filename=getattr(exc, "filename", None))
+
+
+def _is_run_folder(path: Path) -> bool:
+    """True when ``path/run.json`` is a JSON object of format ``xaiframe-run`` (any version)."""
+    try:
+        meta = json.loads((path / "run.json").read_text())
+    except (OSError, ValueError):
+        return False
+    return isinstance(meta, dict) and meta.get("format") == RUN_FORMAT
+
+
+def _open_run_folder(out: Path, overwrite: bool, say) -> RunLock:
+    """Create/lock ``out``; refuse a non-empty folder unless ``overwrite`` and it is a run folder (then clear it)."""
+    if out.exists() and not out.is_dir():
+        raise RunFolderNotEmptyError(f"output folder {out} exists and is not a folder")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise RunStorageError(f"cannot create run folder {out}: {_reason(exc)}", errno=exc.errno,
+                              filename=exc.filename) from exc
+    lock = RunLock(out, warn=say)
+    try:
+        lock.acquire()
+    except OSError as exc:
+        raise RunStorageError(f"cannot write to run folder {out}: {_reason(exc)} (creating {LOCK_NAME})",
+                              errno=exc.errno, filename=exc.filename) from exc
+    try:
+        entries = sorted(p for p in out.iterdir() if p.name != LOCK_NAME)
+        if entries:
+            shown = ", ".join(p.name for p in entries[:3]) + (", ..." if len(entries) > 3 else "")
+            if not overwrite:
+                raise RunFolderNotEmptyError(
+                    f"output folder {out} is not empty ({shown}); choose a new folder, or pass overwrite=True "
+                    f"(--overwrite) to replace the run in it")
+            if not _is_run_folder(out):
+                raise RunFolderNotEmptyError(
+                    f"refusing to overwrite {out}: it is not an xaiframe run folder (no run.json of format "
+                    f"{RUN_FORMAT!r}) and holds {shown}; nothing was deleted")
+            say(f"overwriting the run in {out}")
+            for p in entries:
+                try:
+                    if p.is_dir() and not p.is_symlink():
+                        shutil.rmtree(p)
+                    else:
+                        p.unlink()
+                except OSError as exc:
+                    raise RunStorageError(f"cannot clear run folder {out}: {_reason(exc)} ({p.name})",
+                                          errno=exc.errno, filename=exc.filename) from exc
+    except BaseException:
+        lock.release()
+        raise
+    return lock
+
+
+def _safe_extras(explainer: Explainer) -> dict[str, Any]:
+    """``summary_extras()`` if it is a dict JSON can hold, else ``{"summary_error": why}``."""
+    try:
+        extras = explainer.summary_extras()
+    except Exception as exc:  # noqa: BLE001 - a failing plugin must not stop the comparison
+        return {"summary_error": _error_text(exc)}
+    if not isinstance(extras, Mapping):
+        return {"summary_error": f"summary_extras returned {type(extras).__name__}, not a dict"}
+    try:
+        json.dumps(_jsonable(dict(extras)), allow_nan=True)
+    except (TypeError, ValueError) as exc:
+        return {"summary_error": f"summary_extras cannot be written as JSON: {exc}"}
+    return dict(extras)
+
+
+def _relative_to_run(value: Any, root: Path) -> Any:
+    """``value`` with every str/Path inside the run folder made relative to it (POSIX form); recursive."""
+    if isinstance(value, Mapping):
+        return {k: _relative_to_run(v, root) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_relative_to_run(v, root) for v in value]
+    if isinstance(value, (str, Path)) and str(value):
+        p = Path(value)
+        looks_like_path = isinstance(value, Path) or p.is_absolute() or "/" in str(value) or p.exists()
+        if looks_like_path:
+            try:
+                resolved = p.resolve()
+            except (OSError, RuntimeError):
+                return str(value)
+            if resolved == root or root in resolved.parents:
+                return resolved.relative_to(root).as_posix()
+        return str(value)
+    return value
+
+
+def _save_fitted(explainer: Explainer, name: str, out: Path, entry: dict[str, Any], say) -> None:
+    """Call ``explainer.save_fitted(out/fitted/name)`` if it has one; store its params as ``reload_params``."""
+    save = getattr(explainer, "save_fitted", None)
+    if not callable(save):
+        return
+    folder = out / "fitted"
+    try:
+        folder.mkdir(exist_ok=True)
+        params = save(folder / name)
+        if params is not None:
+            if not isinstance(params, Mapping):
+                raise TypeError(f"save_fitted returned {type(params).__name__}, not a dict or None")
+            params = _relative_to_run(dict(params), out.resolve())
+            json.dumps(_jsonable(params), allow_nan=False)
+            entry["reload_params"] = params
+    except Exception as exc:  # noqa: BLE001 - saving is a convenience; the run goes on without it
+        entry["save_fitted_error"] = _error_text(exc)
+        say(f"  warning: {name}: its fitted state could not be saved: {entry['save_fitted_error']}")
+    finally:
+        try:
+            folder.rmdir()  # only succeeds when nothing was saved
+        except OSError:
+            pass
+
+
+def _close_all(files: Iterable[Any], out: Path, quiet: bool, where: str, steps_done: int) -> None:
+    """Close every writer; the first failure raises :class:`RunStorageError` unless ``quiet`` (all are closed)."""
+    first: OSError | None = None
+    for f in files:
+        try:
+            f.close()
+        except OSError as exc:
+            first = first or exc
+        except Exception:  # noqa: BLE001 - a secondary error while closing must not hide the first
+            pass
+    if first is not None and not quiet:
+        raise _storage_error(out, first, where, steps_done) from first
+
+
 def default_out_dir(env_name: str) -> Path:
     stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
     return Path("runs") / f"{env_name}-{stamp}"
 
 
 def summarize_run(run_dir: str | Path) -> dict[str, Any]:
-    """Compute ``summary.json``'s content from a run folder's records (also for interrupted runs)."""
+    """Compute ``summary.json``'s content from a run folder's records (also for interrupted runs).
+
+    Each method's entry has ``n`` (successful explanations), ``errors``,
+    ``first_error`` (the fit error, else the first failed step's message,
+    else ``None``) and ``failed`` (it failed to fit, or had no successful
+    step while there were steps). Only records of steps in ``trajectory.csv``
+    are counted.
+    """
     run_dir = Path(run_dir)
     meta, trajectory, records = read_run(run_dir)
     fit_info = meta.get("methods", {})
@@ -67,11 +273,15 @@ def summarize_run(run_dir: str | Path) -> dict[str, Any]:
                                     "per_action": dict(zip(names, ac["per_action"]))}
     for method, info in fit_info.items():
         if info.get("fit_error"):
-            summary["methods"][method] = {"kind": info["kind"], "n": 0, "errors": 1, "fit_error": info["fit_error"]}
+            summary["methods"][method] = {"kind": info["kind"], "n": 0, "errors": 1, "fit_error": info["fit_error"],
+                                          "first_error": info["fit_error"], "failed": True}
             continue
         entry = dict(info.get("extras", {}))
-        entry.update(summarize_method(records[method], info["kind"], meta["feature_names"], meta["action_names"],
-                                      float(meta["control_period_s"])))
+        # records of a step whose trajectory row was never written (the step in progress when the run stopped)
+        # are left out, so that steps == n + errors for every method
+        rec = records_in_trajectory(records[method], trajectory)
+        entry.update(summarize_method(rec, info["kind"], meta["feature_names"], meta["action_names"],
+                                      float(meta["control_period_s"]), n_steps=len(trajectory)))
         entry["fit_time_s"] = info.get("fit_time_s")
         summary["methods"][method] = entry
     return summary
@@ -91,23 +301,61 @@ def run_explained(
     agent_name: str = "",
     progress: bool = True,
     log=None,
+    overwrite: bool = False,
 ) -> dict[str, Any]:
     """Fit ``explainers`` and run ``episodes`` seeded episodes, explaining every step; returns the summary.
 
     Episode ``i`` starts from ``env.reset(seed=seed + i)``; the explainers are
     fitted on states sampled from ``env`` plus the agent's states over
     ``fit_episodes`` other episodes (seeds ``seed + 100000 + j``).
+    ``explainers`` keys become file names and must match
+    :data:`xaiframe.names.NAME_PATTERN`. ``out_dir`` must be empty or absent
+    unless ``overwrite`` (see the module docstring). Raises ``ValueError``
+    for bad arguments before any work, :class:`RunFolderBusyError` /
+    :class:`RunFolderNotEmptyError` (both ``ValueError``) for a folder that
+    cannot be used, :class:`AgentStepError` (``ValueError``) when the agent or
+    environment fails on a step, and :class:`RunStorageError` (``OSError``)
+    when a write to the run folder fails.
     """
-    if episodes < 1:
-        raise ValueError(f"episodes must be at least 1, got {episodes}")
-    if max_steps is not None and max_steps < 1:
-        raise ValueError(f"max_steps must be at least 1, got {max_steps}")
+    # ------------------------------------------------------------ arguments, before any work
+    episodes = check_count(episodes, "episodes", 1, MAX_EPISODES)
+    if max_steps is not None:
+        max_steps = check_count(max_steps, "max_steps", 1, MAX_STEPS)
+    fit_episodes = check_count(fit_episodes, "fit_episodes", 0, MAX_FIT_EPISODES)
+    seed = check_count(seed, "seed", 0, MAX_SEED)
+    if not isinstance(black_box, BlackBox):
+        raise TypeError(f"black_box must be an xaiframe BlackBox, got {type(black_box).__name__}")
+    if not isinstance(explainers, Mapping):
+        raise TypeError(f"explainers must be a mapping name -> explainer, got {type(explainers).__name__}")
+    for name in explainers:
+        check_name(name, "explainer name")
+    if tuple(env.feature_names) != black_box.feature_names or tuple(env.action_names) != black_box.output_names:
+        raise ValueError(f"the environment's features/actions {tuple(env.feature_names)}/{tuple(env.action_names)} "
+                         f"are not the black box's {black_box.feature_names}/{black_box.output_names}")
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "records").mkdir(exist_ok=True)
     say = log or (lambda msg: print(msg, file=sys.stderr))
     env_name = env_name or type(env).__name__
     agent_name = agent_name or black_box.name
+
+    lock = _open_run_folder(out, overwrite, say)
+    try:
+        return _run(env, black_box, explainers, out, episodes=episodes, max_steps=max_steps, seed=seed,
+                    fit_episodes=fit_episodes, env_name=env_name, agent_name=agent_name, progress=progress,
+                    say=say, debug_tracebacks=log is None and "--debug" in sys.argv)
+    finally:
+        lock.release()
+
+
+def _run(env: XaiEnv, black_box: BlackBox, explainers: Mapping[str, Explainer], out: Path, *, episodes: int,
+         max_steps: int | None, seed: int, fit_episodes: int, env_name: str, agent_name: str, progress: bool,
+         say, debug_tracebacks: bool) -> dict[str, Any]:
+    features, outputs = black_box.feature_names, black_box.output_names
+
+    def save_meta(where: str, steps_done: int | None = None) -> None:
+        try:
+            write_json(out / "run.json", meta)
+        except OSError as exc:
+            raise _storage_error(out, exc, where, steps_done) from exc
 
     meta: dict[str, Any] = {
         "format": RUN_FORMAT,
@@ -131,85 +379,152 @@ def run_explained(
         "finished": False,
         "methods": {},
     }
-    write_json(out / "run.json", meta)
+    save_meta("writing run.json")
+    try:
+        (out / "records").mkdir(exist_ok=True)
+    except OSError as exc:
+        raise _storage_error(out, exc, "creating records/", None) from exc
 
     # ---------------------------------------------------------------- fitting
     say(f"collecting agent trajectories for fitting ({fit_episodes} episodes)")
-    traj = rollout_states(env, black_box, fit_episodes, seed=seed + 100_000, max_steps=max_steps) if fit_episodes else None
+    try:
+        traj = rollout_states(env, black_box, fit_episodes, seed=seed + 100_000, max_steps=max_steps) \
+            if fit_episodes else None
+    except Exception as exc:  # noqa: BLE001 - the agent or environment is broken: say so, not a deep traceback
+        raise AgentStepError(f"the agent ({black_box.name}) or environment failed while collecting the fit "
+                             f"trajectories: {_error_text(exc)}") from exc
     data = FitData(domain=env, trajectory_states=traj, env_name=env_name)
     fitted: dict[str, Explainer] = {}
+    kinds: dict[str, str] = {}
     for name, explainer in explainers.items():
-        entry: dict[str, Any] = {"kind": explainer.tags.kind, "class": f"{type(explainer).__module__}.{type(explainer).__name__}",
-                                 "params": {k: repr(v) for k, v in explainer.get_params().items()},
-                                 "tags": dict(vars(explainer.tags))}
+        entry: dict[str, Any] = {"kind": None, "class": f"{type(explainer).__module__}.{type(explainer).__name__}"}
         say(f"fitting {name} ...")
         t0 = time.perf_counter()
         try:
+            entry["kind"] = kind = explainer.tags.kind
+            entry["tags"] = dict(vars(explainer.tags))
+            entry["params"] = {k: repr(v) for k, v in explainer.get_params().items()}
+            if kind not in KINDS:
+                raise ValueError(f"explainer kind {kind!r} is not one of {', '.join(KINDS)}")
             explainer.fit(black_box, data)
         except Exception as exc:  # noqa: BLE001 - a failing plugin must not stop the comparison
             entry["fit_error"] = _error_text(exc)
             say(f"  {name} failed to fit and is left out: {entry['fit_error']}")
-            if log is None and "--debug" in sys.argv:
+            if debug_tracebacks:
                 traceback.print_exc()
         else:
             entry["fit_time_s"] = time.perf_counter() - t0
-            try:
-                entry["extras"] = explainer.summary_extras()
-            except Exception as exc:  # noqa: BLE001
-                entry["extras"] = {"summary_error": _error_text(exc)}
+            entry["extras"] = _safe_extras(explainer)
+            _save_fitted(explainer, name, out, entry, say)
             fitted[name] = explainer
+            kinds[name] = kind
             say(f"  {name} fitted in {entry['fit_time_s']:.2f} s")
         meta["methods"][name] = entry
-        write_json(out / "run.json", meta)
+        save_meta(f"after fitting {name}")
 
     # ---------------------------------------------------------------- running
-    writers = {n: RecordWriter(out / "records" / f"{n}.csv", n, e.tags.kind, env.feature_names, env.action_names)
-               for n, e in fitted.items()}
-    traj_writer = TrajectoryWriter(out / "trajectory.csv", env.feature_names, env.action_names)
+    files: list[Any] = []
+    try:
+        for n in fitted:
+            files.append(RecordWriter(out / "records" / f"{n}.csv", n, kinds[n], env.feature_names, env.action_names))
+        writers = dict(zip(fitted, files))
+        traj_writer = TrajectoryWriter(out / "trajectory.csv", env.feature_names, env.action_names)
+        files.append(traj_writer)
+    except OSError as exc:
+        _close_all(files, out, True, "", 0)
+        raise _storage_error(out, exc, "creating the record files", None) from exc
+    except BaseException:
+        _close_all(files, out, True, "", 0)
+        raise
+
     per_episode = max_steps or getattr(getattr(env, "spec", None), "max_episode_steps", None)
     bar = _progress(episodes * per_episode if per_episode else None, progress, f"explaining {env_name}")
+    steps_done = 0
+    ep = step = 0
+    clean = False
+
+    def record(name: str, *args: Any, expl: Any, err: str) -> None:
+        w = writers[name]
+        try:
+            try:
+                w.write(*args, expl, err)
+            except (ValueError, TypeError) as exc:  # the writer refused the row before writing it
+                w.write(*args, None, f"record could not be written: {_error_text(exc)}")
+        except OSError as exc:
+            raise _storage_error(out, exc, f"at episode {ep}, step {step}", steps_done) from exc
+
     try:
         for ep in range(episodes):
-            obs, _ = env.reset(seed=seed + ep)
             step = 0
+            try:
+                obs, _ = env.reset(seed=seed + ep)
+            except Exception as exc:  # noqa: BLE001
+                raise AgentStepError(f"the environment failed to reset for episode {ep}: {_error_text(exc)}"
+                                     f"; the run is stopped") from exc
             done = False
             while not done and (max_steps is None or step < max_steps):
-                x = np.asarray(obs, dtype=np.float64)
-                action = black_box(x[None, :])[0]
+                try:
+                    x = np.array(obs, dtype=np.float64)
+                    if x.shape != (len(features),):
+                        raise ValueError(f"observation has shape {x.shape}, expected ({len(features)},)")
+                    action = black_box(x[None, :])[0]
+                except Exception as exc:  # noqa: BLE001 - the agent keeps control; without an action nothing goes on
+                    raise AgentStepError(f"the agent ({black_box.name}) failed at episode {ep}, step {step}: "
+                                         f"{_error_text(exc)}; the run is stopped, the {steps_done} steps before "
+                                         f"are kept") from exc
+                x.setflags(write=False)
+                action.setflags(write=False)
                 sim_time = step * env.control_period_s
                 for name, explainer in fitted.items():
+                    xi = x.copy()  # each explainer its own read-only copy: none can change the trajectory
+                    xi.setflags(write=False)  # or the next explainer's input
                     wall0 = time.time_ns()
                     t0 = time.perf_counter_ns()
                     try:
-                        expl = explainer.explain(x)
+                        expl = explainer.explain(xi)
                         err = ""
                     except Exception as exc:  # noqa: BLE001
                         expl, err = None, _error_text(exc)
                     t1 = time.perf_counter_ns()
-                    writers[name].write(ep, step, sim_time, wall0, time.time_ns(), (t1 - t0) * 1e-9, x, action,
-                                        expl, err)
-                obs, reward, terminated, truncated, _ = env.step(env.unscale_action(action).astype(np.float32))
-                traj_writer.write(ep, step, sim_time, float(reward), x, action)
+                    wall1 = time.time_ns()
+                    if not err:
+                        try:
+                            problem = explanation_problem(expl, kinds[name], features, outputs)
+                        except Exception as exc:  # noqa: BLE001 - an object that breaks the check is no explanation
+                            problem = f"explanation could not be checked: {_error_text(exc)}"
+                        if problem:
+                            expl, err = None, f"{name}: {problem}"
+                    record(name, ep, step, sim_time, wall0, wall1, (t1 - t0) * 1e-9, x, action, expl=expl, err=err)
+                try:
+                    obs, reward, terminated, truncated, _ = env.step(env.unscale_action(action).astype(np.float32))
+                except Exception as exc:  # noqa: BLE001
+                    raise AgentStepError(f"the environment failed at episode {ep}, step {step}: {_error_text(exc)}"
+                                         f"; the run is stopped, the {steps_done} steps before are kept") from exc
+                try:
+                    traj_writer.write(ep, step, sim_time, float(reward), x, action)
+                except OSError as exc:
+                    raise _storage_error(out, exc, f"at episode {ep}, step {step}", steps_done) from exc
+                steps_done += 1
                 done = bool(terminated or truncated)
                 step += 1
                 bar.update(1)
+        clean = True
     finally:
         bar.close()
-        for w in writers.values():
-            w.close()
-        traj_writer.close()
+        # on the way out of an error, a secondary error while closing (a full disk) is suppressed
+        _close_all(files, out, not clean, f"closing the record files after {steps_done} steps", steps_done)
 
     # extras that depend on the explanations made (e.g. a counterfactual explainer's validity) are final now
     for name, explainer in fitted.items():
-        try:
-            meta["methods"][name]["extras"] = explainer.summary_extras()
-        except Exception as exc:  # noqa: BLE001
-            meta["methods"][name]["extras"] = {"summary_error": _error_text(exc)}
+        meta["methods"][name]["extras"] = _safe_extras(explainer)
     meta["finished"] = True
     meta["finished_at"] = datetime.now(timezone.utc).isoformat()
-    write_json(out / "run.json", meta)
+    save_meta("writing run.json at the end", steps_done)
     summary = summarize_run(out)
-    write_json(out / "summary.json", summary)
+    try:
+        write_json(out / "summary.json", summary)
+    except OSError as exc:
+        raise _storage_error(out, exc, "writing summary.json", steps_done) from exc
     return summary
 
 
@@ -225,6 +540,7 @@ def compare(
     fit_episodes: int | None = None,
     progress: bool = True,
     log=None,
+    overwrite: bool = False,
 ) -> tuple[dict[str, Any], Path]:
     """Compare installed explainers on an installed environment and its shipped agent.
 
@@ -233,9 +549,18 @@ def compare(
     environment's own defaults for that explainer; explainers that take a
     ``random_state`` get ``seed`` unless one is given, so the whole comparison
     is reproducible from ``seed``. ``fit_episodes`` defaults to the
-    environment's own (``EnvSpec.fit_episodes``). Returns ``(summary, run_dir)``.
+    environment's own (``EnvSpec.fit_episodes``). ``overwrite`` replaces a
+    previous run in ``out_dir`` (see :func:`run_explained`). Returns
+    ``(summary, run_dir)``.
     """
     from .plugins import explainers as installed, get_environment, get_explainer
+
+    check_count(episodes, "episodes", 1, MAX_EPISODES)  # before loading anything
+    if max_steps is not None:
+        check_count(max_steps, "max_steps", 1, MAX_STEPS)
+    if fit_episodes is not None:
+        check_count(fit_episodes, "fit_episodes", 0, MAX_FIT_EPISODES)
+    check_count(seed, "seed", 0, MAX_SEED)
 
     spec: EnvSpec = get_environment(env)
     names = list(explainers) if explainers is not None else sorted(installed())
@@ -261,5 +586,6 @@ def compare(
     summary = run_explained(environment, black_box, instances, run_dir, episodes=episodes, max_steps=max_steps,
                             seed=seed, fit_episodes=spec.fit_episodes if fit_episodes is None else fit_episodes,
                             env_name=spec.name,
-                            agent_name=spec.agent_description or black_box.name, progress=progress, log=log)
+                            agent_name=spec.agent_description or black_box.name, progress=progress, log=log,
+                            overwrite=overwrite)
     return summary, run_dir

@@ -16,6 +16,12 @@ whose raw attributions have different scales are comparable:
 Read them next to how much the agent's action itself moves
 (:func:`action_change`): an explanation that faithfully follows a chattering
 policy is not smooth, and that is not the explainer's fault.
+
+Failures: each method's entry has ``errors`` (records with ``ok = 0``),
+``first_error`` (the message of the earliest failed step, ``None`` when none
+failed) and ``failed`` (no successful step while there were steps). Records
+of a step that has no trajectory row (the step in progress when a run was
+interrupted) are left out by the runner with :func:`records_in_trajectory`.
 """
 from __future__ import annotations
 
@@ -24,7 +30,28 @@ from typing import Any, Sequence
 import numpy as np
 import pandas as pd
 
-__all__ = ["latency_stats", "smoothness", "action_change", "summarize_method"]
+__all__ = ["latency_stats", "smoothness", "action_change", "summarize_method", "records_in_trajectory"]
+
+
+def _step_keys(df: pd.DataFrame) -> pd.MultiIndex:
+    ep = pd.to_numeric(df["episode"], errors="coerce").to_numpy(dtype=np.float64)
+    st = pd.to_numeric(df["step"], errors="coerce").to_numpy(dtype=np.float64)
+    return pd.MultiIndex.from_arrays([ep, st])
+
+
+def records_in_trajectory(records: pd.DataFrame, trajectory: pd.DataFrame) -> pd.DataFrame:
+    """The rows of ``records`` whose ``(episode, step)`` is a row of ``trajectory``.
+
+    A step's records are written before its trajectory row, so a run stopped
+    mid-step can hold records of a step that never finished; counting only
+    steps in the trajectory keeps ``steps == n + errors`` for every method.
+    """
+    if records.empty:
+        return records
+    if trajectory.empty:
+        return records.iloc[:0]
+    keep = _step_keys(records).isin(_step_keys(trajectory))
+    return records if keep.all() else records[keep]
 
 
 def latency_stats(latency_s: np.ndarray) -> dict[str, float]:
@@ -84,15 +111,28 @@ def action_change(episodes: np.ndarray, actions: np.ndarray, low: np.ndarray, hi
 
 
 def summarize_method(df: pd.DataFrame, kind: str, feature_names: Sequence[str], output_names: Sequence[str],
-                     control_period_s: float) -> dict[str, Any]:
-    """One method's ``summary.json`` entry from its records."""
-    ok = df["ok"].astype(int) == 1
+                     control_period_s: float, n_steps: int | None = None) -> dict[str, Any]:
+    """One method's ``summary.json`` entry from its records.
+
+    ``n_steps``: the run's number of steps (default: the number of records),
+    for ``failed`` = no successful record while there were steps.
+    """
+    ok = pd.to_numeric(df["ok"], errors="coerce").fillna(0).to_numpy() == 1
     good = df[ok].sort_values(["episode", "step"])
+    bad = df[~ok]
+    first_error = None
+    if len(bad):
+        bad = bad.sort_values(["episode", "step"], kind="stable")
+        first_error = str(bad["error"].iloc[0]) if "error" in bad else ""
+        first_error = first_error or "error record without a message"
+    steps = len(df) if n_steps is None else int(n_steps)
     lat = good["latency_s"].to_numpy(dtype=np.float64)
     entry: dict[str, Any] = {
         "kind": kind,
         "n": int(ok.sum()),
         "errors": int((~ok).sum()),
+        "first_error": first_error,
+        "failed": bool(steps > 0 and int(ok.sum()) == 0),
         "latency_s": latency_stats(lat),
         "deadline_miss_rate": float(np.mean(lat > control_period_s)) if lat.size else float("nan"),
     }
