@@ -21,42 +21,149 @@ A run folder holds (format ``xaiframe-run``, version 1):
 ``summary.json``
     the comparison (see :mod:`xaiframe.summary`).
 
-Rows are flushed one by one, so an interrupted run keeps every step it
-finished; a row for a step whose explainer raised has ``ok = 0`` and the error.
+Numbers are written with Python's shortest round-trip repr (``nan``, ``inf``,
+``-inf`` for non-finite ones); rows end in ``\\r\\n``. An error text has its line
+breaks replaced by spaces, so a row never contains a raw line break.
+
+Writing. Every row is formatted into one string first, checked (lengths of
+state, action, attributions; extras serialisable as JSON) and only then
+written with one write: a wrong-length state or extras JSON cannot hold raise
+``ValueError`` and nothing is written. Rows are flushed one by one, so an
+interrupted run keeps every step it finished; a row for a step whose
+explainer raised has ``ok = 0`` and the error.
+
+Reading. :func:`load_run_json` and :func:`read_run` check everything the
+summary and the views use and raise :class:`RunFolderError` (an
+:class:`xaiframe.artifacts.ArtifactError`, so a ``ValueError``) naming the
+file, the field and the problem. ``run.json`` is read with the limits of
+:func:`xaiframe.artifacts.read_json_artifact` (NaN allowed, as written) and
+its schema checked: ``env``/``agent`` strings, ``control_period_s`` positive
+and finite, ``feature_names``/``action_names`` non-empty lists of unique
+strings that do not clash with the trajectory's own columns, units (strings
+or null) and bounds (numbers, not NaN, ``low <= high``) of the right lengths,
+``methods`` an object whose keys match :data:`xaiframe.names.NAME_PATTERN` and
+whose entries have a ``kind`` of ``attribution``/``counterfactual`` and
+dicts for ``params``/``tags``/``extras`` when present. CSV files: a missing,
+empty or unparsable file, missing or duplicate columns, and non-numeric
+values in numeric columns are errors. A last row without its line end (the
+run was killed or the disk filled while writing it) is dropped with a
+:class:`TruncatedRowWarning` naming the file and the line; every earlier row
+is kept.
 """
 from __future__ import annotations
 
 import csv
+import io
 import json
 import math
+import os
+import warnings
+from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Iterator, Sequence
 
 import numpy as np
 import pandas as pd
 
+from .artifacts import (ArtifactError, check_choice, check_dict, check_float, check_float_array, check_int,
+                        check_str, check_str_list, check_type, field, read_bytes_artifact, read_json_artifact,
+                        sub_field, write_json_atomic)
 from .explanation import AttributionExplanation, CounterfactualExplanation, _jsonable
+from .names import check_name, is_valid_name
 
 __all__ = ["RUN_FORMAT", "RUN_FORMAT_VERSION", "RecordWriter", "TrajectoryWriter", "RunFolderError",
-           "read_run", "load_run_json", "write_json"]
+           "RunFolderWarning", "TruncatedRowWarning", "read_run", "load_run_json", "check_run_meta",
+           "read_csv_table", "write_json", "MAX_CSV_BYTES"]
 
 RUN_FORMAT = "xaiframe-run"
 RUN_FORMAT_VERSION = 1
+#: largest records/trajectory CSV read back (4 GiB)
+MAX_CSV_BYTES = 4 * 1024**3
+KINDS = ("attribution", "counterfactual")
+_TRAJ_FIXED = ("episode", "step", "sim_time_s", "reward")
+_RECORD_FIXED = ("method", "episode", "step", "sim_time_s", "wall_start_ns", "wall_end_ns", "latency_s", "ok",
+                 "error")
+_CF_FIELDS = ("found", "valid", "feasible", "leaves_searched", "n_counterfactuals")
+_MAX_INDEX = 10**12  # largest episode/step number accepted
 
 
-class RunFolderError(ValueError):
+class RunFolderError(ArtifactError):
     """A run folder that is missing files, corrupt, or of another format version."""
 
 
+class RunFolderWarning(UserWarning):
+    """Something in a run folder was damaged and worked around (the message says what)."""
+
+
+class TruncatedRowWarning(RunFolderWarning):
+    """A CSV's incomplete last row (interrupted write) was dropped; the earlier rows are kept."""
+
+
+@contextmanager
+def _as_run_error() -> Iterator[None]:
+    try:
+        yield
+    except RunFolderError:
+        raise
+    except ArtifactError as exc:
+        raise RunFolderError(exc.path, exc.field, exc.problem) from None
+
+
 def write_json(path: Path, obj: Any) -> None:
-    """Write JSON atomically (temp file + rename) so a crash never leaves half a file."""
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(_jsonable(obj), indent=2, allow_nan=True) + "\n")
-    tmp.replace(path)
+    """Write JSON atomically (temp file + rename, removed on failure) so a crash never leaves half a file.
+
+    NaN is allowed (written as ``NaN``, as :func:`load_run_json` reads it); a
+    value JSON cannot hold raises :class:`xaiframe.artifacts.ArtifactError`
+    naming the file and the field before anything is written.
+    """
+    write_json_atomic(Path(path), _jsonable(obj), allow_nan=True, indent=2)
 
 
-def _fmt(v: float) -> str:
-    return repr(float(v)) if math.isfinite(v) else ("nan" if math.isnan(v) else ("inf" if v > 0 else "-inf"))
+def _fmt(v: Any) -> str:
+    v = float(v)
+    return repr(v) if math.isfinite(v) else ("nan" if math.isnan(v) else ("inf" if v > 0 else "-inf"))
+
+
+def _vector(v: Any, n: int, what: str, where: str) -> list[str]:
+    """``v`` as ``n`` formatted numbers, else ``ValueError`` (before anything is written)."""
+    try:
+        a = np.asarray(v, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{where}: {what} is not numeric: {exc}") from None
+    if a.ndim != 1 or a.shape[0] != n:
+        raise ValueError(f"{where}: {what} has shape {a.shape}, expected ({n},)")
+    return [_fmt(x) for x in a]
+
+
+def _row_text(fields: list[Any]) -> str:
+    buf = io.StringIO()
+    csv.writer(buf).writerow(fields)
+    return buf.getvalue()
+
+
+class _RowFile:
+    """An unbuffered file that takes whole rows: one ``write`` per row (looped only if the OS writes less)."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self._fh = open(path, "wb", buffering=0)
+
+    def write(self, text: str) -> None:
+        data = memoryview(text.encode("utf-8"))
+        while data:
+            n = self._fh.write(data)
+            data = data[n:]
+
+    def close(self) -> None:
+        self._fh.close()
+
+    @property
+    def closed(self) -> bool:
+        return self._fh.closed
+
+
+def _clean_error(error: Any) -> str:
+    return str(error).replace("\r\n", " ").replace("\n", " ").replace("\r", " ")
 
 
 class RecordWriter:
@@ -64,61 +171,91 @@ class RecordWriter:
 
     def __init__(self, path: Path, method: str, kind: str, feature_names: Sequence[str],
                  output_names: Sequence[str]) -> None:
+        check_name(method, "method")
+        if kind not in KINDS:
+            raise ValueError(f"kind must be one of {', '.join(KINDS)}, got {kind!r}")
         self.path = Path(path)
         self.method, self.kind = method, kind
         self.features, self.outputs = list(feature_names), list(output_names)
-        cols = ["method", "episode", "step", "sim_time_s", "wall_start_ns", "wall_end_ns", "latency_s", "ok", "error"]
+        cols = list(_RECORD_FIXED)
         cols += [f"state.{f}" for f in self.features] + [f"action.{o}" for o in self.outputs]
         if kind == "attribution":
             cols += [f"attr.{o}.{f}" for o in self.outputs for f in self.features]
             cols += [f"base.{o}" for o in self.outputs] + [f"pred.{o}" for o in self.outputs]
         else:
-            cols += ["found", "valid", "feasible", "leaves_searched", "n_counterfactuals"]
+            cols += list(_CF_FIELDS)
             cols += [f"cf_state.{f}" for f in self.features] + [f"cf_action.{o}" for o in self.outputs]
         cols.append("extras")
+        if len(set(cols)) != len(cols):
+            raise ValueError(f"records of {method}: feature/output names give duplicate columns")
         self.columns = cols
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._fh = self.path.open("w", newline="")
-        self._csv = csv.writer(self._fh)
-        self._csv.writerow(cols)
-        self._fh.flush()
+        self._fh = _RowFile(self.path)
+        self._fh.write(_row_text(cols))
 
-    def write(self, episode: int, step: int, sim_time: float, wall_start_ns: int, wall_end_ns: int,
-              latency_s: float, state: np.ndarray, action: np.ndarray, explanation: Any = None,
-              error: str = "") -> None:
-        row: list[Any] = [self.method, episode, step, _fmt(sim_time), wall_start_ns, wall_end_ns, _fmt(latency_s),
-                          0 if error else 1, error]
-        row += [_fmt(v) for v in state] + [_fmt(v) for v in action]
+    def format_row(self, episode: int, step: int, sim_time: float, wall_start_ns: int, wall_end_ns: int,
+                   latency_s: float, state: np.ndarray, action: np.ndarray, explanation: Any = None,
+                   error: str = "") -> str:
+        """The CSV text of one record (checked; ``ValueError`` naming the method, step and problem)."""
+        where = f"records of {self.method}, episode {episode}, step {step}"
+        nf, no = len(self.features), len(self.outputs)
+        try:
+            head = [self.method, int(episode), int(step), _fmt(sim_time), int(wall_start_ns), int(wall_end_ns),
+                    _fmt(latency_s)]
+        except (TypeError, ValueError, OverflowError) as exc:
+            raise ValueError(f"{where}: episode, step, times must be numbers: {exc}") from None
+        row: list[Any] = head + [0 if error else 1, _clean_error(error)]
+        row += _vector(state, nf, "state", where) + _vector(action, no, "action", where)
         nan = "nan"
         if self.kind == "attribution":
-            n = len(self.outputs) * len(self.features) + 2 * len(self.outputs)
             if isinstance(explanation, AttributionExplanation):
-                pred = explanation.prediction if explanation.prediction is not None else np.full(len(self.outputs), np.nan)
-                row += [_fmt(v) for v in explanation.attributions.ravel()]
-                row += [_fmt(v) for v in explanation.base_values] + [_fmt(v) for v in pred]
+                attr = np.asarray(explanation.attributions, dtype=np.float64)
+                if attr.shape != (no, nf):
+                    raise ValueError(f"{where}: attributions have shape {attr.shape}, expected {(no, nf)}")
+                pred = explanation.prediction if explanation.prediction is not None else np.full(no, np.nan)
+                row += [_fmt(v) for v in attr.ravel()]
+                row += _vector(explanation.base_values, no, "base_values", where)
+                row += _vector(pred, no, "prediction", where)
             else:
-                row += [nan] * n
+                row += [nan] * (no * nf + 2 * no)
         else:
-            n = 5 + len(self.features) + len(self.outputs)
             if isinstance(explanation, CounterfactualExplanation):
                 best = explanation.best
+                ls = explanation.extras.get("leaves_searched", "") if isinstance(explanation.extras, dict) else ""
+                if isinstance(ls, (list, dict, str)) and ls != "":
+                    raise ValueError(f"{where}: extras['leaves_searched'] must be a number, got {ls!r}")
                 row += [int(explanation.found), int(bool(best and best.valid)), int(bool(best and best.feasible)),
-                        explanation.extras.get("leaves_searched", ""), len(explanation.counterfactuals)]
+                        ls, len(explanation.counterfactuals)]
                 if best is not None:
-                    row += [_fmt(v) for v in best.cf_state] + [_fmt(v) for v in best.cf_action]
+                    row += _vector(best.cf_state, nf, "cf_state", where) + _vector(best.cf_action, no, "cf_action",
+                                                                                   where)
                 else:
-                    row += [nan] * (len(self.features) + len(self.outputs))
+                    row += [nan] * (nf + no)
             else:
-                row += [""] * 5 + [nan] * (len(self.features) + len(self.outputs))
+                row += [""] * 5 + [nan] * (nf + no)
         extras: dict[str, Any] = {}
         if explanation is not None:
+            if not isinstance(explanation.extras, dict):
+                raise ValueError(f"{where}: extras is a {type(explanation.extras).__name__}, not a dict")
             extras = dict(explanation.extras)
             if isinstance(explanation, CounterfactualExplanation):
                 extras["message"] = explanation.message
                 extras["counterfactuals"] = [c.as_dict() for c in explanation.counterfactuals]
-        row.append(json.dumps(_jsonable(extras), separators=(",", ":"), allow_nan=True) if extras else "")
-        self._csv.writerow(row)
-        self._fh.flush()
+        try:
+            text = json.dumps(_jsonable(extras), separators=(",", ":"), allow_nan=True) if extras else ""
+        except (TypeError, ValueError, RecursionError) as exc:
+            raise ValueError(f"{where}: extras cannot be written as JSON: {exc}") from None
+        row.append(text)
+        if len(row) != len(self.columns):  # pragma: no cover - a bug in this writer, never a partial row
+            raise ValueError(f"{where}: {len(row)} fields for {len(self.columns)} columns")
+        return _row_text(row)
+
+    def write(self, episode: int, step: int, sim_time: float, wall_start_ns: int, wall_end_ns: int,
+              latency_s: float, state: np.ndarray, action: np.ndarray, explanation: Any = None,
+              error: str = "") -> None:
+        """Check and write one record as a whole row; on ``ValueError`` nothing was written."""
+        self._fh.write(self.format_row(episode, step, sim_time, wall_start_ns, wall_end_ns, latency_s, state,
+                                       action, explanation, error))
 
     def close(self) -> None:
         self._fh.close()
@@ -128,60 +265,237 @@ class TrajectoryWriter:
     """Streams the agent's own steps (state, action, reward) to ``trajectory.csv``."""
 
     def __init__(self, path: Path, feature_names: Sequence[str], output_names: Sequence[str]) -> None:
-        self._fh = Path(path).open("w", newline="")
-        self._csv = csv.writer(self._fh)
-        self._csv.writerow(["episode", "step", "sim_time_s", "reward"] + list(feature_names)
-                           + [f"action.{o}" for o in output_names])
-        self._fh.flush()
+        self.path = Path(path)
+        self.features, self.outputs = list(feature_names), list(output_names)
+        cols = list(_TRAJ_FIXED) + self.features + [f"action.{o}" for o in self.outputs]
+        if len(set(cols)) != len(cols):
+            raise ValueError(f"trajectory: feature/action names give duplicate columns {cols}")
+        self._fh = _RowFile(self.path)
+        self._fh.write(_row_text(cols))
 
     def write(self, episode: int, step: int, sim_time: float, reward: float, state: np.ndarray,
               action: np.ndarray) -> None:
-        self._csv.writerow([episode, step, _fmt(sim_time), _fmt(reward)] + [_fmt(v) for v in state]
-                           + [_fmt(v) for v in action])
-        self._fh.flush()
+        """Check and write one step as a whole row; on ``ValueError`` nothing was written."""
+        where = f"trajectory, episode {episode}, step {step}"
+        try:
+            head = [int(episode), int(step), _fmt(sim_time), _fmt(reward)]
+        except (TypeError, ValueError, OverflowError) as exc:
+            raise ValueError(f"{where}: episode, step, time and reward must be numbers: {exc}") from None
+        row = head + _vector(state, len(self.features), "state", where) + _vector(action, len(self.outputs),
+                                                                                  "action", where)
+        self._fh.write(_row_text(row))
 
     def close(self) -> None:
         self._fh.close()
 
 
-def load_run_json(run_dir: str | Path) -> dict[str, Any]:
-    """``run.json`` of a run folder, checked for format and version."""
-    run_dir = Path(run_dir)
-    if not run_dir.is_dir():
-        raise RunFolderError(f"{run_dir} is not a run folder (no such directory)")
-    path = run_dir / "run.json"
-    if not path.is_file():
-        raise RunFolderError(f"{run_dir} is not a run folder: run.json is missing")
-    try:
-        meta = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise RunFolderError(f"{path} is corrupt: {exc}") from None
-    if meta.get("format") != RUN_FORMAT:
-        raise RunFolderError(f"{path} is not an xaiframe run (format {meta.get('format')!r})")
-    if meta.get("format_version") != RUN_FORMAT_VERSION:
-        raise RunFolderError(
-            f"{path} has format version {meta.get('format_version')!r}; this xaiframe reads version {RUN_FORMAT_VERSION}"
-        )
+# --------------------------------------------------------------------------- reading
+def _check_bounds_array(meta: dict[str, Any], path: Path, key: str, n: int) -> None:
+    v = field(meta, key, path, types=list)
+    for i, x in enumerate(v):
+        check_float(x, path, sub_field(key, i), max_abs=None, allow_inf=True)
+    if len(v) != n:
+        raise RunFolderError(path, key, f"has {len(v)} value(s), expected {n}")
+
+
+def check_run_meta(meta: Any, path: str | Path) -> dict[str, Any]:
+    """``run.json``'s content checked against the schema (see the module docstring); returns ``meta``."""
+    path = Path(path)
+    with _as_run_error():
+        from .artifacts import check_header
+
+        check_header(meta, path, format=RUN_FORMAT, versions={RUN_FORMAT_VERSION})
+        check_str(field(meta, "env", path), path, "env")
+        check_str(field(meta, "agent", path), path, "agent")
+        check_float(field(meta, "control_period_s", path), path, "control_period_s", positive=True, max_abs=1e9)
+        fnames = check_str_list(field(meta, "feature_names", path), path, "feature_names", unique=True)
+        anames = check_str_list(field(meta, "action_names", path), path, "action_names", unique=True)
+        for i, f in enumerate(fnames):
+            if f in _TRAJ_FIXED or f.startswith("action."):
+                raise RunFolderError(path, f"feature_names[{i}]", f"{f!r} clashes with a trajectory.csv column")
+        for key, n in (("feature_units", len(fnames)), ("action_units", len(anames))):
+            units = field(meta, key, path, default=None)
+            if units is not None:
+                check_str_list(units, path, key, non_empty=False, length=n, allow_none=True)
+        for low_key, high_key, n in (("state_low", "state_high", len(fnames)),
+                                     ("action_low", "action_high", len(anames))):
+            for key in (low_key, high_key):
+                _check_bounds_array(meta, path, key, n)
+            lo, hi = np.asarray(meta[low_key], dtype=np.float64), np.asarray(meta[high_key], dtype=np.float64)
+            if np.any(np.isnan(lo)) or np.any(np.isnan(hi)):
+                k, arr = (low_key, lo) if np.any(np.isnan(lo)) else (high_key, hi)
+                raise RunFolderError(path, f"{k}[{int(np.argmax(np.isnan(arr)))}]", "is NaN, expected a number")
+            if np.any(lo > hi):
+                i = int(np.argmax(lo > hi))
+                raise RunFolderError(path, f"{low_key}[{i}]", f"{lo[i]} is above {high_key}[{i}] = {hi[i]}")
+        for key in ("finished",):
+            v = field(meta, key, path, default=None)
+            if v is not None:
+                check_type(v, bool, path, key)
+        for key in ("seed", "episodes_requested", "max_steps", "fit_episodes"):
+            v = field(meta, key, path, default=None)
+            if v is not None:
+                check_int(v, path, key, -(2**63), 2**63 - 1)
+        for key in ("started_at", "finished_at"):
+            v = field(meta, key, path, default=None)
+            if v is not None:
+                check_str(v, path, key)
+        methods = check_dict(field(meta, "methods", path), path, "methods")
+        for name, info in methods.items():
+            where = sub_field("methods", name)
+            if not is_valid_name(name):
+                raise RunFolderError(path, where, f"{name!r} is not a valid method name (it becomes a file name: "
+                                                  f"lower-case letters, digits and underscores, starting with a "
+                                                  f"letter, at most 64 characters)")
+            check_dict(info, path, where)
+            check_choice(field(info, "kind", path, where), KINDS, path, f"{where}.kind")
+            for key in ("params", "tags", "extras"):
+                v = field(info, key, path, where, default=None)
+                if v is not None:
+                    check_dict(v, path, f"{where}.{key}")
+            for key in ("class", "fit_error"):
+                v = field(info, key, path, where, default=None)
+                if v is not None:
+                    check_str(v, path, f"{where}.{key}", max_len=100_000)
+            v = field(info, key := "fit_time_s", path, where, default=None)
+            if v is not None:
+                check_float(v, path, f"{where}.{key}", allow_nan=True, max_abs=None, allow_inf=True)
     return meta
 
 
+def load_run_json(run_dir: str | Path) -> dict[str, Any]:
+    """``run.json`` of a run folder, checked for format, version and schema (:class:`RunFolderError`)."""
+    with _as_run_error():
+        if not isinstance(run_dir, (str, os.PathLike)):
+            raise RunFolderError(repr(run_dir), None, f"a run folder must be a path, got {type(run_dir).__name__}")
+        run_dir = Path(run_dir)
+        try:
+            is_dir = run_dir.is_dir()
+        except (OSError, ValueError) as exc:
+            raise RunFolderError(run_dir, None, f"not a usable path: {exc}") from None
+        if not is_dir:
+            raise RunFolderError(run_dir, None, "is not a run folder (no such directory)")
+        path = run_dir / "run.json"
+        try:
+            present = path.exists()
+        except (OSError, ValueError) as exc:
+            raise RunFolderError(path, None, f"not a usable path: {exc}") from None
+        if not present:
+            raise RunFolderError(run_dir, None, "is not a run folder: run.json is missing")
+        meta = read_json_artifact(path, what="run.json", allow_nan=True)
+    return check_run_meta(meta, path)
+
+
+def _kind_columns(kind: str, features: list[str], outputs: list[str]) -> tuple[list[str], list[str], list[str]]:
+    """(required columns, float columns, blankable float columns) of a records CSV of ``kind``."""
+    floats = ["sim_time_s", "latency_s"] + [f"state.{f}" for f in features] + [f"action.{o}" for o in outputs]
+    blank: list[str] = []
+    if kind == "attribution":
+        floats += [f"attr.{o}.{f}" for o in outputs for f in features]
+        floats += [f"base.{o}" for o in outputs] + [f"pred.{o}" for o in outputs]
+    else:
+        blank = list(_CF_FIELDS)
+        floats += [f"cf_state.{f}" for f in features] + [f"cf_action.{o}" for o in outputs]
+    required = list(dict.fromkeys([*_RECORD_FIXED, *floats, *blank, "extras"]))
+    return required, floats, blank
+
+
+def read_csv_table(path: Path, *, required: Sequence[str], ints: dict[str, tuple[int, int]],
+                   floats: Sequence[str] = (), blank_floats: Sequence[str] = (), strings: Sequence[str] = (),
+                   na_strict: bool = True) -> pd.DataFrame:
+    """A run-folder CSV read and checked; an incomplete last row is dropped with a :class:`TruncatedRowWarning`.
+
+    ``ints`` maps integer columns to their ``(low, high)``; ``floats`` are
+    numeric columns (``nan``/``inf`` allowed, as written); ``blank_floats``
+    may also be empty (error rows of counterfactual methods); ``strings`` are
+    kept as text with empty cells as ``""``.
+    """
+    with _as_run_error():
+        data = read_bytes_artifact(path, what=path.name, max_bytes=MAX_CSV_BYTES)
+        try:
+            text = data.decode("utf-8")
+        except UnicodeDecodeError as exc:
+            raise RunFolderError(path, None, f"is not UTF-8 text (byte {exc.start})") from None
+    if not text.strip():
+        raise RunFolderError(path, None, "is empty (not even a header row)")
+    if not text.endswith("\n"):
+        cut = text.rfind("\n") + 1
+        if cut == 0:
+            raise RunFolderError(path, None, "holds only an incomplete header row (interrupted while writing?)")
+        line = text.count("\n", 0, cut) + 1
+        dropped = text[cut:]
+        warnings.warn(f"{path}: line {line}: dropped an incomplete last row ({len(dropped)} characters, "
+                      f"written when the run was interrupted); the {line - 2} complete row(s) before it are kept",
+                      TruncatedRowWarning, stacklevel=3)
+        text = text[:cut]
+    try:
+        header = next(csv.reader(io.StringIO(text)))
+    except (csv.Error, StopIteration) as exc:
+        raise RunFolderError(path, "header", f"cannot be parsed: {exc}") from None
+    dup = sorted({c for c in header if header.count(c) > 1})
+    if dup:
+        raise RunFolderError(path, "header", f"has duplicate columns {dup[:10]}")
+    missing = [c for c in required if c not in header]
+    if missing:
+        raise RunFolderError(path, None, f"lacks columns {missing[:10]}{' ...' if len(missing) > 10 else ''}")
+    try:
+        df = pd.read_csv(io.StringIO(text), dtype=str, keep_default_na=False, na_filter=False,
+                         engine="c", on_bad_lines="error")
+    except Exception as exc:  # noqa: BLE001 - pandas raises many types for damaged CSV
+        msg = str(exc).strip().replace("\n", " ")
+        raise RunFolderError(path, None, f"cannot be parsed as CSV: {type(exc).__name__}: {msg[:300]}") from None
+    out = pd.DataFrame(index=df.index)
+    for c in df.columns:
+        col = df[c]
+        if c in ints:
+            lo, hi = ints[c]
+            vals = pd.to_numeric(col, errors="coerce").to_numpy(dtype=np.float64, na_value=np.nan)
+            with np.errstate(invalid="ignore"):
+                bad = ~np.isfinite(vals) | (vals < lo) | (vals > hi) | (vals != np.floor(vals))
+            if bad.any():
+                i = int(np.argmax(bad))
+                raise RunFolderError(path, c, f"row {i + 1}: {col.iloc[i]!r} is not an integer from {lo} to {hi}")
+            # exact for the large ns timestamps too
+            try:
+                out[c] = col.astype(np.int64)
+            except (ValueError, OverflowError, TypeError):
+                out[c] = vals.astype(np.int64)
+        elif c in floats or c in blank_floats:
+            num = pd.to_numeric(col, errors="coerce").astype(np.float64)
+            allowed = {"nan", "NaN", "inf", "-inf", "Infinity", "-Infinity"} | ({""} if c in blank_floats else set())
+            bad = num.isna() & ~col.isin(allowed)
+            if bad.any():
+                i = int(np.argmax(bad.to_numpy()))
+                raise RunFolderError(path, c, f"row {i + 1}: {col.iloc[i]!r} is not a number")
+            out[c] = num
+        else:
+            out[c] = col
+    return out
+
+
 def read_run(run_dir: str | Path) -> tuple[dict[str, Any], pd.DataFrame, dict[str, pd.DataFrame]]:
-    """``(run.json, trajectory, {method: records})`` of a run folder; clear errors for missing files."""
-    run_dir = Path(run_dir)
+    """``(run.json, trajectory, {method: records})`` of a run folder, all checked (:class:`RunFolderError`)."""
     meta = load_run_json(run_dir)
+    run_dir = Path(run_dir)
+    features, outputs = list(meta["feature_names"]), list(meta["action_names"])
     traj_path = run_dir / "trajectory.csv"
     if not traj_path.is_file():
-        raise RunFolderError(f"{run_dir}: trajectory.csv is missing")
-    trajectory = pd.read_csv(traj_path)
+        raise RunFolderError(run_dir, None, "trajectory.csv is missing")
+    index = (0, _MAX_INDEX)
+    trajectory = read_csv_table(traj_path, required=["episode", "step", *features, *(f"action.{a}" for a in outputs)],
+                                ints={"episode": index, "step": index},
+                                floats=["sim_time_s", "reward", *features, *(f"action.{a}" for a in outputs)])
     records: dict[str, pd.DataFrame] = {}
-    for method in meta.get("methods", {}):
+    for method, info in meta["methods"].items():
         p = run_dir / "records" / f"{method}.csv"
         if not p.is_file():
-            if meta["methods"][method].get("fit_error"):
+            if info.get("fit_error"):
                 continue
-            raise RunFolderError(f"{run_dir}: records/{method}.csv is missing")
-        try:
-            records[method] = pd.read_csv(p, keep_default_na=False, na_values=["nan"])
-        except Exception as exc:  # noqa: BLE001 - pandas raises many types
-            raise RunFolderError(f"{p} could not be read: {exc}") from None
+            raise RunFolderError(run_dir, None, f"records/{method}.csv is missing")
+        required, floats, blank = _kind_columns(info["kind"], features, outputs)
+        df = read_csv_table(p, required=required, floats=floats, blank_floats=blank, strings=["method", "error",
+                                                                                             "extras"],
+                            ints={"episode": index, "step": index, "ok": (0, 1),
+                                  "wall_start_ns": (0, 2**62), "wall_end_ns": (0, 2**62)})
+        records[method] = df
     return meta, trajectory, records
