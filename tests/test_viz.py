@@ -772,7 +772,7 @@ def _broken(src: Path, tmp: Path, how: str) -> Path:
     ("no_records", "records/occlusion.csv is missing"),
     ("version", "format version 99"),
     ("no_run_json", "run.json is missing"),
-    ("bad_trajectory", "trajectory.csv lacks columns"),
+    ("bad_trajectory", "trajectory.csv: lacks columns"),
 ])
 def test_broken_run_folders_fail_clearly(pend_dir, tmp_path, capsys, how, message):
     from xaiframe.cli import main

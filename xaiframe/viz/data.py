@@ -1,15 +1,24 @@
 """A run folder as the views need it: arrays per method and episode, the environment's drawing hooks.
 
 Everything is read through :func:`xaiframe.records.read_run`, so a folder
-that is missing files or holds another format version fails with
-:class:`xaiframe.records.RunFolderError` before anything is drawn. The
+that is missing files, holds another format version or fails the run
+folder's schema fails with :class:`xaiframe.records.RunFolderError` (a
+``ValueError``) before anything is drawn. ``summary.json`` is read through
+:mod:`xaiframe.artifacts` and checked for what the report uses; when it is
+missing (an interrupted run) or damaged (not JSON, not an object, fields of
+the wrong type) it is recomputed from the records - they are the source of
+truth - with a :class:`xaiframe.records.RunFolderWarning` saying why.
+A record's ``extras`` is always a dict: empty when blank, and a
+``RunFolderError`` naming the file, method, episode and step when it is not
+a JSON object. The
 environment's ``feature_groups`` and ``draw_scene`` come from its
 :class:`xaiframe.EnvSpec` when that environment is installed; both can be
 given explicitly instead (and must be, for environments that are not).
 """
 from __future__ import annotations
 
-import json
+import math
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -17,7 +26,8 @@ from typing import Any, Callable
 import numpy as np
 import pandas as pd
 
-from ..records import RunFolderError, read_run
+from ..artifacts import ArtifactError, parse_json_text, read_json_artifact
+from ..records import RunFolderError, RunFolderWarning, read_run
 
 __all__ = ["RunView", "load_run", "RunFolderError", "normalise_attributions", "compress_attributions"]
 
@@ -195,14 +205,23 @@ class RunView:
         return hit.iloc[0]
 
     def extras(self, method: str, episode: int, step: int) -> dict[str, Any]:
-        """The record's ``extras`` JSON as a dict (``{}`` when empty)."""
+        """The record's ``extras`` JSON as a dict (``{}`` when empty); anything but an object is a RunFolderError."""
         text = self.row(method, episode, step).get("extras", "")
-        if not isinstance(text, str) or not text.strip():
+        src = self.path / "records" / f"{method}.csv"
+        where = f"extras (method {method}, episode {episode}, step {step})"
+        if text is None or (isinstance(text, float) and math.isnan(text)):
+            return {}
+        if not isinstance(text, str):
+            raise RunFolderError(src, where, f"is {type(text).__name__} {text!r}, not a JSON object")
+        if not text.strip():
             return {}
         try:
-            return json.loads(text)
-        except json.JSONDecodeError as exc:
-            raise RunFolderError(f"{self.path}: records/{method}.csv has corrupt extras at step {step}: {exc}") from None
+            value = parse_json_text(text, path=src, field=where, allow_nan=True)
+        except ArtifactError as exc:
+            raise RunFolderError(exc.path, exc.field, exc.problem) from None
+        if not isinstance(value, dict):
+            raise RunFolderError(src, where, f"is a JSON {type(value).__name__}, not an object")
+        return value
 
     def step_index(self, step: int | None, episode: int = 0) -> int:
         """A step number of ``episode`` (``None`` = the last one), checked."""
@@ -218,6 +237,73 @@ class RunView:
         return int(step)
 
 
+_NUMBER = (int, float)
+
+
+def _summary_problem(s: Any) -> tuple[str | None, str] | None:
+    """``(field, problem)`` when ``summary.json``'s content cannot be used by the report, else ``None``."""
+    def number(v: Any, none_ok: bool = True) -> bool:
+        return (v is None and none_ok) or (isinstance(v, _NUMBER) and not isinstance(v, bool))
+
+    if not isinstance(s, dict):
+        return None, f"is a JSON {type(s).__name__}, not an object"
+    for k in ("episodes", "steps"):
+        if k in s and not number(s[k]):
+            return k, f"must be a number, got {s[k]!r}"
+    methods = s.get("methods", {})
+    if not isinstance(methods, dict):
+        return "methods", "must be an object"
+    for name, e in methods.items():
+        where = f"methods.{name}"
+        if not isinstance(e, dict):
+            return where, f"must be an object, got {type(e).__name__}"
+        for k in ("kind", "fit_error"):
+            if k in e and not isinstance(e[k], str):
+                return f"{where}.{k}", "must be a string"
+        for k in ("n", "errors", "deadline_miss_rate", "fit_time_s"):
+            if k in e and not number(e[k]):
+                return f"{where}.{k}", f"must be a number, got {e[k]!r}"
+        for k in ("found_rate", "validity_rate"):
+            if k in e and not number(e[k], none_ok=False):
+                return f"{where}.{k}", f"must be a number, got {e[k]!r}"
+        for k in ("latency_s", "smoothness"):
+            if k in e:
+                if not isinstance(e[k], dict):
+                    return f"{where}.{k}", "must be an object"
+                for kk, v in e[k].items():
+                    if not number(v):
+                        return f"{where}.{k}.{kk}", f"must be a number, got {v!r}"
+    ac = s.get("action_change")
+    if ac is not None:
+        if not isinstance(ac, dict):
+            return "action_change", "must be an object"
+        if not number(ac.get("mean_abs_change")):
+            return "action_change.mean_abs_change", "must be a number"
+        per = ac.get("per_action", {})
+        if not isinstance(per, dict) or not all(number(v, none_ok=False) for v in per.values()):
+            return "action_change.per_action", "must map action names to numbers"
+    return None
+
+
+def _read_summary(path: Path) -> dict[str, Any] | None:
+    """``summary.json`` when present and usable; ``None`` (with a warning when damaged) to recompute it."""
+    summary_path = path / "summary.json"
+    if not summary_path.exists():
+        return None
+    try:
+        summary = read_json_artifact(summary_path, what="summary.json", allow_nan=True)
+    except ArtifactError as exc:
+        problem: tuple[str | None, str] | None = (exc.field, exc.problem)
+    else:
+        problem = _summary_problem(summary)
+    if problem is None:
+        return summary
+    where = f"{problem[0]}: " if problem[0] else ""
+    warnings.warn(f"{summary_path}: {where}{problem[1]}; recomputed the summary from the records",
+                  RunFolderWarning, stacklevel=3)
+    return None
+
+
 def load_run(run_dir: str | Path | RunView, *, feature_groups: dict[str, list[str]] | None = None,
              draw_scene: Callable[..., None] | None = None) -> RunView:
     """Read a run folder for plotting; ``feature_groups``/``draw_scene`` override the environment's own."""
@@ -225,21 +311,8 @@ def load_run(run_dir: str | Path | RunView, *, feature_groups: dict[str, list[st
         return run_dir
     path = Path(run_dir)
     meta, trajectory, records = read_run(path)
-    needed = {"episode", "step", *meta["feature_names"], *(f"action.{a}" for a in meta["action_names"])}
-    missing = sorted(needed - set(trajectory.columns))
-    if missing:
-        raise RunFolderError(f"{path}: trajectory.csv lacks columns {missing}")
-    for method, df in records.items():
-        for col in ("episode", "step", "ok", "latency_s"):
-            if col not in df.columns:
-                raise RunFolderError(f"{path}: records/{method}.csv lacks column {col!r}")
-    summary_path = path / "summary.json"
-    if summary_path.is_file():
-        try:
-            summary = json.loads(summary_path.read_text())
-        except json.JSONDecodeError as exc:
-            raise RunFolderError(f"{summary_path} is corrupt: {exc}") from None
-    else:  # an interrupted run: summarise what is there
+    summary = _read_summary(path)
+    if summary is None:  # an interrupted run, or a damaged summary.json: summarise what is there
         from ..runner import summarize_run
 
         summary = summarize_run(path)
