@@ -18,7 +18,12 @@ from .blackbox import BlackBox, validate_states
 from .environment import StateDomain
 from .explanation import AttributionExplanation, Explanation, explanation_problem
 
-__all__ = ["ExplainerTags", "FitData", "Explainer", "NotFittedError"]
+__all__ = ["ExplainerTags", "FitData", "Explainer", "NotFittedError", "MAX_RANDOM_STATE", "check_int_param",
+           "check_number_param", "check_bool_param", "check_choice_param", "check_seed_param", "check_path_param",
+           "short_repr"]
+
+#: largest ``random_state`` an explainer accepts: numpy's classic 32-bit seed range
+MAX_RANDOM_STATE = 2**32 - 1
 
 
 class NotFittedError(RuntimeError):
@@ -228,3 +233,83 @@ class Explainer:
 
 
 _add_reduce = np.add.reduce
+
+
+# ------------------------------------------------------------------ parameter checks for ``_validate_params``
+# Each raises ``ValueError`` naming the parameter; ``validate_params`` puts the method's name in front.
+# Values arrive from JSON (``--set``) as int, float (also nan/inf), str, list, dict, bool or None.
+
+def short_repr(value: Any, limit: int = 80) -> str:
+    """``repr(value)`` cut to ``limit`` characters (a message must not print a megabyte of input)."""
+    try:
+        text = repr(value)
+    except Exception:  # noqa: BLE001 - a broken __repr__ must not hide the real problem
+        text = f"<{type(value).__name__}>"
+    return text if len(text) <= limit else text[:limit - 3] + "..."
+
+
+def _is_int(v: Any) -> bool:
+    return isinstance(v, (int, np.integer)) and not isinstance(v, (bool, np.bool_))
+
+
+def check_int_param(value: Any, name: str, low: int, high: int) -> int:
+    """An integer (not a bool) in ``[low, high]``."""
+    if not _is_int(value) or not low <= value <= high:
+        raise ValueError(f"{name} must be an integer from {low:,} to {high:,}, got {short_repr(value)}")
+    return int(value)
+
+
+def check_number_param(value: Any, name: str, low: float = -np.inf, high: float = np.inf, *,
+                       low_open: bool = False, high_open: bool = False) -> float:
+    """A finite real number (int or float, not a bool) in the interval; ``low_open``/``high_open`` exclude an end."""
+    v = float("nan")
+    if isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, (bool, np.bool_)):
+        try:
+            v = float(value)
+        except OverflowError:
+            v = float("nan")
+    inside = np.isfinite(v) and (v > low if low_open else v >= low) and (v < high if high_open else v <= high)
+    if not inside:
+        lo = "(" if low_open else "["
+        hi = ")" if high_open else "]"
+        raise ValueError(f"{name} must be a finite number in {lo}{low:g}, {high:g}{hi}, got {short_repr(value)}")
+    return v
+
+
+def check_bool_param(value: Any, name: str) -> bool:
+    """``True`` or ``False`` (NumPy bools too; not 0/1, not strings)."""
+    if not isinstance(value, (bool, np.bool_)):
+        raise ValueError(f"{name} must be true or false, got {short_repr(value)}")
+    return bool(value)
+
+
+def check_choice_param(value: Any, name: str, choices: tuple[str, ...]) -> str:
+    """One of the strings ``choices``."""
+    if not isinstance(value, str) or value not in choices:
+        raise ValueError(f"{name} must be one of {', '.join(map(repr, choices))}, got {short_repr(value)}")
+    return value
+
+
+def check_seed_param(value: Any, name: str = "random_state") -> None:
+    """``None`` or an integer seed in ``[0, MAX_RANDOM_STATE]``."""
+    if value is not None and (not _is_int(value) or not 0 <= value <= MAX_RANDOM_STATE):
+        raise ValueError(f"{name} must be None or an integer from 0 to {MAX_RANDOM_STATE:,}, got {short_repr(value)}")
+
+
+def check_path_param(value: Any, name: str, must_exist: bool = True) -> None:
+    """``None`` or a non-empty path (str or ``os.PathLike``); with ``must_exist``, an existing file."""
+    if value is None:
+        return
+    if isinstance(value, str):
+        ok = bool(value.strip()) and "\x00" not in value
+    else:
+        ok = isinstance(value, Path)
+    if not ok:
+        raise ValueError(f"{name} must be None or a file path, got {short_repr(value)}")
+    if must_exist:
+        try:
+            is_file = Path(value).is_file()
+        except (OSError, ValueError):
+            is_file = False
+        if not is_file:
+            raise ValueError(f"{name}: {short_repr(str(value))} is not an existing file")

@@ -18,13 +18,27 @@ import numpy as np
 
 from xaiframe import (BlackBox, Counterfactual, CounterfactualExplanation, Explainer, ExplainerTags, FitData,
                       validate_states)
+from xaiframe.explainer import (check_bool_param, check_choice_param, check_int_param, check_number_param,
+                                check_path_param, check_seed_param, short_repr)
+from xaiframe.limits import MAX_LEAVES, MAX_SAMPLES
 
-from .constraints import check_consistent, enforce, max_residual, resolve_constraints
-from .feature_maps import resolve_feature_map
+from .constraints import CONSTRAINTS, check_consistent, enforce, max_residual, resolve_constraints
+from .feature_maps import FEATURE_MAPS, resolve_feature_map
 from .search import Evaluation, LeafIndex
 from .solver import NORMS, Objective
 
-__all__ = ["CounterfactualExplainer"]
+__all__ = ["CounterfactualExplainer", "MAX_FEATURES_CHANGED", "MAX_CANDIDATES_PER_LEAF", "MAX_WEIGHT",
+           "MAX_CONSTRAINT_TOL"]
+
+#: the exact solver enumerates every box corner of up to this many changed features (3**k of them): beyond it a
+#: search is no longer real time, and an explanation changing more features is no longer short
+MAX_FEATURES_CHANGED = 10
+#: black-box confirmations per leaf
+MAX_CANDIDATES_PER_LEAF = 1_000
+#: largest weight of an objective term (the terms are range-scaled, so weights compare with 1)
+MAX_WEIGHT = 1e6
+#: largest constraint residual still called "satisfied"
+MAX_CONSTRAINT_TOL = 1e3
 
 
 class CounterfactualExplainer(Explainer):
@@ -64,6 +78,22 @@ class CounterfactualExplainer(Explainer):
         and labelled by the black box to build the tree.
     random_state [0]: seeds the sampling and the tree.
     progress [False]: show tree-building progress on stderr.
+
+    ``validate_params()`` checks all of them before any work: counts are integers (``num_exp`` and
+    ``max_leaves_searched`` 1..``MAX_LEAVES`` with ``num_exp <= max_leaves_searched``,
+    ``max_features_changed`` 1..:data:`MAX_FEATURES_CHANGED`, ``candidates_per_leaf``
+    1..:data:`MAX_CANDIDATES_PER_LEAF`, ``max_leaves`` 1..``MAX_LEAVES``, ``min_samples_leaf`` 1..``MAX_SAMPLES``,
+    ``n_samples`` 0..``MAX_SAMPLES``), weights finite in [0, :data:`MAX_WEIGHT`] (``output_weight`` > 0),
+    ``validity_threshold`` in (0, 1], ``constraint_tol`` in (0, :data:`MAX_CONSTRAINT_TOL`], ``norm`` and the
+    names of constraints and feature maps known (``feature_map`` None or ``"none"``: the black box's own
+    features), ``target`` None or finite numbers, ``tree_path`` an existing file, ``random_state`` None or
+    0..2**32 - 1, ``progress`` true/false. The target's length and bounds and the names inside constraints
+    and maps need the black box and are checked in ``fit``.
+
+    A ``tree_path`` tree over the black box's own features is used as it is even when a ``feature_map`` is
+    set (an environment's default, e.g. the pendulum's ``"pendulum_angle"``): the map is then not applied and
+    :meth:`summary_extras` says so (``"feature_map": None`` and a ``"note"``), so one ``--tree`` file serves
+    both ``lmt`` and ``cfe``.
     """
 
     name: ClassVar[str] = "cfe"
@@ -100,33 +130,29 @@ class CounterfactualExplainer(Explainer):
 
     # ------------------------------------------------------------ validation
     def _validate_params(self) -> None:
-        def pos_int(name: str, minimum: int = 1) -> None:
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < minimum:
-                raise ValueError(f"{name} must be an int >= {minimum}, got {v!r}")
-
-        def nonneg(name: str) -> None:
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float, np.number)) or not np.isfinite(v) or v < 0:
-                raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
-
-        for n in ("num_exp", "max_features_changed", "max_leaves_searched", "candidates_per_leaf", "max_leaves",
-                  "min_samples_leaf"):
-            pos_int(n)
-        pos_int("n_samples", 0)
-        for n in ("distance_weight", "output_weight", "sparsity_weight"):
-            nonneg(n)
-        nonneg("validity_threshold")
-        if not 0 < self.validity_threshold <= 1:
-            raise ValueError(f"validity_threshold is a fraction of each action's range in (0, 1], "
-                             f"got {self.validity_threshold!r}")
-        nonneg("constraint_tol")
-        if self.constraint_tol == 0:
-            raise ValueError("constraint_tol must be > 0")
-        if self.norm not in NORMS:
-            raise ValueError(f"norm must be one of {NORMS}, got {self.norm!r}")
-        if self.output_weight == 0:
-            raise ValueError("output_weight must be > 0: without it nothing pushes the action to change")
+        check_int_param(self.num_exp, "num_exp", 1, MAX_LEAVES)
+        check_number_param(self.validity_threshold, "validity_threshold", 0.0, 1.0, low_open=True)
+        for n in ("distance_weight", "sparsity_weight"):
+            check_number_param(getattr(self, n), n, 0.0, MAX_WEIGHT)
+        check_number_param(self.output_weight, "output_weight", 0.0, MAX_WEIGHT, low_open=True)
+        check_choice_param(self.norm, "norm", tuple(NORMS))
+        check_int_param(self.max_features_changed, "max_features_changed", 1, MAX_FEATURES_CHANGED)
+        check_int_param(self.max_leaves_searched, "max_leaves_searched", 1, MAX_LEAVES)
+        if self.num_exp > self.max_leaves_searched:
+            raise ValueError(f"num_exp={self.num_exp} must not exceed max_leaves_searched={self.max_leaves_searched} "
+                             "(each counterfactual comes from a different leaf)")
+        check_int_param(self.candidates_per_leaf, "candidates_per_leaf", 1, MAX_CANDIDATES_PER_LEAF)
+        _check_target_param(self.target)
+        _check_constraints_param(self.constraints, "constraints")
+        _check_constraints_param(self.check_constraints, "check_constraints")
+        check_number_param(self.constraint_tol, "constraint_tol", 0.0, MAX_CONSTRAINT_TOL, low_open=True)
+        _check_feature_map_param(self.feature_map)
+        check_path_param(self.tree_path, "tree_path")
+        check_int_param(self.max_leaves, "max_leaves", 1, MAX_LEAVES)
+        check_int_param(self.min_samples_leaf, "min_samples_leaf", 1, MAX_SAMPLES)
+        check_int_param(self.n_samples, "n_samples", 0, MAX_SAMPLES)
+        check_seed_param(self.random_state)
+        check_bool_param(self.progress, "progress")
 
     def _check_target(self, target: Any) -> np.ndarray:
         n_out = len(self.output_names_)
@@ -166,16 +192,21 @@ class CounterfactualExplainer(Explainer):
         aunits = tuple(getattr(dom, "action_units", ()) or ())
         self.action_units_ = aunits if len(aunits) == n_out else ("",) * n_out
 
-        self.map_ = resolve_feature_map(self.feature_map, names, s_lo, s_hi, self.feature_units_)
+        self.map_ = resolve_feature_map(_map_spec(self.feature_map), names, s_lo, s_hi, self.feature_units_)
         self.constraints_ = resolve_constraints(self.constraints, names, "constraints")
         self.check_constraints_ = resolve_constraints(self.check_constraints, names, "check_constraints")
+        self.map_note_ = ""
 
+        loaded = None
+        if self.tree_path is not None:
+            loaded = self._load_tree(self.tree_path, names)
         rng = np.random.default_rng(self.random_state)
         parts = []
-        if self.n_samples:
-            parts.append(validate_states(dom.sample_states(int(self.n_samples), rng), names, "sampled states"))
-        if data.trajectory_states is not None and len(data.trajectory_states):
-            parts.append(validate_states(data.trajectory_states, names, "trajectory states"))
+        if loaded is None:  # with a saved tree the states would only feed the consistency probe below
+            if self.n_samples:
+                parts.append(validate_states(dom.sample_states(int(self.n_samples), rng), names, "sampled states"))
+            if data.trajectory_states is not None and len(data.trajectory_states):
+                parts.append(validate_states(data.trajectory_states, names, "trajectory states"))
         X = np.concatenate(parts) if parts else np.zeros((0, m))
         every = self.constraints_ + self.check_constraints_
         if every:
@@ -188,8 +219,18 @@ class CounterfactualExplainer(Explainer):
         else:
             z_lo, z_hi, tree_names = s_lo, s_hi, names
         tree_dims = len(tree_names)
-        if self.tree_path is not None:
-            tree = self._load_tree(self.tree_path, tree_names)
+        if loaded is not None:
+            tree_feats = tuple(loaded.feature_names_)
+            if self.map_ is not None and tree_feats == tuple(names) and tree_feats != tuple(tree_names):
+                # a tree over the black box's own features (e.g. the lmt's --tree): search there, without the map
+                self.map_note_ = (f"the tree {self.tree_path} is over the black box's own features {list(names)}, "
+                                  f"so the feature map {self.map_.label!r} is not used: the search runs in the "
+                                  "raw features")
+                self.map_ = None
+                z_lo, z_hi, tree_names = s_lo, s_hi, names
+                tree_dims = len(tree_names)
+            self._check_tree_names(loaded, tree_names)
+            tree = loaded.tree_
         else:
             if len(X) < 2 * self.min_samples_leaf:
                 raise ValueError(f"need at least {2 * self.min_samples_leaf} states to build the tree, got {len(X)} "
@@ -222,7 +263,8 @@ class CounterfactualExplainer(Explainer):
                               random_state=self.random_state, progress=bool(self.progress))
         return est.fit(Z, Y).tree_
 
-    def _load_tree(self, path: Any, names: Sequence[str]):
+    def _load_tree(self, path: Any, raw_names: Sequence[str]):
+        """The saved estimator (one joint tree); its feature names are checked by :meth:`_check_tree_names`."""
         from xaiframe_lmt.serialize import load_tree
 
         if not isinstance(path, (str, Path)):
@@ -231,11 +273,15 @@ class CounterfactualExplainer(Explainer):
         if est.tree_ is None:
             raise ValueError(f"tree {path} holds one tree per output (multi_output='separate'); the counterfactual "
                              "search needs one joint tree")
+        return est
+
+    def _check_tree_names(self, est: Any, names: Sequence[str]) -> None:
         if tuple(est.feature_names_) != tuple(names) or tuple(est.output_names_) != tuple(self.output_names_):
-            raise ValueError(f"tree {path} maps {tuple(est.feature_names_)} -> {tuple(est.output_names_)}, but the "
-                             f"search runs on {tuple(names)} -> {tuple(self.output_names_)}"
-                             + (" (the engineered features of the feature map)" if self.map_ is not None else ""))
-        return est.tree_
+            raise ValueError(f"tree {self.tree_path} maps {tuple(est.feature_names_)} -> {tuple(est.output_names_)}, "
+                             f"but the search runs on {tuple(names)} -> {tuple(self.output_names_)}"
+                             + (" (the engineered features of the feature map; a tree over the black box's own "
+                                f"features {tuple(self.feature_names_)} is used without the map)"
+                                if self.map_ is not None else ""))
 
     # ------------------------------------------------------------ explaining
     def explain(self, x: Any, target: Any = None) -> CounterfactualExplanation:
@@ -244,7 +290,7 @@ class CounterfactualExplainer(Explainer):
         arr = validate_states(x, self.feature_names_, what="state")
         if arr.shape[0] != 1:
             raise ValueError(f"explain takes one state, got {arr.shape[0]}; use explain_batch")
-        return self._explain(arr[0], target=target)
+        return self._checked(self._explain(arr[0], target=target))
 
     def _to_state(self, Z: np.ndarray) -> np.ndarray:
         return self.map_.inverse(Z) if self.map_ is not None else np.array(Z, dtype=np.float64)
@@ -347,12 +393,48 @@ class CounterfactualExplainer(Explainer):
             return {}
         s = self._stats
         n = s["n"]
-        return {
+        out: dict[str, Any] = {
             "validity_rate": s["found"] / n if n else float("nan"),
             "feasibility_rate": s["feasible"] / s["found"] if s["found"] else float("nan"),
             "leaves_searched": s["leaves"] / n if n else float("nan"),
             "tree_leaves": int(self.index_.n_leaves),
+            "feature_map": None if self.map_ is None else self.map_.label,
         }
+        if self.map_note_:
+            out["note"] = self.map_note_
+        return out
+
+    # ------------------------------------------------------------- saving
+    def save_fitted(self, path_prefix: Path | str) -> dict[str, Any] | None:
+        """Write the search tree to ``f"{path_prefix}.tree.json"``; return ``{"tree_path", "feature_map"}`` to reload.
+
+        The tree is saved in the space the search runs in, and ``feature_map``
+        is what matches it: the map's name when the tree is over engineered
+        features (``"pendulum_angle"``), ``None`` when over the black box's
+        own. Constraints, weights and the other search parameters come from
+        this explainer's other parameters. A reload from it needs no
+        trajectory states and builds nothing, and gives the same
+        counterfactuals. ``None`` (refit) when the feature map is a custom
+        object rather than a registered name (it cannot be written as JSON).
+        """
+        self._check_fitted()
+        from xaiframe_lmt.serialize import save_tree
+        from xaiframe_lmt.tree import LinearModelTree
+
+        if self.map_ is None:
+            fmap: Any = None
+        else:
+            fmap = _map_spec(self.feature_map)
+            if not isinstance(fmap, str):
+                return None
+        path = Path(f"{path_prefix}.tree.json")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tree_names = self.map_.names if self.map_ is not None else self.feature_names_
+        est = LinearModelTree.from_arrays(self.tree_, feature_names=tree_names, output_names=self.output_names_)
+        save_tree(path, est, metadata={"saved_by": f"{type(self).__name__}.save_fitted", "feature_map": fmap,
+                                       "space": "engineered" if self.map_ is not None else "raw",
+                                       "black_box_features": list(self.feature_names_)})
+        return {"tree_path": str(path), "feature_map": fmap}
 
     @staticmethod
     def format_explanation(expl: CounterfactualExplanation, env: Any = None) -> str:
@@ -360,3 +442,59 @@ class CounterfactualExplainer(Explainer):
         from .describe import format_explanation
 
         return format_explanation(expl, env)
+
+
+# ------------------------------------------------------------------ parameter checks without the black box
+
+def _map_spec(spec: Any) -> Any:
+    """``feature_map`` with the string ``"none"`` (any case) read as ``None``: the black box's own features."""
+    return None if isinstance(spec, str) and spec.strip().lower() == "none" else spec
+
+
+def _check_feature_map_param(spec: Any) -> None:
+    spec = _map_spec(spec)
+    if spec is None:
+        return
+    if isinstance(spec, str):
+        if spec not in FEATURE_MAPS:
+            raise ValueError(f"unknown feature_map {short_repr(spec)}; known: {sorted(FEATURE_MAPS)} or None")
+    elif not callable(getattr(spec, "bind", None)):
+        raise ValueError(f"feature_map must be None, 'none', a name from {sorted(FEATURE_MAPS)} or an object with "
+                         f"bind(...), got {short_repr(spec)}")
+
+
+def _check_constraints_param(spec: Any, what: str) -> None:
+    if spec is None:
+        return
+    if isinstance(spec, str) or callable(getattr(spec, "bind", None)):
+        items = [spec]
+    elif isinstance(spec, (list, tuple)):
+        items = list(spec)
+    else:
+        raise ValueError(f"{what} must be None, a constraint name from {sorted(CONSTRAINTS)}, a constraint object "
+                         f"or a list of those, got {short_repr(spec)}")
+    for item in items:
+        if isinstance(item, str):
+            if item not in CONSTRAINTS:
+                raise ValueError(f"{what}: unknown constraint {short_repr(item)}; known: {sorted(CONSTRAINTS)}")
+        elif not callable(getattr(item, "bind", None)):
+            raise ValueError(f"{what} must be constraint names or objects with bind(feature_names), "
+                             f"got {short_repr(item)}")
+
+
+def _check_target_param(target: Any) -> None:
+    """None, one finite number (one-output systems) or a flat list of finite numbers; length checked at fit."""
+    if target is None:
+        return
+    values = target.tolist() if isinstance(target, np.ndarray) else target
+    if isinstance(values, (list, tuple)):
+        if not values:
+            raise ValueError("target must be None or an action vector, got an empty list")
+    else:
+        values = [values]
+    for v in values:
+        try:
+            check_number_param(v, "target")
+        except ValueError:
+            raise ValueError(f"target must be None or an action vector of finite numbers, "
+                             f"got {short_repr(target)}") from None

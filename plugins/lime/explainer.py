@@ -29,14 +29,18 @@ from typing import Any
 import numpy as np
 
 from xaiframe.blackbox import BlackBox
-from xaiframe.explainer import Explainer, ExplainerTags, FitData
+from xaiframe.explainer import (Explainer, ExplainerTags, FitData, check_bool_param, check_choice_param,
+                                check_int_param, check_number_param, check_seed_param)
 from xaiframe.explanation import AttributionExplanation
+from xaiframe.limits import MAX_SAMPLES
 from xaiframe.seeding import state_seed
-from xaiframe.validation import check_random_state, is_int
 
-__all__ = ["LimeExplainer"]
+__all__ = ["LimeExplainer", "MIN_KERNEL_WIDTH", "MAX_KERNEL_WIDTH"]
 
 _DISCRETIZERS = ("quartile", "decile", "entropy")
+#: kernel widths LIME can use: distances are in standardised units (about 1 per feature), so a width outside
+#: this range gives every sample the same weight or none at all (weights underflow to zero and the fit fails)
+MIN_KERNEL_WIDTH, MAX_KERNEL_WIDTH = 1e-3, 1e6
 
 
 class _SharedNeighbourhood:
@@ -79,6 +83,12 @@ class LimeExplainer(Explainer):
         discretization; LIME's default is ``False``).
     random_state:
         ``None`` or a non-negative int; seeds the background and the perturbations.
+
+    ``validate_params()`` checks them before any work: ``num_samples`` and ``n_background`` integers from 2
+    to ``xaiframe.limits.MAX_SAMPLES``, ``kernel_width`` None or a number in
+    [:data:`MIN_KERNEL_WIDTH`, :data:`MAX_KERNEL_WIDTH`], the flags true/false, ``discretizer`` a known one
+    (``"entropy"`` only without discretization: it needs class labels, which regression does not have),
+    ``random_state`` None or 0..2**32 - 1.
     """
 
     name = "lime"
@@ -100,21 +110,17 @@ class LimeExplainer(Explainer):
 
     # ------------------------------------------------------------ validation
     def _validate_params(self) -> None:
-        if not is_int(self.num_samples) or self.num_samples < 2:
-            raise ValueError(f"num_samples must be an int >= 2, got {self.num_samples!r}")
-        if not is_int(self.n_background) or self.n_background < 2:
-            raise ValueError(f"n_background must be an int >= 2, got {self.n_background!r}")
+        check_int_param(self.num_samples, "num_samples", 2, MAX_SAMPLES)
+        check_int_param(self.n_background, "n_background", 2, MAX_SAMPLES)
         for pname in ("use_trajectory_states", "discretize_continuous", "sample_around_instance"):
-            v = getattr(self, pname)
-            if not isinstance(v, (bool, np.bool_)):
-                raise ValueError(f"{pname} must be a bool, got {v!r}")
-        kw = self.kernel_width
-        if kw is not None and (isinstance(kw, (bool, np.bool_)) or not isinstance(kw, (int, float, np.integer, np.floating))
-                               or not np.isfinite(kw) or kw <= 0):
-            raise ValueError(f"kernel_width must be None or a positive number, got {kw!r}")
-        if self.discretizer not in _DISCRETIZERS:
-            raise ValueError(f"discretizer must be one of {_DISCRETIZERS}, got {self.discretizer!r}")
-        check_random_state(self.random_state)
+            check_bool_param(getattr(self, pname), pname)
+        if self.kernel_width is not None:
+            check_number_param(self.kernel_width, "kernel_width", MIN_KERNEL_WIDTH, MAX_KERNEL_WIDTH)
+        check_choice_param(self.discretizer, "discretizer", _DISCRETIZERS)
+        if self.discretizer == "entropy" and self.discretize_continuous:
+            raise ValueError("discretizer 'entropy' needs class labels, which LIME's regression mode does not have; "
+                             "use 'quartile' or 'decile' (or discretize_continuous=False)")
+        check_seed_param(self.random_state)
 
     # ---------------------------------------------------------------- fitting
     def _fit(self, black_box: BlackBox, data: FitData) -> None:

@@ -23,13 +23,16 @@ from typing import Any, ClassVar, Mapping, Sequence
 import numpy as np
 
 from xaiframe.blackbox import BlackBox
-from xaiframe.explainer import Explainer, ExplainerTags, FitData
+from xaiframe.explainer import (Explainer, ExplainerTags, FitData, check_bool_param, check_choice_param,
+                                check_int_param, check_number_param, check_path_param, check_seed_param, short_repr)
 from xaiframe.explanation import AttributionExplanation
+from xaiframe.limits import MAX_ITERATIONS, MAX_JOBS, MAX_LEAVES, MAX_SAMPLES, MAX_TREES
 
 from .attributions import CompiledTree, FeatureGroups, explain_arrays
 from .fidelity import fidelity_table, format_fidelity
-from .serialize import load_tree
-from .tree import LinearModelTree
+from .ofs import check_feature_items, check_ofs_spec
+from .serialize import load_tree, save_tree
+from .tree import MAX_THRESHOLDS, LinearModelTree
 
 __all__ = ["LMTExplainer", "SHIPPED_TREE_DIR", "TREE_AFFECTING_PARAMS", "agent_fingerprint", "fingerprint_matches"]
 
@@ -42,6 +45,9 @@ TREE_AFFECTING_PARAMS = ("max_leaves", "min_samples_leaf", "n_samples", "ofs", "
 TEST_TRAJECTORY_SHARE = 0.2
 _FINGERPRINT_SEED = 20240601
 _FINGERPRINT_N = 64
+#: range of one output weight: the weights rescale the normalised outputs, so beyond this the split loss over- or
+#: underflows long before the weight means anything
+MIN_OUTPUT_WEIGHT, MAX_OUTPUT_WEIGHT = 1e-6, 1e6
 
 
 def _test_trajectory_count(n_random: int) -> int:
@@ -83,6 +89,18 @@ class LMTExplainer(Explainer):
     joint split loss; unnamed outputs weigh 1), ``clip_to_action_range``
     (predictions clipped to the environment's action bounds, default on),
     ``use_shipped`` (allow the shipped tree for default parameters), ``progress``.
+
+    ``validate_params()`` checks every parameter before any work: counts are
+    integers within ``xaiframe.limits`` (``max_leaves`` 1..``MAX_LEAVES``,
+    ``min_samples_leaf`` and ``n_samples`` 1..``MAX_SAMPLES``, ``iterations``
+    1..``MAX_ITERATIONS``, ``n_trees`` 1..``MAX_TREES``, ``n_jobs`` None or a
+    non-zero integer within ±``MAX_JOBS``), ``n_thresholds`` /
+    ``n_thresholds_psv`` 2..``xaiframe_lmt.tree.MAX_THRESHOLDS``, ``jitter`` in
+    [0, 0.5], the fractions in [0, 1), ``random_state`` None or 0..2**32 - 1,
+    output weights in [``MIN_OUTPUT_WEIGHT``, ``MAX_OUTPUT_WEIGHT``], flags
+    true/false, ``multi_output`` a known mode, ``tree_path`` an existing file,
+    and ``ofs`` / ``exclude_features`` / ``feature_groups`` / ``output_weights``
+    well formed. Whether the names in them exist is checked in ``fit``.
     """
 
     name: ClassVar[str] = "lmt"
@@ -121,22 +139,31 @@ class LMTExplainer(Explainer):
 
     # ------------------------------------------------------------ params
     def _validate_params(self) -> None:
-        for name, lo in (("n_samples", 1), ("iterations", 1), ("n_trees", 1), ("max_leaves", 1),
-                         ("min_samples_leaf", 1)):
-            v = getattr(self, name)
-            if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < lo:
-                raise ValueError(f"lmt: {name} must be an integer >= {lo}, got {v!r}")
-        for name in ("trajectory_fraction", "test_fraction"):
-            v = getattr(self, name)
-            if not isinstance(v, (int, float)) or isinstance(v, bool) or not 0.0 <= v < 1.0:
-                raise ValueError(f"lmt: {name} must be in [0, 1), got {v!r}")
-        if not isinstance(self.clip_to_action_range, (bool, np.bool_)):
-            raise ValueError(f"lmt: clip_to_action_range must be True or False, got {self.clip_to_action_range!r}")
-        if self.tree_path is not None and not isinstance(self.tree_path, (str, Path)):
-            raise ValueError(f"lmt: tree_path must be a path, got {self.tree_path!r}")
-        if self.random_state is not None and (not isinstance(self.random_state, (int, np.integer))
-                                              or isinstance(self.random_state, bool)):
-            raise ValueError(f"lmt: random_state must be an int or None, got {self.random_state!r}")
+        check_path_param(self.tree_path, "tree_path")
+        check_int_param(self.max_leaves, "max_leaves", 1, MAX_LEAVES)
+        check_int_param(self.min_samples_leaf, "min_samples_leaf", 1, MAX_SAMPLES)
+        check_int_param(self.n_samples, "n_samples", 1, MAX_SAMPLES)
+        check_ofs_spec(self.ofs, "ofs")
+        if self.exclude_features is not None:
+            check_feature_items(self.exclude_features, "exclude_features")
+        check_int_param(self.iterations, "iterations", 1, MAX_ITERATIONS)
+        check_int_param(self.n_trees, "n_trees", 1, MAX_TREES)
+        if self.n_jobs is not None:
+            check_int_param(self.n_jobs, "n_jobs", -MAX_JOBS, MAX_JOBS)
+            if self.n_jobs == 0:
+                raise ValueError("n_jobs must be None or a non-zero integer (joblib: -1 = every core), got 0")
+        check_seed_param(self.random_state)
+        if self.feature_groups is not None:
+            _check_feature_groups(self.feature_groups)
+        check_int_param(self.n_thresholds, "n_thresholds", 2, MAX_THRESHOLDS)
+        check_int_param(self.n_thresholds_psv, "n_thresholds_psv", 2, MAX_THRESHOLDS)
+        check_number_param(self.jitter, "jitter", 0.0, 0.5)
+        check_choice_param(self.multi_output, "multi_output", ("joint", "separate"))
+        check_number_param(self.trajectory_fraction, "trajectory_fraction", 0.0, 1.0, high_open=True)
+        check_number_param(self.test_fraction, "test_fraction", 0.0, 1.0, high_open=True)
+        _check_output_weights(self.output_weights)
+        for name in ("clip_to_action_range", "use_shipped", "progress"):
+            check_bool_param(getattr(self, name), name)
 
     def _weights_for(self, output_names: Sequence[str]) -> list[float] | None:
         w = self.output_weights
@@ -389,6 +416,36 @@ class LMTExplainer(Explainer):
                                               extras=extras))
         return out
 
+    # ------------------------------------------------------------- saving
+    def save_fitted(self, path_prefix: Path | str) -> dict[str, Any]:
+        """Write the fitted tree to ``f"{path_prefix}.tree.json"``; return ``{"tree_path": ..., ...}`` to reload it.
+
+        Works for built, loaded and shipped trees alike (the file is a copy, so
+        a run folder holds everything it needs). Passing the returned
+        parameters back (over this explainer's others) loads the tree instead
+        of building it: ``fit`` then needs no trajectory states and only
+        labels the fidelity test states; explanations are bit-for-bit the
+        same (the JSON floats round-trip exactly). The returned dict also
+        carries the settings that change explanations of a loaded tree
+        (``clip_to_action_range``, ``feature_groups``), so a reload from it
+        alone over the environment's defaults is equivalent.
+        """
+        self._check_fitted()
+        path = Path(f"{path_prefix}.tree.json")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        meta = {"saved_by": f"{type(self).__name__}.save_fitted", "source": self.source_,
+                "explainer_params": {k: _json_roundtrip(v) for k, v in self.get_params().items()},
+                "fidelity": self.fidelity_, "n_train": self.n_train_, "history": self.history_}
+        if self.tree_metadata_:
+            meta["original_metadata"] = {k: v for k, v in self.tree_metadata_.items() if k != "agent_fingerprint"}
+        save_tree(path, self.tree_model_, metadata=meta)
+        out: dict[str, Any] = {"tree_path": str(path), "clip_to_action_range": bool(self.clip_to_action_range)}
+        if self.feature_groups is not None:
+            groups = _json_roundtrip(self.feature_groups)
+            if isinstance(groups, dict):
+                out["feature_groups"] = groups
+        return out
+
     # ---------------------------------------------------------- reporting
     def summary_extras(self) -> dict[str, Any]:
         self._check_fitted()
@@ -443,6 +500,38 @@ class LMTExplainer(Explainer):
 _add_reduce = np.add.reduce
 _minimum = np.minimum
 _maximum = np.maximum
+
+
+def _check_feature_groups(groups: Any) -> None:
+    """``{"Group": ["feature", ...], ...}``: a non-empty mapping of names to non-empty feature lists."""
+    if not isinstance(groups, Mapping) or not groups:
+        raise ValueError(f"feature_groups must be None or a non-empty mapping group name -> features, "
+                         f"got {short_repr(groups)}")
+    for name, members in groups.items():
+        if not (isinstance(name, str) and name.strip()):
+            raise ValueError(f"feature_groups: group names must be non-empty strings, got {short_repr(name)}")
+        check_feature_items(members, f"feature_groups group {name!r}", allow_empty=False)
+
+
+def _check_output_weights(w: Any) -> None:
+    """None, ``{"output": weight}`` or one weight per output; each a number in the weight range."""
+    if w is None:
+        return
+    if isinstance(w, Mapping):
+        items = list(w.items())
+        for k, _ in items:
+            if not (isinstance(k, str) and k):
+                raise ValueError(f"output_weights: keys must be output names, got {short_repr(k)}")
+    elif isinstance(w, (list, tuple, np.ndarray)) and not (isinstance(w, np.ndarray) and w.ndim != 1):
+        if len(w) == 0:
+            raise ValueError("output_weights must be None, a mapping output -> weight or one weight per output, "
+                             "got an empty list")
+        items = [(str(i), v) for i, v in enumerate(w)]
+    else:
+        raise ValueError(f"output_weights must be None, a mapping output -> weight or a list of one weight per "
+                         f"output, got {short_repr(w)}")
+    for k, v in items:
+        check_number_param(v, f"output_weights[{k}]", MIN_OUTPUT_WEIGHT, MAX_OUTPUT_WEIGHT)
 
 
 def _json_roundtrip(v: Any) -> Any:

@@ -20,7 +20,10 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-__all__ = ["OFSSpec", "parse_ofs", "resolve_features"]
+__all__ = ["OFSSpec", "parse_ofs", "resolve_features", "check_ofs_spec", "check_feature_items", "MAX_OFS_DEPTH"]
+
+#: deepest depth an OFS spec may name (a tree of ``MAX_LEAVES`` leaves is never deeper)
+MAX_OFS_DEPTH = 100_000
 
 OFSSpec = Mapping[Any, Sequence[Any]] | Sequence[Sequence[Any]] | str
 
@@ -43,6 +46,59 @@ def resolve_features(items: Sequence[Any], feature_names: Sequence[str], what: s
     return out
 
 
+def check_feature_items(items: Any, what: str, allow_empty: bool = True) -> None:
+    """``items`` is a list/tuple of feature names (non-empty str) or indices (int >= 0), without the feature names.
+
+    Whether the names exist needs the black box and is checked when fitting.
+    """
+    if isinstance(items, (str, bytes)) or not isinstance(items, (list, tuple)):
+        raise ValueError(f"{what} must be a list of feature names or indices, got {_short(items)}")
+    if not items and not allow_empty:
+        raise ValueError(f"{what} must list at least one feature")
+    for it in items:
+        if isinstance(it, (int, np.integer)) and not isinstance(it, (bool, np.bool_)):
+            if not 0 <= it <= MAX_OFS_DEPTH:
+                raise ValueError(f"{what}: feature index {_short(it)} is not a column index")
+        elif not (isinstance(it, str) and it.strip()):
+            raise ValueError(f"{what}: features must be names or indices, got {_short(it)}")
+
+
+def _depth_key(k: Any) -> int | None:
+    if isinstance(k, (int, np.integer)) and not isinstance(k, (bool, np.bool_)):
+        d = int(k)
+    elif isinstance(k, str) and k.strip().isdigit() and len(k.strip()) <= 12:
+        d = int(k.strip())
+    else:
+        return None
+    return d if 0 <= d <= MAX_OFS_DEPTH else None
+
+
+def check_ofs_spec(spec: Any, what: str = "ofs") -> None:
+    """Raise ``ValueError`` unless ``spec`` is ``None`` or a well-formed OFS spec (names are checked at fit)."""
+    if spec is None:
+        return
+    if isinstance(spec, str):
+        groups: dict[Any, Any] = _parse_string(spec)
+    elif isinstance(spec, Mapping):
+        groups = dict(spec)
+    elif isinstance(spec, (list, tuple)):
+        groups = dict(enumerate(spec))
+    else:
+        raise ValueError(f"{what} must be None, a dict depth -> features, a list of feature groups or a string "
+                         f"'0:a,b;2:c', got {_short(spec)}")
+    if not groups:
+        raise ValueError(f"{what} is empty")
+    for k, g in groups.items():
+        if _depth_key(k) is None:
+            raise ValueError(f"{what}: depth {_short(k)} is not an integer from 0 to {MAX_OFS_DEPTH:,}")
+        check_feature_items(g, f"{what} group at depth {k}")
+
+
+def _short(v: Any, limit: int = 60) -> str:
+    text = repr(v)
+    return text if len(text) <= limit else text[:limit - 3] + "..."
+
+
 def _parse_string(text: str) -> dict[int, list[str]]:
     groups: dict[int, list[str]] = {}
     for part in text.split(";"):
@@ -52,10 +108,10 @@ def _parse_string(text: str) -> dict[int, list[str]]:
         depth, sep, feats = part.partition(":")
         if not sep:
             raise ValueError(f"ofs: expected DEPTH:feature,feature;... got {part!r}")
-        try:
-            d = int(depth.strip())
-        except ValueError:
-            raise ValueError(f"ofs: depth {depth.strip()!r} is not an integer (in {part!r})") from None
+        d = _depth_key(depth.strip())
+        if d is None:
+            raise ValueError(f"ofs: depth {depth.strip()!r} is not an integer from 0 to {MAX_OFS_DEPTH:,} "
+                             f"(in {_short(part)})")
         names = [f.strip() for f in feats.split(",") if f.strip()]
         if not names:
             raise ValueError(f"ofs: the group at depth {d} lists no features")

@@ -35,9 +35,12 @@ from .ofs import OFSSpec, features_at, parse_ofs, resolve_features
 from .splitting import Split, search_node
 from .structure import TreeArrays
 
-__all__ = ["LinearModelTree", "structure_stats"]
+__all__ = ["LinearModelTree", "structure_stats", "MAX_THRESHOLDS"]
 
 _MODES = ("joint", "separate")
+#: largest split grid (``n_thresholds``, ``n_thresholds_psv``): the search keeps per-bin Gram matrices of every
+#: feature, so memory and time grow with it; 64 is the default and the thesis' value
+MAX_THRESHOLDS = 10_000
 
 
 def structure_stats(trees: Sequence[TreeArrays]) -> dict[str, int]:

@@ -34,14 +34,17 @@ from typing import Any
 import numpy as np
 
 from xaiframe.blackbox import BlackBox
-from xaiframe.explainer import Explainer, ExplainerTags, FitData
+from xaiframe.explainer import (Explainer, ExplainerTags, FitData, check_bool_param, check_int_param,
+                                check_number_param, check_seed_param, short_repr)
 from xaiframe.explanation import AttributionExplanation
+from xaiframe.limits import MAX_SAMPLES
 from xaiframe.seeding import state_seed
-from xaiframe.validation import check_random_state, is_int
 
-__all__ = ["KernelShapExplainer"]
+__all__ = ["KernelShapExplainer", "MAX_L1_ALPHA"]
 
-_NUM_FEATURES = re.compile(r"^num_features\((\d+)\)$")
+_NUM_FEATURES = re.compile(r"^num_features\((\d{1,9})\)$")
+#: largest Lasso alpha for ``l1_reg``: attributions are in action units, so a larger one zeroes them all
+MAX_L1_ALPHA = 1e6
 
 
 class KernelShapExplainer(Explainer):
@@ -63,6 +66,12 @@ class KernelShapExplainer(Explainer):
         positive float (Lasso alpha).
     random_state:
         ``None`` or a non-negative int; seeds background sampling and coalition sampling.
+
+    ``validate_params()`` checks them before any work: ``n_background`` and ``n_background_states`` integers
+    from 1 to ``xaiframe.limits.MAX_SAMPLES`` with ``n_background <= n_background_states``, ``nsamples``
+    ``"auto"`` or an integer from 1 to ``MAX_SAMPLES``, ``l1_reg`` one of the forms above (``k >= 1``, alpha
+    up to :data:`MAX_L1_ALPHA`), ``use_trajectory_states`` true/false, ``random_state`` None or 0..2**32 - 1.
+    ``num_features(k)`` with more than the black box's features fails in ``fit``.
     """
 
     name = "shap_kernel"
@@ -81,30 +90,47 @@ class KernelShapExplainer(Explainer):
 
     # ------------------------------------------------------------ validation
     def _validate_params(self) -> None:
-        if not is_int(self.n_background) or self.n_background < 1:
-            raise ValueError(f"n_background must be a positive int (k of shap.kmeans), got {self.n_background!r}")
-        if not is_int(self.n_background_states) or self.n_background_states < 1:
-            raise ValueError(f"n_background_states must be a positive int, got {self.n_background_states!r}")
+        check_int_param(self.n_background, "n_background", 1, MAX_SAMPLES)
+        check_int_param(self.n_background_states, "n_background_states", 1, MAX_SAMPLES)
         if self.n_background > self.n_background_states:
             raise ValueError(f"n_background={self.n_background} must not exceed "
                              f"n_background_states={self.n_background_states} (k-means needs k <= n)")
-        if not isinstance(self.use_trajectory_states, (bool, np.bool_)):
-            raise ValueError(f"use_trajectory_states must be a bool, got {self.use_trajectory_states!r}")
-        if not (self.nsamples == "auto" or (is_int(self.nsamples) and self.nsamples >= 1)):
-            raise ValueError(f"nsamples must be 'auto' or a positive int, got {self.nsamples!r}")
+        check_bool_param(self.use_trajectory_states, "use_trajectory_states")
+        if not (isinstance(self.nsamples, str) and self.nsamples == "auto"):
+            try:
+                check_int_param(self.nsamples, "nsamples", 1, MAX_SAMPLES)
+            except ValueError:
+                raise ValueError(f"nsamples must be 'auto' or an integer from 1 to {MAX_SAMPLES:,}, "
+                                 f"got {short_repr(self.nsamples)}") from None
+        if self._l1_features() is None:
+            raise ValueError(f"l1_reg must be false, 0, 'aic', 'bic', 'num_features(k)' with k >= 1 or a number "
+                             f"in [0, {MAX_L1_ALPHA:g}] (Lasso alpha), got {short_repr(self.l1_reg)}")
+        check_seed_param(self.random_state)
+
+    def _l1_features(self) -> int | None:
+        """0 for a valid ``l1_reg`` other than ``num_features(k)``, ``k`` for that one, ``None`` when invalid."""
         l1 = self.l1_reg
-        ok = (l1 is False or (isinstance(l1, str) and (l1 in ("aic", "bic") or _NUM_FEATURES.match(l1)))
-              or (isinstance(l1, (int, float, np.floating, np.integer)) and not isinstance(l1, (bool, np.bool_))
-                  and np.isfinite(l1) and l1 >= 0))
-        if not ok:
-            raise ValueError(f"l1_reg must be False, 0, 'aic', 'bic', 'num_features(k)' or a non-negative "
-                             f"float, got {l1!r}")
-        check_random_state(self.random_state)
+        if l1 is False or isinstance(l1, np.bool_) and not l1:
+            return 0
+        if isinstance(l1, str):
+            if l1 in ("aic", "bic"):
+                return 0
+            m = _NUM_FEATURES.match(l1)
+            return int(m.group(1)) if m and int(m.group(1)) >= 1 else None
+        try:
+            check_number_param(l1, "l1_reg", 0.0, MAX_L1_ALPHA)
+        except ValueError:
+            return None
+        return 0
 
     # ---------------------------------------------------------------- fitting
     def _fit(self, black_box: BlackBox, data: FitData) -> None:
         import shap
 
+        k = self._l1_features() or 0
+        if k > black_box.n_features:
+            raise ValueError(f"shap_kernel: l1_reg={self.l1_reg!r} selects more features than the black box has "
+                             f"({black_box.n_features})")
         rng = np.random.default_rng(self.random_state)
         states = data.sample_background(self.n_background_states, rng, include_trajectories=self.use_trajectory_states)
         self.background_states_ = states
