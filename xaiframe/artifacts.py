@@ -154,7 +154,7 @@ def check_file(path: Any, *, what: str = "file", max_bytes: int = MAX_BYTES,
     p = _check_path(path, error)
     st = _stat(p, error, what)
     if st.st_size > max_bytes:
-        raise error(p, None, f"{what} is {st.st_size:,} bytes, more than the limit of {max_bytes:,}")
+        raise error(p, None, f"{what} is {st.st_size:,} bytes, more than the limit of {max_bytes:,} bytes")
     return p
 
 
