@@ -389,6 +389,9 @@ class LMTExplainer(Explainer):
         self._check_fitted()
         arr = validate_states(X, self.feature_names_)
         a = explain_arrays(self.trees_, arr, self.tree_model_.bounds())
+        # the records are built from these arrays: one vectorised finiteness check stands for explain()'s per record
+        finite = (np.isfinite(a["attributions"]).all(axis=(1, 2)) & np.isfinite(a["base_values"]).all(axis=1)
+                  & np.isfinite(a["prediction"]).all(axis=1))
         leaves = a["leaf"].tolist()
         sats = a["saturated"].tolist()
         consts = a["constant_leaf"].tolist()
@@ -414,6 +417,8 @@ class LMTExplainer(Explainer):
             out.append(AttributionExplanation(self.name, arr[i], a["attributions"][i], a["base_values"][i],
                                               self.feature_names_, self.output_names_, prediction=a["prediction"][i],
                                               extras=extras))
+            if not finite[i]:
+                self._checked(out[-1])  # raises ValueError("lmt: ...") naming the problem
         return out
 
     # ------------------------------------------------------------- saving
