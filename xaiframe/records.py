@@ -349,10 +349,9 @@ def check_run_meta(meta: Any, path: str | Path) -> dict[str, Any]:
                                                   f"letter, at most 64 characters)")
             check_dict(info, path, where)
             check_choice(field(info, "kind", path, where), KINDS, path, f"{where}.kind")
-            for key in ("params", "tags", "extras"):
-                v = field(info, key, path, where, default=None)
-                if v is not None:
-                    check_dict(v, path, f"{where}.{key}")
+            for key in ("params", "tags", "extras"):  # when present, an object (null is not one)
+                if key in info:
+                    check_dict(info[key], path, f"{where}.{key}")
             for key in ("class", "fit_error"):
                 v = field(info, key, path, where, default=None)
                 if v is not None:
