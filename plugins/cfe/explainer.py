@@ -224,8 +224,9 @@ class CounterfactualExplainer(Explainer):
             if self.map_ is not None and tree_feats == tuple(names) and tree_feats != tuple(tree_names):
                 # a tree over the black box's own features (e.g. the lmt's --tree): search there, without the map
                 self.map_note_ = (f"the tree {self.tree_path} is over the black box's own features {list(names)}, "
-                                  f"so the feature map {self.map_.label!r} is not used: the search runs in the "
-                                  "raw features")
+                                  f"so the feature map ({self.map_.label}) is not used: the search runs in those "
+                                  "features, where counterfactuals can break relations the map kept (see "
+                                  "feasibility_rate; constraints=[...] enforces them)")
                 self.map_ = None
                 z_lo, z_hi, tree_names = s_lo, s_hi, names
                 tree_dims = len(tree_names)
