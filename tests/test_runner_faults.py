@@ -461,3 +461,19 @@ def test_second_run_into_a_busy_folder_is_refused(tmp_path):
     traj = pd.read_csv(out / "trajectory.csv")
     assert traj["episode"].is_monotonic_increasing and len(traj) == summary["steps"]
     assert not (out / "records" / "exact.csv").exists()
+
+
+def test_agent_failing_while_collecting_fit_trajectories(tmp_path):
+    bb = BlackBox.from_callable(lambda X: X[:, :1] * np.nan, ("p", "v"), ("force",), name="nan_agent")
+    with pytest.raises(AgentStepError, match="nan_agent.*fit trajectories.*non-finite"):
+        run_explained(ToyCartEnv(), bb, {"exact": ExactLinearExplainer()}, tmp_path, fit_episodes=1, **QUIET)
+    assert not (tmp_path / LOCK_NAME).exists()
+
+
+def test_compare_refuses_a_used_folder_unless_overwrite(tmp_path):
+    kw = {"max_steps": 2, "fit_episodes": 0, "out_dir": tmp_path, **QUIET}
+    compare("pendulum", ["lmt"], **kw)
+    with pytest.raises(RunFolderNotEmptyError):
+        compare("pendulum", ["lmt"], **kw)
+    summary, run_dir = compare("pendulum", ["lmt"], overwrite=True, **{**kw, "max_steps": 3})
+    assert run_dir == tmp_path and summary["steps"] == 3 and summary["methods"]["lmt"]["n"] == 3
