@@ -97,11 +97,20 @@ def test_one_neighbourhood_per_state_shared_by_all_outputs(toy):
     ({"discretize_continuous": "yes"}, "discretize_continuous"),
     ({"random_state": -2}, "random_state"),
     ({"random_state": 1.5}, "random_state"),
+    ({"discretizer": "entropy"}, "needs class labels"),
+    ({"kernel_width": 1e-9}, "kernel_width"),
 ])
 def test_bad_configuration_is_a_clear_value_error(toy, params, match):
     bb, data = toy
-    with pytest.raises(ValueError, match=match):
+    with pytest.raises(ValueError, match=f"^lime: .*{match}"):
         LimeExplainer(**params).fit(bb, data)
+
+
+def test_entropy_discretizer_is_fine_without_discretization(toy):
+    bb, data = toy
+    est = LimeExplainer(num_samples=300, n_background=200, discretizer="entropy", discretize_continuous=False,
+                        random_state=0).fit(bb, data)
+    assert np.all(np.isfinite(est.explain(np.zeros(3)).attributions))
 
 
 def test_check_explainer_on_toy_and_agent(toy, pendulum):

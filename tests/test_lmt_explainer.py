@@ -241,3 +241,38 @@ def test_build_tree_cli_weights_share_and_clip_flags(tmp_path, capsys):
                      (["--weights", "nope=2"], "unknown outputs"), (["--traj-share", "1.5"], "--traj-share")):
         assert cli_main(["build-tree", "--samples", "200", "--episodes", "1", "--no-progress", *bad]) == 2
         assert msg in capsys.readouterr().err
+
+
+def test_huge_finite_states_give_a_clear_error_not_nan(bb, data):
+    """A finite state of +-1e308 overflows the leaf function: explain must say so instead of returning NaN."""
+    e = small().fit(bb, data)
+    x = np.array([1e308, -1e308, 1e308])
+    # here w x stays finite but sum |w x| overflows: the attributions would silently be zeros
+    with np.errstate(all="ignore"), pytest.raises(ValueError, match="^lmt: the leaf function overflows"):
+        e.explain(x)
+    with np.errstate(all="ignore"), pytest.raises(ValueError, match="^lmt: the leaf function overflows"):
+        e.explain_batch(np.stack([np.zeros(3), x]))
+    assert np.all(np.isfinite(e.explain(np.array([1e6, -1e6, 1e6])).attributions))
+
+
+def test_bad_parameters_fail_before_any_work(bb, data, monkeypatch):
+    monkeypatch.setattr(LMTExplainer, "_datasets", lambda *a, **k: pytest.fail("work started"))
+    for params in ({"max_leaves": 0}, {"max_leaves": "abc"}, {"max_leaves": float("nan")}, {"max_leaves": [1]},
+                   {"multi_output": "both"}, {"ofs": {0: "a"}}, {"output_weights": {"y": -1}}):
+        with pytest.raises(ValueError, match=f"^lmt: {next(iter(params))}"):
+            LMTExplainer(**params).fit(bb, data)
+
+
+def test_huge_states_on_the_shipped_pendulum_tree():
+    """The issue's case: +-1e308 on the pendulum (w x itself overflows to inf, the attributions would be NaN)."""
+    import torch
+
+    from xaiframe.plugins import get_environment
+
+    torch.set_num_threads(1)
+    spec = get_environment("pendulum")
+    env = spec.make_env()
+    e = LMTExplainer().fit(spec.load_agent(), FitData(env, None, env_name="pendulum"))
+    for x in ([1e308, -1e308, 1e308], [1e308, 0.0, 0.0], [-1e308, 1e308, -1e308]):
+        with np.errstate(all="ignore"), pytest.raises(ValueError, match="^lmt: the leaf function overflows"):
+            e.explain(np.array(x))

@@ -127,7 +127,15 @@ def test_bad_configuration_is_a_clear_value_error(toy, params, match):
     bb, data = toy
     est = KernelShapExplainer(**params)
     assert est.get_params()[next(iter(params))] == params[next(iter(params))]  # stored untouched
-    with pytest.raises(ValueError, match=match):
+    with pytest.raises(ValueError, match=f"^shap_kernel: .*{match}"):
+        est.fit(bb, data)
+
+
+def test_l1_num_features_beyond_the_black_box_fails_in_fit(toy):
+    bb, data = toy
+    est = KernelShapExplainer(n_background=5, n_background_states=50, l1_reg=f"num_features({bb.n_features + 1})")
+    assert est.validate_params() is None  # the feature count needs the black box
+    with pytest.raises(ValueError, match="selects more features than the black box has"):
         est.fit(bb, data)
 
 

@@ -345,11 +345,14 @@ class LMTExplainer(Explainer):
         contrib = W * x
         mag = np.abs(contrib)
         denom = _add_reduce(mag, 1)
-        if denom.all():
+        dl = denom.tolist()
+        if 0.0 not in dl and sum(dl) < _INF:  # every eq. 8 denominator positive and finite (the usual case)
             I = contrib / denom[:, None]
             comb = _add_reduce(mag / denom[:, None], 0)
             zero = [False] * len(const)
         else:
+            if not all(d < _INF for d in dl):
+                raise ValueError(_overflow_message(x))
             nz = denom > 0.0
             I = contrib / np.where(nz, denom, 1.0)[:, None] * nz[:, None]
             comb = _add_reduce(np.abs(I), 0)
@@ -392,6 +395,10 @@ class LMTExplainer(Explainer):
         # the records are built from these arrays: one vectorised finiteness check stands for explain()'s per record
         finite = (np.isfinite(a["attributions"]).all(axis=(1, 2)) & np.isfinite(a["base_values"]).all(axis=1)
                   & np.isfinite(a["prediction"]).all(axis=1))
+        with np.errstate(over="ignore", invalid="ignore"):
+            overflow = ~np.isfinite(np.abs(a["coef"] * arr[:, None, :]).sum(axis=2)).all(axis=1)
+        if overflow.any():
+            raise ValueError(_overflow_message(arr[int(np.flatnonzero(overflow)[0])]))
         leaves = a["leaf"].tolist()
         sats = a["saturated"].tolist()
         consts = a["constant_leaf"].tolist()
@@ -503,8 +510,15 @@ class LMTExplainer(Explainer):
 
 
 _add_reduce = np.add.reduce
+_INF = float("inf")
 _minimum = np.minimum
 _maximum = np.maximum
+
+
+def _overflow_message(x: np.ndarray) -> str:
+    state = ", ".join(f"{v:.3g}" for v in np.asarray(x).tolist()[:12])
+    return (f"lmt: the leaf function overflows at the state ({state}): its terms w_f x_f exceed the float range, so "
+            "eq. 8 has no finite attributions there (the state is far outside anything the tree was built on)")
 
 
 def _check_feature_groups(groups: Any) -> None:
