@@ -477,3 +477,15 @@ def test_compare_refuses_a_used_folder_unless_overwrite(tmp_path):
         compare("pendulum", ["lmt"], **kw)
     summary, run_dir = compare("pendulum", ["lmt"], overwrite=True, **{**kw, "max_steps": 3})
     assert run_dir == tmp_path and summary["steps"] == 3 and summary["methods"]["lmt"]["n"] == 3
+
+
+def test_environment_returning_nan_state_stops_the_run(tmp_path):
+    class NanEnv(ToyCartEnv):
+        def step(self, action):
+            obs, *rest = super().step(action)
+            return (obs * np.nan if self._t == 3 else obs), *rest
+
+    with pytest.raises(AgentStepError, match=r"episode 0, step 3: .*observation contain a non-finite value \(nan\)"):
+        run_explained(NanEnv(), toy_policy(), {"exact": ExactLinearExplainer()}, tmp_path, fit_episodes=0, **QUIET)
+    summary = summarize_run(tmp_path)
+    assert summary["steps"] == 3 and summary["methods"]["exact"]["n"] == 3

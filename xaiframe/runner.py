@@ -48,7 +48,7 @@ from typing import Any, Iterable, Mapping
 
 import numpy as np
 
-from .blackbox import BlackBox
+from .blackbox import BlackBox, validate_states
 from .environment import EnvSpec, XaiEnv
 from .explainer import Explainer, FitData
 from .explanation import _jsonable, explanation_problem
@@ -105,9 +105,13 @@ def _reason(exc: OSError) -> str:
 
 
 def _storage_error(out: Path, exc: OSError, where: str, steps_done: int | None) -> RunStorageError:
-    kept = ("" if steps_done is None else
-            f"; the {steps_done} step{'' if steps_done == 1 else 's'} written before {'are' if steps_done != 1 else 'is'} kept"
-            if steps_done else "; no step had been written")
+    """The one error a failed write ends a run with; ``steps_done=None`` before the steps began."""
+    if steps_done is None:
+        kept = ""
+    elif steps_done == 0:
+        kept = "; no step had been written yet"
+    else:
+        kept = f"; the {steps_done} step{'s' if steps_done != 1 else ''} written before {'are' if steps_done != 1 else 'is'} kept"
     return RunStorageError(f"cannot write to run folder {out}: {_reason(exc)} ({where}){kept}",
                            errno=getattr(exc, "errno", None), filename=getattr(exc, "filename", None))
 
@@ -464,9 +468,10 @@ def _run(env: XaiEnv, black_box: BlackBox, explainers: Mapping[str, Explainer], 
             done = False
             while not done and (max_steps is None or step < max_steps):
                 try:
-                    x = np.array(obs, dtype=np.float64)
-                    if x.shape != (len(features),):
-                        raise ValueError(f"observation has shape {x.shape}, expected ({len(features)},)")
+                    x = validate_states(obs, features, what="observation")
+                    if x.shape[0] != 1:
+                        raise ValueError(f"observation has shape {np.shape(obs)}, expected ({len(features)},)")
+                    x = x[0].copy()  # the runner's own copy: read-only below
                     action = black_box(x[None, :])[0]
                 except Exception as exc:  # noqa: BLE001 - the agent keeps control; without an action nothing goes on
                     raise AgentStepError(f"the agent ({black_box.name}) failed at episode {ep}, step {step}: "
