@@ -489,3 +489,16 @@ def test_environment_returning_nan_state_stops_the_run(tmp_path):
         run_explained(NanEnv(), toy_policy(), {"exact": ExactLinearExplainer()}, tmp_path, fit_episodes=0, **QUIET)
     summary = summarize_run(tmp_path)
     assert summary["steps"] == 3 and summary["methods"]["exact"]["n"] == 3
+
+
+def test_run_interrupted_while_fitting_still_reads_back(tmp_path):
+    class InterruptFit(ExactLinearExplainer):
+        def _fit(self, black_box, data):
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        _run(tmp_path, {"exact": ExactLinearExplainer(), "stop": InterruptFit()})
+    summary = summarize_run(tmp_path)
+    assert summary["steps"] == 0 and set(summary["methods"]) == {"exact"}
+    assert summary["methods"]["exact"]["n"] == 0 and summary["methods"]["exact"]["failed"] is False
+    assert not (tmp_path / LOCK_NAME).exists()

@@ -389,133 +389,142 @@ def _run(env: XaiEnv, black_box: BlackBox, explainers: Mapping[str, Explainer], 
     except OSError as exc:
         raise _storage_error(out, exc, "creating records/", None) from exc
 
-    # ---------------------------------------------------------------- fitting
-    say(f"collecting agent trajectories for fitting ({fit_episodes} episodes)")
-    try:
-        traj = rollout_states(env, black_box, fit_episodes, seed=seed + 100_000, max_steps=max_steps) \
-            if fit_episodes else None
-    except Exception as exc:  # noqa: BLE001 - the agent or environment is broken: say so, not a deep traceback
-        raise AgentStepError(f"the agent ({black_box.name}) or environment failed while collecting the fit "
-                             f"trajectories: {_error_text(exc)}") from exc
-    data = FitData(domain=env, trajectory_states=traj, env_name=env_name)
-    fitted: dict[str, Explainer] = {}
-    kinds: dict[str, str] = {}
-    for name, explainer in explainers.items():
-        entry: dict[str, Any] = {"kind": None, "class": f"{type(explainer).__module__}.{type(explainer).__name__}"}
-        say(f"fitting {name} ...")
-        t0 = time.perf_counter()
-        try:
-            entry["kind"] = kind = explainer.tags.kind
-            entry["tags"] = dict(vars(explainer.tags))
-            entry["params"] = {k: repr(v) for k, v in explainer.get_params().items()}
-            if kind not in KINDS:
-                raise ValueError(f"explainer kind {kind!r} is not one of {', '.join(KINDS)}")
-            explainer.fit(black_box, data)
-        except Exception as exc:  # noqa: BLE001 - a failing plugin must not stop the comparison
-            entry["fit_error"] = _error_text(exc)
-            say(f"  {name} failed to fit and is left out: {entry['fit_error']}")
-            if debug_tracebacks:
-                traceback.print_exc()
-        else:
-            entry["fit_time_s"] = time.perf_counter() - t0
-            entry["extras"] = _safe_extras(explainer)
-            _save_fitted(explainer, name, out, entry, say)
-            fitted[name] = explainer
-            kinds[name] = kind
-            say(f"  {name} fitted in {entry['fit_time_s']:.2f} s")
-        meta["methods"][name] = entry
-        save_meta(f"after fitting {name}")
-
-    # ---------------------------------------------------------------- running
+    # The record files are created as soon as they can be (the trajectory first, each method's right after its
+    # fit and before run.json lists it), so a run interrupted at any point, even while fitting, reads back.
     files: list[Any] = []
-    try:
-        for n in fitted:
-            files.append(RecordWriter(out / "records" / f"{n}.csv", n, kinds[n], env.feature_names, env.action_names))
-        writers = dict(zip(fitted, files))
-        traj_writer = TrajectoryWriter(out / "trajectory.csv", env.feature_names, env.action_names)
-        files.append(traj_writer)
-    except OSError as exc:
-        _close_all(files, out, True, "", 0)
-        raise _storage_error(out, exc, "creating the record files", None) from exc
-    except BaseException:
-        _close_all(files, out, True, "", 0)
-        raise
-
-    per_episode = max_steps or getattr(getattr(env, "spec", None), "max_episode_steps", None)
-    bar = _progress(episodes * per_episode if per_episode else None, progress, f"explaining {env_name}")
+    writers: dict[str, RecordWriter] = {}
     steps_done = 0
     ep = step = 0
     clean = False
-
-    def record(name: str, *args: Any, expl: Any, err: str) -> None:
-        w = writers[name]
-        try:
-            try:
-                w.write(*args, expl, err)
-            except (ValueError, TypeError) as exc:  # the writer refused the row before writing it
-                w.write(*args, None, f"record could not be written: {_error_text(exc)}")
-        except OSError as exc:
-            raise _storage_error(out, exc, f"at episode {ep}, step {step}", steps_done) from exc
-
     try:
-        for ep in range(episodes):
-            step = 0
+        try:
+            traj_writer = TrajectoryWriter(out / "trajectory.csv", env.feature_names, env.action_names)
+        except OSError as exc:
+            raise _storage_error(out, exc, "creating trajectory.csv", None) from exc
+        files.append(traj_writer)
+
+        # ------------------------------------------------------------ fitting
+        say(f"collecting agent trajectories for fitting ({fit_episodes} episodes)")
+        try:
+            traj = rollout_states(env, black_box, fit_episodes, seed=seed + 100_000, max_steps=max_steps) \
+                if fit_episodes else None
+        except Exception as exc:  # noqa: BLE001 - the agent or environment is broken: say so, not a deep traceback
+            raise AgentStepError(f"the agent ({black_box.name}) or environment failed while collecting the fit "
+                                 f"trajectories: {_error_text(exc)}") from exc
+        data = FitData(domain=env, trajectory_states=traj, env_name=env_name)
+        fitted: dict[str, Explainer] = {}
+        kinds: dict[str, str] = {}
+        for name, explainer in explainers.items():
+            entry: dict[str, Any] = {"kind": None,
+                                     "class": f"{type(explainer).__module__}.{type(explainer).__name__}"}
+            say(f"fitting {name} ...")
+            t0 = time.perf_counter()
             try:
-                obs, _ = env.reset(seed=seed + ep)
-            except Exception as exc:  # noqa: BLE001
-                raise AgentStepError(f"the environment failed to reset for episode {ep}: {_error_text(exc)}"
-                                     f"; the run is stopped") from exc
-            done = False
-            while not done and (max_steps is None or step < max_steps):
+                entry["kind"] = kind = explainer.tags.kind
+                entry["tags"] = dict(vars(explainer.tags))
+                entry["params"] = {k: repr(v) for k, v in explainer.get_params().items()}
+                if kind not in KINDS:
+                    raise ValueError(f"explainer kind {kind!r} is not one of {', '.join(KINDS)}")
+                explainer.fit(black_box, data)
+            except Exception as exc:  # noqa: BLE001 - a failing plugin must not stop the comparison
+                entry["fit_error"] = _error_text(exc)
+                say(f"  {name} failed to fit and is left out: {entry['fit_error']}")
+                if debug_tracebacks:
+                    traceback.print_exc()
+            else:
+                entry["fit_time_s"] = time.perf_counter() - t0
+                entry["extras"] = _safe_extras(explainer)
+                _save_fitted(explainer, name, out, entry, say)
                 try:
-                    x = validate_states(obs, features, what="observation")
-                    if x.shape[0] != 1:
-                        raise ValueError(f"observation has shape {np.shape(obs)}, expected ({len(features)},)")
-                    x = x[0].copy()  # the runner's own copy: read-only below
-                    action = black_box(x[None, :])[0]
-                except Exception as exc:  # noqa: BLE001 - the agent keeps control; without an action nothing goes on
-                    raise AgentStepError(f"the agent ({black_box.name}) failed at episode {ep}, step {step}: "
-                                         f"{_error_text(exc)}; the run is stopped, the {steps_done} steps before "
-                                         f"are kept") from exc
-                x.setflags(write=False)
-                action.setflags(write=False)
-                sim_time = step * env.control_period_s
-                for name, explainer in fitted.items():
-                    xi = x.copy()  # each explainer its own read-only copy: none can change the trajectory
-                    xi.setflags(write=False)  # or the next explainer's input
-                    wall0 = time.time_ns()
-                    t0 = time.perf_counter_ns()
-                    try:
-                        expl = explainer.explain(xi)
-                        err = ""
-                    except Exception as exc:  # noqa: BLE001
-                        expl, err = None, _error_text(exc)
-                    t1 = time.perf_counter_ns()
-                    wall1 = time.time_ns()
-                    if not err:
-                        try:
-                            problem = explanation_problem(expl, kinds[name], features, outputs)
-                        except Exception as exc:  # noqa: BLE001 - an object that breaks the check is no explanation
-                            problem = f"explanation could not be checked: {_error_text(exc)}"
-                        if problem:
-                            expl, err = None, f"{name}: {problem}"
-                    record(name, ep, step, sim_time, wall0, wall1, (t1 - t0) * 1e-9, x, action, expl=expl, err=err)
-                try:
-                    obs, reward, terminated, truncated, _ = env.step(env.unscale_action(action).astype(np.float32))
-                except Exception as exc:  # noqa: BLE001
-                    raise AgentStepError(f"the environment failed at episode {ep}, step {step}: {_error_text(exc)}"
-                                         f"; the run is stopped, the {steps_done} steps before are kept") from exc
-                try:
-                    traj_writer.write(ep, step, sim_time, float(reward), x, action)
+                    w = RecordWriter(out / "records" / f"{name}.csv", name, kind, env.feature_names,
+                                     env.action_names)
                 except OSError as exc:
-                    raise _storage_error(out, exc, f"at episode {ep}, step {step}", steps_done) from exc
-                steps_done += 1
-                done = bool(terminated or truncated)
-                step += 1
-                bar.update(1)
+                    raise _storage_error(out, exc, f"creating records/{name}.csv", None) from exc
+                files.append(w)
+                writers[name] = w
+                fitted[name] = explainer
+                kinds[name] = kind
+                say(f"  {name} fitted in {entry['fit_time_s']:.2f} s")
+            meta["methods"][name] = entry
+            save_meta(f"after fitting {name}")
+
+        # ------------------------------------------------------------ running
+        per_episode = max_steps or getattr(getattr(env, "spec", None), "max_episode_steps", None)
+        bar = _progress(episodes * per_episode if per_episode else None, progress, f"explaining {env_name}")
+
+        def record(name: str, *args: Any, expl: Any, err: str) -> None:
+            w = writers[name]
+            try:
+                try:
+                    w.write(*args, expl, err)
+                except (ValueError, TypeError) as exc:  # the writer refused the row before writing it
+                    w.write(*args, None, f"record could not be written: {_error_text(exc)}")
+            except OSError as exc:
+                raise _storage_error(out, exc, f"at episode {ep}, step {step}", steps_done) from exc
+
+        try:
+            for ep in range(episodes):
+                step = 0
+                try:
+                    obs, _ = env.reset(seed=seed + ep)
+                except Exception as exc:  # noqa: BLE001
+                    raise AgentStepError(f"the environment failed to reset for episode {ep}: {_error_text(exc)}"
+                                         f"; the run is stopped") from exc
+                done = False
+                while not done and (max_steps is None or step < max_steps):
+                    try:
+                        x = validate_states(obs, features, what="observation")
+                        if x.shape[0] != 1:
+                            raise ValueError(f"observation has shape {np.shape(obs)}, expected ({len(features)},)")
+                        x = x[0].copy()  # the runner's own copy: read-only below
+                        action = black_box(x[None, :])[0]
+                    except Exception as exc:  # noqa: BLE001 - the agent keeps control; no action, no run
+                        raise AgentStepError(f"the agent ({black_box.name}) failed at episode {ep}, step {step}: "
+                                             f"{_error_text(exc)}; the run is stopped, the {steps_done} steps "
+                                             f"before are kept") from exc
+                    x.setflags(write=False)
+                    action.setflags(write=False)
+                    sim_time = step * env.control_period_s
+                    for name, explainer in fitted.items():
+                        xi = x.copy()  # each explainer its own read-only copy: none can change the trajectory
+                        xi.setflags(write=False)  # or the next explainer's input
+                        wall0 = time.time_ns()
+                        t0 = time.perf_counter_ns()
+                        try:
+                            expl = explainer.explain(xi)
+                            err = ""
+                        except Exception as exc:  # noqa: BLE001
+                            expl, err = None, _error_text(exc)
+                        t1 = time.perf_counter_ns()
+                        wall1 = time.time_ns()
+                        if not err:
+                            try:
+                                problem = explanation_problem(expl, kinds[name], features, outputs)
+                            except Exception as exc:  # noqa: BLE001 - what breaks the check is no explanation
+                                problem = f"explanation could not be checked: {_error_text(exc)}"
+                            if problem:
+                                expl, err = None, f"{name}: {problem}"
+                        record(name, ep, step, sim_time, wall0, wall1, (t1 - t0) * 1e-9, x, action, expl=expl,
+                               err=err)
+                    try:
+                        obs, reward, terminated, truncated, _ = env.step(
+                            env.unscale_action(action).astype(np.float32))
+                    except Exception as exc:  # noqa: BLE001
+                        raise AgentStepError(f"the environment failed at episode {ep}, step {step}: "
+                                             f"{_error_text(exc)}; the run is stopped, the {steps_done} steps "
+                                             f"before are kept") from exc
+                    try:
+                        traj_writer.write(ep, step, sim_time, float(reward), x, action)
+                    except OSError as exc:
+                        raise _storage_error(out, exc, f"at episode {ep}, step {step}", steps_done) from exc
+                    steps_done += 1
+                    done = bool(terminated or truncated)
+                    step += 1
+                    bar.update(1)
+        finally:
+            bar.close()
         clean = True
     finally:
-        bar.close()
         # on the way out of an error, a secondary error while closing (a full disk) is suppressed
         _close_all(files, out, not clean, f"closing the record files after {steps_done} steps", steps_done)
 
