@@ -230,15 +230,16 @@ def load_policy(path: str | Path) -> tuple[PolicyNetwork, dict[str, Any]]:
     for i, (n_in, n_out) in enumerate(sizes):
         expected[f"W{i}"] = (n_out, n_in)
         expected[f"b{i}"] = (n_out,)
-    normalize = bool(meta.get("normalize_obs", False))
+    normalize = bool(meta.get("normalize_obs") or False)
     if normalize:
         expected["obs_mean"] = expected["obs_var"] = (sizes[0][0],)
     arrays = _read_npz(npz, expected)
     weights = [(arrays[f"W{i}"], arrays[f"b{i}"]) for i in range(len(sizes))]
-    net = PolicyNetwork(weights, activation=meta["activation"], squash=bool(meta.get("squash", False)),
+    clip = meta.get("clip_obs")
+    net = PolicyNetwork(weights, activation=meta["activation"], squash=bool(meta.get("squash") or False),
                         obs_mean=arrays.get("obs_mean") if normalize else None,
                         obs_var=arrays.get("obs_var") if normalize else None,
-                        clip_obs=float(meta.get("clip_obs", 10.0)))
+                        clip_obs=10.0 if clip is None else float(clip))
     net.eval()
     return net, meta
 
@@ -252,4 +253,4 @@ def policy_black_box(path: str | Path, env: Any, name: str | None = None) -> Bla
             f"{len(env.feature_names)} features and {len(env.action_names)} actions"
         )
     return BlackBox.from_torch(net, env.feature_names, env.action_names, output_transform=env.scale_action,
-                               name=name or meta.get("name", Path(path).stem))
+                               name=name or meta.get("name") or Path(path).stem)
