@@ -10,15 +10,15 @@ from xaiframe.cli import main
 @pytest.mark.parametrize("args,message", [
     (["compare", "--env", "nope"], "unknown environment 'nope'; installed:"),
     (["compare", "--explainers", "shap_kernel,nope"], "unknown explainer 'nope'; installed:"),
-    (["compare", "--episodes", "0"], "expected a positive integer, got 0"),
-    (["compare", "--steps", "many"], "expected a positive integer, got 'many'"),
-    (["compare", "--seed", "1.5"], "expected an integer, got '1.5'"),
+    (["compare", "--episodes", "0"], "expected an integer from 1 to 100,000, got 0"),
+    (["compare", "--steps", "many"], "expected an integer from 1 to 1,000,000, got 'many'"),
+    (["compare", "--seed", "1.5"], "--seed: expected an integer from 0 to"),
     (["compare", "--set", "lime"], "--set expects METHOD.PARAM=VALUE"),
     (["compare", "--explainers", "lime", "--set", "lmt.max_leaves=3"], "--set names explainers not in the comparison"),
-    (["compare", "--out", "/proc/xaiframe-cannot-write"], "cannot write to output folder"),
+    (["compare", "--out", "/proc/xaiframe-cannot-write"], "cannot write to run folder"),
     (["compare", "--tree", "/nonexistent/tree.json"], "tree file /nonexistent/tree.json not found"),
-    (["evaluate-agent", "--episodes", "-3"], "expected a positive integer"),
-    (["explain", "--method", "lime", "--state", "1,2"], "--state must have 3 values"),
+    (["evaluate-agent", "--episodes", "-3"], "expected an integer from 1 to"),
+    (["explain", "--method", "lime", "--state", "1,2"], "must have 3 values, got 2"),
     (["frobnicate"], "invalid choice"),
 ])
 def test_bad_input_is_one_line_exit_2(args, message, capsys):
@@ -39,10 +39,10 @@ def test_bad_input_from_the_real_command_line():
 def test_bad_explainer_parameter_is_one_line(tmp_path):
     proc = run_cli("compare", "--explainers", "lime", "--set", "lime.num_samples=-5", "--steps", "2",
                    "--out", str(tmp_path), "--no-progress", check=False)
-    # a bad value is the plugin's to reject at fit time: reported, and the comparison still finishes
-    summary = json.loads((tmp_path / "summary.json").read_text())
-    assert "num_samples" in summary["methods"]["lime"]["fit_error"]
-    assert proc.returncode == 0
+    # a value the user typed is checked before any work: one line, exit 2, no run folder written
+    assert proc.returncode == 2 and "num_samples" in proc.stderr and "Traceback" not in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "run.json").exists()
 
 
 def test_compare_short_run_writes_summary(tmp_path):

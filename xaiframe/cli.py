@@ -1,4 +1,4 @@
-"""The ``xaiframe`` command line: list plugins and environments, evaluate and train agents, compare explainers.
+"""xaiframe: explain RL agents step by step; list plugins, evaluate and train agents, compare explainers.
 
 Bad input (unknown names, bad numbers, unwritable folders) is reported as one
 line on stderr with exit code 2, never a traceback; ``--debug`` shows it.
@@ -16,69 +16,57 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 from .cli_errors import UsageError
+from .cli_types import bounded_float, count, names as _names, parse_floats, parse_set_value, readable_file, seed as \
+    _seed_type, writable_dir, writable_file
 
-__all__ = ["main", "build_parser", "positive_int"]
+__all__ = ["main", "build_parser", "positive_int", "check_not_in_package", "EXIT_OK", "EXIT_INTERNAL",
+           "EXIT_USAGE", "EXIT_PLUGIN_FAILED"]
+
+#: exit codes (README "Errors and exit codes")
+EXIT_OK, EXIT_INTERNAL, EXIT_USAGE, EXIT_PLUGIN_FAILED = 0, 1, 2, 3
 
 
 # --------------------------------------------------------------------- parsing helpers
+class _HelpFormatter(argparse.HelpFormatter):
+    """Shows each option's default after its help, unless the help already says it (or there is none to show)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        d = action.default
+        if "default" in text.lower() or d is None or d is False or d is argparse.SUPPRESS or not action.option_strings:
+            return text
+        return f"{text} (default: %(default)s)"
+
+
 class _Parser(argparse.ArgumentParser):
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        kwargs.setdefault("formatter_class", _HelpFormatter)
+        super().__init__(*args, **kwargs)
+
     def error(self, message: str) -> None:  # one line, exit 2
         raise UsageError(f"{self.prog}: {message}")
 
 
 def positive_int(text: str) -> int:
-    """argparse type for counts; plugin commands use it too."""
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {v}")
-    return v
+    """argparse type for counts without a tighter bound of their own; plugin commands use it too."""
+    from .limits import MAX_SAMPLES
 
-
-def _int(text: str) -> int:
-    try:
-        return int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-
-
-def _names(text: str) -> list[str]:
-    names = [s.strip() for s in text.split(",") if s.strip()]
-    if not names:
-        raise argparse.ArgumentTypeError("expected a comma-separated list of names")
-    return names
-
-
-def _parse_value(text: str) -> Any:
-    try:
-        return json.loads(text)
-    except json.JSONDecodeError:
-        return text
+    return count(1, MAX_SAMPLES)(text)
 
 
 def _parse_sets(items: Sequence[str] | None) -> dict[str, dict[str, Any]]:
-    """``["lmt.max_leaves=64", ...]`` -> ``{"lmt": {"max_leaves": 64}}`` (values parsed as JSON when they are)."""
+    """``["lmt.max_leaves=64", ...]`` -> ``{"lmt": {"max_leaves": 64}}`` (JSON values; ``none``/``null`` = None)."""
     out: dict[str, dict[str, Any]] = {}
     for item in items or ():
         key, sep, value = item.partition("=")
         method, dot, param = key.partition(".")
+        method, param = method.strip(), param.strip()
         if not sep or not dot or not method or not param:
             raise UsageError(f"--set expects METHOD.PARAM=VALUE, got {item!r}")
-        out.setdefault(method.strip(), {})[param.strip()] = _parse_value(value)
+        if param in out.get(method, {}):
+            raise UsageError(f"--set gives {method}.{param} twice")
+        out.setdefault(method, {})[param] = parse_set_value(value)
     return out
-
-
-def _writable_dir(path: Path) -> Path:
-    try:
-        path.mkdir(parents=True, exist_ok=True)
-        probe = path / ".xaiframe-write-test"
-        probe.write_text("")
-        probe.unlink()
-    except OSError as exc:
-        raise UsageError(f"cannot write to output folder {path}: {exc.strerror or exc}") from None
-    return path
 
 
 def _get_env(name: str):
@@ -99,21 +87,47 @@ def _explainer_class(name: str):
         raise UsageError(str(exc)) from None
 
 
-def _make_explainer(spec, name: str, params: dict[str, Any]):
+def _check_set_names(sets: dict[str, dict[str, Any]], methods: Sequence[str], where: str = "comparison") -> None:
+    unknown = set(sets) - set(methods)
+    if unknown:
+        raise UsageError(f"--set names explainers not in the {where}: "
+                         f"{', '.join(sorted(unknown))} (methods: {', '.join(methods)})")
+    for m, params in sets.items():
+        valid = _explainer_class(m)._param_names()
+        bad = sorted(set(params) - set(valid))
+        if bad:
+            raise UsageError(f"--set {m}.{bad[0]}: {m} has no parameter {bad[0]!r}; parameters: {', '.join(valid)}")
+
+
+def _make_explainer(spec, name: str, params: dict[str, Any], seed: int | None = None):
+    """The explainer with the environment's defaults under ``params``, its parameters validated before any work."""
     cls = _explainer_class(name)
     kwargs = {**spec.explainer_defaults.get(name, {}), **params}
+    if seed is not None and "random_state" in cls._param_names():
+        kwargs.setdefault("random_state", seed)
     try:
-        return cls(**kwargs)
-    except TypeError as exc:
+        explainer = cls(**kwargs)
+    except (TypeError, ValueError) as exc:
         raise UsageError(f"bad parameters for explainer {name!r}: {exc}") from None
+    _validate_explainer(explainer, name)
+    return explainer
+
+
+def _validate_explainer(explainer, name: str) -> None:
+    check = getattr(explainer, "validate_params", None)
+    if check is None:
+        return
+    try:
+        check()
+    except (TypeError, ValueError) as exc:
+        raise UsageError(f"bad parameter for explainer {name!r}: {exc}") from None
 
 
 def _apply_tree(sets: dict[str, dict[str, Any]], tree: str | None, methods: Sequence[str]) -> None:
     """``--tree PATH`` sets ``tree_path`` of every surrogate explainer in the comparison that accepts it."""
     if tree is None:
         return
-    if not Path(tree).is_file():
-        raise UsageError(f"tree file {tree} not found")
+    readable_file(tree, "tree file")
     used = False
     for m in methods:
         cls = _explainer_class(m)
@@ -124,23 +138,59 @@ def _apply_tree(sets: dict[str, dict[str, Any]], tree: str | None, methods: Sequ
         raise UsageError("--tree was given but no explainer in the comparison takes a tree (lmt, cfe)")
 
 
+def _package_dirs() -> list[Path]:
+    """Folders of xaiframe and of every loaded plugin's top-level package: never written without --force."""
+    from .plugins import get_plugin_manager
+
+    dirs = [Path(__file__).resolve().parent]
+    for plugin in get_plugin_manager().get_plugins():
+        top = (getattr(plugin, "__name__", "") or "").split(".")[0]
+        mod = sys.modules.get(top)
+        f = getattr(mod, "__file__", None)
+        if f:
+            dirs.append(Path(f).resolve().parent)
+    return dirs
+
+
+def check_not_in_package(path: str | Path, force: bool, flag: str = "--out") -> None:
+    """Refuse to write into an installed package (shipped agents, trees) unless ``--force`` is given."""
+    target = Path(path).resolve()
+    for d in _package_dirs():
+        if target == d or d in target.parents:
+            if not force:
+                raise UsageError(f"{flag} {path} is inside the installed package ({d}); files there ship with "
+                                 f"xaiframe. Add --force to overwrite them on purpose")
+            print(f"warning: writing into the installed package ({d}) as --force asks", file=sys.stderr)
+            return
+
+
+def _table_lines(head: Sequence[str], rows: Sequence[Sequence[str]], right: Sequence[bool] = ()) -> list[str]:
+    """Plain-text columns as wide as their widest cell (long plugin names never run into the next column)."""
+    widths = [max([len(h)] + [len(r[j]) for r in rows]) for j, h in enumerate(head)]
+    right = list(right) + [False] * (len(head) - len(right))
+
+    def fmt(cells: Sequence[str]) -> str:
+        return "  ".join(c.rjust(w) if r else c.ljust(w) for c, w, r in zip(cells, widths, right)).rstrip()
+
+    return [fmt(head), "-" * len(fmt(head))] + [fmt(r) for r in rows]
+
+
 # ------------------------------------------------------------------------ commands
 def cmd_plugins(args: argparse.Namespace) -> int:
     from .plugins import environments, explainers, plugin_errors
 
+    infos = sorted(explainers().values(), key=lambda i: i.name) + sorted(environments().values(), key=lambda i: i.name)
     rows = [
         {"name": i.name, "type": i.type, "kind": i.kind, "plugin": i.plugin, "distribution": i.distribution,
          "version": i.version, "class": f"{i.obj.__module__}.{i.obj.__qualname__}" if i.type == "explainer" else None}
-        for i in list(explainers().values()) + list(environments().values())
+        for i in infos
     ]
-    errors = plugin_errors()
     if args.json:
         print(json.dumps(rows, indent=2))
     else:
-        print(f"{'name':<16}{'type':<13}{'kind':<16}{'provided by':<30}")
-        for r in rows:
-            print(f"{r['name']:<16}{r['type']:<13}{r['kind']:<16}{(r['distribution'] or '?') + ' (' + r['plugin'] + ')':<30}")
-    for e in errors:
+        cells = [[r["name"], r["type"], r["kind"], f"{r['distribution'] or '?'} ({r['plugin']})"] for r in rows]
+        print("\n".join(_table_lines(["name", "type", "kind", "provided by"], cells)))
+    for e in plugin_errors():
         print(f"warning: {e}", file=sys.stderr)
     return 0
 
@@ -148,14 +198,23 @@ def cmd_plugins(args: argparse.Namespace) -> int:
 def cmd_envs(args: argparse.Namespace) -> int:
     from .plugins import environments
 
-    envs = environments()
+    envs = sorted(environments().items())
     if args.json:
         print(json.dumps([{"name": n, "gym_id": i.obj.gym_id, "description": i.obj.description,
-                           "agent": i.obj.agent_description, "plugin": i.plugin} for n, i in envs.items()], indent=2))
+                           "agent": i.obj.agent_description, "plugin": i.plugin} for n, i in envs], indent=2))
         return 0
-    for n, i in envs.items():
-        print(f"{n:<12}{i.obj.gym_id or '':<24}{i.obj.description}")
+    print("\n".join(_table_lines(["name", "gymnasium id", "description"],
+                                 [[n, i.obj.gym_id or "", i.obj.description] for n, i in envs])))
     return 0
+
+
+def _load_agent(spec):
+    if spec.load_agent is None:
+        raise UsageError(f"environment {spec.name!r} ships no agent")
+    try:
+        return spec.load_agent()
+    except (OSError, ValueError) as exc:
+        raise UsageError(f"cannot load the {spec.name} agent: {exc}") from None
 
 
 def _driver_black_box(spec, env, agent, driver: str, tree: str | None, seed: int):
@@ -169,15 +228,17 @@ def _driver_black_box(spec, env, agent, driver: str, tree: str | None, seed: int
 
     params: dict[str, Any] = {}
     if tree:
-        if not Path(tree).is_file():
-            raise UsageError(f"tree file {tree} not found")
+        readable_file(tree, "tree file")
         params["tree_path"] = tree
-    explainer = _make_explainer(spec, driver, params)
+    explainer = _make_explainer(spec, driver, params, seed=seed)
     if not explainer.tags.surrogate or not hasattr(explainer, "surrogate_black_box"):
         raise UsageError(f"--driver {driver}: that explainer has no surrogate model that could drive the system")
     print(f"fitting {driver} to drive the system ...", file=sys.stderr)
     traj = None if tree else rollout_states(env, agent, spec.fit_episodes, seed=seed + 100_000)
-    explainer.fit(agent, FitData(domain=env, trajectory_states=traj, env_name=spec.name))
+    try:
+        explainer.fit(agent, FitData(domain=env, trajectory_states=traj, env_name=spec.name))
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
     return explainer.surrogate_black_box()
 
 
@@ -187,15 +248,16 @@ def cmd_evaluate_agent(args: argparse.Namespace) -> int:
     from .rollout import run_episode
 
     spec = _get_env(args.env)
-    if spec.load_agent is None:
-        raise UsageError(f"environment {spec.name!r} ships no agent")
     env = spec.make_env()
-    agent = spec.load_agent()
+    agent = _load_agent(spec)
     driver = _driver_black_box(spec, env, agent, args.driver, args.tree, args.seed)
     returns, lengths, extra_rows = [], [], []
     for i in tqdm(range(args.episodes), desc=f"evaluating {args.driver} on {spec.name}", file=sys.stderr,
                   disable=args.no_progress, leave=False):
-        ep = run_episode(env, driver, seed=args.seed + i)
+        try:
+            ep = run_episode(env, driver, seed=args.seed + i)
+        except ValueError as exc:  # e.g. a driver returning a non-finite action
+            raise UsageError(f"episode with seed {args.seed + i}: {exc}") from None
         returns.append(ep.ret)
         lengths.append(ep.length)
         if spec.episode_metrics is not None:
@@ -218,8 +280,9 @@ def cmd_evaluate_agent(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(result))
     else:
+        width = max(len(k) for k in result) + 2
         for k, v in result.items():
-            print(f"{k:<16}{v:.4g}" if isinstance(v, float) else f"{k:<16}{v}")
+            print(f"{k:<{width}}{v:.4g}" if isinstance(v, float) else f"{k:<{width}}{v}")
     return 0
 
 
@@ -227,7 +290,10 @@ def cmd_train_agent(args: argparse.Namespace) -> int:
     spec = _get_env(args.env)
     if spec.train_agent is None:
         raise UsageError(f"environment {spec.name!r} has no training recipe")
-    out = _writable_dir(Path(args.out)) if args.out else None
+    if not args.out.strip():
+        raise UsageError("--out: an empty path is not a folder; name the folder for the weights")
+    check_not_in_package(args.out, args.force)
+    out = writable_dir(Path(args.out), "--out folder")
     result = spec.train_agent(out_dir=out, seed=args.seed, total_timesteps=args.timesteps,
                               progress=not args.no_progress)
     print(json.dumps(result, indent=2, default=str))
@@ -248,24 +314,36 @@ def _fmt_num(v: float | None) -> str:
     return "-" if v is None or not isinstance(v, (int, float)) or math.isnan(v) else f"{v:.3f}"
 
 
+def _pct(v: Any) -> str:
+    return "-" if not isinstance(v, (int, float)) or math.isnan(v) else f"{v:.0%}"
+
+
+def counterfactual_rates(m: dict[str, Any]) -> str:
+    """One wording of a counterfactual method's rates, used by the CLI table and the HTML report."""
+    return (f"found {_pct(m.get('found_rate'))}, valid {_pct(m.get('validity_rate'))}, "
+            f"feasible {_pct(m.get('feasibility_rate'))} of those found")
+
+
 def format_table(summary: dict[str, Any]) -> str:
     """The comparison table printed by ``xaiframe compare``."""
-    head = (f"{'method':<13}{'kind':<15}{'n':>5}{'err':>5}{'mean':>10}{'p50':>10}{'p95':>10}{'p99':>10}"
-            f"{'miss':>7}{'Δφ mean':>9}{'Lip med':>9}")
-    lines = [f"{summary['env']}: {summary['episodes']} episode(s), {summary['steps']} steps, "
-             f"control period {summary['control_period_s'] * 1e3:.0f} ms", head, "-" * len(head)]
+    head = ["method", "kind", "n", "err", "mean", "p50", "p95", "p99", "miss", "Δφ mean", "Lip med"]
+    rows, failed = [], []
     for name, m in summary["methods"].items():
         if m.get("fit_error"):
-            lines.append(f"{name:<13}{m['kind']:<15}  failed to fit: {m['fit_error']}")
+            rows.append([name, m.get("kind", "?"), "0", "-", "-", "-", "-", "-", "-", "-", "-"])
+            failed.append(f"{name}: failed to fit: {m['fit_error']}")
             continue
         lat = m["latency_s"]
         sm = m.get("smoothness", {})
-        miss = m["deadline_miss_rate"]
-        lines.append(
-            f"{name:<13}{m['kind']:<15}{m['n']:>5}{m['errors']:>5}{_fmt_s(lat['mean']):>10}{_fmt_s(lat['p50']):>10}"
-            f"{_fmt_s(lat['p95']):>10}{_fmt_s(lat['p99']):>10}{'-' if math.isnan(miss) else f'{miss:.0%}':>7}"
-            f"{_fmt_num(sm.get('mean_abs_change')):>9}{_fmt_num(sm.get('lipschitz_median')):>9}"
-        )
+        rows.append([name, m["kind"], str(m["n"]), str(m["errors"]), _fmt_s(lat["mean"]), _fmt_s(lat["p50"]),
+                     _fmt_s(lat["p95"]), _fmt_s(lat["p99"]), _pct(m["deadline_miss_rate"]),
+                     _fmt_num(sm.get("mean_abs_change")), _fmt_num(sm.get("lipschitz_median"))])
+        if m.get("errors") and m.get("first_error"):
+            what = "failed on every step" if m.get("failed") else f"failed on {m['errors']} step(s)"
+            failed.append(f"{name}: {what}; first error: {m['first_error']}")
+    lines = [f"{summary['env']}: {summary['episodes']} episode(s), {summary['steps']} steps, "
+             f"control period {summary['control_period_s'] * 1e3:.0f} ms"]
+    lines += _table_lines(head, rows, right=[False, False] + [True] * 9)
     extra = []
     for name, m in summary["methods"].items():
         fid = m.get("fidelity")
@@ -273,17 +351,27 @@ def format_table(summary: dict[str, Any]) -> str:
             outs = ", ".join(f"{o} MAE {v['mae']:.3g} ({v['mae_pct']:.2f} % of range)" for o, v in fid["outputs"].items())
             extra.append(f"{name} fidelity: {outs}; {fid['leaves']} leaves, depth {fid['min_depth']}-{fid['max_depth']}")
         if m.get("kind") == "counterfactual" and "validity_rate" in m:
-            extra.append(f"{name}: valid {m['validity_rate']:.0%}, feasible {m.get('feasibility_rate', float('nan')):.0%}, "
-                         f"leaves searched {m.get('leaves_searched', float('nan')):.1f}")
+            extra.append(f"{name}: {counterfactual_rates(m)}, leaves searched {_fmt_num(m.get('leaves_searched'))}")
     ac = summary.get("action_change")
     if ac and not math.isnan(ac.get("mean_abs_change", float("nan"))):
         extra.append(f"agent action change per step: {100 * ac['mean_abs_change']:.1f} % of range on average ("
                      + ", ".join(f"{k} {100 * v:.1f} %" for k, v in ac["per_action"].items())
                      + ") - read Δφ next to it")
     lines += [""] + extra if extra else []
+    if failed:
+        lines += [""] + [f"error: {f}" for f in failed]
     lines.append("Δφ mean: mean L1 change of normalised attributions per step; Lip med: median ‖Δφ‖/‖Δstate‖; "
                  "miss: latency over the control period")
     return "\n".join(lines)
+
+
+def _failed_methods(summary: dict[str, Any]) -> list[str]:
+    """Methods that failed to fit, or failed on every step of a run that had steps."""
+    out = []
+    for name, m in summary.get("methods", {}).items():
+        if m.get("fit_error") or m.get("failed") or (summary.get("steps") and m.get("n") == 0):
+            out.append(name)
+    return out
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
@@ -291,69 +379,131 @@ def cmd_compare(args: argparse.Namespace) -> int:
     from .runner import compare, default_out_dir
 
     spec = _get_env(args.env)
+    if spec.load_agent is None:
+        raise UsageError(f"environment {spec.name!r} ships no agent to explain")
     names = args.explainers or sorted(installed())
     if not names:
         raise UsageError("no explainers installed (check XAIFRAME_PLUGINS / XAIFRAME_DISABLE_PLUGIN_AUTOLOAD)")
     for n in names:
         _explainer_class(n)
     sets = _parse_sets(args.set)
-    unknown = set(sets) - set(names)
-    if unknown:
-        raise UsageError(f"--set names explainers not in the comparison: {', '.join(sorted(unknown))}")
+    _check_set_names(sets, names)
     _apply_tree(sets, args.tree, names)
-    out = _writable_dir(Path(args.out) if args.out else default_out_dir(spec.name))
+    for n in names:  # every typed parameter checked before any work (compare() builds them again the same way)
+        _make_explainer(spec, n, sets.get(n, {}), seed=args.seed)
+    out = writable_dir(Path(args.out) if args.out else default_out_dir(spec.name), "run folder")
     for e in plugin_errors():
         print(f"warning: {e}", file=sys.stderr)
     try:
         summary, run_dir = compare(spec.name, names, params=sets, episodes=args.episodes, max_steps=args.steps,
                                    seed=args.seed, out_dir=out, fit_episodes=args.fit_episodes,
-                                   progress=not args.no_progress)
-    except (TypeError, ValueError) as exc:
+                                   progress=not args.no_progress, overwrite=args.overwrite)
+    except ValueError as exc:
         raise UsageError(str(exc)) from None
     print(format_table(summary))
     print(f"\nrecords and summary.json in {run_dir}")
+    code = EXIT_OK
+    failed = _failed_methods(summary)
+    if failed:
+        print(f"xaiframe: {len(failed)} explainer(s) failed: {', '.join(failed)} (the others finished; exit code "
+              f"{EXIT_PLUGIN_FAILED})", file=sys.stderr)
+        code = EXIT_PLUGIN_FAILED
     if getattr(args, "report", False):
-        return _run_plugin_command("report", [str(run_dir)])
-    return 0
+        rc = _run_plugin_command("report", [str(run_dir)] + (["--no-progress"] if args.no_progress else []))
+        code = code or rc
+    return code
 
 
-def _parse_state(text: str, n: int) -> np.ndarray:
+def _warn_out_of_range(x: np.ndarray, env) -> None:
+    lo, hi = np.asarray(env.state_low, dtype=np.float64), np.asarray(env.state_high, dtype=np.float64)
+    out = [f"{f}={v:.4g} (valid {a:.4g} … {b:.4g})" for f, v, a, b in zip(env.feature_names, x, lo, hi)
+           if not a <= v <= b]
+    if out:
+        print("warning: the state lies outside the environment's valid ranges, where the explainers were not "
+              "fitted: " + ", ".join(out), file=sys.stderr)
+
+
+def _run_reload_params(run_dir: Path, meta: dict[str, Any], method: str) -> dict[str, Any]:
+    """Constructor parameters that reload ``method``'s fitted state saved in the run folder (paths resolved)."""
+    info = meta.get("methods", {}).get(method) or {}
+    saved = info.get("reload_params")
+    if not isinstance(saved, dict):
+        return {}
+    out: dict[str, Any] = {}
+    for k, v in saved.items():
+        if isinstance(v, str) and k.endswith("_path"):
+            p = (run_dir / v).resolve()
+            if run_dir.resolve() not in p.parents:
+                raise UsageError(f"{run_dir}/run.json: reload_params.{k} points outside the run folder ({v!r})")
+            readable_file(p, f"saved {method} model")
+            v = str(p)
+        out[k] = v
+    return out
+
+
+def _state_from_run(args: argparse.Namespace) -> tuple[Path, dict[str, Any], np.ndarray]:
+    from .records import RunFolderError, read_run
+
+    run_dir = Path(args.run)
     try:
-        vals = [float(v) for v in text.replace(" ", ",").split(",") if v]
-    except ValueError:
-        raise UsageError(f"--state must be {n} comma-separated numbers, got {text!r}") from None
-    if len(vals) != n:
-        raise UsageError(f"--state must have {n} values, got {len(vals)}")
-    return np.array(vals)
+        meta, traj, _ = read_run(run_dir)
+    except (RunFolderError, OSError) as exc:
+        raise UsageError(str(exc)) from None
+    if args.step is None:
+        raise UsageError("--run needs --step N (the step to explain; --episode defaults to 0)")
+    if args.episode is None:
+        args.episode = 0
+    row = traj[(traj["episode"] == args.episode) & (traj["step"] == args.step)] if len(traj) else traj
+    if row.empty:
+        steps = traj.loc[traj["episode"] == args.episode, "step"] if len(traj) else traj
+        have = f"steps {int(steps.min())}–{int(steps.max())}" if len(steps) else "no steps"
+        raise UsageError(f"{run_dir} has no step {args.step} in episode {args.episode} ({have})")
+    x = row[list(meta["feature_names"])].to_numpy(dtype=np.float64)[0]
+    return run_dir, meta, x
 
 
 def cmd_explain(args: argparse.Namespace) -> int:
     from .explainer import FitData
     from .rollout import rollout_states
 
-    spec = _get_env(args.env)
-    env = spec.make_env()
-    agent = spec.load_agent()
     if (args.state is None) == (args.run is None):
         raise UsageError("give either --state V1,V2,... or --run DIR --step N")
-    if args.state is not None:
-        x = _parse_state(args.state, len(env.feature_names))
+    reload: dict[str, Any] = {}
+    if args.run is not None:
+        run_dir, meta, x = _state_from_run(args)
+        if args.env is not None and _get_env(args.env).name != meta["env"]:
+            raise UsageError(f"--env {args.env} but {run_dir} is a run of {meta['env']!r}; leave --env out")
+        spec = _get_env(meta["env"])
+        env = spec.make_env()
+        if tuple(env.feature_names) != tuple(meta["feature_names"]):
+            raise UsageError(f"{run_dir} has features {meta['feature_names']}, but the installed {spec.name} "
+                             f"environment has {list(env.feature_names)}")
+        seed = int(meta.get("seed", 0)) if args.seed is None else args.seed
+        if args.tree is None:
+            reload = _run_reload_params(run_dir, meta, args.method)
     else:
-        import pandas as pd
-
-        path = Path(args.run) / "trajectory.csv"
-        if not path.is_file():
-            raise UsageError(f"{args.run} has no trajectory.csv (is it a run folder?)")
-        traj = pd.read_csv(path)
-        row = traj[(traj["episode"] == args.episode) & (traj["step"] == args.step)]
-        if row.empty:
-            raise UsageError(f"{args.run} has no step {args.step} in episode {args.episode}")
-        x = row[list(env.feature_names)].to_numpy(dtype=np.float64)[0]
+        spec = _get_env(args.env or "pendulum")
+        env = spec.make_env()
+        if args.step is not None or args.episode is not None:
+            raise UsageError("--step and --episode go with --run DIR")
+        x = np.array(parse_floats(args.state, len(env.feature_names),
+                                  f"--state ({', '.join(env.feature_names)})"))
+        seed = args.seed or 0
+    _warn_out_of_range(x, env)
+    _explainer_class(args.method)
     sets = _parse_sets(args.set)
+    _check_set_names(sets, [args.method], "command")
     _apply_tree(sets, args.tree, [args.method])
-    explainer = _make_explainer(spec, args.method, sets.get(args.method, {}))
-    print(f"fitting {args.method} ...", file=sys.stderr)
-    traj_states = rollout_states(env, agent, spec.fit_episodes, seed=args.seed + 100_000)
+    params = {**reload, **sets.get(args.method, {})}
+    explainer = _make_explainer(spec, args.method, params, seed=seed)
+    agent = _load_agent(spec)
+    reused = bool(params.get("tree_path"))
+    if reused:
+        print(f"fitting {args.method} from {'the run folder' if reload else 'the tree file'} ...", file=sys.stderr)
+        traj_states = None
+    else:
+        print(f"fitting {args.method} ({spec.fit_episodes} agent episodes for its data) ...", file=sys.stderr)
+        traj_states = rollout_states(env, agent, spec.fit_episodes, seed=seed + 100_000)
     try:
         explainer.fit(agent, FitData(domain=env, trajectory_states=traj_states, env_name=spec.name))
         expl = explainer.explain(x)
@@ -366,7 +516,7 @@ def cmd_explain(args: argparse.Namespace) -> int:
     if formatter is not None:
         print(formatter(expl, env))
         return 0
-    print(f"state: " + ", ".join(f"{f}={v:.4g}" for f, v in zip(env.feature_names, x)))
+    print("state: " + ", ".join(f"{f}={v:.4g}" for f, v in zip(env.feature_names, x)))
     if expl.kind == "attribution":
         for o, row, base in zip(expl.output_names, expl.attributions, expl.base_values):
             print(f"{o} (base {base:.4g}): " + ", ".join(f"{f} {v:+.4g}" for f, v in zip(expl.feature_names, row)))
@@ -385,68 +535,104 @@ def _run_plugin_command(name: str, argv: list[str]) -> int:
     return main([name, *argv])
 
 
+def _global_options(parser: argparse.ArgumentParser, suppress: bool) -> None:
+    """``--debug`` and ``--threads``: accepted before the command and after it."""
+    from .limits import MAX_THREADS
+
+    default = argparse.SUPPRESS if suppress else None
+    parser.add_argument("--debug", action="store_true", default=default if suppress else False,
+                        help="show the traceback of an error")
+    parser.add_argument("--threads", type=count(1, MAX_THREADS), default=default if suppress else 1,
+                        help=f"torch intra-op threads for the agent, 1 to {MAX_THREADS} (default 1: small policy "
+                             "networks explained step by step run fastest, and steadiest, on one thread)")
+
+
 def build_parser() -> argparse.ArgumentParser:
+    from . import __version__
+    from .limits import MAX_EPISODES, MAX_FIT_EPISODES, MAX_SAMPLES, MAX_SEED, MAX_STEPS
     from .plugins import get_plugin_manager
 
-    parser = _Parser(prog="xaiframe", description=__doc__.splitlines()[0])
-    parser.add_argument("--debug", action="store_true", help="show tracebacks")
-    parser.add_argument("--threads", type=positive_int, default=1,
-                        help="torch intra-op threads for the agent (default 1: small policy networks explained "
-                             "step by step run fastest, and steadiest, on one thread)")
+    parser = _Parser(prog="xaiframe", description=__doc__.splitlines()[0],
+                     epilog="exit codes: 0 done; 2 bad input (one line on stderr); 3 an explainer failed (the "
+                            "others finished); 1 internal error (a bug: rerun with --debug); 130/143 interrupted")
+    parser.add_argument("--version", action="version", version=f"xaiframe {__version__}")
+    _global_options(parser, suppress=False)
+    common = _Parser(add_help=False)
+    _global_options(common, suppress=True)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
 
-    p = sub.add_parser("plugins", help="list loaded plugins (explainers and environments)")
-    p.add_argument("--json", action="store_true")
+    def add(name: str, help: str) -> argparse.ArgumentParser:
+        return sub.add_parser(name, help=help, description=help, parents=[common])
+
+    seed_help = f"0 to {MAX_SEED:,}"
+    p = add("plugins", "list loaded plugins (explainers and environments)")
+    p.add_argument("--json", action="store_true", help="a JSON list on stdout instead of the table")
     p.set_defaults(func=cmd_plugins)
 
-    p = sub.add_parser("envs", help="list environments")
-    p.add_argument("--json", action="store_true")
+    p = add("envs", "list environments")
+    p.add_argument("--json", action="store_true", help="a JSON list on stdout instead of the table")
     p.set_defaults(func=cmd_envs)
 
-    p = sub.add_parser("evaluate-agent", help="run the shipped agent (or a surrogate) on seeded episodes")
-    p.add_argument("--env", default="pendulum")
-    p.add_argument("--episodes", type=positive_int, default=20)
-    p.add_argument("--seed", type=_int, default=1000, help="first episode seed (default 1000, not used in training)")
+    p = add("evaluate-agent", "run the shipped agent (or a surrogate) on seeded episodes")
+    p.add_argument("--env", default="pendulum", help="environment name or gymnasium id")
+    p.add_argument("--episodes", type=count(1, MAX_EPISODES), default=20, help=f"episodes, 1 to {MAX_EPISODES:,}")
+    p.add_argument("--seed", type=_seed_type(), default=1000,
+                   help=f"first episode seed, {seed_help} (default 1000, not used in training)")
     p.add_argument("--driver", default="agent", help="'agent' or a surrogate explainer name, e.g. lmt")
-    p.add_argument("--tree", help="saved tree for --driver lmt")
+    p.add_argument("--tree", help="saved tree for --driver lmt (default: fit one)")
     p.add_argument("--json", action="store_true", help="one JSON object on stdout")
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_evaluate_agent)
 
-    p = sub.add_parser("train-agent", help="train the environment's PPO agent from a fixed seed")
-    p.add_argument("--env", default="pendulum")
-    p.add_argument("--seed", type=_int, default=0)
-    p.add_argument("--timesteps", type=positive_int, default=None, help="default: the recipe's own")
-    p.add_argument("--out", help="folder for the weights (default: the package's agents/ folder)")
-    p.add_argument("--no-progress", action="store_true")
+    p = add("train-agent", "train the environment's PPO agent from a fixed seed")
+    p.add_argument("--env", default="pendulum", help="environment name or gymnasium id")
+    p.add_argument("--seed", type=_seed_type(), default=0, help=f"training seed, {seed_help}")
+    p.add_argument("--timesteps", type=count(1, 10**10), default=None,
+                   help="environment steps to train for (default: the recipe's own)")
+    p.add_argument("--out", default="trained-agents",
+                   help="folder for the weights (NAME.npz + NAME.json); the package's own agents/ folder only "
+                        "with --force")
+    p.add_argument("--force", action="store_true", help="allow --out inside the installed package")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_train_agent)
 
-    p = sub.add_parser("compare", help="explain an episode with several explainers and compare them")
-    p.add_argument("--env", default="pendulum")
-    p.add_argument("--explainers", type=_names, help="comma-separated (default: all installed)")
-    p.add_argument("--episodes", type=positive_int, default=1)
-    p.add_argument("--steps", type=positive_int, default=None, help="at most this many steps per episode")
-    p.add_argument("--seed", type=_int, default=0)
-    p.add_argument("--out", help="run folder (default runs/ENV-TIMESTAMP)")
-    p.add_argument("--set", action="append", metavar="METHOD.PARAM=VALUE", help="explainer parameter (repeatable)")
-    p.add_argument("--tree", help="saved tree for the surrogate explainers (lmt, cfe)")
-    p.add_argument("--fit-episodes", type=positive_int, default=None,
-                   help="agent episodes mixed into the explainers' fitting data (default: the environment's)")
+    p = add("compare", "explain an episode with several explainers and compare them")
+    p.add_argument("--env", default="pendulum", help="environment name or gymnasium id")
+    p.add_argument("--explainers", type=_names, help="comma-separated explainer names (default: all installed)")
+    p.add_argument("--episodes", type=count(1, MAX_EPISODES), default=1, help=f"episodes, 1 to {MAX_EPISODES:,}")
+    p.add_argument("--steps", type=count(1, MAX_STEPS), default=None,
+                   help=f"at most this many steps per episode, 1 to {MAX_STEPS:,} (default: until the episode ends)")
+    p.add_argument("--seed", type=_seed_type(), default=0,
+                   help=f"seed of episode 0 and of the explainers, {seed_help}")
+    p.add_argument("--out", help="run folder (default runs/ENV-TIMESTAMP); must be empty or new unless --overwrite")
+    p.add_argument("--overwrite", action="store_true",
+                   help="clear an existing run folder given as --out first (only a folder holding an xaiframe run)")
+    p.add_argument("--set", action="append", metavar="METHOD.PARAM=VALUE",
+                   help="explainer constructor parameter, value as JSON or 'none' (repeatable; default: none)")
+    p.add_argument("--tree", help="saved tree for the surrogate explainers lmt and cfe (default: fit one)")
+    p.add_argument("--fit-episodes", type=count(0, MAX_FIT_EPISODES), default=None,
+                   help=f"agent episodes mixed into the explainers' fitting data, 0 to {MAX_FIT_EPISODES:,} "
+                        "(default: the environment's)")
     p.add_argument("--report", action="store_true", help="also write report.html into the run folder")
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_compare)
 
-    p = sub.add_parser("explain", help="explain one state with one method")
-    p.add_argument("--env", default="pendulum")
-    p.add_argument("--method", required=True)
-    p.add_argument("--state", help="comma-separated state values")
-    p.add_argument("--run", help="a run folder, with --step (and --episode)")
-    p.add_argument("--step", type=_int, default=0)
-    p.add_argument("--episode", type=_int, default=0)
-    p.add_argument("--seed", type=_int, default=0)
-    p.add_argument("--set", action="append", metavar="METHOD.PARAM=VALUE")
-    p.add_argument("--tree", help="saved tree (lmt, cfe)")
-    p.add_argument("--json", action="store_true")
+    p = add("explain", "explain one state with one method")
+    p.add_argument("--env", default=None,
+                   help="environment name or gymnasium id (default: the run's with --run, else pendulum)")
+    p.add_argument("--method", required=True, help="explainer name (see 'xaiframe plugins')")
+    p.add_argument("--state", help="comma-separated state values, one per feature (ASCII numbers); "
+                                   "this or --run, no default")
+    p.add_argument("--run", help="a run folder written by 'xaiframe compare'; explains its --step N "
+                                 "(reusing the surrogate it saved); this or --state, no default")
+    p.add_argument("--step", type=count(0, MAX_STEPS), default=None, help="step to explain with --run (required there, no default)")
+    p.add_argument("--episode", type=count(0, MAX_EPISODES), default=None, help="episode of --step (default 0)")
+    p.add_argument("--seed", type=_seed_type(), default=None,
+                   help=f"explainer seed, {seed_help} (default: the run's seed with --run, else 0)")
+    p.add_argument("--set", action="append", metavar="METHOD.PARAM=VALUE",
+                   help="explainer constructor parameter, value as JSON or 'none' (repeatable; default: none)")
+    p.add_argument("--tree", help="saved tree for lmt or cfe (default: the run's saved one with --run, else fit one)")
+    p.add_argument("--json", action="store_true", help="the explanation as JSON on stdout")
     p.set_defaults(func=cmd_explain)
 
     import importlib.util
@@ -454,11 +640,11 @@ def build_parser() -> argparse.ArgumentParser:
     if importlib.util.find_spec("xaiframe.viz.commands") is not None:
         from .viz import commands as viz_commands
 
-        p = sub.add_parser("report", help="write a self-contained HTML report of a run folder")
+        p = add("report", "write a self-contained HTML report of a run folder")
         viz_commands.configure_report(p)
         p.set_defaults(func=viz_commands.run_report)
         _PLUGIN_COMMANDS["report"] = viz_commands.run_report
-        p = sub.add_parser("animate", help="render a run's episode as an animated GIF")
+        p = add("animate", "render a run's episode as an animated GIF")
         viz_commands.configure_animate(p)
         p.set_defaults(func=viz_commands.run_animate)
 
@@ -467,7 +653,7 @@ def build_parser() -> argparse.ArgumentParser:
         if name in sub.choices:
             print(f"warning: a plugin tried to register command {name!r} twice; ignored", file=sys.stderr)
             return
-        sp = sub.add_parser(name, help=help)
+        sp = add(name, help)
         configure(sp)
         sp.set_defaults(func=run)
         _PLUGIN_COMMANDS[name] = run
@@ -498,32 +684,59 @@ def _on_sigterm(signum, frame) -> None:  # pragma: no cover - exercised through 
     raise _Terminated()
 
 
+def _one_line_warnings(message, category, filename, lineno, file=None, line=None) -> None:
+    print(f"warning: {message}".replace("\n", " "), file=sys.stderr)
+
+
+def _one_line(exc: BaseException) -> str:
+    return " ".join(str(exc).split()) or type(exc).__name__
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
+    """Run one ``xaiframe`` command; returns its exit code (see the epilog of ``--help``)."""
     import signal
     import threading
+    import warnings
 
+    argv = list(sys.argv[1:] if argv is None else argv)
+    debug = "--debug" in argv or bool(os.environ.get("XAIFRAME_DEBUG"))
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGTERM, _on_sigterm)
-    debug = "--debug" in argv or os.environ.get("XAIFRAME_DEBUG")
+    old_showwarning = warnings.showwarning
+    if not debug:
+        warnings.showwarning = _one_line_warnings
     try:
         parser = build_parser()
         args = parser.parse_args(argv)
         if not getattr(args, "func", None):
             parser.print_help()
-            return 2
+            return EXIT_USAGE
         _set_threads(args.threads)
         return int(args.func(args) or 0)
     except UsageError as exc:
         if debug:
             raise
-        msg = str(exc)
+        msg = _one_line(exc)
         print(msg if msg.startswith("xaiframe") else f"xaiframe: error: {msg}", file=sys.stderr)
-        return 2
+        return EXIT_USAGE
     except KeyboardInterrupt as exc:
         what = "terminated" if isinstance(exc, _Terminated) else "interrupted"
         print(f"xaiframe: {what} (records written so far are kept)", file=sys.stderr)
         return 143 if isinstance(exc, _Terminated) else 130
+    except OSError as exc:  # disk full, a folder that vanished, ...: the environment's fault, said in one line
+        if debug:
+            raise
+        where = f" ({exc.filename})" if getattr(exc, "filename", None) else ""
+        print(f"xaiframe: error: {_one_line(exc) if not exc.strerror else exc.strerror}{where}", file=sys.stderr)
+        return EXIT_USAGE
+    except Exception as exc:  # noqa: BLE001 - a bug: one line and the way to the traceback
+        if debug:
+            raise
+        print(f"xaiframe: internal error: {type(exc).__name__}: {_one_line(exc)[:300]} (a bug; rerun with --debug "
+              f"for the traceback)", file=sys.stderr)
+        return EXIT_INTERNAL
+    finally:
+        warnings.showwarning = old_showwarning
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -17,10 +17,13 @@ import sys
 import time
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
-from xaiframe.cli import positive_int
+from xaiframe.cli import check_not_in_package
 from xaiframe.cli_errors import UsageError
+from xaiframe.cli_types import bounded_float, count, seed as seed_type, writable_file
+from xaiframe.limits import (MAX_FIT_EPISODES, MAX_ITERATIONS, MAX_JOBS, MAX_LEAVES, MAX_SAMPLES, MAX_SEED,
+                             MAX_TREES)
 
 __all__ = ["HELP", "configure", "run", "build_tree"]
 
@@ -29,25 +32,36 @@ HELP = "build a linear model tree of an environment's agent, print its fidelity 
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--env", default="pendulum", help="environment name (default pendulum)")
-    parser.add_argument("--leaves", type=positive_int, help="maximum number of leaves N")
-    parser.add_argument("--min-samples", type=positive_int, help="minimum samples per leaf M")
-    parser.add_argument("--samples", type=positive_int, help="random states sampled for training")
-    parser.add_argument("--ofs", help="ordered feature splitting, e.g. '0:x,y;2:theta_dot' (group from that depth on)")
-    parser.add_argument("--exclude", help="comma-separated features never used")
-    parser.add_argument("--iterations", type=positive_int, help="iterative building rounds (Paper C Algorithm 2)")
-    parser.add_argument("--seeds", type=positive_int, help="randomised trees to build; the best on validation is kept")
-    parser.add_argument("--jobs", type=int, default=1, help="parallel jobs for --seeds (joblib; default 1)")
+    parser.add_argument("--env", default="pendulum", help="environment name")
+    parser.add_argument("--leaves", type=count(1, MAX_LEAVES), help=f"maximum number of leaves N, 1 to {MAX_LEAVES:,} "
+                        "(default: the environment's LMT default, else 128)")
+    parser.add_argument("--min-samples", type=count(1, MAX_SAMPLES), help="minimum samples per leaf M (default 20)")
+    parser.add_argument("--samples", type=count(1, MAX_SAMPLES),
+                        help=f"random states sampled for training, 1 to {MAX_SAMPLES:,} (default: the LMT's)")
+    parser.add_argument("--ofs", help="ordered feature splitting, e.g. '0:x,y;2:theta_dot' (group from that depth on; "
+                                      "default: the environment's, else none)")
+    parser.add_argument("--exclude", help="comma-separated features never split on or used (default: none)")
+    parser.add_argument("--iterations", type=count(1, MAX_ITERATIONS),
+                        help=f"iterative building rounds (Paper C Algorithm 2), 1 to {MAX_ITERATIONS} (default 1)")
+    parser.add_argument("--seeds", type=count(1, MAX_TREES),
+                        help=f"randomised trees to build, 1 to {MAX_TREES:,}; the best on validation is kept (default 1)")
+    parser.add_argument("--jobs", type=count(1, MAX_JOBS), default=1, help="parallel jobs for --seeds (joblib)")
     parser.add_argument("--separate", action="store_true", help="one tree per output (sep. H-LMT)")
-    parser.add_argument("--seed", type=int, default=0, help="random state (default 0)")
-    parser.add_argument("--episodes", type=positive_int,
-                        help="agent episodes for trajectory states (default: the environment's fit_episodes)")
-    parser.add_argument("--traj-share", type=float, help="share of trajectory states in the training data (0-1)")
-    parser.add_argument("--weights", help="output weights in the split loss, e.g. 'a1=4,a2=8' (others weigh 1)")
+    parser.add_argument("--seed", type=seed_type(), default=0, help=f"random state, 0 to {MAX_SEED:,}")
+    parser.add_argument("--episodes", type=count(0, MAX_FIT_EPISODES),
+                        help=f"agent episodes for trajectory states, 0 to {MAX_FIT_EPISODES:,} "
+                             "(default: the environment's fit_episodes)")
+    parser.add_argument("--traj-share", type=bounded_float(0.0, 1.0),
+                        help="share of trajectory states in the training data, 0 to below 1 (default: the LMT's)")
+    parser.add_argument("--weights", help="output weights in the split loss, e.g. 'a1=4,a2=8' (others weigh 1; "
+                                          "default: the environment's)")
     parser.add_argument("--no-clip", action="store_true", help="do not clip tree actions to the action range")
-    parser.add_argument("--out", help="where to save the tree (JSON); default: do not save")
+    parser.add_argument("--out", help="where to save the tree (JSON; default: do not save); inside the installed "
+                                      "package only with --force")
+    parser.add_argument("--force", action="store_true", help="allow --out inside the installed package "
+                                                             "(rebuilding the shipped tree)")
     parser.add_argument("--rules", action="store_true", help="also print the tree's rules")
-    parser.add_argument("--no-progress", action="store_true")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
 def parse_weights(text: str) -> dict[str, float]:
@@ -69,6 +83,23 @@ def parse_weights(text: str) -> dict[str, float]:
     return out
 
 
+def _check_features(explainer: Any, feature_names: Sequence[str]) -> None:
+    """Excluded and OFS features named before any work: unknown names, every feature excluded, a depth twice."""
+    from .ofs import parse_ofs, resolve_features
+
+    excl = resolve_features(explainer.exclude_features or [], feature_names, "--exclude")
+    if len(set(excl)) >= len(feature_names):
+        raise ValueError(f"--exclude leaves no feature to build on (features: {', '.join(feature_names)})")
+    ofs = explainer.ofs
+    if isinstance(ofs, str):
+        depths = [p.partition(":")[0].strip() for p in ofs.split(";") if p.strip()]
+        dup = sorted({d for d in depths if depths.count(d) > 1})
+        if dup:
+            raise ValueError(f"--ofs names depth {dup[0]} twice in {ofs!r}; give each depth one group "
+                             "(e.g. '0:x,y;2:theta_dot')")
+    parse_ofs(ofs, feature_names, excl)
+
+
 def build_tree(env_name: str, params: dict[str, Any], episodes: int | None, seed: int, progress: bool):
     """Fit an ``LMTExplainer`` (never from the shipped tree) on the environment's agent; returns it and the env."""
 
@@ -86,15 +117,17 @@ def build_tree(env_name: str, params: dict[str, Any], episodes: int | None, seed
     if spec.load_agent is None:
         raise UsageError(f"environment {spec.name!r} ships no agent to explain")
     env = spec.make_env()
+    kwargs = {**spec.explainer_defaults.get("lmt", {}), **params, "use_shipped": False, "progress": progress}
+    try:
+        explainer = LMTExplainer(**kwargs)
+        getattr(explainer, "validate_params", lambda: None)()
+        _check_features(explainer, env.feature_names)
+    except (TypeError, ValueError) as exc:
+        raise UsageError(f"bad LMT parameters: {exc}") from None
     try:
         agent = spec.load_agent()
     except (OSError, ValueError) as exc:
         raise UsageError(f"cannot load the {spec.name} agent: {exc}") from None
-    kwargs = {**spec.explainer_defaults.get("lmt", {}), **params, "use_shipped": False, "progress": progress}
-    try:
-        explainer = LMTExplainer(**kwargs)
-    except TypeError as exc:
-        raise UsageError(f"bad LMT parameters: {exc}") from None
     episodes = spec.fit_episodes if episodes is None else episodes
     if progress:
         print(f"collecting {episodes} agent episodes on {spec.name} ...", file=sys.stderr)
@@ -126,14 +159,15 @@ def run(args: argparse.Namespace) -> int:
     if args.weights:
         params["output_weights"] = parse_weights(args.weights)
     if args.traj_share is not None:
-        if not 0.0 <= args.traj_share < 1.0:
+        if not 0.0 <= args.traj_share < 1.0:  # the type checked [0, 1]; 1 would leave no random states
             raise UsageError(f"--traj-share must be in [0, 1), got {args.traj_share}")
         params["trajectory_fraction"] = args.traj_share
     if args.no_clip:
         params["clip_to_action_range"] = False
-    out = Path(args.out) if args.out else None
-    if out is not None and out.exists() and out.is_dir():
-        raise UsageError(f"--out {out} is a folder; give a file name such as tree.json")
+    out = None
+    if args.out is not None:
+        out = writable_file(args.out, (".json",), "--out tree file")
+        check_not_in_package(out, args.force)
     t0 = time.perf_counter()
     explainer, env, spec, agent = build_tree(args.env, params, args.episodes, args.seed, not args.no_progress)
     elapsed = time.perf_counter() - t0
@@ -162,5 +196,7 @@ def run(args: argparse.Namespace) -> int:
             save_tree(out, tree, metadata=meta)
         except OSError as exc:
             raise UsageError(f"cannot write {out}: {exc.strerror or exc}") from None
+        except ValueError as exc:  # e.g. a non-finite leaf coefficient: named by the serialiser
+            raise UsageError(str(exc)) from None
         print(f"saved {out}")
     return 0

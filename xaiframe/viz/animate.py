@@ -55,8 +55,10 @@ def animate_episode(run: str | Path | RunView, method: str, out: str | Path, *, 
     frames = _frame_steps(rv, method, episode, every, max_frames)
     if fps is None:  # the whole episode in about 15 s: a docking episode in real time would take many minutes
         fps = min(20.0, max(5.0, len(frames) / 15.0))
-    if fps <= 0:
-        raise ValueError(f"fps must be positive, got {fps}")
+    if not 0 < fps <= 100:
+        raise ValueError(f"fps must be above 0 and at most 100, got {fps}")
+    if not 10 <= dpi <= 1000:
+        raise ValueError(f"dpi must be from 10 to 1000, got {dpi}")
     out = Path(out)
     if out.suffix.lower() != ".gif":
         raise ValueError(f"the animation is written as a GIF; give an output path ending in .gif, got {out}")
@@ -91,6 +93,14 @@ def animate_episode(run: str | Path | RunView, method: str, out: str | Path, *, 
                       else frame.quantize(palette=images[0], dither=Image.Dither.NONE))
         bar.update(1)
     bar.close()
-    images[0].save(out, save_all=True, append_images=images[1:], duration=int(round(1000.0 / fps)), loop=0,
-                   optimize=False)
+    import os
+
+    tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp")  # written whole, then renamed: no half GIF on disk full
+    try:
+        images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:], duration=int(round(1000.0 / fps)),
+                       loop=0, optimize=False)
+        tmp.replace(out)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
     return out

@@ -1,4 +1,8 @@
-"""The ``report`` and ``animate`` commands (wired into the CLI by :mod:`xaiframe.cli`)."""
+"""The ``report`` and ``animate`` commands (wired into the CLI by :mod:`xaiframe.cli`).
+
+Every number is bounded (:mod:`xaiframe.limits`) and the output file is
+checked (folder writable, name valid) before any figure is drawn.
+"""
 from __future__ import annotations
 
 import argparse
@@ -6,6 +10,8 @@ import sys
 from pathlib import Path
 
 from ..cli_errors import UsageError
+from ..cli_types import bounded_float, count, writable_file
+from ..limits import MAX_DPI, MAX_EPISODES, MAX_FPS, MAX_FRAMES, MAX_STEPS
 from ..records import RunFolderError
 
 __all__ = ["configure_report", "run_report", "configure_animate", "run_animate"]
@@ -14,19 +20,31 @@ __all__ = ["configure_report", "run_report", "configure_animate", "run_animate"]
 def configure_report(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("run_dir", help="a run folder written by 'xaiframe compare'")
     parser.add_argument("--out", help="HTML file to write (default RUN_DIR/report.html)")
-    parser.add_argument("--episode", type=int, default=0, help="episode shown in the episode views (default 0)")
-    parser.add_argument("--dpi", type=float, default=100.0, help="resolution of the embedded figures (default 100)")
+    parser.add_argument("--episode", type=count(0, MAX_EPISODES), default=0, help="episode shown in the episode views")
+    parser.add_argument("--step", type=count(0, MAX_STEPS), default=None,
+                        help="step shown in the single-step views (operator, bars, decision path, counterfactual); "
+                             "default: the middle of the episode, and for counterfactuals the first step with one")
+    parser.add_argument("--dpi", type=bounded_float(10.0, MAX_DPI), default=100.0,
+                        help=f"resolution of the embedded figures, 10 to {MAX_DPI:g}")
     parser.add_argument("--no-animation", action="store_true", help="leave out the embedded GIF of the episode")
-    parser.add_argument("--no-progress", action="store_true")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def _check_run_dir(path: str) -> None:
+    p = Path(path)
+    if not p.is_dir():
+        raise UsageError(f"{path} is not a run folder (no such directory)")
 
 
 def run_report(args: argparse.Namespace) -> int:
     from .report import write_report
 
+    out = writable_file(args.out, (".html", ".htm"), "report file") if args.out else None
+    _check_run_dir(args.run_dir)
     try:
-        path = write_report(args.run_dir, getattr(args, "out", None), episode=getattr(args, "episode", 0),
+        path = write_report(args.run_dir, out, episode=getattr(args, "episode", 0),
                             dpi=getattr(args, "dpi", 100.0), progress=not getattr(args, "no_progress", False),
-                            animation=not getattr(args, "no_animation", False))
+                            animation=not getattr(args, "no_animation", False), step=getattr(args, "step", None))
     except (RunFolderError, ValueError) as exc:
         raise UsageError(str(exc)) from None
     print(f"report written to {path}", file=sys.stderr)
@@ -37,20 +55,32 @@ def run_report(args: argparse.Namespace) -> int:
 def configure_animate(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("run_dir", help="a run folder written by 'xaiframe compare'")
     parser.add_argument("--method", required=True, help="attribution method to show (e.g. lmt)")
-    parser.add_argument("--view", choices=("operator", "developer"), default="operator")
+    parser.add_argument("--view", choices=("operator", "developer"), default="operator", help="which view to animate")
     parser.add_argument("--out", help="GIF to write (default RUN_DIR/episode-METHOD-VIEW.gif)")
-    parser.add_argument("--episode", type=int, default=0)
-    parser.add_argument("--every", type=int, default=None, help="use every n-th step (default: at most --max-frames)")
-    parser.add_argument("--max-frames", type=int, default=150)
-    parser.add_argument("--fps", type=float, default=None, help="frames per second (default: the episode in about 15 s, 5-20 fps)")
-    parser.add_argument("--dpi", type=float, default=80.0)
-    parser.add_argument("--no-progress", action="store_true")
+    parser.add_argument("--episode", type=count(0, MAX_EPISODES), default=0, help="episode to animate")
+    parser.add_argument("--every", type=count(1, MAX_STEPS), default=None,
+                        help="use every n-th step (default: as many as keep at most --max-frames)")
+    parser.add_argument("--max-frames", type=count(1, MAX_FRAMES), default=150,
+                        help=f"most frames in the GIF, 1 to {MAX_FRAMES:,}")
+    parser.add_argument("--fps", type=bounded_float(0.0, MAX_FPS, low_open=True), default=None,
+                        help=f"frames per second, above 0 and up to {MAX_FPS:g} (default: the episode in about "
+                             "15 s, 5-20 fps)")
+    parser.add_argument("--dpi", type=bounded_float(10.0, MAX_DPI), default=80.0,
+                        help=f"resolution of the frames, 10 to {MAX_DPI:g}")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
 def run_animate(args: argparse.Namespace) -> int:
+    from ..names import is_valid_name
     from .animate import animate_episode
 
+    if not is_valid_name(args.method):
+        raise UsageError(f"--method {args.method!r} is not a method name")
+    if args.out:
+        writable_file(args.out, (".gif",), "animation file")
+    _check_run_dir(args.run_dir)
     out = Path(args.out) if args.out else Path(args.run_dir) / f"episode-{args.method}-{args.view}.gif"
+    writable_file(out, (".gif",), "animation file")
     try:
         path = animate_episode(args.run_dir, args.method, out, view=args.view, episode=args.episode,
                                every=args.every, max_frames=args.max_frames, fps=args.fps, dpi=args.dpi,

@@ -117,8 +117,9 @@ def _comparison_section(rv: RunView) -> str:
         miss = e.get("deadline_miss_rate", float("nan"))
         extra = ""
         if e.get("kind") == "counterfactual":
-            extra = (f"found {_fmt(100 * e.get('found_rate', float('nan')), '.0f')} %, "
-                     f"valid {_fmt(100 * e.get('validity_rate', float('nan')), '.0f')} %")
+            from ..cli import counterfactual_rates
+
+            extra = html.escape(counterfactual_rates(e))
         rows.append([html.escape(name), html.escape(e.get("kind", "")), _fmt(e.get("n")), _fmt(e.get("errors")),
                      _fmt_s(lat.get("mean")), _fmt_s(lat.get("p50")), _fmt_s(lat.get("p95")), _fmt_s(lat.get("p99")),
                      "–" if not isinstance(miss, (int, float)) or math.isnan(miss) else f"{100 * miss:.0f} %",
@@ -134,7 +135,7 @@ def _comparison_section(rv: RunView) -> str:
     return ("<h2 id='comparison'>Comparison</h2>" + _table(head, rows)
             + "<p class='meta'>Latency per explanation; <em>over period</em>: share of explanations slower than the "
               "control period; Δφ mean: mean change of the normalised attributions per step (0 = constant, 2 = full "
-              "flip); Lip. median: median ‖Δφ‖ / ‖Δstate‖. Counterfactual methods show their found/valid rates."
+              "flip); Lip. median: median ‖Δφ‖ / ‖Δstate‖. Counterfactual methods show their found, valid (confirmed by the black box) and feasible rates."
             + action_note + "</p>")
 
 
@@ -149,16 +150,20 @@ def _animation_uri(rv: RunView, method: str, episode: int, dpi: float, max_frame
 
 
 def report_html(run: str | Path | RunView, *, episode: int = 0, dpi: float = 100.0, progress: bool = False,
-                animation: bool = True, animation_frames: int = 40) -> str:
+                animation: bool = True, animation_frames: int = 40, step: int | None = None) -> str:
     """The report page as a string (see :func:`write_report`)."""
     from tqdm.auto import tqdm
 
+    if not (isinstance(dpi, (int, float)) and 10 <= dpi <= 1000):
+        raise ValueError(f"dpi must be a number from 10 to 1000, got {dpi!r}")
     rv = load_run(run)
     attr = rv.methods("attribution")
     cf = rv.methods("counterfactual")
     if episode not in rv.episodes:
         raise ValueError(f"episode {episode} is not in {rv.path}; episodes: {rv.episodes}")
     steps = rv.episode(episode)[0]
+    if step is not None:
+        step = rv.step_index(step, episode)
     jobs: list[tuple[str, str, Callable[[], Figure | str]]] = [
         ("Latency", "Every explanation's latency per method on a log axis; the dashed line is the control period: "
                     "a method right of it cannot keep up with the system.", lambda: latency_figure(rv, dpi=dpi)),
@@ -178,7 +183,8 @@ def report_html(run: str | Path | RunView, *, episode: int = 0, dpi: float = 100
             ok_steps = rv.method_rows(m, episode)["step"].to_numpy()
             if not len(ok_steps):
                 continue
-            mid = int(ok_steps[np.argmin(np.abs(ok_steps - steps[len(steps) // 2]))])  # nearest explained step
+            wanted = steps[len(steps) // 2] if step is None else step
+            mid = int(ok_steps[np.argmin(np.abs(ok_steps - wanted))])  # nearest explained step
             jobs.append((f"Operator view · {m} · step {mid}",
                          "The system as the operator sees it and the compressed attributions: which group of "
                          "features the decision rests on.", lambda m=m, s=mid: operator_view(rv, m, s, episode=episode,
@@ -200,7 +206,7 @@ def report_html(run: str | Path | RunView, *, episode: int = 0, dpi: float = 100
     for m in cf:
         jobs.append((f"Counterfactual · {m}", "The counterfactual state and the black box's action there (second "
                                               "colour, dashed) over the actual ones, with the Δ table and the "
-                                              "sentence form.", lambda m=m: counterfactual_view(rv, m, episode=episode,
+                                              "sentence form.", lambda m=m: counterfactual_view(rv, m, step, episode=episode,
                                                                                                dpi=dpi)))
     parts = [f"<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'>"
              f"<meta name='viewport' content='width=device-width, initial-scale=1'>"
@@ -234,18 +240,31 @@ def report_html(run: str | Path | RunView, *, episode: int = 0, dpi: float = 100
 
 
 def write_report(run: str | Path | RunView, out: str | Path | None = None, *, episode: int = 0, dpi: float = 100.0,
-                 progress: bool = True, animation: bool = True) -> Path:
+                 progress: bool = True, animation: bool = True, step: int | None = None) -> Path:
     """Write the report (default ``RUN_DIR/report.html``); returns its path.
 
-    ``animation`` embeds the episode's operator view as a GIF (a few seconds more to write).
+    ``animation`` embeds the episode's operator view as a GIF (a few seconds more to write); ``step`` is
+    the step of the single-step views (default: the middle of the episode; for counterfactuals the first
+    step with one). The file is written atomically: a failure (disk full) leaves no partial file behind.
     """
     rv = load_run(run)
     path = Path(out) if out is not None else rv.path / "report.html"
     if path.suffix.lower() not in (".html", ".htm"):
         raise ValueError(f"the report is an HTML file; give an output path ending in .html, got {path}")
-    text = report_html(rv, episode=episode, dpi=dpi, progress=progress, animation=animation)
+    text = report_html(rv, episode=episode, dpi=dpi, progress=progress, animation=animation, step=step)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(text, encoding="utf-8")
-    tmp.replace(path)
+    _write_atomic(path, text)
     return path
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    """Temp file beside ``path`` then rename; the temp file is removed on any failure (disk full, ...)."""
+    import os
+
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        tmp.write_text(text, encoding="utf-8")
+        tmp.replace(path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
