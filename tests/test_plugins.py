@@ -119,10 +119,15 @@ def test_bad_names_are_reported_and_skipped(fresh_plugins):
     class Upper(toy.ExactLinearExplainer):
         name = "Upper"
 
+    class OddKind(toy.ExactLinearExplainer):
+        name = "odd_kind"
+        tags = xaiframe.ExplainerTags(kind="saliency")
+
     @xaiframe.hookimpl
     def register_explainers(register):
         register(Escaping)
         register(Upper)
+        register(OddKind)
 
     @xaiframe.hookimpl
     def register_environments(register):
@@ -137,6 +142,7 @@ def test_bad_names_are_reported_and_skipped(fresh_plugins):
     errors = plugins.plugin_errors()
     for bad in ("../../escaped", "Upper", "../env"):
         assert any(repr(bad) in e and "invalid name" in e and "'evil'" in e for e in errors), (bad, errors)
+    assert any("'odd_kind'" in e and "kind 'saliency'" in e for e in errors), errors
 
 
 def test_listings_are_sorted_by_name(fresh_plugins):

@@ -226,6 +226,18 @@ def test_bad_explainer_names_rejected_before_any_work(tmp_path, name):
     assert not out.exists() and not (tmp_path.parent / "escaped.csv").exists()
 
 
+def test_explainer_of_unknown_kind_rejected_before_any_work(tmp_path):
+    from xaiframe import ExplainerTags
+
+    class Saliency(ExactLinearExplainer):
+        tags = ExplainerTags(kind="saliency")
+
+    out = tmp_path / "run"
+    with pytest.raises(ValueError, match="kind 'saliency'"):
+        run_explained(ToyCartEnv(), toy_policy(), {"sal": Saliency()}, out, **QUIET)
+    assert not out.exists()
+
+
 # ------------------------------------------------------------------ the run folder
 def test_non_empty_folder_refused_and_overwrite_only_clears_run_folders(tmp_path):
     other = tmp_path / "other"

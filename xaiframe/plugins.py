@@ -133,6 +133,11 @@ def _collect() -> dict[str, dict[str, PluginInfo]]:
         def reg_explainer(cls: type[Explainer], _p: str = pname, _d=dist, _v=version) -> None:
             if not (isinstance(cls, type) and issubclass(cls, Explainer)) or not cls.name:
                 raise TypeError(f"plugin {_p!r} registered {cls!r}, which is not a named xaiframe.Explainer subclass")
+            kind = getattr(cls.tags, "kind", None)
+            if kind not in ("attribution", "counterfactual"):
+                _errors.append(f"explainer {cls.name!r} from plugin {_p!r} has kind {kind!r} (expected "
+                               f"'attribution' or 'counterfactual'); ignored")
+                return
             if not is_valid_name(cls.name):  # the name becomes records/<name>.csv: no '../', no odd characters
                 _errors.append(f"explainer {cls.name!r} from plugin {_p!r} has an invalid name (names must match "
                                f"{NAME_PATTERN}); ignored")

@@ -62,7 +62,10 @@ from .summary import action_change, records_in_trajectory, summarize_method
 __all__ = ["run_explained", "compare", "summarize_run", "default_out_dir", "RunStorageError",
            "RunFolderNotEmptyError", "RunFolderBusyError", "AgentStepError"]
 
-KINDS = ("attribution", "counterfactual")
+try:  # the record format's own list of explanation kinds
+    from .records import KINDS
+except ImportError:  # pragma: no cover - older records module
+    KINDS = ("attribution", "counterfactual")
 
 
 class RunStorageError(OSError):
@@ -331,8 +334,12 @@ def run_explained(
         raise TypeError(f"black_box must be an xaiframe BlackBox, got {type(black_box).__name__}")
     if not isinstance(explainers, Mapping):
         raise TypeError(f"explainers must be a mapping name -> explainer, got {type(explainers).__name__}")
-    for name in explainers:
+    for name, explainer in explainers.items():
         check_name(name, "explainer name")
+        kind = getattr(getattr(explainer, "tags", None), "kind", None)
+        if kind not in KINDS:  # the record format depends on it: refuse before any work
+            raise ValueError(f"explainer {name!r} has kind {kind!r}; an explainer's tags.kind must be one of "
+                             f"{', '.join(KINDS)}")
     if tuple(env.feature_names) != black_box.feature_names or tuple(env.action_names) != black_box.output_names:
         raise ValueError(f"the environment's features/actions {tuple(env.feature_names)}/{tuple(env.action_names)} "
                          f"are not the black box's {black_box.feature_names}/{black_box.output_names}")
@@ -415,16 +422,14 @@ def _run(env: XaiEnv, black_box: BlackBox, explainers: Mapping[str, Explainer], 
         fitted: dict[str, Explainer] = {}
         kinds: dict[str, str] = {}
         for name, explainer in explainers.items():
-            entry: dict[str, Any] = {"kind": None,
+            kind = explainer.tags.kind  # checked in run_explained
+            entry: dict[str, Any] = {"kind": kind,
                                      "class": f"{type(explainer).__module__}.{type(explainer).__name__}"}
             say(f"fitting {name} ...")
             t0 = time.perf_counter()
             try:
-                entry["kind"] = kind = explainer.tags.kind
                 entry["tags"] = dict(vars(explainer.tags))
                 entry["params"] = {k: repr(v) for k, v in explainer.get_params().items()}
-                if kind not in KINDS:
-                    raise ValueError(f"explainer kind {kind!r} is not one of {', '.join(KINDS)}")
                 explainer.fit(black_box, data)
             except Exception as exc:  # noqa: BLE001 - a failing plugin must not stop the comparison
                 entry["fit_error"] = _error_text(exc)
