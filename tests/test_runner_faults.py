@@ -1,7 +1,6 @@
 """Fault injection through the runner: bad explainers, bad agents, full disks, signals, shared and reused folders."""
 import errno
 import json
-import os
 import signal
 import socket
 import subprocess
@@ -17,7 +16,7 @@ import pytest
 from toy import BrokenFitExplainer, ExactLinearExplainer, FlakyExplainer, ToyCartEnv, toy_policy
 
 import xaiframe.runner as runner_mod
-from xaiframe import AttributionExplanation, BlackBox, Counterfactual, CounterfactualExplanation
+from xaiframe import AttributionExplanation, BlackBox, CounterfactualExplanation
 from xaiframe.records import read_run
 from xaiframe.run_lock import LOCK_NAME, RunFolderBusyError
 from xaiframe.runner import (AgentStepError, RunFolderNotEmptyError, RunStorageError, compare, run_explained,
