@@ -1,9 +1,15 @@
 """The Explainer protocol and its scikit-learn style base class.
 
 An explainer is configured in ``__init__`` (parameters stored untouched),
-fitted with ``fit(black_box, data)`` which returns ``self``, and then explains
-one state with ``explain(x)`` or many with ``explain_batch(X)``. Capability
-tags tell the runner and ``check_explainer`` what to expect of it.
+checked with ``validate_params()`` (no work; ``fit`` calls it first, the CLI
+before anything else), fitted with ``fit(black_box, data)`` which returns
+``self``, and then explains one state with ``explain(x)`` or many with
+``explain_batch(X)``; an explanation with a problem (wrong kind, names or
+shapes, NaN) is a ``ValueError`` there, not a record. ``save_fitted(prefix)``
+lets a fitted explainer be reloaded without refitting (``None``: it cannot).
+Capability tags tell the runner and ``check_explainer`` what to expect of it.
+The ``check_*_param`` helpers give ``_validate_params`` the same checks and
+messages everywhere.
 """
 from __future__ import annotations
 
