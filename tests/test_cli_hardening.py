@@ -231,7 +231,7 @@ def test_explain_run_with_an_empty_trajectory(run_dir, tmp_path, capsys):
 
 def test_explain_warns_about_a_state_out_of_range():
     proc = run_cli("explain", "--method", "lmt", "--state", "5,5,100")
-    assert "outside the environment's valid ranges" in proc.stderr and "theta_dot=100" in proc.stderr
+    assert "outside the environment's valid state ranges" in proc.stderr and "theta_dot=100" in proc.stderr
 
 
 @pytest.mark.parametrize("args,message", [

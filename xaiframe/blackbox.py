@@ -173,9 +173,13 @@ class BlackBox:
         except StopIteration:
             dtype = torch.float32
 
+        np_dtype = torch.empty(0, dtype=dtype).numpy().dtype
+
         def fn(X: np.ndarray) -> np.ndarray:
+            # a cast copy: the runner hands out read-only states, which torch would warn about sharing
+            Xc = X.astype(np_dtype) if X.dtype != np_dtype or not X.flags.writeable else X
             with torch.no_grad():
-                out = module(torch.as_tensor(X, dtype=dtype)).double().numpy()
+                out = module(torch.from_numpy(Xc)).double().numpy()
             return output_transform(out) if output_transform is not None else out
 
         return cls(fn, feature_names, output_names, name=name)

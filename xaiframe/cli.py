@@ -419,8 +419,8 @@ def _warn_out_of_range(x: np.ndarray, env) -> None:
     out = [f"{f}={v:.4g} (valid {a:.4g} … {b:.4g})" for f, v, a, b in zip(env.feature_names, x, lo, hi)
            if not a <= v <= b]
     if out:
-        print("warning: the state lies outside the environment's valid ranges, where the explainers were not "
-              "fitted: " + ", ".join(out), file=sys.stderr)
+        print("warning: the state lies outside the environment's valid state ranges (explanations there rest on "
+              "extrapolation): " + ", ".join(out), file=sys.stderr)
 
 
 def _run_reload_params(run_dir: Path, meta: dict[str, Any], method: str) -> dict[str, Any]:
