@@ -155,7 +155,7 @@ def _set_coef(value):
     (_set_coef(1e308), True, r"trees\[0\]\.coef\[0\]\[0\]\[0\]: \|1e\+308\| is more than"),
     (_set_coef(float("nan")), True, r"not valid JSON: NaN"),
     (lambda d: d["trees"][0]["n_samples"].__setitem__(0, -5), True, r"trees\[0\]\.n_samples\[0\]: must be an integer"),
-    (lambda d: d["trees"][0]["left"].__setitem__(0, 10**30), True, r"trees\[0\]\.left\[0\]: must be an integer"),
+    (lambda d: d["trees"][0]["left"].__setitem__(0, 10**30), True, r"trees\[0\]\.left\[0\]: child index out of range"),
     (lambda d: d["trees"][0]["left"].__setitem__(0, 99), True, r"trees\[0\]\.left\[0\]: child index out of range"),
     (lambda d: d["trees"][0].__setitem__("coef", "x"), True, r"trees\[0\]\.coef: must be a number"),
     (lambda d: d.update(trees=[["x"]]), True, r"trees\[0\]: must be an object"),

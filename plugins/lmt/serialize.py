@@ -140,11 +140,17 @@ def _arrays_from(d: Any, i: int, src: str, n_features: int, n_outputs: int) -> T
     n = len(first)
     if n > MAX_NODES:
         raise ArtifactError(src, f"{where}.feature", f"has {n:,} nodes, more than {MAX_NODES:,}")
-    # child indices get a loose bound here (a clean error for 10**30) and the exact one in _check_structure
-    ranges = {"feature": (-1, n_features - 1), "left": (-1, 2**62), "right": (-1, 2**62), "parent": (-1, n - 1),
+    ranges = {"feature": (-1, n_features - 1), "left": (-1, n - 1), "right": (-1, n - 1), "parent": (-1, n - 1),
               "depth": (0, n - 1), "n_samples": (0, MAX_N_SAMPLES)}
-    ints = {k: check_int_array(arr[k], src, f"{where}.{k}", shape=(n,), low=lo, high=hi)
-            for k, (lo, hi) in ranges.items()}
+    ints = {}
+    for k, (lo, hi) in ranges.items():
+        try:
+            ints[k] = check_int_array(arr[k], src, f"{where}.{k}", shape=(n,), low=lo, high=hi)
+        except ArtifactError as exc:
+            if k in ("left", "right") and "must be an integer from" in exc.problem:
+                raise ArtifactError(src, exc.field, f"child index out of range (the tree has {n} nodes, "
+                                                    f"-1 marks a leaf): {exc.problem.split(', got ')[-1]}") from None
+            raise
     thr = check_float_array(arr["threshold"], src, f"{where}.threshold", shape=(n,), allow_null=True)
     coef = check_float_array(arr["coef"], src, f"{where}.coef", shape=(n, n_outputs, n_features))
     inter = check_float_array(arr["intercept"], src, f"{where}.intercept", shape=(n, n_outputs))
