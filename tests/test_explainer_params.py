@@ -6,6 +6,8 @@ fitted: validation runs before any work, and a bad value never costs a fit.
 """
 from __future__ import annotations
 
+from pathlib import Path
+
 import math
 
 import numpy as np
@@ -185,12 +187,15 @@ def test_good_value_validates(method, param, value):
     assert _error(EXPLAINERS[method], param, value) is None
 
 
-def test_tree_path_accepts_an_existing_file(tmp_path):
-    f = tmp_path / "t.json"
-    f.write_text("{}")  # the content is load_tree's business, in fit
+def test_tree_path_must_be_a_loadable_tree(tmp_path):
+    good = Path(__file__).resolve().parents[1] / "plugins" / "lmt" / "trees" / "pendulum.json"
+    bad = tmp_path / "t.json"
+    bad.write_text("{}")  # a tree file is checked before any work: --tree afile.txt fails at once
     for cls in (LMTExplainer, CounterfactualExplainer):
-        assert cls(tree_path=str(f)).validate_params() is None
-        assert cls(tree_path=f).validate_params() is None
+        assert cls(tree_path=str(good)).validate_params() is None
+        assert cls(tree_path=good).validate_params() is None
+        with pytest.raises(ValueError, match="tree_path: .*t.json"):
+            cls(tree_path=bad).validate_params()
 
 
 @pytest.mark.parametrize("method,param,value", [("lmt", "max_leaves", 0), ("lmt", "ofs", "abc"),

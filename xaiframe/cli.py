@@ -120,7 +120,8 @@ def _validate_explainer(explainer, name: str) -> None:
     try:
         check()
     except (TypeError, ValueError) as exc:
-        raise UsageError(f"bad parameter for explainer {name!r}: {exc}") from None
+        msg = str(exc)
+        raise UsageError(msg if msg.startswith(f"{name}:") else f"bad parameter for explainer {name!r}: {msg}") from None
 
 
 def _apply_tree(sets: dict[str, dict[str, Any]], tree: str | None, methods: Sequence[str]) -> None:

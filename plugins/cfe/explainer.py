@@ -148,6 +148,10 @@ class CounterfactualExplainer(Explainer):
         check_number_param(self.constraint_tol, "constraint_tol", 0.0, MAX_CONSTRAINT_TOL, low_open=True)
         _check_feature_map_param(self.feature_map)
         check_path_param(self.tree_path, "tree_path")
+        if self.tree_path is not None:
+            from xaiframe_lmt.serialize import check_tree_file
+
+            check_tree_file(self.tree_path, "tree_path")
         check_int_param(self.max_leaves, "max_leaves", 1, MAX_LEAVES)
         check_int_param(self.min_samples_leaf, "min_samples_leaf", 1, MAX_SAMPLES)
         check_int_param(self.n_samples, "n_samples", 0, MAX_SAMPLES)

@@ -31,7 +31,7 @@ from xaiframe.limits import MAX_ITERATIONS, MAX_JOBS, MAX_LEAVES, MAX_SAMPLES, M
 from .attributions import CompiledTree, FeatureGroups, explain_arrays
 from .fidelity import fidelity_table, format_fidelity
 from .ofs import check_feature_items, check_ofs_spec
-from .serialize import load_tree, save_tree
+from .serialize import check_tree_file, load_tree, save_tree
 from .tree import MAX_THRESHOLDS, LinearModelTree
 
 __all__ = ["LMTExplainer", "SHIPPED_TREE_DIR", "TREE_AFFECTING_PARAMS", "agent_fingerprint", "fingerprint_matches"]
@@ -140,6 +140,7 @@ class LMTExplainer(Explainer):
     # ------------------------------------------------------------ params
     def _validate_params(self) -> None:
         check_path_param(self.tree_path, "tree_path")
+        check_tree_file(self.tree_path, "tree_path")
         check_int_param(self.max_leaves, "max_leaves", 1, MAX_LEAVES)
         check_int_param(self.min_samples_leaf, "min_samples_leaf", 1, MAX_SAMPLES)
         check_int_param(self.n_samples, "n_samples", 1, MAX_SAMPLES)

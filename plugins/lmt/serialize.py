@@ -54,7 +54,7 @@ from xaiframe.artifacts import (MAX_ABS, ArtifactError, check_choice, check_dict
 from .structure import TreeArrays
 from .tree import LinearModelTree
 
-__all__ = ["TREE_FORMAT", "TREE_VERSION", "save_tree", "load_tree", "tree_to_dict", "tree_from_dict", "read_metadata"]
+__all__ = ["check_tree_file", "TREE_FORMAT", "TREE_VERSION", "save_tree", "load_tree", "tree_to_dict", "tree_from_dict", "read_metadata"]
 
 TREE_FORMAT = "xaiframe-lmt"
 TREE_VERSION = 1
@@ -273,3 +273,17 @@ def load_tree(path: str | Path, with_metadata: bool = False) -> Any:
 def read_metadata(path: str | Path) -> dict[str, Any]:
     """Only the metadata of a tree file (validates the whole file)."""
     return load_tree(path, with_metadata=True)[1]
+
+
+def check_tree_file(path: Any, name: str = "tree_path") -> None:
+    """Parameter check for explainers taking a saved tree: the file loads, else ``ValueError`` naming ``name``.
+
+    Explainers call it in ``validate_params`` so ``--tree afile.txt`` fails before any work (a tree
+    loads in milliseconds), instead of as a fit failure after the agent's trajectories were collected.
+    """
+    if path is None:
+        return
+    try:
+        load_tree(path)
+    except ValueError as exc:
+        raise ValueError(f"{name}: {exc}") from None
