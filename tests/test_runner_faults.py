@@ -496,7 +496,7 @@ def test_environment_returning_nan_state_stops_the_run(tmp_path):
             obs, *rest = super().step(action)
             return (obs * np.nan if self._t == 3 else obs), *rest
 
-    with pytest.raises(AgentStepError, match=r"episode 0, step 3: .*observation contain a non-finite value \(nan\)"):
+    with pytest.raises(AgentStepError, match=r"episode 0, step 3: .*observation contains a non-finite value \(nan\)"):
         run_explained(NanEnv(), toy_policy(), {"exact": ExactLinearExplainer()}, tmp_path, fit_episodes=0, **QUIET)
     summary = summarize_run(tmp_path)
     assert summary["steps"] == 3 and summary["methods"]["exact"]["n"] == 3

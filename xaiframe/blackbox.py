@@ -75,7 +75,7 @@ def validate_states(X: Any, feature_names: Sequence[str], what: str = "states") 
     if not _all_finite(arr):
         row, col = np.argwhere(~np.isfinite(arr))[0]
         raise ValueError(
-            f"{what} contain a non-finite value ({arr[row, col]}) in feature "
+            f"{what} {'contain' if what.endswith('s') else 'contains'} a non-finite value ({arr[row, col]}) in feature "
             f"'{feature_names[col]}' at row {row}"
         )
     return np.ascontiguousarray(arr)

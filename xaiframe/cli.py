@@ -703,9 +703,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     debug = "--debug" in argv or bool(os.environ.get("XAIFRAME_DEBUG"))
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGTERM, _on_sigterm)
-    old_showwarning = warnings.showwarning
+    old_showwarning, old_filters = warnings.showwarning, list(warnings.filters)
     if not debug:
         warnings.showwarning = _one_line_warnings
+        warnings.simplefilter("once")  # the same warning from two readers of one file is said once
     try:
         parser = build_parser()
         args = parser.parse_args(argv)
@@ -738,6 +739,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return EXIT_INTERNAL
     finally:
         warnings.showwarning = old_showwarning
+        warnings.filters[:] = old_filters
 
 
 if __name__ == "__main__":  # pragma: no cover
