@@ -81,7 +81,7 @@ def test_numbers_are_bounded_before_any_work(args, flag, capsys):
     (["animate", "RUN", "--method", "../../outside"], "not a method name"),
     (["build-tree", "--out", "/tmp/" + "b" * 300 + ".json"], "file name is too long"),
     (["build-tree", "--out", "{afile}/t.json"], "a part of the path is a file"),
-    (["build-tree", "--ofs", "0:x;0:y"], "depth 0 twice"),
+    (["build-tree", "--ofs", "0:x;0:y"], "depth 0 is given twice"),
     (["build-tree", "--exclude", "x,y,theta_dot"], "leaves no feature"),
     (["build-tree", "--exclude", "nosuch"], "unknown feature 'nosuch'"),
     (["train-agent", "--out", ""], "empty path"),

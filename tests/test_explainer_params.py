@@ -238,3 +238,8 @@ def test_any_json_value_is_accepted_or_a_value_error(method, param, value):
 def test_messages_do_not_print_huge_values():
     msg = _error(LMTExplainer, "max_leaves", list(range(10_000)))
     assert msg is not None and len(msg) < 300 and math.isfinite(len(msg))
+
+
+def test_an_ofs_string_naming_a_depth_twice_is_refused():
+    with pytest.raises(ValueError, match="depth 0 is given twice"):
+        LMTExplainer(ofs="0:x;0:y").validate_params()

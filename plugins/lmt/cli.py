@@ -84,20 +84,13 @@ def parse_weights(text: str) -> dict[str, float]:
 
 
 def _check_features(explainer: Any, feature_names: Sequence[str]) -> None:
-    """Excluded and OFS features named before any work: unknown names, every feature excluded, a depth twice."""
+    """Excluded and OFS features named before any work: unknown names, every feature excluded."""
     from .ofs import parse_ofs, resolve_features
 
     excl = resolve_features(explainer.exclude_features or [], feature_names, "--exclude")
     if len(set(excl)) >= len(feature_names):
         raise ValueError(f"--exclude leaves no feature to build on (features: {', '.join(feature_names)})")
-    ofs = explainer.ofs
-    if isinstance(ofs, str):
-        depths = [p.partition(":")[0].strip() for p in ofs.split(";") if p.strip()]
-        dup = sorted({d for d in depths if depths.count(d) > 1})
-        if dup:
-            raise ValueError(f"--ofs names depth {dup[0]} twice in {ofs!r}; give each depth one group "
-                             "(e.g. '0:x,y;2:theta_dot')")
-    parse_ofs(ofs, feature_names, excl)
+    parse_ofs(explainer.ofs, feature_names, excl)
 
 
 def build_tree(env_name: str, params: dict[str, Any], episodes: int | None, seed: int, progress: bool):

@@ -115,6 +115,9 @@ def _parse_string(text: str) -> dict[int, list[str]]:
         names = [f.strip() for f in feats.split(",") if f.strip()]
         if not names:
             raise ValueError(f"ofs: the group at depth {d} lists no features")
+        if d in groups:  # '0:x;0:y' would silently keep only the last group
+            raise ValueError(f"ofs: depth {d} is given twice in {_short(text)}; give each depth one group "
+                             "(e.g. '0:x,y;2:theta_dot')")
         groups[d] = names
     if not groups:
         raise ValueError(f"ofs: no groups in {text!r}")
