@@ -706,7 +706,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     old_showwarning, old_filters = warnings.showwarning, list(warnings.filters)
     if not debug:
         warnings.showwarning = _one_line_warnings
-        warnings.simplefilter("once")  # the same warning from two readers of one file is said once
+        warnings.filterwarnings("once", category=UserWarning)  # two readers of one truncated file: said once
     try:
         parser = build_parser()
         args = parser.parse_args(argv)
