@@ -4,6 +4,14 @@
 
     xaiframe build-tree --env pendulum --leaves 220 --out tree.json
     xaiframe build-tree --env docking --ofs "0:x~,y~,psi~;3:d_obs,psi~_obs;6:u,v,r" --seeds 4 --jobs 2
+    xaiframe build-tree --env docking --add-states runs/docking-1 --out repaired.json   # trust-driven repair
+
+With ``--add-states RUN_DIR`` (repeatable) the tree is rebuilt with the run's
+untrusted states added to its training data (``xaiframe_lmt.repair``): same
+parameters, random states and fit trajectories as the run's tree unless a flag
+says otherwise, and the old tree (``RUN_DIR/fitted/lmt.tree.json`` or
+``--tree``) and the new one are measured on the run's states and on held-out
+states.
 
 The environment's own LMT defaults (``EnvSpec.explainer_defaults["lmt"]``,
 e.g. docking's OFS) apply unless overridden by a flag. The saved file records
@@ -21,7 +29,7 @@ from typing import Any, Sequence
 
 from xaiframe.cli import check_not_in_package
 from xaiframe.cli_errors import UsageError
-from xaiframe.cli_types import bounded_float, count, seed as seed_type, writable_file
+from xaiframe.cli_types import bounded_float, count, readable_file, seed as seed_type, writable_file
 from xaiframe.limits import (MAX_FIT_EPISODES, MAX_ITERATIONS, MAX_JOBS, MAX_LEAVES, MAX_SAMPLES, MAX_SEED,
                              MAX_TREES)
 
@@ -32,7 +40,7 @@ HELP = "build a linear model tree of an environment's agent, print its fidelity 
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--env", default="pendulum", help="environment name")
+    parser.add_argument("--env", help="environment name (default: pendulum; with --add-states, the run's)")
     parser.add_argument("--leaves", type=count(1, MAX_LEAVES), help=f"maximum number of leaves N, 1 to {MAX_LEAVES:,} "
                         "(default: the environment's LMT default, else 128)")
     parser.add_argument("--min-samples", type=count(1, MAX_SAMPLES), help="minimum samples per leaf M (default 20)")
@@ -47,7 +55,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help=f"randomised trees to build, 1 to {MAX_TREES:,}; the best on validation is kept (default 1)")
     parser.add_argument("--jobs", type=count(1, MAX_JOBS), default=1, help="parallel jobs for --seeds (joblib)")
     parser.add_argument("--separate", action="store_true", help="one tree per output (sep. H-LMT)")
-    parser.add_argument("--seed", type=seed_type(), default=0, help=f"random state, 0 to {MAX_SEED:,}")
+    parser.add_argument("--seed", type=seed_type(), help=f"random state, 0 to {MAX_SEED:,} (default 0; with "
+                        "--add-states, the old tree's, and the run's seed for the fit trajectories)")
     parser.add_argument("--episodes", type=count(0, MAX_FIT_EPISODES),
                         help=f"agent episodes for trajectory states, 0 to {MAX_FIT_EPISODES:,} "
                              "(default: the environment's fit_episodes)")
@@ -62,6 +71,24 @@ def configure(parser: argparse.ArgumentParser) -> None:
                                                              "(rebuilding the shipped tree)")
     parser.add_argument("--rules", action="store_true", help="also print the tree's rules")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    from .explainer import MAX_EXTRA_COPIES
+    from .repair import DEFAULT_EXTRA_COPIES, DEFAULT_EXTRA_RADIUS, DEFAULT_TRUST_THRESHOLD_PCT
+
+    rep = parser.add_argument_group("trust-driven repair")
+    rep.add_argument("--add-states", action="append", metavar="RUN_DIR",
+                     help="rebuild with the untrusted states of this run folder's lmt records added (repeatable; "
+                          "default: none, a plain build)")
+    rep.add_argument("--trust-threshold", type=bounded_float(0.0, 100.0, low_open=True), metavar="PCT",
+                     help="a step is untrusted when the tree is off by more than PCT %% of an action's range, "
+                          f"(0, 100] (default: the run's trusted column, else {DEFAULT_TRUST_THRESHOLD_PCT:g})")
+    rep.add_argument("--tree", metavar="OLD.json", help="the tree to repair and compare with (default: "
+                                                        "RUN_DIR/fitted/lmt.tree.json of the first run)")
+    rep.add_argument("--extra-copies", type=count(1, MAX_EXTRA_COPIES), metavar="K",
+                     help=f"each untrusted state counts K times: itself and K-1 neighbours, 1 to "
+                          f"{MAX_EXTRA_COPIES:,} (default {DEFAULT_EXTRA_COPIES})")
+    rep.add_argument("--extra-radius", type=bounded_float(0.0, 1.0), metavar="R",
+                     help="the neighbours' spread in units of each feature's spread over the random training "
+                          f"states, 0 (exact copies) to 1 (default {DEFAULT_EXTRA_RADIUS:g})")
 
 
 def parse_weights(text: str) -> dict[str, float]:
@@ -93,8 +120,13 @@ def _check_features(explainer: Any, feature_names: Sequence[str]) -> None:
     parse_ofs(explainer.ofs, feature_names, excl)
 
 
-def build_tree(env_name: str, params: dict[str, Any], episodes: int | None, seed: int, progress: bool):
-    """Fit an ``LMTExplainer`` (never from the shipped tree) on the environment's agent; returns it and the env."""
+def build_tree(env_name: str, params: dict[str, Any], episodes: int | None, seed: int, progress: bool,
+               before_fit: Any = None):
+    """Fit an ``LMTExplainer`` (never from the shipped tree) on the environment's agent; returns it and the env.
+
+    ``before_fit(agent, env)``, when given, runs after the agent is loaded and before any rollout (a check
+    that raises ``ValueError`` becomes a ``UsageError``).
+    """
 
 
     from xaiframe.explainer import FitData
@@ -121,6 +153,11 @@ def build_tree(env_name: str, params: dict[str, Any], episodes: int | None, seed
         agent = spec.load_agent()
     except (OSError, ValueError) as exc:
         raise UsageError(f"cannot load the {spec.name} agent: {exc}") from None
+    if before_fit is not None:
+        try:
+            before_fit(agent, env)
+        except ValueError as exc:
+            raise UsageError(str(exc)) from None
     episodes = spec.fit_episodes if episodes is None else episodes
     if progress:
         print(f"collecting {episodes} agent episodes on {spec.name} ...", file=sys.stderr)
@@ -139,7 +176,17 @@ def run(args: argparse.Namespace) -> int:
     from .rules import export_text
     from .serialize import save_tree
 
-    params: dict[str, Any] = {"random_state": args.seed, "n_jobs": args.jobs}
+    if not args.add_states:
+        for flag in ("tree", "trust_threshold", "extra_copies", "extra_radius"):
+            if getattr(args, flag) is not None:
+                raise UsageError(f"--{flag.replace('_', '-')} only applies to a repair: give --add-states RUN_DIR")
+    repair = _prepare_repair(args) if args.add_states else None
+    env_name = args.env or (repair["runs"][0].env if repair else "pendulum")
+    params: dict[str, Any] = {**(repair["params"] if repair else {}), "n_jobs": args.jobs}
+    if args.seed is not None or repair is None:
+        params["random_state"] = 0 if args.seed is None else args.seed
+    traj_seed = args.seed if args.seed is not None else (repair["seed"] if repair else 0)
+    episodes = args.episodes if args.episodes is not None or repair is None else repair["fit_episodes"]
     for flag, key in (("leaves", "max_leaves"), ("min_samples", "min_samples_leaf"), ("samples", "n_samples"),
                       ("ofs", "ofs"), ("iterations", "iterations"), ("seeds", "n_trees")):
         v = getattr(args, flag)
@@ -161,13 +208,32 @@ def run(args: argparse.Namespace) -> int:
     if args.out is not None:
         out = writable_file(args.out, (".json",), "--out tree file")
         check_not_in_package(out, args.force)
+    before_fit = None
+    if repair is not None:
+        from .repair import check_agent_matches
+
+        params.update(extra_states=repair["extra_states"], extra_copies=repair["extra_copies"],
+                      extra_radius=repair["extra_radius"])
+
+        def before_fit(agent: Any, env: Any) -> None:
+            for r in repair["runs"]:
+                check_agent_matches(agent, r)
     t0 = time.perf_counter()
-    explainer, env, spec, agent = build_tree(args.env, params, args.episodes, args.seed, not args.no_progress)
+    explainer, env, spec, agent = build_tree(env_name, params, episodes, traj_seed, not args.no_progress,
+                                             before_fit=before_fit)
     elapsed = time.perf_counter() - t0
     tree = explainer.tree_model_
     print(f"LMT for {spec.name} ({agent.name}): built in {elapsed:.2f} s "
           f"(tree {getattr(tree, 'fit_time_s_', float('nan')):.2f} s) on {explainer.n_train_} states")
     print(format_fidelity(explainer.fidelity_, getattr(env, "action_units", None)))
+    repair_info = None
+    if repair is not None:
+        from .repair import evaluate_repair, format_repair
+
+        res = evaluate_repair(repair["old_tree"], explainer, repair["runs"], repair["threshold"], elapsed)
+        print(f"old tree {repair['old_path']} -> new tree:")
+        print(format_repair(res, getattr(env, "action_units", None)))
+        repair_info = {**res.as_dict(), "old_tree": str(repair["old_path"])}
     if args.rules:
         print(export_text(tree))
     if out is not None:
@@ -177,7 +243,8 @@ def run(args: argparse.Namespace) -> int:
             "env": spec.name,
             "agent": agent.name,
             "agent_fingerprint": agent_fingerprint(agent, env),
-            "explainer_params": {k: _json_roundtrip(v) for k, v in explainer.get_params().items()},
+            "explainer_params": {k: _json_roundtrip(v) for k, v in explainer.get_params().items()
+                                 if k != "extra_states"},
             "fidelity": explainer.fidelity_,
             "history": explainer.history_,
             "n_train": explainer.n_train_,
@@ -185,6 +252,10 @@ def run(args: argparse.Namespace) -> int:
             "build_seconds": elapsed,
             "created": datetime.now(timezone.utc).isoformat(),
         }
+        if repair_info is not None:
+            # the states the tree was repaired with travel with it: a later repair round adds to them (Algorithm 2)
+            meta["repair"] = repair_info
+            meta["extra_states"] = repair["extra_states"].tolist()
         try:
             save_tree(out, tree, metadata=meta)
         except OSError as exc:
@@ -193,3 +264,39 @@ def run(args: argparse.Namespace) -> int:
             raise UsageError(str(exc)) from None
         print(f"saved {out}")
     return 0
+
+
+def _prepare_repair(args: argparse.Namespace) -> dict[str, Any]:
+    """``--add-states`` checked before any work: the run folders, their untrusted states, the old tree."""
+    from .repair import (DEFAULT_EXTRA_COPIES, DEFAULT_EXTRA_RADIUS, collect_runs, old_tree_of_run,
+                         prior_extra_states, tree_params_of)
+    from .serialize import load_tree
+    from xaiframe.records import load_run_json
+
+    dirs = [Path(d) for d in args.add_states]
+    try:
+        runs = collect_runs(dirs, threshold_pct=args.trust_threshold, env=args.env)
+        old_path = readable_file(args.tree, "--tree") if args.tree else old_tree_of_run(dirs[0])
+        old_tree, meta = load_tree(old_path, with_metadata=True)
+        prior = prior_extra_states(meta, runs[0].feature_names)
+        first = load_run_json(dirs[0])
+    except ValueError as exc:
+        raise UsageError(f"--add-states: {exc}") from None
+    r0 = runs[0]
+    if tuple(old_tree.feature_names_) != r0.feature_names or tuple(old_tree.output_names_) != r0.output_names:
+        raise UsageError(f"--tree {old_path}: has features {list(old_tree.feature_names_)} -> "
+                         f"{list(old_tree.output_names_)}, the run {list(r0.feature_names)} -> {list(r0.output_names)}")
+    import numpy as np
+
+    new = np.concatenate([r.untrusted_states for r in runs])
+    if len(new) == 0:
+        thr = r0.threshold_pct
+        raise UsageError(f"--add-states: no untrusted step in {', '.join(map(str, dirs))} at {thr:g} % of the action "
+                         f"range: nothing to repair (a lower --trust-threshold finds more)")
+    extra = np.concatenate([prior, new]) if len(prior) else new
+    return {"runs": runs, "old_tree": old_tree, "old_path": old_path, "params": tree_params_of(meta),
+            "threshold": r0.threshold_pct if args.trust_threshold is None else args.trust_threshold,
+            "extra_states": extra, "n_prior": len(prior),
+            "extra_copies": args.extra_copies if args.extra_copies is not None else DEFAULT_EXTRA_COPIES,
+            "extra_radius": args.extra_radius if args.extra_radius is not None else DEFAULT_EXTRA_RADIUS,
+            "seed": int(first.get("seed") or 0), "fit_episodes": first.get("fit_episodes")}

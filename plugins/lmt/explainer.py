@@ -48,6 +48,8 @@ _FINGERPRINT_N = 64
 #: range of one output weight: the weights rescale the normalised outputs, so beyond this the split loss over- or
 #: underflows long before the weight means anything
 MIN_OUTPUT_WEIGHT, MAX_OUTPUT_WEIGHT = 1e-6, 1e6
+#: most times one extra state may be counted (itself plus neighbours or copies)
+MAX_EXTRA_COPIES = 10_000
 
 
 def _test_trajectory_count(n_random: int) -> int:
@@ -88,7 +90,13 @@ class LMTExplainer(Explainer):
     (``{"a2": 4, ...}`` or one number per output: that output's share of the
     joint split loss; unnamed outputs weigh 1), ``clip_to_action_range``
     (predictions clipped to the environment's action bounds, default on),
-    ``use_shipped`` (allow the shipped tree for default parameters), ``progress``.
+    ``use_shipped`` (allow the shipped tree for default parameters), ``progress``;
+    ``extra_states`` (states added to the training data, labelled by the black
+    box: the untrusted states of a run, see ``xaiframe_lmt.repair``), each
+    counted ``extra_copies`` times: itself plus ``extra_copies - 1`` neighbours
+    drawn around it with a standard deviation of ``extra_radius`` times each
+    used feature's spread over the random training states (exact copies when
+    ``extra_radius`` is 0).
 
     ``validate_params()`` checks every parameter before any work: counts are
     integers within ``xaiframe.limits`` (``max_leaves`` 1..``MAX_LEAVES``,
@@ -114,7 +122,8 @@ class LMTExplainer(Explainer):
                  n_thresholds_psv: int = 16, jitter: float = 0.02, multi_output: str = "joint",
                  trajectory_fraction: float = 0.2, test_fraction: float = 0.2,
                  output_weights: Mapping[str, float] | Sequence[float] | None = None,
-                 clip_to_action_range: bool = True, use_shipped: bool = True, progress: bool = False) -> None:
+                 clip_to_action_range: bool = True, use_shipped: bool = True, progress: bool = False,
+                 extra_states: Any = None, extra_copies: int = 1, extra_radius: float = 0.0) -> None:
         self.tree_path = tree_path
         self.max_leaves = max_leaves
         self.min_samples_leaf = min_samples_leaf
@@ -136,6 +145,9 @@ class LMTExplainer(Explainer):
         self.clip_to_action_range = clip_to_action_range
         self.use_shipped = use_shipped
         self.progress = progress
+        self.extra_states = extra_states
+        self.extra_copies = extra_copies
+        self.extra_radius = extra_radius
 
     # ------------------------------------------------------------ params
     def _validate_params(self) -> None:
@@ -165,6 +177,17 @@ class LMTExplainer(Explainer):
         _check_output_weights(self.output_weights)
         for name in ("clip_to_action_range", "use_shipped", "progress"):
             check_bool_param(getattr(self, name), name)
+        _check_extra_states(self.extra_states)
+        check_int_param(self.extra_copies, "extra_copies", 1, MAX_EXTRA_COPIES)
+        check_number_param(self.extra_radius, "extra_radius", 0.0, 1.0)
+        if self.extra_states is not None:
+            n = len(self.extra_states)
+            if n * int(self.extra_copies) > MAX_SAMPLES:
+                raise ValueError(f"extra_states: {n:,} states x extra_copies {self.extra_copies:,} exceed "
+                                 f"{MAX_SAMPLES:,} training states")
+            if self.tree_path is not None:
+                raise ValueError("extra_states are training data for a tree to build; they cannot be used with "
+                                 "tree_path (a loaded tree is not rebuilt)")
 
     def _weights_for(self, output_names: Sequence[str]) -> list[float] | None:
         w = self.output_weights
@@ -228,11 +251,12 @@ class LMTExplainer(Explainer):
         bounds = self._action_bounds(data.domain, len(on))
         self.source_ = "fitted"
         self.history_ = []
+        self.n_extra_ = 0
         tree = None
         if self.tree_path is not None:
             tree, meta = load_tree(self.tree_path, with_metadata=True)
             self.source_ = "loaded"
-        elif self.use_shipped and data.env_name and self._default_params():
+        elif self.use_shipped and data.env_name and self.extra_states is None and self._default_params():
             tree, meta = self._shipped(black_box, data)
         if tree is not None:
             if tuple(tree.feature_names_) != fn or tuple(tree.output_names_) != on:
@@ -244,6 +268,12 @@ class LMTExplainer(Explainer):
             self.tree_metadata_ = {}
             sets = self._datasets(black_box, data, rng)
             seed = None if self.random_state is None else int(self.random_state)
+            if self.extra_states is not None:
+                # drawn after (and apart from) the training and test states, so those are the same as without extras
+                X_e = self._extra_training_states(black_box, sets["X_train"][:int(self.n_samples)], fn)
+                sets["X_train"] = np.concatenate([sets["X_train"], X_e])
+                sets["Y_train"] = np.concatenate([sets["Y_train"], black_box(X_e)])
+                self.n_extra_ = int(len(X_e))
             if self.iterations > 1:
                 from .iterative import build_iteratively
 
@@ -273,7 +303,37 @@ class LMTExplainer(Explainer):
         dom = data.domain
         self.fidelity_ = fidelity_table(sets["Y_test"], tree.predict(sets["X_test"]), on, dom.action_low,
                                         dom.action_high, tree.structure())
+        self._test = (sets["X_test"], sets["Y_test"], np.asarray(dom.action_low), np.asarray(dom.action_high))
         self._compile()
+
+    def test_fidelity(self, tree: LinearModelTree) -> dict[str, Any]:
+        """Fidelity of another tree (e.g. the one before a repair) on this explainer's held-out test states."""
+        self._check_fitted()
+        X, Y, low, high = self._test
+        return fidelity_table(Y, tree.predict(X), self.output_names_, low, high, tree.structure())
+
+    def _extra_training_states(self, black_box: BlackBox, X_random: np.ndarray, fn: Sequence[str]) -> np.ndarray:
+        """``extra_states`` checked against the black box's features, each with ``extra_copies - 1`` copies or neighbours."""
+        from xaiframe.blackbox import validate_states
+
+        from .ofs import resolve_features
+
+        X = validate_states(self.extra_states, fn, what="extra_states")
+        k = int(self.extra_copies)
+        if k == 1:
+            return X
+        reps = np.repeat(X, k - 1, axis=0)
+        radius = float(self.extra_radius)
+        if radius > 0:
+            # the jitter's own stream: the random training/test states do not depend on it
+            rng = np.random.default_rng([0 if self.random_state is None else int(self.random_state), 7_001])
+            scale = radius * X_random.std(axis=0)
+            excl = resolve_features(self.exclude_features or [], fn, "exclude_features")
+            scale[list(excl)] = 0.0  # features the tree never uses keep their value (e.g. a contact flag)
+            reps = reps + rng.normal(size=reps.shape) * scale
+            reps = np.clip(reps, np.minimum(X_random.min(axis=0), X.min(axis=0)),
+                           np.maximum(X_random.max(axis=0), X.max(axis=0)))
+        return np.concatenate([X, reps])
 
     def _action_bounds(self, domain: Any, n_outputs: int) -> tuple[np.ndarray, np.ndarray] | None:
         """The environment's action range when clipping is on and the domain declares one."""
@@ -552,6 +612,25 @@ def _check_output_weights(w: Any) -> None:
                          f"output, got {short_repr(w)}")
     for k, v in items:
         check_number_param(v, f"output_weights[{k}]", MIN_OUTPUT_WEIGHT, MAX_OUTPUT_WEIGHT)
+
+
+def _check_extra_states(X: Any) -> None:
+    """None or a non-empty 2-D array of finite numbers (its width is checked against the black box in fit)."""
+    if X is None:
+        return
+    if isinstance(X, (str, bytes, Mapping)):
+        raise ValueError(f"extra_states must be None or a 2-D array of states, got {short_repr(X)}")
+    try:
+        arr = np.asarray(X, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"extra_states must be None or a 2-D array of numbers, got {short_repr(X)}") from None
+    if arr.ndim != 2 or arr.shape[0] == 0 or arr.shape[1] == 0:
+        raise ValueError(f"extra_states must be a non-empty 2-D array (n_states, n_features), got shape {arr.shape}")
+    if arr.shape[0] > MAX_SAMPLES:
+        raise ValueError(f"extra_states has {arr.shape[0]:,} states, more than {MAX_SAMPLES:,}")
+    if not np.isfinite(arr).all():
+        i = int(np.argmax(~np.isfinite(arr).all(axis=1)))
+        raise ValueError(f"extra_states row {i} is not finite: {short_repr(arr[i].tolist())}")
 
 
 def _json_roundtrip(v: Any) -> Any:
