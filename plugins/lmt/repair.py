@@ -185,13 +185,10 @@ def read_run_states(run_dir: str | Path, *, threshold_pct: float | None = None, 
 
 
 def _run_threshold(meta: Mapping[str, Any]) -> float:
-    """The threshold the runner used, when run.json records it (else the default)."""
-    info = meta["methods"][_METHOD]
-    for where in (info.get("extras") or {}, info, meta):
-        for key in ("trust_threshold_pct", "trust_threshold"):
-            v = where.get(key) if isinstance(where, Mapping) else None
-            if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0:
-                return float(v)
+    """The threshold (in %) the runner judged the steps with: run.json's ``trust_threshold`` is a fraction."""
+    v = meta.get("trust_threshold")
+    if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and 0 < v <= 1:
+        return 100.0 * float(v)
     return DEFAULT_TRUST_THRESHOLD_PCT
 
 
