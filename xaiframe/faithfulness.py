@@ -39,16 +39,22 @@ left out, unless said otherwise)
     (default 100) perturbations ``I``; ``phi~ = phi`` read in the units of
     ``I`` as below. Two documented perturbation distributions:
 
-    * ``"gaussian"`` (default): ``I = sigma * r * eps``, ``eps ~ N(0, 1)`` per
+    * ``"removal"`` (default): ``I = s * u * (x - b)``, ``s_i ~ Bernoulli(1/2)``
+      (at least one feature), ``u_i ~ U(0, 1)``: a random subset moved a
+      random part of the way to the baseline; ``I^T phi~ = sum_i s_i u_i phi_i``
+      (no division; bounded for every method). For exact Kernel SHAP of a
+      linear model the infidelity is 0.
+    * ``"gaussian"``: ``I = sigma * r * eps``, ``eps ~ N(0, 1)`` per
       feature, ``sigma = infidelity_sigma`` (default 0.1 = 10 % of each
       feature's range). ``phi`` is read as the linear model it implies
       around ``b``: ``phi~_i = phi_i / (x_i - b_i)`` (0 where
       ``|x_i - b_i| <= 1e-9 r_i``), so ``I^T phi~ = sum_i I_i phi_i/(x_i-b_i)``.
       For exact Kernel SHAP of a linear model, ``phi~ = w`` and the
-      infidelity is 0.
-    * ``"removal"``: ``I = s * u * (x - b)``, ``s_i ~ Bernoulli(1/2)``,
-      ``u_i ~ U(0, 1)``: a random subset moved a random part of the way to the
-      baseline; ``I^T phi~ = sum_i s_i u_i phi_i`` (no division).
+      infidelity is 0 too. Caveat: an attribution that does not vanish as
+      ``x_i -> b_i`` (LIME's binned weights, the LMT's ``w x`` read against
+      the mean) implies a huge slope there, and the mean is dominated by such
+      features (pendulum, 20 agent states: SHAP 2.7e2, LIME 8.1e3 in
+      fractions of the range squared) - hence not the default.
 
     Lower is better, 0 = exact. Scale matters (an attribution of the right
     shape but half the size is unfaithful), so ``infidelity_scaled`` is
@@ -136,7 +142,7 @@ class FaithfulnessConfig:
     level: Literal["fast", "full"] = "fast"
     n_subsets: int = 100
     n_perturbations: int = 100
-    infidelity_perturbation: Literal["gaussian", "removal"] = "gaussian"
+    infidelity_perturbation: Literal["gaussian", "removal"] = "removal"
     infidelity_sigma: float = 0.1
     n_sensitivity: int = 10
     sensitivity_radius: float = 0.05
