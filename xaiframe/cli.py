@@ -325,6 +325,45 @@ def counterfactual_rates(m: dict[str, Any]) -> str:
             f"feasible {_pct(m.get('feasibility_rate'))} of those found")
 
 
+def _pct1(v: Any) -> str:
+    return "-" if not isinstance(v, (int, float)) or math.isnan(v) else f"{v:.1f} %"
+
+
+def trust_line(name: str, m: dict[str, Any]) -> str:
+    """A surrogate's held-out vs on-episode fidelity, its untrusted share and its fallback, in one or two lines
+    (used by the CLI table and the HTML report); ``""`` for methods without ``episode_fidelity``."""
+    ef = m.get("episode_fidelity")
+    if not isinstance(ef, dict):
+        return ""
+    parts = []
+    fid = m.get("fidelity")
+    if isinstance(fid, dict) and isinstance(fid.get("outputs"), dict) and fid["outputs"]:
+        held = {o: v.get("mae_pct", float("nan")) for o, v in fid["outputs"].items() if isinstance(v, dict)}
+        finite = {o: v for o, v in held.items() if isinstance(v, (int, float)) and not math.isnan(v)}
+        if finite:
+            o = max(finite, key=finite.get)
+            parts.append(f"held-out {_pct1(finite[o])} ({o})")
+    where = "on this episode" if m.get("kind") != "counterfactual" else "on this episode at the factual states"
+    worst = ef.get("worst_output")
+    parts.append(f"{where} {_pct1(ef.get('worst_mae_pct'))}" + (f" ({worst})" if worst else ""))
+    line = (f"{name} fidelity " + " · ".join(parts) + f", {_pct(ef.get('untrusted_share'))} of steps untrusted "
+            f"(threshold {ef.get('threshold_pct', float('nan')):g} % of range)")
+    cf = ef.get("counterfactual")
+    if isinstance(cf, dict) and cf.get("n"):
+        line += (f"; tree at the counterfactuals off by {_pct1(cf.get('worst_mae_pct'))} ({cf.get('worst_output')}) "
+                 f"on average")
+    fb = m.get("fallback")
+    if isinstance(fb, dict):
+        if fb.get("fit_error"):
+            line += f"\n{name} fallback {fb.get('method')}: failed to fit ({fb['fit_error']}); untrusted steps had none"
+        else:
+            lat = fb.get("latency_s", {})
+            line += (f"\n{name} fallback {fb.get('method')}: ran on {fb.get('runs', 0)} step(s) "
+                     f"({_pct(fb.get('share'))}), p50 {_fmt_s(lat.get('p50'))}, p95 {_fmt_s(lat.get('p95'))}"
+                     + (f", {fb['errors']} error(s)" if fb.get("errors") else ""))
+    return line
+
+
 def format_table(summary: dict[str, Any]) -> str:
     """The comparison table printed by ``xaiframe compare``."""
     head = ["method", "kind", "n", "err", "mean", "p50", "p95", "p99", "miss", "Δφ mean", "Lip med"]
@@ -351,6 +390,9 @@ def format_table(summary: dict[str, Any]) -> str:
         if fid:
             outs = ", ".join(f"{o} MAE {v['mae']:.3g} ({v['mae_pct']:.2f} % of range)" for o, v in fid["outputs"].items())
             extra.append(f"{name} fidelity: {outs}; {fid['leaves']} leaves, depth {fid['min_depth']}-{fid['max_depth']}")
+        trust = trust_line(name, m)
+        if trust:
+            extra.append(trust)
         if m.get("kind") == "counterfactual" and "validity_rate" in m:
             extra.append(f"{name}: {counterfactual_rates(m)}, leaves searched {_fmt_num(m.get('leaves_searched'))}")
     ac = summary.get("action_change")
@@ -387,10 +429,23 @@ def cmd_compare(args: argparse.Namespace) -> int:
         raise UsageError("no explainers installed (check XAIFRAME_PLUGINS / XAIFRAME_DISABLE_PLUGIN_AUTOLOAD)")
     for n in names:
         _explainer_class(n)
+    fallback = getattr(args, "fallback", None)
+    built = list(names)
+    if fallback is not None:
+        tags = _explainer_class(fallback).tags
+        if tags.kind != "attribution" or tags.surrogate:
+            raise UsageError(f"--fallback {fallback}: the fallback must be an attribution method that explains the "
+                             f"agent directly, not a {'surrogate' if tags.surrogate else tags.kind} method "
+                             f"(e.g. --fallback shap_kernel)")
+        if not any(_explainer_class(n).tags.surrogate for n in names):
+            raise UsageError(f"--fallback {fallback}: no explainer of the comparison is a surrogate (lmt, cfe), so "
+                             f"no step can be untrusted; add one to --explainers")
+        if fallback not in built:
+            built.append(fallback)
     sets = _parse_sets(args.set)
-    _check_set_names(sets, names)
+    _check_set_names(sets, built)
     _apply_tree(sets, args.tree, names)
-    for n in names:  # every typed parameter checked before any work (compare() builds them again the same way)
+    for n in built:  # every typed parameter checked before any work (compare() builds them again the same way)
         _make_explainer(spec, n, sets.get(n, {}), seed=args.seed)
     out = writable_dir(Path(args.out) if args.out else default_out_dir(spec.name), "run folder")
     for e in plugin_errors():
@@ -398,7 +453,9 @@ def cmd_compare(args: argparse.Namespace) -> int:
     try:
         summary, run_dir = compare(spec.name, names, params=sets, episodes=args.episodes, max_steps=args.steps,
                                    seed=args.seed, out_dir=out, fit_episodes=args.fit_episodes,
-                                   progress=not args.no_progress, overwrite=args.overwrite)
+                                   progress=not args.no_progress, overwrite=args.overwrite,
+                                   trust_threshold=getattr(args, "trust_threshold", 5.0) / 100.0,
+                                   fallback=fallback)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
     print(format_table(summary))
@@ -615,6 +672,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"agent episodes mixed into the explainers' fitting data, 0 to {MAX_FIT_EPISODES:,} "
                         "(default: the environment's)")
     p.add_argument("--report", action="store_true", help="also write report.html into the run folder")
+    p.add_argument("--trust-threshold", type=bounded_float(0.0, 100.0, low_open=True), default=5.0, metavar="PCT",
+                   help="a surrogate's (lmt, cfe) step is untrusted when its prediction is off the agent's action by "
+                        "more than PCT %% of an action's range, in (0, 100]")
+    p.add_argument("--fallback", default=None, metavar="NAME",
+                   help="attribution method (not a surrogate, e.g. shap_kernel) that also explains every step a "
+                        "surrogate is untrusted on, into records/SURROGATE_fallback.csv (default: none)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_compare)
 

@@ -14,10 +14,22 @@ A run folder holds (format ``xaiframe-run``, version 1):
     the state (``state.<feature>``) and action (``action.<output>``), then
     for attributions ``attr.<output>.<feature>``, ``base.<output>``, ``pred.<output>``;
     for counterfactuals ``found, valid, feasible, leaves_searched, n_counterfactuals``,
-    ``cf_state.<feature>``, ``cf_action.<output>`` (the best one; the black box's action),
-    plus ``extras`` (JSON) for method-specific detail.
-``fit.json``
-    per method: fit time, fit error if any, and ``summary_extras()`` (e.g. LMT fidelity).
+    ``cf_state.<feature>``, ``cf_action.<output>`` (the best one; the black box's action);
+    for surrogate methods (``tags.surrogate``) the trust columns of :mod:`xaiframe.trust`:
+    ``gap.<output>`` (surrogate prediction - agent action, physical units, signed; for
+    counterfactual surrogates the tree's prediction at the factual state), ``gap_pct.<output>``
+    (``|gap|`` in % of the action's range) and, for counterfactual surrogates, ``cf_gap.<output>``,
+    ``cf_gap_pct.<output>`` (the tree's prediction at the best counterfactual - the black box's
+    action there); then in every records file ``trusted`` (1/0 for surrogate methods, empty
+    for the others and for error rows) and ``trust_reason`` (empty when trusted, else why not,
+    e.g. ``a2 off by 47.9 % of range (threshold 5 %)``); plus ``extras`` (JSON) for
+    method-specific detail. The trust columns are optional on reading (runs written before them
+    read as before).
+``records/<surrogate>_fallback.csv``
+    when a fallback method is configured: one attribution row of the fallback per step on which
+    the surrogate was untrusted (``method`` = the fallback's name), the same columns as an
+    attribution method's records plus ``surrogate`` (the surrogate's name) and ``trust_reason``
+    (the surrogate's reason); :func:`read_fallbacks` reads them.
 ``summary.json``
     the comparison (see :mod:`xaiframe.summary`).
 
@@ -72,8 +84,8 @@ from .explanation import AttributionExplanation, CounterfactualExplanation, _jso
 from .names import check_name, is_valid_name
 
 __all__ = ["RUN_FORMAT", "RUN_FORMAT_VERSION", "RecordWriter", "TrajectoryWriter", "RunFolderError",
-           "RunFolderWarning", "TruncatedRowWarning", "read_run", "load_run_json", "check_run_meta",
-           "read_csv_table", "write_json", "MAX_CSV_BYTES"]
+           "RunFolderWarning", "TruncatedRowWarning", "read_run", "read_fallbacks", "fallback_path", "load_run_json",
+           "check_run_meta", "read_csv_table", "write_json", "MAX_CSV_BYTES"]
 
 RUN_FORMAT = "xaiframe-run"
 RUN_FORMAT_VERSION = 1
@@ -84,7 +96,19 @@ _TRAJ_FIXED = ("episode", "step", "sim_time_s", "reward")
 _RECORD_FIXED = ("method", "episode", "step", "sim_time_s", "wall_start_ns", "wall_end_ns", "latency_s", "ok",
                  "error")
 _CF_FIELDS = ("found", "valid", "feasible", "leaves_searched", "n_counterfactuals")
+_TRUST_FIELDS = ("trusted", "trust_reason")
 _MAX_INDEX = 10**12  # largest episode/step number accepted
+
+
+def _gap_columns(kind: str, outputs: Sequence[str]) -> list[str]:
+    """A surrogate's gap columns (see :mod:`xaiframe.trust`)."""
+    prefixes = ("gap", "gap_pct") + (("cf_gap", "cf_gap_pct") if kind == "counterfactual" else ())
+    return [f"{p}.{o}" for p in prefixes for o in outputs]
+
+
+def fallback_path(run_dir: str | Path, surrogate: str) -> Path:
+    """``records/<surrogate>_fallback.csv`` of a run folder."""
+    return Path(run_dir) / "records" / f"{surrogate}_fallback.csv"
 
 
 class RunFolderError(ArtifactError):
@@ -170,12 +194,19 @@ class RecordWriter:
     """Streams one method's explanation records to ``records/<method>.csv``."""
 
     def __init__(self, path: Path, method: str, kind: str, feature_names: Sequence[str],
-                 output_names: Sequence[str]) -> None:
+                 output_names: Sequence[str], *, surrogate: bool = False, fallback_for: str | None = None) -> None:
+        """``surrogate`` adds the gap columns (``gap.*``, ``gap_pct.*``, for counterfactuals ``cf_gap*.*``);
+        ``fallback_for`` (a surrogate's name) makes this a fallback file with a ``surrogate`` column."""
         check_name(method, "method")
         if kind not in KINDS:
             raise ValueError(f"kind must be one of {', '.join(KINDS)}, got {kind!r}")
+        if fallback_for is not None:
+            check_name(fallback_for, "surrogate")
+            if kind != "attribution" or surrogate:
+                raise ValueError("a fallback's records are attributions of a method that is not a surrogate")
         self.path = Path(path)
         self.method, self.kind = method, kind
+        self.surrogate, self.fallback_for = bool(surrogate), fallback_for
         self.features, self.outputs = list(feature_names), list(output_names)
         cols = list(_RECORD_FIXED)
         cols += [f"state.{f}" for f in self.features] + [f"action.{o}" for o in self.outputs]
@@ -185,6 +216,11 @@ class RecordWriter:
         else:
             cols += list(_CF_FIELDS)
             cols += [f"cf_state.{f}" for f in self.features] + [f"cf_action.{o}" for o in self.outputs]
+        if self.surrogate:
+            cols += _gap_columns(kind, self.outputs)
+        if fallback_for is not None:
+            cols.append("surrogate")
+        cols += list(_TRUST_FIELDS)
         cols.append("extras")
         if len(set(cols)) != len(cols):
             raise ValueError(f"records of {method}: feature/output names give duplicate columns")
@@ -195,8 +231,12 @@ class RecordWriter:
 
     def format_row(self, episode: int, step: int, sim_time: float, wall_start_ns: int, wall_end_ns: int,
                    latency_s: float, state: np.ndarray, action: np.ndarray, explanation: Any = None,
-                   error: str = "") -> str:
-        """The CSV text of one record (checked; ``ValueError`` naming the method, step and problem)."""
+                   error: str = "", *, assessment: Any = None, trust_reason: str = "") -> str:
+        """The CSV text of one record (checked; ``ValueError`` naming the method, step and problem).
+
+        ``assessment`` (an :class:`xaiframe.trust.Assessment`) fills a surrogate's gap and trust columns
+        (NaN gaps and an empty ``trusted`` without one); ``trust_reason`` is a fallback row's reason.
+        """
         where = f"records of {self.method}, episode {episode}, step {step}"
         nf, no = len(self.features), len(self.outputs)
         try:
@@ -233,6 +273,20 @@ class RecordWriter:
                     row += [nan] * (nf + no)
             else:
                 row += [""] * 5 + [nan] * (nf + no)
+        if self.surrogate:
+            parts = [("gap", None if assessment is None else assessment.gap),
+                     ("gap_pct", None if assessment is None else assessment.gap_pct)]
+            if self.kind == "counterfactual":
+                parts += [("cf_gap", None if assessment is None else assessment.cf_gap),
+                          ("cf_gap_pct", None if assessment is None else assessment.cf_gap_pct)]
+            for what, v in parts:
+                row += [nan] * no if v is None else _vector(v, no, what, where)
+        if self.fallback_for is not None:
+            row.append(self.fallback_for)
+        if assessment is not None and self.surrogate and not error:
+            row += [1 if assessment.trusted else 0, "" if assessment.trusted else _clean_error(assessment.reason)]
+        else:
+            row += ["", _clean_error(trust_reason)]
         extras: dict[str, Any] = {}
         if explanation is not None:
             if not isinstance(explanation.extras, dict):
@@ -252,10 +306,11 @@ class RecordWriter:
 
     def write(self, episode: int, step: int, sim_time: float, wall_start_ns: int, wall_end_ns: int,
               latency_s: float, state: np.ndarray, action: np.ndarray, explanation: Any = None,
-              error: str = "") -> None:
+              error: str = "", *, assessment: Any = None, trust_reason: str = "") -> None:
         """Check and write one record as a whole row; on ``ValueError`` nothing was written."""
         self._fh.write(self.format_row(episode, step, sim_time, wall_start_ns, wall_end_ns, latency_s, state,
-                                       action, explanation, error))
+                                       action, explanation, error, assessment=assessment,
+                                       trust_reason=trust_reason))
 
     def close(self) -> None:
         self._fh.close()
@@ -340,6 +395,20 @@ def check_run_meta(meta: Any, path: str | Path) -> dict[str, Any]:
             v = field(meta, key, path, default=None)
             if v is not None:
                 check_str(v, path, key)
+        v = field(meta, "trust_threshold", path, default=None)
+        if v is not None:
+            check_float(v, path, "trust_threshold", positive=True, high=1.0)
+        fb = field(meta, "fallback", path, default=None)
+        if fb is not None:
+            check_dict(fb, path, "fallback")
+            name = field(fb, "method", path, "fallback")
+            if not is_valid_name(name if isinstance(name, str) else ""):
+                raise RunFolderError(path, "fallback.method", f"{name!r} is not a valid method name")
+            surrogates = field(fb, "surrogates", path, "fallback", default=[])
+            check_str_list(surrogates, path, "fallback.surrogates", non_empty=False, unique=True)
+            for i, m in enumerate(surrogates):
+                if not is_valid_name(m):
+                    raise RunFolderError(path, f"fallback.surrogates[{i}]", f"{m!r} is not a valid method name")
         methods = check_dict(field(meta, "methods", path), path, "methods")
         for name, info in methods.items():
             where = sub_field("methods", name)
@@ -396,7 +465,21 @@ def _kind_columns(kind: str, features: list[str], outputs: list[str]) -> tuple[l
         blank = list(_CF_FIELDS)
         floats += [f"cf_state.{f}" for f in features] + [f"cf_action.{o}" for o in outputs]
     required = list(dict.fromkeys([*_RECORD_FIXED, *floats, *blank, "extras"]))
+    # optional (runs written before the trust columns lack them): read as numbers when present
+    floats += _gap_columns("counterfactual", outputs)
+    blank.append("trusted")
     return required, floats, blank
+
+
+def _check_trusted(df: pd.DataFrame, path: Path) -> None:
+    """``trusted`` holds 1, 0 or nothing."""
+    if "trusted" not in df.columns:
+        return
+    v = df["trusted"].to_numpy(dtype=np.float64)
+    bad = ~np.isnan(v) & (v != 0) & (v != 1)
+    if bad.any():
+        i = int(np.argmax(bad))
+        raise RunFolderError(path, "trusted", f"row {i + 1}: {v[i]!r} is not 1, 0 or empty")
 
 
 def read_csv_table(path: Path, *, required: Sequence[str], ints: dict[str, tuple[int, int]],
@@ -492,9 +575,36 @@ def read_run(run_dir: str | Path) -> tuple[dict[str, Any], pd.DataFrame, dict[st
                 continue
             raise RunFolderError(run_dir, None, f"records/{method}.csv is missing")
         required, floats, blank = _kind_columns(info["kind"], features, outputs)
-        df = read_csv_table(p, required=required, floats=floats, blank_floats=blank, strings=["method", "error",
-                                                                                             "extras"],
-                            ints={"episode": index, "step": index, "ok": (0, 1),
-                                  "wall_start_ns": (0, 2**62), "wall_end_ns": (0, 2**62)})
+        df = _read_records(p, required, floats, blank)
         records[method] = df
     return meta, trajectory, records
+
+
+def _read_records(p: Path, required: list[str], floats: list[str], blank: list[str]) -> pd.DataFrame:
+    index = (0, _MAX_INDEX)
+    df = read_csv_table(p, required=required, floats=floats, blank_floats=blank,
+                        strings=["method", "error", "extras", "trust_reason", "surrogate"],
+                        ints={"episode": index, "step": index, "ok": (0, 1),
+                              "wall_start_ns": (0, 2**62), "wall_end_ns": (0, 2**62)})
+    _check_trusted(df, p)
+    return df
+
+
+def read_fallbacks(run_dir: str | Path, meta: dict[str, Any] | None = None) -> dict[str, pd.DataFrame]:
+    """``{surrogate: fallback records}`` of a run folder (``records/<surrogate>_fallback.csv``), checked.
+
+    The surrogates are those ``run.json``'s ``fallback.surrogates`` lists; a run without a fallback gives
+    ``{}``, and a listed file that is missing (the run stopped before it was created) is left out.
+    """
+    meta = load_run_json(run_dir) if meta is None else meta
+    fb = meta.get("fallback")
+    if not isinstance(fb, dict):
+        return {}
+    features, outputs = list(meta["feature_names"]), list(meta["action_names"])
+    required, floats, blank = _kind_columns("attribution", features, outputs)
+    out: dict[str, pd.DataFrame] = {}
+    for surrogate in fb.get("surrogates", []):
+        p = fallback_path(run_dir, surrogate)
+        if p.is_file():
+            out[surrogate] = _read_records(p, [*required, "surrogate"], floats, blank)
+    return out

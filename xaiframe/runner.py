@@ -24,6 +24,15 @@ Faults and how they end:
 * an interrupt (Ctrl-C, SIGTERM through the CLI) closes the files and
   propagates; a SIGKILL loses at most the step in progress.
 
+Trust (:mod:`xaiframe.trust`): after a surrogate method's timed explanation of
+a step (``tags.surrogate``, e.g. the LMT), the runner compares the
+surrogate's prediction with the agent's action at that state and records
+the gap and the verdict (``trusted``, ``trust_reason``) in the same row.
+With a ``fallback`` attribution method, every step on which a surrogate is
+untrusted is also explained by the fallback (after the surrogate's timed
+explanation, timed on its own; once per step even when several surrogates
+are untrusted on it) and written to ``records/<surrogate>_fallback.csv``.
+
 Steps and records: a step's records are written before its trajectory row, so
 an interrupted step may leave records without a trajectory row. The summary
 counts only records whose ``(episode, step)`` is in ``trajectory.csv``, so
@@ -54,10 +63,12 @@ from .explainer import Explainer, FitData
 from .explanation import _jsonable, explanation_problem
 from .limits import MAX_EPISODES, MAX_FIT_EPISODES, MAX_SEED, MAX_STEPS, check_count
 from .names import check_name
-from .records import RUN_FORMAT, RUN_FORMAT_VERSION, RecordWriter, TrajectoryWriter, read_run, write_json
+from .records import (RUN_FORMAT, RUN_FORMAT_VERSION, RecordWriter, TrajectoryWriter, fallback_path, read_fallbacks,
+                      read_run, write_json)
 from .rollout import rollout_states
 from .run_lock import LOCK_NAME, RunFolderBusyError, RunLock
-from .summary import action_change, records_in_trajectory, summarize_method
+from .summary import action_change, episode_fidelity, fallback_stats, records_in_trajectory, summarize_method
+from .trust import DEFAULT_TRUST_THRESHOLD, assess, check_trust_threshold
 
 __all__ = ["run_explained", "compare", "summarize_run", "default_out_dir", "RunStorageError",
            "RunFolderNotEmptyError", "RunFolderBusyError", "AgentStepError"]
@@ -257,10 +268,17 @@ def summarize_run(run_dir: str | Path) -> dict[str, Any]:
     ``first_error`` (the fit error, else the first failed step's message,
     else ``None``) and ``failed`` (it failed to fit, or had no successful
     step while there were steps). Only records of steps in ``trajectory.csv``
-    are counted.
+    are counted. Surrogate methods (``tags.surrogate``) get ``episode_fidelity``
+    (:func:`xaiframe.summary.episode_fidelity`, from the records' gap columns, or
+    for runs written before them from ``pred.*`` - ``action.*`` at the default
+    threshold) and, when the run had a fallback, ``fallback``
+    (:func:`xaiframe.summary.fallback_stats`).
     """
     run_dir = Path(run_dir)
     meta, trajectory, records = read_run(run_dir)
+    fallbacks = read_fallbacks(run_dir, meta)
+    threshold = float(meta.get("trust_threshold", DEFAULT_TRUST_THRESHOLD))
+    fb_meta = meta.get("fallback") if isinstance(meta.get("fallback"), dict) else None
     fit_info = meta.get("methods", {})
     summary: dict[str, Any] = {
         "env": meta["env"],
@@ -269,6 +287,7 @@ def summarize_run(run_dir: str | Path) -> dict[str, Any]:
         "steps": int(len(trajectory)),
         "control_period_s": float(meta["control_period_s"]),
         "finished": bool(meta.get("finished", False)),
+        "trust_threshold": threshold,
         "methods": {},
     }
     names = list(meta["action_names"])
@@ -290,6 +309,18 @@ def summarize_run(run_dir: str | Path) -> dict[str, Any]:
         entry.update(summarize_method(rec, info["kind"], meta["feature_names"], meta["action_names"],
                                       float(meta["control_period_s"]), n_steps=len(trajectory)))
         entry["fit_time_s"] = info.get("fit_time_s")
+        if info.get("tags", {}).get("surrogate"):
+            fid = episode_fidelity(rec, info["kind"], meta["action_names"], meta["action_low"], meta["action_high"],
+                                   threshold)
+            if fid is not None:
+                entry["episode_fidelity"] = fid
+            if fb_meta is not None and method in fb_meta.get("surrogates", []):
+                fb_rec = fallbacks.get(method)
+                entry["fallback"] = fallback_stats(
+                    None if fb_rec is None else records_in_trajectory(fb_rec, trajectory), str(fb_meta["method"]),
+                    len(trajectory), float(meta["control_period_s"]))
+            elif fb_meta is not None and fb_meta.get("fit_error"):
+                entry["fallback"] = {"method": str(fb_meta["method"]), "fit_error": fb_meta["fit_error"], "runs": 0}
         summary["methods"][method] = entry
     return summary
 
@@ -309,8 +340,17 @@ def run_explained(
     progress: bool = True,
     log=None,
     overwrite: bool = False,
+    trust_threshold: float = DEFAULT_TRUST_THRESHOLD,
+    fallback: str | Explainer | None = None,
 ) -> dict[str, Any]:
     """Fit ``explainers`` and run ``episodes`` seeded episodes, explaining every step; returns the summary.
+
+    ``trust_threshold`` (a fraction of each action's range, in (0, 1]) is
+    where a surrogate's gap to the agent makes a step untrusted
+    (:mod:`xaiframe.trust`). ``fallback``: an attribution method that is not a
+    surrogate, asked on every step a surrogate is untrusted on - the name of
+    one of ``explainers`` (that fitted instance is reused) or an
+    :class:`Explainer` (fitted at the start, recorded under its ``name``).
 
     Episode ``i`` starts from ``env.reset(seed=seed + i)``; the explainers are
     fitted on states sampled from ``env`` plus the agent's states over
@@ -340,6 +380,8 @@ def run_explained(
         if kind not in KINDS:  # the record format depends on it: refuse before any work
             raise ValueError(f"explainer {name!r} has kind {kind!r}; an explainer's tags.kind must be one of "
                              f"{', '.join(KINDS)}")
+    trust_threshold = check_trust_threshold(trust_threshold)
+    fallback_name, fallback_explainer = _check_fallback(fallback, explainers)
     if tuple(env.feature_names) != black_box.feature_names or tuple(env.action_names) != black_box.output_names:
         raise ValueError(f"the environment's features/actions {tuple(env.feature_names)}/{tuple(env.action_names)} "
                          f"are not the black box's {black_box.feature_names}/{black_box.output_names}")
@@ -352,14 +394,56 @@ def run_explained(
     try:
         return _run(env, black_box, explainers, out, episodes=episodes, max_steps=max_steps, seed=seed,
                     fit_episodes=fit_episodes, env_name=env_name, agent_name=agent_name, progress=progress,
-                    say=say, debug_tracebacks=log is None and "--debug" in sys.argv)
+                    say=say, debug_tracebacks=log is None and "--debug" in sys.argv, trust_threshold=trust_threshold,
+                    fallback_name=fallback_name, fallback_explainer=fallback_explainer)
     finally:
         lock.release()
 
 
+def _is_surrogate(explainer: Any) -> bool:
+    return bool(getattr(getattr(explainer, "tags", None), "surrogate", False))
+
+
+def _check_fallback(fallback: Any, explainers: Mapping[str, Explainer]) -> tuple[str | None, Explainer | None]:
+    """``(name, instance)`` of the fallback, checked before any work; ``(None, None)`` without one."""
+    if fallback is None:
+        return None, None
+    if isinstance(fallback, str):
+        if fallback not in explainers:
+            raise ValueError(f"fallback {fallback!r} is not one of the explainers ({', '.join(explainers)}); pass "
+                             f"the fallback explainer itself to fit it for the fallback only")
+        name, explainer = fallback, explainers[fallback]
+    elif isinstance(fallback, Explainer):
+        name = getattr(fallback, "name", "")
+        check_name(name, "fallback explainer name")
+        explainer = fallback
+    else:
+        raise TypeError(f"fallback must be None, an explainer name or an Explainer, got {type(fallback).__name__}")
+    tags = getattr(explainer, "tags", None)
+    if getattr(tags, "kind", None) != "attribution":
+        raise ValueError(f"fallback {name!r} gives {getattr(tags, 'kind', None)} explanations; the fallback must be "
+                         f"an attribution method (e.g. shap_kernel)")
+    if _is_surrogate(explainer):
+        raise ValueError(f"fallback {name!r} is itself a surrogate (tags.surrogate): it would need the same trust "
+                         f"check; choose a method that explains the agent directly (e.g. shap_kernel)")
+    if name in explainers and explainers[name] is not explainer:
+        raise ValueError(f"fallback explainer {name!r} is another instance than the explainer {name!r} of the "
+                         f"comparison; pass the name {name!r} to reuse that one")
+    surrogates = [n for n, e in explainers.items() if _is_surrogate(e)]
+    if not surrogates:
+        raise ValueError(f"fallback {name!r} was given, but no explainer of the comparison is a surrogate (e.g. lmt, "
+                         f"cfe): there is no untrusted step to fall back on")
+    for n in surrogates:
+        if f"{n}_fallback" in explainers:
+            raise ValueError(f"explainer name {n}_fallback clashes with the fallback records of {n!r} "
+                             f"(records/{n}_fallback.csv); rename it")
+    return name, explainer
+
+
 def _run(env: XaiEnv, black_box: BlackBox, explainers: Mapping[str, Explainer], out: Path, *, episodes: int,
          max_steps: int | None, seed: int, fit_episodes: int, env_name: str, agent_name: str, progress: bool,
-         say, debug_tracebacks: bool) -> dict[str, Any]:
+         say, debug_tracebacks: bool, trust_threshold: float = DEFAULT_TRUST_THRESHOLD,
+         fallback_name: str | None = None, fallback_explainer: Explainer | None = None) -> dict[str, Any]:
     features, outputs = black_box.feature_names, black_box.output_names
 
     def save_meta(where: str, steps_done: int | None = None) -> None:
@@ -388,8 +472,12 @@ def _run(env: XaiEnv, black_box: BlackBox, explainers: Mapping[str, Explainer], 
         "action_high": np.asarray(env.action_high).tolist(),
         "started_at": datetime.now(timezone.utc).isoformat(),
         "finished": False,
+        "trust_threshold": float(trust_threshold),
         "methods": {},
     }
+    if fallback_name is not None:
+        meta["fallback"] = {"method": fallback_name, "in_comparison": fallback_name in explainers,
+                            "surrogates": []}
     save_meta("writing run.json")
     try:
         (out / "records").mkdir(exist_ok=True)
@@ -442,7 +530,7 @@ def _run(env: XaiEnv, black_box: BlackBox, explainers: Mapping[str, Explainer], 
                 _save_fitted(explainer, name, out, entry, say)
                 try:
                     w = RecordWriter(out / "records" / f"{name}.csv", name, kind, env.feature_names,
-                                     env.action_names)
+                                     env.action_names, surrogate=_is_surrogate(explainer))
                 except OSError as exc:
                     raise _storage_error(out, exc, f"creating records/{name}.csv", None) from exc
                 files.append(w)
@@ -453,19 +541,88 @@ def _run(env: XaiEnv, black_box: BlackBox, explainers: Mapping[str, Explainer], 
             meta["methods"][name] = entry
             save_meta(f"after fitting {name}")
 
+        # ------------------------------------------------------------ the fallback (fitted once, like the others)
+        fallback: Explainer | None = None
+        fb_writers: dict[str, RecordWriter] = {}
+        if fallback_name is not None:
+            fb_entry = meta["fallback"]
+            if fallback_name in explainers:
+                fallback = fitted.get(fallback_name)
+                if fallback is None:
+                    fb_entry["fit_error"] = meta["methods"][fallback_name].get("fit_error") or "not fitted"
+            else:
+                fb_entry["class"] = f"{type(fallback_explainer).__module__}.{type(fallback_explainer).__name__}"
+                say(f"fitting the fallback {fallback_name} ...")
+                t0 = time.perf_counter()
+                try:
+                    fb_entry["params"] = {k: repr(v) for k, v in fallback_explainer.get_params().items()}
+                    fallback_explainer.fit(black_box, data)
+                except Exception as exc:  # noqa: BLE001 - no fallback, but the comparison goes on
+                    fb_entry["fit_error"] = _error_text(exc)
+                    if debug_tracebacks:
+                        traceback.print_exc()
+                else:
+                    fb_entry["fit_time_s"] = time.perf_counter() - t0
+                    fallback = fallback_explainer
+                    say(f"  {fallback_name} fitted in {fb_entry['fit_time_s']:.2f} s")
+            if fallback is None:
+                say(f"  warning: the fallback {fallback_name} failed to fit, so untrusted steps get no fallback: "
+                    f"{fb_entry['fit_error']}")
+            else:
+                for name, explainer in fitted.items():
+                    if not _is_surrogate(explainer):
+                        continue
+                    try:
+                        fw = RecordWriter(fallback_path(out, name), fallback_name, "attribution", env.feature_names,
+                                          env.action_names, fallback_for=name)
+                    except OSError as exc:
+                        raise _storage_error(out, exc, f"creating records/{name}_fallback.csv", None) from exc
+                    files.append(fw)
+                    fb_writers[name] = fw
+                    fb_entry["surrogates"].append(name)
+            save_meta("after fitting the fallback")
+        surrogate_names = {name for name, explainer in fitted.items() if _is_surrogate(explainer)}
+        a_low, a_high = np.asarray(env.action_low, dtype=np.float64), np.asarray(env.action_high, dtype=np.float64)
+
         # ------------------------------------------------------------ running
         per_episode = max_steps or getattr(getattr(env, "spec", None), "max_episode_steps", None)
         bar = _progress(episodes * per_episode if per_episode else None, progress, f"explaining {env_name}")
 
-        def record(name: str, *args: Any, expl: Any, err: str) -> None:
-            w = writers[name]
+        def record(name: str, *args: Any, expl: Any, err: str, w: RecordWriter | None = None, **trust: Any) -> None:
+            w = writers[name] if w is None else w
             try:
                 try:
-                    w.write(*args, expl, err)
+                    w.write(*args, expl, err, **trust)
                 except (ValueError, TypeError) as exc:  # the writer refused the row before writing it
-                    w.write(*args, None, f"record could not be written: {_error_text(exc)}")
+                    w.write(*args, None, f"record could not be written: {_error_text(exc)}",
+                            trust_reason=trust.get("trust_reason", ""))
             except OSError as exc:
                 raise _storage_error(out, exc, f"at episode {ep}, step {step}", steps_done) from exc
+
+        def explain_timed(name: str, explainer: Explainer, kind: str, x: np.ndarray) -> tuple[Any, str, int, int,
+                                                                                              float]:
+            """One explanation of ``x`` on its own read-only copy: ``(expl, err, wall0, wall1, latency_s)``."""
+            xi = x.copy()  # each explainer its own read-only copy: none can change the trajectory
+            xi.setflags(write=False)  # or the next explainer's input
+            wall0 = time.time_ns()
+            t0 = time.perf_counter_ns()
+            try:
+                expl = explainer.explain(xi)
+                err = ""
+            except Exception as exc:  # noqa: BLE001
+                expl, err = None, _error_text(exc)
+            t1 = time.perf_counter_ns()
+            wall1 = time.time_ns()
+            if not err:
+                try:
+                    problem = explanation_problem(expl, kind, features, outputs)
+                except Exception as exc:  # noqa: BLE001 - what breaks the check is no explanation
+                    problem = f"explanation could not be checked: {_error_text(exc)}"
+                if problem:
+                    expl, err = None, f"{name}: {problem}"
+            return expl, err, wall0, wall1, (t1 - t0) * 1e-9
+
+        untrusted_steps = 0
 
         try:
             for ep in range(episodes):
@@ -490,27 +647,35 @@ def _run(env: XaiEnv, black_box: BlackBox, explainers: Mapping[str, Explainer], 
                     x.setflags(write=False)
                     action.setflags(write=False)
                     sim_time = step * env.control_period_s
+                    fallback_result = None  # asked once per step, shared by the surrogates untrusted on it
+                    step_untrusted = False
                     for name, explainer in fitted.items():
-                        xi = x.copy()  # each explainer its own read-only copy: none can change the trajectory
-                        xi.setflags(write=False)  # or the next explainer's input
-                        wall0 = time.time_ns()
-                        t0 = time.perf_counter_ns()
-                        try:
-                            expl = explainer.explain(xi)
-                            err = ""
-                        except Exception as exc:  # noqa: BLE001
-                            expl, err = None, _error_text(exc)
-                        t1 = time.perf_counter_ns()
-                        wall1 = time.time_ns()
+                        expl, err, wall0, wall1, latency = explain_timed(name, explainer, kinds[name], x)
+                        if name not in surrogate_names:
+                            record(name, ep, step, sim_time, wall0, wall1, latency, x, action, expl=expl, err=err)
+                            continue
+                        # the gap to the agent: computed after the timed window, so it adds nothing to the latency
+                        verdict = None
                         if not err:
                             try:
-                                problem = explanation_problem(expl, kinds[name], features, outputs)
-                            except Exception as exc:  # noqa: BLE001 - what breaks the check is no explanation
-                                problem = f"explanation could not be checked: {_error_text(exc)}"
-                            if problem:
-                                expl, err = None, f"{name}: {problem}"
-                        record(name, ep, step, sim_time, wall0, wall1, (t1 - t0) * 1e-9, x, action, expl=expl,
-                               err=err)
+                                verdict = assess(expl, action, a_low, a_high, outputs, trust_threshold)
+                            except Exception as exc:  # noqa: BLE001 - what cannot be checked is not trusted
+                                expl, err = None, f"{name}: its gap to the agent could not be computed: " \
+                                                  f"{_error_text(exc)}"
+                        record(name, ep, step, sim_time, wall0, wall1, latency, x, action, expl=expl, err=err,
+                               assessment=verdict)
+                        if verdict is None or verdict.trusted:
+                            continue
+                        step_untrusted = True
+                        if name in fb_writers:
+                            if fallback_result is None:
+                                fallback_result = explain_timed(fallback_name, fallback, "attribution", x)
+                            f_expl, f_err, f_wall0, f_wall1, f_lat = fallback_result
+                            record(name, ep, step, sim_time, f_wall0, f_wall1, f_lat, x, action, expl=f_expl,
+                                   err=f_err, w=fb_writers[name], trust_reason=verdict.reason)
+                    if step_untrusted:
+                        untrusted_steps += 1
+                        bar.set_postfix_str(f"untrusted steps {untrusted_steps}", refresh=False)
                     try:
                         obs, reward, terminated, truncated, _ = env.step(
                             env.unscale_action(action).astype(np.float32))
@@ -560,8 +725,15 @@ def compare(
     progress: bool = True,
     log=None,
     overwrite: bool = False,
+    trust_threshold: float = DEFAULT_TRUST_THRESHOLD,
+    fallback: str | None = None,
 ) -> tuple[dict[str, Any], Path]:
     """Compare installed explainers on an installed environment and its shipped agent.
+
+    ``trust_threshold`` and ``fallback`` (an installed attribution method's
+    name; built like the others, with ``params[fallback]`` when given, and
+    reused when it is also in the comparison) are those of
+    :func:`run_explained`.
 
     ``explainers`` are plugin names (default: every installed explainer);
     ``params[name]`` are constructor keyword arguments, applied over the
@@ -580,18 +752,25 @@ def compare(
     if fit_episodes is not None:
         check_count(fit_episodes, "fit_episodes", 0, MAX_FIT_EPISODES)
     check_count(seed, "seed", 0, MAX_SEED)
+    trust_threshold = check_trust_threshold(trust_threshold)
+    if fallback is not None and not isinstance(fallback, str):
+        raise TypeError(f"fallback must be an explainer name or None, got {type(fallback).__name__}")
 
     spec: EnvSpec = get_environment(env)
     names = list(explainers) if explainers is not None else sorted(installed())
     classes = {n: get_explainer(n) for n in names}  # unknown names fail before any work
+    if fallback is not None and fallback not in classes:
+        classes_all = {**classes, fallback: get_explainer(fallback)}
+    else:
+        classes_all = classes
     if spec.load_agent is None:
         raise ValueError(f"environment {spec.name!r} ships no agent")
     params = dict(params or {})
-    unknown = set(params) - set(names)
+    unknown = set(params) - set(classes_all)
     if unknown:
         raise ValueError(f"parameters given for explainers not in the comparison: {', '.join(sorted(unknown))}")
     instances: dict[str, Explainer] = {}
-    for n, cls in classes.items():
+    for n, cls in classes_all.items():
         kwargs = {**spec.explainer_defaults.get(n, {}), **params.get(n, {})}
         if "random_state" in cls._param_names():
             kwargs.setdefault("random_state", seed)  # a comparison is reproducible from its one seed
@@ -599,6 +778,9 @@ def compare(
             instances[n] = cls(**kwargs)
         except TypeError as exc:
             raise ValueError(f"bad parameters for explainer {n!r}: {exc}") from None
+    fallback_arg: str | Explainer | None = fallback
+    if fallback is not None and fallback not in classes:
+        fallback_arg = instances.pop(fallback)
     environment = spec.make_env()
     black_box = spec.load_agent()
     run_dir = Path(out_dir) if out_dir is not None else default_out_dir(spec.name)
@@ -606,5 +788,5 @@ def compare(
                             seed=seed, fit_episodes=spec.fit_episodes if fit_episodes is None else fit_episodes,
                             env_name=spec.name,
                             agent_name=spec.agent_description or black_box.name, progress=progress, log=log,
-                            overwrite=overwrite)
+                            overwrite=overwrite, trust_threshold=trust_threshold, fallback=fallback_arg)
     return summary, run_dir

@@ -17,6 +17,12 @@ Read them next to how much the agent's action itself moves
 (:func:`action_change`): an explanation that faithfully follows a chattering
 policy is not smooth, and that is not the explainer's fault.
 
+Trust (:mod:`xaiframe.trust`): a surrogate method's entry gets ``episode_fidelity``,
+its gap to the agent on the explained steps, computed from the records' ``gap.*``,
+``gap_pct.*`` and ``trusted`` columns (:func:`episode_fidelity`), and with a
+fallback configured ``fallback``, how often and how fast the fallback ran
+(:func:`fallback_stats`).
+
 Failures: each method's entry has ``errors`` (records with ``ok = 0``),
 ``first_error`` (the message of the earliest failed step, ``None`` when none
 failed) and ``failed`` (no successful step while there were steps). Records
@@ -30,7 +36,8 @@ from typing import Any, Sequence
 import numpy as np
 import pandas as pd
 
-__all__ = ["latency_stats", "smoothness", "action_change", "summarize_method", "records_in_trajectory"]
+__all__ = ["latency_stats", "smoothness", "action_change", "summarize_method", "records_in_trajectory",
+           "episode_fidelity", "fallback_stats"]
 
 
 def _step_keys(df: pd.DataFrame) -> pd.MultiIndex:
@@ -150,3 +157,76 @@ def summarize_method(df: pd.DataFrame, kind: str, feature_names: Sequence[str], 
         ls = pd.to_numeric(good["leaves_searched"], errors="coerce")
         entry["leaves_searched"] = float(ls.mean()) if ls.notna().any() else float("nan")
     return entry
+
+
+def _ok_rows(df: pd.DataFrame) -> pd.DataFrame:
+    ok = pd.to_numeric(df["ok"], errors="coerce").fillna(0).to_numpy() == 1
+    return df[ok].sort_values(["episode", "step"], kind="stable")
+
+
+def _gap_stats(gap: np.ndarray | None, pct: np.ndarray, outputs: Sequence[str], thr_pct: float,
+               untrusted: np.ndarray | None) -> dict[str, Any]:
+    """Per output MAE/max (physical and % of range) over the finite rows; worst output by MAE %."""
+    per: dict[str, Any] = {}
+    for j, o in enumerate(outputs):
+        p = pct[:, j]
+        fin = np.isfinite(p)
+        entry: dict[str, Any] = {}
+        if gap is not None:
+            a = np.abs(gap[:, j])
+            entry["mae"] = float(a[fin].mean()) if fin.any() else float("nan")
+            entry["max"] = float(a[fin].max()) if fin.any() else float("nan")
+        entry["mae_pct"] = float(p[fin].mean()) if fin.any() else float("nan")
+        entry["max_pct"] = float(p[fin].max()) if fin.any() else float("nan")
+        if untrusted is not None:  # over the threshold on this output (no finite gap counts as over)
+            entry["untrusted_share"] = float(np.mean(~(p <= thr_pct))) if len(p) else float("nan")
+        per[o] = entry
+    maes = [per[o]["mae_pct"] for o in outputs]
+    finite = [i for i, v in enumerate(maes) if np.isfinite(v)]
+    worst = max(finite, key=lambda i: maes[i]) if finite else None
+    out: dict[str, Any] = {"n": int(len(pct)), "outputs": per,
+                           "worst_output": None if worst is None else outputs[worst],
+                           "worst_mae_pct": float("nan") if worst is None else float(maes[worst])}
+    if untrusted is not None:
+        out["untrusted_share"] = float(untrusted.mean()) if len(untrusted) else float("nan")
+    return out
+
+
+def episode_fidelity(df: pd.DataFrame, kind: str, output_names: Sequence[str], action_low: Any, action_high: Any,
+                     threshold: float) -> dict[str, Any] | None:
+    """A surrogate's fidelity on the explained steps, from its records (``ok`` rows; see :mod:`xaiframe.trust`).
+
+    ``{"threshold_pct", "n", "outputs": {o: {"mae", "mae_pct", "max", "max_pct", "untrusted_share"}},
+    "worst_output", "worst_mae_pct", "untrusted_share"}``: ``mae``/``max`` of ``|gap|`` in the
+    action's unit, ``*_pct`` in % of its range, ``untrusted_share`` per output the share of steps
+    over the threshold on that output and overall the share of steps with ``trusted = 0``; the
+    worst output is the one with the largest ``mae_pct``. A counterfactual surrogate adds
+    ``"counterfactual"``: the same MAE/max % of ``cf_gap_pct`` over the steps with a counterfactual
+    (not part of ``trusted``). ``None`` when the records hold no gap and none can be derived.
+    """
+    from .trust import record_gaps
+
+    outs = list(output_names)
+    good = _ok_rows(df)
+    g = record_gaps(good, kind, outs, action_low, action_high, threshold)
+    if g is None:
+        return None
+    thr_pct = 100.0 * float(threshold)
+    entry: dict[str, Any] = {"threshold_pct": thr_pct}
+    entry.update(_gap_stats(g["gap"], g["gap_pct"], outs, thr_pct, ~g["trusted"]))
+    if g["cf_gap_pct"] is not None:
+        cf = g["cf_gap_pct"]
+        has = np.isfinite(cf).all(axis=1)
+        entry["counterfactual"] = _gap_stats(None, cf[has], outs, thr_pct, None)
+    return entry
+
+
+def fallback_stats(df: pd.DataFrame | None, method: str, n_steps: int, control_period_s: float) -> dict[str, Any]:
+    """How often the fallback ran for one surrogate: ``{"method", "runs", "share", "errors", "latency_s",
+    "deadline_miss_rate"}`` from its fallback records (``runs`` counts every row, ``share`` = runs / steps)."""
+    rows = df if df is not None else pd.DataFrame({"ok": [], "latency_s": []})
+    ok = pd.to_numeric(rows["ok"], errors="coerce").fillna(0).to_numpy() == 1 if len(rows) else np.zeros(0, bool)
+    lat = rows["latency_s"].to_numpy(dtype=np.float64)[ok] if len(rows) else np.zeros(0)
+    return {"method": method, "runs": int(len(rows)), "share": float(len(rows) / n_steps) if n_steps else float("nan"),
+            "errors": int((~ok).sum()), "latency_s": latency_stats(lat),
+            "deadline_miss_rate": float(np.mean(lat > control_period_s)) if lat.size else float("nan")}

@@ -311,8 +311,14 @@ class CounterfactualExplainer(Explainer):
         scale_out = self.action_high_ - self.action_low_
         tau = float(self.validity_threshold)
         z = self._to_tree(x[None, :])[0]
+        leaf0 = self.index_.leaf_of(z)
+        # the tree's own action at the factual state (clipped to the action range, as the lmt explainer clips): the
+        # runner compares it with the black box's action to say whether the tree's picture here can be trusted
+        surrogate_y = np.clip(self.index_.predict_in(z[None, :], np.array([leaf0]))[0], self.action_low_,
+                              self.action_high_)
         extras: dict[str, Any] = {"mode": "contrast" if contrast else "counterfactual",
-                                  "factual_leaf": self.index_.leaf_of(z), "leaves_searched": 0}
+                                  "factual_leaf": leaf0, "surrogate_action": surrogate_y.tolist(),
+                                  "leaves_searched": 0}
         if contrast:
             extras["target"] = t.tolist()
             gap0 = float(np.linalg.norm((y - t) / scale_out))

@@ -19,7 +19,8 @@ _WHERE = {
     "attribution_bars": "bars", "developer_view": "developer", "operator_view": "operator",
     "counterfactual_view": "counterfactual", "counterfactual_sentence": "counterfactual",
     "tree_path_view": "tree", "latency_figure": "comparison", "smoothness_figure": "comparison",
-    "fidelity_figure": "comparison", "animate_episode": "animate", "write_report": "report",
+    "fidelity_figure": "comparison", "gap_figure": "comparison", "animate_episode": "animate",
+    "write_report": "report",
     "report_html": "report", "figure_png": "style", "figure_rgba": "style",
 }
 

@@ -4,8 +4,10 @@ Frames are rendered on the Agg canvas and written as a GIF by pillow, with a
 tqdm progress bar on stderr. Frames are kept as palette images (one byte per
 pixel, all on the first frame's palette, so the GIF stores only what changed)
 until the file is written. The developer view is drawn
-once and only its cursor lines are redrawn per frame (blitting), so long
-episodes animate quickly.
+once and only its cursor lines (and the untrusted label of a surrogate, when
+the cursor is on a step it is not trusted on) are redrawn per frame
+(blitting), so long episodes animate quickly. Operator frames carry the
+operator view's untrusted label (:mod:`xaiframe.viz.operator`).
 """
 from __future__ import annotations
 
@@ -15,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from .data import RunView, load_run
-from .developer import developer_view
+from .developer import developer_view, set_cursor_label
 from .operator import draw_operator_frame
 from .style import new_figure
 
@@ -70,8 +72,11 @@ def animate_episode(run: str | Path | RunView, method: str, out: str | Path, *, 
         axes = None
     else:
         fig = developer_view(rv, rv.methods("attribution"), episode=episode, cursor_step=int(frames[0]), dpi=dpi)
-        for line in fig.xai_cursors:
-            line.set_animated(True)  # left out of the background, drawn per frame
+        animated = list(fig.xai_cursors)
+        if getattr(fig, "xai_trust_label", None) is not None:  # the untrusted label follows the cursor
+            animated.append(fig.xai_trust_label)
+        for artist in animated:
+            artist.set_animated(True)  # left out of the background, drawn per frame
         fig.canvas.draw()
         background = fig.canvas.copy_from_bbox(fig.bbox)
     images = []
@@ -86,6 +91,8 @@ def animate_episode(run: str | Path | RunView, method: str, out: str | Path, *, 
             for line in fig.xai_cursors:
                 line.set_xdata([step * rv.control_period_s] * 2)
                 line.axes.draw_artist(line)
+            if getattr(fig, "xai_trust_label", None) is not None and set_cursor_label(fig, int(step)):
+                fig.draw_artist(fig.xai_trust_label)
         rgba = np.asarray(fig.canvas.buffer_rgba())
         frame = Image.fromarray(rgba[..., :3].copy())
         # one palette for all frames (taken from the first): pillow then stores only what changed between frames

@@ -8,6 +8,12 @@
 * Fidelity: per action, the surrogate's mean absolute error in % of the
   action's range, on this run's states (``|action - pred|``) and, when the
   method reported it at fit time, on its held-out data.
+* Gap over time (:func:`gap_figure`, one per surrogate method): the
+  surrogate's gap to the agent's action at every explained step, per action
+  in % of its range, with the run's trust threshold as a line and the
+  untrusted steps hatched and counted in the title, so an episode on which
+  the surrogate tells the story of an action the agent did not take shows
+  where and how far.
 """
 from __future__ import annotations
 
@@ -16,10 +22,10 @@ from pathlib import Path
 import numpy as np
 from matplotlib.figure import Figure
 
-from .data import RunView, load_run, normalise_attributions
-from .style import NEGATIVE, OVERLAY, POSITIVE, new_figure
+from .data import RunView, load_run, normalise_attributions, step_runs
+from .style import NEGATIVE, OVERLAY, POSITIVE, feature_colors, new_figure
 
-__all__ = ["latency_figure", "smoothness_figure", "fidelity_figure", "step_changes", "run_fidelity"]
+__all__ = ["latency_figure", "smoothness_figure", "fidelity_figure", "step_changes", "run_fidelity", "gap_figure"]
 
 
 def _horizontal() -> dict[str, object]:
@@ -160,4 +166,60 @@ def fidelity_figure(run: str | Path | RunView, *, dpi: float = 100.0) -> Figure:
     for side in ("top", "right"):
         ax.spines[side].set_visible(False)
     fig.tight_layout()
+    return fig
+
+
+def gap_figure(run: str | Path | RunView, method: str, *, episode: int = 0, dpi: float = 100.0) -> Figure:
+    """A surrogate's gap to the agent's action over ``episode``, per action in % of its range, threshold marked.
+
+    Untrusted steps are hatched; the title counts them and names the worst
+    gap, and an ``UNTRUSTED`` label says so in words when there are any.
+    """
+    rv = load_run(run)
+    if not rv.is_surrogate(method):
+        raise ValueError(f"{method} is not a surrogate method: its predictions are the black box's, there is no gap "
+                         f"to show")
+    t = rv.trust(method, episode)
+    if t is None:
+        raise ValueError(f"{method}'s records hold no gap to the agent (a run written before the trust columns, "
+                         f"of a counterfactual surrogate)")
+    if not len(t.steps):
+        raise ValueError(f"{method} has no successful explanations in episode {episode}")
+    dt = rv.control_period_s
+    time = t.steps * dt
+    outs = rv.action_names
+    colours = feature_colors(len(outs))
+    styles = ["-", "--", "-.", ":"]
+    fig = new_figure(9.0, 3.8, dpi)
+    ax = fig.add_subplot()
+    for a, b in step_runs(t.steps, ~t.trusted):
+        ax.axvspan((a - 0.5) * dt, (b + 0.5) * dt, facecolor="#FFF3C4", edgecolor="#D55E00", hatch="///", lw=0,
+                   zorder=0)
+    for j, o in enumerate(outs):
+        ax.plot(time, t.gap_pct[:, j], color=colours[j], ls=styles[j % len(styles)], lw=1.4, label=o)
+    ax.axhline(t.threshold_pct, color="#000000", ls="--", lw=1.5)
+    ax.text(time[0], t.threshold_pct, f" threshold {t.threshold_pct:g} %", va="bottom", ha="left", fontsize=9)
+    finite = t.gap_pct[np.isfinite(t.gap_pct)]
+    top = max(2.0 * t.threshold_pct, float(finite.max()) * 1.1 if finite.size else 0.0)
+    ax.set_ylim(0.0, top)
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("|surrogate - agent|\n[% of the action's range]")
+    ax.grid(alpha=0.25)
+    ax.legend(fontsize=8, frameon=False, loc="upper left", bbox_to_anchor=(1.0, 1.0), title="action",
+              title_fontsize=8)
+    bad = int((~t.trusted).sum())
+    what = "factual state" if rv.kind(method) == "counterfactual" else "explained state"
+    title = f"{method}: gap to the agent's action at each {what}, episode {episode}"
+    if bad:
+        worst = np.unravel_index(int(np.nanargmax(np.where(np.isfinite(t.gap_pct), t.gap_pct, -1.0))),
+                                 t.gap_pct.shape)
+        title += (f"\nUNTRUSTED on {bad} of {len(t.trusted)} steps ({bad / len(t.trusted):.0%}, hatched); worst "
+                  f"{outs[worst[1]]} off by {t.gap_pct[worst]:.0f} % at t = {time[worst[0]]:.4g} s")
+    else:
+        title += f"\ntrusted on every step (within {t.threshold_pct:g} % of range)"
+    ax.set_title(title, fontsize=10, loc="left")
+    for side in ("top", "right"):
+        ax.spines[side].set_visible(False)
+    fig.tight_layout()
+    fig.xai_untrusted_steps = t.steps[~t.trusted]
     return fig

@@ -27,9 +27,52 @@ import numpy as np
 import pandas as pd
 
 from ..artifacts import ArtifactError, parse_json_text, read_json_artifact
-from ..records import RunFolderError, RunFolderWarning, read_run
+from ..records import RunFolderError, RunFolderWarning, read_fallbacks, read_run
 
-__all__ = ["RunView", "load_run", "RunFolderError", "normalise_attributions", "compress_attributions"]
+__all__ = ["RunView", "load_run", "RunFolderError", "normalise_attributions", "compress_attributions",
+           "StepTrust", "step_runs"]
+
+
+def step_runs(steps: np.ndarray, mask: np.ndarray) -> list[tuple[int, int]]:
+    """``[(first, last), ...]``: the runs of consecutive steps (by position) where ``mask`` holds."""
+    steps, mask = np.asarray(steps), np.asarray(mask, dtype=bool)
+    out: list[tuple[int, int]] = []
+    start = None
+    for i, m in enumerate(mask):
+        if m and start is None:
+            start = i
+        if start is not None and (not m or i == len(mask) - 1):
+            end = i if m else i - 1
+            out.append((int(steps[start]), int(steps[end])))
+            start = None
+    return out
+
+
+@dataclass
+class StepTrust:
+    """A surrogate's gaps over an episode (:meth:`RunView.trust`): ok steps, ``gap_pct (n, n_out)``, verdicts."""
+
+    method: str
+    steps: np.ndarray
+    gap_pct: np.ndarray
+    trusted: np.ndarray
+    reasons: list[str]
+    threshold_pct: float
+    output_names: list[str]
+
+    def at(self, step: int) -> tuple[bool, str] | None:
+        """``(trusted, label)`` of ``step`` (label empty when trusted), ``None`` when it has no record."""
+        from ..trust import untrusted_label
+
+        hit = np.flatnonzero(self.steps == step)
+        if not hit.size:
+            return None
+        i = int(hit[0])
+        if self.trusted[i]:
+            return True, ""
+        g = np.where(np.isfinite(self.gap_pct[i]), self.gap_pct[i], np.inf)
+        j = int(np.argmax(g))
+        return False, untrusted_label(self.method, self.output_names[j], float(self.gap_pct[i, j]))
 
 
 def normalise_attributions(attr: np.ndarray) -> np.ndarray:
@@ -85,6 +128,44 @@ class RunView:
     summary: dict[str, Any]
     feature_groups: dict[str, list[str]] = field(default_factory=dict)
     draw_scene: Callable[..., None] | None = None
+    #: ``{surrogate: fallback records}`` (``records/<surrogate>_fallback.csv``)
+    fallbacks: dict[str, pd.DataFrame] = field(default_factory=dict)
+
+    @property
+    def trust_threshold(self) -> float:
+        """The run's trust threshold (a fraction of the action range; the default for runs before it existed)."""
+        from ..trust import DEFAULT_TRUST_THRESHOLD
+
+        return float(self.meta.get("trust_threshold", DEFAULT_TRUST_THRESHOLD))
+
+    def trust(self, method: str, episode: int = 0) -> StepTrust | None:
+        """A surrogate's gaps and verdicts over ``episode`` (``None`` for other methods, or when not derivable)."""
+        from ..trust import record_gaps
+
+        if not self.is_surrogate(method):
+            return None
+        df = self.method_rows(method, episode)
+        g = record_gaps(df, self.kind(method), self.action_names, self.action_low, self.action_high,
+                        self.trust_threshold)
+        if g is None:
+            return None
+        reasons = (df["trust_reason"].astype(str).tolist() if "trust_reason" in df.columns
+                   else [""] * len(df))
+        return StepTrust(method, df["step"].to_numpy(dtype=np.int64), g["gap_pct"], g["trusted"], reasons,
+                         100.0 * self.trust_threshold, self.action_names)
+
+    def fallback_row(self, method: str, episode: int, step: int) -> pd.Series | None:
+        """The fallback's successful record of ``step`` for surrogate ``method``, if the fallback ran there."""
+        df = self.fallbacks.get(method)
+        if df is None or df.empty:
+            return None
+        hit = df[(df["episode"] == episode) & (df["step"] == step) & (df["ok"].astype(int) == 1)]
+        return None if hit.empty else hit.iloc[0]
+
+    @property
+    def fallback_method(self) -> str | None:
+        fb = self.meta.get("fallback")
+        return str(fb["method"]) if isinstance(fb, dict) and "method" in fb else None
 
     # ------------------------------------------------------------------ names
     @property
@@ -319,4 +400,5 @@ def load_run(run_dir: str | Path | RunView, *, feature_groups: dict[str, list[st
     groups, scene = _spec_hooks(str(meta.get("env", "")))
     return RunView(path=path, meta=meta, trajectory=trajectory, records=records, summary=summary,
                    feature_groups=dict(feature_groups) if feature_groups is not None else groups,
-                   draw_scene=draw_scene if draw_scene is not None else scene)
+                   draw_scene=draw_scene if draw_scene is not None else scene,
+                   fallbacks=read_fallbacks(path, meta))

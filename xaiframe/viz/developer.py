@@ -8,6 +8,12 @@ every surrogate's prediction beside it with the gap between them shaded. The
 bottom row shows the states over time, each scaled to its valid range so
 features of very different units share one panel. A feature has the same
 colour in every panel.
+
+Trust: the steps on which a surrogate is untrusted (:mod:`xaiframe.trust`)
+are hatched in its attribution panels and in the action panels, its column
+title says on what share of the steps, and with ``cursor_step`` on an
+untrusted step a framed label across the top says so in words
+("UNTRUSTED: lmt off by 48 % of range on a2"; the animation updates it).
 """
 from __future__ import annotations
 
@@ -17,10 +23,10 @@ from typing import Sequence
 import numpy as np
 from matplotlib.figure import Figure
 
-from .data import RunView, load_run, normalise_attributions
+from .data import RunView, load_run, normalise_attributions, step_runs
 from .style import AGENT, feature_colors, feature_styles, label_with_unit, new_figure
 
-__all__ = ["developer_view"]
+__all__ = ["developer_view", "set_cursor_label"]
 
 _SURROGATE_COLOURS = ("#0072B2", "#D55E00", "#009E73", "#CC79A7")
 
@@ -55,6 +61,17 @@ def developer_view(run: str | Path | RunView, methods: Sequence[str] | None = No
     first_attr = None
     attr_axes = []
     data = {m: rv.attributions(m, episode) for m in methods}
+    trust = {m: rv.trust(m, episode) for m in methods if rv.is_surrogate(m)}
+    trust = {m: t for m, t in trust.items() if t is not None}
+
+    def hatch_untrusted(ax, m: str) -> None:
+        t = trust.get(m)
+        if t is None:
+            return
+        for a, b in step_runs(t.steps, ~t.trusted):
+            ax.axvspan((a - 0.5) * dt, (b + 0.5) * dt, facecolor="none", edgecolor="#D55E00", hatch="///", lw=0,
+                       alpha=0.6, zorder=0)
+
     for j, m in enumerate(methods):
         st, attr = data[m]
         shown = normalise_attributions(attr) if normalise else attr
@@ -65,8 +82,12 @@ def developer_view(run: str | Path | RunView, methods: Sequence[str] | None = No
             for k, f in enumerate(feats):
                 ax.plot(st * dt, shown[:, i, k], color=colours[k], ls=styles[k], lw=1.2, label=f)
             ax.axhline(0.0, color="#888888", lw=0.6)
+            hatch_untrusted(ax, m)
             if i == 0:
-                ax.set_title(m, fontsize=11, fontweight="bold")
+                t = trust.get(m)
+                bad = int((~t.trusted).sum()) if t is not None else 0
+                ax.set_title(m + (f" · UNTRUSTED on {bad / len(t.trusted):.0%} of steps (hatched)" if bad else ""),
+                             fontsize=11 if not bad else 9, fontweight="bold")
             if j == 0:
                 unit = rv.action_units[i]
                 ax.set_ylabel(f"{label_with_unit(o, unit)}\n" + ("share" if normalise else "attribution"),
@@ -87,6 +108,7 @@ def developer_view(run: str | Path | RunView, methods: Sequence[str] | None = No
             agent_at = np.interp(ps, steps, actions[:, i])
             ax.plot(ps * dt, pred[:, i], color=c, lw=1.2, ls="--", label=f"{m} (surrogate)")
             ax.fill_between(ps * dt, agent_at, pred[:, i], color=c, alpha=0.25, lw=0)
+            hatch_untrusted(ax, m)
         ax.yaxis.tick_right()
         ax.tick_params(labelbottom=False, labelsize=8)
         ax.grid(alpha=0.25)
@@ -120,7 +142,29 @@ def developer_view(run: str | Path | RunView, methods: Sequence[str] | None = No
     if cursor_step is not None:
         fig.xai_cursors = [ax.axvline(cursor_step * dt, color="#CC79A7", lw=1.5)
                            for ax in attr_axes + act_axes + [sax]]
+        if trust:
+            fig.xai_trust = trust
+            fig.xai_trust_label = fig.text(1 - 0.25 / width, 1 - 0.04 / height, "", ha="right", va="top", fontsize=12,
+                                           fontweight="bold", color="#000000", zorder=10,
+                                           bbox=dict(boxstyle="round,pad=0.3", fc="#FFF3C4", ec="#D55E00", lw=2.5))
+            set_cursor_label(fig, cursor_step)
     what = "attributions normalised per step (share of |attribution|)" if normalise else "attributions as recorded"
     fig.suptitle(f"developer view · {rv.env} · episode {episode} · {what}", fontsize=10, x=0.01, y=1 - 0.06 / height,
                  ha="left", va="top", color="#444444")
     return fig
+
+
+def set_cursor_label(fig: Figure, step: int) -> str:
+    """Set the developer view's untrusted label for the cursor at ``step``; returns its text (``""``: trusted)."""
+    label = getattr(fig, "xai_trust_label", None)
+    if label is None:
+        return ""
+    texts = []
+    for t in fig.xai_trust.values():
+        verdict = t.at(int(step))
+        if verdict is not None and not verdict[0]:
+            texts.append(verdict[1])
+    text = "   ·   ".join(texts)
+    label.set_text(text)
+    label.set_visible(bool(text))
+    return text

@@ -7,6 +7,15 @@ actions) summed over the environment's feature groups (docking: Distance,
 Heading, Obstacle, Velocity, SPEC §3), shown as shares of the whole decision
 so the bars read the same for every method. Little text, readable at a glance.
 Environments without a scene get a panel of their state within its valid range.
+
+Trust: on a step where a surrogate method (the LMT) is untrusted (its
+prediction is off the agent's action by more than the run's threshold, see
+:mod:`xaiframe.trust`) the view says so in words across the top, in a framed
+label an operator cannot miss ("UNTRUSTED: lmt off by 48 % of range on a2"),
+and does not present the surrogate's story as the agent's: when the run's
+fallback explained that step, its attributions are drawn instead (the title
+says whose they are); otherwise the surrogate's bars are drawn hatched and
+grey, under the label.
 """
 from __future__ import annotations
 
@@ -50,10 +59,34 @@ def _scene(ax: Any, rv: RunView, states: np.ndarray, actions: np.ndarray, idx: i
         draw_state_panel(ax, rv, states[idx], None if overlay is None else overlay[0])
 
 
-def _compressed_row(rv: RunView, method: str, episode: int, step: int) -> np.ndarray:
-    row = rv.row(method, episode, step)
+def _compressed_row(rv: RunView, method: str, episode: int, step: int, row: Any = None) -> np.ndarray:
+    row = rv.row(method, episode, step) if row is None else row
     attr = np.array([[row[f"attr.{o}.{f}"] for f in rv.feature_names] for o in rv.action_names], dtype=np.float64)
     return compress_attributions(attr, rv.feature_names, rv.groups())
+
+
+#: the untrusted label's frame and text (Okabe-Ito vermillion on pale yellow; the words carry the meaning)
+UNTRUSTED_EDGE = "#D55E00"
+UNTRUSTED_FACE = "#FFF3C4"
+
+
+def step_trust_label(rv: RunView, method: str, episode: int, step: int) -> str:
+    """``"UNTRUSTED: ..."`` when ``method`` is a surrogate untrusted on ``step``, else ``""``."""
+    st = rv.trust(method, episode) if rv.is_surrogate(method) else None
+    verdict = st.at(step) if st is not None else None
+    return verdict[1] if verdict is not None and not verdict[0] else ""
+
+
+def _trust_text(fig: Figure) -> Any:
+    """The figure's one untrusted label (created hidden on first use, reused by every animation frame)."""
+    label = getattr(fig, "xai_trust_label", None)
+    if label is None:
+        label = fig.text(0.5, 0.915, "", ha="center", va="top", fontsize=14, fontweight="bold", color="#000000",
+                         bbox=dict(boxstyle="round,pad=0.35", fc=UNTRUSTED_FACE, ec=UNTRUSTED_EDGE, lw=3),
+                         zorder=10)
+        label.set_visible(False)
+        fig.xai_trust_label = label
+    return label
 
 
 def draw_operator_frame(fig: Figure, rv: RunView, method: str, episode: int, step: int,
@@ -61,10 +94,12 @@ def draw_operator_frame(fig: Figure, rv: RunView, method: str, episode: int, ste
     """Draw (or redraw, for animations) the operator view of ``step`` into ``fig``; returns the two axes."""
     steps, states, actions = rv.episode(episode)
     idx = int(np.searchsorted(steps, step))
-    shares = _compressed_row(rv, method, episode, step)
+    label = step_trust_label(rv, method, episode, step)
+    fb_row = rv.fallback_row(method, episode, step) if label else None
+    shares = _compressed_row(rv, method, episode, step, fb_row)
     if axes is None:
-        gs = fig.add_gridspec(1, 2, width_ratios=(1.0, 1.0), wspace=0.42, left=0.02, right=0.96, top=0.88,
-                              bottom=0.11)
+        gs = fig.add_gridspec(1, 2, width_ratios=(1.0, 1.0), wspace=0.42, left=0.02, right=0.96, top=0.80,
+                              bottom=0.11)  # room above for the untrusted label
         axes = (fig.add_subplot(gs[0, 0]), fig.add_subplot(gs[0, 1]))
     sax, bax = axes
     sax.clear()
@@ -72,7 +107,9 @@ def draw_operator_frame(fig: Figure, rv: RunView, method: str, episode: int, ste
     _scene(sax, rv, states, actions, idx)
     names = list(rv.groups())
     y = np.arange(len(names))[::-1]
-    bax.barh(y, 100.0 * shares, color=POSITIVE, height=0.62)
+    doubtful = bool(label) and fb_row is None  # the surrogate's own story on a step it is not trusted on
+    bax.barh(y, 100.0 * shares, color="#BBBBBB" if doubtful else POSITIVE, height=0.62,
+             hatch="//" if doubtful else None, edgecolor="#555555" if doubtful else None)
     bax.set_xlim(0, 100)
     bax.set_yticks(y, names, fontsize=15)
     bax.tick_params(axis="x", labelsize=10)
@@ -84,12 +121,21 @@ def draw_operator_frame(fig: Figure, rv: RunView, method: str, episode: int, ste
                  color="white" if inside else "#222222")
     for side in ("top", "right"):
         bax.spines[side].set_visible(False)
-    bax.set_title("what the decision rests on", fontsize=12)
+    if fb_row is not None:
+        bax.set_title(f"what the decision rests on, per the fallback {rv.fallback_method}", fontsize=11)
+    elif doubtful:
+        bax.set_title(f"{method}'s story - not trusted at this step", fontsize=12)
+    else:
+        bax.set_title("what the decision rests on", fontsize=12)
     if not np.any(shares > 0):
         bax.text(50, np.mean(y), "no attribution at this step\n(the explanation is constant here)", ha="center",
                  va="center", fontsize=12, color="#555555")
     t = float(rv.row(method, episode, step)["sim_time_s"])
     fig.suptitle(f"t = {t:.1f} s    ·    {method}", fontsize=13, x=0.02, ha="left")
+    if label or getattr(fig, "xai_trust_label", None) is not None:
+        text = _trust_text(fig)
+        text.set_text(label + (f" · bars: {rv.fallback_method}" if fb_row is not None else ""))
+        text.set_visible(bool(label))
     return axes
 
 

@@ -4,6 +4,13 @@ The page needs no network and no other file: images are PNG (and one GIF
 animation) data URIs, the style sheet is inline and there is no script. Figures that do not apply to
 a run (fidelity without a surrogate, counterfactual views without a
 counterfactual method) are left out with a one-line note saying why.
+
+Trust: for every surrogate method the comparison section says, in a framed
+``UNTRUSTED`` note, on what share of the steps its prediction was off the
+agent's action by more than the run's threshold, lists those steps with the
+reason and the fallback's presence, and a figure per surrogate draws the gap
+over time with the threshold line (:func:`xaiframe.viz.comparison.gap_figure`);
+the operator view is also shown at the first untrusted step.
 """
 from __future__ import annotations
 
@@ -19,9 +26,9 @@ import numpy as np
 from matplotlib.figure import Figure
 
 from .bars import attribution_bars
-from .comparison import fidelity_figure, latency_figure, smoothness_figure
+from .comparison import fidelity_figure, gap_figure, latency_figure, smoothness_figure
 from .counterfactual import counterfactual_view
-from .data import RunView, load_run
+from .data import RunView, load_run, step_runs
 from .developer import developer_view
 from .operator import operator_view
 from .style import figure_png
@@ -42,6 +49,8 @@ figure{margin:1em 0 1.6em}figure img{max-width:100%;height:auto;border:1px solid
 figcaption{font-size:.88em;color:#555;max-width:900px}
 .note{color:#8a5a00;font-size:.9em}.toc{font-size:.88em;margin:.6em 0 1em;line-height:1.8}
 .toc a{color:#0a5c99;text-decoration:none;white-space:nowrap}.meta{color:#555}code{font-size:.9em}
+.untrusted{border:3px solid #D55E00;background:#FFF3C4;padding:6px 10px;margin:.6em 0}
+.untrusted b.mark{letter-spacing:.04em}.trusted{border-left:4px solid #0072B2;padding:2px 10px;margin:.6em 0}
 """
 
 
@@ -105,7 +114,7 @@ def _config_section(rv: RunView) -> str:
     return "\n".join(out)
 
 
-def _comparison_section(rv: RunView) -> str:
+def _comparison_section(rv: RunView, episode: int = 0) -> str:
     rows = []
     for name, e in rv.summary.get("methods", {}).items():
         if e.get("fit_error"):
@@ -136,7 +145,75 @@ def _comparison_section(rv: RunView) -> str:
             + "<p class='meta'>Latency per explanation; <em>over period</em>: share of explanations slower than the "
               "control period; Δφ mean: mean change of the normalised attributions per step (0 = constant, 2 = full "
               "flip); Lip. median: median ‖Δφ‖ / ‖Δstate‖. Counterfactual methods show their found, valid (confirmed by the black box) and feasible rates."
-            + action_note + "</p>")
+            + action_note + "</p>" + _trust_section(rv, episode))
+
+
+def _episode_fidelity(rv: RunView, name: str) -> dict[str, Any] | None:
+    """The summary's ``episode_fidelity`` of a surrogate, recomputed from the records when the summary predates it."""
+    from ..summary import episode_fidelity, records_in_trajectory
+
+    e = rv.summary.get("methods", {}).get(name, {})
+    if isinstance(e.get("episode_fidelity"), dict):
+        return e["episode_fidelity"]
+    df = rv.records.get(name)
+    if df is None:
+        return None
+    return episode_fidelity(records_in_trajectory(df, rv.trajectory), rv.kind(name), rv.action_names,
+                            rv.action_low, rv.action_high, rv.trust_threshold)
+
+
+def _trust_section(rv: RunView, episode: int, max_ranges: int = 12) -> str:
+    """Per surrogate: held-out vs on-episode fidelity, an UNTRUSTED note and the untrusted steps with reasons."""
+    from ..cli import trust_line
+
+    out = []
+    for name in rv.methods():
+        if not rv.is_surrogate(name):
+            continue
+        ef = _episode_fidelity(rv, name)
+        if ef is None:
+            out.append(f"<p class='note'>{html.escape(name)}: its records hold no gap to the agent (a run written "
+                       f"before the trust columns), so its trust is not shown.</p>")
+            continue
+        entry = {**rv.summary.get("methods", {}).get(name, {}), "episode_fidelity": ef}
+        entry.setdefault("kind", rv.kind(name))
+        line = html.escape(trust_line(name, entry)).replace("\n", "<br>")
+        share = ef.get("untrusted_share")
+        if not isinstance(share, (int, float)) or math.isnan(share) or share == 0:
+            out.append(f"<p class='trusted'><b>{html.escape(name)}</b>: trusted on every explained step. {line}</p>")
+            continue
+        t = rv.trust(name, episode) if episode in rv.episodes else None
+        items = []
+        if t is not None:
+            ranges = step_runs(t.steps, ~t.trusted)
+            reason_at = dict(zip(t.steps.tolist(), t.reasons))
+            dt = rv.control_period_s
+            for a, b in ranges[:max_ranges]:
+                inside = (t.steps >= a) & (t.steps <= b)
+                g = np.where(np.isfinite(t.gap_pct), t.gap_pct, np.inf).max(axis=1)
+                k = int(np.flatnonzero(inside)[np.argmax(g[inside])])  # the stretch's worst step
+                worst = int(t.steps[k])
+                why = reason_at.get(worst, "") or t.at(worst)[1]
+                ran = sum(rv.fallback_row(name, episode, int(s_)) is not None for s_ in t.steps[inside])
+                fb = f" · the fallback explained {ran} of its {int(inside.sum())} step(s)" if ran else ""
+                when = f"step {a} (t = {a * dt:.4g} s)" if a == b else f"steps {a}–{b} (t = {a * dt:.4g}–{b * dt:.4g} s)"
+                items.append(f"<li>{when}: worst at step {worst}: {html.escape(why)}{fb}</li>")
+            if len(ranges) > max_ranges:
+                items.append(f"<li>… and {len(ranges) - max_ranges} more stretches</li>")
+        out.append(f"<div class='untrusted'><b class='mark'>UNTRUSTED</b>: <b>{html.escape(name)}</b>'s prediction "
+                   f"was off the agent's action by more than {ef.get('threshold_pct', float('nan')):g} % of range on "
+                   f"{100 * share:.0f} % of the explained steps; "
+                   + ("its attributions there describe an action the agent did not take. "
+                      if rv.kind(name) == "attribution" else
+                      "its tree's picture of the agent there is wrong, so the search for the nearest counterfactual "
+                      "started from a wrong place (each counterfactual itself is confirmed by the black box). ")
+                   + f"{line}"
+                   + (f"<ul>{''.join(items)}</ul>" if items else "") + "</div>")
+    if not out:
+        return ""
+    return ("<h3 id='trust'>Trust in the surrogates</h3>" + "".join(out)
+            + "<p class='meta'>A surrogate's step is trusted when its prediction is within the threshold of the "
+              "agent's action on every output; held-out: its error on states it was not fitted on (at fit time).</p>")
 
 
 def _animation_uri(rv: RunView, method: str, episode: int, dpi: float, max_frames: int) -> str:
@@ -174,6 +251,13 @@ def report_html(run: str | Path | RunView, *, episode: int = 0, dpi: float = 100
                      lambda: smoothness_figure(rv, dpi=dpi)))
     jobs.append(("Surrogate fidelity", "Error of each surrogate's prediction against the agent's action, in % of "
                                        "the action's range.", lambda: fidelity_figure(rv, dpi=dpi)))
+    for m in rv.methods():
+        if rv.is_surrogate(m) and len(steps):
+            jobs.append((f"Surrogate gap over time · {m}",
+                         f"{m}'s prediction against the agent's action at every explained step, per action in % of "
+                         f"its range; the dashed line is the trust threshold, hatched stretches are the untrusted "
+                         f"steps (their attributions describe an action the agent did not take).",
+                         lambda m=m: gap_figure(rv, m, episode=episode, dpi=dpi)))
     if attr and len(steps):
         jobs.append((f"Developer view, episode {episode}",
                      "Per action (rows): each method's attributions over time on shared axes, the action itself "
@@ -193,6 +277,16 @@ def report_html(run: str | Path | RunView, *, episode: int = 0, dpi: float = 100
                          "Each feature's contribution to each action at this step (blue: pushes the action up; "
                          "orange: pushes it down).", lambda m=m, s=mid: attribution_bars(rv, m, s, episode=episode,
                                                                                            dpi=dpi)))
+            t = rv.trust(m, episode) if rv.is_surrogate(m) else None
+            bad = t.steps[~t.trusted] if t is not None else np.zeros(0, dtype=np.int64)
+            if len(bad) and int(bad[0]) != mid:
+                first = int(bad[0])
+                jobs.append((f"Operator view · {m} · step {first} (first untrusted step)",
+                             f"The operator view where {m} is first untrusted: the label says so"
+                             + (f" and the bars are {rv.fallback_method}'s, the fallback's" if
+                                rv.fallback_row(m, episode, first) is not None else
+                                " and its bars are drawn hatched: not the agent's story") + ".",
+                             lambda m=m, s=first: operator_view(rv, m, s, episode=episode, dpi=dpi)))
             if has_tree_path(rv, m):
                 jobs.append((f"Decision path · {m} · step {mid}",
                              "The surrogate tree's decisions from the root to this step's leaf, and the leaf's "
@@ -213,7 +307,7 @@ def report_html(run: str | Path | RunView, *, episode: int = 0, dpi: float = 100
              f"<title>xaiframe report · {html.escape(rv.env)} · {html.escape(rv.path.name)}</title>"
              f"<style>{_CSS}</style></head><body><main>",
              f"<h1>xaiframe report: {html.escape(rv.env)}</h1>", _run_line(rv), "{toc}",
-             _comparison_section(rv), "<h2 id='figures'>Figures</h2>"]
+             _comparison_section(rv, episode), "<h2 id='figures'>Figures</h2>"]
     toc = []
     for k, (title, caption, make) in enumerate(tqdm(jobs, desc="report figures", unit="fig", file=sys.stderr,
                                                     disable=not progress, leave=False)):
