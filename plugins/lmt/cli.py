@@ -248,7 +248,7 @@ def run(args: argparse.Namespace) -> int:
             "fidelity": explainer.fidelity_,
             "history": explainer.history_,
             "n_train": explainer.n_train_,
-            "trajectory_episodes": args.episodes,
+            "trajectory_episodes": episodes,
             "build_seconds": elapsed,
             "created": datetime.now(timezone.utc).isoformat(),
         }
