@@ -21,7 +21,7 @@ from xaiframe.plugins import get_environment
 from xaiframe_cfe import CounterfactualExplainer
 from xaiframe_cfe.explainer import MAX_CANDIDATES_PER_LEAF, MAX_FEATURES_CHANGED
 from xaiframe_lime.explainer import LimeExplainer
-from xaiframe_lmt.explainer import LMTExplainer
+from xaiframe_lmt.explainer import MAX_EXTRA_COPIES, LMTExplainer
 from xaiframe_lmt.tree import MAX_THRESHOLDS
 from xaiframe_shap.explainer import KernelShapExplainer
 
@@ -48,6 +48,9 @@ def floats(*extra, none_ok: bool = False) -> list:
 
 BAD: dict[str, dict[str, list]] = {
     "lmt": {
+        "extra_states": ["abc", 5, NAN, True, {"a": 1}, [], [1.0, 2.0], [[NAN, 0.0, 0.0]], np.zeros((0, 3))],
+        "extra_copies": ints(1, MAX_EXTRA_COPIES),
+        "extra_radius": floats(-0.1, 1.5),
         "tree_path": _BAD_PATH,
         "max_leaves": ints(1, MAX_LEAVES),
         "min_samples_leaf": ints(1, MAX_SAMPLES),
