@@ -332,3 +332,18 @@ def test_a_failing_plugin_gives_exit_3_and_its_first_error(tmp_path):
     assert proc.returncode == 3, proc.stderr
     assert "sensor model missing" in proc.stdout
     assert "Traceback" not in proc.stderr
+
+
+@pytest.mark.parametrize("args", [
+    ["report", "RUN", "--out", "{pkg}/r.html"],
+    ["animate", "RUN", "--method", "lmt", "--out", "{pkg}/x.gif"],
+    ["compare", "--explainers", "lmt", "--steps", "2", "--out", "{pkg}/run"],
+])
+def test_no_output_lands_in_the_installed_package(args, capsys):
+    import xaiframe_envs
+
+    pkg = Path(xaiframe_envs.__file__).parent / "agents"
+    before = sorted(p.name for p in pkg.iterdir())
+    line = _one_line_error(capsys, [a.replace("{pkg}", str(pkg)) for a in args])
+    assert "inside the installed package" in line
+    assert sorted(p.name for p in pkg.iterdir()) == before

@@ -27,6 +27,7 @@ def configure_report(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--dpi", type=bounded_float(10.0, MAX_DPI), default=100.0,
                         help=f"resolution of the embedded figures, 10 to {MAX_DPI:g}")
     parser.add_argument("--no-animation", action="store_true", help="leave out the embedded GIF of the episode")
+    parser.add_argument("--force", action="store_true", help="allow --out inside the installed package")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -39,6 +40,10 @@ def _check_run_dir(path: str) -> None:
 def run_report(args: argparse.Namespace) -> int:
     from .report import write_report
 
+    from ..cli import check_not_in_package
+
+    target = Path(args.out) if args.out else Path(args.run_dir) / "report.html"
+    check_not_in_package(target, getattr(args, "force", False))
     out = writable_file(args.out, (".html", ".htm"), "report file") if args.out else None
     _check_run_dir(args.run_dir)
     try:
@@ -67,6 +72,7 @@ def configure_animate(parser: argparse.ArgumentParser) -> None:
                              "15 s, 5-20 fps)")
     parser.add_argument("--dpi", type=bounded_float(10.0, MAX_DPI), default=80.0,
                         help=f"resolution of the frames, 10 to {MAX_DPI:g}")
+    parser.add_argument("--force", action="store_true", help="allow --out inside the installed package")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -76,10 +82,14 @@ def run_animate(args: argparse.Namespace) -> int:
 
     if not is_valid_name(args.method):
         raise UsageError(f"--method {args.method!r} is not a method name")
+    from ..cli import check_not_in_package
+
     if args.out:
+        check_not_in_package(args.out, args.force)
         writable_file(args.out, (".gif",), "animation file")
     _check_run_dir(args.run_dir)
     out = Path(args.out) if args.out else Path(args.run_dir) / f"episode-{args.method}-{args.view}.gif"
+    check_not_in_package(out, args.force)
     writable_file(out, (".gif",), "animation file")
     try:
         path = animate_episode(args.run_dir, args.method, out, view=args.view, episode=args.episode,
