@@ -380,8 +380,10 @@ def test_cli_compare_with_threshold_and_fallback(tmp_path, capsys):
     m = summary["methods"]["lmt"]
     ef, fb = m["episode_fidelity"], m["fallback"]
     held = max(v["mae_pct"] for v in m["fidelity"]["outputs"].values())
+    peak = ef["outputs"]["torque"]["max_pct"]
     assert (f"lmt fidelity held-out {held:.1f} % (torque) · on this episode {ef['worst_mae_pct']:.1f} % (torque), "
-            f"{ef['untrusted_share']:.0%} of steps untrusted (threshold 1 % of range)") in printed
+            f"worst step {peak:.1f} % (torque), {ef['untrusted_share']:.0%} of steps untrusted (threshold 1 % of "
+            f"range)") in printed
     assert fb["runs"] == round(ef["untrusted_share"] * 40) > 0
     assert f"lmt fallback shap_kernel: ran on {fb['runs']} step(s)" in printed
 
@@ -395,10 +397,10 @@ def test_format_table_trust_lines_by_hand():
         "fidelity": {"outputs": {"a1": {"mae": 1, "mae_pct": 2.49}, "a2": {"mae": 1, "mae_pct": 2.82}},
                      "leaves": 3, "min_depth": 1, "max_depth": 2},
         "episode_fidelity": {"threshold_pct": 5.0, "worst_output": "a2", "worst_mae_pct": 14.1,
-                             "untrusted_share": 0.31, "outputs": {}},
+                             "untrusted_share": 0.31, "outputs": {"a1": {"max_pct": 10.6}, "a2": {"max_pct": 47.9}}},
         "fallback": {"method": "shap_kernel", "runs": 3, "share": 0.3, "errors": 0,
                      "latency_s": {**lat, "p50": 0.145, "p95": 0.183}}}}}
     text = format_table(summary)
-    assert ("lmt fidelity held-out 2.8 % (a2) · on this episode 14.1 % (a2), 31% of steps untrusted "
-            "(threshold 5 % of range)") in text
+    assert ("lmt fidelity held-out 2.8 % (a2) · on this episode 14.1 % (a2), worst step 47.9 % (a2), 31% of steps "
+            "untrusted (threshold 5 % of range)") in text
     assert "lmt fallback shap_kernel: ran on 3 step(s) (30%), p50 145.0 ms, p95 183.0 ms" in text

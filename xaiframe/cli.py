@@ -345,9 +345,18 @@ def trust_line(name: str, m: dict[str, Any]) -> str:
             parts.append(f"held-out {_pct1(finite[o])} ({o})")
     where = "on this episode" if m.get("kind") != "counterfactual" else "on this episode at the factual states"
     worst = ef.get("worst_output")
-    parts.append(f"{where} {_pct1(ef.get('worst_mae_pct'))}" + (f" ({worst})" if worst else ""))
+    on_episode = f"{where} {_pct1(ef.get('worst_mae_pct'))}" + (f" ({worst})" if worst else "")
+    outs = ef.get("outputs") if isinstance(ef.get("outputs"), dict) else {}
+    peaks = {o: v.get("max_pct") for o, v in outs.items() if isinstance(v, dict)
+             and isinstance(v.get("max_pct"), (int, float)) and not math.isnan(v["max_pct"])}
+    if peaks:
+        o = max(peaks, key=peaks.get)
+        on_episode += f", worst step {_pct1(peaks[o])} ({o})"
+    parts.append(on_episode)
+    thr = ef.get("threshold_pct")
+    thr_txt = f"{thr:g} %" if isinstance(thr, (int, float)) and not isinstance(thr, bool) else "?"
     line = (f"{name} fidelity " + " · ".join(parts) + f", {_pct(ef.get('untrusted_share'))} of steps untrusted "
-            f"(threshold {ef.get('threshold_pct', float('nan')):g} % of range)")
+            f"(threshold {thr_txt} of range)")
     cf = ef.get("counterfactual")
     if isinstance(cf, dict) and cf.get("n"):
         line += (f"; tree at the counterfactuals off by {_pct1(cf.get('worst_mae_pct'))} ({cf.get('worst_output')}) "

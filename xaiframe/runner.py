@@ -277,7 +277,7 @@ def summarize_run(run_dir: str | Path) -> dict[str, Any]:
     run_dir = Path(run_dir)
     meta, trajectory, records = read_run(run_dir)
     fallbacks = read_fallbacks(run_dir, meta)
-    threshold = float(meta.get("trust_threshold", DEFAULT_TRUST_THRESHOLD))
+    threshold = float(meta.get("trust_threshold") or DEFAULT_TRUST_THRESHOLD)
     fb_meta = meta.get("fallback") if isinstance(meta.get("fallback"), dict) else None
     fit_info = meta.get("methods", {})
     summary: dict[str, Any] = {
@@ -594,8 +594,8 @@ def _run(env: XaiEnv, black_box: BlackBox, explainers: Mapping[str, Explainer], 
                 try:
                     w.write(*args, expl, err, **trust)
                 except (ValueError, TypeError) as exc:  # the writer refused the row before writing it
-                    w.write(*args, None, f"record could not be written: {_error_text(exc)}",
-                            trust_reason=trust.get("trust_reason", ""))
+                    reason = {"trust_reason": trust["trust_reason"]} if trust.get("trust_reason") else {}
+                    w.write(*args, None, f"record could not be written: {_error_text(exc)}", **reason)
             except OSError as exc:
                 raise _storage_error(out, exc, f"at episode {ep}, step {step}", steps_done) from exc
 

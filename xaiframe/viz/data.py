@@ -136,7 +136,7 @@ class RunView:
         """The run's trust threshold (a fraction of the action range; the default for runs before it existed)."""
         from ..trust import DEFAULT_TRUST_THRESHOLD
 
-        return float(self.meta.get("trust_threshold", DEFAULT_TRUST_THRESHOLD))
+        return float(self.meta.get("trust_threshold") or DEFAULT_TRUST_THRESHOLD)
 
     def trust(self, method: str, episode: int = 0) -> StepTrust | None:
         """A surrogate's gaps and verdicts over ``episode`` (``None`` for other methods, or when not derivable)."""
@@ -347,6 +347,24 @@ def _summary_problem(s: Any) -> tuple[str | None, str] | None:
         for k in ("found_rate", "validity_rate"):
             if k in e and not number(e[k], none_ok=False):
                 return f"{where}.{k}", f"must be a number, got {e[k]!r}"
+        ef = e.get("episode_fidelity")
+        if ef is not None:
+            if not isinstance(ef, dict):
+                return f"{where}.episode_fidelity", "must be an object"
+            for k in ("threshold_pct", "worst_mae_pct", "untrusted_share"):
+                if k in ef and not number(ef[k]):
+                    return f"{where}.episode_fidelity.{k}", f"must be a number, got {ef[k]!r}"
+            if not isinstance(ef.get("outputs", {}), dict):
+                return f"{where}.episode_fidelity.outputs", "must be an object"
+        fb = e.get("fallback")
+        if fb is not None:
+            if not isinstance(fb, dict):
+                return f"{where}.fallback", "must be an object"
+            for k in ("runs", "share", "errors"):
+                if k in fb and not number(fb[k]):
+                    return f"{where}.fallback.{k}", f"must be a number, got {fb[k]!r}"
+            if not isinstance(fb.get("latency_s", {}), dict):
+                return f"{where}.fallback.latency_s", "must be an object"
         for k in ("latency_s", "smoothness"):
             if k in e:
                 if not isinstance(e[k], dict):

@@ -201,7 +201,7 @@ def _trust_section(rv: RunView, episode: int, max_ranges: int = 12) -> str:
             if len(ranges) > max_ranges:
                 items.append(f"<li>… and {len(ranges) - max_ranges} more stretches</li>")
         out.append(f"<div class='untrusted'><b class='mark'>UNTRUSTED</b>: <b>{html.escape(name)}</b>'s prediction "
-                   f"was off the agent's action by more than {ef.get('threshold_pct', float('nan')):g} % of range on "
+                   f"was off the agent's action by more than {100 * rv.trust_threshold:g} % of range on "
                    f"{100 * share:.0f} % of the explained steps; "
                    + ("its attributions there describe an action the agent did not take. "
                       if rv.kind(name) == "attribution" else
