@@ -17,7 +17,7 @@ import numpy as np
 
 from .cli_errors import UsageError
 from .cli_types import bounded_float, count, names as _names, parse_floats, parse_set_value, readable_file, seed as \
-    _seed_type, writable_dir, writable_file
+    _seed_type, text, writable_dir, writable_file
 
 __all__ = ["main", "build_parser", "positive_int", "check_not_in_package", "EXIT_OK", "EXIT_INTERNAL",
            "EXIT_USAGE", "EXIT_PLUGIN_FAILED"]
@@ -43,8 +43,9 @@ class _Parser(argparse.ArgumentParser):
         kwargs.setdefault("formatter_class", _HelpFormatter)
         super().__init__(*args, **kwargs)
 
-    def error(self, message: str) -> None:  # one line, exit 2
-        raise UsageError(f"{self.prog}: {message}")
+    def error(self, message: str) -> None:  # one line, exit 2: "xaiframe: error: compare: argument --steps: ..."
+        command = self.prog.partition(" ")[2]
+        raise UsageError(f"{command}: {message}" if command else message)
 
 
 def positive_int(text: str) -> int:
@@ -148,7 +149,7 @@ def _package_dirs() -> list[Path]:
         top = (getattr(plugin, "__name__", "") or "").split(".")[0]
         mod = sys.modules.get(top)
         f = getattr(mod, "__file__", None)
-        if f:
+        if f and hasattr(mod, "__path__"):  # a package's own folder; a single-module plugin owns no folder
             dirs.append(Path(f).resolve().parent)
     return dirs
 
@@ -456,6 +457,8 @@ def cmd_compare(args: argparse.Namespace) -> int:
     _apply_tree(sets, args.tree, names)
     for n in built:  # every typed parameter checked before any work (compare() builds them again the same way)
         _make_explainer(spec, n, sets.get(n, {}), seed=args.seed)
+    if args.out is not None:
+        check_not_in_package(args.out, False)
     out = writable_dir(Path(args.out) if args.out else default_out_dir(spec.name), "run folder")
     for e in plugin_errors():
         print(f"warning: {e}", file=sys.stderr)
@@ -616,7 +619,7 @@ def _global_options(parser: argparse.ArgumentParser, suppress: bool) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     from . import __version__
-    from .limits import MAX_EPISODES, MAX_FIT_EPISODES, MAX_SAMPLES, MAX_SEED, MAX_STEPS
+    from .limits import MAX_EPISODES, MAX_FIT_EPISODES, MAX_SAMPLES, MAX_SEED, MAX_STEPS, MAX_TIMESTEPS
     from .plugins import get_plugin_manager
 
     parser = _Parser(prog="xaiframe", description=__doc__.splitlines()[0],
@@ -641,22 +644,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_envs)
 
     p = add("evaluate-agent", "run the shipped agent (or a surrogate) on seeded episodes")
-    p.add_argument("--env", default="pendulum", help="environment name or gymnasium id")
+    p.add_argument("--env", type=text("an environment name"),
+                   default="pendulum", help="environment name or gymnasium id")
     p.add_argument("--episodes", type=count(1, MAX_EPISODES), default=20, help=f"episodes, 1 to {MAX_EPISODES:,}")
     p.add_argument("--seed", type=_seed_type(), default=1000,
                    help=f"first episode seed, {seed_help} (default 1000, not used in training)")
-    p.add_argument("--driver", default="agent", help="'agent' or a surrogate explainer name, e.g. lmt")
-    p.add_argument("--tree", help="saved tree for --driver lmt (default: fit one)")
+    p.add_argument("--driver", type=text("a driver name"),
+                   default="agent", help="'agent' or a surrogate explainer name, e.g. lmt")
+    p.add_argument("--tree", type=text("a tree file"), help="saved tree for --driver lmt (default: fit one)")
     p.add_argument("--json", action="store_true", help="one JSON object on stdout")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_evaluate_agent)
 
     p = add("train-agent", "train the environment's PPO agent from a fixed seed")
-    p.add_argument("--env", default="pendulum", help="environment name or gymnasium id")
+    p.add_argument("--env", type=text("an environment name"),
+                   default="pendulum", help="environment name or gymnasium id")
     p.add_argument("--seed", type=_seed_type(), default=0, help=f"training seed, {seed_help}")
-    p.add_argument("--timesteps", type=count(1, 10**10), default=None,
-                   help="environment steps to train for (default: the recipe's own)")
-    p.add_argument("--out", default="trained-agents",
+    p.add_argument("--timesteps", type=count(1, MAX_TIMESTEPS), default=None,
+                   help=f"environment steps to train for, 1 to {MAX_TIMESTEPS:,}, rounded up to whole PPO rollouts "
+                        "(default: the recipe's own)")
+    p.add_argument("--out", type=text("a path"), default="trained-agents",
                    help="folder for the weights (NAME.npz + NAME.json); the package's own agents/ folder only "
                         "with --force")
     p.add_argument("--force", action="store_true", help="allow --out inside the installed package")
@@ -664,19 +671,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_train_agent)
 
     p = add("compare", "explain an episode with several explainers and compare them")
-    p.add_argument("--env", default="pendulum", help="environment name or gymnasium id")
+    p.add_argument("--env", type=text("an environment name"),
+                   default="pendulum", help="environment name or gymnasium id")
     p.add_argument("--explainers", type=_names, help="comma-separated explainer names (default: all installed)")
     p.add_argument("--episodes", type=count(1, MAX_EPISODES), default=1, help=f"episodes, 1 to {MAX_EPISODES:,}")
     p.add_argument("--steps", type=count(1, MAX_STEPS), default=None,
                    help=f"at most this many steps per episode, 1 to {MAX_STEPS:,} (default: until the episode ends)")
     p.add_argument("--seed", type=_seed_type(), default=0,
                    help=f"seed of episode 0 and of the explainers, {seed_help}")
-    p.add_argument("--out", help="run folder (default runs/ENV-TIMESTAMP); must be empty or new unless --overwrite")
+    p.add_argument("--out", type=text("a path"),
+                   help="run folder (default runs/ENV-TIMESTAMP); must be empty or new unless --overwrite")
     p.add_argument("--overwrite", action="store_true",
                    help="clear an existing run folder given as --out first (only a folder holding an xaiframe run)")
     p.add_argument("--set", action="append", metavar="METHOD.PARAM=VALUE",
                    help="explainer constructor parameter, value as JSON or 'none' (repeatable; default: none)")
-    p.add_argument("--tree", help="saved tree for the surrogate explainers lmt and cfe (default: fit one)")
+    p.add_argument("--tree", type=text("a tree file"),
+                   help="saved tree for the surrogate explainers lmt and cfe (default: fit one)")
     p.add_argument("--fit-episodes", type=count(0, MAX_FIT_EPISODES), default=None,
                    help=f"agent episodes mixed into the explainers' fitting data, 0 to {MAX_FIT_EPISODES:,} "
                         "(default: the environment's)")
@@ -684,19 +694,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--trust-threshold", type=bounded_float(0.0, 100.0, low_open=True), default=5.0, metavar="PCT",
                    help="a surrogate's (lmt, cfe) step is untrusted when its prediction is off the agent's action by "
                         "more than PCT %% of an action's range, in (0, 100]")
-    p.add_argument("--fallback", default=None, metavar="NAME",
+    p.add_argument("--fallback", type=text("an explainer name"), default=None, metavar="NAME",
                    help="attribution method (not a surrogate, e.g. shap_kernel) that also explains every step a "
                         "surrogate is untrusted on, into records/SURROGATE_fallback.csv (default: none)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_compare)
 
     p = add("explain", "explain one state with one method")
-    p.add_argument("--env", default=None,
+    p.add_argument("--env", type=text("an environment name"), default=None,
                    help="environment name or gymnasium id (default: the run's with --run, else pendulum)")
-    p.add_argument("--method", required=True, help="explainer name (see 'xaiframe plugins')")
-    p.add_argument("--state", help="comma-separated state values, one per feature (ASCII numbers); "
+    p.add_argument("--method", type=text("a method name"),
+                   required=True, help="explainer name (see 'xaiframe plugins')")
+    p.add_argument("--state", type=text("state values"),
+                   help="comma-separated state values, one per feature (ASCII numbers); "
                                    "this or --run, no default")
-    p.add_argument("--run", help="a run folder written by 'xaiframe compare'; explains its --step N "
+    p.add_argument("--run", type=text("a run folder"),
+                   help="a run folder written by 'xaiframe compare'; explains its --step N "
                                  "(reusing the surrogate it saved); this or --state, no default")
     p.add_argument("--step", type=count(0, MAX_STEPS), default=None, help="step to explain with --run (required there, no default)")
     p.add_argument("--episode", type=count(0, MAX_EPISODES), default=None, help="episode of --step (default 0)")
@@ -704,7 +717,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"explainer seed, {seed_help} (default: the run's seed with --run, else 0)")
     p.add_argument("--set", action="append", metavar="METHOD.PARAM=VALUE",
                    help="explainer constructor parameter, value as JSON or 'none' (repeatable; default: none)")
-    p.add_argument("--tree", help="saved tree for lmt or cfe (default: the run's saved one with --run, else fit one)")
+    p.add_argument("--tree", type=text("a tree file"),
+                   help="saved tree for lmt or cfe (default: the run's saved one with --run, else fit one)")
     p.add_argument("--json", action="store_true", help="the explanation as JSON on stdout")
     p.set_defaults(func=cmd_explain)
 
@@ -772,6 +786,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     import warnings
 
     argv = list(sys.argv[1:] if argv is None else argv)
+    for stream in (sys.stdout, sys.stderr):  # an ASCII-only terminal gets '?' for 'µs'/'Δφ', not a crash
+        if (getattr(stream, "encoding", "") or "").lower().replace("-", "") not in ("utf8", "utf_8"):
+            try:
+                stream.reconfigure(errors="replace")
+            except (AttributeError, ValueError, OSError):
+                pass
     debug = "--debug" in argv or bool(os.environ.get("XAIFRAME_DEBUG"))
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGTERM, _on_sigterm)
@@ -783,7 +803,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser = build_parser()
         args = parser.parse_args(argv)
         if not getattr(args, "func", None):
-            parser.print_help()
+            parser.print_help(sys.stderr)
+            print("xaiframe: error: give a command (listed above)", file=sys.stderr)
             return EXIT_USAGE
         _set_threads(args.threads)
         return int(args.func(args) or 0)
@@ -795,8 +816,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         return EXIT_USAGE
     except KeyboardInterrupt as exc:
         what = "terminated" if isinstance(exc, _Terminated) else "interrupted"
-        print(f"xaiframe: {what} (records written so far are kept)", file=sys.stderr)
+        print(f"xaiframe: {what} (everything already written is kept)", file=sys.stderr)
         return 143 if isinstance(exc, _Terminated) else 130
+    except BrokenPipeError:  # `xaiframe ... | head`: the reader left; say nothing more
+        try:
+            sys.stdout = open(os.devnull, "w")
+        except OSError:
+            pass
+        return 141
     except OSError as exc:  # disk full, a folder that vanished, ...: the environment's fault, said in one line
         if debug:
             raise

@@ -20,7 +20,7 @@ from typing import Any, Callable, Sequence
 
 from .cli_errors import UsageError
 
-__all__ = ["count", "seed", "bounded_float", "names", "parse_float", "parse_floats", "writable_dir",
+__all__ = ["count", "seed", "bounded_float", "names", "text", "parse_float", "parse_floats", "writable_dir",
            "writable_file", "readable_file", "parse_set_value", "NONE_WORDS"]
 
 # An ASCII decimal number: Python's float() also takes '١٢٣' (Arabic-Indic digits), '1_000' and ' 5 '.
@@ -82,11 +82,30 @@ def bounded_float(low: float, high: float, *, low_open: bool = False) -> Callabl
 
 
 def names(text: str) -> list[str]:
-    """argparse type: a comma-separated list of names (duplicates removed, order kept)."""
-    out = list(dict.fromkeys(s.strip() for s in text.split(",") if s.strip()))
-    if not out:
+    """argparse type: a comma-separated list of distinct names (``lmt,,lime`` and ``lmt,lmt`` are refused)."""
+    parts = [s.strip() for s in text.split(",")]
+    if not any(parts):
         raise argparse.ArgumentTypeError("expected a comma-separated list of names")
-    return out
+    if not all(parts):
+        raise argparse.ArgumentTypeError(f"an empty name in {text!r}")
+    dup = sorted({p for p in parts if parts.count(p) > 1})
+    if dup:
+        raise argparse.ArgumentTypeError(f"{dup[0]!r} is named twice in {text!r}")
+    return parts
+
+
+def text(what: str = "value") -> Callable[[str], str]:
+    """argparse type: a non-empty string (an empty ``--env ''`` or ``--out ''`` must not mean the default)."""
+
+    def parse(value: str) -> str:
+        if not value.strip():
+            raise argparse.ArgumentTypeError(f"expected {what}, got an empty string")
+        if "\x00" in value:
+            raise argparse.ArgumentTypeError(f"expected {what}, got a string with a NUL byte")
+        return value
+
+    parse.__name__ = what
+    return parse
 
 
 def parse_floats(text: str, n: int, what: str) -> list[float]:

@@ -11,7 +11,7 @@ from typing import Any
 from .validation import is_int
 
 __all__ = ["MAX_SEED", "MAX_EPISODES", "MAX_STEPS", "MAX_FIT_EPISODES", "MAX_THREADS", "MAX_ITERATIONS",
-           "MAX_TREES", "MAX_LEAVES", "MAX_SAMPLES", "MAX_JOBS", "MAX_DPI", "MAX_FPS", "MAX_FRAMES",
+           "MAX_TIMESTEPS", "MAX_TREES", "MAX_LEAVES", "MAX_SAMPLES", "MAX_JOBS", "MAX_DPI", "MAX_FPS", "MAX_FRAMES",
            "check_count"]
 
 #: seeds are non-negative and leave room for the runner's offsets (fit episodes use seed + 100000 + j)
@@ -20,6 +20,8 @@ MAX_EPISODES = 100_000
 MAX_STEPS = 1_000_000
 MAX_FIT_EPISODES = 10_000
 MAX_THREADS = 256
+#: environment steps for train-agent (the docking agent took 12 M steps, 51 min)
+MAX_TIMESTEPS = 100_000_000
 MAX_ITERATIONS = 100
 MAX_TREES = 1_000
 MAX_LEAVES = 100_000

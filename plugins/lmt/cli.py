@@ -29,7 +29,7 @@ from typing import Any, Sequence
 
 from xaiframe.cli import check_not_in_package
 from xaiframe.cli_errors import UsageError
-from xaiframe.cli_types import bounded_float, count, readable_file, seed as seed_type, writable_file
+from xaiframe.cli_types import bounded_float, count, readable_file, seed as seed_type, text, writable_file
 from xaiframe.limits import (MAX_FIT_EPISODES, MAX_ITERATIONS, MAX_JOBS, MAX_LEAVES, MAX_SAMPLES, MAX_SEED,
                              MAX_TREES)
 
@@ -40,15 +40,18 @@ HELP = "build a linear model tree of an environment's agent, print its fidelity 
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--env", help="environment name (default: pendulum; with --add-states, the run's)")
+    parser.add_argument("--env", type=text("an environment name"),
+                        help="environment name (default: pendulum; with --add-states, the run's)")
     parser.add_argument("--leaves", type=count(1, MAX_LEAVES), help=f"maximum number of leaves N, 1 to {MAX_LEAVES:,} "
                         "(default: the environment's LMT default, else 128)")
     parser.add_argument("--min-samples", type=count(1, MAX_SAMPLES), help="minimum samples per leaf M (default 20)")
     parser.add_argument("--samples", type=count(1, MAX_SAMPLES),
                         help=f"random states sampled for training, 1 to {MAX_SAMPLES:,} (default: the LMT's)")
-    parser.add_argument("--ofs", help="ordered feature splitting, e.g. '0:x,y;2:theta_dot' (group from that depth on; "
+    parser.add_argument("--ofs", type=text("an OFS spec"),
+                        help="ordered feature splitting, e.g. '0:x,y;2:theta_dot' (group from that depth on; "
                                       "default: the environment's, else none)")
-    parser.add_argument("--exclude", help="comma-separated features never split on or used (default: none)")
+    parser.add_argument("--exclude", type=text("feature names"),
+                        help="comma-separated features never split on or used (default: none)")
     parser.add_argument("--iterations", type=count(1, MAX_ITERATIONS),
                         help=f"iterative building rounds (Paper C Algorithm 2), 1 to {MAX_ITERATIONS} (default 1)")
     parser.add_argument("--seeds", type=count(1, MAX_TREES),
@@ -62,10 +65,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
                              "(default: the environment's fit_episodes)")
     parser.add_argument("--traj-share", type=bounded_float(0.0, 1.0),
                         help="share of trajectory states in the training data, 0 to below 1 (default: the LMT's)")
-    parser.add_argument("--weights", help="output weights in the split loss, e.g. 'a1=4,a2=8' (others weigh 1; "
+    parser.add_argument("--weights", type=text("output weights"),
+                        help="output weights in the split loss, e.g. 'a1=4,a2=8' (others weigh 1; "
                                           "default: the environment's)")
     parser.add_argument("--no-clip", action="store_true", help="do not clip tree actions to the action range")
-    parser.add_argument("--out", help="where to save the tree (JSON; default: do not save); inside the installed "
+    parser.add_argument("--out", type=text("a path"),
+                        help="where to save the tree (JSON; default: do not save); inside the installed "
                                       "package only with --force")
     parser.add_argument("--force", action="store_true", help="allow --out inside the installed package "
                                                              "(rebuilding the shipped tree)")
@@ -75,13 +80,14 @@ def configure(parser: argparse.ArgumentParser) -> None:
     from .repair import DEFAULT_EXTRA_COPIES, DEFAULT_EXTRA_RADIUS, DEFAULT_TRUST_THRESHOLD_PCT
 
     rep = parser.add_argument_group("trust-driven repair")
-    rep.add_argument("--add-states", action="append", metavar="RUN_DIR",
+    rep.add_argument("--add-states", type=text("a run folder"), action="append", metavar="RUN_DIR",
                      help="rebuild with the untrusted states of this run folder's lmt records added (repeatable; "
                           "default: none, a plain build)")
     rep.add_argument("--trust-threshold", type=bounded_float(0.0, 100.0, low_open=True), metavar="PCT",
                      help="a step is untrusted when the tree is off by more than PCT %% of an action's range, "
                           f"(0, 100] (default: the run's trusted column, else {DEFAULT_TRUST_THRESHOLD_PCT:g})")
-    rep.add_argument("--tree", metavar="OLD.json", help="the tree to repair and compare with (default: "
+    rep.add_argument("--tree", type=text("a tree file"),
+                     metavar="OLD.json", help="the tree to repair and compare with (default: "
                                                         "RUN_DIR/fitted/lmt.tree.json of the first run)")
     rep.add_argument("--extra-copies", type=count(1, MAX_EXTRA_COPIES), metavar="K",
                      help=f"each untrusted state counts K times: itself and K-1 neighbours, 1 to "
@@ -91,19 +97,20 @@ def configure(parser: argparse.ArgumentParser) -> None:
                           f"states, 0 (exact copies) to 1 (default {DEFAULT_EXTRA_RADIUS:g})")
 
 
-def parse_weights(text: str) -> dict[str, float]:
-    """``'a1=4,a2=8'`` -> ``{"a1": 4.0, "a2": 8.0}``; a clear error for anything else."""
+def parse_weights(spec: str) -> dict[str, float]:
+    """``'a1=4,a2=8'`` -> ``{"a1": 4.0, "a2": 8.0}``; a clear error for anything else (ASCII numbers, each output once)."""
+    from xaiframe.cli_types import parse_float
+
     out: dict[str, float] = {}
-    for part in (p.strip() for p in text.split(",")):
+    for part in (p.strip() for p in spec.split(",")):
         if not part:
             continue
         name, sep, value = part.partition("=")
-        try:
-            w = float(value)
-        except ValueError:
-            w = float("nan")
-        if not sep or not name.strip() or not w > 0 or w == float("inf"):
+        w = parse_float(value)
+        if not sep or not name.strip() or w is None or not w > 0 or w == float("inf"):
             raise UsageError(f"--weights: {part!r} is not OUTPUT=POSITIVE_NUMBER (e.g. 'a1=4,a2=8')")
+        if name.strip() in out:
+            raise UsageError(f"--weights names {name.strip()!r} twice")
         out[name.strip()] = w
     if not out:
         raise UsageError("--weights: give at least one OUTPUT=WEIGHT")
@@ -193,7 +200,12 @@ def run(args: argparse.Namespace) -> int:
         if v is not None:
             params[key] = v
     if args.exclude:
-        params["exclude_features"] = [s.strip() for s in args.exclude.split(",") if s.strip()]
+        from xaiframe.cli_types import names as name_list
+
+        try:
+            params["exclude_features"] = name_list(args.exclude)
+        except argparse.ArgumentTypeError as exc:
+            raise UsageError(f"--exclude: {exc}") from None
     if args.separate:
         params["multi_output"] = "separate"
     if args.weights:

@@ -66,7 +66,7 @@ def check_feature_items(items: Any, what: str, allow_empty: bool = True) -> None
 def _depth_key(k: Any) -> int | None:
     if isinstance(k, (int, np.integer)) and not isinstance(k, (bool, np.bool_)):
         d = int(k)
-    elif isinstance(k, str) and k.strip().isdigit() and len(k.strip()) <= 12:
+    elif isinstance(k, str) and k.strip().isascii() and k.strip().isdigit() and len(k.strip()) <= 12:
         d = int(k.strip())
     else:
         return None
@@ -115,6 +115,8 @@ def _parse_string(text: str) -> dict[int, list[str]]:
         names = [f.strip() for f in feats.split(",") if f.strip()]
         if not names:
             raise ValueError(f"ofs: the group at depth {d} lists no features")
+        if len(set(names)) != len(names):
+            raise ValueError(f"ofs: the group at depth {d} names a feature twice ({', '.join(names)})")
         if d in groups:  # '0:x;0:y' would silently keep only the last group
             raise ValueError(f"ofs: depth {d} is given twice in {_short(text)}; give each depth one group "
                              "(e.g. '0:x,y;2:theta_dot')")

@@ -57,8 +57,8 @@ def animate_episode(run: str | Path | RunView, method: str, out: str | Path, *, 
     frames = _frame_steps(rv, method, episode, every, max_frames)
     if fps is None:  # the whole episode in about 15 s: a docking episode in real time would take many minutes
         fps = min(20.0, max(5.0, len(frames) / 15.0))
-    if not 0 < fps <= 100:
-        raise ValueError(f"fps must be above 0 and at most 100, got {fps}")
+    if not 0.01 <= fps <= 100:
+        raise ValueError(f"fps must be from 0.01 to 100, got {fps}")
     if not 10 <= dpi <= 1000:
         raise ValueError(f"dpi must be from 10 to 1000, got {dpi}")
     out = Path(out)

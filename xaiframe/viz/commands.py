@@ -10,7 +10,7 @@ import sys
 from pathlib import Path
 
 from ..cli_errors import UsageError
-from ..cli_types import bounded_float, count, writable_file
+from ..cli_types import bounded_float, count, text, writable_file
 from ..limits import MAX_DPI, MAX_EPISODES, MAX_FPS, MAX_FRAMES, MAX_STEPS
 from ..records import RunFolderError
 
@@ -18,8 +18,8 @@ __all__ = ["configure_report", "run_report", "configure_animate", "run_animate"]
 
 
 def configure_report(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("run_dir", help="a run folder written by 'xaiframe compare'")
-    parser.add_argument("--out", help="HTML file to write (default RUN_DIR/report.html)")
+    parser.add_argument("run_dir", type=text("a run folder"), help="a run folder written by 'xaiframe compare'")
+    parser.add_argument("--out", type=text("a path"), help="HTML file to write (default RUN_DIR/report.html)")
     parser.add_argument("--episode", type=count(0, MAX_EPISODES), default=0, help="episode shown in the episode views")
     parser.add_argument("--step", type=count(0, MAX_STEPS), default=None,
                         help="step shown in the single-step views (operator, bars, decision path, counterfactual); "
@@ -58,17 +58,18 @@ def run_report(args: argparse.Namespace) -> int:
 
 
 def configure_animate(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("run_dir", help="a run folder written by 'xaiframe compare'")
-    parser.add_argument("--method", required=True, help="attribution method to show (e.g. lmt)")
+    parser.add_argument("run_dir", type=text("a run folder"), help="a run folder written by 'xaiframe compare'")
+    parser.add_argument("--method", type=text("a method name"),
+                        required=True, help="attribution method to show (e.g. lmt)")
     parser.add_argument("--view", choices=("operator", "developer"), default="operator", help="which view to animate")
-    parser.add_argument("--out", help="GIF to write (default RUN_DIR/episode-METHOD-VIEW.gif)")
+    parser.add_argument("--out", type=text("a path"), help="GIF to write (default RUN_DIR/episode-METHOD-VIEW.gif)")
     parser.add_argument("--episode", type=count(0, MAX_EPISODES), default=0, help="episode to animate")
     parser.add_argument("--every", type=count(1, MAX_STEPS), default=None,
                         help="use every n-th step (default: as many as keep at most --max-frames)")
     parser.add_argument("--max-frames", type=count(1, MAX_FRAMES), default=150,
                         help=f"most frames in the GIF, 1 to {MAX_FRAMES:,}")
-    parser.add_argument("--fps", type=bounded_float(0.0, MAX_FPS, low_open=True), default=None,
-                        help=f"frames per second, above 0 and up to {MAX_FPS:g} (default: the episode in about "
+    parser.add_argument("--fps", type=bounded_float(0.01, MAX_FPS), default=None,
+                        help=f"frames per second, 0.01 to {MAX_FPS:g} (default: the episode in about "
                              "15 s, 5-20 fps)")
     parser.add_argument("--dpi", type=bounded_float(10.0, MAX_DPI), default=80.0,
                         help=f"resolution of the frames, 10 to {MAX_DPI:g}")
