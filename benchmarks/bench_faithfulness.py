@@ -306,6 +306,7 @@ def bench_env(name: str, n_states: int, args) -> dict:
                     "full_extra_s_per_step": ms_s, "full_s_per_step": float(np.mean([r.seconds for r in results])),
                     "explanations_per_step": agg["cost"]["explanations_per_state"]}}
     del evals_before
+    print_env(out)  # ours first; the Quantus peer (much slower: it re-explains per output) follows
     if not args.no_quantus:
         t0 = time.perf_counter()
         q = run_quantus(Path(args.quantus_python), states, attr, baseline, env.state_low, frange, len(orange), True,
@@ -359,6 +360,10 @@ def print_env(r: dict) -> None:
         for metric in ("correlation", "deletion"):
             print(f"  {metric} per output: " + "; ".join(
                 f"{m} " + " ".join(f"{v:.2f}" for v in agg[m][metric]["per_output"]) for m in METHODS))
+
+
+def print_quantus(r: dict) -> None:
+    agg = r["aggregate"]["methods"]
     q = r.get("quantus")
     if q:
         print(f"Quantus {q['version']} on the same states, attributions, black box and explainers "
@@ -397,7 +402,8 @@ def main(argv: list[str] | None = None) -> int:
     for name in [e.strip() for e in args.envs.split(",") if e.strip()]:
         n = args.states_pendulum if name == "pendulum" else args.states_docking
         r = bench_env(name, n, args)
-        print_env(r)
+        if "quantus" in r:
+            print_quantus(r)
         out.append(r)
     print("\ncorr: faithfulness correlation (higher better); infid: infidelity / range² (removal: random subsets moved a U(0,1) part of the way to "
           "the baseline; lower better); infid*: scale-free infidelity with β ≥ 0 (0..1, lower better); delet: normalised signed "
