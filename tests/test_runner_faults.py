@@ -266,6 +266,40 @@ def test_non_empty_folder_refused_and_overwrite_only_clears_run_folders(tmp_path
     assert sorted(p.name for p in run.iterdir()) == ["records", "run.json", "summary.json", "trajectory.csv"]
 
 
+def test_overwrite_never_deletes_what_xaiframe_did_not_write(tmp_path):
+    # a forged run.json with only the two header fields is not a run folder
+    forged = tmp_path / "forged"
+    forged.mkdir()
+    (forged / "run.json").write_text('{"format": "xaiframe-run", "format_version": 1}')
+    (forged / "thesis.tex").write_text("precious")
+    with pytest.raises(RunFolderNotEmptyError, match="not an xaiframe run folder"):
+        _run(forged, {"exact": ExactLinearExplainer()}, overwrite=True)
+    assert (forged / "thesis.tex").read_text() == "precious"
+
+    run = tmp_path / "run"
+    _run(run, {"exact": ExactLinearExplainer()}, max_steps=3)
+    # a user's own files beside a real run, or inside its subfolders, stop the overwrite
+    for extra in (run / "my_notes.txt", run / "records" / "notes.md"):
+        extra.write_text("mine")
+        with pytest.raises(RunFolderNotEmptyError, match="did not write .*" + extra.name):
+            _run(run, {"exact": ExactLinearExplainer()}, overwrite=True)
+        assert extra.read_text() == "mine"
+        extra.unlink()
+    (run / "sub").mkdir()
+    with pytest.raises(RunFolderNotEmptyError, match="sub/"):
+        _run(run, {"exact": ExactLinearExplainer()}, overwrite=True)
+    (run / "sub").rmdir()
+
+    # a run.json that is a link to another run's is not this folder's run
+    linked = tmp_path / "linked"
+    linked.mkdir()
+    (linked / "run.json").symlink_to(run / "run.json")
+    (linked / "important.txt").write_text("keep")
+    with pytest.raises(RunFolderNotEmptyError, match="not an xaiframe run folder"):
+        _run(linked, {"exact": ExactLinearExplainer()}, overwrite=True)
+    assert (linked / "important.txt").read_text() == "keep" and (run / "run.json").is_file()
+
+
 def test_out_dir_that_is_a_file_is_refused(tmp_path):
     f = tmp_path / "f"
     f.write_text("x")

@@ -130,13 +130,44 @@ def _storage_error(out: Path, exc: OSError, where: str, steps_done: int | None) 
                            errno=getattr(exc, "errno", None), filename=getattr(exc, "filename", None))
 
 
+#: what a run folder may hold; ``overwrite`` removes these and nothing else
+_RUN_FILES = {"run.json", "summary.json", "trajectory.csv", "report.html", "metrics.csv"}
+_RUN_SUBDIRS = {"records": (".csv",), "fitted": (".json", ".npz")}
+
+
 def _is_run_folder(path: Path) -> bool:
-    """True when ``path/run.json`` is a JSON object of format ``xaiframe-run`` (any version)."""
+    """True when ``path/run.json`` is a real file (not a link) holding a valid xaiframe run description."""
+    from .records import load_run_json
+
+    run_json = path / "run.json"
+    if run_json.is_symlink() or not run_json.is_file():
+        return False
     try:
-        meta = json.loads((path / "run.json").read_text())
+        load_run_json(path)
     except (OSError, ValueError):
         return False
-    return isinstance(meta, dict) and meta.get("format") == RUN_FORMAT
+    return True
+
+
+def _foreign_entries(path: Path) -> list[str]:
+    """Entries of a run folder that xaiframe did not write (a user's notes, a link, another tool's files)."""
+    foreign = []
+    for p in sorted(path.iterdir()):
+        if p.name == LOCK_NAME:
+            continue
+        if p.is_symlink():
+            foreign.append(p.name)
+        elif p.is_dir():
+            allowed = _RUN_SUBDIRS.get(p.name)
+            if allowed is None:
+                foreign.append(p.name + "/")
+                continue
+            for q in sorted(p.iterdir()):
+                if q.is_symlink() or not q.is_file() or q.suffix not in allowed:
+                    foreign.append(f"{p.name}/{q.name}")
+        elif not (p.name in _RUN_FILES or (p.name.startswith("episode-") and p.suffix == ".gif")):
+            foreign.append(p.name)
+    return foreign
 
 
 def _open_run_folder(out: Path, overwrite: bool, say) -> RunLock:
@@ -160,12 +191,18 @@ def _open_run_folder(out: Path, overwrite: bool, say) -> RunLock:
             shown = ", ".join(p.name for p in entries[:3]) + (", ..." if len(entries) > 3 else "")
             if not overwrite:
                 raise RunFolderNotEmptyError(
-                    f"output folder {out} is not empty ({shown}); choose a new folder, or pass overwrite=True "
-                    f"(--overwrite) to replace the run in it")
+                    f"output folder {out} is not empty ({shown}); choose a new folder, or overwrite the run in it "
+                    f"(--overwrite; overwrite=True in the library)")
             if not _is_run_folder(out):
                 raise RunFolderNotEmptyError(
-                    f"refusing to overwrite {out}: it is not an xaiframe run folder (no run.json of format "
+                    f"refusing to overwrite {out}: it is not an xaiframe run folder (no valid run.json of format "
                     f"{RUN_FORMAT!r}) and holds {shown}; nothing was deleted")
+            foreign = _foreign_entries(out)
+            if foreign:
+                listed = ", ".join(foreign[:5]) + (", ..." if len(foreign) > 5 else "")
+                raise RunFolderNotEmptyError(
+                    f"refusing to overwrite {out}: besides the run it holds files xaiframe did not write ({listed}); "
+                    f"move them away first; nothing was deleted")
             say(f"overwriting the run in {out}")
             for p in entries:
                 try:
