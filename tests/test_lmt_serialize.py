@@ -2,11 +2,12 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-from xaiframe_lmt.serialize import TREE_VERSION, load_tree, save_tree
+from xaiframe_lmt.serialize import TREE_VERSION, load_tree, save_tree, tree_from_dict
 from xaiframe_lmt.tree import LinearModelTree
 
 
@@ -118,3 +119,36 @@ def test_output_bounds_survive_a_round_trip_and_are_checked(tmp_path, data):
     _edit(p, invert)
     with pytest.raises(ValueError, match=r"b\.json: params.*output_bounds"):
         load_tree(p)
+
+
+def test_the_checksum_covers_the_whole_document(saved, tmp_path):
+    """An edit outside the trees (the clip range, the mode, the names, the agent fingerprint) is caught too."""
+    import json
+
+    doc = json.loads(Path(saved).read_text())
+    assert doc["format_version"] == 2
+    edits = [lambda d: d["params"].__setitem__("output_bounds", [[-50.0] * len(d["output_names"]),
+                                                                 [50.0] * len(d["output_names"])]),
+             lambda d: d["metadata"].__setitem__("agent_fingerprint", [0.0]),
+             lambda d: d.__setitem__("feature_names", list(reversed(d["feature_names"]))),
+             lambda d: d["params"].__setitem__("max_leaves", 7)]
+    for i, edit in enumerate(edits):
+        d = json.loads(json.dumps(doc))
+        edit(d)
+        p = tmp_path / f"edit{i}.json"
+        p.write_text(json.dumps(d))
+        with pytest.raises(ValueError, match="checksum mismatch"):
+            load_tree(p)
+
+
+def test_version_1_files_still_load():
+    """The checksum of a version 1 file covers only its trees (files written before version 2)."""
+    import json
+
+    from xaiframe.artifacts import checksum
+
+    doc = json.loads((Path(__file__).resolve().parents[1] / "plugins/lmt/trees/pendulum.json").read_text())
+    doc["format_version"] = 1
+    doc["checksum"] = checksum(doc["trees"])
+    est, _ = tree_from_dict(doc, "v1.json")
+    assert est.n_leaves_ > 1

@@ -145,7 +145,8 @@ def test_tree_json_values_with_a_recomputed_checksum(tree_text, mutation):
     doc = json.loads(_apply_json_mutation(tree_text.decode(), mutation))
     if isinstance(doc, dict) and "trees" in doc:
         try:
-            doc["checksum"] = checksum(doc["trees"])
+            body = {k: v for k, v in doc.items() if k != "checksum"}
+            doc["checksum"] = checksum(doc["trees"] if doc.get("format_version") == 1 else body)
         except ArtifactError:
             pass
     _load_tree_bytes(json.dumps(doc, allow_nan=True).encode())

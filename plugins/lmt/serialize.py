@@ -1,16 +1,17 @@
 """Save and load fitted trees as versioned JSON (no pickle).
 
-Format ``xaiframe-lmt`` version 1, one JSON object::
+Format ``xaiframe-lmt`` version 2, one JSON object::
 
     {
-      "format": "xaiframe-lmt", "format_version": 1,
+      "format": "xaiframe-lmt", "format_version": 2,
       "mode": "joint" | "separate",          # one multi-output tree, or one tree per output
       "feature_names": [...], "output_names": [...],
       "params": {...},                        # the builder's parameters (informative, except
                                               #   "output_bounds": [[low...], [high...]] or null,
                                               #   the range predictions are clipped to)
       "metadata": {...},                      # free-form: env, agent fingerprint, fidelity, ...
-      "checksum": "sha256:<hex>",             # of the canonical JSON of "trees"
+      "checksum": "sha256:<hex>",             # of the canonical JSON of the whole document
+                                              #   without "checksum" (version 1: of "trees" only)
       "trees": [{                             # one entry (joint) or one per output (separate)
         "feature": [int], "threshold": [float | null], "left": [int], "right": [int],
         "parent": [int], "depth": [int], "n_samples": [int],
@@ -24,13 +25,18 @@ Node arrays follow :class:`TreeArrays` (node 0 is the root, leaves have
 written with Python's shortest round-trip repr, so a loaded tree predicts
 bit-for-bit like the saved one.
 
+Version 2 (written since the hardening release) checksums the whole document,
+so an edit to ``params.output_bounds``, ``mode``, the names or the metadata
+(the agent fingerprint) is caught like an edit to a coefficient. Version 1
+files still load; their checksum covers only ``trees``.
+
 Files are read through :mod:`xaiframe.artifacts`; every problem is an
 :class:`xaiframe.artifacts.ArtifactError` (a ``ValueError``) whose message is
 ``"{file}: {field}: {problem}"``, e.g. ``tree.json: trees[0].coef[3][0][1]: is
 NaN, expected a finite number``. Rejected: a missing, unreadable, oversized
 (256 MiB), too deeply nested (64 levels), truncated or non-strict JSON file
 (NaN/Infinity); another ``format`` or a ``format_version`` that is not the
-integer 1 (``1.0`` and ``true`` are rejected); a missing or wrong
+integer 1 or 2 (``1.0`` and ``true`` are rejected); a missing or wrong
 ``checksum`` (required); wrong types or shapes; numbers that are not finite
 or have ``|v| > 1e15`` (:data:`xaiframe.artifacts.MAX_ABS`); node indices out
 of range, negative ``n_samples``, a structure that is not a binary tree
@@ -54,10 +60,12 @@ from xaiframe.artifacts import (MAX_ABS, ArtifactError, check_choice, check_dict
 from .structure import TreeArrays
 from .tree import LinearModelTree
 
-__all__ = ["check_tree_file", "TREE_FORMAT", "TREE_VERSION", "save_tree", "load_tree", "tree_to_dict", "tree_from_dict", "read_metadata"]
+__all__ = ["check_tree_file", "TREE_FORMAT", "TREE_VERSION", "TREE_VERSIONS", "save_tree", "load_tree", "tree_to_dict", "tree_from_dict", "read_metadata"]
 
 TREE_FORMAT = "xaiframe-lmt"
-TREE_VERSION = 1
+TREE_VERSION = 2
+#: versions this reader accepts (1: the checksum covers only "trees")
+TREE_VERSIONS = (1, 2)
 _INT_FIELDS = ("feature", "left", "right", "parent", "depth", "n_samples")
 #: most nodes per tree and most features/outputs a tree file may describe
 MAX_NODES = 10_000_000
@@ -92,7 +100,7 @@ def _tree_payload(t: TreeArrays) -> dict[str, Any]:
 def _tree_doc(est: LinearModelTree, metadata: dict[str, Any] | None, source: str) -> dict[str, Any]:
     est._check_fitted()
     trees = [_tree_payload(t) for t in est.trees_]
-    return {
+    doc: dict[str, Any] = {
         "format": TREE_FORMAT,
         "format_version": TREE_VERSION,
         "mode": "joint" if est.tree_ is not None else "separate",
@@ -101,9 +109,10 @@ def _tree_doc(est: LinearModelTree, metadata: dict[str, Any] | None, source: str
         "params": _jsonable({k: v for k, v in est.get_params().items()
                              if k not in ("feature_names", "output_names", "progress", "n_jobs")}),
         "metadata": _jsonable(metadata or {}),
-        "checksum": checksum(trees, path=source, name="trees"),
         "trees": trees,
     }
+    doc["checksum"] = checksum(doc, path=source)
+    return doc
 
 
 def tree_to_dict(est: LinearModelTree, metadata: dict[str, Any] | None = None) -> dict[str, Any]:
@@ -234,7 +243,7 @@ def tree_from_dict(doc: Any, source: str = "<dict>") -> tuple[LinearModelTree, d
     ``ValueError``) naming ``source``, the field and the problem.
     """
     src = str(source)
-    check_header(doc, src, format=TREE_FORMAT, versions={TREE_VERSION})
+    check_header(doc, src, format=TREE_FORMAT, versions=set(TREE_VERSIONS))
     mode = check_choice(field(doc, "mode", src), ("joint", "separate"), src, "mode")
     fnames = check_str_list(field(doc, "feature_names", src), src, "feature_names", unique=True, max_items=MAX_NAMES)
     onames = check_str_list(field(doc, "output_names", src), src, "output_names", unique=True, max_items=MAX_NAMES)
@@ -246,7 +255,8 @@ def tree_from_dict(doc: Any, source: str = "<dict>") -> tuple[LinearModelTree, d
     stored = field(doc, "checksum", src, default=None)
     n_out = len(onames) if mode == "joint" else 1
     arrays = [_arrays_from(t, i, src, len(fnames), n_out) for i, t in enumerate(trees)]
-    verify_checksum(stored, trees, src, "checksum", covers="the trees")
+    if doc["format_version"] == 1:
+        verify_checksum(stored, trees, src, "checksum", covers="the trees")
     params = field(doc, "params", src, types=dict, default=None) or {}
     keep: dict[str, Any] = {}
     for k, check in _PARAMS.items():
@@ -260,12 +270,15 @@ def tree_from_dict(doc: Any, source: str = "<dict>") -> tuple[LinearModelTree, d
         est.bounds()
     except (TypeError, ValueError, OverflowError) as exc:
         raise ArtifactError(src, "params", str(exc)) from None
+    if doc["format_version"] >= 2:  # last: a malformed field is named as such, a well-formed edit is caught here
+        verify_checksum(stored, {k: v for k, v in doc.items() if k != "checksum"}, src, "checksum",
+                        covers="the document's contents")
     return est, meta
 
 
 def load_tree(path: str | Path, with_metadata: bool = False) -> Any:
     """Load a tree saved by :func:`save_tree`: the estimator, or ``(estimator, metadata)``."""
-    doc = read_json_artifact(path, what="tree file", format=TREE_FORMAT, versions={TREE_VERSION})
+    doc = read_json_artifact(path, what="tree file", format=TREE_FORMAT, versions=set(TREE_VERSIONS))
     est, meta = tree_from_dict(doc, str(path))
     return (est, meta) if with_metadata else est
 
