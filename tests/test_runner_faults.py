@@ -547,3 +547,18 @@ def test_run_interrupted_while_fitting_still_reads_back(tmp_path):
     assert summary["steps"] == 0 and set(summary["methods"]) == {"exact"}
     assert summary["methods"]["exact"]["n"] == 0 and summary["methods"]["exact"]["failed"] is False
     assert not (tmp_path / LOCK_NAME).exists()
+
+
+def test_a_records_file_cut_short_reports_its_missing_steps(tmp_path):
+    from xaiframe.records import RunFolderWarning
+
+    run = tmp_path / "run"
+    _run(run, {"exact": ExactLinearExplainer()}, max_steps=20)
+    rec = run / "records" / "exact.csv"
+    data = rec.read_bytes()
+    rec.write_bytes(data[: len(data) // 2])  # a damaged copy: half the rows are gone, the last one cut
+    with pytest.warns(RunFolderWarning, match="have no record"):
+        summary = summarize_run(run)
+    m = summary["methods"]["exact"]
+    assert summary["steps"] == 20 and 0 < m["n"] < 20
+    assert m["missing"] == 20 - m["n"] - m["errors"]

@@ -47,6 +47,7 @@ writes; a second run into the same folder is refused.
 from __future__ import annotations
 
 import json
+import warnings
 import shutil
 import sys
 import time
@@ -63,8 +64,8 @@ from .explainer import Explainer, FitData
 from .explanation import _jsonable, explanation_problem
 from .limits import MAX_EPISODES, MAX_FIT_EPISODES, MAX_SEED, MAX_STEPS, check_count
 from .names import check_name
-from .records import (RUN_FORMAT, RUN_FORMAT_VERSION, RecordWriter, TrajectoryWriter, fallback_path, read_fallbacks,
-                      read_run, write_json)
+from .records import (RUN_FORMAT, RUN_FORMAT_VERSION, RecordWriter, RunFolderWarning, TrajectoryWriter, fallback_path,
+                      read_fallbacks, read_run, write_json)
 from .rollout import rollout_states
 from .run_lock import LOCK_NAME, RunFolderBusyError, RunLock
 from .summary import action_change, episode_fidelity, fallback_stats, records_in_trajectory, summarize_method
@@ -305,7 +306,9 @@ def summarize_run(run_dir: str | Path) -> dict[str, Any]:
     ``first_error`` (the fit error, else the first failed step's message,
     else ``None``) and ``failed`` (it failed to fit, or had no successful
     step while there were steps). Only records of steps in ``trajectory.csv``
-    are counted. Surrogate methods (``tags.surrogate``) get ``episode_fidelity``
+    are counted, so ``steps == n + errors``; a records file that lost rows
+    (cut or damaged) adds ``missing`` (those steps) and a ``RunFolderWarning``.
+    Surrogate methods (``tags.surrogate``) get ``episode_fidelity``
     (:func:`xaiframe.summary.episode_fidelity`, from the records' gap columns, or
     for runs written before them from ``pred.*`` - ``action.*`` at the default
     threshold) and, when the run had a fallback, ``fallback``
@@ -346,6 +349,12 @@ def summarize_run(run_dir: str | Path) -> dict[str, Any]:
         entry.update(summarize_method(rec, info["kind"], meta["feature_names"], meta["action_names"],
                                       float(meta["control_period_s"]), n_steps=len(trajectory)))
         entry["fit_time_s"] = info.get("fit_time_s")
+        missing = len(trajectory) - int(entry.get("n", 0)) - int(entry.get("errors", 0))
+        if missing > 0:  # the runner writes a record for every step: rows are gone (a cut or damaged file)
+            entry["missing"] = missing
+            warnings.warn(RunFolderWarning(f"{run_dir}/records/{method}.csv: {missing} of {len(trajectory)} steps "
+                                           f"in trajectory.csv have no record (the file was cut or damaged); "
+                                           f"they are counted as 'missing'"), stacklevel=2)
         if info.get("tags", {}).get("surrogate"):
             fid = episode_fidelity(rec, info["kind"], meta["action_names"], meta["action_low"], meta["action_high"],
                                    threshold)
