@@ -145,6 +145,8 @@ def quantus_worker(fd_in: int, fd_out: int, npz_path: str) -> int:
         for o in range(n_out):
             a = A[:, o, :][:, None, :]
             y = np.full(n, o)
+            if not np.any(a):  # Quantus refuses an all-zero batch (e.g. a saturated docking output): NaN
+                continue
             fc = quantus.FaithfulnessCorrelation(nr_runs=100, subset_size=max(1, nf // 2), normalise=False,
                                                  abs=False, perturb_func=replace_by_baseline,
                                                  return_aggregate=False, disable_warnings=True)
