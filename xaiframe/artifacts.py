@@ -205,9 +205,17 @@ def parse_json_text(text: str, *, path: Any, field: str | None = None, allow_nan
             raise ValueError(f"number {_short(s, 30)} is out of range")
         return v
 
+    def unique(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        for k, v in pairs:
+            if k in out:  # json keeps the last one: a second "checksum" would hide an edit
+                raise ValueError(f"key {_short(k, 40)} appears twice in one object")
+            out[k] = v
+        return out
+
     kwargs: dict[str, Any] = {} if allow_nan else {"parse_constant": constant}
     try:
-        return json.loads(text, parse_float=number, **kwargs)
+        return json.loads(text, parse_float=number, object_pairs_hook=unique, **kwargs)
     except json.JSONDecodeError as exc:
         raise error(path, field, f"not valid JSON (truncated or corrupt?): {exc.msg} at line {exc.lineno} "
                                  f"column {exc.colno}") from None
@@ -553,8 +561,13 @@ def write_bytes_atomic(path: str | os.PathLike, data: bytes, *, fsync: bool = Fa
     target keeps its old content. The file gets the usual permissions (umask).
     """
     p = Path(path)
+    if p.is_dir():
+        raise IsADirectoryError(errno.EISDIR, "is a folder, not a file", str(p))
     tmp = p.with_name(f".{p.name[:100]}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+    try:
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+    except OSError as exc:
+        raise type(exc)(exc.errno, exc.strerror, str(p)) from None
     try:
         with os.fdopen(fd, "wb") as fh:
             fh.write(data)
@@ -562,11 +575,13 @@ def write_bytes_atomic(path: str | os.PathLike, data: bytes, *, fsync: bool = Fa
             if fsync:
                 os.fsync(fh.fileno())
         os.replace(tmp, p)
-    except BaseException:
+    except BaseException as exc:
         try:
             os.unlink(tmp)
         except OSError:
             pass
+        if isinstance(exc, OSError) and exc.errno is not None:  # name the file asked for, not the temp file
+            raise type(exc)(exc.errno, exc.strerror, str(p)) from None
         raise
     return p
 

@@ -31,11 +31,14 @@ def _as_float_array(X: Any, what: str) -> np.ndarray:
     """
     if type(X) is np.ndarray and X.dtype == _F64:  # the hot path: already float64
         return X
+    if np.ma.isMaskedArray(X):  # its masked entries hold whatever memory held: fill or drop them first
+        raise ValueError(f"{what} must be a plain array, got a masked array; use X.filled(value) or drop the "
+                         "masked rows")
     arr = X if isinstance(X, np.ndarray) else None
     if arr is None:
         try:
             arr = np.asarray(X)
-        except (TypeError, ValueError) as exc:  # ragged nested lists and the like
+        except (TypeError, ValueError, OverflowError) as exc:  # ragged nested lists, ints beyond int64
             raise ValueError(f"{what} must be numeric, got {type(X).__name__}: {exc}") from None
     kind = arr.dtype.kind
     if kind == "c":
@@ -45,7 +48,7 @@ def _as_float_array(X: Any, what: str) -> np.ndarray:
         raise ValueError(f"{what} must be numeric, got {type(X).__name__} of dtype {arr.dtype}")
     try:
         out = np.asarray(arr, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
+    except (TypeError, ValueError, OverflowError) as exc:  # e.g. 10**400 does not fit a float
         raise ValueError(f"{what} must be numeric, got {type(X).__name__}: {exc}") from None
     return out
 
@@ -96,6 +99,11 @@ class BlackBox:
         output_names: Sequence[str],
         name: str = "black box",
     ) -> None:
+        if not callable(fn):
+            raise TypeError(f"the black box's model must be callable, got {type(fn).__name__}")
+        for names, what in ((feature_names, "feature_names"), (output_names, "output_names")):
+            if isinstance(names, (str, bytes)) or not all(isinstance(n, str) and n for n in names):
+                raise TypeError(f"{what} must be a sequence of non-empty strings (not one string), got {names!r}")
         self._fn = fn
         self.feature_names = tuple(feature_names)
         self.output_names = tuple(output_names)

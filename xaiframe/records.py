@@ -442,7 +442,8 @@ def load_run_json(run_dir: str | Path) -> dict[str, Any]:
         except (OSError, ValueError) as exc:
             raise RunFolderError(run_dir, None, f"not a usable path: {exc}") from None
         if not is_dir:
-            raise RunFolderError(run_dir, None, "is not a run folder (no such directory)")
+            raise RunFolderError(run_dir, None, "is not a run folder (it is a file, not a folder)" if run_dir.exists()
+                                 else "is not a run folder (no such directory)")
         path = run_dir / "run.json"
         try:
             present = path.exists()

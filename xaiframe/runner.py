@@ -112,7 +112,11 @@ def _progress(total: int | None, enabled: bool, desc: str):
 
 
 def _error_text(exc: BaseException) -> str:
-    return f"{type(exc).__name__}: {exc}".replace("\n", " ")[:500]
+    try:
+        text = str(exc)
+    except Exception:  # noqa: BLE001 - an exception whose message itself fails must not end the run
+        text = "(its message could not be formatted)"
+    return f"{type(exc).__name__}: {text}".replace("\n", " ")[:500]
 
 
 def _reason(exc: OSError) -> str:
@@ -420,6 +424,15 @@ def run_explained(
         raise TypeError(f"black_box must be an xaiframe BlackBox, got {type(black_box).__name__}")
     if not isinstance(explainers, Mapping):
         raise TypeError(f"explainers must be a mapping name -> explainer, got {type(explainers).__name__}")
+    for name, e in explainers.items():
+        if isinstance(e, type) or not isinstance(e, Explainer):
+            raise TypeError(f"explainer {name!r} must be an xaiframe Explainer instance, got "
+                            f"{e.__name__ + ' (a class: call it)' if isinstance(e, type) else type(e).__name__}")
+    missing = [a for a in ("reset", "step", "feature_names", "action_names", "control_period_s", "unscale_action")
+               if not hasattr(env, a)]
+    if missing:
+        raise TypeError(f"env must be an xaiframe XaiEnv (a gymnasium Env with names and scaling), got "
+                        f"{type(env).__name__} without {', '.join(missing)}")
     for name, explainer in explainers.items():
         check_name(name, "explainer name")
         kind = getattr(getattr(explainer, "tags", None), "kind", None)

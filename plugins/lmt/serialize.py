@@ -132,6 +132,10 @@ def save_tree(path: str | Path, est: LinearModelTree, metadata: dict[str, Any] |
     error names ``path`` and the field.
     """
     path = Path(path)
+    if not isinstance(est, LinearModelTree):
+        raise TypeError(f"save_tree saves a fitted LinearModelTree, got {type(est).__name__}")
+    if path.is_dir():
+        raise ValueError(f"tree file {path}: is a folder; give a file name such as tree.json")
     doc = _tree_doc(est, metadata, str(path))
     tree_from_dict(doc, str(path))  # the same checks as load_tree: what is saved loads back
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -470,9 +470,11 @@ class LinearModelTree:
 
     def _check_X(self, X: Any) -> np.ndarray:
         self._check_fitted()
+        if np.iscomplexobj(X):  # np.asarray(..., float64) would drop the imaginary part with only a warning
+            raise ValueError("X must be real numbers, got complex values")
         try:
             Xa = np.asarray(X, dtype=np.float64)
-        except (TypeError, ValueError) as exc:
+        except (TypeError, ValueError, OverflowError) as exc:
             raise ValueError(f"X must be numeric: {exc}") from None
         if Xa.ndim == 1:
             Xa = Xa[None, :]

@@ -25,6 +25,7 @@ from typing import Any, Callable
 import numpy as np
 from matplotlib.figure import Figure
 
+from ..artifacts import write_text_atomic
 from .bars import attribution_bars
 from .comparison import fidelity_figure, gap_figure, latency_figure, smoothness_figure
 from .counterfactual import counterfactual_view
@@ -347,18 +348,5 @@ def write_report(run: str | Path | RunView, out: str | Path | None = None, *, ep
         raise ValueError(f"the report is an HTML file; give an output path ending in .html, got {path}")
     text = report_html(rv, episode=episode, dpi=dpi, progress=progress, animation=animation, step=step)
     path.parent.mkdir(parents=True, exist_ok=True)
-    _write_atomic(path, text)
+    write_text_atomic(path, text)  # a temp file renamed: a full disk leaves no half report behind
     return path
-
-
-def _write_atomic(path: Path, text: str) -> None:
-    """Temp file beside ``path`` then rename; the temp file is removed on any failure (disk full, ...)."""
-    import os
-
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        tmp.write_text(text, encoding="utf-8")
-        tmp.replace(path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
