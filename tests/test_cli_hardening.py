@@ -357,3 +357,20 @@ def test_no_output_lands_in_the_installed_package(args, capsys):
     line = _one_line_error(capsys, [a.replace("{pkg}", str(pkg)) for a in args])
     assert "inside the installed package" in line
     assert sorted(p.name for p in pkg.iterdir()) == before
+
+
+@pytest.mark.parametrize("setting,message", [
+    ('lmt.ofs={"0": ["nope"]}', "unknown feature 'nope'"),
+    ('lmt.exclude_features=["x", "y", "theta_dot"]', "leaves no feature"),
+    ("lmt.output_weights=[1, 2]", "2 weights for 1 outputs"),
+    ('lmt.feature_groups={"g": ["nope"]}', "unknown feature 'nope'"),
+    ("lmt.max_leaves=" + "9" * 5000, "max_leaves"),
+    ('shap_kernel.l1_reg="num_features(100)"', "more features than there are"),
+    ("cfe.target=[1, 2]", "target must have 1 entries"),
+])
+def test_set_values_naming_features_are_checked_against_the_environment_first(setting, message, tmp_path, capsys):
+    method = setting.split(".")[0]
+    out = tmp_path / "r"
+    line = _one_line_error(capsys, ["compare", "--explainers", method, "--set", setting, "--out", str(out),
+                                    "--no-progress"])
+    assert message in line and not (out / "run.json").exists()

@@ -100,7 +100,7 @@ def _check_set_names(sets: dict[str, dict[str, Any]], methods: Sequence[str], wh
             raise UsageError(f"--set {m}.{bad[0]}: {m} has no parameter {bad[0]!r}; parameters: {', '.join(valid)}")
 
 
-def _make_explainer(spec, name: str, params: dict[str, Any], seed: int | None = None):
+def _make_explainer(spec, name: str, params: dict[str, Any], seed: int | None = None, domain: Any = None):
     """The explainer with the environment's defaults under ``params``, its parameters validated before any work."""
     cls = _explainer_class(name)
     kwargs = {**spec.explainer_defaults.get(name, {}), **params}
@@ -110,16 +110,21 @@ def _make_explainer(spec, name: str, params: dict[str, Any], seed: int | None = 
         explainer = cls(**kwargs)
     except (TypeError, ValueError) as exc:
         raise UsageError(f"bad parameters for explainer {name!r}: {exc}") from None
-    _validate_explainer(explainer, name)
+    _validate_explainer(explainer, name, domain)
     return explainer
 
 
-def _validate_explainer(explainer, name: str) -> None:
+def _validate_explainer(explainer, name: str, domain: Any = None) -> None:
     check = getattr(explainer, "validate_params", None)
     if check is None:
         return
+    import inspect
+
     try:
-        check()
+        if domain is not None and inspect.signature(check).parameters:
+            check(domain)
+        else:  # an explainer overriding validate_params() without the domain argument
+            check()
     except (TypeError, ValueError) as exc:
         msg = str(exc)
         raise UsageError(msg if msg.startswith(f"{name}:") else f"bad parameter for explainer {name!r}: {msg}") from None
@@ -232,7 +237,7 @@ def _driver_black_box(spec, env, agent, driver: str, tree: str | None, seed: int
     if tree:
         readable_file(tree, "tree file")
         params["tree_path"] = tree
-    explainer = _make_explainer(spec, driver, params, seed=seed)
+    explainer = _make_explainer(spec, driver, params, seed=seed, domain=env)
     if not explainer.tags.surrogate or not hasattr(explainer, "surrogate_black_box"):
         raise UsageError(f"--driver {driver}: that explainer has no surrogate model that could drive the system")
     print(f"fitting {driver} to drive the system ...", file=sys.stderr)
@@ -455,8 +460,9 @@ def cmd_compare(args: argparse.Namespace) -> int:
     sets = _parse_sets(args.set)
     _check_set_names(sets, built)
     _apply_tree(sets, args.tree, names)
+    domain = spec.make_env()  # names inside parameters (OFS groups, targets) checked against it
     for n in built:  # every typed parameter checked before any work (compare() builds them again the same way)
-        _make_explainer(spec, n, sets.get(n, {}), seed=args.seed)
+        _make_explainer(spec, n, sets.get(n, {}), seed=args.seed, domain=domain)
     if args.out is not None:
         check_not_in_package(args.out, False)
     out = writable_dir(Path(args.out) if args.out else default_out_dir(spec.name), "run folder")
@@ -565,7 +571,7 @@ def cmd_explain(args: argparse.Namespace) -> int:
     _check_set_names(sets, [args.method], "command")
     _apply_tree(sets, args.tree, [args.method])
     params = {**reload, **sets.get(args.method, {})}
-    explainer = _make_explainer(spec, args.method, params, seed=seed)
+    explainer = _make_explainer(spec, args.method, params, seed=seed, domain=env)
     agent = _load_agent(spec)
     reused = bool(params.get("tree_path"))
     if reused:

@@ -134,7 +134,7 @@ def parse_set_value(text: str) -> Any:
         return None
     try:
         return json.loads(t)
-    except (json.JSONDecodeError, RecursionError):
+    except (ValueError, RecursionError):  # not JSON; also ints of more than 4300 digits (Python's own limit)
         return t
 
 

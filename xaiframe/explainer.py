@@ -127,19 +127,23 @@ class Explainer:
         self._fit(black_box, data)
         return self
 
-    def validate_params(self) -> None:
+    def validate_params(self, domain: StateDomain | None = None) -> None:
         """Check the constructor parameters without fitting anything; ``ValueError`` naming method and parameter.
 
         Called at the start of ``fit``; the CLI and the runner call it before
         any work, so a typo in ``--set`` fails at once instead of after minutes
-        of fitting. Checks that need the black box (feature or output names
-        inside a parameter) are left to ``fit``. A plugin's ``_validate_params``
-        that raises ``TypeError`` (e.g. comparing a str with a number) is
-        reported as a ``ValueError`` too.
+        of fitting. With ``domain`` (an environment), parameters that name
+        features or outputs are checked against its names too
+        (:meth:`_validate_names`: an OFS group naming an unknown feature, a
+        target of the wrong length); ``fit`` checks them again against the black
+        box. A plugin's ``_validate_params`` that raises ``TypeError`` (e.g.
+        comparing a str with a number) is reported as a ``ValueError`` too.
         """
         prefix = f"{self.name or type(self).__name__}: "
         try:
             self._validate_params()
+            if domain is not None:
+                self._validate_names(tuple(domain.feature_names), tuple(domain.action_names))
         except ValueError as exc:
             msg = str(exc)
             if msg.startswith(prefix):
@@ -150,6 +154,9 @@ class Explainer:
 
     def _validate_params(self) -> None:
         """Raise ``ValueError`` naming the bad parameter; called by ``validate_params`` (no fitting here)."""
+
+    def _validate_names(self, feature_names: tuple[str, ...], output_names: tuple[str, ...]) -> None:
+        """Raise ``ValueError`` for a parameter naming features/outputs the system does not have (optional hook)."""
 
     def _fit(self, black_box: BlackBox, data: FitData) -> None:  # pragma: no cover - abstract
         raise NotImplementedError

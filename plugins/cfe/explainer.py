@@ -158,6 +158,12 @@ class CounterfactualExplainer(Explainer):
         check_seed_param(self.random_state)
         check_bool_param(self.progress, "progress")
 
+    def _validate_names(self, feature_names: tuple[str, ...], output_names: tuple[str, ...]) -> None:
+        if self.target is not None:
+            n = np.asarray(self.target, dtype=np.float64).reshape(-1).size
+            if n != len(output_names):
+                raise ValueError(f"target must have {len(output_names)} entries ({', '.join(output_names)}), got {n}")
+
     def _check_target(self, target: Any) -> np.ndarray:
         n_out = len(self.output_names_)
         try:

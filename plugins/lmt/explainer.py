@@ -189,6 +189,20 @@ class LMTExplainer(Explainer):
                 raise ValueError("extra_states are training data for a tree to build; they cannot be used with "
                                  "tree_path (a loaded tree is not rebuilt)")
 
+    def _validate_names(self, feature_names: tuple[str, ...], output_names: tuple[str, ...]) -> None:
+        from .ofs import parse_ofs, resolve_features
+
+        excl = resolve_features(self.exclude_features or [], feature_names, "exclude_features")
+        if len(set(excl)) >= len(feature_names):
+            raise ValueError(f"exclude_features leaves no feature to build on (features: {', '.join(feature_names)})")
+        parse_ofs(self.ofs, feature_names, excl)
+        if self.feature_groups is not None:
+            FeatureGroups(self.feature_groups, tuple(feature_names))
+        w = self._weights_for(output_names)
+        if w is not None and len(w) != len(output_names):
+            raise ValueError(f"output_weights has {len(w)} weights for {len(output_names)} outputs "
+                             f"({', '.join(output_names)})")
+
     def _weights_for(self, output_names: Sequence[str]) -> list[float] | None:
         w = self.output_weights
         if w is None:

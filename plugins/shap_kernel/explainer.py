@@ -123,6 +123,11 @@ class KernelShapExplainer(Explainer):
             return None
         return 0
 
+    def _validate_names(self, feature_names: tuple[str, ...], output_names: tuple[str, ...]) -> None:
+        k = self._l1_features() or 0
+        if k > len(feature_names):
+            raise ValueError(f"l1_reg={self.l1_reg!r} selects more features than there are ({len(feature_names)})")
+
     # ---------------------------------------------------------------- fitting
     def _fit(self, black_box: BlackBox, data: FitData) -> None:
         import shap
