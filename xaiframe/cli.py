@@ -420,7 +420,51 @@ def format_table(summary: dict[str, Any]) -> str:
         lines += [""] + [f"error: {f}" for f in failed]
     lines.append("Δφ mean: mean L1 change of normalised attributions per step; Lip med: median ‖Δφ‖/‖Δstate‖; "
                  "miss: latency over the control period")
+    lines += faithfulness_lines(summary)
     return "\n".join(lines)
+
+
+def _fmt_g(v: Any) -> str:
+    if not isinstance(v, (int, float)) or isinstance(v, bool) or math.isnan(v):
+        return "-"
+    return f"{v:.3f}" if abs(v) >= 0.01 or v == 0 else f"{v:.1e}"
+
+
+def faithfulness_lines(summary: dict[str, Any]) -> list[str]:
+    """The second block of ``xaiframe compare``: per attribution method latency, smoothness and faithfulness.
+
+    Empty when the run measured no metrics (``--metrics none``, or an older run)."""
+    info = summary.get("metrics")
+    if not isinstance(info, dict) or info.get("level") not in ("fast", "full"):
+        return []
+    head = ["method", "p50", "Δφ mean", "corr", "infid", "infid~", "del", "maxsens", "track", "still"]
+    rows = []
+    for name, m in summary.get("methods", {}).items():
+        f = m.get("faithfulness")
+        if m.get("kind") != "attribution" or not isinstance(f, dict):
+            continue
+        a = m.get("action_smoothness") if isinstance(m.get("action_smoothness"), dict) else {}
+        sm = m.get("smoothness") if isinstance(m.get("smoothness"), dict) else {}
+        rows.append([name, _fmt_s((m.get("latency_s") or {}).get("p50")), _fmt_num(sm.get("mean_abs_change")),
+                     _fmt_num(f.get("correlation")), _fmt_g(f.get("infidelity")), _fmt_num(f.get("infidelity_scaled")),
+                     _fmt_num(f.get("deletion_auc")), _fmt_num(f.get("max_sensitivity")),
+                     _fmt_num(a.get("tracking")), _fmt_num(a.get("still_change"))])
+    if not rows:
+        return []
+    every = info.get("every", 1)
+    which = "every step" if every == 1 else f"every {every} steps"
+    ev = info.get("evaluations_per_step")
+    rows_txt = f"{ev:.0f}" if isinstance(ev, (int, float)) and not math.isnan(ev) else "-"
+    lines = ["", f"faithfulness on the black box ({info['level']}, {which}: {info.get('steps', 0)} steps), "
+                 f"after the timed explanations"]
+    lines += _table_lines(head, rows, right=[False] + [True] * 9)
+    lines.append(f"metrics cost per measured step: {rows_txt} black-box rows, {_fmt_s(info.get('seconds_per_step'))}"
+                 f" (all methods together)")
+    lines.append("corr: faithfulness correlation (-1..1, higher better); infid: infidelity / range² (0 = exact);")
+    lines.append("infid~: scale-free infidelity (0..1, lower better); del: deletion area (-1..1, higher better);")
+    lines.append("maxsens: max-sensitivity (--metrics full; lower = more robust); track: corr(Δφ, Δaction)")
+    lines.append("(higher = follows the action); still: Δφ where the action moved < 1 % of range (lower better)")
+    return lines
 
 
 def _failed_methods(summary: dict[str, Any]) -> list[str]:
@@ -473,7 +517,8 @@ def cmd_compare(args: argparse.Namespace) -> int:
                                    seed=args.seed, out_dir=out, fit_episodes=args.fit_episodes,
                                    progress=not args.no_progress, overwrite=args.overwrite,
                                    trust_threshold=getattr(args, "trust_threshold", 5.0) / 100.0,
-                                   fallback=fallback)
+                                   fallback=fallback, metrics=getattr(args, "metrics", "fast"),
+                                   metrics_every=getattr(args, "metrics_every", 1))
     except ValueError as exc:
         raise UsageError(str(exc)) from None
     print(format_table(summary))
@@ -703,6 +748,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fallback", type=text("an explainer name"), default=None, metavar="NAME",
                    help="attribution method (not a surrogate, e.g. shap_kernel) that also explains every step a "
                         "surrogate is untrusted on, into records/SURROGATE_fallback.csv (default: none)")
+    p.add_argument("--metrics", choices=("none", "fast", "full"), default="fast",
+                   help="faithfulness of the attribution methods, measured on the black box after each step's timed "
+                        "explanations (metrics.csv): fast = correlation, infidelity, deletion (one black-box call "
+                        "per step); full adds max-sensitivity (re-explains 10 perturbed states per method and step: "
+                        "as slow as 10 explanations); none (default: fast)")
+    p.add_argument("--metrics-every", type=count(1, MAX_STEPS), default=1, metavar="K",
+                   help=f"measure the metrics on steps 0, K, 2K, ... of each episode, 1 to {MAX_STEPS:,}")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_compare)
 

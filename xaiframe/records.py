@@ -30,6 +30,14 @@ A run folder holds (format ``xaiframe-run``, version 1):
     the surrogate was untrusted (``method`` = the fallback's name), the same columns as an
     attribution method's records plus ``surrogate`` (the surrogate's name) and ``trust_reason``
     (the surrogate's reason); :func:`read_fallbacks` reads them.
+``metrics.csv`` (optional; runs with faithfulness metrics)
+    one row per measured step and attribution method, appended and flushed as produced
+    (:class:`MetricsWriter`): ``episode, step, method``, then per metric ``<metric>`` (combined over
+    the outputs) and ``<metric>.<output>`` (per output), then ``n_evaluations`` (black-box rows the
+    step's metrics spent, all methods together: the same on every row of a step), ``seconds`` (wall
+    time of the step's metrics, all methods together), ``seconds_sensitivity`` (this method's
+    max-sensitivity re-explanations; ``nan`` at level ``fast``) and ``error`` (empty, or why this
+    row's values are NaN). :func:`read_metrics` reads it (``None`` when the run has none).
 ``summary.json``
     the comparison (see :mod:`xaiframe.summary`).
 
@@ -85,7 +93,8 @@ from .names import check_name, is_valid_name
 
 __all__ = ["RUN_FORMAT", "RUN_FORMAT_VERSION", "RecordWriter", "TrajectoryWriter", "RunFolderError",
            "RunFolderWarning", "TruncatedRowWarning", "read_run", "read_fallbacks", "fallback_path", "load_run_json",
-           "check_run_meta", "read_csv_table", "write_json", "MAX_CSV_BYTES"]
+           "check_run_meta", "read_csv_table", "write_json", "MAX_CSV_BYTES", "MetricsWriter", "read_metrics",
+           "METRICS_FILE"]
 
 RUN_FORMAT = "xaiframe-run"
 RUN_FORMAT_VERSION = 1
@@ -609,3 +618,99 @@ def read_fallbacks(run_dir: str | Path, meta: dict[str, Any] | None = None) -> d
         if p.is_file():
             out[surrogate] = _read_records(p, [*required, "surrogate"], floats, blank)
     return out
+
+
+# --------------------------------------------------------------------------- faithfulness metrics
+METRICS_FILE = "metrics.csv"
+_METRICS_FIXED = ("episode", "step", "method")
+_METRICS_TAIL = ("n_evaluations", "seconds", "seconds_sensitivity", "error")
+
+
+class MetricsWriter:
+    """Streams the faithfulness metrics of each measured step to ``metrics.csv``, one whole row per method.
+
+    ``metrics`` are the metric names (columns ``<metric>``, ``<metric>.<output>``). As with
+    :class:`RecordWriter`, a row is formatted and checked first and written with one write, so a
+    wrong-length value raises ``ValueError`` and writes nothing.
+    """
+
+    def __init__(self, path: Path, output_names: Sequence[str], metrics: Sequence[str]) -> None:
+        self.path = Path(path)
+        self.outputs, self.metrics = list(output_names), list(metrics)
+        for m in self.metrics:
+            if not is_valid_name(m):
+                raise ValueError(f"metric name {m!r} is not a valid name")
+        cols = list(_METRICS_FIXED)
+        for m in self.metrics:
+            cols += [m] + [f"{m}.{o}" for o in self.outputs]
+        cols += list(_METRICS_TAIL)
+        if len(set(cols)) != len(cols):
+            raise ValueError("metrics.csv: metric/output names give duplicate columns")
+        self.columns = cols
+        self._fh = _RowFile(self.path)
+        self._fh.write(_row_text(cols))
+
+    def format_row(self, episode: int, step: int, method: str, values: Any, n_evaluations: int, seconds: float,
+                   seconds_sensitivity: float = float("nan"), error: str = "") -> str:
+        """``values``: ``{metric: {"per_output": [...], "combined": v}}``; a metric left out is written as NaN."""
+        where = f"metrics of {method}, episode {episode}, step {step}"
+        check_name(method, "method")
+        try:
+            row: list[Any] = [int(episode), int(step), method]
+        except (TypeError, ValueError, OverflowError) as exc:
+            raise ValueError(f"{where}: episode and step must be integers: {exc}") from None
+        no = len(self.outputs)
+        values = values or {}
+        for m in self.metrics:
+            v = values.get(m)
+            if v is None:
+                row += ["nan"] * (1 + no)
+                continue
+            try:
+                combined = _fmt(v["combined"])
+            except (KeyError, TypeError, ValueError) as exc:
+                raise ValueError(f"{where}: {m} has no numeric 'combined' value: {exc}") from None
+            row += [combined] + _vector(v.get("per_output"), no, f"{m} per output", where)
+        try:
+            row += [int(n_evaluations), _fmt(seconds), _fmt(seconds_sensitivity), _clean_error(error)]
+        except (TypeError, ValueError, OverflowError) as exc:
+            raise ValueError(f"{where}: n_evaluations and seconds must be numbers: {exc}") from None
+        return _row_text(row)
+
+    def write(self, *args: Any, **kwargs: Any) -> None:
+        """Check and write one row (arguments of :meth:`format_row`); on ``ValueError`` nothing was written."""
+        self._fh.write(self.format_row(*args, **kwargs))
+
+    def close(self) -> None:
+        self._fh.close()
+
+
+def read_metrics(run_dir: str | Path, meta: dict[str, Any] | None = None) -> pd.DataFrame | None:
+    """``metrics.csv`` of a run folder, checked; ``None`` when the run has none (no metrics, or an older run).
+
+    A last row cut off by an interrupted write is dropped with a :class:`TruncatedRowWarning`. Every
+    ``method`` must be one of ``run.json``'s methods; every column other than ``method`` and ``error``
+    is numeric (``nan`` allowed: a metric that is undefined at a state).
+    """
+    meta = load_run_json(run_dir) if meta is None else meta
+    path = Path(run_dir) / METRICS_FILE
+    if not path.is_file():
+        return None
+    try:  # the header names the metric columns (which depend on the level); read_csv_table checks the rest
+        with open(path, "rb") as fh:
+            first = fh.readline(1_000_000).decode("utf-8", errors="replace")
+        header = next(csv.reader(io.StringIO(first)))
+    except (OSError, csv.Error, StopIteration):
+        header = []
+    index = (0, _MAX_INDEX)
+    floats = [c for c in header if c not in (*_METRICS_FIXED, "n_evaluations", "error")]
+    df = read_csv_table(path, required=[*_METRICS_FIXED, *_METRICS_TAIL[:2]], ints={
+        "episode": index, "step": index, "n_evaluations": (0, 2**62)}, floats=floats, strings=["method", "error"])
+    if "error" not in df.columns:
+        df["error"] = ""
+    known = set(meta.get("methods", {}))
+    bad = ~df["method"].isin(known)
+    if bad.any():
+        i = int(np.argmax(bad.to_numpy()))
+        raise RunFolderError(path, "method", f"row {i + 1}: {df['method'].iloc[i]!r} is not a method of run.json")
+    return df

@@ -33,6 +33,20 @@ untrusted is also explained by the fallback (after the surrogate's timed
 explanation, timed on its own; once per step even when several surrogates
 are untrusted on it) and written to ``records/<surrogate>_fallback.csv``.
 
+Faithfulness metrics (:mod:`xaiframe.faithfulness`; ``metrics="fast"`` by default): on every
+``metrics_every``-th step of an episode (``step % metrics_every == 0``), *after* every method's
+timed explanation of that step (so no latency includes them), the attributions of the attribution
+methods that succeeded there are scored on the black box in one :func:`evaluate_state` call (the
+same random draws for every method, seeded by ``step_seed(seed, x)``) and written to
+``metrics.csv``, one row per method. Baseline: the mean of ``FitData.sample_background(2000,
+np.random.default_rng(seed))`` - 2000 states drawn uniformly over the valid ranges with the run
+seed, the draw of Kernel SHAP's default background (stored in ``run.json`` as
+``metrics.baseline``); feature ranges ``state_high - state_low``, output ranges the action ranges.
+``"full"`` also re-explains ``n_sensitivity`` perturbed states per method (max-sensitivity); an
+explainer that raises there gets NaN for that metric at that step, with the reason in the row's
+``error``, and the run goes on (an explainer that keeps state between calls sees these extra
+calls; the built-in ones are seeded per state).
+
 Steps and records: a step's records are written before its trajectory row, so
 an interrupted step may leave records without a trajectory row. The summary
 counts only records whose ``(episode, step)`` is in ``trajectory.csv``, so
@@ -57,6 +71,7 @@ from pathlib import Path
 from typing import Any, Iterable, Mapping
 
 import numpy as np
+import pandas as pd
 
 from .blackbox import BlackBox, validate_states
 from .environment import EnvSpec, XaiEnv
@@ -64,11 +79,14 @@ from .explainer import Explainer, FitData
 from .explanation import _jsonable, explanation_problem
 from .limits import MAX_EPISODES, MAX_FIT_EPISODES, MAX_SEED, MAX_STEPS, check_count
 from .names import check_name
-from .records import (RUN_FORMAT, RUN_FORMAT_VERSION, RecordWriter, RunFolderWarning, TrajectoryWriter, fallback_path,
-                      read_fallbacks, read_run, write_json)
+from .faithfulness import LEVELS as METRIC_LEVELS, FaithfulnessConfig, evaluate_state
+from .records import (METRICS_FILE, RUN_FORMAT, RUN_FORMAT_VERSION, MetricsWriter, RecordWriter, RunFolderWarning,
+                      TrajectoryWriter, fallback_path, read_fallbacks, read_metrics, read_run, write_json)
 from .rollout import rollout_states
 from .run_lock import LOCK_NAME, RunFolderBusyError, RunLock
-from .summary import action_change, episode_fidelity, fallback_stats, records_in_trajectory, summarize_method
+from .summary import (FAITHFULNESS_METRICS, action_change, action_smoothness_summary, episode_fidelity,
+                      faithfulness_summary, fallback_stats, metric_names, metrics_cost, records_in_trajectory,
+                      summarize_method)
 from .trust import DEFAULT_TRUST_THRESHOLD, assess, check_trust_threshold
 
 __all__ = ["run_explained", "compare", "summarize_run", "default_out_dir", "RunStorageError",
@@ -316,11 +334,25 @@ def summarize_run(run_dir: str | Path) -> dict[str, Any]:
     (:func:`xaiframe.summary.episode_fidelity`, from the records' gap columns, or
     for runs written before them from ``pred.*`` - ``action.*`` at the default
     threshold) and, when the run had a fallback, ``fallback``
-    (:func:`xaiframe.summary.fallback_stats`).
+    (:func:`xaiframe.summary.fallback_stats`). Attribution methods get ``action_smoothness``
+    (from their records and the trajectory) and, when the run measured faithfulness,
+    ``faithfulness`` (from ``metrics.csv`` only); the run gets ``metrics`` (level, every, measured
+    steps, cost per measured step).
     """
     run_dir = Path(run_dir)
     meta, trajectory, records = read_run(run_dir)
     fallbacks = read_fallbacks(run_dir, meta)
+    metrics_df = read_metrics(run_dir, meta)
+    m_meta = meta.get("metrics") if isinstance(meta.get("metrics"), dict) else {}
+    level = m_meta.get("level")
+    if level not in METRIC_LEVELS:  # an older run, or metrics "none": a metrics.csv still says what it holds
+        level = None if metrics_df is None else ("full" if "max_sensitivity" in metrics_df.columns else "fast")
+    every = m_meta.get("every", 1)
+    every = every if isinstance(every, int) and not isinstance(every, bool) and every >= 1 else 1
+    if level is not None:
+        metrics_df = (metrics_df if metrics_df is not None else
+                      pd.DataFrame(columns=["episode", "step", "method", "n_evaluations", "seconds"]))
+        metrics_df = records_in_trajectory(metrics_df, trajectory)
     threshold = float(meta.get("trust_threshold") or DEFAULT_TRUST_THRESHOLD)
     fb_meta = meta.get("fallback") if isinstance(meta.get("fallback"), dict) else None
     fit_info = meta.get("methods", {})
@@ -341,6 +373,8 @@ def summarize_run(run_dir: str | Path) -> dict[str, Any]:
                            np.asarray(meta["action_high"], dtype=np.float64))
         summary["action_change"] = {"mean_abs_change": ac["mean_abs_change"],
                                     "per_action": dict(zip(names, ac["per_action"]))}
+    summary["metrics"] = {"level": "none", "every": every} if level is None else metrics_cost(metrics_df, level,
+                                                                                              every)
     for method, info in fit_info.items():
         if info.get("fit_error"):
             summary["methods"][method] = {"kind": info["kind"], "n": 0, "errors": 1, "fit_error": info["fit_error"],
@@ -359,6 +393,12 @@ def summarize_run(run_dir: str | Path) -> dict[str, Any]:
             warnings.warn(RunFolderWarning(f"{run_dir}/records/{method}.csv: {missing} of {len(trajectory)} steps "
                                            f"in trajectory.csv have no record (the file was cut or damaged); "
                                            f"they are counted as 'missing'"), stacklevel=2)
+        if info["kind"] == "attribution":
+            entry["action_smoothness"] = action_smoothness_summary(
+                rec, trajectory, meta["feature_names"], names, meta["action_low"], meta["action_high"])
+            if level is not None:
+                entry["faithfulness"] = faithfulness_summary(metrics_df[metrics_df["method"] == method], names,
+                                                             level, every)
         if info.get("tags", {}).get("surrogate"):
             fid = episode_fidelity(rec, info["kind"], meta["action_names"], meta["action_low"], meta["action_high"],
                                    threshold)
@@ -392,6 +432,8 @@ def run_explained(
     overwrite: bool = False,
     trust_threshold: float = DEFAULT_TRUST_THRESHOLD,
     fallback: str | Explainer | None = None,
+    metrics: str | FaithfulnessConfig = "fast",
+    metrics_every: int = 1,
 ) -> dict[str, Any]:
     """Fit ``explainers`` and run ``episodes`` seeded episodes, explaining every step; returns the summary.
 
@@ -401,6 +443,14 @@ def run_explained(
     surrogate, asked on every step a surrogate is untrusted on - the name of
     one of ``explainers`` (that fitted instance is reused) or an
     :class:`Explainer` (fitted at the start, recorded under its ``name``).
+
+    ``metrics``: faithfulness and robustness of the attribution methods, measured on the black box
+    after each measured step's timed explanations (module docstring; :mod:`xaiframe.faithfulness`)
+    and streamed to ``metrics.csv``: ``"none"``, ``"fast"`` (correlation, infidelity, deletion: one
+    black-box call per measured step), ``"full"`` (adds max-sensitivity: re-explains
+    ``n_sensitivity`` perturbed states per method) or a :class:`FaithfulnessConfig` (its level and
+    parameters). ``metrics_every`` (1 to ``MAX_STEPS``): measure steps ``0, k, 2k, ...`` of each
+    episode. Both are stored in ``run.json`` (``metrics``).
 
     Episode ``i`` starts from ``env.reset(seed=seed + i)``; the explainers are
     fitted on states sampled from ``env`` plus the agent's states over
@@ -440,6 +490,7 @@ def run_explained(
             raise ValueError(f"explainer {name!r} has kind {kind!r}; an explainer's tags.kind must be one of "
                              f"{', '.join(KINDS)}")
     trust_threshold = check_trust_threshold(trust_threshold)
+    metrics_config, metrics_every = check_metrics(metrics, metrics_every)
     fallback_name, fallback_explainer = _check_fallback(fallback, explainers)
     if tuple(env.feature_names) != black_box.feature_names or tuple(env.action_names) != black_box.output_names:
         raise ValueError(f"the environment's features/actions {tuple(env.feature_names)}/{tuple(env.action_names)} "
@@ -454,9 +505,53 @@ def run_explained(
         return _run(env, black_box, explainers, out, episodes=episodes, max_steps=max_steps, seed=seed,
                     fit_episodes=fit_episodes, env_name=env_name, agent_name=agent_name, progress=progress,
                     say=say, debug_tracebacks=log is None and "--debug" in sys.argv, trust_threshold=trust_threshold,
-                    fallback_name=fallback_name, fallback_explainer=fallback_explainer)
+                    fallback_name=fallback_name, fallback_explainer=fallback_explainer,
+                    metrics_config=metrics_config, metrics_every=metrics_every)
     finally:
         lock.release()
+
+
+#: metric levels ``run_explained(metrics=...)`` and ``xaiframe compare --metrics`` accept
+METRICS_CHOICES = ("none",) + tuple(METRIC_LEVELS)
+#: states whose mean is the metrics' baseline (the draw of Kernel SHAP's default background)
+BASELINE_STATES = 2000
+
+
+def check_metrics(metrics: Any, every: Any) -> tuple[FaithfulnessConfig | None, int]:
+    """``(config or None for "none", every)`` checked before any work; ``ValueError`` naming the argument."""
+    if isinstance(metrics, FaithfulnessConfig):
+        config: FaithfulnessConfig | None = metrics
+    elif isinstance(metrics, str) and metrics in METRICS_CHOICES:
+        config = None if metrics == "none" else FaithfulnessConfig(level=metrics)
+    else:
+        raise ValueError(f"metrics must be one of {', '.join(METRICS_CHOICES)} (or a FaithfulnessConfig), got "
+                         f"{metrics!r}")
+    return config, check_count(every, "metrics_every", 1, MAX_STEPS)
+
+
+class _Sensitivity:
+    """``state -> attributions`` of a fitted explainer for max-sensitivity; the first failure is kept, then NaN.
+
+    Every problem (the explainer raising, returning no attribution explanation, wrong shape, NaN) is
+    turned into NaN attributions and ``error``, so :func:`evaluate_state` never stops on it and the
+    runner sets that method's max-sensitivity at the step to NaN.
+    """
+
+    def __init__(self, name: str, explainer: Explainer, shape: tuple[int, int]) -> None:
+        self.name, self.explainer, self.shape = name, explainer, shape
+        self.error = ""
+
+    def __call__(self, y: np.ndarray) -> np.ndarray:
+        if self.error:
+            return np.full(self.shape, np.nan)
+        try:
+            a = np.asarray(self.explainer.explain(y).attributions, dtype=np.float64)
+            if a.shape != self.shape or not np.all(np.isfinite(a)):
+                raise ValueError(f"attributions of shape {a.shape} (expected {self.shape}) or not finite")
+        except Exception as exc:  # noqa: BLE001 - a failing re-explanation makes the metric NaN, never stops the run
+            self.error = f"max_sensitivity: {self.name} failed to re-explain a perturbed state: {_error_text(exc)}"
+            return np.full(self.shape, np.nan)
+        return a
 
 
 def _is_surrogate(explainer: Any) -> bool:
@@ -502,7 +597,8 @@ def _check_fallback(fallback: Any, explainers: Mapping[str, Explainer]) -> tuple
 def _run(env: XaiEnv, black_box: BlackBox, explainers: Mapping[str, Explainer], out: Path, *, episodes: int,
          max_steps: int | None, seed: int, fit_episodes: int, env_name: str, agent_name: str, progress: bool,
          say, debug_tracebacks: bool, trust_threshold: float = DEFAULT_TRUST_THRESHOLD,
-         fallback_name: str | None = None, fallback_explainer: Explainer | None = None) -> dict[str, Any]:
+         fallback_name: str | None = None, fallback_explainer: Explainer | None = None,
+         metrics_config: FaithfulnessConfig | None = None, metrics_every: int = 1) -> dict[str, Any]:
     features, outputs = black_box.feature_names, black_box.output_names
 
     def save_meta(where: str, steps_done: int | None = None) -> None:
@@ -532,8 +628,17 @@ def _run(env: XaiEnv, black_box: BlackBox, explainers: Mapping[str, Explainer], 
         "started_at": datetime.now(timezone.utc).isoformat(),
         "finished": False,
         "trust_threshold": float(trust_threshold),
+        "metrics": {"level": "none" if metrics_config is None else metrics_config.level, "every": int(metrics_every)},
         "methods": {},
     }
+    if metrics_config is not None:
+        meta["metrics"].update({
+            "seed": int(seed),
+            "parameters": {k: v for k, v in vars(metrics_config).items() if k != "level"},
+            "baseline_source": f"mean of {BASELINE_STATES} states of sample_states with the run seed (the draw of "
+                               f"Kernel SHAP's default background)",
+            "metrics": metric_names(metrics_config.level),
+        })
     if fallback_name is not None:
         meta["fallback"] = {"method": fallback_name, "in_comparison": fallback_name in explainers,
                             "surrogates": []}
@@ -566,6 +671,24 @@ def _run(env: XaiEnv, black_box: BlackBox, explainers: Mapping[str, Explainer], 
             raise AgentStepError(f"the agent ({black_box.name}) or environment failed while collecting the fit "
                                  f"trajectories: {_error_text(exc)}") from exc
         data = FitData(domain=env, trajectory_states=traj, env_name=env_name)
+        metrics_writer: MetricsWriter | None = None
+        if metrics_config is not None:
+            try:
+                baseline = data.sample_background(BASELINE_STATES, np.random.default_rng(seed)).mean(axis=0)
+            except Exception as exc:  # noqa: BLE001 - the environment cannot draw states: say so before the steps
+                raise AgentStepError(f"the environment failed to draw the metrics' baseline states: "
+                                     f"{_error_text(exc)}") from exc
+            meta["metrics"]["baseline"] = baseline.tolist()
+            feature_range = np.asarray(env.state_high, dtype=np.float64) - np.asarray(env.state_low, dtype=np.float64)
+            output_range = np.asarray(env.action_high, dtype=np.float64) - np.asarray(env.action_low,
+                                                                                      dtype=np.float64)
+            try:
+                metrics_writer = MetricsWriter(out / METRICS_FILE, env.action_names,
+                                               metric_names(metrics_config.level))
+            except OSError as exc:
+                raise _storage_error(out, exc, f"creating {METRICS_FILE}", None) from exc
+            files.append(metrics_writer)
+            save_meta("writing run.json")
         fitted: dict[str, Explainer] = {}
         kinds: dict[str, str] = {}
         for name, explainer in explainers.items():
@@ -682,6 +805,41 @@ def _run(env: XaiEnv, black_box: BlackBox, explainers: Mapping[str, Explainer], 
             return expl, err, wall0, wall1, (t1 - t0) * 1e-9
 
         untrusted_steps = 0
+        to_csv = {v: k for k, v in FAITHFULNESS_METRICS.items()}  # summary name -> faithfulness module name
+
+        def measure(x: np.ndarray, explained: dict[str, Any]) -> None:
+            """The step's faithfulness metrics, after its timed explanations, one metrics.csv row per method."""
+            attrs = {n: np.asarray(e.attributions, dtype=np.float64) for n, e in explained.items()}
+            sens = ({n: _Sensitivity(n, fitted[n], a.shape) for n, a in attrs.items()}
+                    if metrics_config.level == "full" else {})
+            n0 = black_box.n_evaluations
+            t0 = time.perf_counter()
+            result, failure = None, ""
+            try:
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN draws of a failed re-explanation
+                    result = evaluate_state(black_box, x, attrs, baseline, feature_range, output_range=output_range,
+                                            config=metrics_config, random_state=seed, explainers=sens or None)
+            except Exception as exc:  # noqa: BLE001 - the metrics are a measurement beside the run, never its end
+                failure = f"metrics could not be computed: {_error_text(exc)}"
+            seconds = time.perf_counter() - t0
+            n_eval = black_box.n_evaluations - n0
+            nan = float("nan")
+            for n in attrs:
+                values: dict[str, Any] = {}
+                err = failure
+                if result is not None:
+                    got = result.methods[n]
+                    values = {m: got[to_csv[m]] for m in metrics_writer.metrics if to_csv[m] in got}
+                    if n in sens and sens[n].error:
+                        err = sens[n].error
+                        values["max_sensitivity"] = {"per_output": [nan] * attrs[n].shape[0], "combined": nan}
+                t_sens = result.seconds_sensitivity.get(n, nan) if result is not None else nan
+                try:
+                    metrics_writer.write(ep, step, n, values, n_eval, seconds, t_sens, err)
+                except OSError as exc:
+                    raise _storage_error(out, exc, f"at episode {ep}, step {step} ({METRICS_FILE})",
+                                         steps_done) from exc
 
         try:
             for ep in range(episodes):
@@ -708,10 +866,14 @@ def _run(env: XaiEnv, black_box: BlackBox, explainers: Mapping[str, Explainer], 
                     sim_time = step * env.control_period_s
                     fallback_result = None  # asked once per step, shared by the surrogates untrusted on it
                     step_untrusted = False
+                    measured = metrics_writer is not None and step % metrics_every == 0
+                    explained: dict[str, Any] = {}  # this step's successful attributions, for the metrics
                     for name, explainer in fitted.items():
                         expl, err, wall0, wall1, latency = explain_timed(name, explainer, kinds[name], x)
                         if name not in surrogate_names:
                             record(name, ep, step, sim_time, wall0, wall1, latency, x, action, expl=expl, err=err)
+                            if measured and not err and kinds[name] == "attribution":
+                                explained[name] = expl
                             continue
                         # the gap to the agent: computed after the timed window, so it adds nothing to the latency
                         verdict = None
@@ -723,6 +885,8 @@ def _run(env: XaiEnv, black_box: BlackBox, explainers: Mapping[str, Explainer], 
                                                   f"{_error_text(exc)}"
                         record(name, ep, step, sim_time, wall0, wall1, latency, x, action, expl=expl, err=err,
                                assessment=verdict)
+                        if measured and not err and kinds[name] == "attribution":
+                            explained[name] = expl
                         if verdict is None or verdict.trusted:
                             continue
                         step_untrusted = True
@@ -735,6 +899,8 @@ def _run(env: XaiEnv, black_box: BlackBox, explainers: Mapping[str, Explainer], 
                     if step_untrusted:
                         untrusted_steps += 1
                         bar.set_postfix_str(f"untrusted steps {untrusted_steps}", refresh=False)
+                    if explained:  # after every timed explanation of the step: no latency includes the metrics
+                        measure(x, explained)
                     try:
                         obs, reward, terminated, truncated, _ = env.step(
                             env.unscale_action(action).astype(np.float32))
@@ -786,13 +952,15 @@ def compare(
     overwrite: bool = False,
     trust_threshold: float = DEFAULT_TRUST_THRESHOLD,
     fallback: str | None = None,
+    metrics: str | FaithfulnessConfig = "fast",
+    metrics_every: int = 1,
 ) -> tuple[dict[str, Any], Path]:
     """Compare installed explainers on an installed environment and its shipped agent.
 
-    ``trust_threshold`` and ``fallback`` (an installed attribution method's
+    ``trust_threshold``, ``fallback`` (an installed attribution method's
     name; built like the others, with ``params[fallback]`` when given, and
-    reused when it is also in the comparison) are those of
-    :func:`run_explained`.
+    reused when it is also in the comparison), ``metrics`` and ``metrics_every``
+    are those of :func:`run_explained`.
 
     ``explainers`` are plugin names (default: every installed explainer);
     ``params[name]`` are constructor keyword arguments, applied over the
@@ -812,6 +980,7 @@ def compare(
         check_count(fit_episodes, "fit_episodes", 0, MAX_FIT_EPISODES)
     check_count(seed, "seed", 0, MAX_SEED)
     trust_threshold = check_trust_threshold(trust_threshold)
+    check_metrics(metrics, metrics_every)
     if fallback is not None and not isinstance(fallback, str):
         raise TypeError(f"fallback must be an explainer name or None, got {type(fallback).__name__}")
 
@@ -847,5 +1016,6 @@ def compare(
                             seed=seed, fit_episodes=spec.fit_episodes if fit_episodes is None else fit_episodes,
                             env_name=spec.name,
                             agent_name=spec.agent_description or black_box.name, progress=progress, log=log,
-                            overwrite=overwrite, trust_threshold=trust_threshold, fallback=fallback_arg)
+                            overwrite=overwrite, trust_threshold=trust_threshold, fallback=fallback_arg,
+                            metrics=metrics, metrics_every=metrics_every)
     return summary, run_dir

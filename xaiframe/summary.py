@@ -23,6 +23,12 @@ its gap to the agent on the explained steps, computed from the records' ``gap.*`
 fallback configured ``fallback``, how often and how fast the fallback ran
 (:func:`fallback_stats`).
 
+Faithfulness (:mod:`xaiframe.faithfulness`, measured on the black box by the runner and
+streamed to ``metrics.csv``): an attribution method's entry gets ``faithfulness``, the means
+over the measured steps of each metric (:func:`faithfulness_summary`, computed from
+``metrics.csv`` only, NaN left out), and ``action_smoothness`` (:func:`action_smoothness_summary`,
+from its records and the trajectory's actions: does the explanation move when the action moves).
+
 Failures: each method's entry has ``errors`` (records with ``ok = 0``),
 ``first_error`` (the message of the earliest failed step, ``None`` when none
 failed) and ``failed`` (no successful step while there were steps). Records
@@ -37,7 +43,8 @@ import numpy as np
 import pandas as pd
 
 __all__ = ["latency_stats", "smoothness", "action_change", "summarize_method", "records_in_trajectory",
-           "episode_fidelity", "fallback_stats"]
+           "episode_fidelity", "fallback_stats", "FAITHFULNESS_METRICS", "metric_names", "faithfulness_summary",
+           "metrics_cost", "action_smoothness_summary"]
 
 
 def _step_keys(df: pd.DataFrame) -> pd.MultiIndex:
@@ -230,3 +237,95 @@ def fallback_stats(df: pd.DataFrame | None, method: str, n_steps: int, control_p
     return {"method": method, "runs": int(len(rows)), "share": float(len(rows) / n_steps) if n_steps else float("nan"),
             "errors": int((~ok).sum()), "latency_s": latency_stats(lat),
             "deadline_miss_rate": float(np.mean(lat > control_period_s)) if lat.size else float("nan")}
+
+
+# --------------------------------------------------------------------------- faithfulness (metrics.csv)
+#: summary / metrics.csv name of each :mod:`xaiframe.faithfulness` metric, in table order
+FAITHFULNESS_METRICS = {"correlation": "correlation", "infidelity": "infidelity",
+                        "infidelity_scaled": "infidelity_scaled", "deletion": "deletion_auc",
+                        "max_sensitivity": "max_sensitivity"}
+
+
+def metric_names(level: str) -> list[str]:
+    """The metrics.csv / summary names of a level's metrics (``"none"``: none)."""
+    from .faithfulness import FAST_METRICS, FULL_METRICS
+
+    module = {"fast": FAST_METRICS, "full": FULL_METRICS}.get(level, ())
+    return [FAITHFULNESS_METRICS[m] for m in module]
+
+
+def _nanmean(v: Any) -> float:
+    a = np.asarray(v, dtype=np.float64)
+    a = a[np.isfinite(a)]
+    return float(a.mean()) if a.size else float("nan")
+
+
+def faithfulness_summary(rows: pd.DataFrame, output_names: Sequence[str], level: str, every: int) -> dict[str, Any]:
+    """One method's ``faithfulness`` entry from its ``metrics.csv`` rows: means over the measured steps.
+
+    ``{"correlation", "infidelity", "infidelity_scaled", "deletion_auc", "max_sensitivity",
+    "per_output": {metric: {output: mean}}, "steps", "level", "every"}``; each mean leaves NaN
+    steps out (NaN when no step has a value; ``max_sensitivity`` is NaN at level ``fast``).
+    """
+    out: dict[str, Any] = {}
+    per: dict[str, Any] = {}
+    for m in FAITHFULNESS_METRICS.values():
+        out[m] = _nanmean(rows[m]) if m in rows.columns else float("nan")
+        if m in rows.columns:
+            per[m] = {o: _nanmean(rows[f"{m}.{o}"]) if f"{m}.{o}" in rows.columns else float("nan")
+                      for o in output_names}
+    out["per_output"] = per
+    out["steps"] = int(len(rows))
+    out["level"] = level
+    out["every"] = int(every)
+    return out
+
+
+def metrics_cost(metrics: pd.DataFrame, level: str, every: int) -> dict[str, Any]:
+    """The run's ``metrics`` entry: level, every, measured steps and the cost per measured step.
+
+    ``evaluations_per_step`` / ``seconds_per_step``: means over the measured steps of the step's
+    black-box rows and wall time (all methods together); ``seconds_sensitivity_per_step``: per method
+    the mean time of its max-sensitivity re-explanations (level ``full``).
+    """
+    steps = metrics.drop_duplicates(["episode", "step"]) if len(metrics) else metrics
+    out: dict[str, Any] = {"level": level, "every": int(every), "steps": int(len(steps)),
+                           "evaluations_per_step": _nanmean(steps["n_evaluations"]) if len(steps) else float("nan"),
+                           "seconds_per_step": _nanmean(steps["seconds"]) if len(steps) else float("nan")}
+    if level == "full" and "seconds_sensitivity" in metrics.columns:
+        out["seconds_sensitivity_per_step"] = {
+            str(m): _nanmean(g["seconds_sensitivity"]) for m, g in metrics.groupby("method", sort=True)}
+    return out
+
+
+def action_smoothness_summary(records: pd.DataFrame, trajectory: pd.DataFrame, feature_names: Sequence[str],
+                              output_names: Sequence[str], action_low: Any, action_high: Any) -> dict[str, Any]:
+    """:func:`xaiframe.faithfulness.action_smoothness` of one attribution method's ``ok`` records.
+
+    The action is the trajectory's (joined on episode and step); consecutive means consecutive step
+    numbers of one episode, so a failed step breaks the sequence instead of joining its neighbours.
+    ``{"tracking", "change_per_action", "still_change", "per_output": {metric: {output: v}}, "steps"}``.
+    """
+    from .faithfulness import action_smoothness
+
+    outs = list(output_names)
+    good = _ok_rows(records)
+    acts = trajectory[["episode", "step", *(f"action.{o}" for o in outs)]]
+    joined = good[["episode", "step", *(f"attr.{o}.{f}" for o in outs for f in feature_names)]].merge(
+        acts, on=["episode", "step"], how="inner", sort=True)
+    ep = joined["episode"].to_numpy(dtype=np.int64)
+    st = joined["step"].to_numpy(dtype=np.int64)
+    new = np.ones(len(joined), dtype=bool)
+    new[1:] = (ep[1:] != ep[:-1]) | (st[1:] != st[:-1] + 1)
+    segment = np.cumsum(new)
+    attr = joined[[f"attr.{o}.{f}" for o in outs for f in feature_names]].to_numpy(dtype=np.float64)
+    attr = attr.reshape(len(joined), len(outs), len(feature_names))
+    a = joined[[f"action.{o}" for o in outs]].to_numpy(dtype=np.float64)
+    with np.errstate(all="ignore"):
+        res = action_smoothness(segment, attr, a, np.asarray(action_low, dtype=np.float64),
+                                np.asarray(action_high, dtype=np.float64))
+    keys = ("tracking", "change_per_action", "still_change")
+    out: dict[str, Any] = {k: float(res[k]["combined"]) for k in keys}
+    out["per_output"] = {k: {o: float(v) for o, v in zip(outs, res[k]["per_output"])} for k in keys}
+    out["steps"] = int(res["steps"])
+    return out

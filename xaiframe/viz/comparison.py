@@ -14,6 +14,11 @@
   untrusted steps hatched and counted in the title, so an episode on which
   the surrogate tells the story of an action the agent did not take shows
   where and how far.
+* Faithfulness over time (:func:`faithfulness_figure`): one panel per metric
+  of ``metrics.csv`` (correlation, infidelity on a log axis, scale-free
+  infidelity, deletion area and, at level ``full``, max-sensitivity), one
+  line per attribution method over the measured steps of an episode, each
+  panel titled with which way is better; the values are the recorded ones.
 """
 from __future__ import annotations
 
@@ -25,7 +30,8 @@ from matplotlib.figure import Figure
 from .data import RunView, load_run, normalise_attributions, step_runs
 from .style import NEGATIVE, OVERLAY, POSITIVE, feature_colors, new_figure
 
-__all__ = ["latency_figure", "smoothness_figure", "fidelity_figure", "step_changes", "run_fidelity", "gap_figure"]
+__all__ = ["latency_figure", "smoothness_figure", "fidelity_figure", "step_changes", "run_fidelity", "gap_figure",
+           "faithfulness_figure", "METRIC_TITLES"]
 
 
 def _horizontal() -> dict[str, object]:
@@ -222,4 +228,75 @@ def gap_figure(run: str | Path | RunView, method: str, *, episode: int = 0, dpi:
         ax.spines[side].set_visible(False)
     fig.tight_layout()
     fig.xai_untrusted_steps = t.steps[~t.trusted]
+    return fig
+
+
+#: panel title of each metrics.csv metric (which way is better)
+METRIC_TITLES = {
+    "correlation": "faithfulness correlation (higher better, -1..1)",
+    "infidelity": "infidelity / range² (lower better, 0 = exact; log)",
+    "infidelity_scaled": "scale-free infidelity (lower better, 0..1)",
+    "deletion_auc": "deletion area (higher better, -1..1)",
+    "max_sensitivity": "max-sensitivity (lower = more robust)",
+}
+
+
+def faithfulness_figure(run: str | Path | RunView, *, episode: int = 0, dpi: float = 100.0) -> Figure:
+    """The attribution methods on the faithfulness metrics over ``episode``: one panel per metric, one line each.
+
+    Reads ``metrics.csv`` (:func:`xaiframe.records.read_metrics`); ``ValueError`` when the run has none
+    or no measured step in ``episode``. ``fig.xai_series[(metric, method)] = (steps, values)`` are the
+    plotted (recorded) numbers.
+    """
+    from ..records import read_metrics
+    from ..summary import records_in_trajectory
+
+    rv = load_run(run)
+    df = read_metrics(rv.path, rv.meta)
+    if df is None:
+        raise ValueError(f"{rv.path} has no metrics.csv: the run measured no faithfulness metrics (--metrics none, "
+                         f"or a run written before them)")
+    df = records_in_trajectory(df, rv.trajectory)
+    df = df[df["episode"] == episode].sort_values(["step", "method"], kind="stable")
+    if df.empty:
+        raise ValueError(f"{rv.path}: no measured step in episode {episode}")
+    metrics = [m for m in METRIC_TITLES if m in df.columns]
+    methods = [m for m in rv.methods("attribution") if (df["method"] == m).any()]
+    colours = feature_colors(max(len(methods), 1))
+    styles = ["-", "--", "-.", ":"]
+    markers = ["o", "s", "^", "D", "v", "P"]
+    dt = rv.control_period_s
+    fig = new_figure(9.0, 1.9 * len(metrics) + 0.9, dpi)
+    axes = fig.subplots(len(metrics), 1, sharex=True, squeeze=False)[:, 0]
+    series: dict[tuple[str, str], tuple[np.ndarray, np.ndarray]] = {}
+    few = df["step"].nunique() <= 40
+    for ax, metric in zip(axes, metrics):
+        for k, m in enumerate(methods):
+            rows = df[df["method"] == m]
+            steps = rows["step"].to_numpy(dtype=np.int64)
+            vals = rows[metric].to_numpy(dtype=np.float64)
+            series[(metric, m)] = (steps, vals)
+            shown = np.where(vals > 0, vals, np.nan) if metric == "infidelity" else vals
+            ax.plot(steps * dt, shown, color=colours[k], ls=styles[k % len(styles)], lw=1.3,
+                    marker=markers[k % len(markers)] if few else None, markersize=3.5, label=m)
+        if metric == "infidelity" and np.isfinite(df[metric].where(df[metric] > 0)).any():
+            from matplotlib.ticker import NullFormatter
+
+            ax.set_yscale("log")
+            ax.yaxis.set_minor_formatter(NullFormatter())
+        if metric in ("correlation", "deletion_auc"):
+            ax.axhline(0.0, color="#999999", lw=0.8)
+        ax.set_title(METRIC_TITLES[metric], fontsize=9.5, loc="left")
+        ax.grid(alpha=0.25)
+        for side in ("top", "right"):
+            ax.spines[side].set_visible(False)
+    axes[0].legend(fontsize=8, frameon=False, loc="upper left", bbox_to_anchor=(1.0, 1.0), title="method",
+                   title_fontsize=8)
+    axes[-1].set_xlabel("time [s]")
+    every = (rv.meta.get("metrics") or {}).get("every", 1) if isinstance(rv.meta.get("metrics"), dict) else 1
+    fig.suptitle(f"Faithfulness on the black box, episode {episode} ({df['step'].nunique()} measured steps"
+                 + (f", every {every} steps" if isinstance(every, int) and every > 1 else "") + ")",
+                 fontsize=11, x=0.01, ha="left")
+    fig.tight_layout()
+    fig.xai_series = series
     return fig

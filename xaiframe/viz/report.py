@@ -11,6 +11,11 @@ agent's action by more than the run's threshold, lists those steps with the
 reason and the fallback's presence, and a figure per surrogate draws the gap
 over time with the threshold line (:func:`xaiframe.viz.comparison.gap_figure`);
 the operator view is also shown at the first untrusted step.
+
+Faithfulness: a short table of each attribution method's means over the measured steps
+(``summary.json``'s ``faithfulness`` and ``action_smoothness``) and a figure of the metrics over
+time (:func:`xaiframe.viz.comparison.faithfulness_figure`, one panel per metric); a run without
+``metrics.csv`` gets a note saying so instead.
 """
 from __future__ import annotations
 
@@ -27,7 +32,7 @@ from matplotlib.figure import Figure
 
 from ..artifacts import write_text_atomic
 from .bars import attribution_bars
-from .comparison import fidelity_figure, gap_figure, latency_figure, smoothness_figure
+from .comparison import faithfulness_figure, fidelity_figure, gap_figure, latency_figure, smoothness_figure
 from .counterfactual import counterfactual_view
 from .data import RunView, load_run, step_runs
 from .developer import developer_view
@@ -146,7 +151,45 @@ def _comparison_section(rv: RunView, episode: int = 0) -> str:
             + "<p class='meta'>Latency per explanation; <em>over period</em>: share of explanations slower than the "
               "control period; Δφ mean: mean change of the normalised attributions per step (0 = constant, 2 = full "
               "flip); Lip. median: median ‖Δφ‖ / ‖Δstate‖. Counterfactual methods show their found, valid (confirmed by the black box) and feasible rates."
-            + action_note + "</p>" + _trust_section(rv, episode))
+            + action_note + "</p>" + _trust_section(rv, episode) + _faithfulness_section(rv))
+
+
+def _has_metrics(rv: RunView) -> bool:
+    info = rv.summary.get("metrics")
+    return (rv.path / "metrics.csv").is_file() and isinstance(info, dict) and info.get("level") in ("fast", "full")
+
+
+def _faithfulness_section(rv: RunView) -> str:
+    """Means of the faithfulness metrics per attribution method, or a note that the run measured none."""
+    if not rv.methods("attribution"):
+        return ""
+    title = "<h3 id='faithfulness'>Faithfulness on the black box</h3>"
+    if not _has_metrics(rv):
+        return (title + "<p class='note'>This run measured no faithfulness metrics (<code>--metrics none</code>, or "
+                        "a run written before them): there is no metrics.csv.</p>")
+    info = rv.summary["metrics"]
+    rows = []
+    for name in rv.methods("attribution"):
+        e = rv.summary.get("methods", {}).get(name, {})
+        f = e.get("faithfulness") if isinstance(e.get("faithfulness"), dict) else {}
+        a = e.get("action_smoothness") if isinstance(e.get("action_smoothness"), dict) else {}
+        rows.append([html.escape(name), _fmt(f.get("steps")), _fmt(f.get("correlation")), _fmt(f.get("infidelity")),
+                     _fmt(f.get("infidelity_scaled")), _fmt(f.get("deletion_auc")), _fmt(f.get("max_sensitivity")),
+                     _fmt(a.get("tracking")), _fmt(a.get("still_change"))])
+    head = ["method", "steps", "correlation ↑", "infidelity ↓", "infidelity scaled ↓", "deletion ↑",
+            "max-sensitivity ↓", "tracking ↑", "still change ↓"]
+    every = info.get("every", 1)
+    cost = info.get("seconds_per_step")
+    return (title + _table(head, rows)
+            + f"<p class='meta'>Means over the measured steps (level <code>{html.escape(str(info.get('level')))}"
+              f"</code>, every {_fmt(every)} step(s), {_fmt(info.get('steps'))} steps; "
+              f"{_fmt(info.get('evaluations_per_step'), '.0f')} black-box rows and {_fmt_s(cost)} per measured "
+              f"step, after the timed explanations). Measured on the black box, never a surrogate; removing a "
+              f"feature sets it to the background mean (Kernel SHAP's own game, so SHAP is favoured by "
+              f"construction; the LMT's attributions are a leaf decomposition relative to 0). Tracking: "
+              f"correlation of the explanation's change with the action's change (a calm explanation of a "
+              f"chattering policy scores about 0); still change: explanation change where the action moved less "
+              f"than 1 % of its range. Max-sensitivity only with <code>--metrics full</code>.</p>")
 
 
 def _episode_fidelity(rv: RunView, name: str) -> dict[str, Any] | None:
@@ -250,6 +293,12 @@ def report_html(run: str | Path | RunView, *, episode: int = 0, dpi: float = 100
         jobs.append(("Smoothness", "How much the normalised attributions change from one step to the next; smooth "
                                    "explanations of a smoothly moving system stay low.",
                      lambda: smoothness_figure(rv, dpi=dpi)))
+    if attr and _has_metrics(rv):
+        jobs.append((f"Faithfulness over time, episode {episode}",
+                     "Each attribution method's faithfulness at every measured step, scored on the black box (one "
+                     "panel per metric; the title says which way is better). Every method at a step was scored with "
+                     "the same random draws, so differences between the lines are differences of the explanations.",
+                     lambda: faithfulness_figure(rv, episode=episode, dpi=dpi)))
     jobs.append(("Surrogate fidelity", "Error of each surrogate's prediction against the agent's action, in % of "
                                        "the action's range.", lambda: fidelity_figure(rv, dpi=dpi)))
     for m in rv.methods():
