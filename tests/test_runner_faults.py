@@ -263,7 +263,8 @@ def test_non_empty_folder_refused_and_overwrite_only_clears_run_folders(tmp_path
     summary = _run(run, {"exact": ExactLinearExplainer()}, overwrite=True)
     assert set(summary["methods"]) == {"exact"} and summary["steps"] == 20
     assert not (run / "report.html").exists() and not (run / "records" / "flaky.csv").exists()
-    assert sorted(p.name for p in run.iterdir()) == ["records", "run.json", "summary.json", "trajectory.csv"]
+    assert sorted(p.name for p in run.iterdir()) == ["metrics.csv", "records", "run.json", "summary.json",
+                                                     "trajectory.csv"]
 
 
 def test_overwrite_never_deletes_what_xaiframe_did_not_write(tmp_path):
