@@ -26,6 +26,7 @@ number finite with ``|v| <= 1e15``.
 """
 from __future__ import annotations
 
+import tokenize
 import zipfile
 from pathlib import Path
 from typing import Any
@@ -192,7 +193,9 @@ def _read_npz(npz: Path, expected: dict[str, tuple[int, ...]]) -> dict[str, np.n
     except ArtifactError:
         raise
     except (zipfile.BadZipFile, ValueError, OSError, EOFError, KeyError, TypeError, RuntimeError,
-            NotImplementedError, MemoryError) as exc:
+            NotImplementedError, MemoryError, SyntaxError, AttributeError, IndexError, OverflowError,
+            tokenize.TokenError) as exc:
+        # numpy parses each array's header with ast.literal_eval: a flipped byte there is a SyntaxError
         raise ArtifactError(npz, None, f"is not a readable .npz archive (corrupt or truncated?): "
                                        f"{type(exc).__name__}: {exc}") from None
     for k, shape in expected.items():

@@ -563,3 +563,23 @@ def test_a_records_file_cut_short_reports_its_missing_steps(tmp_path):
     m = summary["methods"]["exact"]
     assert summary["steps"] == 20 and 0 < m["n"] < 20
     assert m["missing"] == 20 - m["n"] - m["errors"]
+
+
+def test_duplicated_rows_and_non_finite_trajectory_values_are_refused(tmp_path):
+    from xaiframe.records import RunFolderError
+
+    run = tmp_path / "run"
+    _run(run, {"exact": ExactLinearExplainer()}, max_steps=5)
+    rec = run / "records" / "exact.csv"
+    good = rec.read_text()
+    rec.write_text(good + good.splitlines(keepends=True)[-1])  # the last row appended twice
+    with pytest.raises(RunFolderError, match="records/exact.csv: episode 0 step 4 has more than one row"):
+        summarize_run(run)
+    rec.write_text(good)
+    traj = run / "trajectory.csv"
+    lines = traj.read_text().splitlines(keepends=True)
+    cells = lines[2].split(",")
+    cells[4] = "nan"  # the first state feature of step 1
+    traj.write_text("".join(lines[:2] + [",".join(cells)] + lines[3:]))
+    with pytest.raises(RunFolderError, match="trajectory.csv.*row 2: nan is not a finite number"):
+        summarize_run(run)

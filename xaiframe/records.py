@@ -577,6 +577,12 @@ def read_run(run_dir: str | Path) -> tuple[dict[str, Any], pd.DataFrame, dict[st
     trajectory = read_csv_table(traj_path, required=["episode", "step", *features, *(f"action.{a}" for a in outputs)],
                                 ints={"episode": index, "step": index},
                                 floats=["sim_time_s", "reward", *features, *(f"action.{a}" for a in outputs)])
+    _check_unique_steps(trajectory, traj_path)
+    cols = [*features, *(f"action.{a}" for a in outputs)]
+    values = trajectory[cols].to_numpy(dtype=np.float64)
+    if values.size and not np.isfinite(values).all():  # the runner checks every state and action it writes
+        row, col = np.argwhere(~np.isfinite(values))[0]
+        raise RunFolderError(traj_path, cols[col], f"row {row + 1}: {values[row, col]} is not a finite number")
     records: dict[str, pd.DataFrame] = {}
     for method, info in meta["methods"].items():
         p = run_dir / "records" / f"{method}.csv"
@@ -586,8 +592,17 @@ def read_run(run_dir: str | Path) -> tuple[dict[str, Any], pd.DataFrame, dict[st
             raise RunFolderError(run_dir, None, f"records/{method}.csv is missing")
         required, floats, blank = _kind_columns(info["kind"], features, outputs)
         df = _read_records(p, required, floats, blank)
+        _check_unique_steps(df, p)
         records[method] = df
     return meta, trajectory, records
+
+
+def _check_unique_steps(df: pd.DataFrame, path: Path) -> None:
+    """One row per (episode, step): a duplicated row (a file appended twice, an edit) would be counted twice."""
+    if len(df) and df.duplicated(["episode", "step"]).any():
+        first = df[df.duplicated(["episode", "step"])].iloc[0]
+        raise RunFolderError(path, None, f"episode {int(first['episode'])} step {int(first['step'])} has more than "
+                                         f"one row")
 
 
 def _read_records(p: Path, required: list[str], floats: list[str], blank: list[str]) -> pd.DataFrame:
