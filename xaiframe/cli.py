@@ -404,7 +404,7 @@ def format_table(summary: dict[str, Any]) -> str:
         fid = m.get("fidelity")
         if fid:
             outs = ", ".join(f"{o} MAE {v['mae']:.3g} ({v['mae_pct']:.2f} % of range)" for o, v in fid["outputs"].items())
-            extra.append(f"{name} fidelity: {outs}; {fid['leaves']} leaves, depth {fid['min_depth']}-{fid['max_depth']}")
+            extra.append(f"{name} tree on held-out states: {outs}; {fid['leaves']} leaves, depth {fid['min_depth']}-{fid['max_depth']}")
         trust = trust_line(name, m)
         if trust:
             extra.append(trust)
