@@ -374,3 +374,17 @@ def test_set_values_naming_features_are_checked_against_the_environment_first(se
     line = _one_line_error(capsys, ["compare", "--explainers", method, "--set", setting, "--out", str(out),
                                     "--no-progress"])
     assert message in line and not (out / "run.json").exists()
+
+
+def test_metrics_set_reaches_the_run_and_is_checked(tmp_path, capsys):
+    import json
+
+    out = tmp_path / "r"
+    assert main(["compare", "--explainers", "lmt", "--steps", "3", "--out", str(out), "--no-progress",
+                 "--metrics-set", "infidelity_perturbation=gaussian", "--metrics-set", "infidelity_sigma=0.2"]) == 0
+    params = json.loads((out / "run.json").read_text())["metrics"]["parameters"]
+    assert params["infidelity_perturbation"] == "gaussian" and params["infidelity_sigma"] == 0.2
+    capsys.readouterr()
+    for bad, msg in ((["--metrics-set", "nope=1"], "PARAM one of"), (["--metrics-set", "infidelity_sigma=-1"], "positive"),
+                     (["--metrics", "none", "--metrics-set", "n_subsets=5"], "--metrics none")):
+        assert msg in _one_line_error(capsys, ["compare", "--explainers", "lmt", *bad])

@@ -467,6 +467,32 @@ def faithfulness_lines(summary: dict[str, Any]) -> list[str]:
     return lines
 
 
+def _metrics_config(level: str, items: Sequence[str] | None):
+    """``--metrics`` plus ``--metrics-set P=V`` as a level name or a checked ``FaithfulnessConfig``."""
+    if not items:
+        return level
+    if level == "none":
+        raise UsageError("--metrics-set given with --metrics none: no metrics are measured")
+    import dataclasses
+
+    from .faithfulness import FaithfulnessConfig
+
+    fields = [f.name for f in dataclasses.fields(FaithfulnessConfig) if f.name != "level"]
+    params: dict[str, Any] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        key = key.strip()
+        if not sep or key not in fields:
+            raise UsageError(f"--metrics-set expects PARAM=VALUE with PARAM one of {', '.join(fields)}, got {item!r}")
+        if key in params:
+            raise UsageError(f"--metrics-set gives {key} twice")
+        params[key] = parse_set_value(value)
+    try:
+        return FaithfulnessConfig(level=level, **params)
+    except (TypeError, ValueError) as exc:
+        raise UsageError(f"--metrics-set: {exc}") from None
+
+
 def _failed_methods(summary: dict[str, Any]) -> list[str]:
     """Methods that failed to fit, or failed on every step of a run that had steps."""
     out = []
@@ -507,6 +533,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
     domain = spec.make_env()  # names inside parameters (OFS groups, targets) checked against it
     for n in built:  # every typed parameter checked before any work (compare() builds them again the same way)
         _make_explainer(spec, n, sets.get(n, {}), seed=args.seed, domain=domain)
+    metrics = _metrics_config(getattr(args, "metrics", "fast"), getattr(args, "metrics_set", None))
     if args.out is not None:
         check_not_in_package(args.out, False)
     out = writable_dir(Path(args.out) if args.out else default_out_dir(spec.name), "run folder")
@@ -517,7 +544,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
                                    seed=args.seed, out_dir=out, fit_episodes=args.fit_episodes,
                                    progress=not args.no_progress, overwrite=args.overwrite,
                                    trust_threshold=getattr(args, "trust_threshold", 5.0) / 100.0,
-                                   fallback=fallback, metrics=getattr(args, "metrics", "fast"),
+                                   fallback=fallback, metrics=metrics,
                                    metrics_every=getattr(args, "metrics_every", 1))
     except ValueError as exc:
         raise UsageError(str(exc)) from None
@@ -755,6 +782,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "as slow as 10 explanations); none (default: fast)")
     p.add_argument("--metrics-every", type=count(1, MAX_STEPS), default=1, metavar="K",
                    help=f"measure the metrics on steps 0, K, 2K, ... of each episode, 1 to {MAX_STEPS:,}")
+    p.add_argument("--metrics-set", action="append", metavar="PARAM=VALUE",
+                   help="a metrics parameter (repeatable): n_subsets, n_perturbations, infidelity_perturbation "
+                        "(removal|gaussian), infidelity_sigma, n_sensitivity, sensitivity_radius (README "
+                        "'Faithfulness'; default: none)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_compare)
 
