@@ -96,7 +96,7 @@ def _run_line(rv: RunView) -> str:
     finished = "finished" if m.get("finished") else "<span class='note'>interrupted run (records up to the last step)</span>"
     return (f"<p class='meta'><b>{html.escape(str(m.get('env')))}</b> · agent: {html.escape(str(m.get('agent')))} · "
             f"{s.get('episodes', '–')} episode(s), {s.get('steps', '–')} steps · control period "
-            f"{_fmt_s(rv.control_period_s)} · seed {_fmt(m.get('seed'))} · started {_fmt(m.get('started_at'))} · "
+            f"{_fmt_s(rv.control_period_s)} · seed {html.escape(str(m.get('seed', '–')))} · started {_fmt(m.get('started_at'))} · "
             f"{finished}<br>run folder <code>{html.escape(str(rv.path))}</code></p>")
 
 
