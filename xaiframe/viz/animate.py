@@ -100,14 +100,12 @@ def animate_episode(run: str | Path | RunView, method: str, out: str | Path, *, 
                       else frame.quantize(palette=images[0], dither=Image.Dither.NONE))
         bar.update(1)
     bar.close()
-    import os
+    import io
 
-    tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp")  # written whole, then renamed: no half GIF on disk full
-    try:
-        images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:], duration=int(round(1000.0 / fps)),
-                       loop=0, optimize=False)
-        tmp.replace(out)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    from ..artifacts import write_bytes_atomic
+
+    buf = io.BytesIO()
+    images[0].save(buf, format="GIF", save_all=True, append_images=images[1:], duration=int(round(1000.0 / fps)),
+                   loop=0, optimize=False)
+    write_bytes_atomic(out, buf.getvalue())  # written whole, then renamed: no half GIF on a full disk
     return out
