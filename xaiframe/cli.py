@@ -17,7 +17,7 @@ import numpy as np
 
 from .cli_errors import UsageError
 from .cli_types import bounded_float, count, names as _names, parse_floats, parse_set_value, readable_file, seed as \
-    _seed_type, text, writable_dir, writable_file
+    _seed_type, text, writable_dir
 
 __all__ = ["main", "build_parser", "positive_int", "check_not_in_package", "EXIT_OK", "EXIT_INTERNAL",
            "EXIT_USAGE", "EXIT_PLUGIN_FAILED"]
@@ -697,7 +697,7 @@ def _global_options(parser: argparse.ArgumentParser, suppress: bool) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     from . import __version__
-    from .limits import MAX_EPISODES, MAX_FIT_EPISODES, MAX_SAMPLES, MAX_SEED, MAX_STEPS, MAX_TIMESTEPS
+    from .limits import MAX_EPISODES, MAX_FIT_EPISODES, MAX_SEED, MAX_STEPS, MAX_TIMESTEPS
     from .plugins import get_plugin_manager
 
     parser = _Parser(prog="xaiframe", description=__doc__.splitlines()[0],

@@ -85,7 +85,7 @@ from typing import Any, Iterator, Sequence
 import numpy as np
 import pandas as pd
 
-from .artifacts import (ArtifactError, check_choice, check_dict, check_float, check_float_array, check_int,
+from .artifacts import (ArtifactError, check_choice, check_dict, check_float, check_int,
                         check_str, check_str_list, check_type, field, read_bytes_artifact, read_json_artifact,
                         sub_field, write_json_atomic)
 from .explanation import AttributionExplanation, CounterfactualExplanation, _jsonable

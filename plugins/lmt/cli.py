@@ -25,7 +25,7 @@ import sys
 import time
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 from xaiframe.cli import check_not_in_package
 from xaiframe.cli_errors import UsageError
@@ -117,16 +117,6 @@ def parse_weights(spec: str) -> dict[str, float]:
     return out
 
 
-def _check_features(explainer: Any, feature_names: Sequence[str]) -> None:
-    """Excluded and OFS features named before any work: unknown names, every feature excluded."""
-    from .ofs import parse_ofs, resolve_features
-
-    excl = resolve_features(explainer.exclude_features or [], feature_names, "--exclude")
-    if len(set(excl)) >= len(feature_names):
-        raise ValueError(f"--exclude leaves no feature to build on (features: {', '.join(feature_names)})")
-    parse_ofs(explainer.ofs, feature_names, excl)
-
-
 def build_tree(env_name: str, params: dict[str, Any], episodes: int | None, seed: int, progress: bool,
                before_fit: Any = None):
     """Fit an ``LMTExplainer`` (never from the shipped tree) on the environment's agent; returns it and the env.
@@ -152,8 +142,7 @@ def build_tree(env_name: str, params: dict[str, Any], episodes: int | None, seed
     kwargs = {**spec.explainer_defaults.get("lmt", {}), **params, "use_shipped": False, "progress": progress}
     try:
         explainer = LMTExplainer(**kwargs)
-        getattr(explainer, "validate_params", lambda: None)()
-        _check_features(explainer, env.feature_names)
+        explainer.validate_params(env)  # also the names inside --exclude/--ofs/--weights, before any work
     except (TypeError, ValueError) as exc:
         raise UsageError(f"bad LMT parameters: {exc}") from None
     try:
