@@ -23,6 +23,8 @@ import numpy as np
 from .blackbox import BlackBox, validate_states
 from .environment import StateDomain
 from .explanation import AttributionExplanation, Explanation, explanation_problem
+from .limits import check_count
+from .validation import is_int, short_repr
 
 __all__ = ["ExplainerTags", "FitData", "Explainer", "NotFittedError", "MAX_RANDOM_STATE", "check_int_param",
            "check_number_param", "check_bool_param", "check_choice_param", "check_seed_param", "check_path_param",
@@ -252,24 +254,9 @@ _add_reduce = np.add.reduce
 # Each raises ``ValueError`` naming the parameter; ``validate_params`` puts the method's name in front.
 # Values arrive from JSON (``--set``) as int, float (also nan/inf), str, list, dict, bool or None.
 
-def short_repr(value: Any, limit: int = 80) -> str:
-    """``repr(value)`` cut to ``limit`` characters (a message must not print a megabyte of input)."""
-    try:
-        text = repr(value)
-    except Exception:  # noqa: BLE001 - a broken __repr__ must not hide the real problem
-        text = f"<{type(value).__name__}>"
-    return text if len(text) <= limit else text[:limit - 3] + "..."
-
-
-def _is_int(v: Any) -> bool:
-    return isinstance(v, (int, np.integer)) and not isinstance(v, (bool, np.bool_))
-
-
 def check_int_param(value: Any, name: str, low: int, high: int) -> int:
-    """An integer (not a bool) in ``[low, high]``."""
-    if not _is_int(value) or not low <= value <= high:
-        raise ValueError(f"{name} must be an integer from {low:,} to {high:,}, got {short_repr(value)}")
-    return int(value)
+    """An integer (not a bool) in ``[low, high]`` (the same check and message as the CLI's counts)."""
+    return check_count(value, name, low, high)
 
 
 def check_number_param(value: Any, name: str, low: float = -np.inf, high: float = np.inf, *,
@@ -305,7 +292,7 @@ def check_choice_param(value: Any, name: str, choices: tuple[str, ...]) -> str:
 
 def check_seed_param(value: Any, name: str = "random_state") -> None:
     """``None`` or an integer seed in ``[0, MAX_RANDOM_STATE]``."""
-    if value is not None and (not _is_int(value) or not 0 <= value <= MAX_RANDOM_STATE):
+    if value is not None and (not is_int(value) or not 0 <= value <= MAX_RANDOM_STATE):
         raise ValueError(f"{name} must be None or an integer from 0 to {MAX_RANDOM_STATE:,}, got {short_repr(value)}")
 
 

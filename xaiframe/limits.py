@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from .validation import is_int
+from .validation import is_int, short_repr
 
 __all__ = ["MAX_SEED", "MAX_EPISODES", "MAX_STEPS", "MAX_FIT_EPISODES", "MAX_THREADS", "MAX_ITERATIONS",
            "MAX_TIMESTEPS", "MAX_TREES", "MAX_LEAVES", "MAX_SAMPLES", "MAX_JOBS", "MAX_DPI", "MAX_FPS", "MAX_FRAMES",
@@ -35,5 +35,5 @@ MAX_FRAMES = 10_000
 def check_count(value: Any, name: str, low: int, high: int) -> int:
     """``value`` as an int in ``[low, high]``, else ``ValueError`` naming ``name`` and the range."""
     if not is_int(value) or not low <= value <= high:
-        raise ValueError(f"{name} must be an integer from {low} to {high:,}, got {value!r}")
+        raise ValueError(f"{name} must be an integer from {low:,} to {high:,}, got {short_repr(value)}")
     return int(value)

@@ -1,11 +1,11 @@
-"""Parameter checks shared by explainers' ``_validate_params`` (same messages everywhere)."""
+"""Checks shared by the CLI, the runner and explainers' ``_validate_params`` (same messages everywhere)."""
 from __future__ import annotations
 
 from typing import Any
 
 import numpy as np
 
-__all__ = ["is_int", "check_random_state"]
+__all__ = ["is_int", "short_repr"]
 
 
 def is_int(v: Any) -> bool:
@@ -13,7 +13,10 @@ def is_int(v: Any) -> bool:
     return isinstance(v, (int, np.integer)) and not isinstance(v, (bool, np.bool_))
 
 
-def check_random_state(value: Any) -> None:
-    """``None`` or a non-negative int, else ``ValueError`` naming the parameter."""
-    if value is not None and (not is_int(value) or value < 0):
-        raise ValueError(f"random_state must be None or a non-negative int, got {value!r}")
+def short_repr(value: Any, limit: int = 80) -> str:
+    """``repr(value)`` cut to ``limit`` characters (a message must not print a megabyte of input)."""
+    try:
+        text = repr(value)
+    except Exception:  # noqa: BLE001 - a broken __repr__ must not hide the real problem
+        text = f"<{type(value).__name__}>"
+    return text if len(text) <= limit else text[:limit - 3] + "..."
