@@ -24,7 +24,11 @@ A run folder holds (format ``xaiframe-run``, version 1):
     for the others and for error rows) and ``trust_reason`` (empty when trusted, else why not,
     e.g. ``a2 off by 47.9 % of range (threshold 5 %)``); plus ``extras`` (JSON) for
     method-specific detail. The trust columns are optional on reading (runs written before them
-    read as before).
+    read as before). Records of a live run (:mod:`xaiframe.live`, ``run.json`` has ``live``) also
+    have, before the trust columns, ``state_time_ns`` (wall clock when the state was produced),
+    ``staleness_s`` (explanation end - state time), ``skipped_before`` (newer states the worker
+    skipped since its previous explanation: latest-wins) and ``worker`` (its process id); a live
+    run explains only the steps its workers took, so steps without a record are not "missing".
 ``records/<surrogate>_fallback.csv``
     when a fallback method is configured: one attribution row of the fallback per step on which
     the surrogate was untrusted (``method`` = the fallback's name), the same columns as an
@@ -106,6 +110,9 @@ _RECORD_FIXED = ("method", "episode", "step", "sim_time_s", "wall_start_ns", "wa
                  "error")
 _CF_FIELDS = ("found", "valid", "feasible", "leaves_searched", "n_counterfactuals")
 _TRUST_FIELDS = ("trusted", "trust_reason")
+#: live runs (:mod:`xaiframe.live`): when the state was produced (wall clock, ns), its age when the explanation
+#: ended, how many newer states the worker skipped before taking this one, and the worker's process id
+LIVE_FIELDS = ("state_time_ns", "staleness_s", "skipped_before", "worker")
 _MAX_INDEX = 10**12  # largest episode/step number accepted
 
 
@@ -202,10 +209,13 @@ def _clean_error(error: Any) -> str:
 class RecordWriter:
     """Streams one method's explanation records to ``records/<method>.csv``."""
 
-    def __init__(self, path: Path, method: str, kind: str, feature_names: Sequence[str],
-                 output_names: Sequence[str], *, surrogate: bool = False, fallback_for: str | None = None) -> None:
+    def __init__(self, path: Path | None, method: str, kind: str, feature_names: Sequence[str],
+                 output_names: Sequence[str], *, surrogate: bool = False, fallback_for: str | None = None,
+                 live: bool = False) -> None:
         """``surrogate`` adds the gap columns (``gap.*``, ``gap_pct.*``, for counterfactuals ``cf_gap*.*``);
-        ``fallback_for`` (a surrogate's name) makes this a fallback file with a ``surrogate`` column."""
+        ``fallback_for`` (a surrogate's name) makes this a fallback file with a ``surrogate`` column;
+        ``live`` adds :data:`LIVE_FIELDS` (live runs). ``path=None`` makes a formatter only
+        (:meth:`format_row`, no file): a live worker formats its rows, the session writes them."""
         check_name(method, "method")
         if kind not in KINDS:
             raise ValueError(f"kind must be one of {', '.join(KINDS)}, got {kind!r}")
@@ -213,9 +223,8 @@ class RecordWriter:
             check_name(fallback_for, "surrogate")
             if kind != "attribution" or surrogate:
                 raise ValueError("a fallback's records are attributions of a method that is not a surrogate")
-        self.path = Path(path)
         self.method, self.kind = method, kind
-        self.surrogate, self.fallback_for = bool(surrogate), fallback_for
+        self.surrogate, self.fallback_for, self.live = bool(surrogate), fallback_for, bool(live)
         self.features, self.outputs = list(feature_names), list(output_names)
         cols = list(_RECORD_FIXED)
         cols += [f"state.{f}" for f in self.features] + [f"action.{o}" for o in self.outputs]
@@ -229,22 +238,29 @@ class RecordWriter:
             cols += _gap_columns(kind, self.outputs)
         if fallback_for is not None:
             cols.append("surrogate")
+        if self.live:
+            cols += list(LIVE_FIELDS)
         cols += list(_TRUST_FIELDS)
         cols.append("extras")
         if len(set(cols)) != len(cols):
             raise ValueError(f"records of {method}: feature/output names give duplicate columns")
         self.columns = cols
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._fh = _RowFile(self.path)
-        self._fh.write(_row_text(cols))
+        self.path = None if path is None else Path(path)
+        self._fh: _RowFile | None = None
+        if self.path is not None:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._fh = _RowFile(self.path)
+            self._fh.write(_row_text(cols))
 
     def format_row(self, episode: int, step: int, sim_time: float, wall_start_ns: int, wall_end_ns: int,
                    latency_s: float, state: np.ndarray, action: np.ndarray, explanation: Any = None,
-                   error: str = "", *, assessment: Any = None, trust_reason: str = "") -> str:
+                   error: str = "", *, assessment: Any = None, trust_reason: str = "",
+                   live: tuple[int, float, int, int] | None = None) -> str:
         """The CSV text of one record (checked; ``ValueError`` naming the method, step and problem).
 
         ``assessment`` (an :class:`xaiframe.trust.Assessment`) fills a surrogate's gap and trust columns
-        (NaN gaps and an empty ``trusted`` without one); ``trust_reason`` is a fallback row's reason.
+        (NaN gaps and an empty ``trusted`` without one); ``trust_reason`` is a fallback row's reason;
+        ``live`` is ``(state_time_ns, staleness_s, skipped_before, worker)`` for a live writer.
         """
         where = f"records of {self.method}, episode {episode}, step {step}"
         nf, no = len(self.features), len(self.outputs)
@@ -292,6 +308,13 @@ class RecordWriter:
                 row += [nan] * no if v is None else _vector(v, no, what, where)
         if self.fallback_for is not None:
             row.append(self.fallback_for)
+        if self.live:
+            if live is None:
+                raise ValueError(f"{where}: a live record needs its state time, staleness, skipped count and worker")
+            try:
+                row += [int(live[0]), _fmt(live[1]), int(live[2]), int(live[3])]
+            except (TypeError, ValueError, OverflowError, IndexError) as exc:
+                raise ValueError(f"{where}: live fields must be numbers: {exc}") from None
         if assessment is not None and self.surrogate and not error:
             row += [1 if assessment.trusted else 0, "" if assessment.trusted else _clean_error(assessment.reason)]
         else:
@@ -315,14 +338,22 @@ class RecordWriter:
 
     def write(self, episode: int, step: int, sim_time: float, wall_start_ns: int, wall_end_ns: int,
               latency_s: float, state: np.ndarray, action: np.ndarray, explanation: Any = None,
-              error: str = "", *, assessment: Any = None, trust_reason: str = "") -> None:
+              error: str = "", *, assessment: Any = None, trust_reason: str = "",
+              live: tuple[int, float, int, int] | None = None) -> None:
         """Check and write one record as a whole row; on ``ValueError`` nothing was written."""
-        self._fh.write(self.format_row(episode, step, sim_time, wall_start_ns, wall_end_ns, latency_s, state,
-                                       action, explanation, error, assessment=assessment,
-                                       trust_reason=trust_reason))
+        self.write_text(self.format_row(episode, step, sim_time, wall_start_ns, wall_end_ns, latency_s, state,
+                                        action, explanation, error, assessment=assessment,
+                                        trust_reason=trust_reason, live=live))
+
+    def write_text(self, text: str) -> None:
+        """Write a row :meth:`format_row` made (possibly in another process, by a formatter like this one)."""
+        if self._fh is None:
+            raise ValueError(f"records of {self.method}: this writer is a formatter only (no file)")
+        self._fh.write(text)
 
     def close(self) -> None:
-        self._fh.close()
+        if self._fh is not None:
+            self._fh.close()
 
 
 class TrajectoryWriter:
@@ -477,6 +508,7 @@ def _kind_columns(kind: str, features: list[str], outputs: list[str]) -> tuple[l
     required = list(dict.fromkeys([*_RECORD_FIXED, *floats, *blank, "extras"]))
     # optional (runs written before the trust columns lack them): read as numbers when present
     floats += _gap_columns("counterfactual", outputs)
+    floats.append("staleness_s")  # live runs
     blank.append("trusted")
     return required, floats, blank
 
@@ -610,7 +642,8 @@ def _read_records(p: Path, required: list[str], floats: list[str], blank: list[s
     df = read_csv_table(p, required=required, floats=floats, blank_floats=blank,
                         strings=["method", "error", "extras", "trust_reason", "surrogate"],
                         ints={"episode": index, "step": index, "ok": (0, 1),
-                              "wall_start_ns": (0, 2**62), "wall_end_ns": (0, 2**62)})
+                              "wall_start_ns": (0, 2**62), "wall_end_ns": (0, 2**62),
+                              "state_time_ns": (0, 2**62), "skipped_before": (0, 2**62), "worker": (0, 2**62)})
     _check_trusted(df, p)
     return df
 

@@ -77,6 +77,7 @@ from .blackbox import BlackBox, validate_states
 from .environment import EnvSpec, XaiEnv
 from .explainer import Explainer, FitData
 from .explanation import _jsonable, explanation_problem
+from .live.stats import live_method_stats
 from .limits import MAX_EPISODES, MAX_FIT_EPISODES, MAX_SEED, MAX_STEPS, check_count
 from .names import check_name
 from .faithfulness import LEVELS as METRIC_LEVELS, FaithfulnessConfig, evaluate_state
@@ -356,6 +357,7 @@ def summarize_run(run_dir: str | Path) -> dict[str, Any]:
     threshold = float(meta.get("trust_threshold") or DEFAULT_TRUST_THRESHOLD)
     fb_meta = meta.get("fallback") if isinstance(meta.get("fallback"), dict) else None
     fit_info = meta.get("methods", {})
+    live_meta = meta.get("live") if isinstance(meta.get("live"), dict) else None
     summary: dict[str, Any] = {
         "env": meta["env"],
         "agent": meta["agent"],
@@ -375,6 +377,9 @@ def summarize_run(run_dir: str | Path) -> dict[str, Any]:
                                     "per_action": dict(zip(names, ac["per_action"]))}
     summary["metrics"] = {"level": "none", "every": every} if level is None else metrics_cost(metrics_df, level,
                                                                                               every)
+    if live_meta is not None:
+        summary["live"] = {k: live_meta[k] for k in ("period_s", "speed", "nproc", "threads_per_worker",
+                                                       "auto_budget_s", "submitted", "loop") if k in live_meta}
     for method, info in fit_info.items():
         if info.get("fit_error"):
             summary["methods"][method] = {"kind": info["kind"], "n": 0, "errors": 1, "fit_error": info["fit_error"],
@@ -388,6 +393,12 @@ def summarize_run(run_dir: str | Path) -> dict[str, Any]:
                                       float(meta["control_period_s"]), n_steps=len(trajectory)))
         entry["fit_time_s"] = info.get("fit_time_s")
         missing = len(trajectory) - int(entry.get("n", 0)) - int(entry.get("errors", 0))
+        if live_meta is not None:  # a live run explains the steps its workers took: the others were skipped
+            restarts = live_meta.get("workers", {}).get(method, {}).get("restarts", 0)
+            entry["live"] = live_method_stats(rec, len(trajectory), float(live_meta.get("period_s") or
+                                                                          meta["control_period_s"]),
+                                              int(restarts) if isinstance(restarts, int) else 0)
+            missing = 0
         if missing > 0:  # the runner writes a record for every step: rows are gone (a cut or damaged file)
             entry["missing"] = missing
             warnings.warn(RunFolderWarning(f"{run_dir}/records/{method}.csv: {missing} of {len(trajectory)} steps "
@@ -594,6 +605,35 @@ def _check_fallback(fallback: Any, explainers: Mapping[str, Explainer]) -> tuple
     return name, explainer
 
 
+def base_run_meta(domain: Any, *, env_name: str, agent_name: str, seed: int, control_period_s: float,
+                  trust_threshold: float) -> dict[str, Any]:
+    """``run.json``'s common part (format, names, units, bounds, timing, trust) for ``domain``; ``methods`` empty.
+
+    The offline runner and a live session (:mod:`xaiframe.live`) both start from it.
+    """
+    nf, na = len(domain.feature_names), len(domain.action_names)
+    return {
+        "format": RUN_FORMAT,
+        "format_version": RUN_FORMAT_VERSION,
+        "env": env_name,
+        "agent": agent_name,
+        "seed": int(seed),
+        "control_period_s": float(control_period_s),
+        "feature_names": list(domain.feature_names),
+        "feature_units": list(getattr(domain, "feature_units", None) or ("",) * nf),
+        "action_names": list(domain.action_names),
+        "action_units": list(getattr(domain, "action_units", None) or ("",) * na),
+        "state_low": np.asarray(domain.state_low).tolist(),
+        "state_high": np.asarray(domain.state_high).tolist(),
+        "action_low": np.asarray(domain.action_low).tolist(),
+        "action_high": np.asarray(domain.action_high).tolist(),
+        "started_at": datetime.now(timezone.utc).isoformat(),
+        "finished": False,
+        "trust_threshold": float(trust_threshold),
+        "methods": {},
+    }
+
+
 def _run(env: XaiEnv, black_box: BlackBox, explainers: Mapping[str, Explainer], out: Path, *, episodes: int,
          max_steps: int | None, seed: int, fit_episodes: int, env_name: str, agent_name: str, progress: bool,
          say, debug_tracebacks: bool, trust_threshold: float = DEFAULT_TRUST_THRESHOLD,
@@ -607,30 +647,11 @@ def _run(env: XaiEnv, black_box: BlackBox, explainers: Mapping[str, Explainer], 
         except OSError as exc:
             raise _storage_error(out, exc, where, steps_done) from exc
 
-    meta: dict[str, Any] = {
-        "format": RUN_FORMAT,
-        "format_version": RUN_FORMAT_VERSION,
-        "env": env_name,
-        "agent": agent_name,
-        "seed": int(seed),
-        "episodes_requested": int(episodes),
-        "max_steps": max_steps,
-        "fit_episodes": int(fit_episodes),
-        "control_period_s": float(env.control_period_s),
-        "feature_names": list(env.feature_names),
-        "feature_units": list(env.feature_units or ("",) * len(env.feature_names)),
-        "action_names": list(env.action_names),
-        "action_units": list(env.action_units or ("",) * len(env.action_names)),
-        "state_low": np.asarray(env.state_low).tolist(),
-        "state_high": np.asarray(env.state_high).tolist(),
-        "action_low": np.asarray(env.action_low).tolist(),
-        "action_high": np.asarray(env.action_high).tolist(),
-        "started_at": datetime.now(timezone.utc).isoformat(),
-        "finished": False,
-        "trust_threshold": float(trust_threshold),
-        "metrics": {"level": "none" if metrics_config is None else metrics_config.level, "every": int(metrics_every)},
-        "methods": {},
-    }
+    meta = base_run_meta(env, env_name=env_name, agent_name=agent_name, seed=seed,
+                         control_period_s=float(env.control_period_s), trust_threshold=trust_threshold)
+    meta.update({"episodes_requested": int(episodes), "max_steps": max_steps, "fit_episodes": int(fit_episodes),
+                 "metrics": {"level": "none" if metrics_config is None else metrics_config.level,
+                             "every": int(metrics_every)}})
     if metrics_config is not None:
         meta["metrics"].update({
             "seed": int(seed),

@@ -1,0 +1,698 @@
+"""LiveSession: explain a running agent beside its control loop, never in its way.
+
+The user's control loop calls :meth:`LiveSession.submit` with each state it
+acts on; that publishes the state to shared memory and returns at once (a
+few tens of µs, plus a trajectory row when the session writes a run folder).
+Each explainer runs in its own worker process (:mod:`xaiframe.live.worker`),
+fitted once here and inherited by the fork, so neither the GIL nor torch's
+thread pools couple it to the loop. A worker that becomes free takes the
+newest state (latest wins; the states it skipped are counted), explains it,
+and sends back the finished record; a collector thread here writes it to the
+run folder (the offline runner's format plus the live columns of
+:mod:`xaiframe.records`), keeps the newest explanation per method for
+:meth:`latest`, wakes :meth:`wait` and :meth:`results`, and calls
+``on_result``. A worker that dies is restarted (the step it was explaining
+gets an error record; restarts are counted in ``run.json`` and the summary)
+and the session goes on. :meth:`close` stops the workers within its timeout
+(killing those that do not stop), writes every finished record, and the
+summary; nothing finished is lost, and a killed session's folder still reads
+back (records stream to disk as they arrive).
+
+Clocks: a state's time ``t`` is ``time.monotonic()`` seconds (the default:
+when ``submit`` is called), comparable across processes on one machine;
+staleness is "explanation end - state time". Deadlines are one period,
+``period_s`` (the control period divided by the speed the loop runs at).
+
+Threads per worker: ``threads_per_worker`` (default 1) caps torch
+(``torch.set_num_threads``) and the OpenMP/BLAS pools (``threadpoolctl``) in
+each worker; ``cpus`` pins worker ``i`` to ``cpus[i % len(cpus)]``.
+
+Start method: workers are forked (POSIX), so the black box and the fitted
+explainers need not be picklable; restarts fork from the collector thread
+(as ``multiprocessing.Pool`` does).
+"""
+from __future__ import annotations
+
+import math
+import multiprocessing as mp
+import os
+import sys
+import threading
+import time
+import warnings
+from collections import OrderedDict, deque
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from multiprocessing.connection import wait as wait_ready
+from pathlib import Path
+from typing import Any, Callable, Iterator, Mapping
+
+import numpy as np
+
+from ..blackbox import BlackBox, validate_states
+from ..explainer import Explainer, FitData
+from ..limits import MAX_SEED, check_count
+from ..names import check_name
+from ..records import KINDS, RecordWriter, TrajectoryWriter, write_json
+from ..trust import DEFAULT_TRUST_THRESHOLD, check_trust_threshold
+from .slot import StateSlot, WakePipe
+from .worker import WorkerConfig, worker_main
+
+__all__ = ["LiveSession", "LiveResult", "auto_budget"]
+
+#: submitted states kept in memory so a crashed worker's step still gets its (error) record
+_RING = 4096
+#: results kept for :meth:`LiveSession.results` when nobody is reading them yet
+_RESULTS_KEPT = 10_000
+
+
+@dataclass(frozen=True)
+class LiveResult:
+    """One finished explanation of a live session (or the error instead of one)."""
+
+    method: str
+    seq: int
+    episode: int
+    step: int
+    explanation: Any
+    ok: bool
+    error: str
+    #: the state's time and the explanation's end, ``time.monotonic()`` seconds
+    state_time: float
+    end_time: float
+    latency_s: float
+    staleness_s: float
+    skipped_before: int
+    worker: int
+    trusted: bool | None = None
+    trust_reason: str = ""
+
+    @property
+    def age_s(self) -> float:
+        """Seconds since the explained state was produced (grows while it stays the newest)."""
+        return time.monotonic() - self.state_time
+
+
+def auto_budget(period_s: float, n_workers: int, n_cpus: int | None = None, share: float = 0.8) -> float:
+    """``time_budget_s="auto"`` in live mode: ``share`` of one period divided among the workers sharing a core.
+
+    With ``w`` workers on ``c`` cores, ``ceil(w / c)`` share each core; each
+    gets ``share * period_s / ceil(w / c)`` of wall time per explanation, so
+    all of them can finish every period; the rest of the period (20 %) is the
+    margin for waking, sending and the control loop itself.
+    """
+    n_cpus = n_cpus or _cpu_count()
+    return share * float(period_s) / max(1, math.ceil(n_workers / max(1, n_cpus)))
+
+
+def _cpu_count() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
+def _error_text(exc: BaseException) -> str:
+    return f"{type(exc).__name__}: {exc}".replace("\n", " ")[:500]
+
+
+class _Worker:
+    """The session's handle on one method's worker process (replaced on restart)."""
+
+    def __init__(self, method: str, explainer: Explainer, config: WorkerConfig, writer: RecordWriter | None) -> None:
+        self.method, self.explainer, self.config, self.writer = method, explainer, config, writer
+        self.process: Any = None
+        self.conn: Any = None
+        self.wake: WakePipe | None = None
+        self.busy: Any = None
+        self.pid = 0
+        self.ready = threading.Event()
+        self.restarts = 0
+        self.crashes: list[str] = []
+        self.last_seq = -1
+        self.done = 0
+        self.failed = ""  # set when it died more often than max_restarts: no more restarts
+        self.stopped = False
+
+
+class LiveSession:
+    """Explain the states a control loop submits, each explainer in its own process, latest state first.
+
+    Parameters
+    ----------
+    black_box:
+        the agent (an :class:`xaiframe.BlackBox`, physical units); used to fit the explainers and, when
+        ``submit`` gets no ``action``, to compute it.
+    domain:
+        names, bounds and ``sample_states`` (an :class:`xaiframe.XaiEnv`, or a :class:`xaiframe.BoxDomain`).
+    explainers:
+        ``{name: Explainer}``; unfitted ones are fitted here on ``domain`` (plus ``trajectory_states``).
+    out_dir:
+        a run folder to stream records to (must be empty or absent unless ``overwrite``); ``None``: none.
+    period_s:
+        the deadline of an explanation, one period of the loop in wall-clock seconds (default: the domain's
+        ``control_period_s``; a loop running ``speed`` times faster than real time passes
+        ``control_period_s / speed``).
+    control_period_s:
+        simulated seconds per step (for ``sim_time_s``); default the domain's, else ``period_s``.
+    threads_per_worker, cpus:
+        thread cap and CPU pinning of the workers (module docstring).
+    max_restarts:
+        restarts of one worker before its method is given up (the others go on).
+    on_result:
+        ``callable(LiveResult)`` called (in the collector thread: keep it quick) for every finished record.
+    auto_budget_share:
+        the share of a period ``time_budget_s="auto"`` hands out (see :func:`auto_budget`).
+    """
+
+    def __init__(self, black_box: BlackBox, domain: Any, explainers: Mapping[str, Explainer],
+                 out_dir: str | Path | None = None, *, period_s: float | None = None,
+                 control_period_s: float | None = None, trajectory_states: np.ndarray | None = None,
+                 threads_per_worker: int = 1, cpus: tuple[int, ...] | None = None, max_restarts: int = 5,
+                 on_result: Callable[[LiveResult], Any] | None = None, overwrite: bool = False, seed: int = 0,
+                 env_name: str = "", agent_name: str = "", trust_threshold: float = DEFAULT_TRUST_THRESHOLD,
+                 auto_budget_share: float = 0.8, log: Callable[[str], Any] | None = None,
+                 ready_timeout: float = 60.0) -> None:
+        if not isinstance(black_box, BlackBox):
+            raise TypeError(f"black_box must be an xaiframe BlackBox, got {type(black_box).__name__}")
+        if not isinstance(explainers, Mapping) or not explainers:
+            raise ValueError("explainers must be a non-empty mapping name -> Explainer")
+        for name, e in explainers.items():
+            check_name(name, "explainer name")
+            if isinstance(e, type) or not isinstance(e, Explainer):
+                raise TypeError(f"explainer {name!r} must be an xaiframe Explainer instance, got {type(e).__name__}")
+            if getattr(e.tags, "kind", None) not in KINDS:
+                raise ValueError(f"explainer {name!r} has kind {e.tags.kind!r}, expected one of {', '.join(KINDS)}")
+        if tuple(domain.feature_names) != black_box.feature_names or \
+                tuple(domain.action_names) != black_box.output_names:
+            raise ValueError(f"the domain's features/actions {tuple(domain.feature_names)}/"
+                             f"{tuple(domain.action_names)} are not the black box's "
+                             f"{black_box.feature_names}/{black_box.output_names}")
+        default_period = getattr(domain, "control_period_s", None)
+        period = period_s if period_s is not None else default_period
+        if not isinstance(period, (int, float)) or isinstance(period, bool) or not (0 < float(period) < 1e6):
+            raise ValueError(f"period_s must be a positive number of seconds (the domain has no control_period_s), "
+                             f"got {period!r}")
+        self.period_s = float(period)
+        cp = control_period_s if control_period_s is not None else (default_period or self.period_s)
+        if not isinstance(cp, (int, float)) or not (0 < float(cp) < 1e6):
+            raise ValueError(f"control_period_s must be a positive number of seconds, got {cp!r}")
+        self.control_period_s = float(cp)
+        threads_per_worker = check_count(threads_per_worker, "threads_per_worker", 1, 256)
+        max_restarts = check_count(max_restarts, "max_restarts", 0, 1000)
+        seed = check_count(seed, "seed", 0, MAX_SEED)
+        trust_threshold = check_trust_threshold(trust_threshold)
+        if not (isinstance(auto_budget_share, (int, float)) and 0 < auto_budget_share <= 1):
+            raise ValueError(f"auto_budget_share must be in (0, 1], got {auto_budget_share!r}")
+        if on_result is not None and not callable(on_result):
+            raise TypeError("on_result must be callable")
+        if "fork" not in mp.get_all_start_methods():
+            raise RuntimeError("LiveSession needs the 'fork' start method (Linux, macOS)")
+        self._ctx = mp.get_context("fork")
+        self.black_box, self.domain = black_box, domain
+        self.features, self.outputs = black_box.feature_names, black_box.output_names
+        self._say = log or (lambda msg: print(msg, file=sys.stderr))
+        self._on_result = on_result
+        self._max_restarts = max_restarts
+        self._threads, self._cpus = threads_per_worker, tuple(cpus) if cpus else None
+        self._closed = False
+        self._cond = threading.Condition()
+        self._latest: dict[str, LiveResult] = {}
+        self._results: deque[LiveResult] = deque(maxlen=_RESULTS_KEPT)
+        self._ring: OrderedDict[int, tuple] = OrderedDict()
+        self._by_seq: dict[tuple[str, int], LiveResult] = {}
+        self._seq = 0
+        self._last_key: tuple[int, int] | None = None
+        self._storage_error: str = ""
+        self._callback_error: str = ""
+        self.out = None if out_dir is None else Path(out_dir)
+        self._lock = None
+        self._traj: TrajectoryWriter | None = None
+        self.meta: dict[str, Any] | None = None
+        n_cpus = _cpu_count()
+        self.auto_budget_s = auto_budget(self.period_s, len(explainers), n_cpus, float(auto_budget_share))
+
+        # ------------------------------------------------------------ the run folder, fitting
+        if self.out is not None:
+            from ..runner import _open_run_folder, base_run_meta
+
+            self._lock = _open_run_folder(self.out, overwrite, self._say)
+            self.meta = base_run_meta(domain, env_name=env_name or type(domain).__name__,
+                                      agent_name=agent_name or black_box.name, seed=seed,
+                                      control_period_s=self.control_period_s, trust_threshold=trust_threshold)
+            self.meta["metrics"] = {"level": "none", "every": 1}
+            self.meta["live"] = {"period_s": self.period_s, "speed": self.control_period_s / self.period_s,
+                                 "nproc": n_cpus, "threads_per_worker": threads_per_worker,
+                                 "auto_budget_s": self.auto_budget_s, "workers": {}}
+        self._workers: dict[str, _Worker] = {}
+        try:
+            if self.out is not None:
+                self._save_meta()
+                (self.out / "records").mkdir(exist_ok=True)
+                self._traj = TrajectoryWriter(self.out / "trajectory.csv", self.features, self.outputs)
+            data = FitData(domain=domain, trajectory_states=trajectory_states, env_name=env_name or None)
+            a_low = np.asarray(domain.action_low, dtype=np.float64)
+            a_high = np.asarray(domain.action_high, dtype=np.float64)
+            for name, explainer in explainers.items():
+                self._fit_one(name, explainer, data, a_low, a_high, trust_threshold)
+            if not self._workers:
+                raise ValueError("no explainer could be fitted: " + "; ".join(
+                    f"{n}: {e['fit_error']}" for n, e in (self.meta or {}).get("methods", {}).items()))
+            # ------------------------------------------------------------ the workers
+            self._slot = StateSlot(len(self.features), len(self.outputs), self._ctx)
+            for w in self._workers.values():
+                self._start(w)
+            self._collector = threading.Thread(target=self._collect, name="xaiframe-live-collector", daemon=True)
+            self._collector.start()
+            deadline = time.monotonic() + ready_timeout
+            for w in self._workers.values():
+                w.ready.wait(max(0.0, deadline - time.monotonic()))
+        except BaseException:
+            self._abort()
+            raise
+        self.started_at = time.monotonic()
+
+    # ------------------------------------------------------------------ setup
+    def _save_meta(self) -> None:
+        if self.out is not None and self.meta is not None:
+            write_json(self.out / "run.json", self.meta)
+
+    def _fit_one(self, name: str, explainer: Explainer, data: FitData, a_low: np.ndarray, a_high: np.ndarray,
+                 trust_threshold: float) -> None:
+        kind = explainer.tags.kind
+        surrogate = bool(getattr(explainer.tags, "surrogate", False))
+        entry: dict[str, Any] = {"kind": kind, "class": f"{type(explainer).__module__}.{type(explainer).__name__}",
+                                 "tags": dict(vars(explainer.tags)),
+                                 "params": {k: repr(v) for k, v in explainer.get_params().items()}}
+        t0 = time.perf_counter()
+        try:
+            if getattr(explainer, "black_box_", None) is not self.black_box:
+                self._say(f"fitting {name} ...")
+                explainer.fit(self.black_box, data)
+            entry["fit_time_s"] = time.perf_counter() - t0
+        except Exception as exc:  # noqa: BLE001 - a failing plugin is reported; the others go live
+            entry["fit_error"] = _error_text(exc)
+            self._say(f"  {name} failed to fit and is left out: {entry['fit_error']}")
+            if self.meta is not None:
+                self.meta["methods"][name] = entry
+                self._save_meta()
+            return
+        from ..runner import _safe_extras, _save_fitted
+
+        entry["extras"] = _safe_extras(explainer)
+        writer = None
+        if self.out is not None:
+            _save_fitted(explainer, name, self.out, entry, self._say)
+            writer = RecordWriter(self.out / "records" / f"{name}.csv", name, kind, self.features, self.outputs,
+                                  surrogate=surrogate, live=True)
+        auto = self.auto_budget_s if getattr(explainer, "time_budget_s", None) == "auto" else None
+        if auto is not None:
+            entry["time_budget_s"] = auto
+        config = WorkerConfig(method=name, kind=kind, surrogate=surrogate, feature_names=self.features,
+                              output_names=self.outputs, action_low=a_low, action_high=a_high,
+                              control_period_s=self.control_period_s, trust_threshold=trust_threshold,
+                              threads=self._threads, auto_budget_s=auto)
+        self._workers[name] = _Worker(name, explainer, config, writer)
+        if self.meta is not None:
+            self.meta["methods"][name] = entry
+            self.meta["live"]["workers"][name] = {"restarts": 0, "crashes": [], "pids": []}
+            self._save_meta()
+
+    def _start(self, w: _Worker) -> None:
+        """Fork ``w``'s process (again, after a crash); it continues after the newest step it handled."""
+        index = list(self._workers).index(w.method)
+        if self._cpus:
+            w.config.cpus = (self._cpus[index % len(self._cpus)],)
+        parent_end, child_end = self._ctx.Pipe(duplex=False)
+        wake = WakePipe()
+        busy = self._ctx.RawArray("q", 2)
+        busy[0] = -1
+        w.ready.clear()
+        p = self._ctx.Process(target=worker_main, name=f"xaiframe-live-{w.method}", daemon=True,
+                              args=(w.config, w.explainer, self._slot, wake, child_end, busy, w.last_seq))
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", DeprecationWarning)  # fork with the collector thread running
+            p.start()
+        child_end.close()  # only the worker holds the write end: its death is an EOF here
+        os.close(wake.r)  # the worker's end
+        w.process, w.conn, w.wake, w.busy, w.pid = p, parent_end, wake, busy, p.pid
+        if self.meta is not None:
+            self.meta["live"]["workers"][w.method]["pids"].append(p.pid)
+
+    # ------------------------------------------------------------------ the control loop's side
+    def submit(self, state: Any, t: float | None = None, *, action: Any = None, reward: float = float("nan"),
+               episode: int = 0, step: int | None = None) -> int:
+        """Hand the newest state to the explainers; returns its sequence number (for :meth:`wait`).
+
+        ``t`` is when the state was produced (``time.monotonic()`` seconds; default now). ``action`` is the
+        agent's action at it (physical units; default: the black box is called here, in the caller's
+        thread). ``episode``/``step`` label its records (default: episode 0, step = sequence number);
+        they must increase. Call it from one thread.
+        """
+        if self._closed:
+            raise RuntimeError("this LiveSession is closed")
+        now_mono = time.monotonic_ns()
+        x = validate_states(state, self.features, what="state")
+        if x.shape[0] != 1:
+            raise ValueError(f"submit takes one state of shape ({len(self.features)},), got {np.shape(state)}")
+        x = x[0]
+        if action is None:
+            a = self.black_box(x[None, :])[0]
+        else:
+            a = np.asarray(action, dtype=np.float64).reshape(-1)
+            if a.shape != (len(self.outputs),) or not np.all(np.isfinite(a)):
+                raise ValueError(f"action must be {len(self.outputs)} finite numbers ({', '.join(self.outputs)}), "
+                                 f"got {np.shape(action)}")
+        seq = self._seq
+        step = seq if step is None else step
+        if not (isinstance(episode, (int, np.integer)) and isinstance(step, (int, np.integer))) or episode < 0 \
+                or step < 0:
+            raise ValueError(f"episode and step must be non-negative integers, got {episode!r}, {step!r}")
+        key = (int(episode), int(step))
+        if self._last_key is not None and key <= self._last_key:
+            raise ValueError(f"episode/step {key} does not come after the previous {self._last_key}")
+        t_mono = now_mono if t is None else int(float(t) * 1e9)
+        if t is not None and not math.isfinite(float(t)):
+            raise ValueError(f"t must be a finite time.monotonic() value, got {t!r}")
+        t_wall = time.time_ns() - (time.monotonic_ns() - t_mono)
+        self._slot.publish(seq, t_mono, t_wall, key[0], key[1], x, a)
+        for w in self._workers.values():
+            if w.wake is not None:
+                w.wake.wake()
+        self._seq += 1
+        self._last_key = key
+        self._ring[seq] = (key[0], key[1], x, a, t_wall, t_mono)
+        if len(self._ring) > _RING:
+            self._ring.popitem(last=False)
+        if self._traj is not None and not self._storage_error:
+            try:
+                self._traj.write(key[0], key[1], key[1] * self.control_period_s, float(reward), x, a)
+            except OSError as exc:  # the loop keeps running; the session reports it and stops writing
+                self._storage_error = f"cannot write trajectory.csv: {exc}"
+                self._say(f"warning: {self._storage_error}; records are no longer written")
+        return seq
+
+    # ------------------------------------------------------------------ reading results
+    @property
+    def methods(self) -> list[str]:
+        """The methods running live (fitted)."""
+        return list(self._workers)
+
+    def latest(self, method: str) -> LiveResult | None:
+        """The newest successful explanation of ``method`` (its ``age_s`` is how old its state is), or ``None``."""
+        if method not in self._workers:
+            raise KeyError(f"{method!r} is not a live method of this session ({', '.join(self._workers)})")
+        with self._cond:
+            return self._latest.get(method)
+
+    def wait(self, seq: int, timeout: float | None = None) -> dict[str, LiveResult | None]:
+        """Wait until every live method has handled state ``seq`` (explained, or skipped past it) or ``timeout``.
+
+        Returns ``{method: its result for seq, or None}`` (``None``: skipped, failed for good, or not yet
+        at the timeout).
+        """
+        end = None if timeout is None else time.monotonic() + timeout
+        got: dict[str, LiveResult | None] = {}
+
+        def settled() -> bool:
+            return all(w.last_seq >= seq or w.failed or w.stopped for w in self._workers.values())
+
+        with self._cond:
+            while not settled():
+                remaining = None if end is None else end - time.monotonic()
+                if remaining is not None and remaining <= 0:
+                    break
+                self._cond.wait(remaining if remaining is not None else 0.5)
+            for name in self._workers:
+                got[name] = self._by_seq.get((name, seq))
+        return got
+
+    def results(self, timeout: float | None = None) -> Iterator[LiveResult]:
+        """Finished results in arrival order (the last 10 000 are kept until read); ends after ``timeout`` s
+        without a new one, or when the session is closed and everything was read."""
+        while True:
+            with self._cond:
+                end = None if timeout is None else time.monotonic() + timeout
+                while not self._results:
+                    if self._closed and not self._collector.is_alive():
+                        return
+                    remaining = None if end is None else end - time.monotonic()
+                    if remaining is not None and remaining <= 0:
+                        return
+                    self._cond.wait(0.25 if remaining is None else min(remaining, 0.25))
+                item = self._results.popleft()
+            yield item
+
+    # ------------------------------------------------------------------ the collector thread
+    def _collect(self) -> None:
+        while True:
+            live = [w for w in self._workers.values() if w.conn is not None]
+            if not live:
+                if self._closed:
+                    return
+                time.sleep(0.05)
+                continue
+            handles: list[Any] = [w.conn for w in live] + [w.process.sentinel for w in live]
+            try:
+                ready = wait_ready(handles, timeout=0.1)
+            except OSError:  # a handle closed under us (close() killing): look again
+                continue
+            for w in live:
+                if w.conn in ready:
+                    self._drain(w)
+            for w in live:
+                if w.conn is not None and w.process.sentinel in ready:
+                    self._drain(w)
+                    self._worker_died(w)
+
+    def _drain(self, w: _Worker) -> None:
+        """Read every complete message ``w`` sent; EOF (it died) just stops reading."""
+        conn = w.conn
+        try:
+            while conn is not None and conn.poll(0):
+                msg = conn.recv()
+                self._handle(w, msg)
+        except (EOFError, OSError):
+            pass
+        except Exception as exc:  # noqa: BLE001 - a garbled message (killed mid-send) is dropped
+            self._say(f"warning: {w.method}: a message from its worker could not be read: {_error_text(exc)}")
+
+    def _handle(self, w: _Worker, msg: tuple) -> None:
+        tag = msg[0]
+        if tag == "ready":
+            w.ready.set()
+            return
+        if tag == "stopped":
+            w.stopped = True
+            with self._cond:
+                self._cond.notify_all()
+            return
+        info, expl = msg[1], msg[2]
+        self._write_row(w, info["row"])
+        result = LiveResult(method=w.method, seq=info["seq"], episode=info["episode"], step=info["step"],
+                            explanation=expl, ok=bool(info["ok"]), error=info["error"],
+                            state_time=info["t_mono_ns"] * 1e-9, end_time=info["end_mono_ns"] * 1e-9,
+                            latency_s=info["latency_s"], staleness_s=info["staleness_s"],
+                            skipped_before=info["skipped_before"], worker=info["worker"], trusted=info["trusted"],
+                            trust_reason=info["trust_reason"])
+        self._publish(w, result)
+
+    def _publish(self, w: _Worker, result: LiveResult) -> None:
+        with self._cond:
+            w.last_seq = max(w.last_seq, result.seq)
+            w.done += 1
+            if result.ok:
+                self._latest[w.method] = result
+            self._by_seq[(w.method, result.seq)] = result
+            if len(self._by_seq) > _RING * max(1, len(self._workers)):
+                for k in list(self._by_seq)[: len(self._by_seq) // 2]:
+                    del self._by_seq[k]
+            self._results.append(result)
+            self._cond.notify_all()
+        if self._on_result is not None:
+            try:
+                self._on_result(result)
+            except Exception as exc:  # noqa: BLE001 - a user's callback must not stop the collector
+                if not self._callback_error:
+                    self._callback_error = _error_text(exc)
+                    self._say(f"warning: on_result raised (reported once): {self._callback_error}")
+
+    def _write_row(self, w: _Worker, text: str) -> None:
+        if w.writer is None or self._storage_error:
+            return
+        try:
+            w.writer.write_text(text)
+        except OSError as exc:
+            self._storage_error = f"cannot write records/{w.method}.csv: {exc}"
+            self._say(f"warning: {self._storage_error}; records are no longer written")
+
+    def _lost_step(self, w: _Worker, why: str) -> None:
+        """An error record for the step ``w`` was explaining when it died (if that state is still known)."""
+        seq = int(w.busy[0]) if w.busy is not None else -1
+        if seq < 0:
+            return
+        w.busy[0] = -1
+        item = self._ring.get(seq)
+        if item is None:
+            w.last_seq = max(w.last_seq, seq)
+            return
+        episode, step, x, a, t_wall, t_mono = item
+        now_wall, now_mono = time.time_ns(), time.monotonic_ns()
+        started = int(w.busy[1])
+        latency = max(0.0, (now_mono - started) * 1e-9)
+        err = f"{w.method}: {why}"
+        if w.writer is not None:
+            row = w.writer.format_row(episode, step, step * self.control_period_s,
+                                      now_wall - int(latency * 1e9), now_wall, latency, x, a, None, err,
+                                      live=(t_wall, (now_mono - t_mono) * 1e-9, 0, w.pid))
+            self._write_row(w, row)
+        self._publish(w, LiveResult(method=w.method, seq=seq, episode=episode, step=step, explanation=None, ok=False,
+                                    error=err, state_time=t_mono * 1e-9, end_time=now_mono * 1e-9,
+                                    latency_s=latency, staleness_s=(now_mono - t_mono) * 1e-9, skipped_before=0,
+                                    worker=w.pid))
+
+    def _worker_died(self, w: _Worker) -> None:
+        w.process.join(0.5)
+        code = w.process.exitcode
+        self._release(w)
+        if w.stopped or self._closed:
+            return
+        why = f"its worker process {w.pid} died (exit code {code}) while explaining this step; it was restarted"
+        w.crashes.append(f"pid {w.pid}: exit code {code}")
+        if w.restarts >= self._max_restarts:
+            why = f"its worker process {w.pid} died (exit code {code}); restarted {w.restarts} times already, " \
+                  f"the method is given up"
+            w.failed = why
+        self._lost_step(w, why)
+        self._say(f"warning: {w.method}: worker {w.pid} died (exit code {code}); "
+                  f"{'given up' if w.failed else 'restarting'}")
+        if self.meta is not None:
+            entry = self.meta["live"]["workers"][w.method]
+            entry["crashes"] = list(w.crashes)
+        if w.failed:
+            if self.meta is not None:
+                self.meta["live"]["workers"][w.method]["failed"] = w.failed
+            with self._cond:
+                self._cond.notify_all()
+            return
+        w.restarts += 1
+        if self.meta is not None:
+            self.meta["live"]["workers"][w.method]["restarts"] = w.restarts
+        self._start(w)
+
+    def _release(self, w: _Worker) -> None:
+        for obj in (w.conn,):
+            try:
+                obj.close()
+            except Exception:  # noqa: BLE001
+                pass
+        if w.wake is not None:
+            try:
+                os.close(w.wake.w)
+            except OSError:
+                pass
+        w.conn, w.wake = None, None
+
+    # ------------------------------------------------------------------ ending
+    @property
+    def restarts(self) -> dict[str, int]:
+        return {n: w.restarts for n, w in self._workers.items()}
+
+    def close(self, timeout: float = 10.0, live_info: Mapping[str, Any] | None = None) -> dict[str, Any] | None:
+        """Stop the workers (each finishes its current explanation; those still busy at ``timeout`` s are killed
+        and their step gets an error record), write everything received, ``run.json`` (``finished``, plus
+        ``live_info`` under ``live``) and ``summary.json``; returns the summary (``None`` without a run folder).
+        Safe to call twice."""
+        if self._closed:
+            return getattr(self, "_summary", None)
+        end = time.monotonic() + max(0.0, float(timeout))
+        self._closed = True
+        self._slot.request_stop()
+        for w in self._workers.values():
+            if w.wake is not None:
+                w.wake.wake()
+        for w in self._workers.values():
+            if w.process is not None:
+                w.process.join(max(0.0, end - time.monotonic()))
+        killed = []
+        for w in self._workers.values():
+            p = w.process
+            if p is not None and p.is_alive():
+                p.terminate()
+                p.join(0.2)
+                if p.is_alive():
+                    p.kill()
+                    p.join(0.5)
+                killed.append(w.method)
+        self._collector.join(max(0.5, end - time.monotonic() + 0.5))
+        for w in self._workers.values():  # the collector has stopped: read what is left ourselves
+            if w.conn is not None:
+                self._drain(w)
+            if w.method in killed:
+                self._lost_step(w, f"not finished: its worker was stopped by close() after {timeout:g} s")
+            self._release(w)
+        with self._cond:
+            self._cond.notify_all()
+        self._summary = self._finish(killed, live_info)
+        return self._summary
+
+    def _finish(self, killed: list[str], live_info: Mapping[str, Any] | None) -> dict[str, Any] | None:
+        try:
+            for w in self._workers.values():
+                if w.writer is not None:
+                    w.writer.close()
+            if self._traj is not None:
+                self._traj.close()
+            if self.meta is None or self.out is None:
+                return None
+            from ..runner import summarize_run
+
+            live = self.meta["live"]
+            live["submitted"] = self._seq
+            live["killed_at_close"] = killed
+            if self._storage_error:
+                live["storage_error"] = self._storage_error
+            if live_info:
+                live.update(dict(live_info))
+            self.meta["finished"] = True
+            self.meta["finished_at"] = datetime.now(timezone.utc).isoformat()
+            self._save_meta()
+            summary = summarize_run(self.out)
+            write_json(self.out / "summary.json", summary)
+            return summary
+        finally:
+            if self._lock is not None:
+                self._lock.release()
+                self._lock = None
+
+    def _abort(self) -> None:
+        """Undo a failed start: kill what was started, close the files, release the folder."""
+        self._closed = True
+        slot = getattr(self, "_slot", None)
+        if slot is not None:
+            slot.request_stop()
+        for w in self._workers.values():
+            if w.process is not None and w.process.is_alive():
+                w.process.kill()
+                w.process.join(1.0)
+            self._release(w)
+            if w.writer is not None:
+                w.writer.close()
+        if self._traj is not None:
+            self._traj.close()
+        if self._lock is not None:
+            self._lock.release()
+            self._lock = None
+
+    def __enter__(self) -> "LiveSession":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+    def __del__(self) -> None:  # pragma: no cover - a session dropped without close(): do not leave processes
+        try:
+            if not self._closed:
+                self._abort()
+        except Exception:  # noqa: BLE001
+            pass

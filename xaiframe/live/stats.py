@@ -1,0 +1,97 @@
+"""Figures of a live run: how much each method explained, how old its answers were, and how steady the loop was.
+
+Per method (:func:`live_method_stats`, from the records): ``coverage`` (share
+of the run's steps that got a successful explanation), ``explained``
+(records, errors included), staleness p50/p95/p99/max (explanation end -
+state time, successful records), ``deadline_miss_rate`` (share of
+successful records whose staleness exceeds one period), ``skipped`` (states
+the worker skipped: latest-wins), ``restarts`` and, when the explanations
+had a time budget, ``budget`` (the budget, share of explanations that met
+it, and the mean of the method's quality estimate).
+
+The loop (:func:`period_error_stats`): a control loop ticking at times
+``t_k`` meant to be ``t_0 + k * period``; its *period error* at tick ``k`` is
+``|(t_k - t_{k-1}) - period|`` and its *lateness* ``t_k - (t_0 + k period)``.
+Both are reported as p50/p99/max in seconds.
+"""
+from __future__ import annotations
+
+import json
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+__all__ = ["live_method_stats", "period_error_stats", "percentiles"]
+
+
+def percentiles(values: Any) -> dict[str, float]:
+    """p50/p95/p99/max (and n) of the finite values; NaN when there are none."""
+    v = np.asarray(values, dtype=np.float64)
+    v = v[np.isfinite(v)]
+    if v.size == 0:
+        return {"n": 0, "p50": float("nan"), "p95": float("nan"), "p99": float("nan"), "max": float("nan")}
+    return {"n": int(v.size), "p50": float(np.percentile(v, 50)), "p95": float(np.percentile(v, 95)),
+            "p99": float(np.percentile(v, 99)), "max": float(v.max())}
+
+
+def _budget_stats(extras: pd.Series) -> dict[str, Any] | None:
+    budgets, met, quality = [], [], {}
+    for text in extras:
+        if not text:
+            continue
+        try:
+            ex = json.loads(text)
+        except ValueError:
+            continue
+        if not isinstance(ex, dict) or ex.get("time_budget_s") is None:
+            continue
+        budgets.append(float(ex["time_budget_s"]))
+        met.append(bool(ex.get("budget_met", False)))
+        q = ex.get("quality")
+        if isinstance(q, dict):
+            for k, v in q.items():
+                if isinstance(v, (bool, int, float)):
+                    quality.setdefault(k, []).append(float(v))
+    if not budgets:
+        return None
+    return {"time_budget_s": float(np.median(budgets)), "met_rate": float(np.mean(met)),
+            "quality_mean": {k: float(np.nanmean(v)) for k, v in quality.items()}}
+
+
+def live_method_stats(records: pd.DataFrame, n_steps: int, period_s: float, restarts: int = 0) -> dict[str, Any]:
+    """The live figures of one method's records (module docstring)."""
+    ok = records[records["ok"] == 1] if len(records) else records
+    stale = ok["staleness_s"].to_numpy(dtype=np.float64) if "staleness_s" in ok else np.zeros(0)
+    out: dict[str, Any] = {
+        "coverage": float(len(ok) / n_steps) if n_steps else float("nan"),
+        "explained": int(len(records)),
+        "staleness_s": percentiles(stale),
+        "deadline_s": float(period_s),
+        "deadline_miss_rate": float(np.mean(stale > period_s)) if stale.size else float("nan"),
+        "skipped": int(records["skipped_before"].sum()) if "skipped_before" in records and len(records) else 0,
+        "restarts": int(restarts),
+    }
+    if "extras" in ok and len(ok):
+        budget = _budget_stats(ok["extras"])
+        if budget is not None:
+            out["budget"] = budget
+    return out
+
+
+def period_error_stats(tick_times_s: Any, period_s: float) -> dict[str, Any]:
+    """Period error and lateness (p50/p99/max, seconds) of a loop's tick times (module docstring)."""
+    t = np.asarray(tick_times_s, dtype=np.float64)
+    if t.size < 2:
+        nan = float("nan")
+        return {"ticks": int(t.size), "period_s": float(period_s),
+                "period_error_s": {"p50": nan, "p99": nan, "max": nan},
+                "lateness_s": {"p50": nan, "p99": nan, "max": nan}}
+    err = np.abs(np.diff(t) - period_s)
+    late = t - (t[0] + period_s * np.arange(t.size))
+
+    def three(v: np.ndarray) -> dict[str, float]:
+        return {"p50": float(np.percentile(v, 50)), "p99": float(np.percentile(v, 99)), "max": float(v.max())}
+
+    return {"ticks": int(t.size), "period_s": float(period_s), "period_error_s": three(err),
+            "lateness_s": three(late)}

@@ -1,0 +1,165 @@
+"""One explainer in its own process: take the newest state, explain it, send the finished record back.
+
+A worker is forked from the session with its explainer already fitted (no
+refit, nothing pickled on the way in). It ignores Ctrl-C (the session owns
+shutdown), pins its thread count (``torch.set_num_threads`` and the BLAS
+pools through ``threadpoolctl`` when present; the ``OMP``/``MKL`` environment
+variables are set before anything in the worker creates a pool), optionally
+pins itself to CPUs, and then loops: wait for a wake-up, copy the newest state
+from the :class:`~xaiframe.live.slot.StateSlot` if it is newer than the last
+one it explained (counting the states it skipped), explain it on a read-only
+copy, check the explanation, compute a surrogate's trust verdict against the
+agent's action (outside the timed window), format the record row (the same
+format as the offline runner's, plus the live columns) and send it with the
+explanation through its pipe. Before explaining it writes the state's
+sequence number into shared memory, so that if it dies mid-explanation the
+session knows which step was lost.
+"""
+from __future__ import annotations
+
+import os
+import signal
+import sys
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from ..explanation import explanation_problem
+from ..records import RecordWriter
+from .slot import StateSlot, WakePipe
+
+__all__ = ["WorkerConfig", "worker_main", "limit_threads"]
+
+
+@dataclass
+class WorkerConfig:
+    """What a worker process needs besides its explainer and black box."""
+
+    method: str
+    kind: str
+    surrogate: bool
+    feature_names: tuple[str, ...]
+    output_names: tuple[str, ...]
+    action_low: np.ndarray
+    action_high: np.ndarray
+    control_period_s: float
+    trust_threshold: float
+    threads: int = 1
+    cpus: tuple[int, ...] | None = None
+    #: a float replacing ``time_budget_s="auto"`` in this worker (``None``: leave the explainer as it is)
+    auto_budget_s: float | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+def limit_threads(n: int) -> None:
+    """Cap this process's compute threads at ``n`` (torch, OpenMP/BLAS pools)."""
+    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        os.environ[var] = str(n)
+    torch = sys.modules.get("torch")
+    if torch is not None:
+        try:
+            torch.set_num_threads(n)
+        except Exception:  # noqa: BLE001 - a torch without thread control still works
+            pass
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:
+        return
+    threadpool_limits(n)
+
+
+def _error_text(exc: BaseException) -> str:
+    return f"{type(exc).__name__}: {exc}"
+
+
+def worker_main(config: WorkerConfig, explainer: Any, slot: StateSlot, wake: WakePipe, conn: Any,
+                busy: Any, last_seq: int) -> None:
+    """The worker's loop (runs in the child process until the slot says stop)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    limit_threads(config.threads)
+    if config.cpus:
+        try:
+            os.sched_setaffinity(0, config.cpus)
+        except (AttributeError, OSError):
+            pass
+    if config.auto_budget_s is not None and getattr(explainer, "time_budget_s", None) == "auto":
+        explainer.set_params(time_budget_s=config.auto_budget_s)
+    from ..trust import assess  # the surrogate's verdict, as the offline runner computes it
+
+    formatter = RecordWriter(None, config.method, config.kind, config.feature_names, config.output_names,
+                             surrogate=config.surrogate, live=True)
+    pid = os.getpid()
+    conn.send(("ready", pid))
+    while True:
+        item = slot.take(last_seq)
+        if item is None:
+            if slot.stopping:
+                break
+            wake.wait(0.25)
+            continue
+        if slot.stopping:
+            break
+        skipped = item.seq - last_seq - 1
+        busy[0], busy[1] = item.seq, time.monotonic_ns()
+        x = item.state.copy()
+        x.setflags(write=False)
+        wall0 = time.time_ns()
+        t0 = time.perf_counter_ns()
+        try:
+            expl = explainer.explain(x)
+            err = ""
+        except Exception as exc:  # noqa: BLE001 - one failed step is a record, not the end of the worker
+            expl, err = None, _error_text(exc)
+        t1 = time.perf_counter_ns()
+        wall1 = time.time_ns()
+        end_mono = time.monotonic_ns()
+        if not err:
+            try:
+                problem = explanation_problem(expl, config.kind, config.feature_names, config.output_names)
+            except Exception as exc:  # noqa: BLE001
+                problem = f"explanation could not be checked: {_error_text(exc)}"
+            if problem:
+                expl, err = None, f"{config.method}: {problem}"
+        verdict = None
+        if config.surrogate and not err:
+            try:
+                verdict = assess(expl, item.action, config.action_low, config.action_high, config.output_names,
+                                 config.trust_threshold)
+            except Exception as exc:  # noqa: BLE001 - what cannot be checked is not trusted
+                expl, err = None, f"{config.method}: its gap to the agent could not be computed: {_error_text(exc)}"
+        staleness = (end_mono - item.t_mono_ns) * 1e-9
+        latency = (t1 - t0) * 1e-9
+        sim_time = item.step * config.control_period_s
+        live = (item.t_wall_ns, staleness, skipped, pid)
+        try:
+            row = formatter.format_row(item.episode, item.step, sim_time, wall0, wall1, latency, item.state,
+                                       item.action, expl, err, assessment=verdict, live=live)
+        except (ValueError, TypeError) as exc:  # the row was refused before writing: an error row instead
+            err = f"record could not be written: {_error_text(exc)}"
+            expl, verdict = None, None
+            row = formatter.format_row(item.episode, item.step, sim_time, wall0, wall1, latency, item.state,
+                                       item.action, None, err, live=live)
+        message = {"seq": item.seq, "episode": item.episode, "step": item.step, "row": row, "ok": not err,
+                   "error": err, "t_mono_ns": item.t_mono_ns, "end_mono_ns": end_mono, "latency_s": latency,
+                   "staleness_s": staleness, "skipped_before": skipped, "worker": pid,
+                   "trusted": None if verdict is None else bool(verdict.trusted),
+                   "trust_reason": "" if verdict is None else verdict.reason,
+                   "extras": _budget_extras(expl)}
+        try:
+            conn.send(("result", message, expl))
+        except Exception:  # noqa: BLE001 - an explanation that cannot be pickled still sends its record
+            conn.send(("result", message, None))
+        busy[0] = -1
+        last_seq = item.seq
+    conn.send(("stopped", pid))
+
+
+def _budget_extras(expl: Any) -> dict[str, Any]:
+    """The deadline fields of an explanation's extras (for the summary without reparsing the row)."""
+    ex = getattr(expl, "extras", None)
+    if not isinstance(ex, dict):
+        return {}
+    keys = ("time_budget_s", "elapsed_s", "budget_met", "quality", "complete")
+    return {k: ex[k] for k in keys if k in ex}
