@@ -599,7 +599,8 @@ class LiveSession:
         return {n: w.restarts for n, w in self._workers.items()}
 
     def close(self, timeout: float = 10.0, live_info: Mapping[str, Any] | None = None) -> dict[str, Any] | None:
-        """Stop the workers (each finishes its current explanation; those still busy at ``timeout`` s are killed
+        """Stop the workers (each finishes its current explanation and the newest state if it has not explained
+        it yet; those still busy at ``timeout`` s are killed
         and their step gets an error record), write everything received, ``run.json`` (``finished``, plus
         ``live_info`` under ``live``) and ``summary.json``; returns the summary (``None`` without a run folder).
         Safe to call twice."""

@@ -76,7 +76,11 @@ def _error_text(exc: BaseException) -> str:
 
 def worker_main(config: WorkerConfig, explainer: Any, slot: StateSlot, wake: WakePipe, conn: Any,
                 busy: Any, last_seq: int) -> None:
-    """The worker's loop (runs in the child process until the slot says stop)."""
+    """The worker's loop (runs in the child process until the slot says stop).
+
+    On stop it still explains the newest state if it has not yet (the session publishes nothing after
+    ``close``), so the last state a loop submitted before closing gets its explanation.
+    """
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     limit_threads(config.threads)
     if config.cpus:
@@ -99,8 +103,6 @@ def worker_main(config: WorkerConfig, explainer: Any, slot: StateSlot, wake: Wak
                 break
             wake.wait(0.25)
             continue
-        if slot.stopping:
-            break
         skipped = item.seq - last_seq - 1
         busy[0], busy[1] = item.seq, time.monotonic_ns()
         x = item.state.copy()
