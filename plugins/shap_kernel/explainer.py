@@ -20,6 +20,15 @@ docking's 9 features), and the result is then the exact Shapley value of the
 background-marginalised game. Efficiency holds in every case:
 attributions sum to ``f(x) - E[f]``.
 
+Time budget: with ``time_budget_s`` (seconds, or ``"auto"`` = the domain's
+control period) explanations come from :mod:`xaiframe_shap.sampled`
+instead of shap: the exact answer when every coalition fits in the budget
+(the same values as shap's enumeration), else paired coalitions sampled in
+batches until the budget ends, with a standard error per attribution.
+``extras`` then carry ``time_budget_s``, ``elapsed_s``, ``budget_met`` and
+``quality = {"exact", "n_coalitions", "std_error", "std_error_per_output"}``
+(see :mod:`xaiframe.budget`). ``None`` (the default) is the shap path below.
+
 Seeding: shap samples coalitions with NumPy's global generator. Each
 explanation seeds it from ``(random_state, x)`` and restores the previous
 global state afterwards, so an explanation depends only on the state and the
@@ -34,11 +43,14 @@ from typing import Any
 import numpy as np
 
 from xaiframe.blackbox import BlackBox
+from xaiframe.budget import Deadline, budget_extras, check_budget_param, control_period_of, resolve_budget, within_budget
 from xaiframe.explainer import (Explainer, ExplainerTags, FitData, check_bool_param, check_int_param,
                                 check_number_param, check_seed_param, short_repr)
 from xaiframe.explanation import AttributionExplanation
 from xaiframe.limits import MAX_SAMPLES
 from xaiframe.seeding import state_seed
+
+from .sampled import AnytimeKernelShap
 
 __all__ = ["KernelShapExplainer", "MAX_L1_ALPHA"]
 
@@ -66,11 +78,19 @@ class KernelShapExplainer(Explainer):
         positive float (Lasso alpha).
     random_state:
         ``None`` or a non-negative int; seeds background sampling and coalition sampling.
+    time_budget_s:
+        ``None`` (no budget, shap's estimate), a number of seconds per explanation or ``"auto"`` (the
+        domain's control period; no budget when unknown): the anytime estimator of
+        :mod:`xaiframe_shap.sampled`, read at explain time (``set_params`` on a fitted explainer
+        works). ``nsamples`` then caps the coalitions (at least the ``2M`` singletons and their
+        complements plus ``2 * MIN_PAIRS`` sampled ones are evaluated whatever the budget).
 
     ``validate_params()`` checks them before any work: ``n_background`` and ``n_background_states`` integers
     from 1 to ``xaiframe.limits.MAX_SAMPLES`` with ``n_background <= n_background_states``, ``nsamples``
     ``"auto"`` or an integer from 1 to ``MAX_SAMPLES``, ``l1_reg`` one of the forms above (``k >= 1``, alpha
-    up to :data:`MAX_L1_ALPHA`), ``use_trajectory_states`` true/false, ``random_state`` None or 0..2**32 - 1.
+    up to :data:`MAX_L1_ALPHA`), ``use_trajectory_states`` true/false, ``random_state`` None or 0..2**32 - 1,
+    ``time_budget_s`` None, ``"auto"`` or a number in (0, 3600] (only with ``l1_reg`` false: the anytime
+    estimator does no feature selection).
     ``num_features(k)`` with more than the black box's features fails in ``fit``.
     """
 
@@ -80,13 +100,15 @@ class KernelShapExplainer(Explainer):
 
     def __init__(self, n_background: int = 100, n_background_states: int = 2000,
                  use_trajectory_states: bool = False, nsamples: int | str = "auto",
-                 l1_reg: bool | float | str = False, random_state: int | None = None) -> None:
+                 l1_reg: bool | float | str = False, random_state: int | None = None,
+                 time_budget_s: float | str | None = None) -> None:
         self.n_background = n_background
         self.n_background_states = n_background_states
         self.use_trajectory_states = use_trajectory_states
         self.nsamples = nsamples
         self.l1_reg = l1_reg
         self.random_state = random_state
+        self.time_budget_s = time_budget_s
 
     # ------------------------------------------------------------ validation
     def _validate_params(self) -> None:
@@ -106,6 +128,10 @@ class KernelShapExplainer(Explainer):
             raise ValueError(f"l1_reg must be false, 0, 'aic', 'bic', 'num_features(k)' with k >= 1 or a number "
                              f"in [0, {MAX_L1_ALPHA:g}] (Lasso alpha), got {short_repr(self.l1_reg)}")
         check_seed_param(self.random_state)
+        check_budget_param(self.time_budget_s)
+        if self.time_budget_s is not None and self._l1_features() is not None and not _no_l1(self.l1_reg):
+            raise ValueError(f"time_budget_s={short_repr(self.time_budget_s)} needs l1_reg=False (the anytime "
+                             f"estimator does no feature selection), got l1_reg={short_repr(self.l1_reg)}")
 
     def _l1_features(self) -> int | None:
         """0 for a valid ``l1_reg`` other than ``num_features(k)``, ``k`` for that one, ``None`` when invalid."""
@@ -144,6 +170,9 @@ class KernelShapExplainer(Explainer):
         self.expected_value_ = np.atleast_1d(np.asarray(self.explainer_.expected_value, dtype=np.float64))
         self.n_features_ = black_box.n_features
         self.max_coalitions_ = 2 ** self.n_features_ - 2
+        self.control_period_s_ = control_period_of(data.domain)
+        self.anytime_ = AnytimeKernelShap(black_box, self.background_.data, self.background_.weights,
+                                          self.expected_value_)
 
     # -------------------------------------------------------------- explaining
     def _coalitions(self) -> int:
@@ -151,6 +180,9 @@ class KernelShapExplainer(Explainer):
         return min(wanted, self.max_coalitions_)
 
     def _explain(self, x: np.ndarray) -> AttributionExplanation:
+        budget = resolve_budget(self.time_budget_s, self.control_period_s_)
+        if budget is not None:
+            return self._explain_budgeted(x, budget)
         saved = np.random.get_state()
         try:
             if self.random_state is not None:
@@ -178,10 +210,36 @@ class KernelShapExplainer(Explainer):
                     "n_background": int(self.n_background)},
         )
 
+    def _explain_budgeted(self, x: np.ndarray, budget: float) -> AttributionExplanation:
+        """The anytime estimate within ``budget`` seconds (:mod:`xaiframe_shap.sampled`)."""
+        deadline = Deadline(budget)
+        seed = None if self.random_state is None else state_seed(self.random_state, x)
+        rng = np.random.default_rng(seed)
+        prediction = self.black_box_(x[None, :])[0]
+        cap = None if self.nsamples == "auto" else int(self.nsamples)
+        res = self.anytime_.explain(x, prediction, deadline, rng, max_coalitions=cap)
+        extras: dict[str, Any] = {"nsamples": res.n_coalitions, "exact_enumeration": res.exact,
+                                  "n_varying_features": res.n_varying, "n_background": int(self.n_background)}
+        elapsed = deadline.elapsed()
+        extras.update(budget_extras(budget, elapsed, within_budget(budget, elapsed), res.quality()))
+        return AttributionExplanation(method=self.name, state=x, attributions=res.attributions,
+                                      base_values=self.expected_value_, feature_names=self.feature_names_,
+                                      output_names=self.output_names_, prediction=prediction, extras=extras)
+
     def summary_extras(self) -> dict[str, Any]:
         if not hasattr(self, "explainer_"):
             return {}
-        return {"n_background": int(self.n_background), "n_background_states": int(len(self.background_states_)),
-                "coalitions_per_explanation": self._coalitions(),
-                "exact_enumeration": self._coalitions() >= self.max_coalitions_,
-                "expected_value": self.expected_value_.tolist()}
+        out = {"n_background": int(self.n_background), "n_background_states": int(len(self.background_states_)),
+               "coalitions_per_explanation": self._coalitions(),
+               "exact_enumeration": self._coalitions() >= self.max_coalitions_,
+               "expected_value": self.expected_value_.tolist()}
+        if self.time_budget_s is not None:
+            out["time_budget_s"] = self.time_budget_s
+        return out
+
+
+def _no_l1(l1: Any) -> bool:
+    """``l1_reg`` switched off: ``False``, a NumPy false or the number 0."""
+    if l1 is False or isinstance(l1, np.bool_) and not l1:
+        return True
+    return not isinstance(l1, (str, bool, np.bool_)) and isinstance(l1, (int, float, np.number)) and float(l1) == 0.0
