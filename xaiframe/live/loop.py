@@ -1,0 +1,408 @@
+"""The live runner: step an environment on a wall clock, the agent acting on time, explainers beside it.
+
+:func:`run_live` (``xaiframe live``) builds the environment, its shipped
+agent and the explainers exactly as :func:`xaiframe.runner.compare` does
+(the environment's ``explainer_defaults`` under ``params``, ``random_state``
+= ``seed``, fit on the valid ranges plus ``fit_episodes`` agent episodes with
+seeds ``seed + 100000 + j``), fits them, and then:
+
+1. *baseline* (``baseline_seconds > 0``): the control loop alone - the same
+   environment stepping and agent forward, no explainer process exists yet -
+   on its own episodes (seeds ``seed + 200000 + j``), for that many seconds;
+2. *attached*: a :class:`~xaiframe.live.LiveSession` is started with the
+   fitted explainers and the loop runs again with it, for ``episodes``
+   episodes (episode ``i`` from ``env.reset(seed=seed + i)``) or
+   ``duration_s`` seconds (episodes restarted as they end, seeds counting on).
+
+The loop ticks at ``period = control_period_s / speed`` on
+``time.monotonic()``: tick ``k`` is due at ``t0 + k * period``. It sleeps
+until ``SPIN_S`` before the tick and spins the rest (a short spin takes the
+sleep's wake-up jitter out; it never spins a whole period). At a tick it
+reads the observation (the state's time), computes the agent's action (black
+box, physical units: *the tick time* is when it has acted), steps the
+environment with it, and submits the state to the session with the state's
+time, the action and the step's reward (so ``trajectory.csv`` is the offline
+format's, reward included; staleness still counts from the observation, so
+the environment's step is inside it). A tick found late by more than a
+period is not caught up by bursting: the loop goes on at the next tick still
+in the future, counting an *overrun* and the ticks it skipped.
+
+Both phases' tick times give :func:`xaiframe.live.stats.period_error_stats`
+(period error and lateness, lateness against the real schedule even across
+skipped ticks), stored in ``run.json`` and ``summary.json`` under
+``live.loop``: ``baseline``, ``attached``, ``speed``.
+
+Ctrl-C (or SIGTERM through the CLI) closes the session - every finished
+explanation is written, the summary too, the loop's figures so far under
+``live.loop`` with ``interrupted: true`` - and the interrupt is re-raised.
+"""
+from __future__ import annotations
+
+import math
+import sys
+import time
+from pathlib import Path
+from typing import Any, Callable, Iterable, Mapping
+
+import numpy as np
+
+from ..blackbox import BlackBox, validate_states
+from ..environment import EnvSpec
+from ..explainer import Explainer, FitData
+from ..limits import MAX_EPISODES, MAX_FIT_EPISODES, MAX_SEED, check_count
+from ..trust import DEFAULT_TRUST_THRESHOLD, check_trust_threshold
+from .stats import period_error_stats
+
+__all__ = ["run_live", "build_explainers", "MAX_SPEED", "MAX_DURATION_S", "MAX_BASELINE_S", "DEFAULT_DURATION_S",
+           "SPIN_S", "BASELINE_SEED_OFFSET", "LiveFitError"]
+
+#: fastest simulated time per wall time ``speed`` accepts
+MAX_SPEED = 1000.0
+#: longest ``duration_s`` (a day)
+MAX_DURATION_S = 86_400.0
+#: longest ``baseline_seconds`` (an hour)
+MAX_BASELINE_S = 3_600.0
+#: the attached phase's length when neither ``episodes`` nor ``duration_s`` is given
+DEFAULT_DURATION_S = 10.0
+#: the loop sleeps until this long before a tick and spins the rest
+SPIN_S = 0.0002
+#: the baseline's episodes start from ``env.reset(seed=seed + BASELINE_SEED_OFFSET + j)``
+BASELINE_SEED_OFFSET = 200_000
+
+
+class LiveFitError(ValueError):
+    """No explainer of a live run could be fitted: there is nothing to run live."""
+
+
+def _number(value: Any, name: str, low: float, high: float, *, low_open: bool) -> float:
+    ok = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
+    v = float(value) if ok else float("nan")
+    if not ok or not math.isfinite(v) or v > high or v < low or (low_open and v == low):
+        shown = f"{'(' if low_open else '['}{low:g}, {high:g}]"
+        raise ValueError(f"{name} must be a number in {shown}, got {value!r}")
+    return v
+
+
+def build_explainers(spec: EnvSpec, names: Iterable[str] | None, params: Mapping[str, Mapping[str, Any]] | None,
+                     seed: int) -> dict[str, Explainer]:
+    """The explainers ``compare`` would build: environment defaults under ``params``, ``random_state`` = ``seed``."""
+    from ..plugins import explainers as installed, get_explainer
+
+    names = list(names) if names is not None else sorted(installed())
+    if not names:
+        raise ValueError("no explainers to run (none installed or none given)")
+    if len(set(names)) != len(names):
+        raise ValueError(f"explainers named twice: {', '.join(sorted({n for n in names if names.count(n) > 1}))}")
+    classes = {n: get_explainer(n) for n in names}  # unknown names fail before any work
+    params = dict(params or {})
+    unknown = set(params) - set(classes)
+    if unknown:
+        raise ValueError(f"parameters given for explainers not in the run: {', '.join(sorted(unknown))}")
+    out: dict[str, Explainer] = {}
+    for n, cls in classes.items():
+        kwargs = {**spec.explainer_defaults.get(n, {}), **dict(params.get(n, {}))}
+        if "random_state" in cls._param_names():
+            kwargs.setdefault("random_state", seed)
+        try:
+            out[n] = cls(**kwargs)
+        except TypeError as exc:
+            raise ValueError(f"bad parameters for explainer {n!r}: {exc}") from None
+    return out
+
+
+def _precheck_out(out: Path, overwrite: bool) -> None:
+    """The run folder checks of the session's ``_open_run_folder`` that need no lock, before the long fitting."""
+    from ..runner import RunFolderNotEmptyError, _foreign_entries, _is_run_folder
+
+    if out.exists() and not out.is_dir():
+        raise RunFolderNotEmptyError(f"output folder {out} exists and is not a folder")
+    if not out.is_dir():
+        return
+    entries = sorted(p.name for p in out.iterdir() if p.name != ".xaiframe.lock")
+    if not entries:
+        return
+    shown = ", ".join(entries[:3]) + (", ..." if len(entries) > 3 else "")
+    if not overwrite:
+        raise RunFolderNotEmptyError(f"output folder {out} is not empty ({shown}); choose a new folder, or overwrite "
+                                     f"the run in it (--overwrite; overwrite=True in the library)")
+    if not _is_run_folder(out):
+        raise RunFolderNotEmptyError(f"refusing to overwrite {out}: it is not an xaiframe run folder and holds "
+                                     f"{shown}; nothing was deleted")
+    foreign = _foreign_entries(out)
+    if foreign:
+        raise RunFolderNotEmptyError(f"refusing to overwrite {out}: besides the run it holds files xaiframe did not "
+                                     f"write ({', '.join(foreign[:5])}); move them away first; nothing was deleted")
+
+
+def _sleep_until(target: float) -> None:
+    """Sleep until ``SPIN_S`` before ``target`` (``time.monotonic()`` s), then spin up to it."""
+    clock = time.monotonic
+    while True:
+        remaining = target - clock()
+        if remaining <= SPIN_S:
+            break
+        time.sleep(remaining - SPIN_S)
+    while clock() < target:
+        pass
+
+
+class _Loop:
+    """One phase of the control loop: its ticks, overruns and episodes."""
+
+    def __init__(self, env: Any, black_box: BlackBox, period: float, seed0: int, *,
+                 submit: Callable[..., Any] | None, bar: Any, postfix: Callable[[], str] | None) -> None:
+        self.env, self.bb, self.period, self.seed0 = env, black_box, period, seed0
+        self.submit, self.bar, self.postfix = submit, bar, postfix
+        self.ticks: list[float] = []
+        self.scheduled: list[float] = []
+        self.overruns = 0
+        self.ticks_skipped = 0
+        self.episodes_done = 0
+        self.episodes_started = 0
+        self.steps = 0
+        self.t0 = float("nan")
+
+    def _reset(self) -> np.ndarray:
+        from ..runner import AgentStepError, _error_text
+
+        seed = self.seed0 + self.episodes_started
+        try:
+            obs, _ = self.env.reset(seed=seed)
+        except Exception as exc:  # noqa: BLE001
+            raise AgentStepError(f"the environment failed to reset (seed {seed}): {_error_text(exc)}") from exc
+        self.episodes_started += 1
+        return obs
+
+    def run(self, *, episodes: int | None, duration_s: float | None) -> None:
+        from ..runner import AgentStepError, _error_text
+
+        features = self.bb.feature_names
+        period = self.period
+        clock = time.monotonic
+        obs = self._reset()
+        ep, step = 0, 0
+        self.t0 = t0 = clock()
+        end = None if duration_s is None else t0 + duration_s
+        k = 0
+        last_postfix = t0
+        while True:
+            target = t0 + k * period
+            if end is not None and target >= end:
+                break
+            _sleep_until(target)
+            t_obs = clock()
+            try:
+                x = validate_states(obs, features, what="observation")
+                if x.shape[0] != 1:
+                    raise ValueError(f"observation has shape {np.shape(obs)}, expected ({len(features)},)")
+                x = x[0]
+                action = self.bb(x[None, :])[0]
+            except Exception as exc:  # noqa: BLE001 - the agent keeps control; no action, no run
+                raise AgentStepError(f"the agent ({self.bb.name}) failed at episode {ep}, step {step}: "
+                                     f"{_error_text(exc)}; the run is stopped") from exc
+            t_act = clock()
+            self.ticks.append(t_act)
+            self.scheduled.append(target)
+            try:
+                obs, reward, terminated, truncated, _ = self.env.step(
+                    self.env.unscale_action(action).astype(np.float32))
+            except Exception as exc:  # noqa: BLE001
+                raise AgentStepError(f"the environment failed at episode {ep}, step {step}: {_error_text(exc)}; "
+                                     f"the run is stopped") from exc
+            if self.submit is not None:
+                self.submit(x, t_obs, action, float(reward), ep, step)
+            self.steps += 1
+            step += 1
+            if self.bar is not None:
+                self.bar.update(1)
+                if self.postfix is not None and t_act - last_postfix > 0.5:
+                    self.bar.set_postfix_str(self.postfix(), refresh=False)
+                    last_postfix = t_act
+            if terminated or truncated:
+                self.episodes_done += 1
+                if episodes is not None and self.episodes_done >= episodes:
+                    break
+                obs = self._reset()
+                ep, step = ep + 1, 0
+            k += 1
+            now = clock()
+            if now > t0 + (k + 1) * period:  # late by more than a period: no burst, the next tick ahead
+                nxt = int(math.floor((now - t0) / period)) + 1
+                self.overruns += 1
+                self.ticks_skipped += nxt - k
+                k = nxt
+
+    def stats(self) -> dict[str, Any]:
+        s = period_error_stats(self.ticks, self.period)
+        if len(self.ticks) >= 2:  # lateness against the real schedule (period_error_stats assumes no skipped tick)
+            late = np.asarray(self.ticks) - np.asarray(self.scheduled)
+            s["lateness_s"] = {"p50": float(np.percentile(late, 50)), "p99": float(np.percentile(late, 99)),
+                               "max": float(late.max())}
+        s.update({"steps": self.steps, "episodes": self.episodes_started, "episodes_finished": self.episodes_done,
+                  "overruns": self.overruns, "ticks_skipped": self.ticks_skipped,
+                  "duration_s": (self.ticks[-1] - self.t0) if self.ticks else 0.0,
+                  "first_seed": self.seed0})
+        return s
+
+
+def run_live(env: str | EnvSpec = "pendulum", explainers: Iterable[str] | None = None, *,
+             params: Mapping[str, Mapping[str, Any]] | None = None, speed: float = 1.0, episodes: int | None = None,
+             duration_s: float | None = None, baseline_seconds: float = 0.0, out_dir: str | Path | None = None,
+             seed: int = 0, overwrite: bool = False, progress: bool = True, log: Callable[[str], Any] | None = None,
+             trust_threshold: float = DEFAULT_TRUST_THRESHOLD, threads_per_worker: int = 1,
+             fit_episodes: int | None = None, close_timeout: float = 10.0) -> tuple[dict[str, Any], Path]:
+    """Run an environment's agent on a wall clock with explainers attached live (module docstring).
+
+    ``env``: an installed environment's name or its :class:`EnvSpec`; ``explainers``: plugin names (default:
+    every installed one); ``params[name]``: constructor parameters over the environment's defaults (a
+    ``time_budget_s="auto"`` becomes :func:`~xaiframe.live.auto_budget` per worker). ``speed`` in
+    ``(0, MAX_SPEED]``: simulated seconds per wall-clock second (1 = real time). ``episodes`` (1 to
+    ``MAX_EPISODES``) or ``duration_s`` (seconds, ``(0, MAX_DURATION_S]``), not both; neither:
+    ``DEFAULT_DURATION_S``. ``baseline_seconds`` in ``[0, MAX_BASELINE_S]``: the loop alone first (0: no
+    baseline). ``out_dir``: the run folder (default ``runs/ENV-TIMESTAMP``), empty or new unless
+    ``overwrite``. ``threads_per_worker``: compute threads of each explainer process. Returns
+    ``(summary, run_dir)``. Raises ``ValueError`` for bad arguments before any work (a
+    :class:`LiveFitError` when no explainer could be fitted), the runner's ``AgentStepError`` when the agent
+    or environment fails, and re-raises ``KeyboardInterrupt`` after closing the session.
+    """
+    from ..plugins import get_environment
+    from ..rollout import rollout_states
+    from ..runner import AgentStepError, _error_text, default_out_dir
+    from . import LiveSession
+
+    # ------------------------------------------------------------ arguments, before any work
+    speed = _number(speed, "speed", 0.0, MAX_SPEED, low_open=True)
+    if episodes is not None and duration_s is not None:
+        raise ValueError("give episodes or duration_s, not both")
+    if episodes is not None:
+        episodes = check_count(episodes, "episodes", 1, MAX_EPISODES)
+    elif duration_s is not None:
+        duration_s = _number(duration_s, "duration_s", 0.0, MAX_DURATION_S, low_open=True)
+    else:
+        duration_s = DEFAULT_DURATION_S
+    baseline_seconds = _number(baseline_seconds, "baseline_seconds", 0.0, MAX_BASELINE_S, low_open=False)
+    seed = check_count(seed, "seed", 0, MAX_SEED)
+    threads_per_worker = check_count(threads_per_worker, "threads_per_worker", 1, 256)
+    if fit_episodes is not None:
+        fit_episodes = check_count(fit_episodes, "fit_episodes", 0, MAX_FIT_EPISODES)
+    trust_threshold = check_trust_threshold(trust_threshold)
+    close_timeout = _number(close_timeout, "close_timeout", 0.0, 3600.0, low_open=False)
+    say = log or (lambda msg: print(msg, file=sys.stderr))
+
+    spec = env if isinstance(env, EnvSpec) else get_environment(env)
+    if spec.load_agent is None:
+        raise ValueError(f"environment {spec.name!r} ships no agent")
+    instances = build_explainers(spec, explainers, params, seed)
+    run_dir = Path(out_dir) if out_dir is not None else default_out_dir(spec.name)
+    _precheck_out(run_dir, overwrite)
+    environment = spec.make_env()
+    black_box = spec.load_agent()
+    period = float(environment.control_period_s) / speed
+
+    # ------------------------------------------------------------ fitting (as compare)
+    n_fit = spec.fit_episodes if fit_episodes is None else fit_episodes
+    say(f"collecting agent trajectories for fitting ({n_fit} episodes)")
+    try:
+        traj = rollout_states(environment, black_box, n_fit, seed=seed + 100_000) if n_fit else None
+    except Exception as exc:  # noqa: BLE001
+        raise AgentStepError(f"the agent ({black_box.name}) or environment failed while collecting the fit "
+                             f"trajectories: {_error_text(exc)}") from exc
+    data = FitData(domain=environment, trajectory_states=traj, env_name=spec.name)
+    fitted: dict[str, Explainer] = {}
+    fit_info: dict[str, dict[str, Any]] = {}
+    for name, explainer in instances.items():
+        say(f"fitting {name} ...")
+        t0 = time.perf_counter()
+        try:
+            explainer.fit(black_box, data)
+        except Exception as exc:  # noqa: BLE001 - a failing plugin is left out; the others go live
+            fit_info[name] = {"kind": explainer.tags.kind,
+                              "class": f"{type(explainer).__module__}.{type(explainer).__name__}",
+                              "tags": dict(vars(explainer.tags)),
+                              "params": {k: repr(v) for k, v in explainer.get_params().items()},
+                              "fit_error": _error_text(exc)}
+            say(f"  {name} failed to fit and is left out: {fit_info[name]['fit_error']}")
+            continue
+        fit_info[name] = {"fit_time_s": time.perf_counter() - t0}
+        fitted[name] = explainer
+        say(f"  {name} fitted in {fit_info[name]['fit_time_s']:.2f} s")
+    if not fitted:
+        raise LiveFitError("no explainer could be fitted: " + "; ".join(
+            f"{n}: {i['fit_error']}" for n, i in fit_info.items()))
+
+    from ..runner import _progress
+
+    # ------------------------------------------------------------ (a) the loop alone
+    loop_info: dict[str, Any] = {"speed": speed, "period_s": period, "spin_s": SPIN_S}
+    baseline: _Loop | None = None
+    if baseline_seconds > 0:
+        say(f"baseline: the control loop alone for {baseline_seconds:g} s (period {period * 1e3:.3g} ms)")
+        bar = _progress(int(baseline_seconds / period), progress, f"baseline {spec.name}")
+        baseline = _Loop(environment, black_box, period, seed + BASELINE_SEED_OFFSET, submit=None, bar=bar,
+                         postfix=None)
+        try:
+            baseline.run(episodes=None, duration_s=baseline_seconds)
+        finally:
+            bar.close()
+        loop_info["baseline"] = baseline.stats()
+
+    # ------------------------------------------------------------ (b) with the explainers attached
+    worst: dict[str, float] = {}
+
+    def on_result(r: Any) -> None:
+        if r.ok and not (r.staleness_s <= worst.get(r.method, -1.0)):
+            worst[r.method] = r.staleness_s
+
+    session = LiveSession(black_box, environment, fitted, run_dir, overwrite=overwrite, period_s=period,
+                          control_period_s=float(environment.control_period_s), trajectory_states=traj, seed=seed,
+                          env_name=spec.name, agent_name=spec.agent_description or black_box.name,
+                          trust_threshold=trust_threshold, threads_per_worker=threads_per_worker, log=say,
+                          on_result=on_result)
+    meta = session.meta
+    if meta is not None:  # fitted here, before the session: its own fit times and the methods that failed
+        for name, info in fit_info.items():
+            if "fit_error" in info:
+                meta["methods"][name] = info
+            elif name in meta["methods"]:
+                meta["methods"][name]["fit_time_s"] = info["fit_time_s"]
+        meta.update({"episodes_requested": episodes, "duration_s": duration_s, "fit_episodes": int(n_fit)})
+
+    def submit(x: np.ndarray, t: float, action: np.ndarray, reward: float, ep: int, step: int) -> None:
+        session.submit(x, t, action=action, reward=reward, episode=ep, step=step)
+
+    def postfix() -> str:
+        if not worst:
+            return ""
+        m = max(worst, key=worst.get)
+        return f"worst staleness {worst[m] * 1e3:.1f} ms ({m})"
+
+    total = None
+    if duration_s is not None:
+        total = int(duration_s / period)
+    elif getattr(getattr(environment, "spec", None), "max_episode_steps", None):
+        total = episodes * environment.spec.max_episode_steps
+    what = f"{episodes} episode(s)" if episodes is not None else f"{duration_s:g} s"
+    say(f"live: {', '.join(fitted)} beside the loop for {what} at speed {speed:g} (period {period * 1e3:.3g} ms)")
+    attached = _Loop(environment, black_box, period, seed, submit=submit, bar=None, postfix=postfix)
+    interrupted: BaseException | None = None
+    bar = _progress(total, progress, f"live {spec.name}")
+    attached.bar = bar
+    try:
+        attached.run(episodes=episodes, duration_s=duration_s)
+    except BaseException as exc:  # Ctrl-C, an agent failure: close the session (nothing lost), then re-raise
+        interrupted = exc
+        raise
+    finally:
+        bar.close()
+        loop_info["attached"] = attached.stats()
+        if interrupted is not None:
+            loop_info["interrupted"] = True
+            loop_info["stopped_by"] = type(interrupted).__name__
+        try:
+            summary = session.close(timeout=close_timeout, live_info={"loop": loop_info})
+        except Exception:  # noqa: BLE001 - on the way out of an interrupt the interrupt is what is raised
+            if interrupted is None:
+                raise
+            summary = None
+    assert summary is not None
+    return summary, run_dir
