@@ -27,6 +27,11 @@ Threads per worker: ``threads_per_worker`` (default 1) caps torch
 (``torch.set_num_threads``) and the OpenMP/BLAS pools (``threadpoolctl``) in
 each worker; ``cpus`` pins worker ``i`` to ``cpus[i % len(cpus)]``.
 
+Priority: workers run niced (``worker_nice``, default +10) under Linux's
+``SCHED_BATCH`` policy (no wake-up preemption), so when explainers and the loop
+compete for the cores the loop wins: on the 2-core test machine, four workers
+on the pendulum leave the loop's lateness p99 at the loop-alone baseline.
+
 Start method: workers are forked (POSIX), so the black box and the fitted
 explainers need not be picklable; restarts fork from the collector thread
 (as ``multiprocessing.Pool`` does).
@@ -155,8 +160,8 @@ class LiveSession:
         ``control_period_s / speed``).
     control_period_s:
         simulated seconds per step (for ``sim_time_s``); default the domain's, else ``period_s``.
-    threads_per_worker, cpus:
-        thread cap and CPU pinning of the workers (module docstring).
+    threads_per_worker, cpus, worker_nice:
+        thread cap, CPU pinning and priority of the workers (module docstring).
     max_restarts:
         restarts of one worker before its method is given up (the others go on).
     on_result:
@@ -172,7 +177,7 @@ class LiveSession:
                  on_result: Callable[[LiveResult], Any] | None = None, overwrite: bool = False, seed: int = 0,
                  env_name: str = "", agent_name: str = "", trust_threshold: float = DEFAULT_TRUST_THRESHOLD,
                  auto_budget_share: float = 0.8, log: Callable[[str], Any] | None = None,
-                 ready_timeout: float = 60.0) -> None:
+                 ready_timeout: float = 60.0, worker_nice: int = 10) -> None:
         if not isinstance(black_box, BlackBox):
             raise TypeError(f"black_box must be an xaiframe BlackBox, got {type(black_box).__name__}")
         if not isinstance(explainers, Mapping) or not explainers:
@@ -200,6 +205,7 @@ class LiveSession:
         self.control_period_s = float(cp)
         threads_per_worker = check_count(threads_per_worker, "threads_per_worker", 1, 256)
         max_restarts = check_count(max_restarts, "max_restarts", 0, 1000)
+        self._nice = check_count(worker_nice, "worker_nice", 0, 19)
         seed = check_count(seed, "seed", 0, MAX_SEED)
         trust_threshold = check_trust_threshold(trust_threshold)
         if not (isinstance(auto_budget_share, (int, float)) and 0 < auto_budget_share <= 1):
@@ -311,7 +317,7 @@ class LiveSession:
         config = WorkerConfig(method=name, kind=kind, surrogate=surrogate, feature_names=self.features,
                               output_names=self.outputs, action_low=a_low, action_high=a_high,
                               control_period_s=self.control_period_s, trust_threshold=trust_threshold,
-                              threads=self._threads, auto_budget_s=auto)
+                              threads=self._threads, auto_budget_s=auto, nice=self._nice)
         self._workers[name] = _Worker(name, explainer, config, writer)
         if self.meta is not None:
             self.meta["methods"][name] = entry

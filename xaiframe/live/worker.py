@@ -48,6 +48,8 @@ class WorkerConfig:
     trust_threshold: float
     threads: int = 1
     cpus: tuple[int, ...] | None = None
+    #: added to the worker's nice value (see :func:`yield_to_control_loop`); 0 keeps the session's priority
+    nice: int = 10
     #: a float replacing ``time_budget_s="auto"`` in this worker (``None``: leave the explainer as it is)
     auto_budget_s: float | None = None
     extra: dict[str, Any] = field(default_factory=dict)
@@ -70,6 +72,26 @@ def limit_threads(n: int) -> None:
     threadpool_limits(n)
 
 
+def yield_to_control_loop(nice: int) -> None:
+    """Make this process give way to the control loop: ``nice`` added, and Linux's ``SCHED_BATCH`` policy.
+
+    A batch process does not preempt others when it wakes, and a niced one gets a smaller share of a
+    contended core; so a worker woken by ``submit`` or busy on every core never delays the loop's next
+    tick. Both are allowed without privileges; where they are not available nothing changes.
+    """
+    if nice > 0:
+        try:
+            os.nice(nice)
+        except OSError:
+            pass
+    policy = getattr(os, "SCHED_BATCH", None)
+    if policy is not None:
+        try:
+            os.sched_setscheduler(0, policy, os.sched_param(0))
+        except (OSError, AttributeError):
+            pass
+
+
 def _error_text(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {exc}"
 
@@ -82,6 +104,7 @@ def worker_main(config: WorkerConfig, explainer: Any, slot: StateSlot, wake: Wak
     ``close``), so the last state a loop submitted before closing gets its explanation.
     """
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    yield_to_control_loop(config.nice)
     limit_threads(config.threads)
     if config.cpus:
         try:
