@@ -30,7 +30,7 @@ from .environment import EnvSpec
 from .explainer import Explainer
 from .names import NAME_PATTERN, is_valid_name
 
-__all__ = [
+__all__ = ["environment_name_of", 
     "ENTRY_POINT_GROUP",
     "PluginInfo",
     "get_plugin_manager",
@@ -180,6 +180,18 @@ def explainers() -> dict[str, PluginInfo]:
 def environments() -> dict[str, PluginInfo]:
     """Registered environments by name, sorted by name."""
     return dict(sorted(_collect()["environment"].items()))
+
+
+def environment_name_of(env: object) -> str | None:
+    """The registered name of the environment ``env`` is an instance of (its ``EnvSpec.make_env`` is its class).
+
+    Runs and live sessions started from the library with an environment object store this name in
+    ``run.json``, so ``explain --run`` and ``report`` find the environment again; ``None`` if none matches.
+    """
+    for name, info in environments().items():
+        if getattr(info.obj, "make_env", None) is type(env):
+            return name
+    return None
 
 
 def plugin_errors() -> list[str]:

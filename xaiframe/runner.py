@@ -508,7 +508,10 @@ def run_explained(
                          f"are not the black box's {black_box.feature_names}/{black_box.output_names}")
     out = Path(out_dir)
     say = log or (lambda msg: print(msg, file=sys.stderr))
-    env_name = env_name or type(env).__name__
+    if not env_name:
+        from .plugins import environment_name_of
+
+        env_name = environment_name_of(env) or type(env).__name__
     agent_name = agent_name or black_box.name
 
     lock = _open_run_folder(out, overwrite, say)

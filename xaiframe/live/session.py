@@ -239,11 +239,15 @@ class LiveSession:
         self.auto_budget_s = auto_budget(self.period_s, len(explainers), n_cpus, float(auto_budget_share))
 
         # ------------------------------------------------------------ the run folder, fitting
+        if not env_name:
+            from ..plugins import environment_name_of
+
+            env_name = environment_name_of(domain) or type(domain).__name__
         if self.out is not None:
             from ..runner import _open_run_folder, base_run_meta
 
             self._lock = _open_run_folder(self.out, overwrite, self._say)
-            self.meta = base_run_meta(domain, env_name=env_name or type(domain).__name__,
+            self.meta = base_run_meta(domain, env_name=env_name,
                                       agent_name=agent_name or black_box.name, seed=seed,
                                       control_period_s=self.control_period_s, trust_threshold=trust_threshold)
             self.meta["metrics"] = {"level": "none", "every": 1}
@@ -256,7 +260,7 @@ class LiveSession:
                 self._save_meta()
                 (self.out / "records").mkdir(exist_ok=True)
                 self._traj = TrajectoryWriter(self.out / "trajectory.csv", self.features, self.outputs)
-            data = FitData(domain=domain, trajectory_states=trajectory_states, env_name=env_name or None)
+            data = FitData(domain=domain, trajectory_states=trajectory_states, env_name=env_name)
             a_low = np.asarray(domain.action_low, dtype=np.float64)
             a_high = np.asarray(domain.action_high, dtype=np.float64)
             for name, explainer in explainers.items():
