@@ -155,7 +155,7 @@ def _storage_error(out: Path, exc: OSError, where: str, steps_done: int | None) 
 
 
 #: what a run folder may hold; ``overwrite`` removes these and nothing else
-_RUN_FILES = {"run.json", "summary.json", "trajectory.csv", "report.html", "metrics.csv"}
+_RUN_FILES = {"run.json", "summary.json", "trajectory.csv", "report.html", "metrics.csv", "loop.csv"}
 _RUN_SUBDIRS = {"records": (".csv",), "fitted": (".json", ".npz")}
 
 
