@@ -562,6 +562,121 @@ def cmd_compare(args: argparse.Namespace) -> int:
     return code
 
 
+def _ms(v: Any) -> str:
+    return "-" if not isinstance(v, (int, float)) or isinstance(v, bool) or math.isnan(v) else f"{v * 1e3:.2f}"
+
+
+def format_live_table(summary: dict[str, Any]) -> str:
+    """The table printed by ``xaiframe live``: per method coverage, staleness and misses; the loop with and without
+    the explainers."""
+    live = summary.get("live") if isinstance(summary.get("live"), dict) else {}
+    period = live.get("period_s")
+    loop = live.get("loop") if isinstance(live.get("loop"), dict) else {}
+    speed = live.get("speed", loop.get("speed"))
+    head = ["method", "coverage", "stale p50", "p95", "max", "miss", "skipped", "restarts", "budget", "met"]
+    rows, failed = [], []
+    for name, m in summary.get("methods", {}).items():
+        if m.get("fit_error"):
+            rows.append([name, "-", "-", "-", "-", "-", "-", "-", "-", "-"])
+            failed.append(f"{name}: failed to fit: {m['fit_error']}")
+            continue
+        lv = m.get("live") if isinstance(m.get("live"), dict) else {}
+        st = lv.get("staleness_s") if isinstance(lv.get("staleness_s"), dict) else {}
+        b = lv.get("budget") if isinstance(lv.get("budget"), dict) else {}
+        rows.append([name, _pct(lv.get("coverage")), _ms(st.get("p50")), _ms(st.get("p95")), _ms(st.get("max")),
+                     _pct(lv.get("deadline_miss_rate")), str(lv.get("skipped", "-")), str(lv.get("restarts", "-")),
+                     _ms(b.get("time_budget_s")) if b else "-", _pct(b.get("met_rate")) if b else "-"])
+        if m.get("errors") and m.get("first_error"):
+            failed.append(f"{name}: failed on {m['errors']} explained step(s); first error: {m['first_error']}")
+    per = f"{period * 1e3:.3g} ms" if isinstance(period, (int, float)) else "?"
+    sp = f"{speed:g}" if isinstance(speed, (int, float)) else "?"
+    lines = [f"{summary.get('env')} live: {summary.get('steps', 0)} steps in {summary.get('episodes', 0)} episode(s), "
+             f"speed {sp} (period {per}), {live.get('nproc', '?')} CPU(s), "
+             f"{live.get('threads_per_worker', '?')} thread(s) per worker"]
+    lines += _table_lines(head, rows, right=[False] + [True] * 9)
+    lines.append("coverage: share of the steps explained; stale: explanation end - state time (ms); miss: share of "
+                 "explanations staler than one period; budget: time_budget_s (ms) and the share that met it")
+    lrows = []
+    for phase, label in (("baseline", "loop alone"), ("attached", "explainers attached")):
+        ph = loop.get(phase)
+        if not isinstance(ph, dict):
+            continue
+        pe = ph.get("period_error_s") if isinstance(ph.get("period_error_s"), dict) else {}
+        la = ph.get("lateness_s") if isinstance(ph.get("lateness_s"), dict) else {}
+        lrows.append([label, str(ph.get("ticks", "-")), _ms(pe.get("p50")), _ms(pe.get("p99")), _ms(pe.get("max")),
+                      _ms(la.get("p99")), str(ph.get("overruns", "-"))])
+    if lrows:
+        lines += ["", "control loop (ms)"]
+        lines += _table_lines(["phase", "ticks", "period err p50", "p99", "max", "late p99", "overruns"], lrows,
+                              right=[False] + [True] * 6)
+        b, a = loop.get("baseline"), loop.get("attached")
+        if isinstance(b, dict) and isinstance(a, dict):
+            try:
+                d = a["period_error_s"]["p99"] - b["period_error_s"]["p99"]
+                lines.append(f"period error p99 with the explainers minus without: {d * 1e3:+.2f} ms")
+            except (KeyError, TypeError):
+                pass
+        else:
+            lines.append("(no baseline: --baseline-seconds S measures the loop alone first)")
+    if loop.get("interrupted"):
+        lines.append("the loop was interrupted; the figures cover the steps before")
+    if failed:
+        lines += [""] + [f"error: {f}" for f in failed]
+    return "\n".join(lines)
+
+
+def cmd_live(args: argparse.Namespace) -> int:
+    from .live.loop import LiveFitError, run_live
+    from .plugins import explainers as installed, plugin_errors
+    from .runner import default_out_dir
+
+    spec = _get_env(args.env)
+    if spec.load_agent is None:
+        raise UsageError(f"environment {spec.name!r} ships no agent to explain")
+    names = args.explainers or sorted(installed())
+    if not names:
+        raise UsageError("no explainers installed (check XAIFRAME_PLUGINS / XAIFRAME_DISABLE_PLUGIN_AUTOLOAD)")
+    if len(set(names)) != len(names):
+        raise UsageError(f"--explainers names a method twice: {', '.join(names)}")
+    for n in names:
+        _explainer_class(n)
+    sets = _parse_sets(args.set)
+    _check_set_names(sets, names, "live run")
+    _apply_tree(sets, args.tree, names)
+    domain = spec.make_env()
+    for n in names:  # every typed parameter checked before any work (run_live builds them again the same way)
+        _make_explainer(spec, n, sets.get(n, {}), seed=args.seed, domain=domain)
+    if args.out is not None:
+        check_not_in_package(args.out, False)
+    out = writable_dir(Path(args.out) if args.out else default_out_dir(spec.name), "run folder")
+    for e in plugin_errors():
+        print(f"warning: {e}", file=sys.stderr)
+    duration = args.duration if args.episodes is None else None
+    try:
+        summary, run_dir = run_live(spec, names, params=sets, speed=args.speed, episodes=args.episodes,
+                                    duration_s=duration, baseline_seconds=args.baseline_seconds, out_dir=out,
+                                    seed=args.seed, overwrite=args.overwrite, progress=not args.no_progress,
+                                    trust_threshold=args.trust_threshold / 100.0,
+                                    threads_per_worker=args.threads_per_worker, fit_episodes=args.fit_episodes)
+    except LiveFitError as exc:
+        print(f"xaiframe: error: {exc}", file=sys.stderr)
+        return EXIT_PLUGIN_FAILED
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    print(format_live_table(summary))
+    print(f"\nrecords and summary.json in {run_dir}")
+    code = EXIT_OK
+    failed = _failed_methods(summary)
+    if failed:
+        print(f"xaiframe: {len(failed)} explainer(s) failed: {', '.join(failed)} (the others finished; exit code "
+              f"{EXIT_PLUGIN_FAILED})", file=sys.stderr)
+        code = EXIT_PLUGIN_FAILED
+    if args.report:
+        rc = _run_plugin_command("report", [str(run_dir)] + (["--no-progress"] if args.no_progress else []))
+        code = code or rc
+    return code
+
+
 def _warn_out_of_range(x: np.ndarray, env) -> None:
     lo, hi = np.asarray(env.state_low, dtype=np.float64), np.asarray(env.state_high, dtype=np.float64)
     out = [f"{f}={v:.4g} (valid {a:.4g} … {b:.4g})" for f, v, a, b in zip(env.feature_names, x, lo, hi)
@@ -697,7 +812,7 @@ def _global_options(parser: argparse.ArgumentParser, suppress: bool) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     from . import __version__
-    from .limits import MAX_EPISODES, MAX_FIT_EPISODES, MAX_SEED, MAX_STEPS, MAX_TIMESTEPS
+    from .limits import MAX_EPISODES, MAX_FIT_EPISODES, MAX_SEED, MAX_STEPS, MAX_THREADS, MAX_TIMESTEPS
     from .plugins import get_plugin_manager
 
     parser = _Parser(prog="xaiframe", description=__doc__.splitlines()[0],
@@ -788,6 +903,48 @@ def build_parser() -> argparse.ArgumentParser:
                         "'Faithfulness'; default: none)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_compare)
+
+    from .live.loop import DEFAULT_DURATION_S, MAX_BASELINE_S, MAX_DURATION_S, MAX_SPEED
+
+    p = add("live", "run the agent on a wall clock with explainers beside it in their own processes (live mode)")
+    p.add_argument("--env", type=text("an environment name"),
+                   default="pendulum", help="environment name or gymnasium id")
+    p.add_argument("--explainers", type=_names, help="comma-separated explainer names (default: all installed)")
+    p.add_argument("--set", action="append", metavar="METHOD.PARAM=VALUE",
+                   help="explainer constructor parameter, value as JSON or 'none' (repeatable), e.g. "
+                        "shap_kernel.time_budget_s=auto: a share of the period per explanation (default: none)")
+    p.add_argument("--tree", type=text("a tree file"),
+                   help="saved tree for the surrogate explainers lmt and cfe (default: fit one)")
+    p.add_argument("--speed", type=bounded_float(0.0, MAX_SPEED, low_open=True), default=1.0, metavar="X",
+                   help=f"simulated seconds per wall-clock second, in (0, {MAX_SPEED:g}]: the loop ticks every "
+                        f"control period / X (1 = real time)")
+    length = p.add_mutually_exclusive_group()
+    length.add_argument("--episodes", type=count(1, MAX_EPISODES), default=None,
+                        help=f"run this many episodes, 1 to {MAX_EPISODES:,} (default: --duration)")
+    length.add_argument("--duration", type=bounded_float(0.0, MAX_DURATION_S, low_open=True), default=None,
+                        metavar="S", help=f"run for S wall-clock seconds, in (0, {MAX_DURATION_S:g}], episodes "
+                                          f"restarted as they end (default {DEFAULT_DURATION_S:g} when --episodes "
+                                          f"is not given)")
+    p.add_argument("--baseline-seconds", type=bounded_float(0.0, MAX_BASELINE_S), default=0.0, metavar="S",
+                   help=f"first run the loop alone (no explainer) for S seconds, in [0, {MAX_BASELINE_S:g}], to "
+                        f"compare its period error with the explainers attached (default 0: no baseline)")
+    p.add_argument("--seed", type=_seed_type(), default=0,
+                   help=f"seed of episode 0 and of the explainers, {seed_help}")
+    p.add_argument("--out", type=text("a path"),
+                   help="run folder (default runs/ENV-TIMESTAMP); must be empty or new unless --overwrite")
+    p.add_argument("--overwrite", action="store_true",
+                   help="clear an existing run folder given as --out first (only a folder holding an xaiframe run)")
+    p.add_argument("--trust-threshold", type=bounded_float(0.0, 100.0, low_open=True), default=5.0, metavar="PCT",
+                   help="a surrogate's (lmt, cfe) step is untrusted when its prediction is off the agent's action by "
+                        "more than PCT %% of an action's range, in (0, 100]")
+    p.add_argument("--threads-per-worker", type=count(1, MAX_THREADS), default=1, metavar="N",
+                   help=f"compute threads (torch, BLAS) of each explainer process, 1 to {MAX_THREADS}")
+    p.add_argument("--fit-episodes", type=count(0, MAX_FIT_EPISODES), default=None,
+                   help=f"agent episodes mixed into the explainers' fitting data, 0 to {MAX_FIT_EPISODES:,} "
+                        "(default: the environment's)")
+    p.add_argument("--report", action="store_true", help="also write report.html into the run folder")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_live)
 
     p = add("explain", "explain one state with one method")
     p.add_argument("--env", type=text("an environment name"), default=None,
