@@ -8,6 +8,15 @@ reports, so the explanation is always true of the black box. A
 counterfactual is *valid* when the black box's action really changed by at
 least ``validity_threshold`` of an action's range (towards the target, in
 contrast mode), and *feasible* when it satisfies every known constraint.
+
+Time budget: with ``time_budget_s`` (seconds, or ``"auto"`` = the domain's
+control period) the leaf search stops when its next batch of leaves would
+not fit in the budget (see :meth:`xaiframe_cfe.search.LeafIndex.search`); the
+best valid counterfactual found so far is returned (``found=False`` with a
+message when there is none yet). ``extras`` then carry ``complete`` and
+``time_budget_s``, ``elapsed_s``, ``budget_met``, ``quality = {"complete",
+"leaves_searched", "leaves_total"}`` (:mod:`xaiframe.budget`). ``None`` (the
+default) searches as before.
 """
 from __future__ import annotations
 
@@ -20,6 +29,7 @@ from xaiframe import (BlackBox, Counterfactual, CounterfactualExplanation, Expla
                       validate_states)
 from xaiframe.explainer import (check_bool_param, check_choice_param, check_int_param, check_number_param,
                                 check_path_param, check_seed_param, short_repr)
+from xaiframe.budget import Deadline, budget_extras, check_budget_param, control_period_of, resolve_budget, within_budget
 from xaiframe.limits import MAX_LEAVES, MAX_SAMPLES
 
 from .constraints import CONSTRAINTS, check_consistent, enforce, max_residual, resolve_constraints
@@ -78,6 +88,9 @@ class CounterfactualExplainer(Explainer):
         and labelled by the black box to build the tree.
     random_state [0]: seeds the sampling and the tree.
     progress [False]: show tree-building progress on stderr.
+    time_budget_s [None]: seconds per explanation, ``"auto"`` (the domain's control period; none when
+        unknown) or None (no budget): the search stops early when the budget ends and says so
+        (``complete: false``). Read at explain time, so ``set_params`` on a fitted explainer works.
 
     ``validate_params()`` checks all of them before any work: counts are integers (``num_exp`` and
     ``max_leaves_searched`` 1..``MAX_LEAVES`` with ``num_exp <= max_leaves_searched``,
@@ -87,7 +100,7 @@ class CounterfactualExplainer(Explainer):
     ``validity_threshold`` in (0, 1], ``constraint_tol`` in (0, :data:`MAX_CONSTRAINT_TOL`], ``norm`` and the
     names of constraints and feature maps known (``feature_map`` None or ``"none"``: the black box's own
     features), ``target`` None or finite numbers, ``tree_path`` an existing file, ``random_state`` None or
-    0..2**32 - 1, ``progress`` true/false. The target's length and bounds and the names inside constraints
+    0..2**32 - 1, ``progress`` true/false, ``time_budget_s`` None, ``"auto"`` or a number in (0, 3600]. The target's length and bounds and the names inside constraints
     and maps need the black box and are checked in ``fit``.
 
     A ``tree_path`` tree over the black box's own features is used as it is even when a ``feature_map`` is
@@ -106,7 +119,8 @@ class CounterfactualExplainer(Explainer):
                  target: Any = None, constraints: Any = None, check_constraints: Any = None,
                  constraint_tol: float = 1e-6, feature_map: Any = None, tree_path: str | None = None,
                  max_leaves: int = 64, min_samples_leaf: int = 20, n_samples: int = 20000,
-                 random_state: int | None = 0, progress: bool = False) -> None:
+                 random_state: int | None = 0, progress: bool = False,
+                 time_budget_s: float | str | None = None) -> None:
         self.num_exp = num_exp
         self.validity_threshold = validity_threshold
         self.distance_weight = distance_weight
@@ -127,6 +141,7 @@ class CounterfactualExplainer(Explainer):
         self.n_samples = n_samples
         self.random_state = random_state
         self.progress = progress
+        self.time_budget_s = time_budget_s
 
     # ------------------------------------------------------------ validation
     def _validate_params(self) -> None:
@@ -157,6 +172,7 @@ class CounterfactualExplainer(Explainer):
         check_int_param(self.n_samples, "n_samples", 0, MAX_SAMPLES)
         check_seed_param(self.random_state)
         check_bool_param(self.progress, "progress")
+        check_budget_param(self.time_budget_s)
 
     def _validate_names(self, feature_names: tuple[str, ...], output_names: tuple[str, ...]) -> None:
         if self.target is not None:
@@ -259,6 +275,7 @@ class CounterfactualExplainer(Explainer):
         self._box_tol = 1e-9 * span
         self.objective_ = self._objective(contrast=False)
         self._stats = {"n": 0, "found": 0, "feasible": 0, "leaves": 0}
+        self.control_period_s_ = control_period_of(dom)
 
     def _objective(self, contrast: bool) -> Objective:
         return Objective(float(self.distance_weight), float(self.output_weight), float(self.sparsity_weight),
@@ -310,6 +327,22 @@ class CounterfactualExplainer(Explainer):
         return self.map_.forward(X) if self.map_ is not None else np.array(X, dtype=np.float64)
 
     def _explain(self, x: np.ndarray, target: Any = None) -> CounterfactualExplanation:
+        budget = resolve_budget(self.time_budget_s, self.control_period_s_)
+        if budget is None:
+            return self._search(x, target, None)
+        deadline = Deadline(budget)
+        expl = self._search(x, target, deadline)
+        ex = expl.extras
+        complete = bool(ex.get("complete", True))
+        ex["complete"] = complete
+        quality = {"complete": complete, "leaves_searched": int(ex.get("leaves_searched", 0)),
+                   "leaves_total": int(ex.get("leaves_total", 0))}
+        elapsed = deadline.elapsed()
+        ex.update(budget_extras(budget, elapsed, within_budget(budget, elapsed), quality))
+        return expl
+
+    def _search(self, x: np.ndarray, target: Any, deadline: Deadline | None) -> CounterfactualExplanation:
+        """The counterfactual search for one state; ``deadline`` (or None) may stop it early."""
         bb = self.black_box_
         y = bb(x[None, :])[0]
         t = self._check_target(target) if target is not None else self.target_
@@ -351,7 +384,7 @@ class CounterfactualExplainer(Explainer):
 
         res = self.index_.search(z, y, y_ref, objective, evaluate, int(self.num_exp), int(self.max_leaves_searched),
                                  int(self.max_features_changed), int(self.candidates_per_leaf), enforce=project,
-                                 leaf0=extras["factual_leaf"])
+                                 leaf0=extras["factual_leaf"], deadline=deadline)
         chosen = res.ranked(int(self.num_exp))
         found = bool(chosen)
         if not found and res.leaf:
@@ -372,13 +405,19 @@ class CounterfactualExplainer(Explainer):
         extras.update({"leaves_searched": res.leaves_searched, "leaves_with_candidates": res.leaves_with_candidates,
                        "black_box_states": res.black_box_states, "details": eng,
                        "validity_threshold": tau})
+        if deadline is not None:
+            extras.update({"complete": bool(res.complete), "leaves_total": int(res.leaves_total)})
         if self.map_ is not None:
             extras.update({"engineered_names": list(self.map_.names), "engineered_units": list(self.map_.units),
                            "engineered_factual": z.tolist()})
         message = ""
         if not found:
             what = "moved towards the target" if contrast else "changed"
-            if res.leaf:
+            if not res.complete:
+                message = (f"the time budget ({deadline.budget_s * 1e3:.3g} ms) ended after {res.leaves_searched} of "
+                           f"{res.leaves_total} leaves with no valid counterfactual yet"
+                           + ("; the closest miss so far is reported, marked invalid" if res.leaf else ""))
+            elif res.leaf:
                 message = (f"no valid counterfactual in the {res.leaves_searched} leaves searched "
                            f"(max_leaves_searched={self.max_leaves_searched}): the black box's action {what} by at "
                            f"most {max(res.change):.1%} of its range, below the validity threshold {tau:.0%}; "
@@ -451,7 +490,10 @@ class CounterfactualExplainer(Explainer):
         save_tree(path, est, metadata={"saved_by": f"{type(self).__name__}.save_fitted", "feature_map": fmap,
                                        "space": "engineered" if self.map_ is not None else "raw",
                                        "black_box_features": list(self.feature_names_)})
-        return {"tree_path": str(path), "feature_map": fmap}
+        out: dict[str, Any] = {"tree_path": str(path), "feature_map": fmap}
+        if self.time_budget_s is not None:
+            out["time_budget_s"] = self.time_budget_s
+        return out
 
     @staticmethod
     def format_explanation(expl: CounterfactualExplanation, env: Any = None) -> str:

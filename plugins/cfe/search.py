@@ -13,7 +13,12 @@ exclude it entirely.
 a batch together, one vectorised pass per support size), optionally pushes
 the candidates onto user constraints, keeps the best few per leaf and sends
 them to the black box in *one* call. It stops as soon as ``num_exp`` leaves
-gave a valid counterfactual or ``max_leaves`` leaves were searched.
+gave a valid counterfactual or ``max_leaves`` leaves were searched — or,
+given a :class:`~xaiframe.budget.Deadline`, when the next batch would not fit
+in what is left of it (timed per leaf from the batches so far; a batch is cut
+to what fits): the result is then ``complete=False`` with the best of the
+leaves searched so far. The first batch is searched whatever the budget,
+unless the deadline has already passed.
 """
 from __future__ import annotations
 
@@ -22,6 +27,8 @@ from typing import Callable
 
 import numpy as np
 
+from xaiframe.budget import Deadline
+
 from .ordering import LeafOrder
 from .solver import Objective, box_vertex_choices, face_candidates
 
@@ -29,6 +36,10 @@ __all__ = ["LeafIndex", "Evaluation", "SearchResult"]
 
 #: leaves solved before the first black-box call; later batches double
 FIRST_BATCH = 4
+#: with a deadline: the measured seconds per leaf are inflated by this before deciding what fits
+LEAF_COST_MARGIN = 1.2
+#: with a deadline: seconds kept back for building the explanation after the search
+SEARCH_RESERVE_S = 0.0003
 
 
 @dataclass
@@ -59,6 +70,10 @@ class SearchResult:
     leaves_searched: int = 0
     leaves_with_candidates: int = 0
     black_box_states: int = 0
+    #: leaves the search would have gone through (the ordered leaves up to ``max_leaves``)
+    leaves_total: int = 0
+    #: False when a deadline stopped the search before its own end
+    complete: bool = True
 
     def ranked(self, num_exp: int) -> list[int]:
         """Indices of the ``num_exp`` best valid entries (lowest black-box cost first)."""
@@ -303,15 +318,31 @@ class LeafIndex:
                evaluate: Callable[[np.ndarray], Evaluation], num_exp: int, max_leaves: int,
                max_changed: int, candidates_per_leaf: int,
                enforce: Callable[[np.ndarray, np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]] | None = None,
-               leaf0: int | None = None) -> SearchResult:
-        """Algorithm 1: ordered leaves, exact per-leaf solve, black-box confirmation, until ``num_exp`` valid."""
+               leaf0: int | None = None, deadline: Deadline | None = None) -> SearchResult:
+        """Algorithm 1: ordered leaves, exact per-leaf solve, black-box confirmation, until ``num_exp`` valid.
+
+        With ``deadline`` the search also stops (``complete=False``) when the next batch would not fit in it.
+        """
         res = SearchResult()
         leaf0 = self.leaf_of(z) if leaf0 is None else int(leaf0)
         order, levels = self.order.order(leaf0, max_leaves)
+        res.leaves_total = int(len(order))
         level_of = dict(zip(order.tolist(), levels.tolist()))
         pos, batch, n_valid_leaves = 0, FIRST_BATCH, 0
+        spent = 0.0
         while pos < len(order) and n_valid_leaves < num_exp:
-            chunk = order[pos:pos + batch]
+            take = batch
+            if deadline is not None:
+                left = deadline.remaining() - SEARCH_RESERVE_S
+                if pos:
+                    take = min(batch, int(left / (LEAF_COST_MARGIN * spent / pos)) if spent > 0 else batch)
+                elif left <= 0:
+                    take = 0
+                if take < 1:
+                    res.complete = False
+                    break
+            clock = Deadline(None) if deadline is not None else None
+            chunk = order[pos:pos + take]
             pos += len(chunk)
             batch *= 2
             res.leaves_searched += len(chunk)
@@ -327,6 +358,8 @@ class LeafIndex:
                 cost = objective.cost(D, Yc, y_ref, y_fact)
                 pv = objective.valid(Yc, y_fact, y_ref, rtol=1e-9)
             if not len(Z):
+                if clock is not None:
+                    spent += clock.elapsed()
                 continue
             sel = _top_per_group(P, cost, Z, candidates_per_leaf, pv)
             Z, P, cost = Z[sel], P[sel], cost[sel]
@@ -352,6 +385,8 @@ class LeafIndex:
                 res.change.append(float(ev.change[i]))
                 res.leaves_with_candidates += 1
                 n_valid_leaves += bool(ev.valid[i])
+            if clock is not None:
+                spent += clock.elapsed()
         return res
 
 

@@ -16,6 +16,17 @@ coefficients. LIME is not efficient: that local prediction generally differs
 from the black box's output (``prediction``), and ``extras["score"]`` (the
 weighted R² of the local fit) says how well the local model fits.
 
+Time budget: with ``time_budget_s`` (seconds, or ``"auto"`` = the domain's
+control period) the neighbourhood is drawn in batches by LIME's own sampler
+until the budget ends (at most ``num_samples``, at least
+:func:`min_budget_samples`), and the local model is fitted here: the same
+kernel, distances and ridge (alpha 1, weighted, intercept) as LIME's, on all
+outputs at once. ``extras`` then carry ``time_budget_s``, ``elapsed_s``,
+``budget_met`` and ``quality = {"n_samples", "r2", "coef_std_error"}``: the
+weighted R² of each output's fit and the standard error of each coefficient
+(a heteroscedasticity-robust HC1 sandwich of the weighted ridge, in the
+units of the coefficients). ``None`` (the default) is LIME's own path.
+
 Seeding: LIME draws perturbations from one ``RandomState``. Each explanation
 reseeds it from ``(random_state, x)``, so the result depends only on the state
 and the parameters, not on how many explanations came before; every output of
@@ -29,18 +40,25 @@ from typing import Any
 import numpy as np
 
 from xaiframe.blackbox import BlackBox
+from xaiframe.budget import Deadline, budget_extras, check_budget_param, control_period_of, resolve_budget, within_budget
 from xaiframe.explainer import (Explainer, ExplainerTags, FitData, check_bool_param, check_choice_param,
                                 check_int_param, check_number_param, check_seed_param)
 from xaiframe.explanation import AttributionExplanation
 from xaiframe.limits import MAX_SAMPLES
 from xaiframe.seeding import state_seed
 
-__all__ = ["LimeExplainer", "MIN_KERNEL_WIDTH", "MAX_KERNEL_WIDTH"]
+__all__ = ["LimeExplainer", "MIN_KERNEL_WIDTH", "MAX_KERNEL_WIDTH", "min_budget_samples", "weighted_ridge"]
 
 _DISCRETIZERS = ("quartile", "decile", "entropy")
 #: kernel widths LIME can use: distances are in standardised units (about 1 per feature), so a width outside
 #: this range gives every sample the same weight or none at all (weights underflow to zero and the fit fails)
 MIN_KERNEL_WIDTH, MAX_KERNEL_WIDTH = 1e-3, 1e6
+#: with a budget: fewest samples per batch after the first (smaller batches cost more in call overhead than they add)
+LIME_MIN_BATCH = 20
+#: with a budget: seconds kept back for the final fit and its standard errors
+LIME_FIT_RESERVE_S = 0.001
+#: with a budget: the measured cost per sample is inflated by this before deciding whether a batch fits
+LIME_COST_MARGIN = 1.1
 
 
 class _SharedNeighbourhood:
@@ -83,12 +101,17 @@ class LimeExplainer(Explainer):
         discretization; LIME's default is ``False``).
     random_state:
         ``None`` or a non-negative int; seeds the background and the perturbations.
+    time_budget_s:
+        ``None`` (no budget: LIME's ``explain_instance``), a number of seconds per explanation or
+        ``"auto"`` (the domain's control period; no budget when unknown): samples are drawn in
+        batches until the budget ends, ``num_samples`` at most (see the module docstring). Read at
+        explain time, so ``set_params`` on a fitted explainer works.
 
     ``validate_params()`` checks them before any work: ``num_samples`` and ``n_background`` integers from 2
     to ``xaiframe.limits.MAX_SAMPLES``, ``kernel_width`` None or a number in
     [:data:`MIN_KERNEL_WIDTH`, :data:`MAX_KERNEL_WIDTH`], the flags true/false, ``discretizer`` a known one
     (``"entropy"`` only without discretization: it needs class labels, which regression does not have),
-    ``random_state`` None or 0..2**32 - 1.
+    ``random_state`` None or 0..2**32 - 1, ``time_budget_s`` None, ``"auto"`` or a number in (0, 3600].
     """
 
     name = "lime"
@@ -98,7 +121,7 @@ class LimeExplainer(Explainer):
     def __init__(self, num_samples: int = 5000, n_background: int = 2000, use_trajectory_states: bool = False,
                  kernel_width: float | None = None, discretize_continuous: bool = True,
                  discretizer: str = "quartile", sample_around_instance: bool = False,
-                 random_state: int | None = None) -> None:
+                 random_state: int | None = None, time_budget_s: float | str | None = None) -> None:
         self.num_samples = num_samples
         self.n_background = n_background
         self.use_trajectory_states = use_trajectory_states
@@ -107,6 +130,7 @@ class LimeExplainer(Explainer):
         self.discretizer = discretizer
         self.sample_around_instance = sample_around_instance
         self.random_state = random_state
+        self.time_budget_s = time_budget_s
 
     # ------------------------------------------------------------ validation
     def _validate_params(self) -> None:
@@ -121,6 +145,7 @@ class LimeExplainer(Explainer):
             raise ValueError("discretizer 'entropy' needs class labels, which LIME's regression mode does not have; "
                              "use 'quartile' or 'decile' (or discretize_continuous=False)")
         check_seed_param(self.random_state)
+        check_budget_param(self.time_budget_s)
 
     # ---------------------------------------------------------------- fitting
     def _fit(self, black_box: BlackBox, data: FitData) -> None:
@@ -139,9 +164,13 @@ class LimeExplainer(Explainer):
             random_state=self._rs,
         )
         self._predict = _SharedNeighbourhood(black_box)
+        self.control_period_s_ = control_period_of(data.domain)
 
     # -------------------------------------------------------------- explaining
     def _explain(self, x: np.ndarray) -> AttributionExplanation:
+        budget = resolve_budget(self.time_budget_s, self.control_period_s_)
+        if budget is not None:
+            return self._explain_budgeted(x, budget)
         if self.random_state is not None:
             self._rs.seed(state_seed(self.random_state, x))
         else:
@@ -175,8 +204,125 @@ class LimeExplainer(Explainer):
                     "num_samples": int(self.num_samples)},
         )
 
+    def _explain_budgeted(self, x: np.ndarray, budget: float) -> AttributionExplanation:
+        """LIME's neighbourhood drawn in batches until ``budget`` seconds end, fitted here with its quality."""
+        deadline = Deadline(budget)
+        if self.random_state is not None:
+            self._rs.seed(state_seed(self.random_state, x))
+        else:
+            self._rs.seed(np.random.SeedSequence().generate_state(1)[0])
+        lime = self.lime_
+        draw = lime._LimeTabularExplainer__data_inverse  # LIME's sampler: (interpretable rows, states), row 0 = x
+        mean, scale = lime.scaler.mean_, lime.scaler.scale_
+        cap = int(self.num_samples)
+        n_min = min(cap, min_budget_samples(len(self.feature_names_)))
+        rows, ys, ws = [], [], []
+        n, z0 = 0, None
+        cost = _BatchCost()
+        while n < cap:
+            if n >= n_min:
+                room = cost.how_many(deadline.remaining() - LIME_FIT_RESERVE_S)
+                if room < LIME_MIN_BATCH:
+                    break
+                b = min(max(room // 2, LIME_MIN_BATCH), cap - n)  # half of what fits: a slow batch cannot overrun
+            else:
+                b = n_min
+            clock = Deadline(None)
+            data, inverse = draw(x, b + (n > 0))
+            if n > 0:  # every call's row 0 is x itself: keep it once
+                data, inverse = data[1:], inverse[1:]
+            scaled = (data - mean) / scale
+            if z0 is None:
+                z0 = scaled[0].copy()
+            d = np.sqrt(((scaled - z0) ** 2).sum(axis=1))
+            ws.append(np.asarray(lime.base.kernel_fn(d), dtype=np.float64))
+            ys.append(self.black_box_(inverse))
+            rows.append(scaled)
+            cost.add(len(scaled), clock.elapsed())
+            n += len(scaled)
+        Z, Y, w = np.concatenate(rows), np.concatenate(ys), np.concatenate(ws)
+        coef, intercept, r2, se = weighted_ridge(Z, Y, w, alpha=1.0)
+        attributions = coef * z0[None, :]
+        local_pred = intercept + coef @ z0
+        prediction = np.asarray(Y[0], dtype=np.float64)
+        extras: dict[str, Any] = {"score": r2.tolist(), "local_prediction": local_pred.tolist(), "num_samples": int(n)}
+        quality = {"n_samples": int(n), "r2": r2.tolist(), "coef_std_error": se.tolist()}
+        elapsed = deadline.elapsed()
+        extras.update(budget_extras(budget, elapsed, within_budget(budget, elapsed), quality))
+        return AttributionExplanation(method=self.name, state=x, attributions=attributions, base_values=intercept,
+                                      feature_names=self.feature_names_, output_names=self.output_names_,
+                                      prediction=prediction, extras=extras)
+
     def summary_extras(self) -> dict[str, Any]:
         if not hasattr(self, "lime_"):
             return {}
-        return {"num_samples": int(self.num_samples), "n_background": int(len(self.background_)),
-                "discretize_continuous": bool(self.discretize_continuous)}
+        out = {"num_samples": int(self.num_samples), "n_background": int(len(self.background_)),
+               "discretize_continuous": bool(self.discretize_continuous)}
+        if self.time_budget_s is not None:
+            out["time_budget_s"] = self.time_budget_s
+        return out
+
+
+class _BatchCost:
+    """Seconds per batch of ``b`` samples as ``c0 + c1 b`` (LIME's sampler costs milliseconds per call)."""
+
+    def __init__(self) -> None:
+        self.sizes: list[int] = []
+        self.times: list[float] = []
+
+    def add(self, b: int, seconds: float) -> None:
+        self.sizes.append(b)
+        self.times.append(seconds)
+
+    def how_many(self, seconds: float) -> int:
+        """Samples one more batch can have to take at most ``seconds`` (0 if not even a call fits)."""
+        b, t = np.asarray(self.sizes, dtype=np.float64), np.asarray(self.times, dtype=np.float64)
+        if len(b) >= 2 and np.ptp(b) > 0:
+            c1, c0 = np.polyfit(b, t, 1)
+            c1 = max(c1, 0.5 * float(np.max(t / b)) / len(b))
+            c0 = max(c0, 0.0)
+        else:  # one size seen: half the time per call, half per sample
+            c0, c1 = 0.5 * float(t.mean()), 0.5 * float((t / b).mean())
+        c0, c1 = LIME_COST_MARGIN * c0, LIME_COST_MARGIN * c1
+        if seconds <= c0 or c1 <= 0:
+            return 0
+        return int((seconds - c0) / c1)
+
+
+def min_budget_samples(n_features: int) -> int:
+    """Samples drawn whatever the budget: enough for a fit with standard errors (``4 (M + 1)``, at least 50)."""
+    return max(4 * (n_features + 1), 50)
+
+
+def weighted_ridge(Z: np.ndarray, Y: np.ndarray, w: np.ndarray, alpha: float = 1.0
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """sklearn's ``Ridge(alpha, fit_intercept=True)`` with ``sample_weight`` for every column of ``Y`` at once.
+
+    Returns ``(coef (n_out, m), intercept (n_out,), weighted R² (n_out,), coefficient standard errors
+    (n_out, m))``; the errors are the HC1 sandwich ``G⁻¹ (Σ w² e² z zᵀ) G⁻¹ · n / (n - m - 1)`` with
+    ``G = Zcᵀ W Zc + alpha I`` on the weighted-centred data (robust to the unequal noise a local
+    linear fit of a non-linear policy has).
+    """
+    sw = w.sum()
+    zbar = (w @ Z) / sw
+    ybar = (w @ Y) / sw
+    Zc, Yc = Z - zbar, Y - ybar
+    WZ = Zc * w[:, None]
+    G = Zc.T @ WZ + alpha * np.eye(Z.shape[1])
+    G_inv = np.linalg.inv(G)
+    beta = G_inv @ (WZ.T @ Yc)  # (m, n_out)
+    coef = beta.T
+    intercept = ybar - zbar @ beta
+    resid = Yc - Zc @ beta
+    ss_res = w @ resid ** 2
+    ss_tot = w @ Yc ** 2
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r2 = np.where(ss_tot > 0, 1.0 - ss_res / np.where(ss_tot > 0, ss_tot, 1.0), np.where(ss_res > 0, 0.0, 1.0))
+    n, m = Z.shape
+    dof = n / max(n - m - 1, 1)
+    se = np.empty_like(coef)
+    for o in range(Y.shape[1]):
+        S = WZ * resid[:, o:o + 1]  # rows w e z
+        cov = G_inv @ (S.T @ S) @ G_inv * dof
+        se[o] = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    return coef, intercept, r2, se

@@ -14,6 +14,12 @@ environment that ships a tree (``trees/<env>.json``) built with this class's
 default parameters for the very agent being explained (checked with a
 fingerprint of the agent's actions on probe states), the default ``fit``
 loads it instead of rebuilding.
+
+Time budget: ``time_budget_s`` (seconds, or ``"auto"`` = the domain's control
+period) changes nothing in the answer, a tree look-up being microseconds:
+the explanation only reports it (``time_budget_s``, ``elapsed_s``,
+``budget_met`` and ``quality = {"in_budget"}``, see :mod:`xaiframe.budget`),
+so every built-in answers the same questions about its deadline.
 """
 from __future__ import annotations
 
@@ -23,6 +29,7 @@ from typing import Any, ClassVar, Mapping, Sequence
 import numpy as np
 
 from xaiframe.blackbox import BlackBox
+from xaiframe.budget import Deadline, budget_extras, check_budget_param, control_period_of, resolve_budget, within_budget
 from xaiframe.explainer import (Explainer, ExplainerTags, FitData, check_bool_param, check_choice_param,
                                 check_int_param, check_number_param, check_path_param, check_seed_param, short_repr)
 from xaiframe.explanation import AttributionExplanation
@@ -96,7 +103,8 @@ class LMTExplainer(Explainer):
     counted ``extra_copies`` times: itself plus ``extra_copies - 1`` neighbours
     drawn around it with a standard deviation of ``extra_radius`` times each
     used feature's spread over the random training states (exact copies when
-    ``extra_radius`` is 0).
+    ``extra_radius`` is 0); ``time_budget_s`` (None, seconds or ``"auto"``: the
+    explanation reports elapsed time against it; read at explain time).
 
     ``validate_params()`` checks every parameter before any work: counts are
     integers within ``xaiframe.limits`` (``max_leaves`` 1..``MAX_LEAVES``,
@@ -108,7 +116,7 @@ class LMTExplainer(Explainer):
     output weights in [``MIN_OUTPUT_WEIGHT``, ``MAX_OUTPUT_WEIGHT``], flags
     true/false, ``multi_output`` a known mode, ``tree_path`` an existing file,
     and ``ofs`` / ``exclude_features`` / ``feature_groups`` / ``output_weights``
-    well formed. Whether the names in them exist is checked in ``fit``.
+    well formed, ``time_budget_s`` None, ``"auto"`` or a number in (0, 3600]. Whether the names in them exist is checked in ``fit``.
     """
 
     name: ClassVar[str] = "lmt"
@@ -123,7 +131,8 @@ class LMTExplainer(Explainer):
                  trajectory_fraction: float = 0.2, test_fraction: float = 0.2,
                  output_weights: Mapping[str, float] | Sequence[float] | None = None,
                  clip_to_action_range: bool = True, use_shipped: bool = True, progress: bool = False,
-                 extra_states: Any = None, extra_copies: int = 1, extra_radius: float = 0.0) -> None:
+                 extra_states: Any = None, extra_copies: int = 1, extra_radius: float = 0.0,
+                 time_budget_s: float | str | None = None) -> None:
         self.tree_path = tree_path
         self.max_leaves = max_leaves
         self.min_samples_leaf = min_samples_leaf
@@ -148,6 +157,7 @@ class LMTExplainer(Explainer):
         self.extra_states = extra_states
         self.extra_copies = extra_copies
         self.extra_radius = extra_radius
+        self.time_budget_s = time_budget_s
 
     # ------------------------------------------------------------ params
     def _validate_params(self) -> None:
@@ -180,6 +190,7 @@ class LMTExplainer(Explainer):
         _check_extra_states(self.extra_states)
         check_int_param(self.extra_copies, "extra_copies", 1, MAX_EXTRA_COPIES)
         check_number_param(self.extra_radius, "extra_radius", 0.0, 1.0)
+        check_budget_param(self.time_budget_s)
         if self.extra_states is not None:
             n = len(self.extra_states)
             if n * int(self.extra_copies) > MAX_SAMPLES:
@@ -318,6 +329,7 @@ class LMTExplainer(Explainer):
         self.fidelity_ = fidelity_table(sets["Y_test"], tree.predict(sets["X_test"]), on, dom.action_low,
                                         dom.action_high, tree.structure())
         self._test = (sets["X_test"], sets["Y_test"], np.asarray(dom.action_low), np.asarray(dom.action_high))
+        self.control_period_s_ = control_period_of(dom)
         self._compile()
 
     def test_fidelity(self, tree: LinearModelTree) -> dict[str, Any]:
@@ -400,6 +412,19 @@ class LMTExplainer(Explainer):
 
     # ----------------------------------------------------------- explain
     def _explain(self, x: np.ndarray) -> AttributionExplanation:
+        if self.time_budget_s is None:
+            return self._explain_tree(x)
+        budget = resolve_budget(self.time_budget_s, self.control_period_s_)
+        if budget is None:
+            return self._explain_tree(x)
+        deadline = Deadline(budget)
+        expl = self._explain_tree(x)
+        elapsed = deadline.elapsed()
+        met = within_budget(budget, elapsed)
+        expl.extras.update(budget_extras(budget, elapsed, met, {"in_budget": bool(elapsed <= budget)}))
+        return expl
+
+    def _explain_tree(self, x: np.ndarray) -> AttributionExplanation:
         # lean on purpose: a handful of small NumPy calls per step (see benchmarks/bench_lmt_explain.py)
         xl = x.tolist()
         if self._joint:
@@ -466,6 +491,8 @@ class LMTExplainer(Explainer):
 
         self._check_fitted()
         arr = validate_states(X, self.feature_names_)
+        budget = resolve_budget(self.time_budget_s, self.control_period_s_)
+        deadline = Deadline(budget)
         a = explain_arrays(self.trees_, arr, self.tree_model_.bounds())
         # the records are built from these arrays: one vectorised finiteness check stands for explain()'s per record
         finite = (np.isfinite(a["attributions"]).all(axis=(1, 2)) & np.isfinite(a["base_values"]).all(axis=1)
@@ -501,6 +528,11 @@ class LMTExplainer(Explainer):
                                               extras=extras))
             if not finite[i]:
                 self._checked(out[-1])  # raises ValueError("lmt: ...") naming the problem
+        if budget is not None and out:
+            each = deadline.elapsed() / len(out)  # the vectorised work shared evenly: each record's own time
+            met = within_budget(budget, each)
+            for e in out:
+                e.extras.update(budget_extras(budget, each, met, {"in_budget": bool(each <= budget)}))
         return out
 
     # ------------------------------------------------------------- saving
@@ -531,6 +563,8 @@ class LMTExplainer(Explainer):
             groups = _json_roundtrip(self.feature_groups)
             if isinstance(groups, dict):
                 out["feature_groups"] = groups
+        if self.time_budget_s is not None:
+            out["time_budget_s"] = self.time_budget_s
         return out
 
     # ---------------------------------------------------------- reporting
