@@ -20,22 +20,42 @@ prediction equal to the black box's) when tagged; counterfactual actions are
 the black box's own; ``save_fitted`` returns ``None`` or JSON-serialisable
 parameters that reload an explainer explaining the same (checked in a
 temporary folder).
+
+Time budgets: an explainer with a ``time_budget_s`` parameter claims to keep
+a budget (:mod:`xaiframe.budget`). The budget case rejects bad budgets in
+``validate_params`` (0, -1, NaN, inf, ``"fast"``, ``True``), fits a copy with
+``"auto"``, then (as a live engine does) sets ``time_budget_s`` to the
+check's budget on the fitted copy and times ``explain`` from outside: each
+state's wall time must be within :func:`xaiframe.budget.within_budget` (10 %
++ 2 ms), the explanation must report that budget, its own ``elapsed_s`` (not
+more than the wall time), a ``budget_met`` that agrees with it and a
+``quality`` dict, all JSON-serialisable. A state that overruns is retried
+(:data:`BUDGET_ATTEMPTS` tries in all) so that one preemption by the
+scheduler is not a failure; an explainer that overruns every time is. Pass
+the template without a budget (``time_budget_s=None``): the other checks
+compare explanations, which a clock-dependent budget may change.
 """
 from __future__ import annotations
 
 import copy
 import json
+import math
 import tempfile
+import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from .blackbox import BlackBox
+from .budget import BUDGET_ABS_TOL_S, BUDGET_REL_TOL, control_period_of, within_budget
 from .explainer import Explainer, FitData, NotFittedError
 from .explanation import AttributionExplanation, CounterfactualExplanation
 
-__all__ = ["check_explainer", "ComplianceError"]
+__all__ = ["check_explainer", "check_time_budget", "ComplianceError", "BUDGET_ATTEMPTS"]
+
+#: tries per state before an overrun of the budget is a failure
+BUDGET_ATTEMPTS = 3
 
 
 class ComplianceError(AssertionError):
@@ -115,11 +135,13 @@ def _explanations_equal(a: Any, b: Any) -> bool:
 
 
 def check_explainer(explainer: Explainer, black_box: BlackBox, data: FitData, n_states: int = 3,
-                    seed: int = 0, efficiency_atol: float = 1e-6) -> None:
+                    seed: int = 0, efficiency_atol: float = 1e-6, time_budget_s: float = 0.05) -> None:
     """Run every compliance check on an unfitted ``explainer``; raises :class:`ComplianceError`.
 
     ``explainer`` is used as a template (it is cloned from ``get_params``), so
     pass the configuration you want checked, e.g. a small ``nsamples`` for speed.
+    ``time_budget_s`` is the budget the time-budget case holds an explainer
+    with a ``time_budget_s`` parameter to (see the module docstring).
     """
     if not isinstance(explainer, Explainer):
         raise ComplianceError(f"{type(explainer).__name__} is not a subclass of xaiframe.Explainer")
@@ -206,6 +228,75 @@ def check_explainer(explainer: Explainer, black_box: BlackBox, data: FitData, n_
             _fail(explainer, "seeded determinism", "two fits with the same parameters gave different explanations")
 
     _check_save_fitted(explainer, est, black_box, data, X, single)
+    if "time_budget_s" in params:
+        check_time_budget(explainer, black_box, data, time_budget_s, X, efficiency_atol)
+
+
+def check_time_budget(explainer: Explainer, black_box: BlackBox, data: FitData, time_budget_s: float = 0.05,
+                      X: np.ndarray | None = None, efficiency_atol: float = 1e-6) -> None:
+    """The time-budget case of :func:`check_explainer` on its own: the explainer keeps ``time_budget_s`` per state."""
+    if "time_budget_s" not in explainer.get_params():
+        _fail(explainer, "time budget", "has no time_budget_s parameter, so it claims no budget")
+    if X is None:
+        X = np.atleast_2d(data.domain.sample_states(3, np.random.default_rng(0)))
+    for bad in (0, -1.0, float("nan"), float("inf"), "fast", True):
+        probe = type(explainer)(**{**copy.deepcopy(explainer.get_params()), "time_budget_s": bad})
+        try:
+            probe.validate_params()
+        except ValueError as exc:
+            if "time_budget_s" not in str(exc):
+                _fail(explainer, "time budget", f"time_budget_s={bad!r} was rejected without naming the parameter: {exc}")
+        else:
+            _fail(explainer, "time budget", f"validate_params accepted time_budget_s={bad!r}")
+    est = type(explainer)(**{**copy.deepcopy(explainer.get_params()), "time_budget_s": "auto"})
+    est.fit(black_box, data)
+    period = control_period_of(data.domain)
+    expl = est.explain(X[0])
+    got = expl.extras.get("time_budget_s")
+    if period is None and got is not None:
+        _fail(explainer, "time budget", f"'auto' without a control period must mean no budget, got {got!r}")
+    if period is not None and (got is None or not math.isclose(float(got), period)):
+        _fail(explainer, "time budget", f"'auto' must be the domain's control period {period:g} s, got {got!r}")
+    est.set_params(time_budget_s=float(time_budget_s))  # what a live engine does to a fitted explainer
+    tol = f"{time_budget_s * 1e3:.3g} ms + {BUDGET_REL_TOL:.0%} + {BUDGET_ABS_TOL_S * 1e3:g} ms"
+    for x in X:
+        walls = []
+        for _ in range(BUDGET_ATTEMPTS):
+            t0 = time.perf_counter()
+            expl = est.explain(x)
+            wall = time.perf_counter() - t0
+            walls.append(wall)
+            _check_budget_extras(explainer, expl, float(time_budget_s), wall)
+            _check_explanation(explainer, expl, black_box, x, efficiency_atol)
+            if within_budget(float(time_budget_s), wall):
+                break
+        else:
+            _fail(explainer, "time budget", f"explain took {', '.join(f'{w * 1e3:.1f}' for w in walls)} ms in "
+                                            f"{BUDGET_ATTEMPTS} tries, over its budget ({tol})")
+
+
+def _check_budget_extras(explainer: Explainer, expl: Any, budget: float, wall: float) -> None:
+    ex = getattr(expl, "extras", None)
+    if not isinstance(ex, dict):
+        _fail(explainer, "time budget", "the explanation has no extras dict")
+    missing = [k for k in ("time_budget_s", "elapsed_s", "budget_met", "quality") if k not in ex]
+    if missing:
+        _fail(explainer, "time budget", f"a budgeted explanation's extras lack {missing}")
+    if not isinstance(ex["time_budget_s"], float) or not math.isclose(ex["time_budget_s"], budget):
+        _fail(explainer, "time budget", f"extras time_budget_s={ex['time_budget_s']!r}, but the budget is {budget:g}")
+    el = ex["elapsed_s"]
+    if not isinstance(el, float) or not math.isfinite(el) or el < 0 or el > wall + 1e-4:
+        _fail(explainer, "time budget", f"extras elapsed_s={el!r} is not the explanation's own time "
+                                        f"(measured from outside: {wall:.6f} s)")
+    if not isinstance(ex["budget_met"], bool) or ex["budget_met"] != within_budget(budget, el):
+        _fail(explainer, "time budget", f"budget_met={ex['budget_met']!r} disagrees with elapsed_s={el:.6f} "
+                                        f"against {budget:g} s")
+    if not isinstance(ex["quality"], dict):
+        _fail(explainer, "time budget", f"extras quality must be a dict, got {type(ex['quality']).__name__}")
+    try:
+        json.dumps({k: ex[k] for k in ("time_budget_s", "elapsed_s", "budget_met", "quality")}, allow_nan=False)
+    except (TypeError, ValueError) as exc:
+        _fail(explainer, "time budget", f"the budget extras are not JSON-serialisable: {exc}")
 
 
 def _check_save_fitted(explainer: Explainer, est: Explainer, black_box: BlackBox, data: FitData, X: np.ndarray,
