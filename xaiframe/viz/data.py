@@ -34,7 +34,10 @@ __all__ = ["RunView", "load_run", "RunFolderError", "normalise_attributions", "c
 
 
 def step_runs(steps: np.ndarray, mask: np.ndarray) -> list[tuple[int, int]]:
-    """``[(first, last), ...]``: the runs of consecutive steps (by position) where ``mask`` holds."""
+    """``[(first, last), ...]``: the runs of consecutive steps (by position) where ``mask`` holds.
+
+    By position: in a live run, whose records skip the steps no worker took up, a run spans the
+    unexplained steps between two flagged records (nothing is known about them either way)."""
     steps, mask = np.asarray(steps), np.asarray(mask, dtype=bool)
     out: list[tuple[int, int]] = []
     start = None
@@ -191,6 +194,20 @@ class RunView:
     @property
     def control_period_s(self) -> float:
         return float(self.meta["control_period_s"])
+
+    @property
+    def is_live(self) -> bool:
+        """A run written by a live session (``xaiframe live``): records only for the steps its workers took up."""
+        return isinstance(self.meta.get("live"), dict)
+
+    @property
+    def deadline_s(self) -> float:
+        """An explanation's deadline in wall-clock seconds: a live run's loop period, else the control period."""
+        live = self.meta.get("live")
+        p = live.get("period_s") if isinstance(live, dict) else None
+        if isinstance(p, (int, float)) and not isinstance(p, bool) and math.isfinite(p) and p > 0:
+            return float(p)
+        return self.control_period_s
 
     @property
     def action_low(self) -> np.ndarray:
@@ -365,6 +382,18 @@ def _summary_problem(s: Any) -> tuple[str | None, str] | None:
                     return f"{where}.fallback.{k}", f"must be a number, got {fb[k]!r}"
             if not isinstance(fb.get("latency_s", {}), dict):
                 return f"{where}.fallback.latency_s", "must be an object"
+        lv = e.get("live")
+        if lv is not None:  # a live run's per-method figures (xaiframe.live.stats.live_method_stats)
+            if not isinstance(lv, dict):
+                return f"{where}.live", "must be an object"
+            for k in ("coverage", "deadline_miss_rate", "deadline_s", "explained", "skipped", "restarts"):
+                if k in lv and not number(lv[k]):
+                    return f"{where}.live.{k}", f"must be a number, got {lv[k]!r}"
+            st = lv.get("staleness_s", {})
+            if not isinstance(st, dict) or not all(number(v) for v in st.values()):
+                return f"{where}.live.staleness_s", "must map p50/p95/p99/max to numbers"
+            if "budget" in lv and not isinstance(lv["budget"], dict):
+                return f"{where}.live.budget", "must be an object"
         for k in ("latency_s", "smoothness"):
             if k in e:
                 if not isinstance(e[k], dict):
@@ -372,6 +401,23 @@ def _summary_problem(s: Any) -> tuple[str | None, str] | None:
                 for kk, v in e[k].items():
                     if not number(v):
                         return f"{where}.{k}.{kk}", f"must be a number, got {v!r}"
+    live = s.get("live")
+    if live is not None:
+        if not isinstance(live, dict):
+            return "live", "must be an object"
+        loop = live.get("loop", {})
+        if not isinstance(loop, dict):
+            return "live.loop", "must be an object"
+        for phase in ("baseline", "attached"):
+            ph = loop.get(phase)
+            if ph is None:
+                continue
+            if not isinstance(ph, dict):
+                return f"live.loop.{phase}", "must be an object"
+            for k in ("period_error_s", "lateness_s"):
+                v = ph.get(k, {})
+                if not isinstance(v, dict) or not all(number(x) for x in v.values()):
+                    return f"live.loop.{phase}.{k}", "must map p50/p99/max to numbers"
     ac = s.get("action_change")
     if ac is not None:
         if not isinstance(ac, dict):

@@ -12,6 +12,13 @@ reason and the fallback's presence, and a figure per surrogate draws the gap
 over time with the threshold line (:func:`xaiframe.viz.comparison.gap_figure`);
 the operator view is also shown at the first untrusted step.
 
+Live runs (``xaiframe live``; ``run.json`` has ``live``): a section with each method's coverage,
+staleness, deadline misses, skipped steps, restarts and budget, the control loop's period error
+alone and with the explainers attached, and three figures (:mod:`xaiframe.viz.live`): staleness
+over time against the period, coverage, and the loop's period error distribution. A live run's
+records exist only for the steps its workers took up: every single-step view uses the explained
+step nearest the one asked for, and steps without a record are skipped, not missing.
+
 Faithfulness: a short table of each attribution method's means over the measured steps
 (``summary.json``'s ``faithfulness`` and ``action_smoothness``) and a figure of the metrics over
 time (:func:`xaiframe.viz.comparison.faithfulness_figure`, one panel per metric); a run without
@@ -36,6 +43,7 @@ from .comparison import faithfulness_figure, fidelity_figure, gap_figure, latenc
 from .counterfactual import counterfactual_view
 from .data import RunView, load_run, step_runs
 from .developer import developer_view
+from .live import coverage_figure, is_live, live_period_s, loop_figure, staleness_figure
 from .operator import operator_view
 from .style import figure_png
 from .tree import has_tree_path, tree_path_view
@@ -151,7 +159,79 @@ def _comparison_section(rv: RunView, episode: int = 0) -> str:
             + "<p class='meta'>Latency per explanation; <em>over period</em>: share of explanations slower than the "
               "control period; Δφ mean: mean change of the normalised attributions per step (0 = constant, 2 = full "
               "flip); Lip. median: median ‖Δφ‖ / ‖Δstate‖. Counterfactual methods show their found, valid (confirmed by the black box) and feasible rates."
-            + action_note + "</p>" + _trust_section(rv, episode) + _faithfulness_section(rv))
+            + action_note + (" In this live run the latency and its <em>over period</em> share are per explanation "
+                             "against the simulated control period; the live table below has the staleness against "
+                             "the loop's real period." if is_live(rv) else "")
+            + "</p>" + _live_section(rv) + _trust_section(rv, episode) + _faithfulness_section(rv))
+
+
+def _ms(v: Any) -> str:
+    return "–" if not isinstance(v, (int, float)) or isinstance(v, bool) or math.isnan(v) else f"{v * 1e3:.2f}"
+
+
+def _pct(v: Any) -> str:
+    return "–" if not isinstance(v, (int, float)) or isinstance(v, bool) or math.isnan(v) else f"{100 * v:.1f} %"
+
+
+def _live_section(rv: RunView) -> str:
+    """A live run's per-method coverage/staleness table and the loop's period error alone vs attached."""
+    if not is_live(rv):
+        return ""
+    live = rv.meta["live"]
+    period = live_period_s(rv)
+    rows = []
+    for name, e in rv.summary.get("methods", {}).items():
+        lv = e.get("live") if isinstance(e, dict) and isinstance(e.get("live"), dict) else None
+        if lv is None:
+            why = "failed to fit" if isinstance(e, dict) and e.get("fit_error") else "–"
+            rows.append([html.escape(name), why] + [""] * 9)
+            continue
+        st = lv.get("staleness_s") if isinstance(lv.get("staleness_s"), dict) else {}
+        b = lv.get("budget") if isinstance(lv.get("budget"), dict) else {}
+        rows.append([html.escape(name), _pct(lv.get("coverage")), _fmt(lv.get("explained")), _ms(st.get("p50")),
+                     _ms(st.get("p95")), _ms(st.get("p99")), _ms(st.get("max")), _pct(lv.get("deadline_miss_rate")),
+                     _fmt(lv.get("skipped")), _fmt(lv.get("restarts")),
+                     (f"{_ms(b.get('time_budget_s'))} ms, met {_pct(b.get('met_rate'))}" if b else "–")])
+    head = ["method", "coverage", "records", "stale p50 ms", "p95", "p99", "max", "over period", "skipped",
+            "restarts", "budget"]
+    speed = live.get("speed")
+    out = ["<h3 id='live'>Live run</h3>",
+           f"<p class='meta'>The agent ran on a wall clock at speed {_fmt(speed, 'g')} (one step every "
+           f"{_fmt_s(period)}, the explanations' deadline), each explainer in its own process on "
+           f"{_fmt(live.get('nproc'))} CPU(s) with {_fmt(live.get('threads_per_worker'))} thread(s) each; a free worker "
+           f"takes the newest state (latest wins), so a slow method explains fewer steps instead of delaying the "
+           f"loop. Steps without a record were not taken up: they are skipped, not missing.</p>",
+           _table(head, rows),
+           "<p class='meta'>Coverage: share of the run's steps with a successful explanation; staleness: "
+           "explanation end − the state's time (what an operator's screen lags behind); over period: share of "
+           "explanations staler than one period; budget: the median time budget and the share that met it.</p>"]
+    loop = live.get("loop") if isinstance(live.get("loop"), dict) else {}
+    lrows = []
+    for phase, label in (("baseline", "loop alone"), ("attached", "explainers attached")):
+        ph = loop.get(phase)
+        if not isinstance(ph, dict):
+            continue
+        pe = ph.get("period_error_s") if isinstance(ph.get("period_error_s"), dict) else {}
+        la = ph.get("lateness_s") if isinstance(ph.get("lateness_s"), dict) else {}
+        lrows.append([label, _fmt(ph.get("ticks")), _ms(pe.get("p50")), _ms(pe.get("p99")), _ms(pe.get("max")),
+                      _ms(la.get("p99")), _fmt(ph.get("overruns")), _fmt(ph.get("loadavg_1min"), ".2f")])
+    if lrows:
+        out.append(_table(["control loop", "ticks", "period error p50 ms", "p99", "max", "lateness p99",
+                           "overruns", "load avg"], lrows))
+        b, a = loop.get("baseline"), loop.get("attached")
+        note = ("No baseline was measured (<code>--baseline-seconds S</code> runs the loop alone first)."
+                if not isinstance(b, dict) else "")
+        try:
+            d = a["period_error_s"]["p99"] - b["period_error_s"]["p99"]  # type: ignore[index]
+            note = f"Period error p99 with the explainers minus without: {d * 1e3:+.2f} ms."
+        except (KeyError, TypeError):
+            pass
+        out.append(f"<p class='meta'>Period error: |time between two ticks − period|; lateness: tick − its "
+                   f"scheduled time; overruns: ticks found late by more than a period (skipped, never caught up "
+                   f"in a burst); load avg: the machine's 1-minute load when the phase began. {note}"
+                   + (" <span class='note'>The loop was interrupted.</span>" if loop.get("interrupted") else "")
+                   + "</p>")
+    return "\n".join(out)
 
 
 def _has_metrics(rv: RunView) -> bool:
@@ -285,10 +365,25 @@ def report_html(run: str | Path | RunView, *, episode: int = 0, dpi: float = 100
     steps = rv.episode(episode)[0]
     if step is not None:
         step = rv.step_index(step, episode)
-    jobs: list[tuple[str, str, Callable[[], Figure | str]]] = [
-        ("Latency", "Every explanation's latency per method on a log axis; the dashed line is the control period: "
-                    "a method right of it cannot keep up with the system.", lambda: latency_figure(rv, dpi=dpi)),
-    ]
+    jobs: list[tuple[str, str, Callable[[], Figure | str]]] = []
+    if is_live(rv):
+        per = _fmt_s(live_period_s(rv))
+        jobs += [
+            ("Live · staleness over time",
+             f"Each method's staleness (explanation end − state time) at every state it explained, against the "
+             f"wall-clock time of the run; the dashed line is the loop's period ({per}), the deadline: points above "
+             f"it were older than one step when they were ready.", lambda: staleness_figure(rv, dpi=dpi)),
+            ("Live · coverage",
+             "Share of the run's steps each method explained, failed on, or never took up because a newer state "
+             "was waiting when its worker became free (latest wins).", lambda: coverage_figure(rv, dpi=dpi)),
+            ("Live · control loop period error",
+             "The loop's period error per tick, alone (the baseline, before any explainer process existed) and "
+             "with the explainers attached: left the share of ticks with at least a given error (dotted: p99), "
+             "right over time against one period.", lambda: loop_figure(rv, dpi=dpi)),
+        ]
+    jobs.append(("Latency", "Every explanation's latency per method on a log axis; the dashed line is the control "
+                            "period: a method right of it cannot keep up with the system.",
+                 lambda: latency_figure(rv, dpi=dpi)))
     if attr:
         jobs.append(("Smoothness", "How much the normalised attributions change from one step to the next; smooth "
                                    "explanations of a smoothly moving system stay low.",
@@ -348,9 +443,14 @@ def report_html(run: str | Path | RunView, *, episode: int = 0, dpi: float = 100
                      f"The operator view of episode {episode}, step by step ({animation_frames} frames at most).",
                      lambda m=shown: _animation_uri(rv, m, episode, dpi, animation_frames)))
     for m in cf:
+        cf_step = step
+        if step is not None and is_live(rv):  # a live run explains some steps only: the nearest explained one
+            ok_steps = rv.method_rows(m, episode)["step"].to_numpy()
+            if len(ok_steps):
+                cf_step = int(ok_steps[np.argmin(np.abs(ok_steps - step))])
         jobs.append((f"Counterfactual · {m}", "The counterfactual state and the black box's action there (second "
                                               "colour, dashed) over the actual ones, with the Δ table and the "
-                                              "sentence form.", lambda m=m: counterfactual_view(rv, m, step, episode=episode,
+                                              "sentence form.", lambda m=m, s=cf_step: counterfactual_view(rv, m, s, episode=episode,
                                                                                                dpi=dpi)))
     parts = [f"<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'>"
              f"<meta name='viewport' content='width=device-width, initial-scale=1'>"
