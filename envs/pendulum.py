@@ -18,7 +18,7 @@ from gymnasium.envs.classic_control.pendulum import PendulumEnv as _GymPendulum
 
 from xaiframe.environment import XaiEnv
 
-__all__ = ["PendulumEnv", "MAX_EPISODE_STEPS"]
+__all__ = ["PendulumEnv", "MAX_EPISODE_STEPS", "pendulum_scene", "pendulum_scene_shapes"]
 
 #: gymnasium's time limit for Pendulum-v1 (applied here, so ``make_env`` needs no TimeLimit wrapper)
 MAX_EPISODE_STEPS = 200
@@ -124,3 +124,59 @@ class PendulumEnv(XaiEnv):
         """Observations ``(cos θ, sin θ, θ̇)`` for angles and angular velocities (for plots and counterfactuals)."""
         theta, theta_dot = np.broadcast_arrays(np.asarray(theta, dtype=np.float64), np.asarray(theta_dot, dtype=np.float64))
         return np.stack([np.cos(theta), np.sin(theta), theta_dot], axis=-1)
+
+
+# ------------------------------------------------------------------ browser scene (EnvSpec.scene, scene_shapes)
+def _arc_points(torque: float, max_torque: float, radius: float) -> list[list[float]]:
+    """Points of the torque arc around the pivot: its length shows |torque|, it runs in the torque's direction.
+
+    As :func:`xaiframe_envs.scenes.draw_pendulum`: centred below the pivot (the upright rod stays in the gap),
+    at most 270° at full torque, counter-clockwise for a positive torque.
+    """
+    frac = min(abs(torque) / max_torque, 1.0) if max_torque > 0 else 0.0
+    span = np.radians(270.0) * frac
+    start = -np.pi / 2 - np.copysign(span / 2, torque)
+    t = start + np.linspace(0.0, np.copysign(span, torque), 24)
+    return [[round(float(radius * np.cos(a)), 4), round(float(radius * np.sin(a)), 4)] for a in t]
+
+
+def pendulum_scene(meta: dict | None = None) -> dict:
+    """Static geometry of the pendulum for the browser: the circle the tip moves on (world units: metres)."""
+    return {"viewBox": [-1.35, -1.35, 2.7, 2.7],
+            "shapes": [{"type": "circle", "cx": 0.0, "cy": 0.0, "r": 1.0, "role": "guide", "dash": True,
+                        "width": 1}],
+            "legend": [["agent", "rod (upright = up)"], ["force", "torque (arc length = |torque|)"],
+                       ["overlay", "counterfactual"]]}
+
+
+def pendulum_scene_shapes(state, action, overlay: bool = False, max_torque: float = 2.0) -> list[dict]:
+    """One step of the pendulum for the browser: the rod at ``state``, the torque as an arc, the tip's trace.
+
+    The tip is drawn where ``(x, y)`` put it, not projected onto the circle, so an infeasible counterfactual
+    (``x² + y² ≠ 1``) shows as a rod too long or too short against the dotted circle.
+    """
+    s = np.asarray(state, dtype=np.float64).reshape(-1)
+    a = float(np.asarray(action, dtype=np.float64).reshape(-1)[0])
+    tx, ty = -float(s[1]), float(s[0])  # upright (theta = 0) is up, positive theta turns counter-clockwise
+    role = "overlay" if overlay else "agent"
+    radius = 0.42 if overlay else 0.28
+    shapes: list[dict] = []
+    if not overlay:
+        shapes.append({"type": "trace", "id": "tip", "x": tx, "y": ty, "max_points": 11, "role": "path",
+                       "width": 2, "opacity": 0.5})
+    shapes.append({"type": "line", "x1": 0.0, "y1": 0.0, "x2": tx, "y2": ty, "role": role,
+                   "width": 5 if overlay else 8, "dash": overlay})
+    shapes.append({"type": "circle", "cx": tx, "cy": ty, "r": 0.07 if overlay else 0.08, "role": role,
+                   "fill": "none" if overlay else None})
+    pts = _arc_points(a, max_torque, radius)
+    arc_role = "overlay" if overlay else "force"
+    if abs(a) / max_torque >= 1e-3:
+        shapes.append({"type": "polyline", "points": pts[:-2], "role": arc_role, "width": 4, "dash": overlay})
+        shapes.append({"type": "arrow", "x1": pts[-3][0], "y1": pts[-3][1], "x2": pts[-1][0], "y2": pts[-1][1],
+                       "role": arc_role, "width": 4})
+    label = f"counterfactual {a:+.2f} N·m" if overlay else f"torque {a:+.2f} N·m"
+    shapes.append({"type": "text", "x": 0.0, "y": -1.12 if overlay else -1.26, "text": label, "size": 14,
+                   "anchor": "middle", "role": arc_role})
+    if not overlay:
+        shapes.append({"type": "circle", "cx": 0.0, "cy": 0.0, "r": 0.045, "role": "pivot"})
+    return [{k: v for k, v in sh.items() if v is not None} for sh in shapes]

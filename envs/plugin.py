@@ -22,7 +22,7 @@ import numpy as np
 import xaiframe
 from xaiframe.environment import EnvSpec
 
-from .pendulum import PendulumEnv
+from .pendulum import PendulumEnv, pendulum_scene, pendulum_scene_shapes
 from .registration import PENDULUM_ID, register_gym_envs
 from .scenes import PENDULUM_GROUPS, draw_pendulum
 
@@ -78,6 +78,7 @@ PENDULUM_SPEC = EnvSpec(
     episode_metrics=_pendulum_episode_metrics,
     feature_groups=PENDULUM_GROUPS,
     draw_scene=draw_pendulum,
+    scene=pendulum_scene, scene_shapes=pendulum_scene_shapes,  # the browser's page (xaiframe.server)
     # Counterfactuals are searched on a tree over the engineered, independent
     # features (theta, theta_dot) so every one is feasible (Paper E §4); the
     # tip-on-the-circle constraint is still checked and reported.

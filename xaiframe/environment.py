@@ -14,7 +14,7 @@ from typing import Any, Callable, Protocol, runtime_checkable
 import gymnasium as gym
 import numpy as np
 
-__all__ = ["StateDomain", "BoxDomain", "XaiEnv", "EnvSpec"]
+__all__ = ["StateDomain", "BoxDomain", "XaiEnv", "EnvSpec", "SCENE_SHAPE_TYPES", "SCENE_ROLES"]
 
 
 @runtime_checkable
@@ -117,6 +117,34 @@ class EnvSpec:
     units), or ``None`` when no agent is shipped. ``explainer_defaults`` maps an
     explainer name to keyword arguments that suit this environment (for
     example ordered feature splitting for the LMT on docking).
+
+    Browser scenes (``scene``, ``scene_shapes``). Both return plain JSON (dicts, lists, strings, finite
+    numbers); the page draws them in SVG. Coordinates are *world* units, ``x`` to the right and ``y`` up
+    (the page flips them for the screen). ``scene(meta)`` returns::
+
+        {"viewBox": [x_min, y_min, width, height],      # the part of the world shown
+         "shapes": [shape, ...],                         # static geometry, drawn under every step
+         "background": "water" | "#rrggbb" (optional),
+         "closeup": {"trace": "path", "size": 160.0} (optional: a second, zoomed view that follows the
+                    newest point of that trace, ``size`` world units wide),
+         "legend": [[role, text], ...] (optional)}
+
+    and ``scene_shapes(state, action, overlay=False)`` the list of shapes for one step (``state``,
+    ``action``: 1-D float arrays in the run's feature/action order, physical units). A shape is a dict
+    with ``"type"`` and:
+
+    ``line``: ``x1, y1, x2, y2`` · ``arrow``: ``x1, y1, x2, y2`` (head at 2) · ``polyline`` and
+    ``polygon``: ``points`` ``[[x, y], ...]`` · ``circle``: ``cx, cy, r`` · ``text``: ``x, y, text``,
+    optional ``size`` (CSS px, default 12) and ``anchor`` (``start``/``middle``/``end``) ·
+    ``trace``: ``id, x, y``, optional ``max_points``: the page joins the trace points of one id over
+    the episode up to the shown step into a line (a path so far) without the environment keeping state.
+
+    Style keys, all optional: ``role`` (one of :data:`SCENE_ROLES`: the page's palette picks the
+    colours), ``stroke`` / ``fill`` (``#rgb``/``#rrggbb`` or ``"none"``, over the role's), ``width``
+    (stroke width in CSS px, not scaled with the view), ``dash`` (true for dashed), ``opacity`` (0-1).
+    Anything else is ignored; a malformed shape is dropped (and counted) by the server. An environment
+    without ``scene`` is shown as bars of its state within its valid ranges, so an outside plugin's
+    environment works on the page without code in the core.
     """
 
     name: str
@@ -139,3 +167,17 @@ class EnvSpec:
     #: (with the path ``states[:step+1]`` where that means something) on a matplotlib Axes; ``overlay``
     #: is an optional ``(state, action)`` drawn in a second colour (counterfactual views).
     draw_scene: Callable[..., None] | None = None
+    #: optional scene for the browser (``xaiframe view``, ``live --serve``), JSON only ("Browser scenes"
+    #: in the class docstring): ``scene(meta) -> {"viewBox": [x, y, w, h], "shapes": [...], ...}``, the
+    #: static geometry, once per run (``meta`` is the run's ``run.json`` as a dict)
+    scene: Callable[[dict], dict] | None = None
+    #: optional, with ``scene``: ``scene_shapes(state, action, overlay=False) -> [shape, ...]``, what one step
+    #: adds on top of the static geometry (``overlay=True``: the counterfactual's state and action, drawn in
+    #: the page's counterfactual style)
+    scene_shapes: Callable[..., list] | None = None
+
+
+#: The shape vocabulary of :attr:`EnvSpec.scene` / :attr:`EnvSpec.scene_shapes` (documented in the class).
+SCENE_SHAPE_TYPES = ("line", "polyline", "polygon", "circle", "arrow", "text", "trace")
+#: semantic roles a shape may name instead of colours (the page maps them onto its colour-blind-safe palette)
+SCENE_ROLES = ("agent", "force", "overlay", "water", "land", "berth", "path", "guide", "pivot", "label")

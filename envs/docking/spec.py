@@ -11,6 +11,7 @@ from ..scenes import draw_docking
 from .env import DockingEnv
 from .evaluate import episode_metrics
 from .feasibility import OBSTACLE_CONSISTENCY
+from .scene_web import docking_scene, docking_scene_shapes
 
 __all__ = ["DOCKING_SPEC", "DOCKING_AGENT", "DOCKING_OFS", "DOCKING_FEATURE_GROUPS", "load_docking_agent"]
 
@@ -69,6 +70,7 @@ DOCKING_SPEC = EnvSpec(
     train_agent=_train,
     episode_metrics=episode_metrics,
     feature_groups=DOCKING_FEATURE_GROUPS, draw_scene=draw_docking,  # operator views (xaiframe.viz)
+    scene=docking_scene, scene_shapes=docking_scene_shapes,  # the browser's page (xaiframe.server)
     # agent-trajectory states for fitting: 200 episodes of ~430 steps; the LMT trains on ~69 000 of them (the
     # last 20 % of episodes are its test states) next to 150 000 random states
     fit_episodes=200,
