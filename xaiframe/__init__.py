@@ -5,6 +5,7 @@ from .explainer import Explainer, ExplainerTags, FitData, NotFittedError
 from .explanation import AttributionExplanation, Counterfactual, CounterfactualExplanation, Explanation
 from .hookspecs import hookimpl
 from .surrogate import Surrogate
+from .own_agent import from_gym
 
 __version__ = "0.1.0"
 
@@ -25,4 +26,5 @@ __all__ = [
     "Explanation",
     "hookimpl",
     "Surrogate",
+    "from_gym",
 ]

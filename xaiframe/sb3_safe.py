@@ -428,7 +428,7 @@ class SafeSb3Policy:
         if self.obs_norm is not None:
             x = self.obs_norm(np.asarray(x, dtype=np.float64))
         with torch.no_grad():
-            t = torch.as_tensor(np.ascontiguousarray(x)).float()
+            t = torch.from_numpy(np.array(x, dtype=np.float32))  # a copy: the runner's states are read-only
             for W, b in self._hidden:
                 t = self._act(F.linear(t, W, b))
             t = F.linear(t, *self._head)
