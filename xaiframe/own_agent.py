@@ -293,16 +293,21 @@ def _make_env_factory(env_id_or_env: Any) -> tuple[Callable[[], gym.Env], str | 
         gym_id = env_id_or_env
         return (lambda: gym.make(gym_id)), gym_id
     if isinstance(env_id_or_env, gym.Env):
+        import copy
+
         spec = getattr(env_id_or_env, "spec", None)
         first = [env_id_or_env]
+        try:  # a pristine copy to make further instances from, when gymnasium cannot make one from its spec
+            template = copy.deepcopy(env_id_or_env) if spec is None else None
+        except Exception:  # noqa: BLE001 - not copyable: further adapters share the given instance
+            template = None
 
         def make() -> gym.Env:
-            if first:  # the given instance for the first adapter, fresh ones (from its gymnasium spec) after
+            if first:  # the given instance for the first adapter; fresh ones after (from its gymnasium spec)
                 return first.pop()
-            if spec is None:
-                raise OwnAgentError("the environment was given as an object without a gymnasium spec, so a second "
-                                    "copy cannot be made; pass its id instead")
-            return gym.make(spec)
+            if spec is not None:
+                return gym.make(spec)
+            return copy.deepcopy(template) if template is not None else env_id_or_env
 
         return make, getattr(spec, "id", None)
     raise OwnAgentError(f"env must be a gymnasium id or a gymnasium.Env, got {type(env_id_or_env).__name__}")
