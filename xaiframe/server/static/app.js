@@ -20,7 +20,7 @@
 
   const dbg = (window.__xai = {
     items: 0, batches: 0, updates: 0, renders: 0, shown: [], errors: [], firstItemAt: null, lastBatchAt: 0,
-    renderMs: [], receivedAt: {},
+    renderMs: [], receivedAt: {}, renderedAt: {},
   });
   window.addEventListener("error", (e) => dbg.errors.push(String(e.message)));
 
@@ -118,6 +118,11 @@
     const p = $("problems");
     if (it.problems && it.problems.length) { p.hidden = false; p.textContent = "⚠ " + it.problems.join(" · "); }
     else p.hidden = true;
+    if (!S.followSet && it.has_meta) { // the first status after the backlog: a run still going is followed
+      S.followSet = true;
+      setFollow(!S.finished);
+      if (S.finished && S.cur > 0) S.cur = 0;
+    }
     updateMode();
   }
 
@@ -127,10 +132,6 @@
     m.className = "badge";
     if (S.finished) { m.textContent = (live ? "live run · " : "") + "finished · replay"; m.classList.add("finished"); }
     else if (S.meta) { m.textContent = live ? "live" : "being written"; m.classList.add("live"); }
-    if (!S.followSet && S.meta) {
-      S.followSet = true;
-      setFollow(!S.finished);
-    }
   }
 
   // ------------------------------------------------------------------ meta: build the page
@@ -446,9 +447,11 @@
       });
     }
     dbg.renders += 1;
-    if (S.lastRendered !== j) {
+    if (S.lastShown !== j) { // a new step on screen (re-renders of the same step are not updates)
+      S.lastShown = j;
       dbg.updates += 1;
       dbg.shown.push(j);
+      if (!(j in dbg.renderedAt)) dbg.renderedAt[j] = Date.now();
       if (dbg.shown.length > 20000) dbg.shown.splice(0, 10000);
     }
     S.lastRendered = j;
