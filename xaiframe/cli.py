@@ -955,7 +955,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="comma-separated state values, one per feature (ASCII numbers); "
                                    "this or --run, no default")
     p.add_argument("--run", type=text("a run folder"),
-                   help="a run folder written by 'xaiframe compare'; explains its --step N "
+                   help="a run folder written by 'xaiframe compare' or 'xaiframe live'; explains its --step N "
                                  "(reusing the surrogate it saved); this or --state, no default")
     p.add_argument("--step", type=count(0, MAX_STEPS), default=None, help="step to explain with --run (required there, no default)")
     p.add_argument("--episode", type=count(0, MAX_EPISODES), default=None, help="episode of --step (default 0)")

@@ -18,12 +18,14 @@ __all__ = ["configure_report", "run_report", "configure_animate", "run_animate"]
 
 
 def configure_report(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("run_dir", type=text("a run folder"), help="a run folder written by 'xaiframe compare'")
+    parser.add_argument("run_dir", type=text("a run folder"), help="a run folder written by 'xaiframe compare' or 'xaiframe live'")
     parser.add_argument("--out", type=text("a path"), help="HTML file to write (default RUN_DIR/report.html)")
     parser.add_argument("--episode", type=count(0, MAX_EPISODES), default=0, help="episode shown in the episode views")
     parser.add_argument("--step", type=count(0, MAX_STEPS), default=None,
                         help="step shown in the single-step views (operator, bars, decision path, counterfactual); "
-                             "default: the middle of the episode, and for counterfactuals the first step with one")
+                             "a method without a record of it (a live run explains some steps only) shows its "
+                             "explained step nearest it; default: the middle of the episode, and for "
+                             "counterfactuals the first step with one")
     parser.add_argument("--dpi", type=bounded_float(10.0, MAX_DPI), default=100.0,
                         help=f"resolution of the embedded figures, 10 to {MAX_DPI:g}")
     parser.add_argument("--no-animation", action="store_true", help="leave out the embedded GIF of the episode")
@@ -58,7 +60,7 @@ def run_report(args: argparse.Namespace) -> int:
 
 
 def configure_animate(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("run_dir", type=text("a run folder"), help="a run folder written by 'xaiframe compare'")
+    parser.add_argument("run_dir", type=text("a run folder"), help="a run folder written by 'xaiframe compare' or 'xaiframe live'")
     parser.add_argument("--method", type=text("a method name"),
                         required=True, help="attribution method to show (e.g. lmt)")
     parser.add_argument("--view", choices=("operator", "developer"), default="operator", help="which view to animate")
