@@ -52,6 +52,8 @@ class Browser:
     def __init__(self, tmp: Path) -> None:
         self.tmp = tmp
         self.profile = tmp / "profile"
+        self.profile.mkdir(parents=True, exist_ok=True)
+        (self.profile / "DevToolsActivePort").unlink(missing_ok=True)  # a stale one names a dead port
         self.proc = subprocess.Popen(
             [CHROMIUM, "--headless=new", "--no-sandbox", "--disable-gpu", "--remote-debugging-port=0",
              "--remote-debugging-address=127.0.0.1", f"--user-data-dir={self.profile}", "--no-first-run",

@@ -147,21 +147,21 @@
   }
 
   function buildTables(meta) {
-    const mk = (tableId, caption, names, units) => {
-      const t = $(tableId);
-      t.replaceChildren();
-      t.appendChild(el("caption", null, caption));
-      const cells = [];
-      const row = el("tr");
-      t.appendChild(row);
-      names.forEach((n, k) => {
-        const th = el("th", null, unitOf(units, k) ? n + " [" + units[k] + "]" : n);
-        const td = el("td", null, "–");
-        td.dataset.index = String(k);
-        row.appendChild(th); row.appendChild(td);
-        cells.push(td);
+    const mk = (boxId, caption, names, units) => {
+      const box = $(boxId);
+      box.replaceChildren();
+      box.appendChild(el("div", "caption", caption));
+      const grid = el("div", "grid");
+      box.appendChild(grid);
+      return names.map((n, k) => {
+        const cell = el("div", "cell");
+        cell.appendChild(el("span", "name", unitOf(units, k) ? n + " [" + units[k] + "]" : n));
+        const v = el("span", "val", "–");
+        v.dataset.index = String(k);
+        cell.appendChild(v);
+        grid.appendChild(cell);
+        return v;
       });
-      return cells;
     };
     S.ui.actionCells = mk("actions", "agent's action", meta.action_names, meta.action_units);
     S.ui.stateCells = mk("state", "state", meta.feature_names, meta.feature_units);
@@ -190,13 +190,13 @@
       S.ui.dyn = svg("g", {}); sc.appendChild(S.ui.dyn);
       S.ui.ovl = svg("g", {}); sc.appendChild(S.ui.ovl);
       if (scene.closeup) {
-        cu.hidden = false;
+        cu.classList.remove("hidden");
         cu.setAttribute("preserveAspectRatio", "xMidYMid meet");
         const gs2 = svg("g", {}); cu.appendChild(gs2);
         for (const sh of scene.shapes) if (sh.type !== "text") drawShape(gs2, sh, false, scene.closeup.size / 200);
         S.ui.cuDyn = svg("g", {}); cu.appendChild(S.ui.cuDyn);
         S.ui.cuOvl = svg("g", {}); cu.appendChild(S.ui.cuOvl);
-      } else cu.hidden = true;
+      } else cu.classList.add("hidden");
       for (const [role, text] of scene.legend || []) {
         const item = el("span");
         const sw = el("span", "sw");
@@ -206,7 +206,7 @@
       }
     } else {
       // generic fallback: each state feature as a marker within its valid range
-      cu.hidden = true;
+      cu.classList.add("hidden");
       const n = meta.feature_names.length;
       sc.setAttribute("viewBox", "0 0 100 " + (n * 10 + 6));
       sc.setAttribute("preserveAspectRatio", "xMidYMid meet");
@@ -487,7 +487,8 @@
     // trust: the label says it in words, not only in colour
     if (r.trusted === false) {
       ui.trust.className = "trust untrusted";
-      ui.trust.textContent = "⚠ " + (r.label || "UNTRUSTED") + (r.reason ? " — " + r.reason : "");
+      ui.trust.textContent = "⚠ " + (r.label || "UNTRUSTED");
+      ui.trust.title = r.reason || "";
       ui.card.classList.add("untrusted");
     } else if (r.trusted === true) {
       ui.trust.className = "trust trusted"; ui.trust.textContent = "✓ trusted at this step";
@@ -535,14 +536,23 @@
           meta.state_high[k] - meta.state_low[k]]));
         meta.action_names.forEach((a, k) => rows.push([a, unitOf(meta.action_units, k), r.cf_a[k], st_at(r, "a", k),
           meta.action_high[k] - meta.action_low[k]]));
+        let same = 0;
         for (const [name, unit, cf, actual, span] of rows) {
           const d = cf !== null && actual !== null ? cf - actual : null;
           const changed = d !== null && Math.abs(d) > 1e-6 * (span > 0 ? span : 1);
+          if (!changed && rows.length > 6) { same += 1; continue; } // long lists: only what changes
           const tr = el("tr", changed ? "changed" : "");
           tr.appendChild(el("td", null, unit ? name + " [" + unit + "]" : name));
           tr.appendChild(el("td", null, fmt(actual)));
           tr.appendChild(el("td", null, fmt(cf)));
           tr.appendChild(el("td", null, changed ? (d > 0 ? "+" : "") + fmt(d) : "·"));
+          ui.cfTable.appendChild(tr);
+        }
+        if (same) {
+          const tr = el("tr", "same");
+          const td = el("td", null, same + " other features and actions unchanged");
+          td.colSpan = 4;
+          tr.appendChild(td);
           ui.cfTable.appendChild(tr);
         }
       }
