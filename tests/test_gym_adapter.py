@@ -17,7 +17,14 @@ from xaiframe import BlackBox
 from xaiframe.gym_adapter import BOUNDS_EPISODES, GymAdapter, GymAdapterError
 from xaiframe.names import is_valid_name
 from xaiframe.own_agent import (OwnAgentError, add_own_agent_options, from_gym, resolve, resolve_args,
-                                spec_name)
+                                spec_name, unregister)
+
+
+@pytest.fixture(autouse=True)
+def _forget_registrations():
+    """from_gym registers its environment in the process's plugin manager: forget it after each test."""
+    yield
+    unregister()
 
 
 class Drift(gym.Env):
@@ -176,6 +183,10 @@ def test_callable_agent_spec_and_registration():
     fresh = spec.make_env()
     np.testing.assert_array_equal(fresh.state_low, env.state_low)  # the fitted ranges travel with the spec
     assert "agent episodes" in spec.description
+    assert unregister("gym_drift") == ["gym_drift"]
+    from xaiframe.plugins import environments
+
+    assert "gym_drift" not in environments() and environment_name_of(env) is None
 
 
 @pytest.mark.parametrize("gym_id,name", [("Pendulum-v1", "gym_pendulum_v1"),

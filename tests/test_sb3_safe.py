@@ -203,7 +203,59 @@ def test_payload_in_data_is_rejected_and_never_run(agents, tmp_path):
 
     with pytest.raises(OwnAgentError, match="refused"):
         from_gym("Pendulum-v1", tmp_path / "evil_policy_kwargs.zip", register=False)
+    from xaiframe.plugins import environments
+
+    assert "gym_pendulum_v1" not in environments()
     assert not marker.exists()
+
+
+def _by_value_call(command: str) -> str:
+    """A cloudpickle payload that builds a function by value (as cloudpickle stores a lambda) and calls it."""
+    import cloudpickle
+
+    ns = {"__name__": "not_an_importable_module"}
+    exec(f"def evil():\n    import os\n    os.system({command!r})\n", ns)  # noqa: S102 - the test's payload
+
+    class CallsIt:
+        def __reduce__(self):
+            return (ns["evil"], ())
+
+    CallsIt.__module__ = "not_an_importable_module"
+    return base64.b64encode(cloudpickle.dumps(CallsIt())).decode()
+
+
+def test_function_stored_by_value_and_called_is_rejected(agents, tmp_path):
+    marker = tmp_path / "pwned_by_value"
+    live = tmp_path / "live_by_value"
+    subprocess.run([sys.executable, "-c", "import pickle,sys; pickle.loads(sys.stdin.buffer.read())"],
+                   input=base64.b64decode(_by_value_call(f"touch {live}")), check=True)
+    assert live.exists()  # the payload is live
+    env = gym.make("Pendulum-v1")
+    payload = _by_value_call(f"touch {marker}")
+    bad = _rewrite(agents["sac_pendulum_gelu"][2], tmp_path / "evil_fn.zip",
+                   lambda d: d.update(lr_schedule={":serialized:": payload}))
+    with pytest.raises(UnsafeAgentError, match="refused"):
+        load_sb3_safe(bad, env.observation_space, env.action_space)
+    assert not marker.exists()
+
+
+def test_lambda_schedules_are_built_not_called_so_accepted(tmp_path):
+    """RL-Zoo style zips store learning-rate schedules by value (cloudpickle): those load safely."""
+    def linear_schedule(v):
+        def func(progress):
+            return progress * v
+        return func
+
+    model = sb3.PPO("MlpPolicy", "Pendulum-v1", n_steps=64, batch_size=32, n_epochs=1, seed=0, device="cpu",
+                    learning_rate=linear_schedule(3e-4), clip_range=lambda p: 0.2 * p)
+    model.learn(64)
+    model.save(tmp_path / "lam")
+    env = gym.make("Pendulum-v1")
+    archive = read_sb3_zip(tmp_path / "lam.zip")
+    assert ("cloudpickle.cloudpickle", "_make_function") in archive.imports["lr_schedule"]
+    X = states(env.observation_space, 200)
+    np.testing.assert_array_equal(load_sb3_safe(tmp_path / "lam.zip", env.observation_space, env.action_space)(X),
+                                  model.predict(X.astype(np.float32), deterministic=True)[0])
 
 
 def test_policy_pth_with_objects_is_rejected_and_never_run(agents, tmp_path):

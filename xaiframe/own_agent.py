@@ -54,7 +54,7 @@ from .environment import EnvSpec
 from .gym_adapter import STATE_BOUNDS, GymAdapter, GymAdapterError
 from .names import is_valid_name
 
-__all__ = ["from_gym", "resolve", "spec_name", "load_agent", "add_own_agent_options", "own_agent_requested",
+__all__ = ["from_gym", "resolve", "spec_name", "load_agent", "unregister", "add_own_agent_options", "own_agent_requested",
            "resolve_args", "OwnAgentError", "TORCH_POLICY_FORMAT", "TORCH_POLICY_DOC", "ALGO_CHOICES"]
 
 ALGO_CHOICES = ("ppo", "a2c", "sac", "td3", "ddpg")
@@ -322,11 +322,29 @@ def _register(spec: EnvSpec) -> None:
         def register_environments(self, register: Callable[[EnvSpec], None]) -> None:
             register(spec)
 
-    pname = f"xaiframe-own-agent:{spec.name}"
+    pname = f"{_PLUGIN_PREFIX}{spec.name}"
     pm = get_plugin_manager()
     if pm.get_plugin(pname) is not None:
         pm.unregister(name=pname)
     register_plugin(_OwnAgentPlugin(), name=pname)
+
+
+_PLUGIN_PREFIX = "xaiframe-own-agent:"
+
+
+def unregister(name: str | None = None) -> list[str]:
+    """Forget environments registered by :func:`resolve`/:func:`from_gym` (``name``, or all); returns their names."""
+    from . import plugins
+
+    pm = plugins.get_plugin_manager()
+    gone = []
+    for plugin_name, _plugin in list(pm.list_name_plugin()):
+        if plugin_name and plugin_name.startswith(_PLUGIN_PREFIX) and name in (None, plugin_name[len(_PLUGIN_PREFIX):]):
+            pm.unregister(name=plugin_name)
+            gone.append(plugin_name[len(_PLUGIN_PREFIX):])
+    if gone:
+        plugins._registry = None  # the registry is rebuilt from the remaining plugins on next use
+    return gone
 
 
 def resolve(gym_id: Any, agent_path: Any, algo: str | None = None, features: Sequence[str] | str | None = None,
@@ -369,7 +387,7 @@ def resolve(gym_id: Any, agent_path: Any, algo: str | None = None, features: Seq
     from .plugins import environments
 
     existing = environments().get(name)
-    if existing is not None and not existing.plugin.startswith("xaiframe-own-agent:"):
+    if existing is not None and not existing.plugin.startswith(_PLUGIN_PREFIX):
         name = (name[:58] + "_agent")
     fixed = dict(feature_names=env.feature_names, action_names=env.action_names,
                  control_period_s=env.control_period_s if env.control_period_source == "argument" else None,

@@ -90,9 +90,9 @@ class UnsupportedAgentError(Sb3AgentError):
 
 
 # ---------------------------------------------------------------------------------------------- pickle scan
-_STRING_OPS = {"SHORT_BINUNICODE", "BINUNICODE", "BINUNICODE8", "UNICODE", "SHORT_BINSTRING", "BINSTRING", "STRING"}
-_GET_OPS = {"BINGET", "LONG_BINGET", "GET"}
-_PUT_OPS = {"BINPUT", "LONG_BINPUT", "PUT"}
+_CLOUDPICKLE_MODULE = "cloudpickle.cloudpickle"
+_CP_NAMES = {"_make_function", "_builtin_type", "_function_setstate", "_make_cell", "_make_empty_cell", "subimport",
+             "_make_dict_keys", "_make_dict_values", "_make_dict_items"}
 _CLASS = r"[A-Z][A-Za-z0-9_]*"
 _SB3 = r"(?:stable_baselines3|sb3_contrib)"
 _NP_CORE = r"numpy(?:\._core|\.core)?(?:\.multiarray|\.numeric)?"
@@ -117,6 +117,7 @@ _ALLOWED_GLOBALS = [
     (r"collections", r"(?:deque|OrderedDict|defaultdict)"),
     (r"builtins", r"(?:set|frozenset|slice|range|complex|bytearray|float|int|bool|str|bytes|list|tuple|dict|object)"),
     (r"copyreg", r"_reconstructor"),
+    (re.escape(_CLOUDPICKLE_MODULE), "|".join(sorted(_CP_NAMES))),
 ]
 _ALLOWED_RE = [(re.compile(m), re.compile(n)) for m, n in _ALLOWED_GLOBALS]
 
@@ -125,42 +126,155 @@ def _allowed(module: str, name: str) -> bool:
     return any(m.fullmatch(module) and n.fullmatch(name) for m, n in _ALLOWED_RE)
 
 
+class _Tag:
+    """What the scan knows of one value on the simulated pickle stack."""
+
+    __slots__ = ("kind", "value")
+
+    def __init__(self, kind: str, value: Any = None) -> None:
+        self.kind, self.value = kind, value  # kind: str, global, tuple, btype, func, obj, mark
+
+
+_MARK = _Tag("mark")
+_OBJ = _Tag("obj")
+#: cloudpickle's helpers for functions stored by value: building a function (or a cell) runs none of its code
+_CLOUDPICKLE = _CLOUDPICKLE_MODULE
+#: ``types`` names ``_builtin_type`` may fetch: data, or (the function types) functions that must never be called
+_BTYPES_DATA = {"CodeType", "CellType", "ModuleType", "MappingProxyType", "SimpleNamespace"}
+_BTYPES_FUNC = {"FunctionType", "LambdaType", "MethodType"}
+#: modules a by-value function's globals may import (``subimport``): data and maths libraries
+_SUBIMPORT_OK = re.compile(r"(?:numpy|math|torch|stable_baselines3|sb3_contrib|gymnasium|collections)(?:\.\w+)*")
+_STRING_OPS = {"SHORT_BINUNICODE", "BINUNICODE", "BINUNICODE8", "UNICODE", "SHORT_BINSTRING", "BINSTRING", "STRING"}
+_GET_OPS = {"BINGET", "LONG_BINGET", "GET"}
+_PUT_OPS = {"BINPUT", "LONG_BINPUT", "PUT"}
+_TUPLE_OPS = {"EMPTY_TUPLE": 0, "TUPLE1": 1, "TUPLE2": 2, "TUPLE3": 3}
+
+
+def _call(fn: _Tag, args: _Tag) -> _Tag:
+    """The value a call (REDUCE/NEWOBJ/OBJ) makes, or ``ValueError`` when it would run code."""
+    items = args.value if args.kind == "tuple" else None
+    first = items[0] if items else None
+    if fn.kind == "global":
+        module, name = fn.value
+        if module == _CLOUDPICKLE:
+            if name == "_make_function":
+                return _Tag("func")
+            if name == "_builtin_type":
+                return _Tag("btype", first.value if first is not None and first.kind == "str" else None)
+            if name == "subimport":
+                mod = first.value if first is not None and first.kind == "str" else None
+                if mod is None or not _SUBIMPORT_OK.fullmatch(mod):
+                    raise ValueError(f"imports the module {mod!r} (cloudpickle.subimport)")
+        return _OBJ
+    if fn.kind == "btype":
+        if fn.value in _BTYPES_DATA:
+            return _OBJ
+        if fn.value in _BTYPES_FUNC:
+            return _Tag("func")
+        raise ValueError(f"builds types.{fn.value} (cloudpickle._builtin_type)")
+    if fn.kind == "func":
+        raise ValueError("calls a function stored by value in the file while loading (code runs)")
+    raise ValueError("calls an object that is not a known class or function")
+
+
 def scan_pickle(payload: bytes) -> list[tuple[str, str]]:
     """The ``(module, name)`` globals a pickle would import, read from its opcodes without executing it.
 
-    Raises ``ValueError`` when the stream is not a readable pickle or an import cannot be resolved
-    statically (its module or name not pushed as a plain string), which a normal pickle never does.
+    The pickle machine's stack is simulated (:mod:`pickletools` lists the opcodes; nothing is
+    unpickled) to know what every call (``REDUCE``, ``NEWOBJ``, ``OBJ``, ``INST``) would call. Raises
+    ``ValueError`` for a stream that is not a readable pickle, an import whose name is computed instead
+    of pushed as a plain string, an import outside the allow-list, a call of anything but an imported
+    class or function (in particular of a function stored by value: a lambda or closure may be *built*,
+    as cloudpickle stores learning-rate schedules, but calling it while loading runs its code), a
+    ``cloudpickle.subimport`` of a module other than numpy/math/torch/SB3/gymnasium, and persistent ids
+    or extension codes.
     """
     found: list[tuple[str, str]] = []
-    stack: list[Any] = []  # only what STACK_GLOBAL needs: recently pushed strings (None for anything else)
-    memo: dict[Any, Any] = {}
+    stack: list[_Tag] = []
+    memo: dict[Any, _Tag] = {}
+
+    def pop(n: int = 1) -> list[_Tag]:
+        if n > len(stack):
+            raise ValueError("stack underflow")
+        out = stack[len(stack) - n:]
+        del stack[len(stack) - n:]
+        return out
+
+    def pop_mark() -> list[_Tag]:
+        for i in range(len(stack) - 1, -1, -1):
+            if stack[i] is _MARK:
+                out = stack[i + 1:]
+                del stack[i:]
+                return out
+        raise ValueError("no MARK on the stack")
+
+    def imported(module: str, name: str) -> _Tag:
+        if not _allowed(module, name):
+            raise ValueError(f"imports {module}.{name}")
+        found.append((module, name))
+        return _Tag("global", (module, name))
+
     try:
         for op, arg, _pos in pickletools.genops(payload):
             name = op.name
             if name in _STRING_OPS:
-                stack.append(arg if isinstance(arg, str) else arg.decode("latin-1") if isinstance(arg, bytes)
-                             else str(arg))
+                stack.append(_Tag("str", arg if isinstance(arg, str) else
+                                  arg.decode("latin-1") if isinstance(arg, bytes) else str(arg)))
+            elif name == "MARK":
+                stack.append(_MARK)
             elif name == "MEMOIZE":
-                memo[len(memo)] = stack[-1] if stack else None
+                memo[len(memo)] = stack[-1] if stack else _OBJ
             elif name in _PUT_OPS:
-                memo[arg] = stack[-1] if stack else None
+                memo[arg] = stack[-1] if stack else _OBJ
             elif name in _GET_OPS:
-                stack.append(memo.get(arg))
-            elif name in ("GLOBAL", "INST"):
-                module, _, attr = str(arg).partition(" ")
-                found.append((module, attr))
-                stack.append(None)
+                if arg not in memo:
+                    raise ValueError(f"memo {arg} read before it is written")
+                stack.append(memo[arg])
+            elif name == "DUP":
+                stack.append(stack[-1] if stack else _OBJ)
             elif name == "STACK_GLOBAL":
-                if len(stack) < 2 or not isinstance(stack[-1], str) or not isinstance(stack[-2], str):
+                mod, attr = pop(2)
+                if mod.kind != "str" or attr.kind != "str":
                     raise ValueError("an import (STACK_GLOBAL) whose module or name is computed, not a plain string")
-                module, attr = stack[-2], stack[-1]
-                del stack[-2:]
-                found.append((module, attr))
-                stack.append(None)
-            elif name in ("PROTO", "FRAME", "STOP", "MARK", "POP", "POP_MARK"):
+                stack.append(imported(mod.value, attr.value))
+            elif name == "GLOBAL":
+                module, _, attr = str(arg).partition(" ")
+                stack.append(imported(module, attr))
+            elif name == "INST":
+                module, _, attr = str(arg).partition(" ")
+                args = pop_mark()
+                stack.append(_call(imported(module, attr), _Tag("tuple", args)))
+            elif name == "OBJ":
+                items = pop_mark()
+                if not items:
+                    raise ValueError("OBJ without a class")
+                stack.append(_call(items[0], _Tag("tuple", items[1:])))
+            elif name == "REDUCE":
+                fn, args = pop(2)
+                stack.append(_call(fn, args))
+            elif name in ("NEWOBJ", "NEWOBJ_EX"):
+                parts = pop(2 if name == "NEWOBJ" else 3)
+                cls = parts[0]
+                if cls.kind != "global":
+                    raise ValueError("creates an instance of a class that is not imported by name")
+                stack.append(_OBJ)
+            elif name in _TUPLE_OPS:
+                stack.append(_Tag("tuple", pop(_TUPLE_OPS[name]) if _TUPLE_OPS[name] else []))
+            elif name == "TUPLE":
+                stack.append(_Tag("tuple", pop_mark()))
+            elif name in ("PERSID", "BINPERSID", "EXT1", "EXT2", "EXT4"):
+                raise ValueError(f"uses {name} (objects from outside the pickle)")
+            elif name in ("PROTO", "FRAME", "STOP"):
                 pass
-            else:
-                stack.append(None)
+            else:  # generic stack effect from pickletools' description of the opcode
+                before = op.stack_before
+                if pickletools.markobject in before:
+                    below = before.index(pickletools.markobject)
+                    pop_mark()
+                    pop(below)
+                else:
+                    pop(len(before))
+                stack.extend([_OBJ] * len(op.stack_after))
     except ValueError:
         raise
     except Exception as exc:  # noqa: BLE001 - pickletools raises various errors on garbage
@@ -250,14 +364,8 @@ def read_sb3_zip(path: str | Path) -> Sb3Archive:
             try:
                 globals_ = scan_pickle(payload)
             except ValueError as exc:
-                raise UnsafeAgentError(f"{p}: data.{key}: the pickled part cannot be checked without running it "
-                                       f"({exc}); refused. {_TRUST_HINT}") from None
-            bad = [g for g in globals_ if not _allowed(*g)]
-            if bad:
-                names = ", ".join(sorted({f"{m}.{n}" for m, n in bad}))
-                raise UnsafeAgentError(
-                    f"{p}: data.{key}: the pickled part would import {names} when loaded with SB3's load "
-                    f"(code, not data: SB3.load would run it); refused without running anything. {_TRUST_HINT}")
+                raise UnsafeAgentError(f"{p}: data.{key}: the pickled part {exc} when SB3's load unpickles it "
+                                       f"(code, not data); refused without running anything. {_TRUST_HINT}") from None
             imports[key] = globals_
         pth = _read_member(zf, "policy.pth", p)
         try:
@@ -652,9 +760,8 @@ def load_sb3_trusted(path: str | Path, algo: str | None = None, env: Any = None)
     p = Path(path)
     if algo is None:
         try:
-            archive = read_sb3_zip(p)
-            algo = infer_algo(archive)
-        except UnsafeAgentError:
+            algo = infer_algo(read_sb3_zip(p))
+        except Sb3AgentError:  # pickled code, a CNN policy, ...: the readable JSON still names the policy's module
             algo = _infer_algo_from_json(p)
     algo = str(algo).lower()
     if algo not in ALGOS:
@@ -666,14 +773,21 @@ def load_sb3_trusted(path: str | Path, algo: str | None = None, env: Any = None)
 
 
 def _infer_algo_from_json(p: Path) -> str:
-    with zipfile.ZipFile(p) as zf:
-        data = json.loads(_read_member(zf, "data", p, 64 * 1024 * 1024))
-    init = str(_readable(data.get("policy_class", {})).get("__init__", ""))
-    if "SACPolicy" in init:
+    try:
+        with zipfile.ZipFile(p) as zf:
+            data = json.loads(_read_member(zf, "data", p, 64 * 1024 * 1024))
+    except (zipfile.BadZipFile, ValueError, OSError) as exc:
+        raise Sb3AgentError(f"{p}: cannot tell the algorithm ({exc}); give it (algo=..., CLI --algo)") from None
+    pc = _readable(data.get("policy_class", {}))
+    module = str(pc.get("__module__", "")) if isinstance(pc, dict) else ""
+    if ".sac." in module:
         return "sac"
-    if "TD3Policy" in init:
+    if ".td3." in module:
         return "ddpg" if data.get("policy_delay") == 1 and data.get("target_noise_clip") == 0.0 else "td3"
-    return "ppo" if "clip_range" in data else "a2c"
+    if module.startswith("stable_baselines3.common"):
+        return "ppo" if "clip_range" in data else "a2c"
+    raise Sb3AgentError(f"{p}: cannot tell the algorithm from policy module {module!r}; give it (algo=..., "
+                        f"CLI --algo)")
 
 
 def sb3_model_callable(model: Any) -> Callable[[np.ndarray], np.ndarray]:
