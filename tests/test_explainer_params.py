@@ -48,6 +48,7 @@ def floats(*extra, none_ok: bool = False) -> list:
 
 BAD: dict[str, dict[str, list]] = {
     "lmt": {
+        "time_budget_s": [0, -1, NAN, INF, "fast", True, [1], 3601],
         "extra_states": ["abc", 5, NAN, True, {"a": 1}, [], [1.0, 2.0], [[NAN, 0.0, 0.0]], np.zeros((0, 3))],
         "extra_copies": ints(1, MAX_EXTRA_COPIES),
         "extra_radius": floats(-0.1, 1.5),
@@ -79,6 +80,7 @@ BAD: dict[str, dict[str, list]] = {
         "progress": _NOT_BOOL,
     },
     "cfe": {
+        "time_budget_s": [0, -1, NAN, INF, "fast", True, [1], 3601],
         "num_exp": ints(1, MAX_LEAVES) + [65],  # 65 > max_leaves_searched=64
         "validity_threshold": floats(0, 0.0, -0.1, 1.5),
         "distance_weight": floats(-1, 1e7),
@@ -104,6 +106,7 @@ BAD: dict[str, dict[str, list]] = {
         "progress": _NOT_BOOL,
     },
     "shap_kernel": {
+        "time_budget_s": [0, -1, NAN, INF, "fast", True, [1], 3601],
         "n_background": ints(1, MAX_SAMPLES) + [3000],  # 3000 > n_background_states=2000
         "n_background_states": ints(1, MAX_SAMPLES) + [50],  # 50 < n_background=100
         "use_trajectory_states": _NOT_BOOL,
@@ -113,6 +116,7 @@ BAD: dict[str, dict[str, list]] = {
         "random_state": _BAD_SEED,
     },
     "lime": {
+        "time_budget_s": [0, -1, NAN, INF, "fast", True, [1], 3601],
         "num_samples": ints(2, MAX_SAMPLES),
         "n_background": ints(2, MAX_SAMPLES),
         "use_trajectory_states": _NOT_BOOL,
@@ -131,14 +135,14 @@ GOOD: dict[str, dict[str, list]] = {
             "exclude_features": [[], ["l"], ("l", 0)], "n_jobs": [None, -1, 2], "random_state": [None, 0, 2**32 - 1],
             "feature_groups": [{"A": ["x", 1]}], "jitter": [0, 0.5], "multi_output": ["separate"],
             "output_weights": [{"a2": 8}, {}, [1, 2.5], np.array([1.0, 4.0])], "trajectory_fraction": [0, 0.99],
-            "clip_to_action_range": [np.bool_(False)]},
+            "clip_to_action_range": [np.bool_(False)], "time_budget_s": [None, "auto", 0.001, 3600]},
     "cfe": {"target": [1.5, [0.0], (1, -1), np.array([0.5])], "constraints": ["pendulum_circle", ["pendulum_circle"],
                                                                               [], None],
             "feature_map": [None, "none", "NONE", "pendulum_angle"], "n_samples": [0], "validity_threshold": [1],
             "distance_weight": [0], "num_exp": [64], "max_features_changed": [MAX_FEATURES_CHANGED]},
     "shap_kernel": {"nsamples": ["auto", 1, MAX_SAMPLES], "l1_reg": [False, 0, 0.0, 0.01, "aic", "bic",
                                                                      "num_features(2)", np.False_],
-                    "n_background": [2000]},
+                    "n_background": [2000], "time_budget_s": [None, "auto", 0.05, np.float64(0.5)]},
     "lime": {"kernel_width": [None, 0.75, 3], "discretizer": ["quartile", "decile"], "num_samples": [2]},
 }
 
