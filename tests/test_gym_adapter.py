@@ -283,6 +283,8 @@ def test_run_explained_on_a_from_gym_sac_agent(tmp_path):
     assert meta["env"] == "gym_pendulum_v1"
     assert meta["agent"].startswith("SAC from sac.zip") and "nothing unpickled" in meta["agent"]
     assert meta["control_period_s"] == 0.05
+    args = env.own_agent_args
+    assert json.loads(json.dumps(args)) == args and args["gym_id"] == "Pendulum-v1" and args["algo"] == "sac"
     # with SB3's own loader (trusted), the same actions
     with pytest.warns(UserWarning, match="unpickles"):
         env2, bb2 = xaiframe.from_gym("Pendulum-v1", tmp_path / "sac.zip", trust_agent=True, register=False)

@@ -418,6 +418,14 @@ def resolve(gym_id: Any, agent_path: Any, algo: str | None = None, features: Seq
     )
     env_out.own_agent_spec = spec
     env_out.bounds_info = bounds_info
+    # what resolve() was given, JSON-ready: a command can store it in run.json and resolve() again later
+    env_out.own_agent_args = {
+        "gym_id": gid, "agent": str(agent_path) if isinstance(agent_path, (str, os.PathLike)) else None,
+        "algo": algo, "features": list(env_out.feature_names), "actions": list(env_out.action_names),
+        "control_period_s": control_period_s, "state_bounds": state_bounds, "trust_agent": bool(trust_agent),
+        "seed": seed, "obs_norm": str(obs_norm) if isinstance(obs_norm, (str, os.PathLike)) else None,
+        "state_low": env_out.state_low.tolist(), "state_high": env_out.state_high.tolist(),
+        "bounds": bounds_info}
     if register:
         _register(spec)
     return env_out, black_box, spec
