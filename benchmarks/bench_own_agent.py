@@ -92,6 +92,9 @@ def main(argv: list[str] | None = None) -> int:
         X = env.sample_states(1000, np.random.default_rng(0))
         ref, _ = model.predict(X.astype(np.float32), deterministic=True)
         max_diff = float(np.max(np.abs(bb(X) - ref)))
+        from xaiframe.rollout import run_episode
+
+        returns = [run_episode(env, bb, 1000 + i).ret for i in range(5)]
         explainers = {"lmt": get_explainer("lmt")(max_leaves=args.lmt_leaves), "shap_kernel": get_explainer(
             "shap_kernel")(), "cfe": get_explainer("cfe")(max_leaves=args.lmt_leaves), "lime": get_explainer("lime")()}
         run_dir = out / "runs" / f"{algo}_{env.own_agent_spec.name}"
@@ -106,7 +109,8 @@ def main(argv: list[str] | None = None) -> int:
         row = {
             "algo": algo, "gym_id": gym_id, "env": summary["env"], "steps": summary["steps"],
             "control_period_s": summary["control_period_s"], "safe_vs_sb3_max_abs_diff": max_diff,
-            "bounds": env.describe()["bounds_source"], "wall_s": round(wall, 1),
+            "return_mean_5ep": round(float(np.mean(returns)), 1), "bounds": env.describe()["bounds_source"],
+            "wall_s": round(wall, 1),
             "lmt_episode_mae_pct": ep_fid.get("worst_mae_pct"),
             "lmt_episode_untrusted_share": ep_fid.get("untrusted_share"),
             "lmt_episode_max_pct": max((o.get("max_pct", float("nan")) for o in ep_fid.get("outputs", {}).values()),
@@ -119,11 +123,13 @@ def main(argv: list[str] | None = None) -> int:
         results.append(row)
         print(json.dumps(row, indent=1, default=str), flush=True)
     (out / "results.json").write_text(json.dumps(results, indent=1, default=str))
-    print("\nalgo  task                       steps  LMT MAE % (ep)  untrusted  max %   p50: lmt / shap_kernel / cfe "
-          "/ lime (ms)")
+    print("\nalgo  task                       return  steps  LMT MAE % held-out  LMT MAE % (ep)  untrusted  max %   p50: "
+          "lmt / shap_kernel / cfe / lime (ms)")
     for r in results:
         p = r["p50_ms"]
-        print(f"{r['algo']:5s} {r['gym_id']:26s} {r['steps']:5d}  {r['lmt_episode_mae_pct'] or float('nan'):13.2f}  "
+        held = max(r["lmt_heldout_mae_pct"].values(), default=float("nan"))
+        print(f"{r['algo']:5s} {r['gym_id']:26s} {r['return_mean_5ep']:7.1f} {r['steps']:5d}  {held:18.2f}  "
+              f"{r['lmt_episode_mae_pct'] or float('nan'):13.2f}  "
               f"{100 * (r['lmt_episode_untrusted_share'] or 0):8.1f}%  {r['lmt_episode_max_pct'] or float('nan'):6.1f}"
               f"  {p.get('lmt')} / {p.get('shap_kernel')} / {p.get('cfe')} / {p.get('lime')}")
     return 0
