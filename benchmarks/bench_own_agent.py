@@ -21,8 +21,8 @@ from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
+import numpy as np
+import torch
 
 TASKS = ("Pendulum-v1", "MountainCarContinuous-v0")
 ALGOS = ("sac", "td3")

@@ -16,8 +16,15 @@ import xaiframe
 from xaiframe import BlackBox
 from xaiframe.gym_adapter import BOUNDS_EPISODES, GymAdapter, GymAdapterError
 from xaiframe.names import is_valid_name
-from xaiframe.own_agent import (OwnAgentError, add_own_agent_options, from_gym, resolve, resolve_args,
-                                spec_name, unregister)
+from xaiframe.own_agent import (
+    OwnAgentError,
+    add_own_agent_options,
+    from_gym,
+    resolve,
+    resolve_args,
+    spec_name,
+    unregister,
+)
 
 
 @pytest.fixture(autouse=True)
@@ -258,9 +265,10 @@ def test_cli_options_and_checks(tmp_path):
 @pytest.mark.slow
 def test_run_explained_on_a_from_gym_sac_agent(tmp_path):
     sb3 = pytest.importorskip("stable_baselines3")
+    from xaiframe_lmt.explainer import LMTExplainer
+
     from xaiframe.plugins import get_explainer
     from xaiframe.runner import run_explained
-    from xaiframe_lmt.explainer import LMTExplainer
 
     torch.manual_seed(0)
     model = sb3.SAC("MlpPolicy", "Pendulum-v1", seed=0, device="cpu", learning_starts=50, batch_size=32,

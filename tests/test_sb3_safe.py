@@ -19,8 +19,16 @@ import torch
 
 sb3 = pytest.importorskip("stable_baselines3")
 
-from xaiframe.sb3_safe import (ObsNorm, Sb3AgentError, UnsafeAgentError, UnsupportedAgentError,  # noqa: E402
-                               load_sb3_safe, load_sb3_trusted, read_sb3_zip, scan_pickle)
+from xaiframe.sb3_safe import (
+    ObsNorm,
+    Sb3AgentError,
+    UnsafeAgentError,
+    UnsupportedAgentError,
+    load_sb3_safe,
+    load_sb3_trusted,
+    read_sb3_zip,
+    scan_pickle,
+)
 
 EPS32 = float(np.finfo(np.float32).eps)
 

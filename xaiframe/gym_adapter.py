@@ -30,7 +30,8 @@ of the shipped environments (``envs/pendulum.py``):
 from __future__ import annotations
 
 import math
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -38,8 +39,16 @@ from gymnasium import spaces
 
 from .environment import XaiEnv
 
-__all__ = ["GymAdapter", "GymAdapterError", "STATE_BOUNDS", "BOUNDS_EPISODES", "BOUNDS_MAX_STEPS",
-           "BOUNDS_PERCENTILES", "BOUNDS_SEED_OFFSET", "control_period_of"]
+__all__ = [
+    "BOUNDS_EPISODES",
+    "BOUNDS_MAX_STEPS",
+    "BOUNDS_PERCENTILES",
+    "BOUNDS_SEED_OFFSET",
+    "STATE_BOUNDS",
+    "GymAdapter",
+    "GymAdapterError",
+    "control_period_of",
+]
 
 #: how the valid state ranges are found
 STATE_BOUNDS = ("space", "rollouts")
@@ -221,7 +230,7 @@ class GymAdapter(XaiEnv):
         self.bounds_source = [f"rollout percentiles {percentiles[0]:g}-{percentiles[1]:g} %" if t else s
                               for t, s in zip(todo, self.bounds_source)]
         self._check_bounds()
-        return {"episodes": int(episodes), "steps": int(len(X)), "max_steps": int(max_steps),
+        return {"episodes": int(episodes), "steps": len(X), "max_steps": int(max_steps),
                 "seeds": [seed + BOUNDS_SEED_OFFSET, seed + BOUNDS_SEED_OFFSET + int(episodes) - 1],
                 "percentiles": list(percentiles),
                 "features": [n for n, t in zip(self.feature_names, todo) if t]}

@@ -43,8 +43,9 @@ import inspect
 import os
 import re
 import sys
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -54,8 +55,20 @@ from .environment import EnvSpec
 from .gym_adapter import STATE_BOUNDS, GymAdapter, GymAdapterError
 from .names import is_valid_name
 
-__all__ = ["from_gym", "resolve", "spec_name", "load_agent", "unregister", "add_own_agent_options", "own_agent_requested",
-           "resolve_args", "OwnAgentError", "TORCH_POLICY_FORMAT", "TORCH_POLICY_DOC", "ALGO_CHOICES"]
+__all__ = [
+    "ALGO_CHOICES",
+    "TORCH_POLICY_DOC",
+    "TORCH_POLICY_FORMAT",
+    "OwnAgentError",
+    "add_own_agent_options",
+    "from_gym",
+    "load_agent",
+    "own_agent_requested",
+    "resolve",
+    "resolve_args",
+    "spec_name",
+    "unregister",
+]
 
 ALGO_CHOICES = ("ppo", "a2c", "sac", "td3", "ddpg")
 TORCH_POLICY_FORMAT = "xaiframe-torch-policy"
@@ -224,7 +237,12 @@ def _import_callable(spec: str) -> Any:
 def load_agent(agent: Any, env: GymAdapter, *, algo: str | None = None, trust_agent: bool = False,
                obs_norm: Any = None) -> BlackBox:
     """``agent`` (module docstring) as a BlackBox on ``env``'s names, in physical units; its name describes it."""
-    from .sb3_safe import Sb3AgentError, load_sb3_safe, load_sb3_trusted, sb3_model_callable
+    from .sb3_safe import (
+        Sb3AgentError,
+        load_sb3_safe,
+        load_sb3_trusted,
+        sb3_model_callable,
+    )
 
     features, actions = env.feature_names, env.action_names
     low, high = env.action_low, env.action_high
@@ -247,7 +265,7 @@ def load_agent(agent: Any, env: GymAdapter, *, algo: str | None = None, trust_ag
 
                         norm = load_obs_norm(obs_norm, len(features), trust=True)
                         inner = fn
-                        fn = lambda X: inner(norm(X))  # noqa: E731
+                        fn = lambda X: inner(norm(X))
                     return BlackBox.from_callable(_clipped(fn, low, high, n_out), features, actions, name=desc)
                 try:
                     policy = load_sb3_safe(path, env.observation_space, env.env.action_space, algo=algo,

@@ -54,15 +54,29 @@ import pickletools
 import re
 import warnings
 import zipfile
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any
 
 import numpy as np
 
-__all__ = ["ALGOS", "ACTIVATIONS", "Sb3AgentError", "UnsafeAgentError", "UnsupportedAgentError", "Sb3Archive",
-           "SafeSb3Policy", "ObsNorm", "scan_pickle", "read_sb3_zip", "infer_algo", "load_sb3_safe",
-           "load_sb3_trusted", "load_obs_norm"]
+__all__ = [
+    "ACTIVATIONS",
+    "ALGOS",
+    "ObsNorm",
+    "SafeSb3Policy",
+    "Sb3AgentError",
+    "Sb3Archive",
+    "UnsafeAgentError",
+    "UnsupportedAgentError",
+    "infer_algo",
+    "load_obs_norm",
+    "load_sb3_safe",
+    "load_sb3_trusted",
+    "read_sb3_zip",
+    "scan_pickle",
+]
 
 #: algorithms this module knows, with the policy class each one's MlpPolicy is
 ALGOS = {"ppo": "ActorCriticPolicy", "a2c": "ActorCriticPolicy", "sac": "SACPolicy", "td3": "TD3Policy",
@@ -411,7 +425,7 @@ def infer_algo(archive: Sb3Archive) -> str:
                 archive.policy_kwargs.get("n_critics") == 1:
             return "ddpg"
         return "td3"
-    if pc.endswith("ActorCriticPolicy") or pc.endswith("ActorCriticCnnPolicy"):
+    if pc.endswith(("ActorCriticPolicy", "ActorCriticCnnPolicy")):
         return "ppo" if "clip_range" in d or "n_epochs" in d else "a2c"
     raise UnsupportedAgentError(f"{archive.path}: policy class {pc!r} is not one the safe loader knows "
                                 f"({', '.join(sorted(set(ALGOS.values())))}). {_TRUST_HINT}")
@@ -448,7 +462,7 @@ def load_obs_norm(path: str | Path, n_obs: int, trust: bool = False) -> ObsNorm:
         warnings.warn(f"unpickling {p} (trust_agent): this runs any code the file carries", UserWarning,
                       stacklevel=2)
         with p.open("rb") as f:
-            vn = pickle.load(f)  # noqa: S301 - trusted on the user's explicit request
+            vn = pickle.load(f)
         if not getattr(vn, "norm_obs", True):
             return ObsNorm(np.zeros(n_obs), np.ones(n_obs) - 1e-8, float("inf"), 1e-8)
         mean, var = vn.obs_rms.mean, vn.obs_rms.var
