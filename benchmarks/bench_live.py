@@ -152,7 +152,7 @@ def shap_honesty(run_dir: Path, max_states: int, seed: int) -> list[str]:
     shap.fit(agent, FitData(domain=env, trajectory_states=traj, env_name=spec.name))
     fit_s = time.monotonic() - t0
     ev_live = meta["methods"]["shap_kernel"]["extras"].get("expected_value")
-    ev_off = shap.extras().get("expected_value") if hasattr(shap, "extras") else None
+    ev_off = shap.summary_extras().get("expected_value")
     same = ev_live is not None and ev_off is not None and np.allclose(ev_live, ev_off, rtol=0, atol=1e-9)
     cols = [f"attr.{o}.{f}" for o in outs for f in feats]
     true_rms, est, exact = [], [], []
@@ -197,6 +197,7 @@ def main() -> int:
     ap.add_argument("--parts", default="a,b,c,d,e", help="which parts to run")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=None, help="folder for the run folders (default: a temporary one)")
+    ap.add_argument("--run-b", default=None, help="reuse this run folder of (b) for (d) instead of running (b)")
     args = ap.parse_args()
     parts = set(args.parts.split(","))
     base = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="bench-live-"))
@@ -212,8 +213,8 @@ def main() -> int:
                        explainers=ALL, speed=1.0, duration_s=args.pendulum_seconds,
                        baseline_seconds=args.baseline_seconds, seed=args.seed)
         print("\n".join(loop_lines(pend4) + method_lines(pend4) + pendulum_targets(pend4)))
-    run_b = None
-    if parts & {"b", "d"}:
+    run_b = Path(args.run_b) if args.run_b else None
+    if "b" in parts or ("d" in parts and run_b is None):
         s_b, run_b = run(f"(b) docking at speed {args.docking_speed:g}, all four with time_budget_s=auto",
                          base / "b-docking-auto", env="docking", explainers=ALL,
                          params={m: {"time_budget_s": "auto"} for m in ALL}, speed=args.docking_speed,

@@ -657,7 +657,8 @@ def cmd_live(args: argparse.Namespace) -> int:
                                     duration_s=duration, baseline_seconds=args.baseline_seconds, out_dir=out,
                                     seed=args.seed, overwrite=args.overwrite, progress=not args.no_progress,
                                     trust_threshold=args.trust_threshold / 100.0,
-                                    threads_per_worker=args.threads_per_worker, fit_episodes=args.fit_episodes)
+                                    threads_per_worker=args.threads_per_worker, fit_episodes=args.fit_episodes,
+                                    agent_threads=args.threads)
     except LiveFitError as exc:
         print(f"xaiframe: error: {exc}", file=sys.stderr)
         return EXIT_PLUGIN_FAILED

@@ -310,7 +310,8 @@ def run_live(env: str | EnvSpec = "pendulum", explainers: Iterable[str] | None =
              duration_s: float | None = None, baseline_seconds: float = 0.0, out_dir: str | Path | None = None,
              seed: int = 0, overwrite: bool = False, progress: bool = True, log: Callable[[str], Any] | None = None,
              trust_threshold: float = DEFAULT_TRUST_THRESHOLD, threads_per_worker: int = 1,
-             fit_episodes: int | None = None, close_timeout: float = 10.0) -> tuple[dict[str, Any], Path]:
+             fit_episodes: int | None = None, close_timeout: float = 10.0,
+             agent_threads: int | None = 1) -> tuple[dict[str, Any], Path]:
     """Run an environment's agent on a wall clock with explainers attached live (module docstring).
 
     ``env``: an installed environment's name or its :class:`EnvSpec`; ``explainers``: plugin names (default:
@@ -320,7 +321,10 @@ def run_live(env: str | EnvSpec = "pendulum", explainers: Iterable[str] | None =
     ``MAX_EPISODES``) or ``duration_s`` (seconds, ``(0, MAX_DURATION_S]``), not both; neither:
     ``DEFAULT_DURATION_S``. ``baseline_seconds`` in ``[0, MAX_BASELINE_S]``: the loop alone first (0: no
     baseline). ``out_dir``: the run folder (default ``runs/ENV-TIMESTAMP``), empty or new unless
-    ``overwrite``. ``threads_per_worker``: compute threads of each explainer process. Returns
+    ``overwrite``. ``threads_per_worker``: compute threads of each explainer process. ``agent_threads``:
+    torch's intra-op threads in this process while the loop runs (the agent's forward pass; restored after;
+    ``None`` leaves them: torch's default of one per core made a small policy's forward stall on a loaded
+    machine, which is also why the CLI's ``--threads`` defaults to 1). Returns
     ``(summary, run_dir)``. Raises ``ValueError`` for bad arguments before any work (a
     :class:`LiveFitError` when no explainer could be fitted), the runner's ``AgentStepError`` when the agent
     or environment fails, and re-raises ``KeyboardInterrupt`` after closing the session.
@@ -328,7 +332,6 @@ def run_live(env: str | EnvSpec = "pendulum", explainers: Iterable[str] | None =
     from ..plugins import get_environment
     from ..rollout import rollout_states
     from ..runner import AgentStepError, _error_text, default_out_dir
-    from . import LiveSession
 
     # ------------------------------------------------------------ arguments, before any work
     speed = _number(speed, "speed", 0.0, MAX_SPEED, low_open=True)
@@ -347,6 +350,8 @@ def run_live(env: str | EnvSpec = "pendulum", explainers: Iterable[str] | None =
         fit_episodes = check_count(fit_episodes, "fit_episodes", 0, MAX_FIT_EPISODES)
     trust_threshold = check_trust_threshold(trust_threshold)
     close_timeout = _number(close_timeout, "close_timeout", 0.0, 3600.0, low_open=False)
+    if agent_threads is not None:
+        agent_threads = check_count(agent_threads, "agent_threads", 1, 256)
     say = log or (lambda msg: print(msg, file=sys.stderr))
 
     spec = env if isinstance(env, EnvSpec) else get_environment(env)
@@ -390,10 +395,33 @@ def run_live(env: str | EnvSpec = "pendulum", explainers: Iterable[str] | None =
         raise LiveFitError("no explainer could be fitted: " + "; ".join(
             f"{n}: {i['fit_error']}" for n, i in fit_info.items()))
 
+    torch = sys.modules.get("torch")
+    old_threads = None
+    if agent_threads is not None and torch is not None:
+        old_threads = torch.get_num_threads()
+        torch.set_num_threads(agent_threads)
+    try:
+        return _run_phases(environment, black_box, spec, fitted, fit_info, traj, run_dir, period=period, speed=speed,
+                           episodes=episodes, duration_s=duration_s, baseline_seconds=baseline_seconds, seed=seed,
+                           overwrite=overwrite, progress=progress, say=say, trust_threshold=trust_threshold,
+                           threads_per_worker=threads_per_worker, n_fit=n_fit, close_timeout=close_timeout,
+                           agent_threads=agent_threads)
+    finally:
+        if old_threads is not None:
+            torch.set_num_threads(old_threads)
+
+
+def _run_phases(environment: Any, black_box: BlackBox, spec: EnvSpec, fitted: dict[str, Explainer],
+                fit_info: dict[str, dict[str, Any]], traj: Any, run_dir: Path, *, period: float, speed: float,
+                episodes: int | None, duration_s: float | None, baseline_seconds: float, seed: int,
+                overwrite: bool, progress: bool, say: Callable[[str], Any], trust_threshold: float,
+                threads_per_worker: int, n_fit: int, close_timeout: float,
+                agent_threads: int | None) -> tuple[dict[str, Any], Path]:
     from ..runner import _progress
+    from . import LiveSession
 
     # ------------------------------------------------------------ (a) the loop alone
-    loop_info: dict[str, Any] = {"speed": speed, "period_s": period, "spin_s": SPIN_S}
+    loop_info: dict[str, Any] = {"speed": speed, "period_s": period, "spin_s": SPIN_S, "agent_threads": agent_threads}
     baseline: _Loop | None = None
     if baseline_seconds > 0:
         say(f"baseline: the control loop alone for {baseline_seconds:g} s (period {period * 1e3:.3g} ms)")
