@@ -150,3 +150,46 @@ def test_listings_are_sorted_by_name(fresh_plugins):
     assert list(plugins.environments()) == sorted(plugins.environments())
     rows = [json.loads(run_cli("plugins", "--json").stdout) for _ in range(2)]
     assert rows[0] == rows[1]
+
+
+def test_unknown_name_in_xaiframe_plugins_is_an_error(fresh_plugins):
+    fresh_plugins.setenv("XAIFRAME_PLUGINS", "lime,limee")
+    with pytest.raises(ValueError, match="XAIFRAME_PLUGINS names 'limee'.*installed: .*lime"):
+        plugins.explainers()
+
+
+def test_environment_without_a_control_period_is_refused_at_registration(fresh_plugins):
+    fresh_plugins.setenv("XAIFRAME_DISABLE_PLUGIN_AUTOLOAD", "1")
+
+    class NoPeriod(toy.ToyCartEnv):
+        control_period_s = 0.0
+
+    mod = types.ModuleType("no_period_plugin")
+
+    @xaiframe.hookimpl
+    def register_environments(register):
+        register(xaiframe.EnvSpec(name="noperiod", make_env=NoPeriod))
+
+    mod.register_environments = register_environments
+    plugins.register_plugin(mod, name="no_period")
+    assert "noperiod" not in plugins.environments()
+    assert any("noperiod" in e and "control_period_s = 0.0" in e and "positive" in e for e in plugins.plugin_errors())
+
+
+def test_unknown_environment_names_the_plugin_that_failed_to_load(fresh_plugins, tmp_path):
+    """An entry point whose import fails is listed by plugin_failures and in the 'unknown environment' message."""
+    dist = tmp_path / "broken_env-0.1.dist-info"
+    dist.mkdir()
+    (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: broken-env\nVersion: 0.1\n")
+    (dist / "entry_points.txt").write_text("[xaiframe]\nbrokenenv = broken_env_module_that_is_missing\n")
+    fresh_plugins.syspath_prepend(str(tmp_path))
+    failed = plugins.plugin_failures()
+    assert [f["name"] for f in failed] == ["brokenenv"]
+    assert failed[0]["module"] == "broken_env_module_that_is_missing" and "ModuleNotFoundError" in failed[0]["error"]
+    with pytest.raises(plugins.UnknownPluginError, match="failed to load.*brokenenv"):
+        plugins.get_environment("mydock")
+
+
+def test_load_agent_is_the_public_way_to_a_shipped_agent():
+    agent = plugins.load_agent("pendulum")
+    assert agent.feature_names == ("x", "y", "theta_dot") and agent([[1.0, 0.0, 0.0]]).shape == (1, 1)

@@ -7,12 +7,15 @@ are loaded exactly like third-party ones. Environment variables:
     load no entry points at all (plugins can still be registered by hand with
     ``get_plugin_manager().register(module)``).
 ``XAIFRAME_PLUGINS=name1,name2``
-    load only the entry points with these names.
+    load only the entry points with these names (a name no installed entry point has is a
+    ``ValueError`` naming it, not an empty set).
 
 A plugin that fails to import or to register is reported in
-:func:`plugin_errors` and skipped; the others still load. So is an explainer
-or environment whose name does not match :data:`xaiframe.names.NAME_PATTERN`
-(names become file names). Entry points load in sorted order and
+:func:`plugin_errors` (messages) and :func:`plugin_failures` (name, module,
+error) and skipped; the others still load. So is an explainer or environment
+whose name does not match :data:`xaiframe.names.NAME_PATTERN` (names become
+file names), and an environment whose ``XaiEnv`` class has no positive
+``control_period_s`` (every explanation would "miss its deadline"). Entry points load in sorted order and
 :func:`explainers` / :func:`environments` are sorted by name, so listings and
 the winner of a name clash never vary between calls.
 """
@@ -30,7 +33,7 @@ from .environment import EnvSpec
 from .explainer import Explainer
 from .names import NAME_PATTERN, is_valid_name
 
-__all__ = ["environment_name_of", 
+__all__ = [
     "ENTRY_POINT_GROUP",
     "PluginInfo",
     "get_plugin_manager",
@@ -41,6 +44,9 @@ __all__ = ["environment_name_of",
     "get_explainer",
     "get_environment",
     "plugin_errors",
+    "plugin_failures",
+    "environment_name_of",
+    "load_agent",
     "UnknownPluginError",
 ]
 
@@ -71,6 +77,7 @@ class PluginInfo:
 
 _pm: pluggy.PluginManager | None = None
 _errors: list[str] = []
+_failures: list[dict[str, str]] = []
 _dist_of: dict[str, tuple[str | None, str | None]] = {}
 _registry: dict[str, dict[str, PluginInfo]] | None = None
 
@@ -85,8 +92,13 @@ def get_plugin_manager() -> pluggy.PluginManager:
             pass
         else:
             only = {s.strip() for s in os.environ.get(ONLY_ENV, "").split(",") if s.strip()}
+            eps = sorted(md.entry_points(group=ENTRY_POINT_GROUP), key=lambda e: (e.name, e.value))
+            unknown = sorted(only - {ep.name for ep in eps})
+            if unknown:
+                raise ValueError(f"{ONLY_ENV} names {', '.join(map(repr, unknown))}, but no installed plugin has "
+                                 f"that name; installed: {', '.join(sorted({ep.name for ep in eps})) or 'none'}")
             # sorted, so which of two plugins providing one name wins (and the order of errors) never varies
-            for ep in sorted(md.entry_points(group=ENTRY_POINT_GROUP), key=lambda e: (e.name, e.value)):
+            for ep in eps:
                 if only and ep.name not in only:
                     continue
                 if pm.get_plugin(ep.name) is not None:
@@ -96,6 +108,9 @@ def get_plugin_manager() -> pluggy.PluginManager:
                     pm.register(module, name=ep.name)
                 except Exception as exc:  # a broken plugin must not take the others down
                     _errors.append(f"plugin {ep.name!r} ({ep.value}) failed to load: {type(exc).__name__}: {exc}")
+                    _failures.append({"name": ep.name, "module": ep.value,
+                                      "distribution": getattr(getattr(ep, "dist", None), "name", None) or "",
+                                      "error": f"{type(exc).__name__}: {exc}"})
                     continue
                 dist = getattr(ep, "dist", None)
                 _dist_of[ep.name] = (dist.metadata["Name"] if dist else None, dist.version if dist else None)
@@ -116,6 +131,7 @@ def reset_plugin_manager() -> None:
     _pm = None
     _registry = None
     _errors.clear()
+    _failures.clear()
     _dist_of.clear()
 
 
@@ -157,6 +173,13 @@ def _collect() -> dict[str, dict[str, PluginInfo]]:
                 return
             if spec.name in found["environment"]:
                 _errors.append(f"environment {spec.name!r} from plugin {_p!r} is already provided; ignored")
+                return
+            period = getattr(spec.make_env, "control_period_s", None) if isinstance(spec.make_env, type) else None
+            if period is not None and not (isinstance(period, (int, float)) and 0 < period < float("inf")):
+                _errors.append(f"environment {spec.name!r} from plugin {_p!r}: its class "
+                               f"{spec.make_env.__name__} has control_period_s = {period!r}; it must be the "
+                               f"positive number of seconds one step takes (explanations are timed against it); "
+                               f"ignored")
                 return
             found["environment"][spec.name] = PluginInfo(spec.name, "environment", "environment", _p, _d, _v, spec)
 
@@ -200,12 +223,34 @@ def plugin_errors() -> list[str]:
     return list(_errors)
 
 
+def plugin_failures() -> list[dict[str, str]]:
+    """Entry points that failed to load: ``{"name", "module", "distribution", "error"}`` each."""
+    _collect()
+    return [dict(f) for f in _failures]
+
+
+def _failed_note() -> str:
+    failed = plugin_failures()
+    if not failed:
+        return ""
+    return "; plugins that failed to load (one may provide it): " + "; ".join(
+        f"{f['name']} ({f['module']}): {f['error']}" for f in failed)
+
+
+def load_agent(env_name: str) -> Any:
+    """The shipped agent of environment ``env_name`` as a :class:`xaiframe.BlackBox` (physical units)."""
+    spec = get_environment(env_name)
+    if spec.load_agent is None:
+        raise ValueError(f"environment {spec.name!r} ships no agent")
+    return spec.load_agent()
+
+
 def get_explainer(name: str) -> type[Explainer]:
     """The explainer class registered as ``name``, or :class:`UnknownPluginError`."""
     found = explainers()
     if name not in found:
         raise UnknownPluginError(
-            f"unknown explainer {name!r}; installed: {', '.join(sorted(found)) or 'none'}"
+            f"unknown explainer {name!r}; installed: {', '.join(sorted(found)) or 'none'}{_failed_note()}"
         )
     return found[name].obj
 
@@ -219,5 +264,5 @@ def get_environment(name: str) -> EnvSpec:
         if info.obj.gym_id == name:
             return info.obj
     raise UnknownPluginError(
-        f"unknown environment {name!r}; installed: {', '.join(sorted(found)) or 'none'}"
+        f"unknown environment {name!r}; installed: {', '.join(sorted(found)) or 'none'}{_failed_note()}"
     )
