@@ -189,3 +189,49 @@ def test_validate_params_names_the_method_and_turns_type_errors_into_value_error
 
 def test_save_fitted_default_is_none(toy_bb, toy_data, tmp_path):
     assert Explainer.save_fitted(ExactLinearExplainer().fit(toy_bb, toy_data), tmp_path / "x") is None
+
+
+class ClampsDefault(ExactLinearExplainer):
+    """Clamps in ``__init__``: passes with a small value given, so only the default-construction check sees it."""
+
+    def __init__(self, n_background=200, random_state=0):
+        self.n_background = min(n_background, 100)
+        self.random_state = random_state
+
+
+class SeedToGenerator(ExactLinearExplainer):
+    def __init__(self, n_background=20, random_state=0):
+        self.n_background = n_background
+        self.random_state = np.random.default_rng(random_state)
+
+    def _fit(self, black_box, data):
+        self.reference_ = data.domain.sample_states(self.n_background, self.random_state).mean(axis=0)
+
+
+class FailsOnNinthCall(ExactLinearExplainer):
+    def _fit(self, black_box, data):
+        super()._fit(black_box, data)
+        self.calls_ = 0
+
+    def _explain(self, x):
+        self.calls_ += 1
+        if self.calls_ == 9:  # after the 3 single and 3 batch explanations
+            raise RuntimeError("a buffer ran out on the ninth call")
+        return super()._explain(x)
+
+
+class BadShapeInside(ExactLinearExplainer):
+    def _explain(self, x):  # the dataclass itself refuses the shape: a ValueError from inside the explainer
+        return AttributionExplanation(self.name, x, np.zeros((3, 3)), np.zeros(1), self.feature_names_,
+                                      self.output_names_)
+
+
+@pytest.mark.parametrize("cls,message", [
+    (ClampsDefault, "changed the default of 'n_background' from 200 to 100"),
+    (SeedToGenerator, "random_state.*Generator.*create the (random )?generator in fit"),
+    (FailsOnNinthCall, "call 6 .*repeated calls.*RuntimeError: a buffer ran out"),
+    (BadShapeInside, "explain on valid states: raised ValueError: attributions must have shape"),
+])
+def test_traps_the_issue_named_are_caught_at_the_right_step(cls, message, toy_bb, toy_data):
+    with pytest.raises(ComplianceError, match=message):
+        check_explainer(cls(), toy_bb, toy_data)

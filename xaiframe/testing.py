@@ -56,6 +56,8 @@ __all__ = ["check_explainer", "check_time_budget", "ComplianceError", "BUDGET_AT
 
 #: tries per state before an overrun of the budget is a failure
 BUDGET_ATTEMPTS = 3
+#: extra ``explain`` calls on one fitted instance (after the first ones), to catch failures on a later call
+REPEATED_CALLS = 8
 
 
 class ComplianceError(AssertionError):
@@ -75,6 +77,42 @@ def _same(a: Any, b: Any) -> bool:
         return bool(a == b)
     except Exception:
         return False
+
+
+def _call(explainer: Explainer, step: str, fn: Any, *args: Any) -> Any:
+    """``fn(*args)``; any exception becomes a :class:`ComplianceError` naming the step and the error."""
+    try:
+        return fn(*args)
+    except ComplianceError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - what the explainer raised is the finding
+        _fail(explainer, step, f"raised {type(exc).__name__}: {exc}")
+
+
+def _check_defaults_stored(explainer: Explainer) -> None:
+    """``type(explainer)()`` stores each parameter's signature default unchanged (when all have defaults)."""
+    import inspect
+
+    sig = inspect.signature(type(explainer).__init__)
+    names = type(explainer)._param_names()
+    defaults = {n: sig.parameters[n].default for n in names}
+    if any(d is inspect.Parameter.empty for d in defaults.values()):
+        return  # a required parameter: nothing to default-construct
+    try:
+        inst = type(explainer)()
+    except Exception as exc:  # noqa: BLE001
+        _fail(explainer, "default construction", f"{type(explainer).__name__}() raised {type(exc).__name__}: {exc}")
+    for n, d in defaults.items():
+        got = getattr(inst, n, inspect.Parameter.empty)
+        if got is inspect.Parameter.empty:
+            _fail(explainer, "parameter storage", f"__init__ does not store parameter {n!r} as an attribute")
+        if not _same(got, d):
+            hint = ""
+            if isinstance(got, np.random.Generator) or isinstance(got, np.random.RandomState):
+                hint = " (store the seed as given and create the random generator in fit, from the seed)"
+            _fail(explainer, "parameter storage", f"__init__ changed the default of {n!r} from {d!r} to "
+                                                  f"{got!r}{hint}; __init__ must store parameters untouched "
+                                                  f"(check and derive in validate_params/fit)")
 
 
 def _clone(explainer: Explainer) -> Explainer:
@@ -148,10 +186,15 @@ def check_explainer(explainer: Explainer, black_box: BlackBox, data: FitData, n_
     if not type(explainer).name:
         _fail(explainer, "name", "the class attribute `name` is empty")
 
+    # parameters: a default-constructed instance stores exactly the signature's defaults
+    _check_defaults_stored(explainer)
     # parameters: stored untouched, round trip, nothing fitted yet
     params = explainer.get_params()
     rebuilt = type(explainer)(**params)
     for k, v in params.items():
+        if isinstance(v, (np.random.Generator, np.random.RandomState)):
+            _fail(explainer, "parameter storage", f"__init__ stored {k!r} as a {type(v).__name__}: store the seed "
+                                                  f"as given (an int or None) and create the generator in fit")
         if not _same(getattr(rebuilt, k), v):
             _fail(explainer, "parameter storage", f"__init__ changed parameter {k!r} ({v!r} -> {getattr(rebuilt, k)!r})")
     fitted_attrs = [a for a in vars(rebuilt) if a.endswith("_") and not a.startswith("_")]
@@ -186,7 +229,7 @@ def check_explainer(explainer: Explainer, black_box: BlackBox, data: FitData, n_
     # fit returns self, parameters unchanged by fit
     est = _clone(explainer)
     before = copy.deepcopy(est.get_params())
-    returned = est.fit(black_box, data)
+    returned = _call(explainer, "fit", est.fit, black_box, data)
     if returned is not est:
         _fail(explainer, "fit returns self", f"fit returned {type(returned).__name__}")
     for k, v in before.items():
@@ -194,17 +237,24 @@ def check_explainer(explainer: Explainer, black_box: BlackBox, data: FitData, n_
             _fail(explainer, "parameters untouched by fit", f"fit changed parameter {k!r}")
 
     # explanations
-    try:
-        single = [est.explain(x) for x in X]
-        batch = est.explain_batch(X)
-    except ValueError as exc:
-        _fail(explainer, "explain on valid states", f"raised ValueError: {exc}")
+    single = [_call(explainer, "explain on valid states", est.explain, x) for x in X]
+    batch = _call(explainer, "explain_batch on valid states", est.explain_batch, X)
     for x, expl in zip(X, single):
         _check_explanation(explainer, expl, black_box, x, efficiency_atol)
     if len(batch) != len(X):
         _fail(explainer, "explain_batch", f"returned {len(batch)} explanations for {len(X)} states")
     for x, b in zip(X, batch):
         _check_explanation(explainer, b, black_box, x, efficiency_atol)
+
+    # repeated calls: an explainer that keeps state between calls must not break on a later one
+    for i in range(REPEATED_CALLS):
+        x = X[i % len(X)]
+        again = _call(explainer, f"explain, call {len(X) + i + 1} (repeated calls on the same fitted instance)",
+                      est.explain, x)
+        _check_explanation(explainer, again, black_box, x, efficiency_atol)
+        if explainer.tags.deterministic and not _explanations_equal(again, single[i % len(X)]):
+            _fail(explainer, "determinism", f"call {len(X) + i + 1} explained state {i % len(X)} differently "
+                                            f"than the first call did")
 
     # bad input
     for bad, what in ((np.zeros(black_box.n_features + 1), "a state of the wrong width"),
@@ -222,8 +272,8 @@ def check_explainer(explainer: Explainer, black_box: BlackBox, data: FitData, n_
     if explainer.tags.deterministic:
         if not all(_explanations_equal(a, b) for a, b in zip(single, batch)):
             _fail(explainer, "determinism", "explain and explain_batch disagree on the same states")
-        again = _clone(explainer).fit(black_box, data)
-        repeat = [again.explain(x) for x in X]
+        again = _call(explainer, "a second fit with the same parameters", _clone(explainer).fit, black_box, data)
+        repeat = [_call(explainer, "explain after a second fit", again.explain, x) for x in X]
         if not all(_explanations_equal(a, b) for a, b in zip(single, repeat)):
             _fail(explainer, "seeded determinism", "two fits with the same parameters gave different explanations")
 
