@@ -21,6 +21,15 @@ the black box's own; ``save_fitted`` returns ``None`` or JSON-serialisable
 parameters that reload an explainer explaining the same (checked in a
 temporary folder).
 
+``check_environment(spec)`` is the same for environment plugins. For a plugin's own tests,
+``pytest_plugins = ["xaiframe.testing"]`` in its ``conftest.py`` gives the fixtures
+``xaiframe_black_box`` (3 features, 2 outputs), ``xaiframe_domain`` and ``xaiframe_fit_data``::
+
+    pytest_plugins = ["xaiframe.testing"]          # conftest.py
+
+    def test_complies(xaiframe_black_box, xaiframe_fit_data):
+        check_explainer(MyExplainer(random_state=0), xaiframe_black_box, xaiframe_fit_data)
+
 Time budgets: an explainer with a ``time_budget_s`` parameter claims to keep
 a budget (:mod:`xaiframe.budget`). The budget case rejects bad budgets in
 ``validate_params`` (0, -1, NaN, inf, ``"fast"``, ``True``), fits a copy with
@@ -52,7 +61,8 @@ from .budget import BUDGET_ABS_TOL_S, BUDGET_REL_TOL, control_period_of, within_
 from .explainer import Explainer, FitData, NotFittedError
 from .explanation import AttributionExplanation, CounterfactualExplanation
 
-__all__ = ["check_explainer", "check_time_budget", "ComplianceError", "BUDGET_ATTEMPTS"]
+__all__ = ["check_explainer", "check_time_budget", "check_environment", "ComplianceError", "BUDGET_ATTEMPTS",
+           "toy_black_box", "toy_domain"]
 
 #: tries per state before an overrun of the budget is a failure
 BUDGET_ATTEMPTS = 3
@@ -377,3 +387,153 @@ def _check_save_fitted(explainer: Explainer, est: Explainer, black_box: BlackBox
                                             f"{type(exc).__name__}: {exc}")
         if explainer.tags.deterministic and not all(_explanations_equal(a, b) for a, b in zip(single, again)):
             _fail(explainer, "save_fitted", "the explainer reloaded from save_fitted explains differently")
+
+
+# --------------------------------------------------------------------------- environments
+def check_environment(spec: Any, n_states: int = 64, seed: int = 0, agent_steps: int = 50) -> None:
+    """The compliance suite for an environment plugin's :class:`xaiframe.EnvSpec`; raises :class:`ComplianceError`.
+
+    Checks: a valid name; ``make_env()`` gives an :class:`xaiframe.XaiEnv` that passes gymnasium's
+    ``check_env``; names unique and as many as the spaces' dimensions, units of matching lengths; finite
+    bounds with ``low <= high``; a positive, finite ``control_period_s``; ``sample_states`` returns
+    ``(n, n_features)`` finite states inside ``[state_low, state_high]``, the same ones for the same seed;
+    ``scale_action``/``unscale_action`` map ``-1, 0, +1`` to ``action_low``, the middle and ``action_high``
+    and round-trip; and the shipped agent (when ``load_agent`` is set) is a :class:`BlackBox` with the
+    environment's names whose actions on sampled states and along ``agent_steps`` steps of an episode
+    are finite and inside the action bounds.
+    """
+    from gymnasium.utils.env_checker import check_env
+
+    from .environment import EnvSpec, XaiEnv
+    from .names import is_valid_name
+
+    def fail(check: str, detail: str) -> None:
+        raise ComplianceError(f"environment {getattr(spec, 'name', spec)!r} fails {check}: {detail}")
+
+    if not isinstance(spec, EnvSpec):
+        fail("spec", f"expected an xaiframe.EnvSpec, got {type(spec).__name__}")
+    if not is_valid_name(spec.name):
+        fail("name", f"{spec.name!r} must match [a-z][a-z0-9_]{{0,63}} (it becomes part of file names)")
+    try:
+        env = spec.make_env()
+    except Exception as exc:  # noqa: BLE001
+        fail("make_env", f"raised {type(exc).__name__}: {exc}")
+    if not isinstance(env, XaiEnv):
+        fail("make_env", f"must return an xaiframe.XaiEnv, got {type(env).__name__}")
+    try:
+        check_env(env, skip_render_check=True)
+    except Exception as exc:  # noqa: BLE001 - gymnasium's checker raises assertions and others
+        fail("gymnasium check_env", f"{type(exc).__name__}: {exc}")
+
+    nf, na = len(env.feature_names), len(env.action_names)
+    for what, names, n in (("feature_names", env.feature_names, int(np.prod(env.observation_space.shape))),
+                           ("action_names", env.action_names, int(np.prod(env.action_space.shape)))):
+        if not names or len(set(names)) != len(names) or not all(isinstance(v, str) and v for v in names):
+            fail("names", f"{what} must be unique non-empty strings, got {names!r}")
+        if len(names) != n:
+            fail("names", f"{len(names)} {what} for a space of {n} dimensions")
+    for what, units, n in (("feature_units", env.feature_units, nf), ("action_units", env.action_units, na)):
+        if units and len(units) != n:
+            fail("units", f"{len(units)} {what} for {n} names")
+    bounds = {}
+    for key, n in (("state_low", nf), ("state_high", nf), ("action_low", na), ("action_high", na)):
+        v = np.asarray(getattr(env, key), dtype=np.float64)
+        if v.shape != (n,) or not np.all(np.isfinite(v)):
+            fail("bounds", f"{key} must be {n} finite numbers, got {v!r}")
+        bounds[key] = v
+    for lo, hi in (("state_low", "state_high"), ("action_low", "action_high")):
+        if np.any(bounds[lo] > bounds[hi]):
+            fail("bounds", f"{lo} is above {hi} at index {int(np.argmax(bounds[lo] > bounds[hi]))}")
+    period = getattr(env, "control_period_s", None)
+    if not isinstance(period, (int, float)) or isinstance(period, bool) or not (0 < period < float("inf")):
+        fail("control period", f"control_period_s must be a positive number of seconds, got {period!r}")
+
+    X = np.asarray(env.sample_states(n_states, np.random.default_rng(seed)), dtype=np.float64)
+    if X.shape != (n_states, nf) or not np.all(np.isfinite(X)):
+        fail("sample_states", f"must return ({n_states}, {nf}) finite states, got shape {X.shape}")
+    outside = (X < bounds["state_low"] - 1e-9) | (X > bounds["state_high"] + 1e-9)
+    if outside.any():
+        r, c = np.argwhere(outside)[0]
+        fail("sample_states", f"state {r} has {env.feature_names[c]} = {X[r, c]:g} outside "
+                              f"[{bounds['state_low'][c]:g}, {bounds['state_high'][c]:g}]")
+    if not np.array_equal(X, np.asarray(env.sample_states(n_states, np.random.default_rng(seed)), dtype=np.float64)):
+        fail("sample_states", "two calls with generators of the same seed gave different states (use the rng given)")
+
+    policy = np.array([-1.0, 0.0, 1.0])[:, None] * np.ones(na)
+    phys = np.asarray(env.scale_action(policy), dtype=np.float64)
+    want = np.stack([bounds["action_low"], (bounds["action_low"] + bounds["action_high"]) / 2, bounds["action_high"]])
+    if phys.shape != want.shape or not np.allclose(phys, want):
+        fail("action scaling", f"scale_action(-1, 0, +1) gave {phys.tolist()}, expected {want.tolist()}")
+    back = np.asarray(env.unscale_action(phys), dtype=np.float64)
+    if not np.allclose(back, policy, atol=1e-9):
+        fail("action scaling", f"unscale_action(scale_action(a)) gave {back.tolist()} for {policy.tolist()}")
+
+    if spec.load_agent is None:
+        return
+    try:
+        agent = spec.load_agent()
+    except Exception as exc:  # noqa: BLE001
+        fail("load_agent", f"raised {type(exc).__name__}: {exc}")
+    if not isinstance(agent, BlackBox):
+        fail("load_agent", f"must return an xaiframe.BlackBox, got {type(agent).__name__}")
+    if agent.feature_names != tuple(env.feature_names) or agent.output_names != tuple(env.action_names):
+        fail("agent names", f"the agent's names {agent.feature_names}/{agent.output_names} are not the "
+                            f"environment's {tuple(env.feature_names)}/{tuple(env.action_names)}")
+    obs, _ = env.reset(seed=seed)
+    states = [X]
+    for _ in range(agent_steps):
+        a = agent(np.asarray(obs, dtype=np.float64)[None])[0]
+        states.append(np.asarray(obs, dtype=np.float64)[None])
+        obs, _, terminated, truncated, _ = env.step(env.unscale_action(a).astype(np.float32))
+        if terminated or truncated:
+            obs, _ = env.reset()
+    A = agent(np.concatenate(states))
+    tol = 1e-9 * (1 + np.abs(bounds["action_high"] - bounds["action_low"]))
+    if np.any(A < bounds["action_low"] - tol) or np.any(A > bounds["action_high"] + tol):
+        r, c = np.argwhere((A < bounds["action_low"] - tol) | (A > bounds["action_high"] + tol))[0]
+        fail("agent actions", f"the agent's {env.action_names[c]} = {A[r, c]:g} is outside "
+                              f"[{bounds['action_low'][c]:g}, {bounds['action_high'][c]:g}] (it must report "
+                              f"physical units, clipped to the bounds)")
+
+
+# --------------------------------------------------------------------------- pytest fixtures
+def toy_black_box() -> BlackBox:
+    """A small multi-output black box (3 features, 2 outputs, one smooth and one piecewise-linear) for tests."""
+
+    def fn(X: np.ndarray) -> np.ndarray:
+        a = np.tanh(X[:, 0] - 0.5 * X[:, 1]) + 0.2 * X[:, 2]
+        b = np.where(X[:, 0] > 0, 2.0 * X[:, 1], -X[:, 2]) + 0.5
+        return np.column_stack([a, b])
+
+    return BlackBox.from_callable(fn, ("f0", "f1", "f2"), ("out_a", "out_b"), name="xaiframe toy black box")
+
+
+def toy_domain() -> Any:
+    """The :class:`xaiframe.BoxDomain` of :func:`toy_black_box`: features in [-1, 1], outputs in [-2, 3]."""
+    from .environment import BoxDomain
+
+    return BoxDomain(("f0", "f1", "f2"), ("out_a", "out_b"), np.full(3, -1.0), np.ones(3),
+                     np.array([-2.0, -2.0]), np.array([2.0, 3.0]))
+
+
+try:  # the fixtures exist when pytest does (it is a test dependency, not a runtime one)
+    import pytest as _pytest
+except ImportError:  # pragma: no cover
+    _pytest = None
+
+if _pytest is not None:
+    @_pytest.fixture
+    def xaiframe_black_box() -> BlackBox:
+        """Fixture: :func:`toy_black_box` (add ``pytest_plugins = ["xaiframe.testing"]`` to a conftest.py)."""
+        return toy_black_box()
+
+    @_pytest.fixture
+    def xaiframe_domain() -> Any:
+        """Fixture: :func:`toy_domain`."""
+        return toy_domain()
+
+    @_pytest.fixture
+    def xaiframe_fit_data(xaiframe_domain: Any) -> FitData:
+        """Fixture: ``FitData`` on :func:`toy_domain` with 20 trajectory-like states, ready for ``check_explainer``."""
+        states = xaiframe_domain.sample_states(20, np.random.default_rng(1))
+        return FitData(domain=xaiframe_domain, trajectory_states=states, env_name="toy")
