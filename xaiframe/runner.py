@@ -258,6 +258,20 @@ def _safe_extras(explainer: Explainer) -> dict[str, Any]:
     return dict(extras)
 
 
+def params_json(explainer: Any) -> dict[str, Any]:
+    """An explainer's parameters for ``run.json``: each as its JSON value when JSON can hold it (numbers, strings,
+    lists, dicts, None), else as its ``repr`` (a constraint object, a path object)."""
+    out: dict[str, Any] = {}
+    for k, v in explainer.get_params().items():
+        try:
+            value = _jsonable(v)
+            json.dumps(value, allow_nan=False)
+        except (TypeError, ValueError):
+            value = repr(v)
+        out[k] = value if not isinstance(v, Path) else str(v)
+    return out
+
+
 def _relative_to_run(value: Any, root: Path) -> Any:
     """``value`` with every str/Path inside the run folder made relative to it (POSIX form); recursive."""
     if isinstance(value, Mapping):
@@ -723,7 +737,7 @@ def _run(env: XaiEnv, black_box: BlackBox, explainers: Mapping[str, Explainer], 
             t0 = time.perf_counter()
             try:
                 entry["tags"] = dict(vars(explainer.tags))
-                entry["params"] = {k: repr(v) for k, v in explainer.get_params().items()}
+                entry["params"] = params_json(explainer)
                 explainer.fit(black_box, data)
             except Exception as exc:  # noqa: BLE001 - a failing plugin must not stop the comparison
                 entry["fit_error"] = _error_text(exc)
@@ -761,7 +775,7 @@ def _run(env: XaiEnv, black_box: BlackBox, explainers: Mapping[str, Explainer], 
                 say(f"fitting the fallback {fallback_name} ...")
                 t0 = time.perf_counter()
                 try:
-                    fb_entry["params"] = {k: repr(v) for k, v in fallback_explainer.get_params().items()}
+                    fb_entry["params"] = params_json(fallback_explainer)
                     fallback_explainer.fit(black_box, data)
                 except Exception as exc:  # noqa: BLE001 - no fallback, but the comparison goes on
                     fb_entry["fit_error"] = _error_text(exc)

@@ -289,11 +289,13 @@ class LiveSession:
 
     def _fit_one(self, name: str, explainer: Explainer, data: FitData, a_low: np.ndarray, a_high: np.ndarray,
                  trust_threshold: float) -> None:
+        from ..runner import params_json
+
         kind = explainer.tags.kind
         surrogate = bool(getattr(explainer.tags, "surrogate", False))
         entry: dict[str, Any] = {"kind": kind, "class": f"{type(explainer).__module__}.{type(explainer).__name__}",
                                  "tags": dict(vars(explainer.tags)),
-                                 "params": {k: repr(v) for k, v in explainer.get_params().items()}}
+                                 "params": params_json(explainer)}
         t0 = time.perf_counter()
         try:
             if getattr(explainer, "black_box_", None) is not self.black_box:
