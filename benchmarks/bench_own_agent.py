@@ -31,21 +31,21 @@ ALGOS = ("sac", "td3")
 def train(algo: str, gym_id: str, steps: int, path: Path, seed: int = 0) -> Path:
     import gymnasium as gym
     import stable_baselines3 as sb3
-    from stable_baselines3.common.noise import NormalActionNoise
+    from stable_baselines3.common.noise import NormalActionNoise, OrnsteinUhlenbeckActionNoise
 
     torch.manual_seed(seed)
     env = gym.make(gym_id)
     n_act = env.action_space.shape[0]
     kw: dict = dict(seed=seed, device="cpu", verbose=0, learning_starts=1000)
     if gym_id.startswith("MountainCar"):
-        # sparse reward: SAC needs gSDE and TD3 wide noise to find the goal in a few 10 k steps (RL Zoo's settings)
+        # sparse reward: SAC needs gSDE and TD3 wide, correlated noise to find the goal in a few 10 k steps (RL Zoo's settings)
         kw.update(policy_kwargs=dict(net_arch=[64, 64]))
         if algo == "sac":
             kw.update(use_sde=True, policy_kwargs=dict(log_std_init=-3.67, net_arch=[64, 64]), learning_rate=3e-4,
                       batch_size=512, buffer_size=50000, ent_coef=0.1, train_freq=32, gradient_steps=32,
                       gamma=0.9999, tau=0.01)
-        else:
-            kw.update(action_noise=NormalActionNoise(np.zeros(n_act), 0.5 * np.ones(n_act)))
+        else:  # temporally correlated noise, or TD3 settles on "do nothing" (RL Zoo's choice for this task)
+            kw.update(action_noise=OrnsteinUhlenbeckActionNoise(np.zeros(n_act), 0.5 * np.ones(n_act)))
     else:
         kw.update(policy_kwargs=dict(net_arch=[64, 64]))
         if algo == "td3":

@@ -186,6 +186,7 @@ def test_callable_agent_spec_and_registration():
     out = bb(np.array([[10.0, 10.0, 0.0], [-10.0, -10.0, 0.0]]))
     np.testing.assert_allclose(out, [[10.0, 1.0], [0.0, -3.0]], atol=1e-6)  # clipped to the action space
     assert environment_name_of(env) == "gym_drift" and type(env).__name__ == "gym_drift"
+    assert type(env).control_period_s == 0.1 and type(env).feature_names == ("x", "y", "z")
     assert get_environment("gym_drift") is spec and spec.load_agent() is bb
     fresh = spec.make_env()
     np.testing.assert_array_equal(fresh.state_low, env.state_low)  # the fitted ranges travel with the spec

@@ -43,6 +43,7 @@ import inspect
 import os
 import re
 import sys
+import warnings
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -416,8 +417,15 @@ def resolve(gym_id: Any, agent_path: Any, algo: str | None = None, features: Seq
         GymAdapter.__init__(self, _inner if _inner is not None else make_inner(), **fixed)
         self.bounds_source = list(sources)
 
-    cls = type(name, (GymAdapter,), {"__init__": __init__, "__module__": __name__,
-                                      "__doc__": f"{gid}: GymAdapter with the valid ranges fixed by from_gym"})
+    # the class carries what its instances have, as plugin environments' classes do (the plugin manager checks
+    # the class's control_period_s at registration)
+    cls = type(name, (GymAdapter,), {
+        "__init__": __init__, "__module__": __name__,
+        "__doc__": f"{gid}: GymAdapter with the valid ranges fixed by from_gym",
+        "feature_names": env.feature_names, "feature_units": env.feature_units, "action_names": env.action_names,
+        "action_units": env.action_units, "action_low": env.action_low.copy(), "action_high": env.action_high.copy(),
+        "state_low": env.state_low.copy(), "state_high": env.state_high.copy(),
+        "control_period_s": float(env.control_period_s)})
     env_out = cls(inner)
     if bounds_info:
         black_box_desc = (f"; state ranges of {', '.join(bounds_info['features'])} from {bounds_info['episodes']} "
@@ -446,6 +454,12 @@ def resolve(gym_id: Any, agent_path: Any, algo: str | None = None, features: Seq
         "bounds": bounds_info}
     if register:
         _register(spec)
+        if environments().get(name) is None or environments()[name].obj is not spec:
+            from .plugins import plugin_errors
+
+            why = [e for e in plugin_errors() if repr(name) in e]
+            warnings.warn(f"the environment {name!r} could not be registered for compare(): "
+                          f"{why[-1] if why else 'unknown reason'}", UserWarning, stacklevel=2)
     return env_out, black_box, spec
 
 
