@@ -292,6 +292,13 @@ def test_run_explained_on_a_from_gym_sac_agent(tmp_path):
     assert meta["env"] == "gym_pendulum_v1"
     assert meta["agent"].startswith("SAC from sac.zip") and "nothing unpickled" in meta["agent"]
     assert meta["control_period_s"] == 0.05
+    # registered for compare(), which makes its own environment from the spec
+    from xaiframe.runner import compare
+
+    summary2, run_dir = compare("gym_pendulum_v1", ["lmt"], params={"lmt": {"max_leaves": 8, "n_samples": 4000}},
+                                max_steps=3, fit_episodes=0, out_dir=tmp_path / "cmp", progress=False,
+                                log=lambda m: None, metrics="none")
+    assert summary2["env"] == "gym_pendulum_v1" and summary2["methods"]["lmt"]["n"] == 3
     args = env.own_agent_args
     assert json.loads(json.dumps(args)) == args and args["gym_id"] == "Pendulum-v1" and args["algo"] == "sac"
     # with SB3's own loader (trusted), the same actions
