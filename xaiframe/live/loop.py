@@ -36,6 +36,12 @@ Every tick is in ``loop.csv`` (:data:`LOOP_FILE`: ``phase, tick, scheduled_s,
 acted_s``, seconds since the phase's first tick was due) for the report's
 period-error figure.
 
+While the loop runs, the objects built before it (fitted explainers, fit data) are frozen out of the
+garbage collector's reach (``gc.freeze``: a full collection walking them stalled the loop 165 ms with
+lmt and cfe fitted) and the interpreter's thread switch interval is 0.5 ms (``SWITCH_INTERVAL_S``; the
+session's collector thread could keep the loop waiting for the GIL up to the default 5 ms); both are
+restored afterwards, like torch's thread count (``agent_threads``).
+
 The spin: on a 2-core machine with other work running, sleeping right up to
 the tick woke the loop 120 µs late at the median and 3.7 ms at p99; sleeping
 to 0.2 ms before and spinning the rest, 8 µs and 13 µs.
@@ -46,6 +52,7 @@ explanation is written, the summary too, the loop's figures so far under
 """
 from __future__ import annotations
 
+import gc
 import math
 import os
 import sys
@@ -64,7 +71,7 @@ from ..trust import DEFAULT_TRUST_THRESHOLD, check_trust_threshold
 from .stats import period_error_stats
 
 __all__ = ["run_live", "build_explainers", "MAX_SPEED", "MAX_DURATION_S", "MAX_BASELINE_S", "DEFAULT_DURATION_S",
-           "SPIN_S", "BASELINE_SEED_OFFSET", "LiveFitError", "LOOP_FILE", "read_loop"]
+           "SPIN_S", "SWITCH_INTERVAL_S", "BASELINE_SEED_OFFSET", "LiveFitError", "LOOP_FILE", "read_loop"]
 
 #: fastest simulated time per wall time ``speed`` accepts
 MAX_SPEED = 1000.0
@@ -78,6 +85,9 @@ DEFAULT_DURATION_S = 10.0
 SPIN_S = 0.0002
 #: the baseline's episodes start from ``env.reset(seed=seed + BASELINE_SEED_OFFSET + j)``
 BASELINE_SEED_OFFSET = 200_000
+#: the interpreter's thread switch interval while the loop runs (default 5 ms): the session's collector thread
+#: holding the GIL no longer keeps the loop thread waiting for up to 5 ms after a system call
+SWITCH_INTERVAL_S = 0.0005
 #: every tick of both phases, in the run folder
 LOOP_FILE = "loop.csv"
 _LOOP_HEAD = "phase,tick,scheduled_s,acted_s\n"
@@ -400,6 +410,12 @@ def run_live(env: str | EnvSpec = "pendulum", explainers: Iterable[str] | None =
     if agent_threads is not None and torch is not None:
         old_threads = torch.get_num_threads()
         torch.set_num_threads(agent_threads)
+    # Everything built so far (the fitted explainers, the fit data) lives for the whole run: frozen out of the
+    # collector's reach, a full collection in the loop no longer walks it (it took 165 ms with lmt and cfe).
+    gc.collect()
+    gc.freeze()
+    old_switch = sys.getswitchinterval()
+    sys.setswitchinterval(min(old_switch, SWITCH_INTERVAL_S))
     try:
         return _run_phases(environment, black_box, spec, fitted, fit_info, traj, run_dir, period=period, speed=speed,
                            episodes=episodes, duration_s=duration_s, baseline_seconds=baseline_seconds, seed=seed,
@@ -407,6 +423,8 @@ def run_live(env: str | EnvSpec = "pendulum", explainers: Iterable[str] | None =
                            threads_per_worker=threads_per_worker, n_fit=n_fit, close_timeout=close_timeout,
                            agent_threads=agent_threads)
     finally:
+        sys.setswitchinterval(old_switch)
+        gc.unfreeze()
         if old_threads is not None:
             torch.set_num_threads(old_threads)
 
