@@ -131,3 +131,17 @@ def test_comparison_is_reproducible_from_its_seed(tmp_path):
         runs.append(rec[[c for c in rec.columns if c.startswith("attr.")]].to_numpy())
     assert np.array_equal(runs[0], runs[1])
     assert not np.array_equal(runs[0], runs[2])
+
+
+def test_extra_meta_goes_into_run_json_and_may_not_overwrite_its_fields(tmp_path):
+    from toy import ToyCartEnv, toy_policy
+
+    with pytest.raises(ValueError, match="extra_meta key 'env' is not allowed"):
+        run_explained(ToyCartEnv(), toy_policy(), {"e": ExactLinearExplainer()}, tmp_path / "bad",
+                      extra_meta={"env": "other"}, progress=False, log=lambda m: None)
+    assert not (tmp_path / "bad").exists()  # refused before any work
+    run_explained(ToyCartEnv(horizon=3), toy_policy(), {"e": ExactLinearExplainer()}, tmp_path / "ok",
+                  extra_meta={"own_agent": {"gym_id": "X-v0", "bounds": (1, 2)}}, fit_episodes=0, progress=False,
+                  log=lambda m: None, metrics="none")
+    meta = json.loads((tmp_path / "ok" / "run.json").read_text())
+    assert meta["own_agent"] == {"gym_id": "X-v0", "bounds": [1, 2]}

@@ -459,6 +459,7 @@ def run_explained(
     fallback: str | Explainer | None = None,
     metrics: str | FaithfulnessConfig = "fast",
     metrics_every: int = 1,
+    extra_meta: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Fit ``explainers`` and run ``episodes`` seeded episodes, explaining every step; returns the summary.
 
@@ -475,7 +476,9 @@ def run_explained(
     black-box call per measured step), ``"full"`` (adds max-sensitivity: re-explains
     ``n_sensitivity`` perturbed states per method) or a :class:`FaithfulnessConfig` (its level and
     parameters). ``metrics_every`` (1 to ``MAX_STEPS``): measure steps ``0, k, 2k, ...`` of each
-    episode. Both are stored in ``run.json`` (``metrics``).
+    episode. Both are stored in ``run.json`` (``metrics``). ``extra_meta``: more JSON-able top-level
+    fields for ``run.json`` (e.g. ``own_agent``: how an environment built by :func:`xaiframe.from_gym`
+    is rebuilt); a key clashing with the runner's own fields is a ``ValueError``.
 
     Episode ``i`` starts from ``env.reset(seed=seed + i)``; the explainers are
     fitted on states sampled from ``env`` plus the agent's states over
@@ -517,6 +520,7 @@ def run_explained(
     trust_threshold = check_trust_threshold(trust_threshold)
     metrics_config, metrics_every = check_metrics(metrics, metrics_every)
     fallback_name, fallback_explainer = _check_fallback(fallback, explainers)
+    _check_extra_meta(extra_meta)
     if tuple(env.feature_names) != black_box.feature_names or tuple(env.action_names) != black_box.output_names:
         raise ValueError(f"the environment's features/actions {tuple(env.feature_names)}/{tuple(env.action_names)} "
                          f"are not the black box's {black_box.feature_names}/{black_box.output_names}")
@@ -534,7 +538,7 @@ def run_explained(
                     fit_episodes=fit_episodes, env_name=env_name, agent_name=agent_name, progress=progress,
                     say=say, debug_tracebacks=log is None and "--debug" in sys.argv, trust_threshold=trust_threshold,
                     fallback_name=fallback_name, fallback_explainer=fallback_explainer,
-                    metrics_config=metrics_config, metrics_every=metrics_every)
+                    metrics_config=metrics_config, metrics_every=metrics_every, extra_meta=extra_meta)
     finally:
         lock.release()
 
@@ -543,6 +547,30 @@ def run_explained(
 METRICS_CHOICES = ("none",) + tuple(METRIC_LEVELS)
 #: states whose mean is the metrics' baseline (the draw of Kernel SHAP's default background)
 BASELINE_STATES = 2000
+
+
+#: run.json fields the runner writes itself; ``extra_meta`` may not use them
+_OWN_META_KEYS = frozenset({"format", "format_version", "env", "agent", "seed", "control_period_s", "feature_names",
+                            "feature_units", "action_names", "action_units", "state_low", "state_high",
+                            "action_low", "action_high", "started_at", "finished", "finished_at", "trust_threshold",
+                            "methods", "episodes_requested", "max_steps", "fit_episodes", "metrics", "fallback",
+                            "live"})
+
+
+def _check_extra_meta(extra_meta: Any) -> None:
+    """``extra_meta`` is ``None`` or a mapping of new string keys to JSON-able values; ``ValueError`` otherwise."""
+    if extra_meta is None:
+        return
+    if not isinstance(extra_meta, Mapping):
+        raise TypeError(f"extra_meta must be a mapping, got {type(extra_meta).__name__}")
+    for key, value in extra_meta.items():
+        if not isinstance(key, str) or key in _OWN_META_KEYS:
+            raise ValueError(f"extra_meta key {key!r} is not allowed (run.json's own fields: "
+                             f"{', '.join(sorted(_OWN_META_KEYS))})")
+        try:
+            json.dumps(_jsonable(value), allow_nan=False)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"extra_meta[{key!r}] cannot be written as JSON: {exc}") from None
 
 
 def check_metrics(metrics: Any, every: Any) -> tuple[FaithfulnessConfig | None, int]:
@@ -655,7 +683,8 @@ def _run(env: XaiEnv, black_box: BlackBox, explainers: Mapping[str, Explainer], 
          max_steps: int | None, seed: int, fit_episodes: int, env_name: str, agent_name: str, progress: bool,
          say, debug_tracebacks: bool, trust_threshold: float = DEFAULT_TRUST_THRESHOLD,
          fallback_name: str | None = None, fallback_explainer: Explainer | None = None,
-         metrics_config: FaithfulnessConfig | None = None, metrics_every: int = 1) -> dict[str, Any]:
+         metrics_config: FaithfulnessConfig | None = None, metrics_every: int = 1,
+         extra_meta: Mapping[str, Any] | None = None) -> dict[str, Any]:
     features, outputs = black_box.feature_names, black_box.output_names
 
     def save_meta(where: str, steps_done: int | None = None) -> None:
@@ -677,6 +706,8 @@ def _run(env: XaiEnv, black_box: BlackBox, explainers: Mapping[str, Explainer], 
                                f"Kernel SHAP's default background)",
             "metrics": metric_names(metrics_config.level),
         })
+    for key, value in (extra_meta or {}).items():
+        meta[key] = _jsonable(value)
     if fallback_name is not None:
         meta["fallback"] = {"method": fallback_name, "in_comparison": fallback_name in explainers,
                             "surrogates": []}
