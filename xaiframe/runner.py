@@ -1023,13 +1023,14 @@ def compare(
     fallback: str | None = None,
     metrics: str | FaithfulnessConfig = "fast",
     metrics_every: int = 1,
+    extra_meta: Mapping[str, Any] | None = None,
 ) -> tuple[dict[str, Any], Path]:
     """Compare installed explainers on an installed environment and its shipped agent.
 
     ``trust_threshold``, ``fallback`` (an installed attribution method's
     name; built like the others, with ``params[fallback]`` when given, and
-    reused when it is also in the comparison), ``metrics`` and ``metrics_every``
-    are those of :func:`run_explained`.
+    reused when it is also in the comparison), ``metrics``, ``metrics_every``
+    and ``extra_meta`` are those of :func:`run_explained`.
 
     ``explainers`` are plugin names (default: every installed explainer);
     ``params[name]`` are constructor keyword arguments, applied over the
@@ -1086,5 +1087,5 @@ def compare(
                             env_name=spec.name,
                             agent_name=spec.agent_description or black_box.name, progress=progress, log=log,
                             overwrite=overwrite, trust_threshold=trust_threshold, fallback=fallback_arg,
-                            metrics=metrics, metrics_every=metrics_every)
+                            metrics=metrics, metrics_every=metrics_every, extra_meta=extra_meta)
     return summary, run_dir
