@@ -79,6 +79,50 @@ def _get_env(name: str):
         raise UsageError(str(exc)) from None
 
 
+def _env_spec(args: argparse.Namespace, default: str = "pendulum"):
+    """The command's environment: ``--gym-id``/``--agent`` (an own agent, registered for this process; its
+    rebuild recipe kept in ``args.own_agent_meta`` for run.json) or ``--env`` (default ``default``)."""
+    from .own_agent import own_agent_requested, resolve_args
+
+    args.own_agent_meta = None
+    if own_agent_requested(args):
+        if getattr(args, "env", None) is not None:
+            raise UsageError("give --env or --gym-id with --agent, not both")
+        env, _, spec = resolve_args(args)
+        args.own_agent_meta = own_agent_run_meta(env)
+        return spec
+    return _get_env(getattr(args, "env", None) or default)
+
+
+def own_agent_run_meta(env) -> dict[str, Any]:
+    """``run.json``'s ``own_agent``: what rebuilds an own-agent environment in another process (absolute paths)."""
+    meta = dict(env.own_agent_args)
+    for key in ("agent", "obs_norm"):
+        v = meta.get(key)
+        if v and Path(v).exists():  # a file (not module:function): absolute, so another folder finds it
+            meta[key] = str(Path(v).resolve())
+    return meta
+
+
+def _spec_of_run(meta: dict[str, Any]):
+    """The environment of a run folder: installed by name, or rebuilt from its ``own_agent`` recipe."""
+    from .plugins import environments
+
+    if meta["env"] in environments() or not isinstance(meta.get("own_agent"), dict):
+        return _get_env(meta["env"])
+    from .own_agent import resolve
+
+    o = meta["own_agent"]
+    try:
+        _, _, spec = resolve(o["gym_id"], o["agent"], algo=o.get("algo"), features=o.get("features"),
+                             control_period_s=o.get("control_period_s"), state_bounds=o.get("state_bounds", "space"),
+                             trust_agent=bool(o.get("trust_agent")), seed=int(o.get("seed") or 0),
+                             actions=o.get("actions"), obs_norm=o.get("obs_norm"))
+    except (ValueError, KeyError, TypeError) as exc:
+        raise UsageError(f"the run's own agent cannot be rebuilt from run.json's own_agent: {exc}") from None
+    return spec
+
+
 def _explainer_class(name: str):
     from .plugins import UnknownPluginError, get_explainer
 
@@ -254,7 +298,7 @@ def cmd_evaluate_agent(args: argparse.Namespace) -> int:
 
     from .rollout import run_episode
 
-    spec = _get_env(args.env)
+    spec = _env_spec(args)
     env = spec.make_env()
     agent = _load_agent(spec)
     driver = _driver_black_box(spec, env, agent, args.driver, args.tree, args.seed)
@@ -506,7 +550,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
     from .plugins import explainers as installed, plugin_errors
     from .runner import compare, default_out_dir
 
-    spec = _get_env(args.env)
+    spec = _env_spec(args)
     if spec.load_agent is None:
         raise UsageError(f"environment {spec.name!r} ships no agent to explain")
     names = args.explainers or sorted(installed())
@@ -545,7 +589,8 @@ def cmd_compare(args: argparse.Namespace) -> int:
                                    progress=not args.no_progress, overwrite=args.overwrite,
                                    trust_threshold=getattr(args, "trust_threshold", 5.0) / 100.0,
                                    fallback=fallback, metrics=metrics,
-                                   metrics_every=getattr(args, "metrics_every", 1))
+                                   metrics_every=getattr(args, "metrics_every", 1),
+                                   extra_meta={"own_agent": args.own_agent_meta} if args.own_agent_meta else None)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
     print(format_table(summary))
@@ -630,7 +675,7 @@ def cmd_live(args: argparse.Namespace) -> int:
     from .plugins import explainers as installed, plugin_errors
     from .runner import default_out_dir
 
-    spec = _get_env(args.env)
+    spec = _env_spec(args)
     if spec.load_agent is None:
         raise UsageError(f"environment {spec.name!r} ships no agent to explain")
     names = args.explainers or sorted(installed())
@@ -652,18 +697,28 @@ def cmd_live(args: argparse.Namespace) -> int:
     for e in plugin_errors():
         print(f"warning: {e}", file=sys.stderr)
     duration = args.duration if args.episodes is None else None
+    from .server.commands import start_for_live
+
+    try:
+        page = start_for_live(out, args)  # prints the URL; None without --serve
+    except (ValueError, OSError) as exc:
+        raise UsageError(f"--serve: {exc}") from None
     try:
         summary, run_dir = run_live(spec, names, params=sets, speed=args.speed, episodes=args.episodes,
                                     duration_s=duration, baseline_seconds=args.baseline_seconds, out_dir=out,
                                     seed=args.seed, overwrite=args.overwrite, progress=not args.no_progress,
                                     trust_threshold=args.trust_threshold / 100.0,
                                     threads_per_worker=args.threads_per_worker, fit_episodes=args.fit_episodes,
-                                    agent_threads=args.threads)
+                                    agent_threads=args.threads,
+                                    extra_meta={"own_agent": args.own_agent_meta} if args.own_agent_meta else None)
     except LiveFitError as exc:
         print(f"xaiframe: error: {exc}", file=sys.stderr)
         return EXIT_PLUGIN_FAILED
     except ValueError as exc:
         raise UsageError(str(exc)) from None
+    finally:
+        if page is not None:
+            page.stop()
     print(format_live_table(summary))
     print(f"\nrecords and summary.json in {run_dir}")
     code = EXIT_OK
@@ -737,7 +792,7 @@ def cmd_explain(args: argparse.Namespace) -> int:
         run_dir, meta, x = _state_from_run(args)
         if args.env is not None and _get_env(args.env).name != meta["env"]:
             raise UsageError(f"--env {args.env} but {run_dir} is a run of {meta['env']!r}; leave --env out")
-        spec = _get_env(meta["env"])
+        spec = _spec_of_run(meta)
         env = spec.make_env()
         if tuple(env.feature_names) != tuple(meta["feature_names"]):
             raise UsageError(f"{run_dir} has features {meta['feature_names']}, but the installed {spec.name} "
@@ -746,7 +801,7 @@ def cmd_explain(args: argparse.Namespace) -> int:
         if args.tree is None:
             reload = _run_reload_params(run_dir, meta, args.method)
     else:
-        spec = _get_env(args.env or "pendulum")
+        spec = _env_spec(args)
         env = spec.make_env()
         if args.step is not None or args.episode is not None:
             raise UsageError("--step and --episode go with --run DIR")
@@ -825,6 +880,8 @@ def build_parser() -> argparse.ArgumentParser:
     _global_options(common, suppress=True)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
 
+    from .own_agent import add_own_agent_options
+
     def add(name: str, help: str) -> argparse.ArgumentParser:
         return sub.add_parser(name, help=help, description=help, parents=[common])
 
@@ -838,8 +895,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_envs)
 
     p = add("evaluate-agent", "run the shipped agent (or a surrogate) on seeded episodes")
-    p.add_argument("--env", type=text("an environment name"),
-                   default="pendulum", help="environment name or gymnasium id")
+    p.add_argument("--env", type=text("an environment name"), default=None,
+                   help="environment name or gymnasium id of an installed environment (default: pendulum, "
+                        "unless --gym-id/--agent give your own)")
+    add_own_agent_options(p)
     p.add_argument("--episodes", type=count(1, MAX_EPISODES), default=20, help=f"episodes, 1 to {MAX_EPISODES:,}")
     p.add_argument("--seed", type=_seed_type(), default=1000,
                    help=f"first episode seed, {seed_help} (default 1000, not used in training)")
@@ -865,8 +924,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_train_agent)
 
     p = add("compare", "explain an episode with several explainers and compare them")
-    p.add_argument("--env", type=text("an environment name"),
-                   default="pendulum", help="environment name or gymnasium id")
+    p.add_argument("--env", type=text("an environment name"), default=None,
+                   help="environment name or gymnasium id of an installed environment (default: pendulum, "
+                        "unless --gym-id/--agent give your own)")
+    add_own_agent_options(p)
     p.add_argument("--explainers", type=_names, help="comma-separated explainer names (default: all installed)")
     p.add_argument("--episodes", type=count(1, MAX_EPISODES), default=1, help=f"episodes, 1 to {MAX_EPISODES:,}")
     p.add_argument("--steps", type=count(1, MAX_STEPS), default=None,
@@ -908,8 +969,10 @@ def build_parser() -> argparse.ArgumentParser:
     from .live.loop import DEFAULT_DURATION_S, MAX_BASELINE_S, MAX_DURATION_S, MAX_SPEED
 
     p = add("live", "run the agent on a wall clock with explainers beside it in their own processes (live mode)")
-    p.add_argument("--env", type=text("an environment name"),
-                   default="pendulum", help="environment name or gymnasium id")
+    p.add_argument("--env", type=text("an environment name"), default=None,
+                   help="environment name or gymnasium id of an installed environment (default: pendulum, "
+                        "unless --gym-id/--agent give your own)")
+    add_own_agent_options(p)
     p.add_argument("--explainers", type=_names, help="comma-separated explainer names (default: all installed)")
     p.add_argument("--set", action="append", metavar="METHOD.PARAM=VALUE",
                    help="explainer constructor parameter, value as JSON or 'none' (repeatable), e.g. "
@@ -945,6 +1008,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "(default: the environment's)")
     p.add_argument("--report", action="store_true", help="also write report.html into the run folder")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    from .server.commands import add_serve_options
+
+    add_serve_options(p)  # --serve, --port, --open, --serve-host, --serve-token: the live page
     p.set_defaults(func=cmd_live)
 
     p = add("explain", "explain one state with one method")
@@ -967,6 +1033,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tree", type=text("a tree file"),
                    help="saved tree for lmt or cfe (default: the run's saved one with --run, else fit one)")
     p.add_argument("--json", action="store_true", help="the explanation as JSON on stdout")
+    add_own_agent_options(p)
     p.set_defaults(func=cmd_explain)
 
     import importlib.util
@@ -981,6 +1048,12 @@ def build_parser() -> argparse.ArgumentParser:
         p = add("animate", "render a run's episode as an animated GIF")
         viz_commands.configure_animate(p)
         p.set_defaults(func=viz_commands.run_animate)
+
+    from .server import commands as server_commands
+
+    p = add("view", server_commands.VIEW_HELP)
+    server_commands.configure_view(p)
+    p.set_defaults(func=server_commands.run_view)
 
     def register(name: str, help: str, configure: Callable[[argparse.ArgumentParser], None],
                  run: Callable[[argparse.Namespace], int]) -> None:

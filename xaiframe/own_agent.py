@@ -492,7 +492,8 @@ def add_own_agent_options(parser: argparse.ArgumentParser) -> argparse.ArgumentP
                         "--agent; default: none, use --env)")
     g.add_argument("--agent", type=text("an agent"), default=None, metavar="PATH|MODULE:FUNCTION",
                    help="the agent: a stable-baselines3 .zip (read without unpickling), a torch policy .json "
-                        "(+ state dict) or module:function returning a callable obs -> action (with --gym-id)")
+                        "(+ state dict) or module:function returning a callable obs -> action (with --gym-id; default: "
+                        "none, the environment's shipped agent)")
     g.add_argument("--algo", choices=ALGO_CHOICES, default=None,
                    help="algorithm of an SB3 zip (default: inferred from the zip)")
     g.add_argument("--features", type=names, default=None, metavar="A,B,...",

@@ -321,7 +321,8 @@ def run_live(env: str | EnvSpec = "pendulum", explainers: Iterable[str] | None =
              seed: int = 0, overwrite: bool = False, progress: bool = True, log: Callable[[str], Any] | None = None,
              trust_threshold: float = DEFAULT_TRUST_THRESHOLD, threads_per_worker: int = 1,
              fit_episodes: int | None = None, close_timeout: float = 10.0,
-             agent_threads: int | None = 1) -> tuple[dict[str, Any], Path]:
+             agent_threads: int | None = 1,
+             extra_meta: Mapping[str, Any] | None = None) -> tuple[dict[str, Any], Path]:
     """Run an environment's agent on a wall clock with explainers attached live (module docstring).
 
     ``env``: an installed environment's name or its :class:`EnvSpec`; ``explainers``: plugin names (default:
@@ -362,6 +363,9 @@ def run_live(env: str | EnvSpec = "pendulum", explainers: Iterable[str] | None =
     close_timeout = _number(close_timeout, "close_timeout", 0.0, 3600.0, low_open=False)
     if agent_threads is not None:
         agent_threads = check_count(agent_threads, "agent_threads", 1, 256)
+    from ..runner import _check_extra_meta
+
+    _check_extra_meta(extra_meta)
     say = log or (lambda msg: print(msg, file=sys.stderr))
 
     spec = env if isinstance(env, EnvSpec) else get_environment(env)
@@ -421,7 +425,7 @@ def run_live(env: str | EnvSpec = "pendulum", explainers: Iterable[str] | None =
                            episodes=episodes, duration_s=duration_s, baseline_seconds=baseline_seconds, seed=seed,
                            overwrite=overwrite, progress=progress, say=say, trust_threshold=trust_threshold,
                            threads_per_worker=threads_per_worker, n_fit=n_fit, close_timeout=close_timeout,
-                           agent_threads=agent_threads)
+                           agent_threads=agent_threads, extra_meta=extra_meta)
     finally:
         sys.setswitchinterval(old_switch)
         gc.unfreeze()
@@ -434,7 +438,7 @@ def _run_phases(environment: Any, black_box: BlackBox, spec: EnvSpec, fitted: di
                 episodes: int | None, duration_s: float | None, baseline_seconds: float, seed: int,
                 overwrite: bool, progress: bool, say: Callable[[str], Any], trust_threshold: float,
                 threads_per_worker: int, n_fit: int, close_timeout: float,
-                agent_threads: int | None) -> tuple[dict[str, Any], Path]:
+                agent_threads: int | None, extra_meta: Mapping[str, Any] | None = None) -> tuple[dict[str, Any], Path]:
     from ..runner import _progress
     from . import LiveSession
 
@@ -465,6 +469,8 @@ def _run_phases(environment: Any, black_box: BlackBox, spec: EnvSpec, fitted: di
                           trust_threshold=trust_threshold, threads_per_worker=threads_per_worker, log=say,
                           on_result=on_result)
     meta = session.meta
+    if meta is not None and extra_meta:  # e.g. own_agent: how to rebuild the environment (runner's extra_meta)
+        meta.update({k: v for k, v in extra_meta.items()})
     if meta is not None:  # fitted here, before the session: its own fit times and the methods that failed
         for name, info in fit_info.items():
             if "fit_error" in info:

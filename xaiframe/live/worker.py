@@ -103,7 +103,8 @@ def worker_main(config: WorkerConfig, explainer: Any, slot: StateSlot, wake: Wak
     On stop it still explains the newest state if it has not yet (the session publishes nothing after
     ``close``), so the last state a loop submitted before closing gets its explanation.
     """
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the session's to handle
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)  # not the CLI's handler inherited by the fork: a quiet exit
     yield_to_control_loop(config.nice)
     limit_threads(config.threads)
     if config.cpus:
