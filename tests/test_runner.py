@@ -145,3 +145,11 @@ def test_extra_meta_goes_into_run_json_and_may_not_overwrite_its_fields(tmp_path
                   log=lambda m: None, metrics="none")
     meta = json.loads((tmp_path / "ok" / "run.json").read_text())
     assert meta["own_agent"] == {"gym_id": "X-v0", "bounds": [1, 2]}
+
+
+def test_smoothness_compares_only_consecutive_steps():
+    """A gap (a failed step, or a live run's skipped steps) is not one big change between its neighbours."""
+    ep = np.zeros(4)
+    attr = np.array([[[1.0, 0.0]], [[1.0, 0.0]], [[0.0, 1.0]], [[0.0, 1.0]]])
+    assert smoothness(ep, np.zeros((4, 1)), attr)["mean_abs_change"] == pytest.approx(2 / 3)
+    assert smoothness(ep, np.zeros((4, 1)), attr, np.array([0, 1, 5, 6]))["mean_abs_change"] == 0.0

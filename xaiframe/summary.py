@@ -88,11 +88,19 @@ def _normalised(attr: np.ndarray) -> np.ndarray:
     return np.divide(attr, norm, out=np.zeros_like(attr), where=norm > 0)
 
 
-def smoothness(episodes: np.ndarray, states: np.ndarray, attributions: np.ndarray) -> dict[str, float]:
-    """Smoothness of attributions ``(n, n_outputs, n_features)`` over ordered steps of ``episodes``."""
+def smoothness(episodes: np.ndarray, states: np.ndarray, attributions: np.ndarray,
+               steps: np.ndarray | None = None) -> dict[str, float]:
+    """Smoothness of attributions ``(n, n_outputs, n_features)`` over ordered steps of ``episodes``.
+
+    With ``steps``, only records of consecutive steps are compared (a failed or, in a live run, skipped
+    step breaks the sequence instead of joining its neighbours into one larger change).
+    """
     phi = _normalised(np.asarray(attributions, dtype=np.float64))
     ep = np.asarray(episodes)
     same = ep[1:] == ep[:-1]
+    if steps is not None:
+        st = np.asarray(steps)
+        same = same & (st[1:] == st[:-1] + 1)
     if phi.shape[0] < 2 or not same.any():
         return {"mean_abs_change": float("nan"), "lipschitz_median": float("nan")}
     d_phi = (phi[1:] - phi[:-1])[same]
@@ -154,7 +162,7 @@ def summarize_method(df: pd.DataFrame, kind: str, feature_names: Sequence[str], 
         cols = [f"attr.{o}.{f}" for o in output_names for f in feature_names]
         attr = good[cols].to_numpy(dtype=np.float64).reshape(len(good), len(output_names), len(feature_names))
         states = good[[f"state.{f}" for f in feature_names]].to_numpy(dtype=np.float64)
-        entry["smoothness"] = smoothness(good["episode"].to_numpy(), states, attr)
+        entry["smoothness"] = smoothness(good["episode"].to_numpy(), states, attr, good["step"].to_numpy())
     else:
         found = good["found"].astype(float).to_numpy() if len(good) else np.zeros(0)
         feas = good["feasible"].astype(float).to_numpy() if len(good) else np.zeros(0)
