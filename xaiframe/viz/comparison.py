@@ -65,7 +65,8 @@ def latency_figure(run: str | Path | RunView, *, dpi: float = 100.0) -> Figure:
                medianprops=dict(color=POSITIVE, lw=2), flierprops=dict(marker=".", markersize=3, alpha=0.5))
     ax.set_yticks(y, methods, fontsize=10)
     ax.set_xscale("log")
-    period = rv.control_period_s
+    period = rv.deadline_s  # a live run's wall-clock period (control period / speed), else the control period
+    label = "deadline (loop period)" if rv.is_live else "control period"
     finite = np.concatenate([l for l in lats if l.size] or [np.array([period])])
     ax.set_xlim(min(finite.min(), period) / 3.0, max(finite.max(), period) * 6.0)
     from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
@@ -74,7 +75,7 @@ def latency_figure(run: str | Path | RunView, *, dpi: float = 100.0) -> Figure:
     ax.xaxis.set_major_formatter(FuncFormatter(lambda v, _: _fmt_s(v).replace(".0 ", " ")))
     ax.xaxis.set_minor_formatter(NullFormatter())
     ax.axvline(period, color=NEGATIVE, ls="--", lw=2)
-    ax.text(period, len(methods) - 0.45, f" control period {_fmt_s(period)}", color="#A05A00", fontsize=9,
+    ax.text(period, len(methods) - 0.45, f" {label} {_fmt_s(period)}", color="#A05A00", fontsize=9,
             va="bottom")
     for yi, l in zip(y, lats):
         if l.size:
