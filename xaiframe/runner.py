@@ -403,8 +403,11 @@ def summarize_run(run_dir: str | Path) -> dict[str, Any]:
         # records of a step whose trajectory row was never written (the step in progress when the run stopped)
         # are left out, so that steps == n + errors for every method
         rec = records_in_trajectory(records[method], trajectory)
+        deadline = float(meta["control_period_s"])  # a live run's deadline is its wall-clock loop period
+        if live_meta is not None and isinstance(live_meta.get("period_s"), (int, float)) and live_meta["period_s"] > 0:
+            deadline = float(live_meta["period_s"])
         entry.update(summarize_method(rec, info["kind"], meta["feature_names"], meta["action_names"],
-                                      float(meta["control_period_s"]), n_steps=len(trajectory)))
+                                      deadline, n_steps=len(trajectory)))
         entry["fit_time_s"] = info.get("fit_time_s")
         missing = len(trajectory) - int(entry.get("n", 0)) - int(entry.get("errors", 0))
         if live_meta is not None:  # a live run explains the steps its workers took: the others were skipped
