@@ -227,8 +227,22 @@ def _table_lines(head: Sequence[str], rows: Sequence[Sequence[str]], right: Sequ
 
 
 # ------------------------------------------------------------------------ commands
+def _plugin_load_warnings(args: argparse.Namespace) -> int:
+    """Print every plugin problem as a warning on stderr; with ``--strict`` any of them is exit 3."""
+    from .plugins import plugin_errors
+
+    errors = plugin_errors()
+    for e in errors:
+        print(f"warning: {e}", file=sys.stderr)
+    if errors and getattr(args, "strict", False):
+        print(f"xaiframe: error: {len(errors)} plugin problem(s) above (--strict; exit {EXIT_PLUGIN_FAILED})",
+              file=sys.stderr)
+        return EXIT_PLUGIN_FAILED
+    return EXIT_OK
+
+
 def cmd_plugins(args: argparse.Namespace) -> int:
-    from .plugins import environments, explainers, plugin_errors
+    from .plugins import environments, explainers, plugin_failures
 
     infos = sorted(explainers().values(), key=lambda i: i.name) + sorted(environments().values(), key=lambda i: i.name)
     rows = [
@@ -236,14 +250,14 @@ def cmd_plugins(args: argparse.Namespace) -> int:
          "version": i.version, "class": f"{i.obj.__module__}.{i.obj.__qualname__}" if i.type == "explainer" else None}
         for i in infos
     ]
-    if args.json:
-        print(json.dumps(rows, indent=2))
+    if args.json:  # entry points that failed to load are rows too, after the loaded ones: {"type": "failed", ...}
+        failed = [{"name": f["name"], "type": "failed", "module": f["module"], "distribution": f["distribution"] or None,
+                   "error": f["error"]} for f in plugin_failures()]
+        print(json.dumps(rows + failed, indent=2))
     else:
         cells = [[r["name"], r["type"], r["kind"], f"{r['distribution'] or '?'} ({r['plugin']})"] for r in rows]
         print("\n".join(_table_lines(["name", "type", "kind", "provided by"], cells)))
-    for e in plugin_errors():
-        print(f"warning: {e}", file=sys.stderr)
-    return 0
+    return _plugin_load_warnings(args)
 
 
 def cmd_envs(args: argparse.Namespace) -> int:
@@ -253,10 +267,49 @@ def cmd_envs(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps([{"name": n, "gym_id": i.obj.gym_id, "description": i.obj.description,
                            "agent": i.obj.agent_description, "plugin": i.plugin} for n, i in envs], indent=2))
-        return 0
-    print("\n".join(_table_lines(["name", "gymnasium id", "description"],
-                                 [[n, i.obj.gym_id or "", i.obj.description] for n, i in envs])))
-    return 0
+    else:
+        print("\n".join(_table_lines(["name", "gymnasium id", "description"],
+                                     [[n, i.obj.gym_id or "", i.obj.description] for n, i in envs])))
+    return _plugin_load_warnings(args)
+
+
+def cmd_new_plugin(args: argparse.Namespace) -> int:
+    import importlib.metadata as md
+
+    from .plugins import ENTRY_POINT_GROUP, environments, explainers
+    from .scaffold import check_plugin_name, scaffold_plugin
+
+    name = args.name
+    try:
+        check_plugin_name(name)
+    except ValueError as exc:
+        raise UsageError(f"new-plugin: {exc}") from None
+    both = not (args.explainer or args.environment)
+    explainer, environment = args.explainer or both, args.environment or both
+    taken = [what for what, names, on in (
+        ("an installed entry point", {ep.name for ep in md.entry_points(group=ENTRY_POINT_GROUP)}, True),
+        ("an installed explainer", set(explainers()), explainer),
+        ("an installed environment", set(environments()), environment)) if on and name in names]
+    if taken:  # the new plugin's entry point or names would be skipped as duplicates
+        raise UsageError(f"new-plugin: {name!r} is already the name of {' and '.join(taken)} (see 'xaiframe "
+                         f"plugins'); pick another NAME")
+    target = Path(args.out) / name
+    if target.exists() and (not target.is_dir() or any(target.iterdir())):
+        raise UsageError(f"new-plugin: {target} already exists and is not empty; nothing written (give another "
+                         f"--out or NAME)")
+    writable_dir(args.out, "--out folder")
+    try:
+        folder = scaffold_plugin(name, args.out, explainer=explainer, environment=environment)
+    except ValueError as exc:
+        raise UsageError(f"new-plugin: {exc}") from None
+    files = sorted(str(p.relative_to(folder)) for p in folder.rglob("*") if p.is_file())
+    print(f"wrote {len(files)} files to {folder}:")
+    for f in files:
+        print(f"  {f}")
+    what = " and ".join(w for w, on in ((f"explainer {name!r}", explainer), (f"environment {name!r}", environment))
+                        if on)
+    print(f"next: pip install -e {folder} && python -m pytest {folder}  (then 'xaiframe plugins' lists {what})")
+    return EXIT_OK
 
 
 def _load_agent(spec):
@@ -886,13 +939,30 @@ def build_parser() -> argparse.ArgumentParser:
         return sub.add_parser(name, help=help, description=help, parents=[common])
 
     seed_help = f"0 to {MAX_SEED:,}"
-    p = add("plugins", "list loaded plugins (explainers and environments)")
-    p.add_argument("--json", action="store_true", help="a JSON list on stdout instead of the table")
+    strict_help = (f"exit {EXIT_PLUGIN_FAILED} when a plugin failed to load or register (the problems are warnings "
+                   f"on stderr either way)")
+    p = add("plugins", "list loaded plugins (explainers and environments) and those that failed to load")
+    p.add_argument("--json", action="store_true",
+                   help="a JSON list of rows on stdout instead of the table; an entry point that failed to load is "
+                        "a row with type 'failed', its module, distribution and error")
+    p.add_argument("--strict", action="store_true", help=strict_help)
     p.set_defaults(func=cmd_plugins)
 
     p = add("envs", "list environments")
     p.add_argument("--json", action="store_true", help="a JSON list on stdout instead of the table")
+    p.add_argument("--strict", action="store_true", help=strict_help)
     p.set_defaults(func=cmd_envs)
+
+    p = add("new-plugin", "write a new plugin distribution to start from: pyproject with the entry point, hook "
+                          "module, a working explainer and/or environment skeleton, tests, README")
+    p.add_argument("name", metavar="NAME", type=text("a plugin name"),
+                   help="[a-z][a-z0-9_]{0,63}: the entry-point, explainer and environment name; the package is "
+                        "xaiframe_NAME, the distribution xaiframe-NAME")
+    p.add_argument("--explainer", action="store_true", help="an explainer skeleton (with neither flag: both)")
+    p.add_argument("--environment", action="store_true", help="an environment skeleton (with neither flag: both)")
+    p.add_argument("--out", type=text("a path"), default=".", metavar="DIR",
+                   help="write into DIR/NAME, which must be new or empty")
+    p.set_defaults(func=cmd_new_plugin)
 
     p = add("evaluate-agent", "run the shipped agent (or a surrogate) on seeded episodes")
     p.add_argument("--env", type=text("an environment name"), default=None,
@@ -1120,6 +1190,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         warnings.showwarning = _one_line_warnings
         warnings.filterwarnings("once", category=UserWarning)  # two readers of one truncated file: said once
     try:
+        from .plugins import get_plugin_manager
+
+        try:  # XAIFRAME_PLUGINS naming a plugin that is not installed: bad input, said in one line
+            get_plugin_manager()
+        except ValueError as exc:
+            raise UsageError(str(exc)) from None
         parser = build_parser()
         args = parser.parse_args(argv)
         if not getattr(args, "func", None):
