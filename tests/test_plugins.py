@@ -193,3 +193,44 @@ def test_unknown_environment_names_the_plugin_that_failed_to_load(fresh_plugins,
 def test_load_agent_is_the_public_way_to_a_shipped_agent():
     agent = plugins.load_agent("pendulum")
     assert agent.feature_names == ("x", "y", "theta_dot") and agent([[1.0, 0.0, 0.0]]).shape == (1, 1)
+
+
+def _broken_entry_point(tmp_path):
+    """A dist-info folder whose xaiframe entry point names a module that does not exist."""
+    dist = tmp_path / "broken_env-0.1.dist-info"
+    dist.mkdir()
+    (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: broken-env\nVersion: 0.1\n")
+    (dist / "entry_points.txt").write_text("[xaiframe]\nbrokenenv = broken_env_module_that_is_missing\n")
+    return {"PYTHONPATH": str(tmp_path)}
+
+
+def test_plugins_json_lists_failed_plugins_and_strict_exits_3(tmp_path):
+    env = _broken_entry_point(tmp_path)
+    proc = run_cli("plugins", "--json", env=env)
+    rows = json.loads(proc.stdout)
+    failed = [r for r in rows if r["type"] == "failed"]
+    assert failed == [{"name": "brokenenv", "type": "failed", "module": "broken_env_module_that_is_missing",
+                       "distribution": "broken-env", "error": failed[0]["error"]}]
+    assert failed[0]["error"].startswith("ModuleNotFoundError")
+    assert BUILTIN_EXPLAINERS <= {r["name"] for r in rows if r["type"] == "explainer"}  # the others still load
+    assert "warning: plugin 'brokenenv'" in proc.stderr
+    table = run_cli("plugins", env=env)
+    assert "brokenenv" not in table.stdout and "warning: plugin 'brokenenv'" in table.stderr
+    for args in (("plugins", "--json"), ("envs",)):  # (with nothing broken, test_scaffold's --strict run is exit 0)
+        strict = run_cli(*args, "--strict", env=env, check=False)
+        assert strict.returncode == 3, (args, strict.stderr)
+        assert "brokenenv" in strict.stderr and "--strict" in strict.stderr
+
+
+def test_envs_warns_about_failed_plugins_as_plugins_does(tmp_path):
+    proc = run_cli("envs", env=_broken_entry_point(tmp_path))
+    assert "pendulum" in proc.stdout
+    assert "warning: plugin 'brokenenv' (broken_env_module_that_is_missing) failed to load" in proc.stderr
+
+
+@pytest.mark.parametrize("args", [("plugins",), ("envs", "--json"), ("compare", "--steps", "1")])
+def test_unknown_name_in_xaiframe_plugins_is_exit_2_in_one_line(args):
+    proc = run_cli(*args, env={"XAIFRAME_PLUGINS": "lime,limee"}, check=False)
+    assert proc.returncode == 2 and proc.stdout == ""
+    assert proc.stderr.strip().splitlines() == [proc.stderr.strip()]
+    assert proc.stderr.startswith("xaiframe: error: XAIFRAME_PLUGINS names 'limee'") and "installed: " in proc.stderr
