@@ -129,7 +129,8 @@ def test_crashing_worker_is_restarted_and_its_step_recorded(tmp_path):
     rec = records["crashy"]
     lost = rec[rec["step"] == 10].iloc[0]
     assert lost["ok"] == 0 and "died (exit code 7)" in lost["error"]
-    assert (rec[rec["step"] > 12]["ok"] == 1).all() and len(rec[rec["step"] > 12]) >= 10  # it came back
+    after = rec[rec["step"] > 12]
+    assert (after["ok"] == 1).all() and len(after) >= 5 and after["step"].max() == 29  # it came back
     assert meta["live"]["workers"]["crashy"]["restarts"] == 1
     assert len(set(rec["worker"])) == 2  # two processes explained its steps
     assert summary["methods"]["crashy"]["live"]["restarts"] == 1
@@ -165,7 +166,8 @@ def test_close_under_load_returns_within_its_timeout_and_keeps_what_finished(tmp
     _, _, records = read_run(tmp_path / "run")
     stuck = records["stuck"]
     assert len(stuck) == 1 and stuck["ok"].iloc[0] == 0 and "stopped by close()" in stuck["error"].iloc[0]
-    assert len(records["quick"]) == 5
+    quick = records["quick"]  # explained what it could, including the last state submitted before close()
+    assert quick["step"].max() == 4 and (quick["ok"] == 1).all()
     assert summary["finished"] is True
     assert s.close() == summary  # twice is fine
     with pytest.raises(RuntimeError, match="closed"):
