@@ -53,3 +53,12 @@ def test_env_and_gym_id_together_are_refused(sac_zip, tmp_path):
     assert proc.returncode == 2 and "not both" in proc.stderr
     proc = _cli("compare", "--gym-id", "Pendulum-v1", cwd=tmp_path)
     assert proc.returncode == 2 and "--gym-id needs --agent" in proc.stderr
+
+
+def test_build_tree_for_an_own_agent(sac_zip, tmp_path):
+    tree = tmp_path / "tree.json"
+    proc = _cli("build-tree", "--gym-id", "Pendulum-v1", "--agent", str(sac_zip), "--algo", "sac", "--leaves", "8",
+                "--samples", "3000", "--episodes", "1", "--out", str(tree), cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    doc = json.loads(tree.read_text())
+    assert doc["feature_names"] == ["obs0", "obs1", "obs2"] and doc["output_names"] == ["act0"]

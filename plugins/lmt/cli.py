@@ -40,8 +40,11 @@ HELP = "build a linear model tree of an environment's agent, print its fidelity 
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
+    from xaiframe.own_agent import add_own_agent_options
+
     parser.add_argument("--env", type=text("an environment name"),
                         help="environment name (default: pendulum; with --add-states, the run's)")
+    add_own_agent_options(parser)  # --gym-id/--agent: a tree of your own SB3 agent, no plugin needed
     parser.add_argument("--leaves", type=count(1, MAX_LEAVES), help=f"maximum number of leaves N, 1 to {MAX_LEAVES:,} "
                         "(default: the environment's LMT default, else 128)")
     parser.add_argument("--min-samples", type=count(1, MAX_SAMPLES), help="minimum samples per leaf M (default 20)")
@@ -178,6 +181,12 @@ def run(args: argparse.Namespace) -> int:
                 raise UsageError(f"--{flag.replace('_', '-')} only applies to a repair: give --add-states RUN_DIR")
     repair = _prepare_repair(args) if args.add_states else None
     env_name = args.env or (repair["runs"][0].env if repair else "pendulum")
+    from xaiframe.own_agent import own_agent_requested, resolve_args
+
+    if own_agent_requested(args):  # your own agent: its environment is registered for this process
+        if args.env is not None:
+            raise UsageError("give --env or --gym-id with --agent, not both")
+        env_name = resolve_args(args)[2].name
     params: dict[str, Any] = {**(repair["params"] if repair else {}), "n_jobs": args.jobs}
     if args.seed is not None or repair is None:
         params["random_state"] = 0 if args.seed is None else args.seed
