@@ -65,6 +65,10 @@ def loop_lines(summary: dict) -> list[str]:
         out.append(f"  loop {phase:8s}: {ph['ticks']:5d} ticks, period error p50 {ms(pe['p50'])}, p99 {ms(pe['p99'])}, "
                    f"max {ms(pe['max'])}; lateness p99 {ms(ph['lateness_s']['p99'])}; overruns {ph['overruns']}; "
                    f"load avg {ph.get('loadavg_1min')}")
+        if "tick_period_error_s" in ph:
+            tp, fw = ph["tick_period_error_s"], ph["agent_forward_s"]
+            out.append(f"  {'':14s}the clock alone (wake-ups): period error p99 {ms(tp['p99'])}, max {ms(tp['max'])}; "
+                       f"agent forward p50 {ms(fw['p50'])}, p99 {ms(fw['p99'])}")
     if "baseline" in loop:
         d = loop["attached"]["period_error_s"]["p99"] - loop["baseline"]["period_error_s"]["p99"]
         out.append(f"  period error p99 attached - alone: {d * 1e3:+.2f} ms")
@@ -98,8 +102,12 @@ def pendulum_targets(summary: dict) -> list[str]:
     lines = [f"  target loop p99 <= 2 ms: {ms(p99)} -> {'met' if p99 <= 2e-3 else 'NOT met'}"]
     if "baseline" in loop:
         d = p99 - loop["baseline"]["period_error_s"]["p99"]
-        lines.append(f"  target within 0.5 ms of the baseline: {d * 1e3:+.2f} ms -> "
+        lines.append(f"  target within 0.5 ms of the baseline (action times): {d * 1e3:+.2f} ms -> "
                      f"{'met' if d <= 0.5e-3 else 'NOT met'}")
+        if "tick_period_error_s" in loop["attached"] and "tick_period_error_s" in loop["baseline"]:
+            dt = loop["attached"]["tick_period_error_s"]["p99"] - loop["baseline"]["tick_period_error_s"]["p99"]
+            lines.append(f"  ... the loop's clock alone (wake-ups): {dt * 1e3:+.2f} ms -> "
+                         f"{'met' if dt <= 0.5e-3 else 'NOT met'}")
     for name in ("lmt", "cfe", "shap_kernel"):
         m = summary["methods"].get(name)
         if m and "live" in m:

@@ -188,8 +188,8 @@ class _RowFile:
         self.path = path
         self._fh = open(path, "wb", buffering=0)
 
-    def write(self, text: str) -> None:
-        data = memoryview(text.encode("utf-8"))
+    def write(self, text: str | bytes) -> None:
+        data = memoryview(text if isinstance(text, bytes) else text.encode("utf-8"))
         while data:
             n = self._fh.write(data)
             data = data[n:]
@@ -345,8 +345,9 @@ class RecordWriter:
                                         action, explanation, error, assessment=assessment,
                                         trust_reason=trust_reason, live=live))
 
-    def write_text(self, text: str) -> None:
-        """Write a row :meth:`format_row` made (possibly in another process, by a formatter like this one)."""
+    def write_text(self, text: str | bytes) -> None:
+        """Write a row :meth:`format_row` made (possibly in another process, by a formatter like this one;
+        as text, or as its UTF-8 bytes)."""
         if self._fh is None:
             raise ValueError(f"records of {self.method}: this writer is a formatter only (no file)")
         self._fh.write(text)

@@ -222,7 +222,8 @@ class _Loop:
                  submit: Callable[..., Any] | None, bar: Any, postfix: Callable[[], str] | None) -> None:
         self.env, self.bb, self.period, self.seed0 = env, black_box, period, seed0
         self.submit, self.bar, self.postfix = submit, bar, postfix
-        self.ticks: list[float] = []
+        self.ticks: list[float] = []  # when the agent's action was ready (tick + forward)
+        self.wakes: list[float] = []  # when the loop woke for the tick (its clock alone)
         self.scheduled: list[float] = []
         self.overruns = 0
         self.ticks_skipped = 0
@@ -261,6 +262,7 @@ class _Loop:
                 break
             _sleep_until(target)
             t_obs = clock()
+            self.wakes.append(t_obs)
             try:
                 x = validate_states(obs, features, what="observation")
                 if x.shape[0] != 1:
@@ -308,6 +310,11 @@ class _Loop:
             late = np.asarray(self.ticks) - np.asarray(self.scheduled)
             s["lateness_s"] = {"p50": float(np.percentile(late, 50)), "p99": float(np.percentile(late, 99)),
                                "max": float(late.max())}
+        if len(self.wakes) >= 2:  # the loop's clock alone, without the agent's forward pass
+            s["tick_period_error_s"] = period_error_stats(self.wakes, self.period)["period_error_s"]
+            forward = np.asarray(self.ticks) - np.asarray(self.wakes[: len(self.ticks)])
+            s["agent_forward_s"] = {"p50": float(np.percentile(forward, 50)),
+                                    "p99": float(np.percentile(forward, 99)), "max": float(forward.max())}
         s.update({"steps": self.steps, "episodes": self.episodes_started, "episodes_finished": self.episodes_done,
                   "overruns": self.overruns, "ticks_skipped": self.ticks_skipped,
                   "duration_s": (self.ticks[-1] - self.t0) if self.ticks else 0.0,

@@ -46,7 +46,6 @@ import threading
 import time
 import warnings
 from collections import OrderedDict, deque
-from dataclasses import dataclass
 from datetime import datetime, timezone
 from multiprocessing.connection import wait as wait_ready
 from pathlib import Path
@@ -61,7 +60,7 @@ from ..names import check_name
 from ..records import KINDS, RecordWriter, TrajectoryWriter, write_json
 from ..trust import DEFAULT_TRUST_THRESHOLD, check_trust_threshold
 from .slot import StateSlot, WakePipe
-from .worker import WorkerConfig, worker_main
+from .worker import WorkerConfig, unpack_message, worker_main
 
 __all__ = ["LiveSession", "LiveResult", "auto_budget"]
 
@@ -71,31 +70,47 @@ _RING = 4096
 _RESULTS_KEPT = 10_000
 
 
-@dataclass(frozen=True)
 class LiveResult:
-    """One finished explanation of a live session (or the error instead of one)."""
+    """One finished explanation of a live session (or the error instead of one).
 
-    method: str
-    seq: int
-    episode: int
-    step: int
-    explanation: Any
-    ok: bool
-    error: str
-    #: the state's time and the explanation's end, ``time.monotonic()`` seconds
-    state_time: float
-    end_time: float
-    latency_s: float
-    staleness_s: float
-    skipped_before: int
-    worker: int
-    trusted: bool | None = None
-    trust_reason: str = ""
+    ``explanation`` is unpickled from the worker's bytes the first time it is read (the collector thread
+    only passes the bytes on, so it holds the control loop's GIL for as short a time as possible).
+    """
+
+    __slots__ = ("method", "seq", "episode", "step", "ok", "error", "state_time", "end_time", "latency_s",
+                 "staleness_s", "skipped_before", "worker", "trusted", "trust_reason", "_payload", "_explanation")
+
+    def __init__(self, method: str, seq: int, episode: int, step: int, explanation: Any = None, ok: bool = False,
+                 error: str = "", state_time: float = 0.0, end_time: float = 0.0, latency_s: float = 0.0,
+                 staleness_s: float = 0.0, skipped_before: int = 0, worker: int = 0, trusted: bool | None = None,
+                 trust_reason: str = "", payload: bytes = b"") -> None:
+        self.method, self.seq, self.episode, self.step = method, seq, episode, step
+        self.ok, self.error = ok, error
+        #: the state's time and the explanation's end, ``time.monotonic()`` seconds
+        self.state_time, self.end_time = state_time, end_time
+        self.latency_s, self.staleness_s = latency_s, staleness_s
+        self.skipped_before, self.worker = skipped_before, worker
+        self.trusted, self.trust_reason = trusted, trust_reason
+        self._payload, self._explanation = payload, explanation
+
+    @property
+    def explanation(self) -> Any:
+        """The explanation (an :class:`~xaiframe.AttributionExplanation` or counterfactual one), or ``None``."""
+        if self._explanation is None and self._payload:
+            import pickle
+
+            self._explanation = pickle.loads(self._payload)  # our own worker's bytes, in this process's pipe
+            self._payload = b""
+        return self._explanation
 
     @property
     def age_s(self) -> float:
         """Seconds since the explained state was produced (grows while it stays the newest)."""
         return time.monotonic() - self.state_time
+
+    def __repr__(self) -> str:
+        return (f"LiveResult({self.method!r}, step={self.step}, ok={self.ok}, staleness_s={self.staleness_s:.4f}, "
+                f"skipped_before={self.skipped_before})")
 
 
 def auto_budget(period_s: float, n_workers: int, n_cpus: int | None = None, share: float = 0.8) -> float:
@@ -482,15 +497,14 @@ class LiveSession:
         conn = w.conn
         try:
             while conn is not None and conn.poll(0):
-                msg = conn.recv()
-                self._handle(w, msg)
+                self._handle(w, *unpack_message(conn.recv_bytes()))
         except (EOFError, OSError):
             pass
         except Exception as exc:  # noqa: BLE001 - a garbled message (killed mid-send) is dropped
             self._say(f"warning: {w.method}: a message from its worker could not be read: {_error_text(exc)}")
 
-    def _handle(self, w: _Worker, msg: tuple) -> None:
-        tag = msg[0]
+    def _handle(self, w: _Worker, info: dict[str, Any], row: bytes, payload: bytes) -> None:
+        tag = info.get("tag")
         if tag == "ready":
             w.ready.set()
             return
@@ -499,10 +513,9 @@ class LiveSession:
             with self._cond:
                 self._cond.notify_all()
             return
-        info, expl = msg[1], msg[2]
-        self._write_row(w, info["row"])
+        self._write_row(w, row)
         result = LiveResult(method=w.method, seq=info["seq"], episode=info["episode"], step=info["step"],
-                            explanation=expl, ok=bool(info["ok"]), error=info["error"],
+                            payload=payload, ok=bool(info["ok"]), error=info["error"],
                             state_time=info["t_mono_ns"] * 1e-9, end_time=info["end_mono_ns"] * 1e-9,
                             latency_s=info["latency_s"], staleness_s=info["staleness_s"],
                             skipped_before=info["skipped_before"], worker=info["worker"], trusted=info["trusted"],
@@ -529,7 +542,7 @@ class LiveSession:
                     self._callback_error = _error_text(exc)
                     self._say(f"warning: on_result raised (reported once): {self._callback_error}")
 
-    def _write_row(self, w: _Worker, text: str) -> None:
+    def _write_row(self, w: _Worker, text: str | bytes) -> None:
         if w.writer is None or self._storage_error:
             return
         try:

@@ -17,8 +17,11 @@ session knows which step was lost.
 """
 from __future__ import annotations
 
+import json
 import os
+import pickle
 import signal
+import struct
 import sys
 import time
 from dataclasses import dataclass, field
@@ -30,7 +33,36 @@ from ..explanation import explanation_problem
 from ..records import RecordWriter
 from .slot import StateSlot, WakePipe
 
-__all__ = ["WorkerConfig", "worker_main", "limit_threads"]
+__all__ = ["WorkerConfig", "worker_main", "limit_threads", "pack_message", "unpack_message"]
+
+_FRAME = struct.Struct("<II")  # lengths of the JSON header and of the record row; the rest is the pickled explanation
+
+
+def pack_message(header: dict[str, Any], row: str = "", explanation: Any = None) -> bytes:
+    """One worker -> session message: a JSON header, the record row as text, and the pickled explanation.
+
+    The session writes the row as it is and reads the header with ``json``; the explanation stays pickled
+    bytes until someone asks for it (``LiveResult.explanation``), so the collector thread in the control
+    loop's process holds the GIL as briefly as possible.
+    """
+    head = json.dumps(header, allow_nan=True).encode()
+    body = row.encode("utf-8")
+    payload = b""
+    if explanation is not None:
+        try:
+            payload = pickle.dumps(explanation, protocol=pickle.HIGHEST_PROTOCOL)
+        except Exception:  # noqa: BLE001 - an explanation that cannot be pickled still sends its record
+            payload = b""
+    return _FRAME.pack(len(head), len(body)) + head + body + payload
+
+
+def unpack_message(data: bytes) -> tuple[dict[str, Any], bytes, bytes]:
+    """``(header, row bytes, pickled explanation or b"")`` of :func:`pack_message`'s bytes."""
+    n_head, n_row = _FRAME.unpack_from(data)
+    start = _FRAME.size
+    head = json.loads(data[start:start + n_head])
+    row = data[start + n_head:start + n_head + n_row]
+    return head, row, data[start + n_head + n_row:]
 
 
 @dataclass
@@ -119,7 +151,7 @@ def worker_main(config: WorkerConfig, explainer: Any, slot: StateSlot, wake: Wak
     formatter = RecordWriter(None, config.method, config.kind, config.feature_names, config.output_names,
                              surrogate=config.surrogate, live=True)
     pid = os.getpid()
-    conn.send(("ready", pid))
+    conn.send_bytes(pack_message({"tag": "ready", "pid": pid}))
     while True:
         item = slot.take(last_seq)
         if item is None:
@@ -167,19 +199,16 @@ def worker_main(config: WorkerConfig, explainer: Any, slot: StateSlot, wake: Wak
             expl, verdict = None, None
             row = formatter.format_row(item.episode, item.step, sim_time, wall0, wall1, latency, item.state,
                                        item.action, None, err, live=live)
-        message = {"seq": item.seq, "episode": item.episode, "step": item.step, "row": row, "ok": not err,
+        message = {"tag": "result", "seq": item.seq, "episode": item.episode, "step": item.step, "ok": not err,
                    "error": err, "t_mono_ns": item.t_mono_ns, "end_mono_ns": end_mono, "latency_s": latency,
                    "staleness_s": staleness, "skipped_before": skipped, "worker": pid,
                    "trusted": None if verdict is None else bool(verdict.trusted),
                    "trust_reason": "" if verdict is None else verdict.reason,
                    "extras": _budget_extras(expl)}
-        try:
-            conn.send(("result", message, expl))
-        except Exception:  # noqa: BLE001 - an explanation that cannot be pickled still sends its record
-            conn.send(("result", message, None))
+        conn.send_bytes(pack_message(message, row, expl))
         busy[0] = -1
         last_seq = item.seq
-    conn.send(("stopped", pid))
+    conn.send_bytes(pack_message({"tag": "stopped", "pid": pid}))
 
 
 def _budget_extras(expl: Any) -> dict[str, Any]:
