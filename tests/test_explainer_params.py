@@ -125,6 +125,7 @@ BAD: dict[str, dict[str, list]] = {
         "discretizer": ["", "Quartile", "entropy", 1, None, True, ["quartile"], {"decile": 1}, NAN],
         "sample_around_instance": _NOT_BOOL,
         "random_state": _BAD_SEED,
+        "backend": ["fast", 1, None, True],
     },
 }
 
@@ -143,7 +144,8 @@ GOOD: dict[str, dict[str, list]] = {
     "shap_kernel": {"nsamples": ["auto", 1, MAX_SAMPLES], "l1_reg": [False, 0, 0.0, 0.01, "aic", "bic",
                                                                      "num_features(2)", np.False_],
                     "n_background": [2000], "time_budget_s": [None, "auto", 0.05, np.float64(0.5)]},
-    "lime": {"kernel_width": [None, 0.75, 3], "discretizer": ["quartile", "decile"], "num_samples": [2]},
+    "lime": {"kernel_width": [None, 0.75, 3], "discretizer": ["quartile", "decile"], "num_samples": [2],
+             "backend": ["native", "lime"]},
 }
 
 

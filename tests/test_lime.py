@@ -125,3 +125,35 @@ def test_plugin_discovered_through_entry_points():
     info = plugins.explainers()["lime"]
     assert info.obj is LimeExplainer and info.plugin == "lime" and info.kind == "attribution"
     assert not LimeExplainer.tags.efficiency
+
+
+def test_lime_backend_is_bit_identical_to_the_lime_package(toy, pendulum):
+    """``backend="lime"`` is lime's ``explain_instance`` itself, reseeded per state, each output replaying one stream."""
+    from lime.lime_tabular import LimeTabularExplainer
+
+    from xaiframe.seeding import state_seed
+
+    for (bb, data), params in ((toy, {}), (pendulum, {}), (toy, {"discretize_continuous": False})):
+        est = LimeExplainer(num_samples=700, n_background=300, random_state=5, backend="lime", **params).fit(bb, data)
+        rs = np.random.RandomState(0)
+        ref = LimeTabularExplainer(est.background_, mode="regression", feature_names=list(bb.feature_names),
+                                   discretize_continuous=params.get("discretize_continuous", True),
+                                   feature_selection="none", random_state=rs)
+        for x in data.domain.sample_states(2, np.random.default_rng(4)):
+            e = est.explain(x)
+            rs.seed(state_seed(5, x))
+            state = rs.get_state()
+            for k in range(len(bb.output_names)):
+                rs.set_state(state)
+                exp = ref.explain_instance(x, lambda X, k=k: bb(X)[:, k], num_features=len(bb.feature_names),
+                                           num_samples=700)
+                z = np.asarray(exp.domain_mapper.scaled_row, dtype=np.float64)
+                want = np.zeros(len(z))
+                for f, c in exp.local_exp[1]:
+                    want[f] = c * z[f]
+                np.testing.assert_array_equal(e.attributions[k], want)
+                assert e.base_values[k] == exp.intercept[1] and e.extras["score"][k] == exp.score
+
+
+def test_check_explainer_on_the_lime_backend(pendulum):
+    check_explainer(LimeExplainer(num_samples=500, n_background=300, random_state=0, backend="lime"), *pendulum)

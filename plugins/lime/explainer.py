@@ -27,8 +27,37 @@ weighted R² of each output's fit and the standard error of each coefficient
 (a heteroscedasticity-robust HC1 sandwich of the weighted ridge, in the
 units of the coefficients). ``None`` (the default) is LIME's own path.
 
+Backends: ``backend="native"`` (the default) is LIME's estimator written here in
+numpy, ``backend="lime"`` is the lime package itself (bit-identical to calling
+``LimeTabularExplainer.explain_instance`` with the same seeded ``RandomState``;
+lime is imported on ``fit`` only then). Both use the same configuration: the
+exponential kernel ``sqrt(exp(-d² / w²))`` on Euclidean distances in LIME's
+interpretable space, ``w = 0.75 · sqrt(n_features)`` unless ``kernel_width``;
+the quartile or decile bins of the background (``np.percentile``, repeated
+edges merged, ``searchsorted`` to bin); bin values drawn with the
+background's bin frequencies and mapped back to states by LIME's truncated
+normal per bin (the bin's mean and standard deviation, truncated to the
+bin's edges; a bin whose edges coincide gives LIME's standardised edge, as
+lime does); without discretization standard normal perturbations scaled by
+the background's standard deviation around its mean (or ``x``); all
+features used (LIME's ``feature_selection="none"``); a ridge with alpha 1
+and intercept weighted by the kernel. Where they differ: lime's
+``explain_instance`` handles one output at a time and draws a new
+neighbourhood (and evaluates the black box) for each; the wrapper replays
+one ``RandomState`` so every output sees the same draws, but lime still
+redraws and undiscretizes them per output (its per-row ``truncnorm`` is most
+of its time). The native backend draws ONE neighbourhood per explanation for
+all outputs, vectorised (bins by inverse-CDF on cumulative frequencies, the
+truncated normal by inverse-CDF sampling with ``ndtr``/``ndtri``, flipped to
+the lower tail for accuracy), evaluates the black box once and solves the
+weighted ridge of all outputs at once through the normal equations
+(:func:`weighted_ridge`). It draws from numpy's ``Generator`` rather than
+LIME's ``RandomState``, so per seed its numbers differ from lime's; over
+seeds they agree in distribution (tests/test_lime_native.py checks the mean
+coefficients over 40 seeds).
+
 Seeding: LIME draws perturbations from one ``RandomState``. Each explanation
-reseeds it from ``(random_state, x)``, so the result depends only on the state
+reseeds it from ``(random_state, x)``, (the native backend seeds a ``Generator`` the same way), so the result depends only on the state
 and the parameters, not on how many explanations came before; every output of
 one state shares the same perturbations (the black box is evaluated once per
 state, not once per output).
@@ -50,6 +79,8 @@ from xaiframe.seeding import state_seed
 __all__ = ["LimeExplainer", "MIN_KERNEL_WIDTH", "MAX_KERNEL_WIDTH", "min_budget_samples", "weighted_ridge"]
 
 _DISCRETIZERS = ("quartile", "decile", "entropy")
+_BACKENDS = ("native", "lime")
+_PERCENTILES = {"quartile": [25, 50, 75], "decile": [10, 20, 30, 40, 50, 60, 70, 80, 90]}
 #: kernel widths LIME can use: distances are in standardised units (about 1 per feature), so a width outside
 #: this range gives every sample the same weight or none at all (weights underflow to zero and the fit fails)
 MIN_KERNEL_WIDTH, MAX_KERNEL_WIDTH = 1e-3, 1e6
@@ -101,6 +132,9 @@ class LimeExplainer(Explainer):
         discretization; LIME's default is ``False``).
     random_state:
         ``None`` or a non-negative int; seeds the background and the perturbations.
+    backend:
+        ``"native"`` (default: LIME's estimator in numpy, one neighbourhood for all outputs) or
+        ``"lime"`` (the lime package, as Paper B ran it); see the module docstring.
     time_budget_s:
         ``None`` (no budget: LIME's ``explain_instance``), a number of seconds per explanation or
         ``"auto"`` (the domain's control period; no budget when unknown): samples are drawn in
@@ -111,7 +145,7 @@ class LimeExplainer(Explainer):
     to ``xaiframe.limits.MAX_SAMPLES``, ``kernel_width`` None or a number in
     [:data:`MIN_KERNEL_WIDTH`, :data:`MAX_KERNEL_WIDTH`], the flags true/false, ``discretizer`` a known one
     (``"entropy"`` only without discretization: it needs class labels, which regression does not have),
-    ``random_state`` None or 0..2**32 - 1, ``time_budget_s`` None, ``"auto"`` or a number in (0, 3600].
+    ``random_state`` None or 0..2**32 - 1, ``backend`` ``"native"`` or ``"lime"``, ``time_budget_s`` None, ``"auto"`` or a number in (0, 3600].
     """
 
     name = "lime"
@@ -121,7 +155,8 @@ class LimeExplainer(Explainer):
     def __init__(self, num_samples: int = 5000, n_background: int = 2000, use_trajectory_states: bool = False,
                  kernel_width: float | None = None, discretize_continuous: bool = True,
                  discretizer: str = "quartile", sample_around_instance: bool = False,
-                 random_state: int | None = None, time_budget_s: float | str | None = None) -> None:
+                 random_state: int | None = None, time_budget_s: float | str | None = None,
+                 backend: str = "native") -> None:
         self.num_samples = num_samples
         self.n_background = n_background
         self.use_trajectory_states = use_trajectory_states
@@ -131,6 +166,7 @@ class LimeExplainer(Explainer):
         self.sample_around_instance = sample_around_instance
         self.random_state = random_state
         self.time_budget_s = time_budget_s
+        self.backend = backend
 
     # ------------------------------------------------------------ validation
     def _validate_params(self) -> None:
@@ -145,15 +181,22 @@ class LimeExplainer(Explainer):
             raise ValueError("discretizer 'entropy' needs class labels, which LIME's regression mode does not have; "
                              "use 'quartile' or 'decile' (or discretize_continuous=False)")
         check_seed_param(self.random_state)
+        check_choice_param(self.backend, "backend", _BACKENDS)
         check_budget_param(self.time_budget_s)
 
     # ---------------------------------------------------------------- fitting
     def _fit(self, black_box: BlackBox, data: FitData) -> None:
-        from lime.lime_tabular import LimeTabularExplainer
-
         rng = np.random.default_rng(self.random_state)
         states = data.sample_background(self.n_background, rng, include_trajectories=self.use_trajectory_states)
         self.background_ = states
+        self.control_period_s_ = control_period_of(data.domain)
+        if self.backend == "native":
+            self.native_ = _NativeNeighbourhood(
+                states, kernel_width=self.kernel_width, discretizer=self.discretizer if self.discretize_continuous
+                else None, sample_around_instance=bool(self.sample_around_instance))
+            return
+        from lime.lime_tabular import LimeTabularExplainer
+
         # one RandomState shared by LIME's sampler, discretizer and base; reseeded per explanation
         self._rs = np.random.RandomState(0)
         self.lime_ = LimeTabularExplainer(
@@ -164,13 +207,14 @@ class LimeExplainer(Explainer):
             random_state=self._rs,
         )
         self._predict = _SharedNeighbourhood(black_box)
-        self.control_period_s_ = control_period_of(data.domain)
 
     # -------------------------------------------------------------- explaining
     def _explain(self, x: np.ndarray) -> AttributionExplanation:
         budget = resolve_budget(self.time_budget_s, self.control_period_s_)
         if budget is not None:
             return self._explain_budgeted(x, budget)
+        if self.backend == "native":
+            return self._explain_native(x)
         if self.random_state is not None:
             self._rs.seed(state_seed(self.random_state, x))
         else:
@@ -207,13 +251,7 @@ class LimeExplainer(Explainer):
     def _explain_budgeted(self, x: np.ndarray, budget: float) -> AttributionExplanation:
         """LIME's neighbourhood drawn in batches until ``budget`` seconds end, fitted here with its quality."""
         deadline = Deadline(budget)
-        if self.random_state is not None:
-            self._rs.seed(state_seed(self.random_state, x))
-        else:
-            self._rs.seed(np.random.SeedSequence().generate_state(1)[0])
-        lime = self.lime_
-        draw = lime._LimeTabularExplainer__data_inverse  # LIME's sampler: (interpretable rows, states), row 0 = x
-        mean, scale = lime.scaler.mean_, lime.scaler.scale_
+        draw = self._sampler(x)
         cap = int(self.num_samples)
         n_min = min(cap, min_budget_samples(len(self.feature_names_)))
         rows, ys, ws = [], [], []
@@ -228,14 +266,13 @@ class LimeExplainer(Explainer):
             else:
                 b = n_min
             clock = Deadline(None)
-            data, inverse = draw(x, b + (n > 0))
+            scaled, inverse, kernel_fn = draw(b + (n > 0))
             if n > 0:  # every call's row 0 is x itself: keep it once
-                data, inverse = data[1:], inverse[1:]
-            scaled = (data - mean) / scale
+                scaled, inverse = scaled[1:], inverse[1:]
             if z0 is None:
                 z0 = scaled[0].copy()
             d = np.sqrt(((scaled - z0) ** 2).sum(axis=1))
-            ws.append(np.asarray(lime.base.kernel_fn(d), dtype=np.float64))
+            ws.append(np.asarray(kernel_fn(d), dtype=np.float64))
             ys.append(self.black_box_(inverse))
             rows.append(scaled)
             cost.add(len(scaled), clock.elapsed())
@@ -253,14 +290,141 @@ class LimeExplainer(Explainer):
                                       feature_names=self.feature_names_, output_names=self.output_names_,
                                       prediction=prediction, extras=extras)
 
+    def _seed_for(self, x: np.ndarray) -> int:
+        if self.random_state is not None:
+            return state_seed(self.random_state, x)
+        return int(np.random.SeedSequence().generate_state(1)[0])
+
+    def _sampler(self, x: np.ndarray):
+        """``draw(n) -> (interpretable rows scaled as LIME scales them, states, kernel)``, row 0 = ``x``, seeded."""
+        if self.backend == "native":
+            native, rng = self.native_, np.random.default_rng(self._seed_for(x))
+            return lambda n: (*native.draw(rng, x, n), native.kernel)
+        self._rs.seed(self._seed_for(x))
+        lime = self.lime_
+        lime_draw = lime._LimeTabularExplainer__data_inverse  # LIME's sampler: (interpretable rows, states)
+        mean, scale, kernel_fn = lime.scaler.mean_, lime.scaler.scale_, lime.base.kernel_fn
+
+        def draw(n: int):
+            data, inverse = lime_draw(x, n)
+            return (data - mean) / scale, inverse, kernel_fn
+
+        return draw
+
+    def _explain_native(self, x: np.ndarray) -> AttributionExplanation:
+        """One neighbourhood of ``num_samples`` for all outputs, one forward, one ridge solve for all outputs."""
+        native = self.native_
+        Z, inverse = native.draw(np.random.default_rng(self._seed_for(x)), x, int(self.num_samples))
+        Y = np.asarray(self.black_box_(inverse), dtype=np.float64)
+        z0 = Z[0]
+        w = native.kernel(np.sqrt(((Z - z0) ** 2).sum(axis=1)))
+        coef, intercept, r2, _ = weighted_ridge(Z, Y, w, alpha=1.0, std_errors=False)
+        return AttributionExplanation(
+            method=self.name, state=x, attributions=coef * z0[None, :], base_values=intercept,
+            feature_names=self.feature_names_, output_names=self.output_names_,
+            prediction=Y[0].copy(),  # row 0 of the neighbourhood is x itself
+            extras={"score": r2.tolist(), "local_prediction": (intercept + coef @ z0).tolist(),
+                    "num_samples": int(self.num_samples)})
+
     def summary_extras(self) -> dict[str, Any]:
-        if not hasattr(self, "lime_"):
+        if not hasattr(self, "background_"):
             return {}
         out = {"num_samples": int(self.num_samples), "n_background": int(len(self.background_)),
-               "discretize_continuous": bool(self.discretize_continuous)}
+               "discretize_continuous": bool(self.discretize_continuous), "backend": self.backend}
         if self.time_budget_s is not None:
             out["time_budget_s"] = self.time_budget_s
         return out
+
+
+class _NativeNeighbourhood:
+    """LIME's tabular sampler and kernel in numpy, fitted on the background (``LimeTabularExplainer``'s statistics).
+
+    ``draw(rng, x, n)`` returns ``(Z, states)``: ``Z`` the interpretable rows as LIME scales them (bin indicators
+    with discretization, standardised features without), ``states`` the perturbed states; row 0 is ``x``.
+    """
+
+    def __init__(self, background: np.ndarray, kernel_width: float | None, discretizer: str | None,
+                 sample_around_instance: bool) -> None:
+        X = np.asarray(background, dtype=np.float64)
+        n, m = X.shape
+        self.width = float(np.sqrt(m) * 0.75 if kernel_width is None else kernel_width)
+        self.discretized = discretizer is not None
+        self.around = sample_around_instance
+        # sklearn's StandardScaler(with_mean=False): mean_, and scale_ = std with (near-)constant features set to 1
+        self.mean = X.mean(axis=0)
+        var = X.var(axis=0)
+        eps = np.finfo(np.float64).eps
+        constant = var <= n * eps * var + (n * self.mean * eps) ** 2
+        self.scale = np.where(constant, 1.0, np.sqrt(var))
+        if not self.discretized:
+            return
+        qts = [np.unique(np.percentile(X[:, f], _PERCENTILES[discretizer])) for f in range(m)]
+        self.qts = qts
+        nb = max(len(q) for q in qts) + 1
+        lo, hi = np.zeros((m, nb)), np.zeros((m, nb))  # the truncated normal's standardised edges per (feature, bin)
+        mu, sd = np.zeros((m, nb)), np.ones((m, nb))
+        cum = np.full((m, nb), 2.0)  # cumulative bin frequencies (2 = never reached)
+        vals = np.zeros((m, nb), dtype=np.int64)
+        for f in range(m):
+            q, col = qts[f], X[:, f]
+            b = np.searchsorted(q, col)
+            mins = np.r_[col.min(), q]
+            maxs = np.r_[q, col.max()]
+            for v in range(len(q) + 1):
+                sel = col[b == v]
+                mu[f, v] = np.mean(sel) if len(sel) else 0.0
+                sd[f, v] = (np.std(sel) if len(sel) else 0.0) + 0.00000000001
+                lo[f, v] = (mins[v] - mu[f, v]) / sd[f, v]
+                hi[f, v] = (maxs[v] - mu[f, v]) / sd[f, v]
+            values, counts = np.unique(b, return_counts=True)
+            vals[f, :len(values)] = values
+            cum[f, :len(values)] = np.cumsum(counts / counts.sum())
+            cum[f, len(values) - 1] = 1.0
+        from scipy.special import ndtr
+
+        self._cum, self._vals, self._nb = cum, vals, nb
+        self._mu, self._sd = mu.ravel(), sd.ravel()
+        self._lo = lo.ravel()
+        self._degenerate = (lo == hi).ravel()  # lime keeps the standardised edge for these
+        flip = lo > 0  # sample the upper tail as the mirrored lower tail: ndtr is exact there
+        self._sign = np.where(flip, -1.0, 1.0).ravel()
+        self._plo = ndtr(np.where(flip, -hi, lo)).ravel()
+        self._pspan = (ndtr(np.where(flip, -lo, hi)) - ndtr(np.where(flip, -hi, lo))).ravel()
+        self._zlo, self._zhi = lo.ravel(), hi.ravel()
+        self._offset = (np.arange(m) * nb)[None, :]
+
+    def kernel(self, d: np.ndarray) -> np.ndarray:
+        return np.sqrt(np.exp(-(d ** 2) / self.width ** 2))
+
+    def bins_of(self, X: np.ndarray) -> np.ndarray:
+        return np.stack([np.searchsorted(q, X[..., f]) for f, q in enumerate(self.qts)], axis=-1)
+
+    def undiscretize(self, rng: np.random.Generator, bins: np.ndarray) -> np.ndarray:
+        """States for bin indices ``(n, m)``: LIME's truncated normal per bin, by inverse-CDF sampling."""
+        from scipy.special import ndtri
+
+        k = bins + self._offset
+        p = self._plo[k] + rng.random(bins.shape) * self._pspan[k]
+        z = np.clip(self._sign[k] * ndtri(p), self._zlo[k], self._zhi[k])
+        out = self._mu[k] + self._sd[k] * z
+        if self._degenerate.any():
+            out = np.where(self._degenerate[k], self._lo[k], out)
+        return out
+
+    def draw(self, rng: np.random.Generator, x: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+        x = np.asarray(x, dtype=np.float64)
+        if not self.discretized:
+            states = rng.standard_normal((n, len(x))) * self.scale + (x if self.around else self.mean)
+            states[0] = x
+            return (states - self.mean) / self.scale, states
+        u = rng.random((n, len(x)))
+        idx = (u[:, :, None] >= self._cum[None, :, :]).sum(axis=2)
+        bins = np.take_along_axis(self._vals[None, :, :], idx[:, :, None], axis=2)[:, :, 0]
+        Z = (bins == self.bins_of(x)[None, :]).astype(np.float64)
+        Z[0] = 1.0
+        states = self.undiscretize(rng, bins)
+        states[0] = x
+        return Z, states
 
 
 class _BatchCost:
@@ -294,14 +458,14 @@ def min_budget_samples(n_features: int) -> int:
     return max(4 * (n_features + 1), 50)
 
 
-def weighted_ridge(Z: np.ndarray, Y: np.ndarray, w: np.ndarray, alpha: float = 1.0
-                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def weighted_ridge(Z: np.ndarray, Y: np.ndarray, w: np.ndarray, alpha: float = 1.0, std_errors: bool = True
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
     """sklearn's ``Ridge(alpha, fit_intercept=True)`` with ``sample_weight`` for every column of ``Y`` at once.
 
     Returns ``(coef (n_out, m), intercept (n_out,), weighted R² (n_out,), coefficient standard errors
     (n_out, m))``; the errors are the HC1 sandwich ``G⁻¹ (Σ w² e² z zᵀ) G⁻¹ · n / (n - m - 1)`` with
     ``G = Zcᵀ W Zc + alpha I`` on the weighted-centred data (robust to the unequal noise a local
-    linear fit of a non-linear policy has).
+    linear fit of a non-linear policy has); ``None`` with ``std_errors=False``.
     """
     sw = w.sum()
     zbar = (w @ Z) / sw
@@ -309,8 +473,11 @@ def weighted_ridge(Z: np.ndarray, Y: np.ndarray, w: np.ndarray, alpha: float = 1
     Zc, Yc = Z - zbar, Y - ybar
     WZ = Zc * w[:, None]
     G = Zc.T @ WZ + alpha * np.eye(Z.shape[1])
-    G_inv = np.linalg.inv(G)
-    beta = G_inv @ (WZ.T @ Yc)  # (m, n_out)
+    if not std_errors:
+        beta = np.linalg.solve(G, WZ.T @ Yc)  # (m, n_out): every output in one solve
+    else:
+        G_inv = np.linalg.inv(G)
+        beta = G_inv @ (WZ.T @ Yc)  # (m, n_out)
     coef = beta.T
     intercept = ybar - zbar @ beta
     resid = Yc - Zc @ beta
@@ -318,6 +485,8 @@ def weighted_ridge(Z: np.ndarray, Y: np.ndarray, w: np.ndarray, alpha: float = 1
     ss_tot = w @ Yc ** 2
     with np.errstate(divide="ignore", invalid="ignore"):
         r2 = np.where(ss_tot > 0, 1.0 - ss_res / np.where(ss_tot > 0, ss_tot, 1.0), np.where(ss_res > 0, 0.0, 1.0))
+    if not std_errors:
+        return coef, intercept, r2, None
     n, m = Z.shape
     dof = n / max(n - m - 1, 1)
     se = np.empty_like(coef)
