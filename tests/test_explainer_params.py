@@ -114,6 +114,7 @@ BAD: dict[str, dict[str, list]] = {
         "l1_reg": [True, "auto", "AIC", "", "num_features(0)", "num_features(x)", "num_features(-1)",
                    "num_features(1e3)", "num_features(99999999999)", -0.1, NAN, INF, 1e7, [1], {"a": 1}, None],
         "random_state": _BAD_SEED,
+        "backend": ["fast", 1, None, True],
     },
     "lime": {
         "time_budget_s": [0, -1, NAN, INF, "fast", True, [1], 3601],
@@ -143,7 +144,8 @@ GOOD: dict[str, dict[str, list]] = {
             "distance_weight": [0], "num_exp": [64], "max_features_changed": [MAX_FEATURES_CHANGED]},
     "shap_kernel": {"nsamples": ["auto", 1, MAX_SAMPLES], "l1_reg": [False, 0, 0.0, 0.01, "aic", "bic",
                                                                      "num_features(2)", np.False_],
-                    "n_background": [2000], "time_budget_s": [None, "auto", 0.05, np.float64(0.5)]},
+                    "n_background": [2000], "time_budget_s": [None, "auto", 0.05, np.float64(0.5)],
+                    "backend": ["native", "shap"]},
     "lime": {"kernel_width": [None, 0.75, 3], "discretizer": ["quartile", "decile"], "num_samples": [2],
              "backend": ["native", "lime"]},
 }

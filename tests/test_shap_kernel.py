@@ -92,7 +92,7 @@ def test_all_outputs_in_one_call_match_single_output_explanations(toy):
 
 def test_sampled_coalitions_are_seeded_and_leave_global_rng_alone(toy):
     bb, data = toy
-    kw = dict(n_background=20, n_background_states=300, nsamples=4)
+    kw = dict(n_background=20, n_background_states=300, nsamples=4, backend="shap")  # shap's sampling
     a = KernelShapExplainer(random_state=0, **kw).fit(bb, data)
     b = KernelShapExplainer(random_state=0, **kw).fit(bb, data)
     X = data.domain.sample_states(4, np.random.default_rng(5))

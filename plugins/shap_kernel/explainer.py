@@ -1,5 +1,16 @@
 """Kernel SHAP on a k-means summarised background (Paper B §3.3; SPEC §4).
 
+Two backends compute the same attributions. ``backend="native"`` (the default) is xaiframe's own Kernel SHAP
+(:mod:`xaiframe_shap.sampled`): when every coalition fits ``nsamples`` the exact weighted least-squares
+solution, a fixed linear map of the coalition values precomputed at fit, applied to the outputs of *one*
+batched black-box call (every coalition row with every background centre; ``f(x)`` is a one-row call, as in
+shap, since a float32 model's output for a row may change in the last bit with its batch); the same values as shap's full enumeration (tested to 1e-9 relative). Otherwise
+paired coalitions sampled from the Shapley kernel (seeded per state, as below; at least the ``2M``
+singletons and their complements plus ``2 * MIN_PAIRS`` sampled ones are evaluated whatever ``nsamples``).
+``backend="shap"`` is the ``shap.KernelExplainer`` wrapper described next, kept as the reference. Feature
+selection (``l1_reg`` other than false) is shap's own: with it the native backend hands the explanation to
+shap (``extras["backend"]`` says which one ran).
+
 ``shap.KernelExplainer`` estimates Shapley values by a weighted linear
 regression over feature coalitions, "removing" a feature by replacing it with
 background values. The background is ``n_background_states`` states drawn
@@ -45,14 +56,17 @@ import numpy as np
 from xaiframe.blackbox import BlackBox
 from xaiframe.budget import Deadline, budget_extras, check_budget_param, control_period_of, resolve_budget, within_budget
 from xaiframe.explainer import (Explainer, ExplainerTags, FitData, check_bool_param, check_int_param,
-                                check_number_param, check_seed_param, short_repr)
+                                check_choice_param, check_number_param, check_seed_param, short_repr)
 from xaiframe.explanation import AttributionExplanation
 from xaiframe.limits import MAX_SAMPLES
 from xaiframe.seeding import state_seed
 
-from .sampled import AnytimeKernelShap
+from .sampled import AnytimeKernelShap, ExactKernelShap, varying_features
 
-__all__ = ["KernelShapExplainer", "MAX_L1_ALPHA"]
+__all__ = ["KernelShapExplainer", "MAX_L1_ALPHA", "BACKENDS"]
+
+#: the ``backend`` choices: xaiframe's own estimator (the default) and the shap package
+BACKENDS = ("native", "shap")
 
 _NUM_FEATURES = re.compile(r"^num_features\((\d{1,9})\)$")
 #: largest Lasso alpha for ``l1_reg``: attributions are in action units, so a larger one zeroes them all
@@ -72,6 +86,9 @@ class KernelShapExplainer(Explainer):
         also summarise ``data.trajectory_states`` when given (default off, see the module docstring).
     nsamples:
         ``"auto"`` or a positive int: coalitions evaluated per explanation (capped by shap at ``2^M - 2``).
+    backend:
+        ``"native"`` (the default: xaiframe's own estimator, see the module docstring) or ``"shap"`` (the
+        ``shap.KernelExplainer`` wrapper, the reference). ``l1_reg`` other than false always runs shap.
     l1_reg:
         shap's feature selection: ``False``/``0`` (none; the default, as with full enumeration it is
         unnecessary and would bias the estimate), ``"num_features(k)"``, ``"aic"``, ``"bic"`` or a
@@ -85,7 +102,7 @@ class KernelShapExplainer(Explainer):
         works). ``nsamples`` then caps the coalitions (at least the ``2M`` singletons and their
         complements plus ``2 * MIN_PAIRS`` sampled ones are evaluated whatever the budget).
 
-    ``validate_params()`` checks them before any work: ``n_background`` and ``n_background_states`` integers
+    ``validate_params()`` checks them before any work: ``backend`` ``"native"`` or ``"shap"``, ``n_background`` and ``n_background_states`` integers
     from 1 to ``xaiframe.limits.MAX_SAMPLES`` with ``n_background <= n_background_states``, ``nsamples``
     ``"auto"`` or an integer from 1 to ``MAX_SAMPLES``, ``l1_reg`` one of the forms above (``k >= 1``, alpha
     up to :data:`MAX_L1_ALPHA`), ``use_trajectory_states`` true/false, ``random_state`` None or 0..2**32 - 1,
@@ -101,7 +118,7 @@ class KernelShapExplainer(Explainer):
     def __init__(self, n_background: int = 100, n_background_states: int = 2000,
                  use_trajectory_states: bool = False, nsamples: int | str = "auto",
                  l1_reg: bool | float | str = False, random_state: int | None = None,
-                 time_budget_s: float | str | None = None) -> None:
+                 time_budget_s: float | str | None = None, backend: str = "native") -> None:
         self.n_background = n_background
         self.n_background_states = n_background_states
         self.use_trajectory_states = use_trajectory_states
@@ -109,9 +126,11 @@ class KernelShapExplainer(Explainer):
         self.l1_reg = l1_reg
         self.random_state = random_state
         self.time_budget_s = time_budget_s
+        self.backend = backend
 
     # ------------------------------------------------------------ validation
     def _validate_params(self) -> None:
+        check_choice_param(self.backend, "backend", BACKENDS)
         check_int_param(self.n_background, "n_background", 1, MAX_SAMPLES)
         check_int_param(self.n_background_states, "n_background_states", 1, MAX_SAMPLES)
         if self.n_background > self.n_background_states:
@@ -166,13 +185,24 @@ class KernelShapExplainer(Explainer):
         states = data.sample_background(self.n_background_states, rng, include_trajectories=self.use_trajectory_states)
         self.background_states_ = states
         self.background_ = shap.kmeans(states, int(self.n_background))
-        self.explainer_ = shap.KernelExplainer(black_box, self.background_, link="identity")
-        self.expected_value_ = np.atleast_1d(np.asarray(self.explainer_.expected_value, dtype=np.float64))
+        self.backend_ = "shap" if self.backend == "shap" or not _no_l1(self.l1_reg) else "native"
+        if self.backend_ == "shap":
+            self.explainer_ = shap.KernelExplainer(black_box, self.background_, link="identity")
+            self.expected_value_ = np.atleast_1d(np.asarray(self.explainer_.expected_value, dtype=np.float64))
+        else:  # E[f] as shap computes it: the weighted sum of the background's outputs
+            w = np.asarray(self.background_.weights, dtype=np.float64)
+            y0 = black_box(self.background_.data)
+            self.expected_value_ = np.sum((y0.T * (w / w.sum())).T, 0)
         self.n_features_ = black_box.n_features
         self.max_coalitions_ = 2 ** self.n_features_ - 2
         self.control_period_s_ = control_period_of(data.domain)
         self.anytime_ = AnytimeKernelShap(black_box, self.background_.data, self.background_.weights,
                                           self.expected_value_)
+        if self.backend_ == "native":
+            self.exact_ = ExactKernelShap(self.background_.data, self.background_.weights, self.expected_value_)
+            if self.n_features_ > 1 and self._coalitions() >= self.max_coalitions_:
+                # the map for the usual case, once: the features the background itself varies in
+                self.exact_.prepare(varying_features(self.background_.data[0], self.background_.data))
 
     # -------------------------------------------------------------- explaining
     def _coalitions(self) -> int:
@@ -183,6 +213,8 @@ class KernelShapExplainer(Explainer):
         budget = resolve_budget(self.time_budget_s, self.control_period_s_)
         if budget is not None:
             return self._explain_budgeted(x, budget)
+        if self.backend_ == "native":
+            return self._explain_native(x)
         saved = np.random.get_state()
         try:
             if self.random_state is not None:
@@ -207,8 +239,31 @@ class KernelShapExplainer(Explainer):
             output_names=self.output_names_,
             prediction=prediction,
             extras={"nsamples": coalitions, "exact_enumeration": exact, "n_varying_features": m,
-                    "n_background": int(self.n_background)},
+                    "n_background": int(self.n_background), "backend": "shap"},
         )
+
+    def _explain_native(self, x: np.ndarray) -> AttributionExplanation:
+        """xaiframe's own Kernel SHAP: exact by one batched call and one matrix product, else paired sampling."""
+        idx = varying_features(x, self.background_.data)
+        m = len(idx)
+        wanted = 2 * m + 2048 if self.nsamples == "auto" else int(self.nsamples)
+        if m > 1 and wanted >= 2 ** m - 2:
+            prediction = self.black_box_(x[None, :])[0]  # one row, as shap: see ExactKernelShap
+            phi_v = self.exact_.solve(self.black_box_(self.exact_.rows(x, idx)), prediction, idx)
+            attributions = np.zeros((len(prediction), self.n_features_))
+            attributions[:, idx] = phi_v.T
+            coalitions, exact = 2 ** m - 2, True
+        else:  # nothing to enumerate (m <= 1) or more coalitions than nsamples: the estimator of sampled.py
+            seed = None if self.random_state is None else state_seed(self.random_state, x)
+            prediction = self.black_box_(x[None, :])[0]
+            cap = None if self.nsamples == "auto" else int(self.nsamples)
+            res = self.anytime_.explain(x, prediction, Deadline(None), np.random.default_rng(seed), max_coalitions=cap)
+            attributions, coalitions, exact = res.attributions, res.n_coalitions, res.exact
+        return AttributionExplanation(
+            method=self.name, state=x, attributions=attributions, base_values=self.expected_value_,
+            feature_names=self.feature_names_, output_names=self.output_names_, prediction=prediction,
+            extras={"nsamples": int(coalitions), "exact_enumeration": bool(exact), "n_varying_features": m,
+                    "n_background": int(self.n_background), "backend": "native"})
 
     def _explain_budgeted(self, x: np.ndarray, budget: float) -> AttributionExplanation:
         """The anytime estimate within ``budget`` seconds (:mod:`xaiframe_shap.sampled`)."""
@@ -227,12 +282,12 @@ class KernelShapExplainer(Explainer):
                                       output_names=self.output_names_, prediction=prediction, extras=extras)
 
     def summary_extras(self) -> dict[str, Any]:
-        if not hasattr(self, "explainer_"):
+        if not hasattr(self, "anytime_"):
             return {}
         out = {"n_background": int(self.n_background), "n_background_states": int(len(self.background_states_)),
                "coalitions_per_explanation": self._coalitions(),
                "exact_enumeration": self._coalitions() >= self.max_coalitions_,
-               "expected_value": self.expected_value_.tolist()}
+               "expected_value": self.expected_value_.tolist(), "backend": self.backend_}
         if self.time_budget_s is not None:
             out["time_budget_s"] = self.time_budget_s
         return out

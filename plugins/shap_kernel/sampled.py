@@ -26,6 +26,10 @@ done whatever the budget):
    :data:`MIN_PAIRS` pairs). The sampled sizes enter the regression with their
    total kernel weight ``W_R`` split evenly over the pairs.
 
+Without a budget (``Deadline(None)``: the native backend's sampled mode) all pairs go in one batch.
+:class:`ExactKernelShap` is the native backend's exact path: the same solution as step 2 for every
+coalition, precomputed as a linear map of the coalition values (:func:`exact_map`).
+
 The efficiency constraint is enforced exactly by the Lagrangian solution
 ``φ = A⁻¹(b - ν1)``. The standard error is the leverage-corrected (HC3) sandwich
 estimate: with the constrained inverse ``P = A⁻¹ - A⁻¹11ᵀA⁻¹ / 1ᵀA⁻¹1`` a
@@ -45,6 +49,7 @@ depends on the clock.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from itertools import combinations
 from math import comb
 from typing import Any, Callable
 
@@ -52,8 +57,8 @@ import numpy as np
 
 from xaiframe.budget import Deadline
 
-__all__ = ["AnytimeKernelShap", "AnytimeResult", "MIN_PAIRS", "MAX_BATCH_PAIRS", "EXACT_MARGIN", "varying_features",
-           "kernel_weight"]
+__all__ = ["AnytimeKernelShap", "AnytimeResult", "ExactKernelShap", "MIN_PAIRS", "MAX_BATCH_PAIRS", "EXACT_MARGIN",
+           "varying_features", "kernel_weight", "exact_map", "shap_order_coalitions"]
 
 #: sampled pairs evaluated whatever the budget (the standard error needs a few replicates)
 MIN_PAIRS = 8
@@ -171,6 +176,8 @@ class AnytimeKernelShap:
         w_r = float(size_w.sum())
         cdf = np.cumsum(size_w) / w_r
         max_pairs = max(MIN_PAIRS, (cap - len(Z_e)) // 2)
+        # without a budget (the native backend's sampled mode) nothing needs cutting short: one call for all pairs
+        batch_cap = MAX_BATCH_PAIRS if deadline.budget_s is not None else max_pairs
         Zs, ys = [], []
         n_pairs = 0
         while n_pairs < max_pairs:
@@ -178,7 +185,7 @@ class AnytimeKernelShap:
             if n_pairs >= MIN_PAIRS and room < 1:
                 break
             # half of what fits (at least one pair), so a batch slower than its estimate cannot overrun by much
-            b = min(max((room + 1) // 2, 1, MIN_PAIRS - n_pairs), MAX_BATCH_PAIRS, max_pairs - n_pairs)
+            b = min(max((room + 1) // 2, 1, MIN_PAIRS - n_pairs), batch_cap, max_pairs - n_pairs)
             U = rng.random((b, m + 1))
             s = sizes[np.minimum(np.searchsorted(cdf, U[:, 0], side="right"), len(sizes) - 1)]
             rank = np.argsort(np.argsort(U[:, 1:], axis=1), axis=1)
@@ -228,7 +235,7 @@ class _Cost:
         if seconds <= 0:
             return 0
         per = self.per_coalition()
-        return int(seconds / per) if per > 0 else 1 << 30
+        return int(seconds / per) if per > 0 and np.isfinite(seconds) else 1 << 30
 
     def fits(self, n: int, seconds: float) -> bool:
         return n * self.per_coalition() <= seconds
@@ -286,3 +293,114 @@ def _solve(Z: np.ndarray, y: np.ndarray, w: np.ndarray, delta: np.ndarray) -> tu
         A_inv = np.linalg.pinv(A)
     P = A_inv - np.outer(a1, a1) / denom
     return phi, P
+
+
+# ------------------------------------------------------------------ exact enumeration as one linear map
+def shap_order_coalitions(m: int) -> np.ndarray:
+    """Every coalition but the empty and the full one, ``(2^m - 2, m)`` bool, in ``shap.KernelExplainer``'s order.
+
+    Sizes ``1 .. ceil((m-1)/2)``, each size's subsets in ``itertools.combinations`` order, each followed by its
+    complement when the complement has another size. The black box then sees the same rows in the same order
+    as shap's full enumeration (the same float32 batch, so the same model outputs).
+    """
+    n_sizes, n_paired = (m - 1 + 1) // 2, (m - 1) // 2
+    rows: list[np.ndarray] = []
+    for size in range(1, n_sizes + 1):
+        for inds in combinations(range(m), size):
+            z = np.zeros(m, dtype=bool)
+            z[list(inds)] = True
+            rows.append(z)
+            if size <= n_paired:
+                rows.append(~z)
+    return np.array(rows, dtype=bool).reshape(-1, m)
+
+
+def exact_map(m: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(Z, L, a)``: the exact Kernel SHAP solution as a fixed linear map of the coalition values.
+
+    With every coalition enumerated (``Z``, shap's order) the constrained weighted least squares of
+    :func:`_solve` is linear in the values: ``φ = L y + a δ`` for ``y = v(S) - E[f]`` (``(2^m - 2, n_out)``) and
+    ``δ = f(x) - E[f]``, where ``L = (I - a1 1ᵀ / 1ᵀa1) A⁻¹ Zᵀ W`` and ``a = A⁻¹1 / 1ᵀA⁻¹1``, ``A = Zᵀ W Z``,
+    ``W`` the Shapley kernel weights.
+    """
+    Z = shap_order_coalitions(m)
+    Zf = Z.astype(np.float64)
+    w = kernel_weight(m, Z.sum(axis=1))
+    w = w / w.sum()
+    A = Zf.T @ (w[:, None] * Zf)
+    ones = np.ones(m)
+    sol = np.linalg.solve(A, np.column_stack([ones, Zf.T * w]))  # [A⁻¹1 | A⁻¹ZᵀW]
+    a1, B = sol[:, 0], sol[:, 1:]
+    denom = float(ones @ a1)
+    L = B - np.outer(a1, ones @ B) / denom
+    return Z, L, a1 / denom
+
+
+#: most index sets (which features vary) whose plans :class:`ExactKernelShap` keeps
+MAX_PLANS = 8
+
+
+class ExactKernelShap:
+    """Exact Kernel SHAP of a weighted background: one batched black-box call and one matrix product per state.
+
+    For the features that vary (``idx``, shap's test) a *plan* holds the evaluation rows' template (the
+    background tiled once per coalition and where ``x`` goes) and ``G = L ⊗ w`` (the linear map of
+    :func:`exact_map` folded with the background weights), so that with ``Y`` the model outputs of the
+    ``(2^m - 2) k`` coalition rows
+
+        ``φ = G Y - (L 1) E[f]ᵀ + a (f(x) - E[f])ᵀ``.
+
+    ``f(x)`` is the caller's (a one-row call, as shap's): a float32 model's output for a row can change in the
+    last bit with the batch it is in, which would move the attributions by more than 1e-9 relative.
+
+    Plans are built on first use (the one for "every feature varies" by :meth:`prepare`, at fit) and cached.
+    """
+
+    def __init__(self, background: np.ndarray, weights: np.ndarray, expected_value: np.ndarray) -> None:
+        self.background = np.ascontiguousarray(background, dtype=np.float64)
+        w = np.asarray(weights, dtype=np.float64).reshape(-1)
+        self.weights = w / w.sum()
+        self.expected_value = np.asarray(expected_value, dtype=np.float64).reshape(-1)
+        self._plans: dict[bytes, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = {}
+
+    def n_rows(self, m: int) -> int:
+        """Black-box rows per explanation with ``m`` varying features."""
+        return (2 ** m - 2) * len(self.background)
+
+    def prepare(self, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The plan ``(template, where_x, G, L1, a)`` for the varying features ``idx``."""
+        idx = np.asarray(idx, dtype=np.int64)
+        key = idx.tobytes()
+        plan = self._plans.get(key)
+        if plan is not None:
+            return plan
+        k, d = self.background.shape
+        m = len(idx)
+        Z, L, a = exact_map(m)
+        n = len(Z)
+        template = np.tile(self.background, (n, 1))
+        full = np.zeros((n, d), dtype=bool)
+        full[:, idx] = Z
+        where_x = np.repeat(full, k, axis=0)
+        G = np.ascontiguousarray((L[:, :, None] * self.weights[None, None, :]).reshape(m, n * k))
+        plan = (template, where_x, G, L.sum(axis=1), a)
+        if len(self._plans) >= MAX_PLANS:
+            self._plans.pop(next(iter(self._plans)))
+        self._plans[key] = plan
+        return plan
+
+    def rows(self, x: np.ndarray, idx: np.ndarray) -> np.ndarray:
+        """The evaluation rows for state ``x``: every coalition (shap's order) with every centre."""
+        template, where_x = self.prepare(idx)[:2]
+        X = template.copy()
+        np.copyto(X, x, where=where_x)
+        return X
+
+    def solve(self, Y: np.ndarray, fx: np.ndarray, idx: np.ndarray) -> np.ndarray:
+        """``φ (m, n_out)`` from the outputs ``Y`` of :meth:`rows` and ``fx = f(x)``."""
+        _, _, G, l1, a = self.prepare(idx)
+        ev = self.expected_value
+        delta = np.asarray(fx, dtype=np.float64).reshape(-1) - ev
+        phi = G @ np.asarray(Y, dtype=np.float64) - np.outer(l1, ev) + np.outer(a, delta)
+        phi += (delta - phi.sum(axis=0)) / len(phi)  # efficiency to the last bit, as shap's elimination has it
+        return phi

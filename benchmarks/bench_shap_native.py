@@ -1,0 +1,176 @@
+"""Kernel SHAP per explanation: the native backend against the shap backend and the raw forward of the same rows.
+
+For the shipped pendulum and docking agents, ``shap_kernel`` with its defaults (``random_state=0``: the
+default k-means background, ``nsamples="auto"``, i.e. full enumeration: ``(2^M - 2) x 100`` rows) explains
+``--states`` states sampled from the environment, once with ``backend="native"`` and once with
+``backend="shap"``. Beside them, for the very rows the native backend evaluates for those states (every
+coalition row and the one-row ``f(x)``), the forward alone:
+
+* ``blackbox``: the agent's :class:`xaiframe.BlackBox` call (torch float32 plus input/output checks and the
+  action scaling): what any explainer pays per row;
+* ``torch``: the bare ``torch.nn.Module`` forward under ``no_grad`` on a float32 tensor;
+* ``numpy f32``: the same network in NumPy float32 with in-place activations.
+
+Each figure is the median over ``--runs`` runs (≥ 3) of the time per explanation. Single-threaded (torch
+and BLAS), in one process, so the ratios compare like with like. Issue targets: pendulum native ≤ 1.5x the
+forward limit, docking native ≤ 1.05x the numpy float32 forward::
+
+    python benchmarks/bench_shap_native.py [--states 100] [--runs 5] [--json]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import time
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("MKL_NUM_THREADS", "1")
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from xaiframe import FitData  # noqa: E402
+from xaiframe.plugins import get_environment, load_agent  # noqa: E402
+from xaiframe_envs.agent import load_policy  # noqa: E402
+from xaiframe_envs.docking.spec import DOCKING_AGENT  # noqa: E402
+from xaiframe_envs.plugin import PENDULUM_AGENT  # noqa: E402
+from xaiframe_shap.explainer import KernelShapExplainer  # noqa: E402
+from xaiframe_shap.sampled import varying_features  # noqa: E402
+
+AGENTS = {"pendulum": PENDULUM_AGENT, "docking": DOCKING_AGENT}
+
+
+def numpy_forward(net):
+    """The PolicyNetwork's forward in NumPy float32, activations in place."""
+    lins = [m for m in net.net if isinstance(m, torch.nn.Linear)]
+    Ws = [np.ascontiguousarray(m.weight.detach().numpy().T) for m in lins]
+    bs = [m.bias.detach().numpy().copy() for m in lins]
+    act = "relu" if any(isinstance(m, torch.nn.ReLU) for m in net.net) else "tanh"
+    mean, std = net.obs_mean.numpy(), net.obs_std.numpy()
+    clip = np.float32(net.clip_obs)
+
+    def f(X32: np.ndarray) -> np.ndarray:
+        h = X32
+        if net.normalize:
+            h = (h - mean) / std
+            np.clip(h, -clip, clip, out=h)
+        for i, (W, b) in enumerate(zip(Ws, bs)):
+            h = h @ W
+            h += b
+            if i < len(Ws) - 1:
+                if act == "relu":
+                    np.maximum(h, 0, out=h)
+                else:
+                    np.tanh(h, out=h)
+        if net.squash:
+            np.tanh(h, out=h)
+        return np.clip(h, -1.0, 1.0, out=h)
+
+    return f
+
+
+def _per_explanation(work, n: int, runs: int) -> float:
+    """Median over ``runs`` of the seconds per item of ``work()`` doing ``n`` items."""
+    times = []
+    for _ in range(runs):
+        t = time.perf_counter()
+        work()
+        times.append((time.perf_counter() - t) / n)
+    return statistics.median(times)
+
+
+def bench(env_name: str, n_states: int, runs: int) -> dict:
+    env = get_environment(env_name).make_env()
+    bb = load_agent(env_name)
+    data = FitData(domain=env, env_name=env_name)
+    t = time.perf_counter()
+    native = KernelShapExplainer(random_state=0).fit(bb, data)
+    fit_native = time.perf_counter() - t
+    t = time.perf_counter()
+    ref = KernelShapExplainer(random_state=0, backend="shap").fit(bb, data)
+    fit_shap = time.perf_counter() - t
+    X = env.sample_states(n_states, np.random.default_rng(1))
+    # the rows the native backend evaluates per state: all coalition rows, then the one-row f(x)
+    rows = [native.exact_.rows(x, varying_features(x, native.background_.data)) for x in X]
+    n_rows = int(np.mean([len(r) for r in rows])) + 1
+    rows32 = [r.astype(np.float32) for r in rows]
+    x32 = [x[None, :].astype(np.float32) for x in X]
+    net, _ = load_policy(AGENTS[env_name])
+    npf = numpy_forward(net)
+    # the numpy forward is the same function as the agent (float32 rounding apart)
+    np.testing.assert_allclose(npf(rows32[0].copy()), net(torch.from_numpy(rows32[0])).detach().numpy(), atol=1e-4)
+    for e_nat, e_ref in zip([native.explain(x) for x in X[:3]], [ref.explain(x) for x in X[:3]]):
+        scale = np.abs(e_ref.attributions).max()
+        assert np.allclose(e_nat.attributions, e_ref.attributions, rtol=1e-9, atol=1e-9 * scale)
+
+    def torch_fw():
+        with torch.no_grad():
+            for r, x in zip(rows32, x32):
+                net(torch.from_numpy(x))
+                net(torch.from_numpy(r))
+
+    def numpy_fw():
+        for r, x in zip(rows32, x32):
+            npf(x.copy())
+            npf(r.astype(np.float32))  # the cast is part of a float64 caller's cost
+
+    def bb_fw():
+        for r, x in zip(rows, X):
+            bb(x)
+            bb(r)
+
+    res = {"env": env_name, "states": n_states, "runs": runs, "rows_per_explanation": n_rows,
+           "fit_s": {"native": fit_native, "shap": fit_shap},
+           "native_s": _per_explanation(lambda: [native.explain(x) for x in X], n_states, runs),
+           "shap_s": _per_explanation(lambda: [ref.explain(x) for x in X], n_states, runs),
+           "torch_forward_s": _per_explanation(torch_fw, n_states, runs),
+           "numpy_f32_forward_s": _per_explanation(numpy_fw, n_states, runs),
+           "blackbox_forward_s": _per_explanation(bb_fw, n_states, runs)}
+    limit = min(res["torch_forward_s"], res["numpy_f32_forward_s"])
+    res["ratios"] = {"native/shap": res["native_s"] / res["shap_s"],
+                     "native/torch": res["native_s"] / res["torch_forward_s"],
+                     "native/numpy_f32": res["native_s"] / res["numpy_f32_forward_s"],
+                     "native/blackbox": res["native_s"] / res["blackbox_forward_s"],
+                     "native/limit": res["native_s"] / limit,
+                     "shap/limit": res["shap_s"] / limit}
+    return res
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--states", type=int, default=0, help="states per run (default: 200 pendulum, 10 docking)")
+    p.add_argument("--runs", type=int, default=5, help="runs per figure (the median is printed; at least 3)")
+    p.add_argument("--envs", default="pendulum,docking")
+    p.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
+    args = p.parse_args(argv)
+    if args.runs < 3:
+        p.error("--runs must be at least 3")
+    torch.set_num_threads(1)
+    out = []
+    for env_name in args.envs.split(","):
+        n = args.states or (200 if env_name == "pendulum" else 10)
+        out.append(bench(env_name, n, args.runs))
+    if args.json:
+        print(json.dumps(out, indent=2))
+        return 0
+    print(f"Kernel SHAP per explanation, median of {args.runs} runs, one thread (torch {torch.__version__})")
+    for r in out:
+        ms = {k: 1e3 * r[k] for k in ("native_s", "shap_s", "torch_forward_s", "numpy_f32_forward_s",
+                                      "blackbox_forward_s")}
+        print(f"\n{r['env']}: {r['states']} states, {r['rows_per_explanation']} rows per explanation; "
+              f"fit native {r['fit_s']['native']:.2f} s, shap {r['fit_s']['shap']:.2f} s")
+        print(f"  native backend        {ms['native_s']:9.3f} ms")
+        print(f"  shap backend          {ms['shap_s']:9.3f} ms")
+        print(f"  forward, BlackBox     {ms['blackbox_forward_s']:9.3f} ms")
+        print(f"  forward, torch        {ms['torch_forward_s']:9.3f} ms")
+        print(f"  forward, numpy f32    {ms['numpy_f32_forward_s']:9.3f} ms")
+        print("  ratios: " + ", ".join(f"{k} {v:.2f}x" for k, v in r["ratios"].items()))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
