@@ -7,7 +7,7 @@ import pytest
 from xaiframe import BlackBox, BoxDomain, FitData
 from xaiframe.plugins import get_environment, load_agent
 from xaiframe_shap.explainer import KernelShapExplainer
-from xaiframe_shap.sampled import exact_map, kernel_weight, shap_order_coalitions
+from xaiframe_shap.sampled import ExactKernelShap, exact_map, kernel_weight, shap_order_coalitions, varying_features
 
 RTOL = 1e-9
 
@@ -161,3 +161,13 @@ def test_the_exact_map_is_the_constrained_least_squares_solution(m):
     grad = Z.T.astype(float) @ (w[:, None] * (y - Z @ phi))
     np.testing.assert_allclose(grad - grad.mean(axis=0), 0.0, atol=1e-10)
     np.testing.assert_allclose(phi.sum(axis=0), delta, atol=1e-12)
+
+
+def test_the_precomputed_varying_test_is_shaps():
+    rng = np.random.default_rng(0)
+    bg = rng.normal(size=(20, 5)) * np.array([1.0, 1e-3, 1e3, 0.0, 1.0])
+    bg[:, 4] = 0.7
+    game = ExactKernelShap(bg, np.ones(20), np.zeros(1))
+    for x in [rng.normal(size=5), bg[3].copy(), np.array([0.0, 0.0, 0.0, 1e-9, 0.7 + 1e-6]),
+              np.array([0.0, 0.0, 0.0, 1e-7, 0.7 + 1e-5])]:
+        np.testing.assert_array_equal(game.varying(x), varying_features(x, bg))

@@ -244,7 +244,7 @@ class KernelShapExplainer(Explainer):
 
     def _explain_native(self, x: np.ndarray) -> AttributionExplanation:
         """xaiframe's own Kernel SHAP: exact by one batched call and one matrix product, else paired sampling."""
-        idx = varying_features(x, self.background_.data)
+        idx = self.exact_.varying(x)
         m = len(idx)
         wanted = 2 * m + 2048 if self.nsamples == "auto" else int(self.nsamples)
         if m > 1 and wanted >= 2 ** m - 2:

@@ -361,7 +361,12 @@ class ExactKernelShap:
         w = np.asarray(weights, dtype=np.float64).reshape(-1)
         self.weights = w / w.sum()
         self.expected_value = np.asarray(expected_value, dtype=np.float64).reshape(-1)
+        self._tol = 1e-08 + 1e-05 * np.abs(self.background)  # np.isclose's tolerance, once
         self._plans: dict[bytes, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = {}
+
+    def varying(self, x: np.ndarray) -> np.ndarray:
+        """:func:`varying_features` of a finite ``x`` (the same test, its tolerance precomputed)."""
+        return np.flatnonzero(~np.all(np.abs(x - self.background) <= self._tol, axis=0))
 
     def n_rows(self, m: int) -> int:
         """Black-box rows per explanation with ``m`` varying features."""
