@@ -11,7 +11,8 @@ coalition row and the one-row ``f(x)``), the forward alone:
 * ``torch``: the bare ``torch.nn.Module`` forward under ``no_grad`` on a float32 tensor;
 * ``numpy f32``: the same network in NumPy float32 with in-place activations.
 
-Each figure is the median over ``--runs`` runs (≥ 3) of the time per explanation. Single-threaded (torch
+Each figure is the median over ``--runs`` runs (≥ 3) of the time per explanation, the five taking turns
+within each run. The native fit includes ``import shap`` (the first fit in the process). Single-threaded (torch
 and BLAS), in one process, so the ratios compare like with like. Issue targets: pendulum native ≤ 1.5x the
 forward limit, docking native ≤ 1.05x the numpy float32 forward::
 
@@ -73,14 +74,18 @@ def numpy_forward(net):
     return f
 
 
-def _per_explanation(work, n: int, runs: int) -> float:
-    """Median over ``runs`` of the seconds per item of ``work()`` doing ``n`` items."""
-    times = []
+def _per_explanation(works: dict, n: int, runs: int) -> dict[str, float]:
+    """Median over ``runs`` of the seconds per item of each ``work()`` doing ``n`` items.
+
+    The works take turns within each run, so a load change on the machine hits them all alike.
+    """
+    times: dict[str, list[float]] = {k: [] for k in works}
     for _ in range(runs):
-        t = time.perf_counter()
-        work()
-        times.append((time.perf_counter() - t) / n)
-    return statistics.median(times)
+        for key, work in works.items():
+            t = time.perf_counter()
+            work()
+            times[key].append((time.perf_counter() - t) / n)
+    return {k: statistics.median(v) for k, v in times.items()}
 
 
 def bench(env_name: str, n_states: int, runs: int) -> dict:
@@ -124,12 +129,11 @@ def bench(env_name: str, n_states: int, runs: int) -> dict:
             bb(r)
 
     res = {"env": env_name, "states": n_states, "runs": runs, "rows_per_explanation": n_rows,
-           "fit_s": {"native": fit_native, "shap": fit_shap},
-           "native_s": _per_explanation(lambda: [native.explain(x) for x in X], n_states, runs),
-           "shap_s": _per_explanation(lambda: [ref.explain(x) for x in X], n_states, runs),
-           "torch_forward_s": _per_explanation(torch_fw, n_states, runs),
-           "numpy_f32_forward_s": _per_explanation(numpy_fw, n_states, runs),
-           "blackbox_forward_s": _per_explanation(bb_fw, n_states, runs)}
+           "fit_s": {"native": fit_native, "shap": fit_shap}}
+    res.update(_per_explanation({"native_s": lambda: [native.explain(x) for x in X],
+                                 "shap_s": lambda: [ref.explain(x) for x in X],
+                                 "torch_forward_s": torch_fw, "numpy_f32_forward_s": numpy_fw,
+                                 "blackbox_forward_s": bb_fw}, n_states, runs))
     limit = min(res["torch_forward_s"], res["numpy_f32_forward_s"])
     res["ratios"] = {"native/shap": res["native_s"] / res["shap_s"],
                      "native/torch": res["native_s"] / res["torch_forward_s"],
