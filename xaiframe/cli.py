@@ -599,11 +599,10 @@ def _failed_methods(summary: dict[str, Any]) -> list[str]:
     return out
 
 
-def cmd_compare(args: argparse.Namespace) -> int:
-    from .plugins import explainers as installed, plugin_errors
-    from .runner import compare, default_out_dir
+def _run_explainers(args: argparse.Namespace, spec) -> list[str]:
+    """``--explainers`` (default: every installed one), each a known explainer, for an environment with an agent."""
+    from .plugins import explainers as installed
 
-    spec = _env_spec(args)
     if spec.load_agent is None:
         raise UsageError(f"environment {spec.name!r} ships no agent to explain")
     names = args.explainers or sorted(installed())
@@ -611,6 +610,48 @@ def cmd_compare(args: argparse.Namespace) -> int:
         raise UsageError("no explainers installed (check XAIFRAME_PLUGINS / XAIFRAME_DISABLE_PLUGIN_AUTOLOAD)")
     for n in names:
         _explainer_class(n)
+    return names
+
+
+def _run_folder(args: argparse.Namespace, spec) -> Path:
+    """The run's ``--out`` (default ``runs/ENV-TIMESTAMP``), checked writable; plugin warnings printed."""
+    from .plugins import plugin_errors
+    from .runner import default_out_dir
+
+    if args.out is not None:
+        check_not_in_package(args.out, False)
+    out = writable_dir(Path(args.out) if args.out else default_out_dir(spec.name), "run folder")
+    for e in plugin_errors():
+        print(f"warning: {e}", file=sys.stderr)
+    return out
+
+
+def _own_agent_extra(args: argparse.Namespace) -> dict[str, Any] | None:
+    """``run.json``'s ``own_agent`` for a run on ``--gym-id``/``--agent``, else ``None``."""
+    return {"own_agent": args.own_agent_meta} if args.own_agent_meta else None
+
+
+def _finish_run(args: argparse.Namespace, summary: dict[str, Any], run_dir: Path, table: str) -> int:
+    """Print the table and where the run is; exit code 3 when an explainer failed; ``--report`` if asked."""
+    print(table)
+    print(f"\nrecords and summary.json in {run_dir}")
+    code = EXIT_OK
+    failed = _failed_methods(summary)
+    if failed:
+        print(f"xaiframe: {len(failed)} explainer(s) failed: {', '.join(failed)} (the others finished; exit code "
+              f"{EXIT_PLUGIN_FAILED})", file=sys.stderr)
+        code = EXIT_PLUGIN_FAILED
+    if getattr(args, "report", False):
+        rc = _run_plugin_command("report", [str(run_dir)] + (["--no-progress"] if args.no_progress else []))
+        code = code or rc
+    return code
+
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    from .runner import compare
+
+    spec = _env_spec(args)
+    names = _run_explainers(args, spec)
     fallback = getattr(args, "fallback", None)
     built = list(names)
     if fallback is not None:
@@ -631,33 +672,17 @@ def cmd_compare(args: argparse.Namespace) -> int:
     for n in built:  # every typed parameter checked before any work (compare() builds them again the same way)
         _make_explainer(spec, n, sets.get(n, {}), seed=args.seed, domain=domain)
     metrics = _metrics_config(getattr(args, "metrics", "fast"), getattr(args, "metrics_set", None))
-    if args.out is not None:
-        check_not_in_package(args.out, False)
-    out = writable_dir(Path(args.out) if args.out else default_out_dir(spec.name), "run folder")
-    for e in plugin_errors():
-        print(f"warning: {e}", file=sys.stderr)
+    out = _run_folder(args, spec)
     try:
         summary, run_dir = compare(spec.name, names, params=sets, episodes=args.episodes, max_steps=args.steps,
                                    seed=args.seed, out_dir=out, fit_episodes=args.fit_episodes,
                                    progress=not args.no_progress, overwrite=args.overwrite,
                                    trust_threshold=getattr(args, "trust_threshold", 5.0) / 100.0,
                                    fallback=fallback, metrics=metrics,
-                                   metrics_every=getattr(args, "metrics_every", 1),
-                                   extra_meta={"own_agent": args.own_agent_meta} if args.own_agent_meta else None)
+                                   metrics_every=getattr(args, "metrics_every", 1), extra_meta=_own_agent_extra(args))
     except ValueError as exc:
         raise UsageError(str(exc)) from None
-    print(format_table(summary))
-    print(f"\nrecords and summary.json in {run_dir}")
-    code = EXIT_OK
-    failed = _failed_methods(summary)
-    if failed:
-        print(f"xaiframe: {len(failed)} explainer(s) failed: {', '.join(failed)} (the others finished; exit code "
-              f"{EXIT_PLUGIN_FAILED})", file=sys.stderr)
-        code = EXIT_PLUGIN_FAILED
-    if getattr(args, "report", False):
-        rc = _run_plugin_command("report", [str(run_dir)] + (["--no-progress"] if args.no_progress else []))
-        code = code or rc
-    return code
+    return _finish_run(args, summary, run_dir, format_table(summary))
 
 
 def _ms(v: Any) -> str:
@@ -725,30 +750,16 @@ def format_live_table(summary: dict[str, Any]) -> str:
 
 def cmd_live(args: argparse.Namespace) -> int:
     from .live.loop import LiveFitError, run_live
-    from .plugins import explainers as installed, plugin_errors
-    from .runner import default_out_dir
 
     spec = _env_spec(args)
-    if spec.load_agent is None:
-        raise UsageError(f"environment {spec.name!r} ships no agent to explain")
-    names = args.explainers or sorted(installed())
-    if not names:
-        raise UsageError("no explainers installed (check XAIFRAME_PLUGINS / XAIFRAME_DISABLE_PLUGIN_AUTOLOAD)")
-    if len(set(names)) != len(names):
-        raise UsageError(f"--explainers names a method twice: {', '.join(names)}")
-    for n in names:
-        _explainer_class(n)
+    names = _run_explainers(args, spec)  # --explainers itself refuses a name given twice
     sets = _parse_sets(args.set)
     _check_set_names(sets, names, "live run")
     _apply_tree(sets, args.tree, names)
     domain = spec.make_env()
     for n in names:  # every typed parameter checked before any work (run_live builds them again the same way)
         _make_explainer(spec, n, sets.get(n, {}), seed=args.seed, domain=domain)
-    if args.out is not None:
-        check_not_in_package(args.out, False)
-    out = writable_dir(Path(args.out) if args.out else default_out_dir(spec.name), "run folder")
-    for e in plugin_errors():
-        print(f"warning: {e}", file=sys.stderr)
+    out = _run_folder(args, spec)
     duration = args.duration if args.episodes is None else None
     from .server.commands import start_for_live
 
@@ -762,8 +773,7 @@ def cmd_live(args: argparse.Namespace) -> int:
                                     seed=args.seed, overwrite=args.overwrite, progress=not args.no_progress,
                                     trust_threshold=args.trust_threshold / 100.0,
                                     threads_per_worker=args.threads_per_worker, fit_episodes=args.fit_episodes,
-                                    agent_threads=args.threads,
-                                    extra_meta={"own_agent": args.own_agent_meta} if args.own_agent_meta else None)
+                                    agent_threads=args.threads, extra_meta=_own_agent_extra(args))
     except LiveFitError as exc:
         print(f"xaiframe: error: {exc}", file=sys.stderr)
         return EXIT_PLUGIN_FAILED
@@ -772,18 +782,7 @@ def cmd_live(args: argparse.Namespace) -> int:
     finally:
         if page is not None:
             page.stop()
-    print(format_live_table(summary))
-    print(f"\nrecords and summary.json in {run_dir}")
-    code = EXIT_OK
-    failed = _failed_methods(summary)
-    if failed:
-        print(f"xaiframe: {len(failed)} explainer(s) failed: {', '.join(failed)} (the others finished; exit code "
-              f"{EXIT_PLUGIN_FAILED})", file=sys.stderr)
-        code = EXIT_PLUGIN_FAILED
-    if args.report:
-        rc = _run_plugin_command("report", [str(run_dir)] + (["--no-progress"] if args.no_progress else []))
-        code = code or rc
-    return code
+    return _finish_run(args, summary, run_dir, format_live_table(summary))
 
 
 def _warn_out_of_range(x: np.ndarray, env) -> None:
