@@ -42,7 +42,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from .feed import RunFeed, dumps
+from .feed import RunFeed
 
 __all__ = ["serve_run", "ServerHandle", "build_app", "DEFAULT_HOST", "POLL_S", "TOKEN_COOKIE"]
 
