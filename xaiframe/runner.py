@@ -77,7 +77,6 @@ from .blackbox import BlackBox, validate_states
 from .environment import EnvSpec, XaiEnv
 from .explainer import Explainer, FitData
 from .explanation import _jsonable, explanation_problem
-from .live.stats import live_method_stats
 from .limits import MAX_EPISODES, MAX_FIT_EPISODES, MAX_SEED, MAX_STEPS, check_count
 from .names import check_name
 from .faithfulness import LEVELS as METRIC_LEVELS, FaithfulnessConfig, evaluate_state
@@ -89,6 +88,7 @@ from .summary import (FAITHFULNESS_METRICS, action_change, action_smoothness_sum
                       faithfulness_summary, fallback_stats, metric_names, metrics_cost, records_in_trajectory,
                       summarize_method)
 from .trust import DEFAULT_TRUST_THRESHOLD, assess, check_trust_threshold
+from .validation import error_text
 
 __all__ = ["run_explained", "compare", "summarize_run", "default_out_dir", "RunStorageError",
            "RunFolderNotEmptyError", "RunFolderBusyError", "AgentStepError"]
@@ -130,12 +130,6 @@ def _progress(total: int | None, enabled: bool, desc: str):
     return tqdm(total=total, disable=not enabled, desc=desc, unit="step", file=sys.stderr, leave=False)
 
 
-def _error_text(exc: BaseException) -> str:
-    try:
-        text = str(exc)
-    except Exception:  # noqa: BLE001 - an exception whose message itself fails must not end the run
-        text = "(its message could not be formatted)"
-    return f"{type(exc).__name__}: {text}".replace("\n", " ")[:500]
 
 
 def _reason(exc: OSError) -> str:
@@ -248,7 +242,7 @@ def _safe_extras(explainer: Explainer) -> dict[str, Any]:
     try:
         extras = explainer.summary_extras()
     except Exception as exc:  # noqa: BLE001 - a failing plugin must not stop the comparison
-        return {"summary_error": _error_text(exc)}
+        return {"summary_error": error_text(exc)}
     if not isinstance(extras, Mapping):
         return {"summary_error": f"summary_extras returned {type(extras).__name__}, not a dict"}
     try:
@@ -308,7 +302,7 @@ def _save_fitted(explainer: Explainer, name: str, out: Path, entry: dict[str, An
             json.dumps(_jsonable(params), allow_nan=False)
             entry["reload_params"] = params
     except Exception as exc:  # noqa: BLE001 - saving is a convenience; the run goes on without it
-        entry["save_fitted_error"] = _error_text(exc)
+        entry["save_fitted_error"] = error_text(exc)
         say(f"  warning: {name}: its fitted state could not be saved: {entry['save_fitted_error']}")
     finally:
         try:
@@ -411,6 +405,8 @@ def summarize_run(run_dir: str | Path) -> dict[str, Any]:
         entry["fit_time_s"] = info.get("fit_time_s")
         missing = len(trajectory) - int(entry.get("n", 0)) - int(entry.get("errors", 0))
         if live_meta is not None:  # a live run explains the steps its workers took: the others were skipped
+            from .live.stats import live_method_stats  # only for live runs: no live import at start-up
+
             restarts = live_meta.get("workers", {}).get(method, {}).get("restarts", 0)
             entry["live"] = live_method_stats(rec, len(trajectory), float(live_meta.get("period_s") or
                                                                           meta["control_period_s"]),
@@ -608,7 +604,7 @@ class _Sensitivity:
             if a.shape != self.shape or not np.all(np.isfinite(a)):
                 raise ValueError(f"attributions of shape {a.shape} (expected {self.shape}) or not finite")
         except Exception as exc:  # noqa: BLE001 - a failing re-explanation makes the metric NaN, never stops the run
-            self.error = f"max_sensitivity: {self.name} failed to re-explain a perturbed state: {_error_text(exc)}"
+            self.error = f"max_sensitivity: {self.name} failed to re-explain a perturbed state: {error_text(exc)}"
             return np.full(self.shape, np.nan)
         return a
 
@@ -741,7 +737,7 @@ def _run(env: XaiEnv, black_box: BlackBox, explainers: Mapping[str, Explainer], 
                 if fit_episodes else None
         except Exception as exc:  # noqa: BLE001 - the agent or environment is broken: say so, not a deep traceback
             raise AgentStepError(f"the agent ({black_box.name}) or environment failed while collecting the fit "
-                                 f"trajectories: {_error_text(exc)}") from exc
+                                 f"trajectories: {error_text(exc)}") from exc
         data = FitData(domain=env, trajectory_states=traj, env_name=env_name)
         metrics_writer: MetricsWriter | None = None
         if metrics_config is not None:
@@ -749,7 +745,7 @@ def _run(env: XaiEnv, black_box: BlackBox, explainers: Mapping[str, Explainer], 
                 baseline = data.sample_background(BASELINE_STATES, np.random.default_rng(seed)).mean(axis=0)
             except Exception as exc:  # noqa: BLE001 - the environment cannot draw states: say so before the steps
                 raise AgentStepError(f"the environment failed to draw the metrics' baseline states: "
-                                     f"{_error_text(exc)}") from exc
+                                     f"{error_text(exc)}") from exc
             meta["metrics"]["baseline"] = baseline.tolist()
             feature_range = np.asarray(env.state_high, dtype=np.float64) - np.asarray(env.state_low, dtype=np.float64)
             output_range = np.asarray(env.action_high, dtype=np.float64) - np.asarray(env.action_low,
@@ -774,7 +770,7 @@ def _run(env: XaiEnv, black_box: BlackBox, explainers: Mapping[str, Explainer], 
                 entry["params"] = params_json(explainer)
                 explainer.fit(black_box, data)
             except Exception as exc:  # noqa: BLE001 - a failing plugin must not stop the comparison
-                entry["fit_error"] = _error_text(exc)
+                entry["fit_error"] = error_text(exc)
                 say(f"  {name} failed to fit and is left out: {entry['fit_error']}")
                 if debug_tracebacks:
                     traceback.print_exc()
@@ -812,7 +808,7 @@ def _run(env: XaiEnv, black_box: BlackBox, explainers: Mapping[str, Explainer], 
                     fb_entry["params"] = params_json(fallback_explainer)
                     fallback_explainer.fit(black_box, data)
                 except Exception as exc:  # noqa: BLE001 - no fallback, but the comparison goes on
-                    fb_entry["fit_error"] = _error_text(exc)
+                    fb_entry["fit_error"] = error_text(exc)
                     if debug_tracebacks:
                         traceback.print_exc()
                 else:
@@ -849,7 +845,7 @@ def _run(env: XaiEnv, black_box: BlackBox, explainers: Mapping[str, Explainer], 
                     w.write(*args, expl, err, **trust)
                 except (ValueError, TypeError) as exc:  # the writer refused the row before writing it
                     reason = {"trust_reason": trust["trust_reason"]} if trust.get("trust_reason") else {}
-                    w.write(*args, None, f"record could not be written: {_error_text(exc)}", **reason)
+                    w.write(*args, None, f"record could not be written: {error_text(exc)}", **reason)
             except OSError as exc:
                 raise _storage_error(out, exc, f"at episode {ep}, step {step}", steps_done) from exc
 
@@ -864,14 +860,14 @@ def _run(env: XaiEnv, black_box: BlackBox, explainers: Mapping[str, Explainer], 
                 expl = explainer.explain(xi)
                 err = ""
             except Exception as exc:  # noqa: BLE001
-                expl, err = None, _error_text(exc)
+                expl, err = None, error_text(exc)
             t1 = time.perf_counter_ns()
             wall1 = time.time_ns()
             if not err:
                 try:
                     problem = explanation_problem(expl, kind, features, outputs)
                 except Exception as exc:  # noqa: BLE001 - what breaks the check is no explanation
-                    problem = f"explanation could not be checked: {_error_text(exc)}"
+                    problem = f"explanation could not be checked: {error_text(exc)}"
                 if problem:
                     expl, err = None, f"{name}: {problem}"
             return expl, err, wall0, wall1, (t1 - t0) * 1e-9
@@ -893,7 +889,7 @@ def _run(env: XaiEnv, black_box: BlackBox, explainers: Mapping[str, Explainer], 
                     result = evaluate_state(black_box, x, attrs, baseline, feature_range, output_range=output_range,
                                             config=metrics_config, random_state=seed, explainers=sens or None)
             except Exception as exc:  # noqa: BLE001 - the metrics are a measurement beside the run, never its end
-                failure = f"metrics could not be computed: {_error_text(exc)}"
+                failure = f"metrics could not be computed: {error_text(exc)}"
             seconds = time.perf_counter() - t0
             n_eval = black_box.n_evaluations - n0
             nan = float("nan")
@@ -919,7 +915,7 @@ def _run(env: XaiEnv, black_box: BlackBox, explainers: Mapping[str, Explainer], 
                 try:
                     obs, _ = env.reset(seed=seed + ep)
                 except Exception as exc:  # noqa: BLE001
-                    raise AgentStepError(f"the environment failed to reset for episode {ep}: {_error_text(exc)}"
+                    raise AgentStepError(f"the environment failed to reset for episode {ep}: {error_text(exc)}"
                                          f"; the run is stopped") from exc
                 done = False
                 while not done and (max_steps is None or step < max_steps):
@@ -931,7 +927,7 @@ def _run(env: XaiEnv, black_box: BlackBox, explainers: Mapping[str, Explainer], 
                         action = black_box(x[None, :])[0]
                     except Exception as exc:  # noqa: BLE001 - the agent keeps control; no action, no run
                         raise AgentStepError(f"the agent ({black_box.name}) failed at episode {ep}, step {step}: "
-                                             f"{_error_text(exc)}; the run is stopped, the {steps_done} steps "
+                                             f"{error_text(exc)}; the run is stopped, the {steps_done} steps "
                                              f"before are kept") from exc
                     x.setflags(write=False)
                     action.setflags(write=False)
@@ -954,7 +950,7 @@ def _run(env: XaiEnv, black_box: BlackBox, explainers: Mapping[str, Explainer], 
                                 verdict = assess(expl, action, a_low, a_high, outputs, trust_threshold)
                             except Exception as exc:  # noqa: BLE001 - what cannot be checked is not trusted
                                 expl, err = None, f"{name}: its gap to the agent could not be computed: " \
-                                                  f"{_error_text(exc)}"
+                                                  f"{error_text(exc)}"
                         record(name, ep, step, sim_time, wall0, wall1, latency, x, action, expl=expl, err=err,
                                assessment=verdict)
                         if measured and not err and kinds[name] == "attribution":
@@ -978,7 +974,7 @@ def _run(env: XaiEnv, black_box: BlackBox, explainers: Mapping[str, Explainer], 
                             env.unscale_action(action).astype(np.float32))
                     except Exception as exc:  # noqa: BLE001
                         raise AgentStepError(f"the environment failed at episode {ep}, step {step}: "
-                                             f"{_error_text(exc)}; the run is stopped, the {steps_done} steps "
+                                             f"{error_text(exc)}; the run is stopped, the {steps_done} steps "
                                              f"before are kept") from exc
                     try:
                         traj_writer.write(ep, step, sim_time, float(reward), x, action)

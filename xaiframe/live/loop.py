@@ -68,7 +68,8 @@ from ..environment import EnvSpec
 from ..explainer import Explainer, FitData
 from ..limits import MAX_EPISODES, MAX_FIT_EPISODES, MAX_SEED, check_count
 from ..trust import DEFAULT_TRUST_THRESHOLD, check_trust_threshold
-from .stats import period_error_stats
+from ..validation import error_text
+from .stats import p50_p99_max, period_error_stats
 
 __all__ = ["run_live", "build_explainers", "MAX_SPEED", "MAX_DURATION_S", "MAX_BASELINE_S", "DEFAULT_DURATION_S",
            "SPIN_S", "SWITCH_INTERVAL_S", "BASELINE_SEED_OFFSET", "LiveFitError", "LOOP_FILE", "read_loop"]
@@ -234,18 +235,18 @@ class _Loop:
         self.loadavg = _loadavg()
 
     def _reset(self) -> np.ndarray:
-        from ..runner import AgentStepError, _error_text
+        from ..runner import AgentStepError
 
         seed = self.seed0 + self.episodes_started
         try:
             obs, _ = self.env.reset(seed=seed)
         except Exception as exc:  # noqa: BLE001
-            raise AgentStepError(f"the environment failed to reset (seed {seed}): {_error_text(exc)}") from exc
+            raise AgentStepError(f"the environment failed to reset (seed {seed}): {error_text(exc)}") from exc
         self.episodes_started += 1
         return obs
 
     def run(self, *, episodes: int | None, duration_s: float | None) -> None:
-        from ..runner import AgentStepError, _error_text
+        from ..runner import AgentStepError
 
         features = self.bb.feature_names
         period = self.period
@@ -271,7 +272,7 @@ class _Loop:
                 action = self.bb(x[None, :])[0]
             except Exception as exc:  # noqa: BLE001 - the agent keeps control; no action, no run
                 raise AgentStepError(f"the agent ({self.bb.name}) failed at episode {ep}, step {step}: "
-                                     f"{_error_text(exc)}; the run is stopped") from exc
+                                     f"{error_text(exc)}; the run is stopped") from exc
             t_act = clock()
             self.ticks.append(t_act)
             self.scheduled.append(target)
@@ -279,7 +280,7 @@ class _Loop:
                 obs, reward, terminated, truncated, _ = self.env.step(
                     self.env.unscale_action(action).astype(np.float32))
             except Exception as exc:  # noqa: BLE001
-                raise AgentStepError(f"the environment failed at episode {ep}, step {step}: {_error_text(exc)}; "
+                raise AgentStepError(f"the environment failed at episode {ep}, step {step}: {error_text(exc)}; "
                                      f"the run is stopped") from exc
             if self.submit is not None:
                 self.submit(x, t_obs, action, float(reward), ep, step)
@@ -305,16 +306,10 @@ class _Loop:
                 k = nxt
 
     def stats(self) -> dict[str, Any]:
-        s = period_error_stats(self.ticks, self.period)
-        if len(self.ticks) >= 2:  # lateness against the real schedule (period_error_stats assumes no skipped tick)
-            late = np.asarray(self.ticks) - np.asarray(self.scheduled)
-            s["lateness_s"] = {"p50": float(np.percentile(late, 50)), "p99": float(np.percentile(late, 99)),
-                               "max": float(late.max())}
+        s = period_error_stats(self.ticks, self.period, self.scheduled)  # lateness against the real schedule
         if len(self.wakes) >= 2:  # the loop's clock alone, without the agent's forward pass
             s["tick_period_error_s"] = period_error_stats(self.wakes, self.period)["period_error_s"]
-            forward = np.asarray(self.ticks) - np.asarray(self.wakes[: len(self.ticks)])
-            s["agent_forward_s"] = {"p50": float(np.percentile(forward, 50)),
-                                    "p99": float(np.percentile(forward, 99)), "max": float(forward.max())}
+            s["agent_forward_s"] = p50_p99_max(np.asarray(self.ticks) - np.asarray(self.wakes[: len(self.ticks)]))
         s.update({"steps": self.steps, "episodes": self.episodes_started, "episodes_finished": self.episodes_done,
                   "overruns": self.overruns, "ticks_skipped": self.ticks_skipped,
                   "duration_s": (self.ticks[-1] - self.t0) if self.ticks else 0.0,
@@ -349,7 +344,7 @@ def run_live(env: str | EnvSpec = "pendulum", explainers: Iterable[str] | None =
     """
     from ..plugins import get_environment
     from ..rollout import rollout_states
-    from ..runner import AgentStepError, _error_text, default_out_dir
+    from ..runner import AgentStepError, _check_extra_meta, default_out_dir, params_json
 
     # ------------------------------------------------------------ arguments, before any work
     speed = _number(speed, "speed", 0.0, MAX_SPEED, low_open=True)
@@ -370,8 +365,6 @@ def run_live(env: str | EnvSpec = "pendulum", explainers: Iterable[str] | None =
     close_timeout = _number(close_timeout, "close_timeout", 0.0, 3600.0, low_open=False)
     if agent_threads is not None:
         agent_threads = check_count(agent_threads, "agent_threads", 1, 256)
-    from ..runner import _check_extra_meta
-
     _check_extra_meta(extra_meta)
     say = log or (lambda msg: print(msg, file=sys.stderr))
 
@@ -392,7 +385,7 @@ def run_live(env: str | EnvSpec = "pendulum", explainers: Iterable[str] | None =
         traj = rollout_states(environment, black_box, n_fit, seed=seed + 100_000) if n_fit else None
     except Exception as exc:  # noqa: BLE001
         raise AgentStepError(f"the agent ({black_box.name}) or environment failed while collecting the fit "
-                             f"trajectories: {_error_text(exc)}") from exc
+                             f"trajectories: {error_text(exc)}") from exc
     data = FitData(domain=environment, trajectory_states=traj, env_name=spec.name)
     fitted: dict[str, Explainer] = {}
     fit_info: dict[str, dict[str, Any]] = {}
@@ -405,8 +398,8 @@ def run_live(env: str | EnvSpec = "pendulum", explainers: Iterable[str] | None =
             fit_info[name] = {"kind": explainer.tags.kind,
                               "class": f"{type(explainer).__module__}.{type(explainer).__name__}",
                               "tags": dict(vars(explainer.tags)),
-                              "params": {k: repr(v) for k, v in explainer.get_params().items()},
-                              "fit_error": _error_text(exc)}
+                              "params": params_json(explainer),
+                              "fit_error": error_text(exc)}
             say(f"  {name} failed to fit and is left out: {fit_info[name]['fit_error']}")
             continue
         fit_info[name] = {"fit_time_s": time.perf_counter() - t0}

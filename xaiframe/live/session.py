@@ -59,6 +59,7 @@ from ..limits import MAX_SEED, check_count
 from ..names import check_name
 from ..records import KINDS, RecordWriter, TrajectoryWriter, write_json
 from ..trust import DEFAULT_TRUST_THRESHOLD, check_trust_threshold
+from ..validation import error_text
 from .slot import StateSlot, WakePipe
 from .worker import WorkerConfig, unpack_message, worker_main
 
@@ -131,9 +132,6 @@ def _cpu_count() -> int:
     except (AttributeError, OSError):
         return os.cpu_count() or 1
 
-
-def _error_text(exc: BaseException) -> str:
-    return f"{type(exc).__name__}: {exc}".replace("\n", " ")[:500]
 
 
 class _Worker:
@@ -318,7 +316,7 @@ class LiveSession:
                 explainer.fit(self.black_box, data)
             entry["fit_time_s"] = time.perf_counter() - t0
         except Exception as exc:  # noqa: BLE001 - a failing plugin is reported; the others go live
-            entry["fit_error"] = _error_text(exc)
+            entry["fit_error"] = error_text(exc)
             self._say(f"  {name} failed to fit and is left out: {entry['fit_error']}")
             if self.meta is not None:
                 self.meta["methods"][name] = entry
@@ -501,7 +499,7 @@ class LiveSession:
         except (EOFError, OSError):
             pass
         except Exception as exc:  # noqa: BLE001 - a garbled message (killed mid-send) is dropped
-            self._say(f"warning: {w.method}: a message from its worker could not be read: {_error_text(exc)}")
+            self._say(f"warning: {w.method}: a message from its worker could not be read: {error_text(exc)}")
 
     def _handle(self, w: _Worker, info: dict[str, Any], row: bytes, payload: bytes) -> None:
         tag = info.get("tag")
@@ -539,7 +537,7 @@ class LiveSession:
                 self._on_result(result)
             except Exception as exc:  # noqa: BLE001 - a user's callback must not stop the collector
                 if not self._callback_error:
-                    self._callback_error = _error_text(exc)
+                    self._callback_error = error_text(exc)
                     self._say(f"warning: on_result raised (reported once): {self._callback_error}")
 
     def _write_row(self, w: _Worker, text: str | bytes) -> None:

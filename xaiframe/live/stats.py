@@ -22,17 +22,16 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-__all__ = ["live_method_stats", "period_error_stats", "percentiles"]
+__all__ = ["live_method_stats", "period_error_stats", "percentiles", "p50_p99_max"]
 
 
 def percentiles(values: Any) -> dict[str, float]:
-    """p50/p95/p99/max (and n) of the finite values; NaN when there are none."""
+    """p50/p95/p99/max (and n) of the finite values, as the summary's latencies; NaN when there are none."""
+    from ..summary import latency_stats
+
     v = np.asarray(values, dtype=np.float64)
-    v = v[np.isfinite(v)]
-    if v.size == 0:
-        return {"n": 0, "p50": float("nan"), "p95": float("nan"), "p99": float("nan"), "max": float("nan")}
-    return {"n": int(v.size), "p50": float(np.percentile(v, 50)), "p95": float(np.percentile(v, 95)),
-            "p99": float(np.percentile(v, 99)), "max": float(v.max())}
+    stats = latency_stats(v)
+    return {"n": int(np.isfinite(v).sum()), **{k: stats[k] for k in ("p50", "p95", "p99", "max")}}
 
 
 def _budget_stats(extras: pd.Series) -> dict[str, Any] | None:
@@ -79,19 +78,24 @@ def live_method_stats(records: pd.DataFrame, n_steps: int, period_s: float, rest
     return out
 
 
-def period_error_stats(tick_times_s: Any, period_s: float) -> dict[str, Any]:
-    """Period error and lateness (p50/p99/max, seconds) of a loop's tick times (module docstring)."""
+def p50_p99_max(values: Any) -> dict[str, float]:
+    """p50/p99/max of ``values`` (seconds), the loop's figures."""
+    v = np.asarray(values, dtype=np.float64)
+    return {"p50": float(np.percentile(v, 50)), "p99": float(np.percentile(v, 99)), "max": float(v.max())}
+
+
+def period_error_stats(tick_times_s: Any, period_s: float, scheduled_s: Any = None) -> dict[str, Any]:
+    """Period error and lateness (p50/p99/max, seconds) of a loop's tick times (module docstring).
+
+    ``scheduled_s``: when each tick was due; without it tick ``k`` is due at ``t_0 + k * period`` (a loop
+    that skipped ticks after an overrun passes its real schedule).
+    """
     t = np.asarray(tick_times_s, dtype=np.float64)
     if t.size < 2:
         nan = float("nan")
         return {"ticks": int(t.size), "period_s": float(period_s),
                 "period_error_s": {"p50": nan, "p99": nan, "max": nan},
                 "lateness_s": {"p50": nan, "p99": nan, "max": nan}}
-    err = np.abs(np.diff(t) - period_s)
-    late = t - (t[0] + period_s * np.arange(t.size))
-
-    def three(v: np.ndarray) -> dict[str, float]:
-        return {"p50": float(np.percentile(v, 50)), "p99": float(np.percentile(v, 99)), "max": float(v.max())}
-
-    return {"ticks": int(t.size), "period_s": float(period_s), "period_error_s": three(err),
-            "lateness_s": three(late)}
+    due = t[0] + period_s * np.arange(t.size) if scheduled_s is None else np.asarray(scheduled_s, dtype=np.float64)
+    return {"ticks": int(t.size), "period_s": float(period_s),
+            "period_error_s": p50_p99_max(np.abs(np.diff(t) - period_s)), "lateness_s": p50_p99_max(t - due)}

@@ -31,6 +31,7 @@ import numpy as np
 
 from ..explanation import explanation_problem
 from ..records import RecordWriter
+from ..validation import error_text
 from .slot import StateSlot, WakePipe
 
 __all__ = ["WorkerConfig", "worker_main", "limit_threads", "pack_message", "unpack_message"]
@@ -124,9 +125,6 @@ def yield_to_control_loop(nice: int) -> None:
             pass
 
 
-def _error_text(exc: BaseException) -> str:
-    return f"{type(exc).__name__}: {exc}"
-
 
 def worker_main(config: WorkerConfig, explainer: Any, slot: StateSlot, wake: WakePipe, conn: Any,
                 busy: Any, last_seq: int) -> None:
@@ -169,7 +167,7 @@ def worker_main(config: WorkerConfig, explainer: Any, slot: StateSlot, wake: Wak
             expl = explainer.explain(x)
             err = ""
         except Exception as exc:  # noqa: BLE001 - one failed step is a record, not the end of the worker
-            expl, err = None, _error_text(exc)
+            expl, err = None, error_text(exc)
         t1 = time.perf_counter_ns()
         wall1 = time.time_ns()
         end_mono = time.monotonic_ns()
@@ -177,7 +175,7 @@ def worker_main(config: WorkerConfig, explainer: Any, slot: StateSlot, wake: Wak
             try:
                 problem = explanation_problem(expl, config.kind, config.feature_names, config.output_names)
             except Exception as exc:  # noqa: BLE001
-                problem = f"explanation could not be checked: {_error_text(exc)}"
+                problem = f"explanation could not be checked: {error_text(exc)}"
             if problem:
                 expl, err = None, f"{config.method}: {problem}"
         verdict = None
@@ -186,7 +184,7 @@ def worker_main(config: WorkerConfig, explainer: Any, slot: StateSlot, wake: Wak
                 verdict = assess(expl, item.action, config.action_low, config.action_high, config.output_names,
                                  config.trust_threshold)
             except Exception as exc:  # noqa: BLE001 - what cannot be checked is not trusted
-                expl, err = None, f"{config.method}: its gap to the agent could not be computed: {_error_text(exc)}"
+                expl, err = None, f"{config.method}: its gap to the agent could not be computed: {error_text(exc)}"
         staleness = (end_mono - item.t_mono_ns) * 1e-9
         latency = (t1 - t0) * 1e-9
         sim_time = item.step * config.control_period_s
@@ -195,7 +193,7 @@ def worker_main(config: WorkerConfig, explainer: Any, slot: StateSlot, wake: Wak
             row = formatter.format_row(item.episode, item.step, sim_time, wall0, wall1, latency, item.state,
                                        item.action, expl, err, assessment=verdict, live=live)
         except (ValueError, TypeError) as exc:  # the row was refused before writing: an error row instead
-            err = f"record could not be written: {_error_text(exc)}"
+            err = f"record could not be written: {error_text(exc)}"
             expl, verdict = None, None
             row = formatter.format_row(item.episode, item.step, sim_time, wall0, wall1, latency, item.state,
                                        item.action, None, err, live=live)
