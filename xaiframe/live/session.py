@@ -148,7 +148,6 @@ class _Worker:
         self.restarts = 0
         self.crashes: list[str] = []
         self.last_seq = -1
-        self.done = 0
         self.failed = ""  # set when it died more often than max_restarts: no more restarts
         self.stopped = False
 
@@ -293,7 +292,6 @@ class LiveSession:
         except BaseException:
             self._abort()
             raise
-        self.started_at = time.monotonic()
 
     # ------------------------------------------------------------------ setup
     def _save_meta(self) -> None:
@@ -523,7 +521,6 @@ class LiveSession:
     def _publish(self, w: _Worker, result: LiveResult) -> None:
         with self._cond:
             w.last_seq = max(w.last_seq, result.seq)
-            w.done += 1
             if result.ok:
                 self._latest[w.method] = result
             self._by_seq[(w.method, result.seq)] = result

@@ -24,7 +24,7 @@ import signal
 import struct
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -85,7 +85,6 @@ class WorkerConfig:
     nice: int = 10
     #: a float replacing ``time_budget_s="auto"`` in this worker (``None``: leave the explainer as it is)
     auto_budget_s: float | None = None
-    extra: dict[str, Any] = field(default_factory=dict)
 
 
 def limit_threads(n: int) -> None:
@@ -201,18 +200,9 @@ def worker_main(config: WorkerConfig, explainer: Any, slot: StateSlot, wake: Wak
                    "error": err, "t_mono_ns": item.t_mono_ns, "end_mono_ns": end_mono, "latency_s": latency,
                    "staleness_s": staleness, "skipped_before": skipped, "worker": pid,
                    "trusted": None if verdict is None else bool(verdict.trusted),
-                   "trust_reason": "" if verdict is None else verdict.reason,
-                   "extras": _budget_extras(expl)}
+                   "trust_reason": "" if verdict is None else verdict.reason}
         conn.send_bytes(pack_message(message, row, expl))
         busy[0] = -1
         last_seq = item.seq
     conn.send_bytes(pack_message({"tag": "stopped", "pid": pid}))
 
-
-def _budget_extras(expl: Any) -> dict[str, Any]:
-    """The deadline fields of an explanation's extras (for the summary without reparsing the row)."""
-    ex = getattr(expl, "extras", None)
-    if not isinstance(ex, dict):
-        return {}
-    keys = ("time_budget_s", "elapsed_s", "budget_met", "quality", "complete")
-    return {k: ex[k] for k in keys if k in ex}
