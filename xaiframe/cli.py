@@ -89,19 +89,9 @@ def _env_spec(args: argparse.Namespace, default: str = "pendulum"):
         if getattr(args, "env", None) is not None:
             raise UsageError("give --env or --gym-id with --agent, not both")
         env, _, spec = resolve_args(args)
-        args.own_agent_meta = own_agent_run_meta(env)
+        args.own_agent_meta = env.own_agent_args
         return spec
     return _get_env(getattr(args, "env", None) or default)
-
-
-def own_agent_run_meta(env) -> dict[str, Any]:
-    """``run.json``'s ``own_agent``: what rebuilds an own-agent environment in another process (absolute paths)."""
-    meta = dict(env.own_agent_args)
-    for key in ("agent", "obs_norm"):
-        v = meta.get(key)
-        if v and Path(v).exists():  # a file (not module:function): absolute, so another folder finds it
-            meta[key] = str(Path(v).resolve())
-    return meta
 
 
 def _spec_of_run(meta: dict[str, Any]):
@@ -110,15 +100,11 @@ def _spec_of_run(meta: dict[str, Any]):
 
     if meta["env"] in environments() or not isinstance(meta.get("own_agent"), dict):
         return _get_env(meta["env"])
-    from .own_agent import resolve
+    from .own_agent import resolve_recorded
 
-    o = meta["own_agent"]
     try:
-        _, _, spec = resolve(o["gym_id"], o["agent"], algo=o.get("algo"), features=o.get("features"),
-                             control_period_s=o.get("control_period_s"), state_bounds=o.get("state_bounds", "space"),
-                             trust_agent=bool(o.get("trust_agent")), seed=int(o.get("seed") or 0),
-                             actions=o.get("actions"), obs_norm=o.get("obs_norm"))
-    except (ValueError, KeyError, TypeError) as exc:
+        _, _, spec = resolve_recorded(meta["own_agent"])
+    except ValueError as exc:
         raise UsageError(f"the run's own agent cannot be rebuilt from run.json's own_agent: {exc}") from None
     return spec
 

@@ -46,7 +46,7 @@ import sys
 import warnings
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, Mapping
 
 import gymnasium as gym
 import numpy as np
@@ -446,10 +446,10 @@ def resolve(gym_id: Any, agent_path: Any, algo: str | None = None, features: Seq
     env_out.bounds_info = bounds_info
     # what resolve() was given, JSON-ready: a command can store it in run.json and resolve() again later
     env_out.own_agent_args = {
-        "gym_id": gid, "agent": str(agent_path) if isinstance(agent_path, (str, os.PathLike)) else None,
+        "gym_id": gid, "agent": _recorded_path(agent_path),
         "algo": algo, "features": list(env_out.feature_names), "actions": list(env_out.action_names),
         "control_period_s": control_period_s, "state_bounds": state_bounds, "trust_agent": bool(trust_agent),
-        "seed": seed, "obs_norm": str(obs_norm) if isinstance(obs_norm, (str, os.PathLike)) else None,
+        "seed": seed, "obs_norm": _recorded_path(obs_norm),
         "state_low": env_out.state_low.tolist(), "state_high": env_out.state_high.tolist(),
         "bounds": bounds_info}
     if register:
@@ -461,6 +461,27 @@ def resolve(gym_id: Any, agent_path: Any, algo: str | None = None, features: Seq
             warnings.warn(f"the environment {name!r} could not be registered for compare(): "
                           f"{why[-1] if why else 'unknown reason'}", UserWarning, stacklevel=2)
     return env_out, black_box, spec
+
+
+def _recorded_path(value: Any) -> str | None:
+    """A path or ``module:function`` as run.json records it: an existing file made absolute (so a command in
+    another folder finds it again), anything else as given; ``None`` for objects."""
+    if not isinstance(value, (str, os.PathLike)):
+        return None
+    p = Path(value)
+    return str(p.resolve()) if p.exists() else str(value)
+
+
+def resolve_recorded(recipe: Mapping[str, Any]) -> tuple[GymAdapter, BlackBox, EnvSpec]:
+    """:func:`resolve` again from ``env.own_agent_args`` as a run stored it (run.json's ``own_agent``)."""
+    try:
+        return resolve(recipe["gym_id"], recipe["agent"], algo=recipe.get("algo"), features=recipe.get("features"),
+                       control_period_s=recipe.get("control_period_s"),
+                       state_bounds=recipe.get("state_bounds", "space"), trust_agent=bool(recipe.get("trust_agent")),
+                       seed=int(recipe.get("seed") or 0), actions=recipe.get("actions"),
+                       obs_norm=recipe.get("obs_norm"))
+    except (KeyError, TypeError) as exc:
+        raise OwnAgentError(f"a recorded own agent lacks or mistypes {exc}") from None
 
 
 def from_gym(env_id_or_env: Any, agent: Any, *, algo: str | None = None,
