@@ -6,9 +6,11 @@ agent was trained with observation normalisation, ``obs_mean`` and
 ``obs_var``) and ``NAME.json`` (format name and version, layer sizes,
 activation, whether outputs are tanh-squashed, the normalisation clip, and how
 the agent was trained and how well it does). :func:`load_policy` rebuilds the
-deterministic actor as a ``torch.nn.Module``; :func:`policy_black_box` wraps it
-as an xaiframe BlackBox in physical units (clip to [-1, 1], then the
-environment's ``scale_action``).
+deterministic actor as a ``torch.nn.Module``; :func:`load_numpy_policy` as the
+same arithmetic in NumPy (:mod:`xaiframe_envs.numpy_policy`), which is what
+:func:`policy_black_box` wraps as an xaiframe BlackBox in physical units (clip
+to [-1, 1], then the environment's ``scale_action``): explaining a shipped
+agent needs no torch. Reading the files needs no torch either.
 
 Both files are checked through :mod:`xaiframe.artifacts` before a network is
 built; every problem is an :class:`xaiframe.artifacts.ArtifactError` (a
@@ -32,72 +34,29 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
-from torch import nn
 
 from xaiframe.artifacts import (MAX_BYTES, ArtifactError, check_bool, check_choice, check_file, check_float, check_int,
                                 check_str, check_type, field, read_json_artifact, sub_field, write_bytes_atomic,
                                 write_json_atomic)
 from xaiframe.blackbox import BlackBox
 
-__all__ = ["POLICY_FORMAT", "POLICY_VERSION", "AGENT_DIR", "PolicyNetwork", "export_sb3_policy",
-           "load_policy", "policy_black_box"]
+from .numpy_policy import NumpyPolicy
+
+__all__ = ["POLICY_FORMAT", "POLICY_VERSION", "AGENT_DIR", "export_sb3_policy", "read_policy", "load_policy",
+           "load_numpy_policy", "policy_black_box"]
 
 POLICY_FORMAT = "xaiframe-policy"
 POLICY_VERSION = 1
 AGENT_DIR = Path(__file__).parent / "agents"
-_ACTIVATIONS = {"relu": nn.ReLU, "tanh": nn.Tanh}
+ACTIVATIONS = ("relu", "tanh")
 #: most layers and widest layer an agent file may describe
 MAX_LAYERS = 64
 MAX_WIDTH = 100_000
 
 
-class PolicyNetwork(nn.Module):
-    """The deterministic actor: (normalise) -> hidden layers -> linear -> (tanh) -> clip to [-1, 1]."""
+def _actor_linears(policy: Any) -> list[Any]:
+    from torch import nn
 
-    def __init__(self, weights: list[tuple[np.ndarray, np.ndarray]], activation: str = "tanh",
-                 squash: bool = False, obs_mean: np.ndarray | None = None, obs_var: np.ndarray | None = None,
-                 clip_obs: float = 10.0, epsilon: float = 1e-8) -> None:
-        super().__init__()
-        if activation not in _ACTIVATIONS:
-            raise ValueError(f"unknown activation {activation!r}; known: {sorted(_ACTIVATIONS)}")
-        layers: list[nn.Module] = []
-        for i, (W, b) in enumerate(weights):
-            lin = nn.Linear(W.shape[1], W.shape[0])
-            with torch.no_grad():
-                lin.weight.copy_(torch.as_tensor(W, dtype=torch.float32))
-                lin.bias.copy_(torch.as_tensor(b, dtype=torch.float32))
-            layers.append(lin)
-            if i < len(weights) - 1:
-                layers.append(_ACTIVATIONS[activation]())
-        self.net = nn.Sequential(*layers)
-        self.squash = bool(squash)
-        self.normalize = obs_mean is not None
-        n_in = weights[0][0].shape[1]
-        mean = np.zeros(n_in) if obs_mean is None else np.asarray(obs_mean)
-        std = np.ones(n_in) if obs_var is None else np.sqrt(np.asarray(obs_var) + epsilon)
-        self.register_buffer("obs_mean", torch.as_tensor(mean, dtype=torch.float32))
-        self.register_buffer("obs_std", torch.as_tensor(std, dtype=torch.float32))
-        self.clip_obs = float(clip_obs)
-
-    @property
-    def n_inputs(self) -> int:
-        return self.net[0].in_features
-
-    @property
-    def n_outputs(self) -> int:
-        return self.net[-1].out_features
-
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        if self.normalize:
-            obs = torch.clamp((obs - self.obs_mean) / self.obs_std, -self.clip_obs, self.clip_obs)
-        out = self.net(obs)
-        if self.squash:
-            out = torch.tanh(out)
-        return torch.clamp(out, -1.0, 1.0)
-
-
-def _actor_linears(policy: Any) -> list[nn.Linear]:
     linears = [m for m in policy.mlp_extractor.policy_net.modules() if isinstance(m, nn.Linear)]
     return linears + [policy.action_net]
 
@@ -112,6 +71,8 @@ def export_sb3_policy(model: Any, path: str | Path, metadata: dict[str, Any] | N
     path = Path(path).with_suffix("")
     path.parent.mkdir(parents=True, exist_ok=True)
     policy = model.policy
+    from torch import nn
+
     act = {nn.ReLU: "relu", nn.Tanh: "tanh"}.get(policy.activation_fn)
     if act is None:
         raise ValueError(f"unsupported activation {policy.activation_fn}")
@@ -159,7 +120,7 @@ def _check_meta(meta: Any, js: Path) -> list[list[int]]:
         if sizes and n_in != sizes[-1][1]:
             raise ArtifactError(js, name, f"takes {n_in} inputs, but layer {i - 1} gives {sizes[-1][1]}")
         sizes.append([n_in, n_out])
-    check_choice(field(meta, "activation", js), tuple(sorted(_ACTIVATIONS)), js, "activation")
+    check_choice(field(meta, "activation", js), ACTIVATIONS, js, "activation")
     for key in ("squash", "normalize_obs"):
         v = field(meta, key, js, default=None)
         if v is not None:
@@ -218,8 +179,12 @@ def _read_npz(npz: Path, expected: dict[str, tuple[int, ...]]) -> dict[str, np.n
     return arrays
 
 
-def load_policy(path: str | Path) -> tuple[PolicyNetwork, dict[str, Any]]:
-    """Rebuild an exported actor; any problem with either file raises ``ArtifactError`` (a ``ValueError``)."""
+def read_policy(path: str | Path) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Read and check an exported actor's two files (no torch): ``(network keyword arguments, metadata)``.
+
+    The keyword arguments build either forward pass: ``PolicyNetwork(**kw)`` or ``NumpyPolicy(**kw)``.
+    Any problem with either file raises ``ArtifactError`` (a ``ValueError``).
+    """
     if not isinstance(path, (str, Path)):
         raise ArtifactError(repr(path), None, f"an agent path must be a string or a path, got {type(path).__name__}")
     try:
@@ -237,23 +202,43 @@ def load_policy(path: str | Path) -> tuple[PolicyNetwork, dict[str, Any]]:
     if normalize:
         expected["obs_mean"] = expected["obs_var"] = (sizes[0][0],)
     arrays = _read_npz(npz, expected)
-    weights = [(arrays[f"W{i}"], arrays[f"b{i}"]) for i in range(len(sizes))]
     clip = meta.get("clip_obs")
-    net = PolicyNetwork(weights, activation=meta["activation"], squash=bool(meta.get("squash") or False),
-                        obs_mean=arrays.get("obs_mean") if normalize else None,
-                        obs_var=arrays.get("obs_var") if normalize else None,
-                        clip_obs=10.0 if clip is None else float(clip))
+    kwargs = dict(weights=[(arrays[f"W{i}"], arrays[f"b{i}"]) for i in range(len(sizes))],
+                  activation=meta["activation"], squash=bool(meta.get("squash") or False),
+                  obs_mean=arrays.get("obs_mean") if normalize else None,
+                  obs_var=arrays.get("obs_var") if normalize else None,
+                  clip_obs=10.0 if clip is None else float(clip))
+    return kwargs, meta
+
+
+def load_policy(path: str | Path) -> tuple[Any, dict[str, Any]]:
+    """Rebuild an exported actor as a ``torch.nn.Module`` (:class:`xaiframe_envs.torch_policy.PolicyNetwork`)."""
+    kwargs, meta = read_policy(path)
+    from .torch_policy import PolicyNetwork
+
+    net = PolicyNetwork(**kwargs)
     net.eval()
     return net, meta
 
 
+def load_numpy_policy(path: str | Path) -> tuple[NumpyPolicy, dict[str, Any]]:
+    """Rebuild an exported actor as its NumPy forward pass (:class:`xaiframe_envs.numpy_policy.NumpyPolicy`)."""
+    kwargs, meta = read_policy(path)
+    return NumpyPolicy(**kwargs), meta
+
+
 def policy_black_box(path: str | Path, env: Any, name: str | None = None) -> BlackBox:
-    """The exported actor as a BlackBox in the environment's physical action units."""
-    net, meta = load_policy(path)
-    if net.n_inputs != len(env.feature_names) or net.n_outputs != len(env.action_names):
+    """The exported actor as a BlackBox in the environment's physical action units (NumPy forward, no torch)."""
+    policy, meta = load_numpy_policy(path)
+    if policy.n_inputs != len(env.feature_names) or policy.n_outputs != len(env.action_names):
         raise ValueError(
-            f"agent {path} maps {net.n_inputs} -> {net.n_outputs}, but the environment has "
+            f"agent {path} maps {policy.n_inputs} -> {policy.n_outputs}, but the environment has "
             f"{len(env.feature_names)} features and {len(env.action_names)} actions"
         )
-    return BlackBox.from_torch(net, env.feature_names, env.action_names, output_transform=env.scale_action,
-                               name=name or meta.get("name") or Path(path).stem)
+    scale = env.scale_action
+
+    def act(X: np.ndarray) -> np.ndarray:
+        return scale(policy(X))
+
+    return BlackBox.from_callable(act, env.feature_names, env.action_names,
+                                  name=name or meta.get("name") or Path(path).stem)

@@ -900,8 +900,8 @@ def _global_options(parser: argparse.ArgumentParser, suppress: bool) -> None:
     parser.add_argument("--debug", action="store_true", default=default if suppress else False,
                         help="show the traceback of an error")
     parser.add_argument("--threads", type=count(1, MAX_THREADS), default=default if suppress else 1,
-                        help=f"torch intra-op threads for the agent, 1 to {MAX_THREADS} (default 1: small policy "
-                             "networks explained step by step run fastest, and steadiest, on one thread)")
+                        help=f"compute threads (torch, BLAS) of this process, 1 to {MAX_THREADS} (default 1: small "
+                             "policy networks explained step by step run fastest, and steadiest, on one thread)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -1130,12 +1130,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _set_threads(n: int) -> None:
-    """Pin torch's intra-op threads; with 2 threads on a loaded 2-core machine a 2x64 policy ran 30x slower."""
-    try:
-        import torch
-    except ImportError:  # pragma: no cover - torch is a dependency, but the core does not need it
-        return
-    torch.set_num_threads(n)
+    """Cap torch's and the BLAS pools' threads (see :mod:`xaiframe.threads`); torch is not imported for it."""
+    from .threads import limit_threads
+
+    limit_threads(n)
 
 
 class _Terminated(KeyboardInterrupt):

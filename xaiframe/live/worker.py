@@ -22,7 +22,6 @@ import os
 import pickle
 import signal
 import struct
-import sys
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -31,6 +30,7 @@ import numpy as np
 
 from ..explanation import explanation_problem
 from ..records import RecordWriter
+from ..threads import limit_threads
 from ..validation import error_text
 from .slot import StateSlot, WakePipe
 
@@ -85,23 +85,6 @@ class WorkerConfig:
     nice: int = 10
     #: a float replacing ``time_budget_s="auto"`` in this worker (``None``: leave the explainer as it is)
     auto_budget_s: float | None = None
-
-
-def limit_threads(n: int) -> None:
-    """Cap this process's compute threads at ``n`` (torch, OpenMP/BLAS pools)."""
-    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
-        os.environ[var] = str(n)
-    torch = sys.modules.get("torch")
-    if torch is not None:
-        try:
-            torch.set_num_threads(n)
-        except Exception:  # noqa: BLE001 - a torch without thread control still works
-            pass
-    try:
-        from threadpoolctl import threadpool_limits
-    except ImportError:
-        return
-    threadpool_limits(n)
 
 
 def yield_to_control_loop(nice: int) -> None:

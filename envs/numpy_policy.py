@@ -1,0 +1,75 @@
+"""The shipped actor's forward pass in NumPy float32: what xaiframe's black boxes for shipped agents run.
+
+The same arithmetic as :class:`xaiframe_envs.torch_policy.PolicyNetwork` (normalise and clip the
+observation, hidden layers with the activation applied in place, the output layer, optional tanh squash,
+clip to [-1, 1]), all in float32. Elementwise steps round exactly as torch's do; the matrix products are
+NumPy's BLAS instead of torch's, so an output may differ from the torch module's in its last bits
+(at most a few 1e-7 of the action range on the shipped agents; tested).
+
+Why not torch: for the small policy networks explained step by step a torch call costs 50-100 µs of
+dispatch for microseconds of arithmetic (a pendulum state: 9 µs here against 53 µs; docking 24 µs
+against 93 µs), the same is true in a live control loop, where it is the agent's forward that the loop's
+period error measures, and importing torch alone takes about a second and 200+ MiB. Large batches
+(Kernel SHAP's coalitions) run at least as fast as torch with one BLAS thread (docking's 25 400 rows:
+134 ms against 227 ms). Give BLAS one thread (``xaiframe --threads 1``, the default, does) when the
+machine is shared: OpenBLAS threads on a 600-row product cost 25x on a loaded 2-core machine.
+"""
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+
+__all__ = ["NumpyPolicy"]
+
+_F32 = np.float32
+
+
+class NumpyPolicy:
+    """A deterministic MLP actor, states ``(n, n_in)`` -> actions in [-1, 1] ``(n, n_out)`` (float64 out)."""
+
+    def __init__(self, weights: Sequence[tuple[np.ndarray, np.ndarray]], activation: str = "tanh",
+                 squash: bool = False, obs_mean: np.ndarray | None = None, obs_var: np.ndarray | None = None,
+                 clip_obs: float = 10.0, epsilon: float = 1e-8) -> None:
+        if activation not in ("relu", "tanh"):
+            raise ValueError(f"unknown activation {activation!r}; known: ['relu', 'tanh']")
+        # W transposed once, so that a layer is h @ W + b on row-major states
+        self.weights = [(np.ascontiguousarray(np.asarray(W, dtype=_F32).T), np.asarray(b, dtype=_F32))
+                        for W, b in weights]
+        self.activation = activation
+        self.squash = bool(squash)
+        self.normalize = obs_mean is not None
+        if self.normalize:
+            self.obs_mean = np.asarray(obs_mean).astype(_F32)
+            # as PolicyNetwork: the square root in float64, then stored as float32
+            self.obs_std = np.sqrt(np.asarray(obs_var, dtype=np.float64) + epsilon).astype(_F32)
+        self.clip_obs = _F32(clip_obs)
+
+    @property
+    def n_inputs(self) -> int:
+        return self.weights[0][0].shape[0]
+
+    @property
+    def n_outputs(self) -> int:
+        return self.weights[-1][0].shape[1]
+
+    def __call__(self, X: np.ndarray) -> np.ndarray:
+        h = np.asarray(X, dtype=_F32)
+        if self.normalize:
+            h = h - self.obs_mean
+            h /= self.obs_std
+            np.clip(h, -self.clip_obs, self.clip_obs, out=h)
+        last = len(self.weights) - 1
+        relu = self.activation == "relu"
+        for i, (W, b) in enumerate(self.weights):
+            h = h @ W
+            h += b
+            if i < last:
+                if relu:
+                    np.maximum(h, 0, out=h)
+                else:
+                    np.tanh(h, out=h)
+        if self.squash:
+            np.tanh(h, out=h)
+        np.clip(h, -1.0, 1.0, out=h)
+        return h.astype(np.float64)
