@@ -66,6 +66,7 @@ import shutil
 import sys
 import time
 import traceback
+from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Iterable, Mapping
@@ -385,6 +386,8 @@ def summarize_run(run_dir: str | Path) -> dict[str, Any]:
                                     "per_action": dict(zip(names, ac["per_action"]))}
     summary["metrics"] = {"level": "none", "every": every} if level is None else metrics_cost(metrics_df, level,
                                                                                               every)
+    if meta.get("failed_episodes"):  # a fanned-out run's episodes that failed (the others are in the files)
+        summary["failed_episodes"] = meta["failed_episodes"]
     if live_meta is not None:
         summary["live"] = {k: live_meta[k] for k in ("period_s", "speed", "nproc", "threads_per_worker",
                                                        "auto_budget_s", "submitted", "loop") if k in live_meta}
@@ -459,6 +462,8 @@ def run_explained(
     metrics: str | FaithfulnessConfig = "fast",
     metrics_every: int = 1,
     extra_meta: Mapping[str, Any] | None = None,
+    episode_seeds: Iterable[int] | None = None,
+    backend: Any = None,
 ) -> dict[str, Any]:
     """Fit ``explainers`` and run ``episodes`` seeded episodes, explaining every step; returns the summary.
 
@@ -479,9 +484,19 @@ def run_explained(
     fields for ``run.json`` (e.g. ``own_agent``: how an environment built by :func:`xaiframe.from_gym`
     is rebuilt); a key clashing with the runner's own fields is a ``ValueError``.
 
-    Episode ``i`` starts from ``env.reset(seed=seed + i)``; the explainers are
-    fitted on states sampled from ``env`` plus the agent's states over
-    ``fit_episodes`` other episodes (seeds ``seed + 100000 + j``).
+    Episode ``i`` starts from ``env.reset(seed=seed + i)``, or with
+    ``episode_seeds`` (distinct seeds, one episode each, replacing
+    ``episodes``; stored in ``run.json`` as ``episode_seeds``) from
+    ``env.reset(seed=episode_seeds[i])``; the explainers are fitted on states
+    sampled from ``env`` plus the agent's states over ``fit_episodes`` other
+    episodes (seeds ``seed + 100000 + j``), and ``seed`` also seeds the metrics.
+
+    ``backend``: an open :mod:`xaiframe.distributed` backend; the explainers are fitted here once and the
+    episodes run as its tasks (:mod:`xaiframe.distributed.episodes`), each written whole when it and every
+    earlier episode are done, in episode order, into the same files. An episode whose agent or environment
+    fails (or whose task is lost after its retry) is listed in ``run.json``'s ``failed_episodes`` (and the
+    summary's), its rows before the failure are kept, and the other episodes go on. ``None`` (the default):
+    in-process, every row streamed as it is produced.
     ``explainers`` keys become file names and must match
     :data:`xaiframe.names.NAME_PATTERN`. ``out_dir`` must be empty or absent
     unless ``overwrite`` (see the module docstring). Raises ``ValueError``
@@ -493,6 +508,12 @@ def run_explained(
     """
     # ------------------------------------------------------------ arguments, before any work
     episodes = check_count(episodes, "episodes", 1, MAX_EPISODES)
+    if episode_seeds is not None:
+        episode_seeds = check_episode_seeds(episode_seeds)
+        if episodes not in (1, len(episode_seeds)):
+            raise ValueError(f"give episodes or episode_seeds, not both (episodes={episodes}, "
+                             f"{len(episode_seeds)} episode seeds)")
+        episodes = len(episode_seeds)
     if max_steps is not None:
         max_steps = check_count(max_steps, "max_steps", 1, MAX_STEPS)
     fit_episodes = check_count(fit_episodes, "fit_episodes", 0, MAX_FIT_EPISODES)
@@ -537,7 +558,8 @@ def run_explained(
                     fit_episodes=fit_episodes, env_name=env_name, agent_name=agent_name, progress=progress,
                     say=say, debug_tracebacks=log is None and "--debug" in sys.argv, trust_threshold=trust_threshold,
                     fallback_name=fallback_name, fallback_explainer=fallback_explainer,
-                    metrics_config=metrics_config, metrics_every=metrics_every, extra_meta=extra_meta)
+                    metrics_config=metrics_config, metrics_every=metrics_every, extra_meta=extra_meta,
+                    episode_seeds=episode_seeds, backend=backend)
     finally:
         lock.release()
 
@@ -553,7 +575,7 @@ _OWN_META_KEYS = frozenset({"format", "format_version", "env", "agent", "seed", 
                             "feature_units", "action_names", "action_units", "state_low", "state_high",
                             "action_low", "action_high", "started_at", "finished", "finished_at", "trust_threshold",
                             "methods", "episodes_requested", "max_steps", "fit_episodes", "metrics", "fallback",
-                            "live"})
+                            "live", "episode_seeds", "backend", "failed_episodes"})
 
 
 def _check_extra_meta(extra_meta: Any) -> None:
@@ -570,6 +592,22 @@ def _check_extra_meta(extra_meta: Any) -> None:
             json.dumps(_jsonable(value), allow_nan=False)
         except (TypeError, ValueError) as exc:
             raise ValueError(f"extra_meta[{key!r}] cannot be written as JSON: {exc}") from None
+
+
+def check_episode_seeds(seeds: Any) -> list[int]:
+    """``seeds`` as a list of distinct episode seeds, 1 to ``MAX_EPISODES`` of them, each 0 to ``MAX_SEED``;
+    ``ValueError`` naming the problem (checked before any work)."""
+    if isinstance(seeds, (str, bytes)) or not isinstance(seeds, Iterable):
+        raise TypeError(f"episode_seeds must be a list of integers, got {type(seeds).__name__}")
+    out = [check_count(v, "episode seed", 0, MAX_SEED) for v in seeds]
+    if not 1 <= len(out) <= MAX_EPISODES:
+        raise ValueError(f"episode_seeds must hold 1 to {MAX_EPISODES:,} seeds, got {len(out):,}")
+    seen: set[int] = set()
+    for v in out:
+        if v in seen:
+            raise ValueError(f"episode seed {v} is given twice: each seed is one episode")
+        seen.add(v)
+    return out
 
 
 def check_metrics(metrics: Any, every: Any) -> tuple[FaithfulnessConfig | None, int]:
@@ -678,13 +716,273 @@ def base_run_meta(domain: Any, *, env_name: str, agent_name: str, seed: int, con
     }
 
 
+@dataclass
+class _EpisodeSetup:
+    """What explaining one episode needs, made once by the driver after fitting (picklable: a fanned-out run
+    ships it to its workers once, :mod:`xaiframe.distributed.episodes`)."""
+
+    env: Any
+    black_box: BlackBox
+    fitted: dict[str, Explainer]
+    kinds: dict[str, str]
+    surrogates: frozenset[str]
+    fallback_name: str | None
+    fallback: Explainer | None
+    fallback_for: frozenset[str]  # the surrogates whose untrusted steps the fallback explains
+    trust_threshold: float
+    max_steps: int | None
+    seed: int
+    metrics_config: FaithfulnessConfig | None
+    metrics_every: int
+    metric_columns: tuple[str, ...]
+    baseline: np.ndarray | None
+    feature_range: np.ndarray | None
+    output_range: np.ndarray | None
+
+
+def _emit_record(write, args: tuple, expl: Any, err: str, trust: dict[str, Any]) -> None:
+    """One record through ``write`` (a writer's ``write`` or a formatter); a row the writer refuses before writing
+    it (``ValueError``/``TypeError``) becomes an error row naming why."""
+    try:
+        write(*args, expl, err, **trust)
+    except (ValueError, TypeError) as exc:
+        reason = {"trust_reason": trust["trust_reason"]} if trust.get("trust_reason") else {}
+        write(*args, None, f"record could not be written: {error_text(exc)}", **reason)
+
+
+class _FileSink:
+    """The run folder's writers, as :func:`_explain_episode` writes to them: rows streamed as they come
+    (in-process) or a finished episode's rows replayed in order (fanned out); a failed write ends the run with
+    :class:`RunStorageError`."""
+
+    def __init__(self, out: Path) -> None:
+        self.out = out
+        self.traj: TrajectoryWriter | None = None
+        self.writers: dict[str, RecordWriter] = {}
+        self.fallbacks: dict[str, RecordWriter] = {}
+        self.metrics_writer: MetricsWriter | None = None
+        self.bar: Any = None
+        self.steps_done = 0
+        self.untrusted_steps = 0
+
+    def _failed(self, exc: OSError, ep: int, step: int, what: str = "") -> RunStorageError:
+        return _storage_error(self.out, exc, f"at episode {ep}, step {step}{what}", self.steps_done)
+
+    def _writer(self, name: str, fallback: bool) -> RecordWriter:
+        return self.fallbacks[name] if fallback else self.writers[name]
+
+    def record(self, name: str, fallback: bool, args: tuple, expl: Any, err: str, trust: dict[str, Any]) -> None:
+        try:
+            _emit_record(self._writer(name, fallback).write, args, expl, err, trust)
+        except OSError as exc:
+            raise self._failed(exc, args[0], args[1]) from exc
+
+    def record_text(self, name: str, fallback: bool, ep: int, step: int, text: str) -> None:
+        """A row another process formatted (:class:`_MemorySink`)."""
+        try:
+            self._writer(name, fallback).write_text(text)
+        except OSError as exc:
+            raise self._failed(exc, ep, step) from exc
+
+    def metrics(self, *args: Any) -> None:
+        try:
+            self.metrics_writer.write(*args)
+        except OSError as exc:
+            raise self._failed(exc, args[0], args[1], f" ({METRICS_FILE})") from exc
+
+    def step(self, ep: int, step: int, sim_time: float, reward: float, x: np.ndarray, action: np.ndarray,
+             untrusted: bool) -> None:
+        try:
+            self.traj.write(ep, step, sim_time, reward, x, action)
+        except OSError as exc:
+            raise self._failed(exc, ep, step) from exc
+        self.steps_done += 1
+        if untrusted:
+            self.untrusted_steps += 1
+            self.bar.set_postfix_str(f"untrusted steps {self.untrusted_steps}", refresh=False)
+        self.bar.update(1)
+
+
+class _MemorySink:
+    """One episode's rows kept in memory in the order they were made (a fanned-out episode, in its worker):
+    records as the CSV text their writers would write, metrics and trajectory rows as the writers' arguments.
+    :meth:`replay` writes them through a :class:`_FileSink` - the same bytes, in the same order, as in-process."""
+
+    def __init__(self, setup: _EpisodeSetup) -> None:
+        features, outputs = setup.black_box.feature_names, setup.black_box.output_names
+        self.formatters = {(n, False): RecordWriter(None, n, setup.kinds[n], features, outputs,
+                                                    surrogate=n in setup.surrogates) for n in setup.fitted}
+        for n in setup.fallback_for:
+            self.formatters[(n, True)] = RecordWriter(None, str(setup.fallback_name), "attribution", features,
+                                                      outputs, fallback_for=n)
+        self.events: list[tuple] = []
+        self.steps_done = 0
+
+    def record(self, name: str, fallback: bool, args: tuple, expl: Any, err: str, trust: dict[str, Any]) -> None:
+        fmt = self.formatters[(name, fallback)]
+
+        def write(*a: Any, **k: Any) -> None:
+            self.events.append(("record", name, fallback, int(args[0]), int(args[1]), fmt.format_row(*a, **k)))
+
+        _emit_record(write, args, expl, err, trust)
+
+    def metrics(self, *args: Any) -> None:
+        self.events.append(("metrics", args))
+
+    def step(self, *args: Any, untrusted: bool) -> None:
+        self.events.append(("step", args, untrusted))
+        self.steps_done += 1
+
+    @staticmethod
+    def replay(events: list[tuple], sink: _FileSink) -> None:
+        for ev in events:
+            if ev[0] == "record":
+                sink.record_text(*ev[1:])
+            elif ev[0] == "metrics":
+                sink.metrics(*ev[1])
+            else:
+                sink.step(*ev[1], untrusted=ev[2])
+
+
+def _explain_episode(s: _EpisodeSetup, ep: int, reset_seed: int, sink: _FileSink | _MemorySink) -> None:
+    """Run episode ``ep`` from ``env.reset(seed=reset_seed)``, explaining every step with every fitted method;
+    every row goes to ``sink`` as it is made (a step's records before its trajectory row).
+
+    The agent or the environment failing raises :class:`AgentStepError`; the rows before are in ``sink``.
+    """
+    env, black_box, fitted, kinds = s.env, s.black_box, s.fitted, s.kinds
+    features, outputs = black_box.feature_names, black_box.output_names
+    a_low, a_high = np.asarray(env.action_low, dtype=np.float64), np.asarray(env.action_high, dtype=np.float64)
+    to_csv = {v: k for k, v in FAITHFULNESS_METRICS.items()}  # summary name -> faithfulness module name
+
+    def explain_timed(name: str, explainer: Explainer, kind: str, x: np.ndarray) -> tuple[Any, str, int, int,
+                                                                                          float]:
+        """One explanation of ``x`` on its own read-only copy: ``(expl, err, wall0, wall1, latency_s)``."""
+        xi = x.copy()  # each explainer its own read-only copy: none can change the trajectory
+        xi.setflags(write=False)  # or the next explainer's input
+        wall0 = time.time_ns()
+        t0 = time.perf_counter_ns()
+        try:
+            expl = explainer.explain(xi)
+            err = ""
+        except Exception as exc:  # noqa: BLE001
+            expl, err = None, error_text(exc)
+        t1 = time.perf_counter_ns()
+        wall1 = time.time_ns()
+        if not err:
+            try:
+                problem = explanation_problem(expl, kind, features, outputs)
+            except Exception as exc:  # noqa: BLE001 - what breaks the check is no explanation
+                problem = f"explanation could not be checked: {error_text(exc)}"
+            if problem:
+                expl, err = None, f"{name}: {problem}"
+        return expl, err, wall0, wall1, (t1 - t0) * 1e-9
+
+    def measure(step: int, x: np.ndarray, explained: dict[str, Any]) -> None:
+        """The step's faithfulness metrics, after its timed explanations, one metrics.csv row per method."""
+        attrs = {n: np.asarray(e.attributions, dtype=np.float64) for n, e in explained.items()}
+        sens = ({n: _Sensitivity(n, fitted[n], a.shape) for n, a in attrs.items()}
+                if s.metrics_config.level == "full" else {})
+        n0 = black_box.n_evaluations
+        t0 = time.perf_counter()
+        result, failure = None, ""
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN draws of a failed re-explanation
+                result = evaluate_state(black_box, x, attrs, s.baseline, s.feature_range,
+                                        output_range=s.output_range, config=s.metrics_config,
+                                        random_state=s.seed, explainers=sens or None)
+        except Exception as exc:  # noqa: BLE001 - the metrics are a measurement beside the run, never its end
+            failure = f"metrics could not be computed: {error_text(exc)}"
+        seconds = time.perf_counter() - t0
+        n_eval = black_box.n_evaluations - n0
+        nan = float("nan")
+        for n in attrs:
+            values: dict[str, Any] = {}
+            err = failure
+            if result is not None:
+                got = result.methods[n]
+                values = {m: got[to_csv[m]] for m in s.metric_columns if to_csv[m] in got}
+                if n in sens and sens[n].error:
+                    err = sens[n].error
+                    values["max_sensitivity"] = {"per_output": [nan] * attrs[n].shape[0], "combined": nan}
+            t_sens = result.seconds_sensitivity.get(n, nan) if result is not None else nan
+            sink.metrics(ep, step, n, values, n_eval, seconds, t_sens, err)
+
+    step = 0
+    try:
+        obs, _ = env.reset(seed=reset_seed)
+    except Exception as exc:  # noqa: BLE001
+        raise AgentStepError(f"the environment failed to reset for episode {ep}: {error_text(exc)}"
+                             f"; the run is stopped") from exc
+    done = False
+    while not done and (s.max_steps is None or step < s.max_steps):
+        try:
+            x = validate_states(obs, features, what="observation")
+            if x.shape[0] != 1:
+                raise ValueError(f"observation has shape {np.shape(obs)}, expected ({len(features)},)")
+            x = x[0].copy()  # the runner's own copy: read-only below
+            action = black_box(x[None, :])[0]
+        except Exception as exc:  # noqa: BLE001 - the agent keeps control; no action, no run
+            raise AgentStepError(f"the agent ({black_box.name}) failed at episode {ep}, step {step}: "
+                                 f"{error_text(exc)}; the run is stopped, the {sink.steps_done} steps "
+                                 f"before are kept") from exc
+        x.setflags(write=False)
+        action.setflags(write=False)
+        sim_time = step * env.control_period_s
+        row = (ep, step, sim_time)
+        fallback_result = None  # asked once per step, shared by the surrogates untrusted on it
+        step_untrusted = False
+        measured = s.metrics_config is not None and step % s.metrics_every == 0
+        explained: dict[str, Any] = {}  # this step's successful attributions, for the metrics
+        for name, explainer in fitted.items():
+            expl, err, wall0, wall1, latency = explain_timed(name, explainer, kinds[name], x)
+            args = (*row, wall0, wall1, latency, x, action)
+            if name not in s.surrogates:
+                sink.record(name, False, args, expl, err, {})
+                if measured and not err and kinds[name] == "attribution":
+                    explained[name] = expl
+                continue
+            # the gap to the agent: computed after the timed window, so it adds nothing to the latency
+            verdict = None
+            if not err:
+                try:
+                    verdict = assess(expl, action, a_low, a_high, outputs, s.trust_threshold)
+                except Exception as exc:  # noqa: BLE001 - what cannot be checked is not trusted
+                    expl, err = None, f"{name}: its gap to the agent could not be computed: {error_text(exc)}"
+            sink.record(name, False, args, expl, err, {"assessment": verdict})
+            if measured and not err and kinds[name] == "attribution":
+                explained[name] = expl
+            if verdict is None or verdict.trusted:
+                continue
+            step_untrusted = True
+            if name in s.fallback_for:
+                if fallback_result is None:
+                    fallback_result = explain_timed(s.fallback_name, s.fallback, "attribution", x)
+                f_expl, f_err, f_wall0, f_wall1, f_lat = fallback_result
+                sink.record(name, True, (*row, f_wall0, f_wall1, f_lat, x, action), f_expl, f_err,
+                            {"trust_reason": verdict.reason})
+        if explained:  # after every timed explanation of the step: no latency includes the metrics
+            measure(step, x, explained)
+        try:
+            obs, reward, terminated, truncated, _ = env.step(env.unscale_action(action).astype(np.float32))
+        except Exception as exc:  # noqa: BLE001
+            raise AgentStepError(f"the environment failed at episode {ep}, step {step}: "
+                                 f"{error_text(exc)}; the run is stopped, the {sink.steps_done} steps "
+                                 f"before are kept") from exc
+        sink.step(ep, step, sim_time, float(reward), x, action, untrusted=step_untrusted)
+        done = bool(terminated or truncated)
+        step += 1
+
+
 def _run(env: XaiEnv, black_box: BlackBox, explainers: Mapping[str, Explainer], out: Path, *, episodes: int,
          max_steps: int | None, seed: int, fit_episodes: int, env_name: str, agent_name: str, progress: bool,
          say, debug_tracebacks: bool, trust_threshold: float = DEFAULT_TRUST_THRESHOLD,
          fallback_name: str | None = None, fallback_explainer: Explainer | None = None,
          metrics_config: FaithfulnessConfig | None = None, metrics_every: int = 1,
-         extra_meta: Mapping[str, Any] | None = None) -> dict[str, Any]:
-    features, outputs = black_box.feature_names, black_box.output_names
+         extra_meta: Mapping[str, Any] | None = None, episode_seeds: list[int] | None = None,
+         backend: Any = None) -> dict[str, Any]:
+    seeds = [seed + i for i in range(episodes)] if episode_seeds is None else list(episode_seeds)
 
     def save_meta(where: str, steps_done: int | None = None) -> None:
         try:
@@ -705,6 +1003,12 @@ def _run(env: XaiEnv, black_box: BlackBox, explainers: Mapping[str, Explainer], 
                                f"Kernel SHAP's default background)",
             "metrics": metric_names(metrics_config.level),
         })
+    if episode_seeds is not None:
+        meta["episode_seeds"] = [int(v) for v in seeds]
+    if backend is not None:
+        from .distributed.episodes import backend_meta
+
+        meta["backend"] = backend_meta(backend)
     for key, value in (extra_meta or {}).items():
         meta[key] = _jsonable(value)
     if fallback_name is not None:
@@ -720,12 +1024,11 @@ def _run(env: XaiEnv, black_box: BlackBox, explainers: Mapping[str, Explainer], 
     # fit and before run.json lists it), so a run interrupted at any point, even while fitting, reads back.
     files: list[Any] = []
     writers: dict[str, RecordWriter] = {}
-    steps_done = 0
-    ep = step = 0
+    sink = _FileSink(out)
     clean = False
     try:
         try:
-            traj_writer = TrajectoryWriter(out / "trajectory.csv", env.feature_names, env.action_names)
+            sink.traj = traj_writer = TrajectoryWriter(out / "trajectory.csv", env.feature_names, env.action_names)
         except OSError as exc:
             raise _storage_error(out, exc, "creating trajectory.csv", None) from exc
         files.append(traj_writer)
@@ -740,6 +1043,7 @@ def _run(env: XaiEnv, black_box: BlackBox, explainers: Mapping[str, Explainer], 
                                  f"trajectories: {error_text(exc)}") from exc
         data = FitData(domain=env, trajectory_states=traj, env_name=env_name)
         metrics_writer: MetricsWriter | None = None
+        baseline = feature_range = output_range = None
         if metrics_config is not None:
             try:
                 baseline = data.sample_background(BASELINE_STATES, np.random.default_rng(seed)).mean(axis=0)
@@ -831,164 +1135,40 @@ def _run(env: XaiEnv, black_box: BlackBox, explainers: Mapping[str, Explainer], 
                     fb_writers[name] = fw
                     fb_entry["surrogates"].append(name)
             save_meta("after fitting the fallback")
-        surrogate_names = {name for name, explainer in fitted.items() if _is_surrogate(explainer)}
-        a_low, a_high = np.asarray(env.action_low, dtype=np.float64), np.asarray(env.action_high, dtype=np.float64)
+        setup = _EpisodeSetup(
+            env=env, black_box=black_box, fitted=fitted, kinds=kinds,
+            surrogates=frozenset(n for n, e in fitted.items() if _is_surrogate(e)), fallback_name=fallback_name,
+            fallback=fallback, fallback_for=frozenset(fb_writers), trust_threshold=trust_threshold,
+            max_steps=max_steps, seed=seed, metrics_config=metrics_config if metrics_writer is not None else None,
+            metrics_every=metrics_every,
+            metric_columns=tuple(metrics_writer.metrics) if metrics_writer is not None else (),
+            baseline=baseline, feature_range=feature_range, output_range=output_range)
+        sink.writers, sink.fallbacks, sink.metrics_writer = writers, fb_writers, metrics_writer
 
         # ------------------------------------------------------------ running
         per_episode = max_steps or getattr(getattr(env, "spec", None), "max_episode_steps", None)
-        bar = _progress(episodes * per_episode if per_episode else None, progress, f"explaining {env_name}")
-
-        def record(name: str, *args: Any, expl: Any, err: str, w: RecordWriter | None = None, **trust: Any) -> None:
-            w = writers[name] if w is None else w
-            try:
-                try:
-                    w.write(*args, expl, err, **trust)
-                except (ValueError, TypeError) as exc:  # the writer refused the row before writing it
-                    reason = {"trust_reason": trust["trust_reason"]} if trust.get("trust_reason") else {}
-                    w.write(*args, None, f"record could not be written: {error_text(exc)}", **reason)
-            except OSError as exc:
-                raise _storage_error(out, exc, f"at episode {ep}, step {step}", steps_done) from exc
-
-        def explain_timed(name: str, explainer: Explainer, kind: str, x: np.ndarray) -> tuple[Any, str, int, int,
-                                                                                              float]:
-            """One explanation of ``x`` on its own read-only copy: ``(expl, err, wall0, wall1, latency_s)``."""
-            xi = x.copy()  # each explainer its own read-only copy: none can change the trajectory
-            xi.setflags(write=False)  # or the next explainer's input
-            wall0 = time.time_ns()
-            t0 = time.perf_counter_ns()
-            try:
-                expl = explainer.explain(xi)
-                err = ""
-            except Exception as exc:  # noqa: BLE001
-                expl, err = None, error_text(exc)
-            t1 = time.perf_counter_ns()
-            wall1 = time.time_ns()
-            if not err:
-                try:
-                    problem = explanation_problem(expl, kind, features, outputs)
-                except Exception as exc:  # noqa: BLE001 - what breaks the check is no explanation
-                    problem = f"explanation could not be checked: {error_text(exc)}"
-                if problem:
-                    expl, err = None, f"{name}: {problem}"
-            return expl, err, wall0, wall1, (t1 - t0) * 1e-9
-
-        untrusted_steps = 0
-        to_csv = {v: k for k, v in FAITHFULNESS_METRICS.items()}  # summary name -> faithfulness module name
-
-        def measure(x: np.ndarray, explained: dict[str, Any]) -> None:
-            """The step's faithfulness metrics, after its timed explanations, one metrics.csv row per method."""
-            attrs = {n: np.asarray(e.attributions, dtype=np.float64) for n, e in explained.items()}
-            sens = ({n: _Sensitivity(n, fitted[n], a.shape) for n, a in attrs.items()}
-                    if metrics_config.level == "full" else {})
-            n0 = black_box.n_evaluations
-            t0 = time.perf_counter()
-            result, failure = None, ""
-            try:
-                with warnings.catch_warnings():
-                    warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN draws of a failed re-explanation
-                    result = evaluate_state(black_box, x, attrs, baseline, feature_range, output_range=output_range,
-                                            config=metrics_config, random_state=seed, explainers=sens or None)
-            except Exception as exc:  # noqa: BLE001 - the metrics are a measurement beside the run, never its end
-                failure = f"metrics could not be computed: {error_text(exc)}"
-            seconds = time.perf_counter() - t0
-            n_eval = black_box.n_evaluations - n0
-            nan = float("nan")
-            for n in attrs:
-                values: dict[str, Any] = {}
-                err = failure
-                if result is not None:
-                    got = result.methods[n]
-                    values = {m: got[to_csv[m]] for m in metrics_writer.metrics if to_csv[m] in got}
-                    if n in sens and sens[n].error:
-                        err = sens[n].error
-                        values["max_sensitivity"] = {"per_output": [nan] * attrs[n].shape[0], "combined": nan}
-                t_sens = result.seconds_sensitivity.get(n, nan) if result is not None else nan
-                try:
-                    metrics_writer.write(ep, step, n, values, n_eval, seconds, t_sens, err)
-                except OSError as exc:
-                    raise _storage_error(out, exc, f"at episode {ep}, step {step} ({METRICS_FILE})",
-                                         steps_done) from exc
-
+        sink.bar = bar = _progress(len(seeds) * per_episode if per_episode else None, progress,
+                                   f"explaining {env_name}")
         try:
-            for ep in range(episodes):
-                step = 0
-                try:
-                    obs, _ = env.reset(seed=seed + ep)
-                except Exception as exc:  # noqa: BLE001
-                    raise AgentStepError(f"the environment failed to reset for episode {ep}: {error_text(exc)}"
-                                         f"; the run is stopped") from exc
-                done = False
-                while not done and (max_steps is None or step < max_steps):
-                    try:
-                        x = validate_states(obs, features, what="observation")
-                        if x.shape[0] != 1:
-                            raise ValueError(f"observation has shape {np.shape(obs)}, expected ({len(features)},)")
-                        x = x[0].copy()  # the runner's own copy: read-only below
-                        action = black_box(x[None, :])[0]
-                    except Exception as exc:  # noqa: BLE001 - the agent keeps control; no action, no run
-                        raise AgentStepError(f"the agent ({black_box.name}) failed at episode {ep}, step {step}: "
-                                             f"{error_text(exc)}; the run is stopped, the {steps_done} steps "
-                                             f"before are kept") from exc
-                    x.setflags(write=False)
-                    action.setflags(write=False)
-                    sim_time = step * env.control_period_s
-                    fallback_result = None  # asked once per step, shared by the surrogates untrusted on it
-                    step_untrusted = False
-                    measured = metrics_writer is not None and step % metrics_every == 0
-                    explained: dict[str, Any] = {}  # this step's successful attributions, for the metrics
-                    for name, explainer in fitted.items():
-                        expl, err, wall0, wall1, latency = explain_timed(name, explainer, kinds[name], x)
-                        if name not in surrogate_names:
-                            record(name, ep, step, sim_time, wall0, wall1, latency, x, action, expl=expl, err=err)
-                            if measured and not err and kinds[name] == "attribution":
-                                explained[name] = expl
-                            continue
-                        # the gap to the agent: computed after the timed window, so it adds nothing to the latency
-                        verdict = None
-                        if not err:
-                            try:
-                                verdict = assess(expl, action, a_low, a_high, outputs, trust_threshold)
-                            except Exception as exc:  # noqa: BLE001 - what cannot be checked is not trusted
-                                expl, err = None, f"{name}: its gap to the agent could not be computed: " \
-                                                  f"{error_text(exc)}"
-                        record(name, ep, step, sim_time, wall0, wall1, latency, x, action, expl=expl, err=err,
-                               assessment=verdict)
-                        if measured and not err and kinds[name] == "attribution":
-                            explained[name] = expl
-                        if verdict is None or verdict.trusted:
-                            continue
-                        step_untrusted = True
-                        if name in fb_writers:
-                            if fallback_result is None:
-                                fallback_result = explain_timed(fallback_name, fallback, "attribution", x)
-                            f_expl, f_err, f_wall0, f_wall1, f_lat = fallback_result
-                            record(name, ep, step, sim_time, f_wall0, f_wall1, f_lat, x, action, expl=f_expl,
-                                   err=f_err, w=fb_writers[name], trust_reason=verdict.reason)
-                    if step_untrusted:
-                        untrusted_steps += 1
-                        bar.set_postfix_str(f"untrusted steps {untrusted_steps}", refresh=False)
-                    if explained:  # after every timed explanation of the step: no latency includes the metrics
-                        measure(x, explained)
-                    try:
-                        obs, reward, terminated, truncated, _ = env.step(
-                            env.unscale_action(action).astype(np.float32))
-                    except Exception as exc:  # noqa: BLE001
-                        raise AgentStepError(f"the environment failed at episode {ep}, step {step}: "
-                                             f"{error_text(exc)}; the run is stopped, the {steps_done} steps "
-                                             f"before are kept") from exc
-                    try:
-                        traj_writer.write(ep, step, sim_time, float(reward), x, action)
-                    except OSError as exc:
-                        raise _storage_error(out, exc, f"at episode {ep}, step {step}", steps_done) from exc
-                    steps_done += 1
-                    done = bool(terminated or truncated)
-                    step += 1
-                    bar.update(1)
+            if backend is None:  # in-process: every row streamed as it is produced
+                for ep, ep_seed in enumerate(seeds):
+                    _explain_episode(setup, ep, ep_seed, sink)
+            else:  # episodes as tasks of a backend (xaiframe.distributed); written whole, in episode order
+                from .distributed.episodes import fan_out_episodes
+
+                def failed(entry: dict[str, Any]) -> None:
+                    meta["failed_episodes"].append(entry)
+                    say(f"  episode {entry['episode']} (seed {entry['seed']}) failed: {entry['error']}")
+                    save_meta("after a failed episode", sink.steps_done)
+
+                meta["failed_episodes"] = []
+                fan_out_episodes(backend, setup, seeds, sink, failed, meta["backend"])
         finally:
             bar.close()
         clean = True
     finally:
         # on the way out of an error, a secondary error while closing (a full disk) is suppressed
+        steps_done = sink.steps_done
         _close_all(files, out, not clean, f"closing the record files after {steps_done} steps", steps_done)
 
     # extras that depend on the explanations made (e.g. a counterfactual explainer's validity) are final now
@@ -1023,13 +1203,15 @@ def compare(
     metrics: str | FaithfulnessConfig = "fast",
     metrics_every: int = 1,
     extra_meta: Mapping[str, Any] | None = None,
+    episode_seeds: Iterable[int] | None = None,
+    backend: Any = None,
 ) -> tuple[dict[str, Any], Path]:
     """Compare installed explainers on an installed environment and its shipped agent.
 
     ``trust_threshold``, ``fallback`` (an installed attribution method's
     name; built like the others, with ``params[fallback]`` when given, and
     reused when it is also in the comparison), ``metrics``, ``metrics_every``
-    and ``extra_meta`` are those of :func:`run_explained`.
+    ``extra_meta``, ``episode_seeds`` and ``backend`` are those of :func:`run_explained`.
 
     ``explainers`` are plugin names (default: every installed explainer);
     ``params[name]`` are constructor keyword arguments, applied over the
@@ -1043,6 +1225,8 @@ def compare(
     from .plugins import explainers as installed, get_environment, get_explainer
 
     check_count(episodes, "episodes", 1, MAX_EPISODES)  # before loading anything
+    if episode_seeds is not None:
+        episode_seeds = check_episode_seeds(episode_seeds)
     if max_steps is not None:
         check_count(max_steps, "max_steps", 1, MAX_STEPS)
     if fit_episodes is not None:
@@ -1086,5 +1270,6 @@ def compare(
                             env_name=spec.name,
                             agent_name=spec.agent_description or black_box.name, progress=progress, log=log,
                             overwrite=overwrite, trust_threshold=trust_threshold, fallback=fallback_arg,
-                            metrics=metrics, metrics_every=metrics_every, extra_meta=extra_meta)
+                            metrics=metrics, metrics_every=metrics_every, extra_meta=extra_meta,
+                            episode_seeds=episode_seeds, backend=backend)
     return summary, run_dir
