@@ -585,6 +585,43 @@ def _failed_methods(summary: dict[str, Any]) -> list[str]:
     return out
 
 
+def seed_list(text: str) -> list[int]:
+    """argparse type of ``--seeds``: ``A-B`` (both included) or a comma list of seeds and ranges, e.g. ``0-4,10``;
+    distinct seeds, 0 to ``MAX_SEED``, at most ``MAX_EPISODES`` of them."""
+    from .limits import MAX_EPISODES, MAX_SEED
+
+    def one(part: str) -> int:
+        if not (part.isascii() and part.isdigit()):
+            raise argparse.ArgumentTypeError(f"{part!r} is not a seed (an integer from 0 to {MAX_SEED:,}); write "
+                                             f"A-B or a comma list, e.g. 0-9 or 0,3,7")
+        v = int(part)
+        if v > MAX_SEED:
+            raise argparse.ArgumentTypeError(f"seed {v:,} is above {MAX_SEED:,}")
+        return v
+
+    ranges: list[tuple[int, int]] = []
+    total = 0
+    for part in (p.strip() for p in text.split(",")):
+        if not part:
+            raise argparse.ArgumentTypeError(f"empty seed in {text!r}; write A-B or a comma list, e.g. 0-9 or 0,3,7")
+        low, dash, high = part.partition("-")
+        a = one(low.strip())
+        b = one(high.strip()) if dash else a
+        if b < a:
+            raise argparse.ArgumentTypeError(f"range {part} runs backwards; write {b}-{a}")
+        total += b - a + 1
+        if total > MAX_EPISODES:
+            raise argparse.ArgumentTypeError(f"more than {MAX_EPISODES:,} seeds (one episode each)")
+        ranges.append((a, b))
+    seeds = [v for a, b in ranges for v in range(a, b + 1)]
+    seen: set[int] = set()
+    for v in seeds:
+        if v in seen:
+            raise argparse.ArgumentTypeError(f"seed {v} is given twice (each seed is one episode)")
+        seen.add(v)
+    return seeds
+
+
 def _run_explainers(args: argparse.Namespace, spec) -> list[str]:
     """``--explainers`` (default: every installed one), each a known explainer, for an environment with an agent."""
     from .plugins import explainers as installed
@@ -622,6 +659,13 @@ def _finish_run(args: argparse.Namespace, summary: dict[str, Any], run_dir: Path
     print(table)
     print(f"\nrecords and summary.json in {run_dir}")
     code = EXIT_OK
+    lost = summary.get("failed_episodes") or []
+    if lost:  # a fanned-out run's episodes that failed; the others are written
+        first = lost[0]
+        print(f"xaiframe: {len(lost)} episode(s) failed ({', '.join(str(e['episode']) for e in lost[:10])}"
+              f"{', ...' if len(lost) > 10 else ''}); first: episode {first['episode']} (seed {first['seed']}): "
+              f"{first['error']} (the other episodes are written; exit code {EXIT_PLUGIN_FAILED})", file=sys.stderr)
+        code = EXIT_PLUGIN_FAILED
     failed = _failed_methods(summary)
     if failed:
         print(f"xaiframe: {len(failed)} explainer(s) failed: {', '.join(failed)} (the others finished; exit code "
@@ -636,6 +680,14 @@ def _finish_run(args: argparse.Namespace, summary: dict[str, Any], run_dir: Path
 def cmd_compare(args: argparse.Namespace) -> int:
     from .runner import compare
 
+    if args.seeds is not None and (args.seed is not None or args.episodes is not None):
+        raise UsageError("--seeds replaces --seed and --episodes (one episode per seed; the first seed also seeds "
+                         "the explainers): give --seeds alone, or --seed/--episodes")
+    seed = args.seeds[0] if args.seeds is not None else (0 if args.seed is None else args.seed)
+    episodes = 1 if args.episodes is None else args.episodes
+    # episodes as backend tasks (xaiframe.distributed.episodes) with --seeds or any backend option
+    fan_out = args.seeds is not None or args.backend != "local" or args.address is not None or \
+        args.workers is not None
     spec = _env_spec(args)
     names = _run_explainers(args, spec)
     fallback = getattr(args, "fallback", None)
@@ -656,18 +708,27 @@ def cmd_compare(args: argparse.Namespace) -> int:
     _apply_tree(sets, args.tree, names)
     domain = spec.make_env()  # names inside parameters (OFS groups, targets) checked against it
     for n in built:  # every typed parameter checked before any work (compare() builds them again the same way)
-        _make_explainer(spec, n, sets.get(n, {}), seed=args.seed, domain=domain)
+        _make_explainer(spec, n, sets.get(n, {}), seed=seed, domain=domain)
     metrics = _metrics_config(getattr(args, "metrics", "fast"), getattr(args, "metrics_set", None))
     out = _run_folder(args, spec)
-    try:
-        summary, run_dir = compare(spec.name, names, params=sets, episodes=args.episodes, max_steps=args.steps,
-                                   seed=args.seed, out_dir=out, fit_episodes=args.fit_episodes,
-                                   progress=not args.no_progress, overwrite=args.overwrite,
-                                   trust_threshold=getattr(args, "trust_threshold", 5.0) / 100.0,
-                                   fallback=fallback, metrics=metrics,
-                                   metrics_every=getattr(args, "metrics_every", 1), extra_meta=_own_agent_extra(args))
-    except ValueError as exc:
-        raise UsageError(str(exc)) from None
+
+    def run(backend: Any) -> tuple[dict[str, Any], Path]:
+        try:
+            return compare(spec.name, names, params=sets, episodes=episodes, max_steps=args.steps, seed=seed,
+                           out_dir=out, fit_episodes=args.fit_episodes, progress=not args.no_progress,
+                           overwrite=args.overwrite, trust_threshold=getattr(args, "trust_threshold", 5.0) / 100.0,
+                           fallback=fallback, metrics=metrics, metrics_every=getattr(args, "metrics_every", 1),
+                           extra_meta=_own_agent_extra(args), episode_seeds=args.seeds, backend=backend)
+        except ValueError as exc:
+            raise UsageError(str(exc)) from None
+
+    if not fan_out:  # the in-process runner, every row streamed as it is produced
+        summary, run_dir = run(None)
+    else:
+        from .distributed import open_backend
+
+        with open_backend(args.backend, address=args.address, workers=args.workers) as backend:
+            summary, run_dir = run(backend)
     return _finish_run(args, summary, run_dir, format_table(summary))
 
 
@@ -984,11 +1045,18 @@ def build_parser() -> argparse.ArgumentParser:
                         "unless --gym-id/--agent give your own)")
     add_own_agent_options(p)
     p.add_argument("--explainers", type=_names, help="comma-separated explainer names (default: all installed)")
-    p.add_argument("--episodes", type=count(1, MAX_EPISODES), default=1, help=f"episodes, 1 to {MAX_EPISODES:,}")
+    p.add_argument("--episodes", type=count(1, MAX_EPISODES), default=None,
+                   help=f"episodes, 1 to {MAX_EPISODES:,} (default 1)")
     p.add_argument("--steps", type=count(1, MAX_STEPS), default=None,
                    help=f"at most this many steps per episode, 1 to {MAX_STEPS:,} (default: until the episode ends)")
-    p.add_argument("--seed", type=_seed_type(), default=0,
-                   help=f"seed of episode 0 and of the explainers, {seed_help}")
+    p.add_argument("--seed", type=_seed_type(), default=None,
+                   help=f"seed of episode 0 (episode i: seed + i) and of the explainers, {seed_help} (default 0)")
+    p.add_argument("--seeds", type=seed_list, default=None, metavar="SEEDS",
+                   help=f"one episode per seed, instead of --seed/--episodes: A-B (both included) or a comma list "
+                        f"of seeds and ranges (e.g. 0-4,10), at most {MAX_EPISODES:,} distinct seeds from 0 to "
+                        f"{MAX_SEED:,}; episode i starts from the i-th seed and the first seed also seeds the "
+                        f"explainers, so --seeds 0-9 is --seed 0 --episodes 10; with --backend ray the episodes "
+                        f"run on Ray workers (default: --seed/--episodes)")
     p.add_argument("--out", type=text("a path"),
                    help="run folder (default runs/ENV-TIMESTAMP); must be empty or new unless --overwrite")
     p.add_argument("--overwrite", action="store_true",
@@ -1019,6 +1087,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "(removal|gaussian), infidelity_sigma, n_sensitivity, sensitivity_radius (README "
                         "'Faithfulness'; default: none)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    from .distributed import add_backend_options
+
+    add_backend_options(p)  # --backend ray: the episodes (--seeds) fan out, the explainers are fitted here once
     p.set_defaults(func=cmd_compare)
 
     from .live.loop import DEFAULT_DURATION_S, MAX_BASELINE_S, MAX_DURATION_S, MAX_SPEED
@@ -1109,6 +1180,12 @@ def build_parser() -> argparse.ArgumentParser:
     p = add("view", server_commands.VIEW_HELP)
     server_commands.configure_view(p)
     p.set_defaults(func=server_commands.run_view)
+
+    from .dataset import command as dataset_command
+
+    p = add("explain-dataset", dataset_command.HELP)
+    dataset_command.configure(p)
+    p.set_defaults(func=dataset_command.run)
 
     def register(name: str, help: str, configure: Callable[[argparse.ArgumentParser], None],
                  run: Callable[[argparse.Namespace], int]) -> None:

@@ -1,0 +1,388 @@
+"""Explain every state of a dataset in shards, on a backend, resumably; read the shards back.
+
+The explainer is fitted once by the caller and shipped to the workers with
+``backend.share``. Shard ``i`` holds rows ``[i*chunk, (i+1)*chunk)``. Each
+row is explained on its own with ``explainer.explain(x)``: the built-in
+explainers are deterministic given their ``random_state`` and the state
+(LIME and Kernel SHAP seed each explanation from both, see
+:mod:`xaiframe.seeding`), so the results do not depend on the chunk size, the
+order or the worker, and are bitwise the same on every backend (a time budget,
+``time_budget_s``, makes them depend on the clock instead).
+
+Folder layout (format ``xaiframe-explain-dataset`` version 1)::
+
+    manifest.json                 parameters, input fingerprint, shard table (rewritten atomically after each shard)
+    shards/part-00000.parquet     one file per shard, written atomically as it finishes
+
+Shard columns: ``row`` (0-based index into the input), ``state.<feature>``,
+``pred.<output>`` (the black box's output), then for attribution methods
+``attr.<output>.<feature>`` and ``base.<output>``, for counterfactual methods
+``cf.found``, ``cf.count``, ``cf.state.<feature>``, ``cf.action.<output>``,
+``cf.valid``, ``cf.feasible``, ``cf.cost`` (the best counterfactual; NaN when
+none), then ``latency_s`` (the explain call alone), ``worker``, ``ok`` and
+``error`` (null when ok). A row whose explanation raised has ``ok`` false,
+the error, and NaN results; the shard's other rows are unaffected.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import sys
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..validation import error_text
+
+__all__ = [
+    "DEFAULT_CHUNK",
+    "FORMAT",
+    "FORMAT_VERSION",
+    "MAX_CHUNK",
+    "DatasetFolderError",
+    "explain_dataset",
+    "read_manifest",
+    "read_results",
+    "shard_columns",
+]
+
+FORMAT = "xaiframe-explain-dataset"
+FORMAT_VERSION = 1
+MANIFEST = "manifest.json"
+SHARDS = "shards"
+#: rows per shard: big enough that Ray's per-task cost vanishes, small enough that a lost shard costs little
+DEFAULT_CHUNK = 1000
+MAX_CHUNK = 1_000_000
+
+
+class DatasetFolderError(ValueError):
+    """The output folder holds something else, or a run with other arguments or input (one line)."""
+
+
+@dataclass(frozen=True)
+class _Job:
+    """What every task gets (shipped once): the fitted explainer and how to lay out its results."""
+
+    explainer: Any
+    kind: str
+    feature_names: tuple[str, ...]
+    output_names: tuple[str, ...]
+    threads: int
+
+
+def shard_columns(kind: str, feature_names: Sequence[str], output_names: Sequence[str]) -> list[str]:
+    """The column names of a shard, in order (see the module docstring)."""
+    cols = ["row", *(f"state.{f}" for f in feature_names), *(f"pred.{o}" for o in output_names)]
+    if kind == "attribution":
+        cols += [f"attr.{o}.{f}" for o in output_names for f in feature_names]
+        cols += [f"base.{o}" for o in output_names]
+    else:
+        cols += ["cf.found", "cf.count", *(f"cf.state.{f}" for f in feature_names),
+                 *(f"cf.action.{o}" for o in output_names), "cf.valid", "cf.feasible", "cf.cost"]
+    return cols + ["latency_s", "worker", "ok", "error"]
+
+
+def _set_threads(n: int) -> None:
+    try:
+        import torch
+    except ImportError:  # pragma: no cover - torch is a dependency
+        return
+    if torch.get_num_threads() != n:
+        torch.set_num_threads(n)
+
+
+def _explain_chunk(task: tuple[int, int, np.ndarray], job: _Job) -> dict[str, Any]:
+    """On a worker: explain each row of one shard; a row that raises is recorded (ok false), the rest go on."""
+    _set_threads(job.threads)
+    _, start, X = task
+    n, n_f, n_o = len(X), len(job.feature_names), len(job.output_names)
+    bb = job.explainer.black_box_
+    pred = np.full((n, n_o), np.nan)
+    latency = np.full(n, np.nan)
+    ok = np.zeros(n, dtype=bool)
+    errors: list[str | None] = [None] * n
+    attribution = job.kind == "attribution"
+    if attribution:
+        attr, base = np.full((n, n_o, n_f), np.nan), np.full((n, n_o), np.nan)
+    else:
+        found, count = np.zeros(n, dtype=bool), np.zeros(n, dtype=np.int64)
+        cf_state, cf_action = np.full((n, n_f), np.nan), np.full((n, n_o), np.nan)
+        valid, feasible, cost = np.zeros(n, dtype=bool), np.zeros(n, dtype=bool), np.full(n, np.nan)
+    for r in range(n):
+        x = X[r]
+        try:
+            p = np.asarray(bb(x[None, :]), dtype=np.float64)[0]
+            t0 = time.perf_counter()
+            expl = job.explainer.explain(x)
+            latency[r] = time.perf_counter() - t0
+            if expl.kind != job.kind:
+                raise ValueError(f"returned a {expl.kind} explanation, expected {job.kind}")
+            pred[r] = p
+            if attribution:
+                attr[r], base[r] = expl.attributions, expl.base_values
+            else:
+                found[r], count[r] = bool(expl.found), len(expl.counterfactuals)
+                best = expl.best
+                if best is not None:
+                    cf_state[r], cf_action[r] = best.cf_state, best.cf_action
+                    valid[r], feasible[r], cost[r] = bool(best.valid), bool(best.feasible), float(best.cost)
+            ok[r] = True
+        except Exception as exc:  # noqa: BLE001 - one state's failure is that row's record, not the shard's
+            errors[r] = error_text(exc)
+    cols: dict[str, Any] = {"row": np.arange(start, start + n, dtype=np.int64)}
+    cols.update({f"state.{f}": X[:, j] for j, f in enumerate(job.feature_names)})
+    cols.update({f"pred.{o}": pred[:, k] for k, o in enumerate(job.output_names)})
+    if attribution:
+        cols.update({f"attr.{o}.{f}": attr[:, k, j] for k, o in enumerate(job.output_names)
+                     for j, f in enumerate(job.feature_names)})
+        cols.update({f"base.{o}": base[:, k] for k, o in enumerate(job.output_names)})
+    else:
+        cols.update({"cf.found": found, "cf.count": count})
+        cols.update({f"cf.state.{f}": cf_state[:, j] for j, f in enumerate(job.feature_names)})
+        cols.update({f"cf.action.{o}": cf_action[:, k] for k, o in enumerate(job.output_names)})
+        cols.update({"cf.valid": valid, "cf.feasible": feasible, "cf.cost": cost})
+    cols.update({"latency_s": latency, "ok": ok, "error": errors})
+    return cols
+
+
+def _shard_name(i: int) -> str:
+    return f"{SHARDS}/part-{i:05d}.parquet"
+
+
+def _write_shard(out: Path, i: int, cols: dict[str, Any], worker: str, order: list[str]) -> tuple[str, int]:
+    """Write one shard atomically; returns ``(sha256 of the file, its size)``."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from ..artifacts import write_bytes_atomic
+
+    data = dict(cols)
+    data["worker"] = [worker] * len(cols["row"])
+    table = pa.table({c: data[c] for c in order})
+    sink = pa.BufferOutputStream()
+    pq.write_table(table, sink)
+    raw = sink.getvalue().to_pybytes()
+    write_bytes_atomic(out / _shard_name(i), raw)
+    return hashlib.sha256(raw).hexdigest(), len(raw)
+
+
+def _file_sha256(path: Path) -> str | None:
+    from .states import file_fingerprint
+
+    try:
+        return file_fingerprint(path)["sha256"]
+    except OSError:
+        return None
+
+
+def read_manifest(out_dir: str | Path) -> dict[str, Any]:
+    """The manifest of an explain-dataset folder, checked to be one (:class:`DatasetFolderError` otherwise)."""
+    path = Path(out_dir) / MANIFEST
+    try:
+        manifest = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise DatasetFolderError(f"{out_dir}: no {MANIFEST} (not an explain-dataset folder)") from None
+    except (OSError, ValueError) as exc:
+        raise DatasetFolderError(f"{path}: cannot be read: {exc}") from None
+    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
+        raise DatasetFolderError(f"{path}: not an explain-dataset manifest (format {FORMAT!r} expected)")
+    if manifest.get("version") != FORMAT_VERSION:
+        raise DatasetFolderError(f"{path}: format version {manifest.get('version')!r}; this xaiframe reads version "
+                                 f"{FORMAT_VERSION}")
+    return manifest
+
+
+def _identity(manifest: Mapping[str, Any]) -> dict[str, Any]:
+    """What must be equal for a rerun to resume: the parameters, the input and its chunking."""
+    return {k: manifest.get(k) for k in ("parameters", "input", "chunk", "n_rows")}
+
+
+def _first_difference(a: Any, b: Any, where: str = "") -> str:
+    if isinstance(a, dict) and isinstance(b, dict):
+        for k in sorted(set(a) | set(b)):
+            if a.get(k) != b.get(k):
+                return _first_difference(a.get(k), b.get(k), f"{where}.{k}" if where else k)
+    return f"{where}: {json.dumps(a)[:80]} in the folder, {json.dumps(b)[:80]} now"
+
+
+def check_out_dir(out_dir: str | Path, identity: Mapping[str, Any], overwrite: bool = False) -> dict[str, Any] | None:
+    """Read-only: the previous manifest to resume from (``None``: none, or one ``overwrite`` will replace).
+
+    ``identity`` holds ``parameters``, ``input``, ``chunk`` and ``n_rows``;
+    a folder holding other files, or a run with another identity (without
+    ``overwrite``), is a :class:`DatasetFolderError`. The command calls this
+    before fitting, so a refused rerun costs nothing.
+    """
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise DatasetFolderError(f"{out} is a file, not a folder")
+    entries = sorted(p.name for p in out.iterdir()) if out.is_dir() else []
+    if MANIFEST not in entries:
+        foreign = [e for e in entries if e != SHARDS]
+        if foreign:
+            raise DatasetFolderError(f"{out} is not empty and holds no explain-dataset run ({', '.join(foreign[:3])}"
+                                     f"{' ...' if len(foreign) > 3 else ''}); give a new or empty folder")
+        return None
+    previous = read_manifest(out)
+    now = _identity(json.loads(json.dumps(dict(identity))))  # tuples as lists, as the file holds them
+    if _identity(previous) == now:
+        return previous
+    if not overwrite:
+        raise DatasetFolderError(
+            f"{out} holds an explain-dataset run with other arguments or input "
+            f"({_first_difference(_identity(previous), now)}); rerun with the same ones to resume it, give "
+            f"another --out, or --overwrite to start it again")
+    return None
+
+
+def _open_folder(out: Path, manifest: dict[str, Any], overwrite: bool) -> dict[str, Any] | None:
+    """:func:`check_out_dir`, then the folder made ready: an overwritten run removed, stale temporary files too."""
+    import shutil
+
+    previous = check_out_dir(out, manifest, overwrite)
+    out.mkdir(parents=True, exist_ok=True)
+    if previous is None and (out / MANIFEST).exists():  # overwrite: only what an explain-dataset run writes
+        (out / MANIFEST).unlink()
+        shutil.rmtree(out / SHARDS, ignore_errors=True)
+    (out / SHARDS).mkdir(exist_ok=True)
+    for tmp in (out / SHARDS).glob(".*.tmp"):  # a run killed while writing a shard
+        tmp.unlink(missing_ok=True)
+    return previous
+
+
+def explain_dataset(states: Any, explainer: Any, out_dir: str | Path, *, backend: Any = None, chunk: int = DEFAULT_CHUNK,
+                    retries: int = 1, parameters: Mapping[str, Any] | None = None,
+                    input_fingerprint: Mapping[str, Any] | None = None, overwrite: bool = False,
+                    threads: int = 1, progress: bool = True, log: Any = None,
+                    input_path: str | None = None) -> dict[str, Any]:
+    """Explain every row of ``states`` with the fitted ``explainer`` into ``out_dir``; returns the manifest.
+
+    ``states``: an array ``(n, n_features)`` (or a DataFrame with the feature
+    columns). ``backend``: an open backend (:func:`xaiframe.distributed.open_backend`),
+    default the local one. ``parameters`` (JSON) and ``input_fingerprint``
+    identify the run: a rerun with equal ones (and equal ``chunk`` and row
+    count) resumes, skipping the shards the manifest lists as done whose file
+    is there with the recorded SHA-256; other ones are refused unless
+    ``overwrite`` (``input_path`` is only recorded). ``threads``: torch
+    threads per task. A shard whose task fails (a lost worker) is retried
+    ``retries`` times, then recorded as failed; the others go on.
+    """
+    from ..artifacts import write_json_atomic
+    from ..distributed import LocalBackend
+    from ..limits import check_count
+    from ..runner import params_json
+    from .states import states_from_frame
+
+    check_count(chunk, "chunk", 1, MAX_CHUNK)
+    check_count(retries, "retries", 0, 100)
+    black_box = getattr(explainer, "black_box_", None)
+    if black_box is None:
+        raise ValueError("explain_dataset needs a fitted explainer (call fit(black_box, data) first)")
+    features, outputs = tuple(black_box.feature_names), tuple(black_box.output_names)
+    if hasattr(states, "columns"):
+        states = states_from_frame(states, features, "states")
+    X = np.ascontiguousarray(states, dtype=np.float64)
+    if X.ndim != 2 or X.shape[1] != len(features) or len(X) == 0:
+        raise ValueError(f"states must be a non-empty array of shape (n, {len(features)}), got {X.shape}")
+    if not np.all(np.isfinite(X)):
+        r = int(np.flatnonzero(~np.isfinite(X).all(axis=1))[0])
+        raise ValueError(f"states: row {r} holds NaN or inf")
+    backend = backend or LocalBackend()
+    kind = explainer.tags.kind
+    out = Path(out_dir)
+    n_shards = math.ceil(len(X) / chunk)
+    columns = shard_columns(kind, features, outputs)
+    manifest: dict[str, Any] = {
+        "format": FORMAT, "version": FORMAT_VERSION,
+        "parameters": dict(parameters) if parameters is not None else {
+            "method": explainer.name, "params": params_json(explainer), "black_box": black_box.name},
+        "input": dict(input_fingerprint) if input_fingerprint is not None else {
+            "array_sha256": hashlib.sha256(X.tobytes()).hexdigest(), "shape": list(X.shape)},
+        "input_path": input_path, "chunk": int(chunk), "n_rows": len(X), "n_shards": n_shards, "kind": kind,
+        "feature_names": list(features), "output_names": list(outputs), "columns": columns,
+        "shards": [], "runs": [],
+    }
+    json.dumps(manifest, allow_nan=False)  # parameters JSON cannot hold fail here, before any work
+    previous = _open_folder(out, manifest, overwrite)
+    shards = [{"index": i, "file": _shard_name(i), "rows": [i * chunk, min(len(X), (i + 1) * chunk)],
+               "status": "pending", "attempts": 0, "error": None, "worker": None, "sha256": None, "n_ok": None}
+              for i in range(n_shards)]
+    if previous is not None:
+        manifest["runs"] = list(previous.get("runs", []))
+        for old in previous.get("shards", []):
+            i = old.get("index")
+            if isinstance(i, int) and 0 <= i < n_shards and old.get("status") == "done" \
+                    and old.get("sha256") and _file_sha256(out / _shard_name(i)) == old["sha256"]:
+                shards[i] = old
+    manifest["shards"] = shards
+    todo = [s["index"] for s in shards if s["status"] != "done"]
+    run_entry = {"started": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "backend": backend.name,
+                 "workers": int(backend.workers), "shards_run": [], "shards_failed": [], "finished": None}
+    manifest["runs"].append(run_entry)
+
+    def save() -> None:
+        write_json_atomic(out / MANIFEST, manifest, indent=1)
+
+    save()
+    say = log or (lambda msg: print(msg, file=sys.stderr))
+    done_rows = sum(s["rows"][1] - s["rows"][0] for s in shards if s["status"] == "done")
+    if done_rows:
+        say(f"resuming: {n_shards - len(todo)} of {n_shards} shards already done")
+    from tqdm.auto import tqdm
+
+    bar = tqdm(total=len(X), initial=done_rows, disable=not progress, unit="state", desc=f"explain {explainer.name}",
+               file=sys.stderr, smoothing=0.1, dynamic_ncols=True)
+    job = _Job(explainer, kind, features, outputs, int(threads))
+    tasks = [(i, shards[i]["rows"][0], X[shards[i]["rows"][0]:shards[i]["rows"][1]]) for i in todo]
+    try:
+        shared = backend.share(job)
+        for outcome in backend.run(_explain_chunk, tasks, shared=shared, retries=retries):
+            i = tasks[outcome.index][0]
+            entry = shards[i]
+            entry.update(attempts=outcome.attempts, worker=outcome.worker)
+            if outcome.error is None:
+                sha, size = _write_shard(out, i, outcome.value, outcome.worker, columns)
+                n_ok = int(np.count_nonzero(outcome.value["ok"]))
+                entry.update(status="done", error=None, sha256=sha, bytes=size, n_ok=n_ok)
+            else:
+                entry.update(status="failed", error=outcome.error, sha256=None, n_ok=None)
+                run_entry["shards_failed"].append(i)
+            run_entry["shards_run"].append(i)
+            save()
+            bar.update(entry["rows"][1] - entry["rows"][0])
+        run_entry["finished"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
+        save()
+    finally:
+        bar.close()
+    return manifest
+
+
+def read_results(out_dir: str | Path, *, include_failed_rows: bool = True) -> Any:
+    """The done shards of an explain-dataset folder as one pandas DataFrame, ordered by ``row``.
+
+    A shard file whose SHA-256 differs from the manifest's is an error (a
+    partial or foreign file); shards not done are absent (check
+    ``read_manifest(out_dir)["shards"]``).
+    """
+    import pandas as pd
+    import pyarrow.parquet as pq
+
+    out = Path(out_dir)
+    manifest = read_manifest(out)
+    frames = []
+    for s in manifest["shards"]:
+        if s.get("status") != "done":
+            continue
+        path = out / s["file"]
+        if _file_sha256(path) != s.get("sha256"):
+            raise DatasetFolderError(f"{path}: missing or not the file the manifest recorded (SHA-256 differs)")
+        frames.append(pq.read_table(path).to_pandas())
+    if not frames:
+        return pd.DataFrame(columns=manifest.get("columns", []))
+    df = pd.concat(frames, ignore_index=True).sort_values("row", kind="stable").reset_index(drop=True)
+    return df if include_failed_rows else df[df["ok"]].reset_index(drop=True)

@@ -1,0 +1,113 @@
+"""The STATES of ``explain-dataset``: a CSV or parquet file of states, or a run folder's trajectory.csv.
+
+Columns are matched by the environment's feature names (extra columns are
+ignored); a missing column, a value that is not a number, NaN or inf is a
+:class:`StatesError` naming the file, the column and the row. The input's
+fingerprint (size + SHA-256 of the file's bytes) lets a rerun tell it is
+resuming on the same data.
+"""
+from __future__ import annotations
+
+import hashlib
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = ["StatesError", "file_fingerprint", "load_states", "states_from_frame"]
+
+_CSV = (".csv",)
+_PARQUET = (".parquet", ".pq")
+
+
+class StatesError(ValueError):
+    """The states cannot be used: a one-line message naming the file, column and row."""
+
+
+def file_fingerprint(path: str | Path) -> dict[str, Any]:
+    """``{"size": bytes, "sha256": hex}`` of a file, read in 1 MiB blocks."""
+    h = hashlib.sha256()
+    size = 0
+    with open(path, "rb") as fh:
+        while block := fh.read(1 << 20):
+            h.update(block)
+            size += len(block)
+    return {"size": size, "sha256": h.hexdigest()}
+
+
+def states_from_frame(frame: Any, feature_names: Sequence[str], where: str) -> np.ndarray:
+    """The feature columns of a pandas DataFrame as a finite float64 array ``(n, n_features)``, checked."""
+    import pandas as pd
+
+    missing = [f for f in feature_names if f not in frame.columns]
+    if missing:
+        raise StatesError(f"{where}: column {missing[0]!r} is missing (the states need one column per feature: "
+                          f"{', '.join(feature_names)})")
+    if len(frame) == 0:
+        raise StatesError(f"{where}: no states (the file has a header but no rows)")
+    out = np.empty((len(frame), len(feature_names)), dtype=np.float64)
+    for j, f in enumerate(feature_names):
+        col = frame[f]
+        if isinstance(col, pd.DataFrame):
+            raise StatesError(f"{where}: column {f!r} appears more than once")
+        if col.dtype == bool:
+            raise StatesError(f"{where}: column {f!r} holds true/false values, not numbers")
+        values = pd.to_numeric(col, errors="coerce").to_numpy(dtype=np.float64, na_value=np.nan)
+        bad = np.flatnonzero(~np.isfinite(values))
+        if bad.size:
+            r = int(bad[0])
+            raw = col.iloc[r]
+            what = "is empty or NaN" if _is_nan_like(raw) else (
+                f"is {raw!r} (states must be finite)" if isinstance(raw, (int, float, np.number))
+                else f"is {str(raw)[:40]!r}, not a number")
+            raise StatesError(f"{where}: column {f!r}, row {r} (0-based, header not counted) {what}"
+                              + (f"; {bad.size} such rows" if bad.size > 1 else ""))
+        out[:, j] = values
+    return out
+
+
+def _is_nan_like(v: Any) -> bool:
+    try:
+        return v is None or (isinstance(v, (float, np.floating)) and np.isnan(v)) or str(v).strip() == ""
+    except (TypeError, ValueError):
+        return False
+
+
+def load_states(path: str | Path, feature_names: Sequence[str]) -> tuple[np.ndarray, Path]:
+    """``(states, the file they came from)`` for a CSV/parquet file or a run folder (its ``trajectory.csv``)."""
+    import pandas as pd
+
+    p = Path(path)
+    if p.is_dir():
+        from ..records import RunFolderError, load_run_json
+
+        try:
+            meta = load_run_json(p)
+        except (RunFolderError, OSError) as exc:
+            raise StatesError(f"{p} is a folder but not a run folder: {exc}") from None
+        if tuple(meta["feature_names"]) != tuple(feature_names):
+            raise StatesError(f"{p} is a run with features {list(meta['feature_names'])}, not the environment's "
+                              f"{list(feature_names)}")
+        p = p / "trajectory.csv"
+        if not p.is_file():
+            raise StatesError(f"{p.parent}: trajectory.csv is missing")
+    elif not p.is_file():
+        raise StatesError(f"{p}: no such file or folder")
+    suffix = p.suffix.lower()
+    try:
+        if suffix in _CSV:
+            frame = pd.read_csv(p, low_memory=False)
+        elif suffix in _PARQUET:
+            frame = pd.read_parquet(p, engine="pyarrow")
+        else:
+            raise StatesError(f"{p}: expected a .csv or .parquet file of states, or a run folder")
+    except StatesError:
+        raise
+    except (OSError, ValueError, pd.errors.ParserError) as exc:
+        raise StatesError(f"{p}: cannot be read as {'CSV' if suffix in _CSV else 'parquet'}: "
+                          f"{' '.join(str(exc).split())[:300]}") from None
+    except Exception as exc:  # noqa: BLE001 - pyarrow's own errors (a truncated or foreign file)
+        raise StatesError(f"{p}: cannot be read as parquet: {type(exc).__name__}: "
+                          f"{' '.join(str(exc).split())[:300]}") from None
+    return states_from_frame(frame, feature_names, str(p)), p
