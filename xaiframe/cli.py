@@ -6,6 +6,7 @@ line on stderr with exit code 2, never a traceback; ``--debug`` shows it.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import os
@@ -710,25 +711,22 @@ def cmd_compare(args: argparse.Namespace) -> int:
     for n in built:  # every typed parameter checked before any work (compare() builds them again the same way)
         _make_explainer(spec, n, sets.get(n, {}), seed=seed, domain=domain)
     metrics = _metrics_config(getattr(args, "metrics", "fast"), getattr(args, "metrics_set", None))
-    out = _run_folder(args, spec)
+    with contextlib.ExitStack() as stack:
+        backend = None  # the in-process runner, every row streamed as it is produced
+        if fan_out:  # opened before the run folder: a bad --workers/--address leaves nothing behind
+            from .distributed import open_backend
 
-    def run(backend: Any) -> tuple[dict[str, Any], Path]:
+            backend = stack.enter_context(open_backend(args.backend, address=args.address, workers=args.workers))
+        out = _run_folder(args, spec)
         try:
-            return compare(spec.name, names, params=sets, episodes=episodes, max_steps=args.steps, seed=seed,
-                           out_dir=out, fit_episodes=args.fit_episodes, progress=not args.no_progress,
-                           overwrite=args.overwrite, trust_threshold=getattr(args, "trust_threshold", 5.0) / 100.0,
-                           fallback=fallback, metrics=metrics, metrics_every=getattr(args, "metrics_every", 1),
-                           extra_meta=_own_agent_extra(args), episode_seeds=args.seeds, backend=backend)
+            summary, run_dir = compare(
+                spec.name, names, params=sets, episodes=episodes, max_steps=args.steps, seed=seed, out_dir=out,
+                fit_episodes=args.fit_episodes, progress=not args.no_progress, overwrite=args.overwrite,
+                trust_threshold=getattr(args, "trust_threshold", 5.0) / 100.0, fallback=fallback, metrics=metrics,
+                metrics_every=getattr(args, "metrics_every", 1), extra_meta=_own_agent_extra(args),
+                episode_seeds=args.seeds, backend=backend)
         except ValueError as exc:
             raise UsageError(str(exc)) from None
-
-    if not fan_out:  # the in-process runner, every row streamed as it is produced
-        summary, run_dir = run(None)
-    else:
-        from .distributed import open_backend
-
-        with open_backend(args.backend, address=args.address, workers=args.workers) as backend:
-            summary, run_dir = run(backend)
     return _finish_run(args, summary, run_dir, format_table(summary))
 
 
