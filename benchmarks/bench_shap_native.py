@@ -6,10 +6,15 @@ default k-means background, ``nsamples="auto"``, i.e. full enumeration: ``(2^M -
 ``backend="shap"``. Beside them, for the very rows the native backend evaluates for those states (every
 coalition row and the one-row ``f(x)``), the forward alone:
 
-* ``blackbox``: the agent's :class:`xaiframe.BlackBox` call (torch float32 plus input/output checks and the
-  action scaling): what any explainer pays per row;
-* ``torch``: the bare ``torch.nn.Module`` forward under ``no_grad`` on a float32 tensor;
-* ``numpy f32``: the same network in NumPy float32 with in-place activations.
+* ``blackbox``: the agent's :class:`xaiframe.BlackBox` call (the NumPy float32 forward of
+  :mod:`xaiframe_envs.numpy_policy` plus input/output checks and the action scaling): what any explainer
+  pays per row;
+* ``torch``: the bare ``torch.nn.Module`` forward under ``no_grad`` on a float32 tensor (the agents' forward
+  before they moved to NumPy);
+* ``numpy f32``: the bare NumPy float32 forward (``NumpyPolicy``, activations in place) on the same rows.
+
+On docking, ``native 2 jobs`` is the native backend with ``n_jobs=2``: its coalition rows evaluated in two
+blocks on two threads (target: ≤ 0.6x the numpy forward on an idle 2-core machine).
 
 Each figure is the median over ``--runs`` runs (≥ 3) of the time per explanation, the five taking turns
 within each run. The native fit includes ``import shap`` (the first fit in the process). Single-threaded (torch
@@ -36,42 +41,13 @@ import torch  # noqa: E402
 
 from xaiframe import FitData  # noqa: E402
 from xaiframe.plugins import get_environment, load_agent  # noqa: E402
-from xaiframe_envs.agent import load_policy  # noqa: E402
+from xaiframe_envs.agent import load_numpy_policy, load_policy  # noqa: E402
 from xaiframe_envs.docking.spec import DOCKING_AGENT  # noqa: E402
 from xaiframe_envs.plugin import PENDULUM_AGENT  # noqa: E402
-from xaiframe_shap.explainer import KernelShapExplainer  # noqa: E402
+from xaiframe_shap.explainer import MIN_ROWS_PER_JOB, KernelShapExplainer  # noqa: E402
 from xaiframe_shap.sampled import varying_features  # noqa: E402
 
 AGENTS = {"pendulum": PENDULUM_AGENT, "docking": DOCKING_AGENT}
-
-
-def numpy_forward(net):
-    """The PolicyNetwork's forward in NumPy float32, activations in place."""
-    lins = [m for m in net.net if isinstance(m, torch.nn.Linear)]
-    Ws = [np.ascontiguousarray(m.weight.detach().numpy().T) for m in lins]
-    bs = [m.bias.detach().numpy().copy() for m in lins]
-    act = "relu" if any(isinstance(m, torch.nn.ReLU) for m in net.net) else "tanh"
-    mean, std = net.obs_mean.numpy(), net.obs_std.numpy()
-    clip = np.float32(net.clip_obs)
-
-    def f(X32: np.ndarray) -> np.ndarray:
-        h = X32
-        if net.normalize:
-            h = (h - mean) / std
-            np.clip(h, -clip, clip, out=h)
-        for i, (W, b) in enumerate(zip(Ws, bs)):
-            h = h @ W
-            h += b
-            if i < len(Ws) - 1:
-                if act == "relu":
-                    np.maximum(h, 0, out=h)
-                else:
-                    np.tanh(h, out=h)
-        if net.squash:
-            np.tanh(h, out=h)
-        return np.clip(h, -1.0, 1.0, out=h)
-
-    return f
 
 
 def _per_explanation(works: dict, n: int, runs: int) -> dict[str, float]:
@@ -105,7 +81,7 @@ def bench(env_name: str, n_states: int, runs: int) -> dict:
     rows32 = [r.astype(np.float32) for r in rows]
     x32 = [x[None, :].astype(np.float32) for x in X]
     net, _ = load_policy(AGENTS[env_name])
-    npf = numpy_forward(net)
+    npf, _ = load_numpy_policy(AGENTS[env_name])
     # the numpy forward is the same function as the agent (float32 rounding apart)
     np.testing.assert_allclose(npf(rows32[0].copy()), net(torch.from_numpy(rows32[0])).detach().numpy(), atol=1e-4)
     for e_nat, e_ref in zip([native.explain(x) for x in X[:3]], [ref.explain(x) for x in X[:3]]):
@@ -119,9 +95,9 @@ def bench(env_name: str, n_states: int, runs: int) -> dict:
                 net(torch.from_numpy(r))
 
     def numpy_fw():
-        for r, x in zip(rows32, x32):
-            npf(x.copy())
-            npf(r.astype(np.float32))  # the cast is part of a float64 caller's cost
+        for r, x in zip(rows, X):
+            npf(x[None, :])
+            npf(r)  # from float64 rows: the cast is part of a float64 caller's cost
 
     def bb_fw():
         for r, x in zip(rows, X):
@@ -130,7 +106,11 @@ def bench(env_name: str, n_states: int, runs: int) -> dict:
 
     res = {"env": env_name, "states": n_states, "runs": runs, "rows_per_explanation": n_rows,
            "fit_s": {"native": fit_native, "shap": fit_shap}}
-    res.update(_per_explanation({"native_s": lambda: [native.explain(x) for x in X],
+    works = {"native_s": lambda: [native.explain(x) for x in X]}
+    if n_rows >= 2 * 2 * MIN_ROWS_PER_JOB:  # enough rows for two threads to split
+        native2 = KernelShapExplainer(random_state=0, n_jobs=2).fit(bb, data)
+        works["native_2jobs_s"] = lambda: [native2.explain(x) for x in X]
+    res.update(_per_explanation({**works,
                                  "shap_s": lambda: [ref.explain(x) for x in X],
                                  "torch_forward_s": torch_fw, "numpy_f32_forward_s": numpy_fw,
                                  "blackbox_forward_s": bb_fw}, n_states, runs))
@@ -141,6 +121,8 @@ def bench(env_name: str, n_states: int, runs: int) -> dict:
                      "native/blackbox": res["native_s"] / res["blackbox_forward_s"],
                      "native/limit": res["native_s"] / limit,
                      "shap/limit": res["shap_s"] / limit}
+    if "native_2jobs_s" in res:
+        res["ratios"]["native_2jobs/numpy_f32"] = res["native_2jobs_s"] / res["numpy_f32_forward_s"]
     return res
 
 
@@ -168,6 +150,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"\n{r['env']}: {r['states']} states, {r['rows_per_explanation']} rows per explanation; "
               f"fit native {r['fit_s']['native']:.2f} s, shap {r['fit_s']['shap']:.2f} s")
         print(f"  native backend        {ms['native_s']:9.3f} ms")
+        if "native_2jobs_s" in r:
+            print(f"  native, n_jobs=2      {1e3 * r['native_2jobs_s']:9.3f} ms")
         print(f"  shap backend          {ms['shap_s']:9.3f} ms")
         print(f"  forward, BlackBox     {ms['blackbox_forward_s']:9.3f} ms")
         print(f"  forward, torch        {ms['torch_forward_s']:9.3f} ms")

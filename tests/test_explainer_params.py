@@ -115,6 +115,7 @@ BAD: dict[str, dict[str, list]] = {
                    "num_features(1e3)", "num_features(99999999999)", -0.1, NAN, INF, 1e7, [1], {"a": 1}, None],
         "random_state": _BAD_SEED,
         "backend": ["fast", 1, None, True],
+        "n_jobs": ints(1, 64),
     },
     "lime": {
         "time_budget_s": [0, -1, NAN, INF, "fast", True, [1], 3601],
@@ -145,7 +146,7 @@ GOOD: dict[str, dict[str, list]] = {
     "shap_kernel": {"nsamples": ["auto", 1, MAX_SAMPLES], "l1_reg": [False, 0, 0.0, 0.01, "aic", "bic",
                                                                      "num_features(2)", np.False_],
                     "n_background": [2000], "time_budget_s": [None, "auto", 0.05, np.float64(0.5)],
-                    "backend": ["native", "shap"]},
+                    "backend": ["native", "shap"], "n_jobs": [1, 2, 64, np.int64(2)]},
     "lime": {"kernel_width": [None, 0.75, 3], "discretizer": ["quartile", "decile"], "num_samples": [2],
              "backend": ["native", "lime"]},
 }

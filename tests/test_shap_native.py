@@ -171,3 +171,42 @@ def test_the_precomputed_varying_test_is_shaps():
     for x in [rng.normal(size=5), bg[3].copy(), np.array([0.0, 0.0, 0.0, 1e-9, 0.7 + 1e-6]),
               np.array([0.0, 0.0, 0.0, 1e-7, 0.7 + 1e-5])]:
         np.testing.assert_array_equal(game.varying(x), varying_features(x, bg))
+
+
+def test_n_jobs_splits_the_exact_evaluation_across_threads_with_the_same_attributions():
+    """n_jobs=2 evaluates the coalition rows in two blocks on two threads and gives n_jobs=1's answer."""
+    import copy
+    import threading
+
+    bb, data = _problem(10, 3, 5)  # 1022 coalitions x 15 centres: enough rows to split
+    seen: set[str] = set()
+    base = bb._fn
+
+    def f(X):
+        seen.add(threading.current_thread().name)
+        return base(X)
+
+    bb2 = BlackBox.from_callable(f, bb.feature_names, bb.output_names)
+    kw = dict(n_background=15, n_background_states=300, random_state=0)
+    one = KernelShapExplainer(**kw).fit(bb, data)
+    two = KernelShapExplainer(n_jobs=2, **kw).fit(bb2, data)
+    X = data.domain.sample_states(3, np.random.default_rng(7))
+    for x in X:
+        a, b = one.explain(x), two.explain(x)
+        _assert_efficient(b)
+        # a float64 black box: splitting the rows changes nothing
+        np.testing.assert_allclose(b.attributions, a.attributions, rtol=1e-12, atol=1e-12)
+    assert sum(name.startswith("shap_kernel") for name in seen) == 2, seen
+    calls = bb2.n_calls
+    two.explain(X[0])
+    assert bb2.n_calls - calls == 3  # f(x) and the two blocks
+    clone = copy.deepcopy(two)  # pickling's path (__getstate__): the thread pool does not travel
+    assert "_pools" not in clone.__dict__
+    np.testing.assert_allclose(clone.explain(X[0]).attributions, one.explain(X[0]).attributions, rtol=1e-12,
+                               atol=1e-12)
+
+
+@pytest.mark.parametrize("bad", [0, -1, 65, 1.5, "2", True])
+def test_bad_n_jobs_is_a_clear_value_error(bad):
+    with pytest.raises(ValueError, match="n_jobs"):
+        KernelShapExplainer(n_jobs=bad).validate_params()

@@ -125,7 +125,10 @@ def test_shap_generous_budget_is_exact_and_equals_shap(docking_shap):
             q = e.extras["quality"]
             assert q["exact"] and q["std_error"] == 0.0 and q["std_error_per_output"] == [0.0] * 5
             assert q["n_coalitions"] == 2 ** ref.extras["n_varying_features"] - 2 == ref.extras["nsamples"]
-            np.testing.assert_allclose(e.attributions, ref.attributions, atol=1e-9, rtol=0)
+            # the same coalitions evaluated in other batches: a float32 agent's outputs may differ in the last
+            # bits with the batch (BLAS blocking), hence float32's precision here, not 1e-9
+            scale = float(np.abs(ref.attributions).max())
+            np.testing.assert_allclose(e.attributions, ref.attributions, atol=1e-6 * scale, rtol=0)
             np.testing.assert_array_equal(e.base_values, ref.base_values)
             assert e.extras["budget_met"] and e.extras["elapsed_s"] < 30
     finally:

@@ -47,8 +47,10 @@ parameters, not on call order (``explain`` and ``explain_batch`` agree).
 """
 from __future__ import annotations
 
+import os
 import re
 import warnings
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import numpy as np
@@ -63,12 +65,16 @@ from xaiframe.seeding import state_seed
 
 from .sampled import AnytimeKernelShap, ExactKernelShap, varying_features
 
-__all__ = ["KernelShapExplainer", "MAX_L1_ALPHA", "BACKENDS"]
+__all__ = ["KernelShapExplainer", "MAX_L1_ALPHA", "BACKENDS", "MAX_JOBS"]
 
 #: the ``backend`` choices: xaiframe's own estimator (the default) and the shap package
 BACKENDS = ("native", "shap")
 
 _NUM_FEATURES = re.compile(r"^num_features\((\d{1,9})\)$")
+#: most threads ``n_jobs`` may ask for
+MAX_JOBS = 64
+#: fewest rows a thread gets: below it splitting the call costs more than it saves
+MIN_ROWS_PER_JOB = 2048
 #: largest Lasso alpha for ``l1_reg``: attributions are in action units, so a larger one zeroes them all
 MAX_L1_ALPHA = 1e6
 
@@ -95,6 +101,13 @@ class KernelShapExplainer(Explainer):
         positive float (Lasso alpha).
     random_state:
         ``None`` or a non-negative int; seeds background sampling and coalition sampling.
+    n_jobs:
+        threads that share the native backend's exact evaluation, 1 to :data:`MAX_JOBS` (default 1). The
+        coalition rows are split into ``n_jobs`` blocks evaluated at once; NumPy's and torch's kernels
+        release the GIL, so 2 threads use 2 cores. The black box must be safe to call from several threads
+        (the shipped agents and torch modules are; a plain Python function holding the GIL gains nothing).
+        A float32 model's last bits may change with the block size, so attributions agree with
+        ``n_jobs=1`` to float32 precision, not bitwise. Ignored by the shap backend and the sampled path.
     time_budget_s:
         ``None`` (no budget, shap's estimate), a number of seconds per explanation or ``"auto"`` (the
         domain's control period; no budget when unknown): the anytime estimator of
@@ -102,7 +115,7 @@ class KernelShapExplainer(Explainer):
         works). ``nsamples`` then caps the coalitions (at least the ``2M`` singletons and their
         complements plus ``2 * MIN_PAIRS`` sampled ones are evaluated whatever the budget).
 
-    ``validate_params()`` checks them before any work: ``backend`` ``"native"`` or ``"shap"``, ``n_background`` and ``n_background_states`` integers
+    ``validate_params()`` checks them before any work: ``backend`` ``"native"`` or ``"shap"``, ``n_jobs`` an integer from 1 to :data:`MAX_JOBS`, ``n_background`` and ``n_background_states`` integers
     from 1 to ``xaiframe.limits.MAX_SAMPLES`` with ``n_background <= n_background_states``, ``nsamples``
     ``"auto"`` or an integer from 1 to ``MAX_SAMPLES``, ``l1_reg`` one of the forms above (``k >= 1``, alpha
     up to :data:`MAX_L1_ALPHA`), ``use_trajectory_states`` true/false, ``random_state`` None or 0..2**32 - 1,
@@ -118,7 +131,7 @@ class KernelShapExplainer(Explainer):
     def __init__(self, n_background: int = 100, n_background_states: int = 2000,
                  use_trajectory_states: bool = False, nsamples: int | str = "auto",
                  l1_reg: bool | float | str = False, random_state: int | None = None,
-                 time_budget_s: float | str | None = None, backend: str = "native") -> None:
+                 time_budget_s: float | str | None = None, backend: str = "native", n_jobs: int = 1) -> None:
         self.n_background = n_background
         self.n_background_states = n_background_states
         self.use_trajectory_states = use_trajectory_states
@@ -127,10 +140,12 @@ class KernelShapExplainer(Explainer):
         self.random_state = random_state
         self.time_budget_s = time_budget_s
         self.backend = backend
+        self.n_jobs = n_jobs
 
     # ------------------------------------------------------------ validation
     def _validate_params(self) -> None:
         check_choice_param(self.backend, "backend", BACKENDS)
+        check_int_param(self.n_jobs, "n_jobs", 1, MAX_JOBS)
         check_int_param(self.n_background, "n_background", 1, MAX_SAMPLES)
         check_int_param(self.n_background_states, "n_background_states", 1, MAX_SAMPLES)
         if self.n_background > self.n_background_states:
@@ -249,7 +264,7 @@ class KernelShapExplainer(Explainer):
         wanted = 2 * m + 2048 if self.nsamples == "auto" else int(self.nsamples)
         if m > 1 and wanted >= 2 ** m - 2:
             prediction = self.black_box_(x[None, :])[0]  # one row, as shap: see ExactKernelShap
-            phi_v = self.exact_.solve(self.black_box_(self.exact_.rows(x, idx)), prediction, idx)
+            phi_v = self.exact_.solve(self._evaluate(self.exact_.rows(x, idx)), prediction, idx)
             attributions = np.zeros((len(prediction), self.n_features_))
             attributions[:, idx] = phi_v.T
             coalitions, exact = 2 ** m - 2, True
@@ -264,6 +279,28 @@ class KernelShapExplainer(Explainer):
             feature_names=self.feature_names_, output_names=self.output_names_, prediction=prediction,
             extras={"nsamples": int(coalitions), "exact_enumeration": bool(exact), "n_varying_features": m,
                     "n_background": int(self.n_background), "backend": "native"})
+
+    def _evaluate(self, rows: np.ndarray) -> np.ndarray:
+        """The black box on ``rows``: one call, or ``n_jobs`` blocks at once on a thread pool."""
+        n = int(self.n_jobs)
+        if n == 1 or len(rows) < n * MIN_ROWS_PER_JOB:
+            return self.black_box_(rows)
+        pool = self._pool.get(os.getpid())  # a pool is this process's: a forked live worker makes its own
+        if pool is None:
+            pool = self._pool[os.getpid()] = ThreadPoolExecutor(n, thread_name_prefix="shap_kernel")
+        return np.concatenate(list(pool.map(self.black_box_, np.array_split(rows, n))))
+
+    @property
+    def _pool(self) -> dict[int, ThreadPoolExecutor]:
+        pools = self.__dict__.get("_pools")
+        if pools is None:
+            pools = self.__dict__["_pools"] = {}
+        return pools
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = dict(self.__dict__)
+        state.pop("_pools", None)  # threads do not travel (Ray, copies); the copy starts its own on first use
+        return state
 
     def _explain_budgeted(self, x: np.ndarray, budget: float) -> AttributionExplanation:
         """The anytime estimate within ``budget`` seconds (:mod:`xaiframe_shap.sampled`)."""
