@@ -21,6 +21,7 @@ fidelity, so ``xaiframe compare --tree tree.json`` can reuse it.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 import time
 from datetime import datetime, timezone
@@ -59,7 +60,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help=f"iterative building rounds (Paper C Algorithm 2), 1 to {MAX_ITERATIONS} (default 1)")
     parser.add_argument("--seeds", type=count(1, MAX_TREES),
                         help=f"randomised trees to build, 1 to {MAX_TREES:,}; the best on validation is kept (default 1)")
-    parser.add_argument("--jobs", type=count(1, MAX_JOBS), default=1, help="parallel jobs for --seeds (joblib)")
+    parser.add_argument("--jobs", type=count(1, MAX_JOBS), default=1,
+                        help="parallel jobs for --seeds on this machine (joblib; with --backend ray the workers "
+                             "build them instead)")
     parser.add_argument("--separate", action="store_true", help="one tree per output (sep. H-LMT)")
     parser.add_argument("--seed", type=seed_type(), help=f"random state, 0 to {MAX_SEED:,} (default 0; with "
                         "--add-states, the old tree's, and the run's seed for the fit trajectories)")
@@ -79,6 +82,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
                                                              "(rebuilding the shipped tree)")
     parser.add_argument("--rules", action="store_true", help="also print the tree's rules")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    from xaiframe.distributed import add_backend_options
+
+    add_backend_options(parser)  # --backend ray: the --seeds trees of each iteration are Ray tasks
     from .explainer import MAX_EXTRA_COPIES
     from .repair import DEFAULT_EXTRA_COPIES, DEFAULT_EXTRA_RADIUS, DEFAULT_TRUST_THRESHOLD_PCT
 
@@ -228,10 +234,25 @@ def run(args: argparse.Namespace) -> int:
         def before_fit(agent: Any, env: Any) -> None:
             for r in repair["runs"]:
                 check_agent_matches(agent, r)
-    t0 = time.perf_counter()
-    explainer, env, spec, agent = build_tree(env_name, params, episodes, traj_seed, not args.no_progress,
-                                             before_fit=before_fit)
-    elapsed = time.perf_counter() - t0
+    from .fanout import TreeJobsFailed, trees_on
+
+    with contextlib.ExitStack() as stack:
+        if args.backend != "local" or args.address is not None or args.workers is not None:
+            from xaiframe.distributed import open_backend
+
+            if args.jobs != 1:
+                raise UsageError("--jobs sizes a build on this machine; with --backend ray the Ray workers build "
+                                 "the trees")
+            backend = stack.enter_context(open_backend(args.backend, address=args.address, workers=args.workers))
+            stack.enter_context(trees_on(backend, progress=not args.no_progress))
+        t0 = time.perf_counter()
+        try:
+            explainer, env, spec, agent = build_tree(env_name, params, episodes, traj_seed, not args.no_progress,
+                                                     before_fit=before_fit)
+        except TreeJobsFailed as exc:  # a lost worker, not bad input: exit 3 like a failed explainer
+            print(f"xaiframe: error: build-tree: {exc}", file=sys.stderr)
+            return 3
+        elapsed = time.perf_counter() - t0
     tree = explainer.tree_model_
     print(f"LMT for {spec.name} ({agent.name}): built in {elapsed:.2f} s "
           f"(tree {getattr(tree, 'fit_time_s_', float('nan')):.2f} s) on {explainer.n_train_} states")

@@ -27,7 +27,8 @@ from __future__ import annotations
 import heapq
 import sys
 import time
-from typing import Any, Sequence
+from contextvars import ContextVar
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
@@ -35,7 +36,11 @@ from .ofs import OFSSpec, features_at, parse_ofs, resolve_features
 from .splitting import Split, search_node
 from .structure import TreeArrays
 
-__all__ = ["LinearModelTree", "structure_stats", "MAX_THRESHOLDS"]
+__all__ = ["LinearModelTree", "structure_stats", "MAX_THRESHOLDS", "TREE_JOBS", "build_job"]
+
+#: where a fit's tree jobs (one per seed and output group) run when set: ``run(build_job, jobs, data)`` returns
+#: their trees in the order of ``jobs`` (``xaiframe_lmt.fanout``: a backend's tasks); unset, joblib or in-process
+TREE_JOBS: ContextVar[Callable[..., list] | None] = ContextVar("lmt_tree_jobs", default=None)
 
 _MODES = ("joint", "separate")
 #: largest split grid (``n_thresholds``, ``n_thresholds_psv``): the search keeps per-bin Gram matrices of every
@@ -169,6 +174,13 @@ def _build_one(X: np.ndarray, Yn: np.ndarray, cfg: dict[str, Any], seed: int, pr
                mean: np.ndarray, scale: np.ndarray) -> TreeArrays:
     """One tree (run in a joblib worker when ``n_jobs != 1``), coefficients in physical units."""
     return _denormalise(_grow(X, Yn, cfg, seed, progress, desc), mean, scale)
+
+
+def build_job(job: tuple[int, list[int]], data: tuple) -> TreeArrays:
+    """One tree job ``(seed, outputs)`` of a fit on its shared ``data`` ``(X, Yn, cfg, mean, scale)``."""
+    seed, outs = job
+    X, Yn, cfg, mean, scale = data
+    return _build_one(X, Yn[:, outs], cfg, seed, False, "LMT", mean[outs], scale[outs])
 
 
 class LinearModelTree:
@@ -403,7 +415,10 @@ class LinearModelTree:
             return (Xt, Yn[:, outs], cfg, s, show, desc, mean[outs], scale[outs])
 
         n_jobs = 1 if self.n_jobs is None else int(self.n_jobs)
-        if n_jobs != 1 and len(jobs) > 1:
+        run_jobs = TREE_JOBS.get()
+        if run_jobs is not None and len(jobs) > 1:
+            built = run_jobs(build_job, jobs, (Xt, Yn, cfg, mean, scale))
+        elif n_jobs != 1 and len(jobs) > 1:
             from joblib import Parallel, delayed
 
             built = Parallel(n_jobs=n_jobs)(delayed(_build_one)(*job_args(s, o, False)) for s, o in jobs)
