@@ -1090,7 +1090,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_backend_options(p)  # --backend ray: the episodes (--seeds) fan out, the explainers are fitted here once
     p.set_defaults(func=cmd_compare)
 
-    from .live.loop import DEFAULT_DURATION_S, MAX_BASELINE_S, MAX_DURATION_S, MAX_SPEED
+    from .limits import DEFAULT_DURATION_S, MAX_BASELINE_S, MAX_DURATION_S, MAX_SPEED
 
     p = add("live", "run the agent on a wall clock with explainers beside it in their own processes (live mode)")
     p.add_argument("--env", type=text("an environment name"), default=None,

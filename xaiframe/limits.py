@@ -37,3 +37,13 @@ def check_count(value: Any, name: str, low: int, high: int) -> int:
     if not is_int(value) or not low <= value <= high:
         raise ValueError(f"{name} must be an integer from {low:,} to {high:,}, got {short_repr(value)}")
     return int(value)
+
+# live mode (xaiframe.live.loop; here so that `xaiframe live --help` does not import the live engine)
+#: fastest simulated time per wall time ``speed`` accepts
+MAX_SPEED = 1000.0
+#: longest ``duration_s`` (a day)
+MAX_DURATION_S = 86_400.0
+#: longest ``baseline_seconds`` (an hour)
+MAX_BASELINE_S = 3_600.0
+#: the attached phase's length when neither ``episodes`` nor ``duration_s`` is given
+DEFAULT_DURATION_S = 10.0

@@ -84,10 +84,12 @@ import os
 import warnings
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, Iterator, Sequence
+from typing import TYPE_CHECKING, Any, Iterator, Sequence
 
 import numpy as np
-import pandas as pd
+
+if TYPE_CHECKING:  # pandas is imported where a table is read: the listing commands start without it
+    import pandas as pd
 
 from .artifacts import (ArtifactError, check_choice, check_dict, check_float, check_int,
                         check_str, check_str_list, check_type, field, read_bytes_artifact, read_json_artifact,
@@ -535,6 +537,8 @@ def read_csv_table(path: Path, *, required: Sequence[str], ints: dict[str, tuple
     may also be empty (error rows of counterfactual methods); ``strings`` are
     kept as text with empty cells as ``""``.
     """
+    import pandas as pd  # here, not at import: the listing commands start without pandas
+
     with _as_run_error():
         data = read_bytes_artifact(path, what=path.name, max_bytes=MAX_CSV_BYTES)
         try:

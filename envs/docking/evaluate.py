@@ -4,7 +4,6 @@ from __future__ import annotations
 from typing import Any, Callable
 
 import numpy as np
-from tqdm import tqdm
 
 from xaiframe.rollout import Episode, run_episode
 
@@ -35,6 +34,8 @@ def run_episodes(controller: Callable[[np.ndarray], np.ndarray], episodes: int, 
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     env = env if env is not None else DockingEnv()
     out = []
+    from tqdm import tqdm
+
     for i in tqdm(range(int(episodes)), desc="docking episodes", disable=not progress, file=None):
         path: list[np.ndarray] = []
 

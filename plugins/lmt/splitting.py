@@ -24,7 +24,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.sparse as sp
 
 __all__ = ["Split", "NodeSearch", "search_node", "fit_node"]
 
@@ -110,6 +109,8 @@ def search_node(X: np.ndarray, Y: np.ndarray, reg: np.ndarray, split_features: n
     ``N`` of eq. 8 (thresholds ``t_n = min + (n + r)(max - min)/N``,
     ``n = 0..N``, ``r ~ U(-jitter, jitter)`` per threshold).
     """
+    import scipy.sparse as sp  # here: importing the plugin (xaiframe plugins) does not load scipy
+
     n, F = X.shape
     O = Y.shape[1]
     Zs, mu, sd = _standardise(X, reg)

@@ -66,7 +66,8 @@ from ..artifacts import write_text_atomic
 from ..blackbox import BlackBox, validate_states
 from ..environment import EnvSpec
 from ..explainer import Explainer, FitData
-from ..limits import MAX_EPISODES, MAX_FIT_EPISODES, MAX_SEED, check_count
+from ..limits import (DEFAULT_DURATION_S, MAX_BASELINE_S, MAX_DURATION_S, MAX_EPISODES, MAX_FIT_EPISODES, MAX_SEED,
+                      MAX_SPEED, check_count)
 from ..trust import DEFAULT_TRUST_THRESHOLD, check_trust_threshold
 from ..validation import error_text
 from .stats import p50_p99_max, period_error_stats
@@ -74,14 +75,6 @@ from .stats import p50_p99_max, period_error_stats
 __all__ = ["run_live", "build_explainers", "MAX_SPEED", "MAX_DURATION_S", "MAX_BASELINE_S", "DEFAULT_DURATION_S",
            "SPIN_S", "SWITCH_INTERVAL_S", "BASELINE_SEED_OFFSET", "LiveFitError", "LOOP_FILE", "read_loop"]
 
-#: fastest simulated time per wall time ``speed`` accepts
-MAX_SPEED = 1000.0
-#: longest ``duration_s`` (a day)
-MAX_DURATION_S = 86_400.0
-#: longest ``baseline_seconds`` (an hour)
-MAX_BASELINE_S = 3_600.0
-#: the attached phase's length when neither ``episodes`` nor ``duration_s`` is given
-DEFAULT_DURATION_S = 10.0
 #: the loop sleeps until this long before a tick and spins the rest
 SPIN_S = 0.0002
 #: the baseline's episodes start from ``env.reset(seed=seed + BASELINE_SEED_OFFSET + j)``

@@ -37,6 +37,15 @@ in constant time on every request and stream; only the run folder's own files
 are read (regular files whose real path is inside it) and only the package's
 own assets are served, looked up by exact name.
 """
-from .app import DEFAULT_HOST, ServerHandle, serve_run
+from typing import Any
 
 __all__ = ["serve_run", "ServerHandle", "DEFAULT_HOST"]
+
+
+def __getattr__(name: str) -> Any:
+    """The server itself is imported on first use, so ``xaiframe --help`` (which adds ``view``) stays light."""
+    if name in __all__:
+        from . import app
+
+        return getattr(app, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
