@@ -214,6 +214,28 @@ def test_cli_parquet_and_csv_inputs_give_the_same_results(lmt, tmp_path, capsys)
     assert "other arguments or input" in err and "--overwrite" in err and err.count("\n") == 1
 
 
+def test_cli_exit_3_when_a_shard_failed_and_a_rerun_finishes_it(lmt, tmp_path, capsys, monkeypatch):
+    _, X = lmt
+    csv = _write_states(tmp_path, X)
+    real = dataset_core._explain_chunk
+
+    def lost(task, job):
+        if task[0] == 1:
+            raise ConnectionError("worker lost")
+        return real(task, job)
+
+    monkeypatch.setattr(dataset_core, "_explain_chunk", lost)
+    args = ["explain-dataset", str(csv), "--method", "lmt", "--out", str(tmp_path / "o"), "--chunk", "30",
+            "--retries", "0", "--no-progress"]
+    assert main(args) == 3
+    captured = capsys.readouterr()
+    assert "30 of 60 states explained in 1 of 2 shards" in captured.out
+    assert "1 shard(s) failed after 1 attempt(s), e.g. shard 1: ConnectionError: worker lost" in captured.err
+    monkeypatch.setattr(dataset_core, "_explain_chunk", real)
+    assert main(args) == 0
+    assert read_manifest(tmp_path / "o")["runs"][-1]["shards_run"] == [1]
+
+
 @pytest.mark.parametrize("mutate, message", [
     (lambda df: df.drop(columns=["y"]), "column 'y' is missing"),
     (lambda df: df.assign(y=df["y"].where(df.index != 4, np.nan)), "column 'y', row 4 (0-based, header not counted) is empty or NaN"),

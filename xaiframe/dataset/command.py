@@ -147,7 +147,7 @@ def run(args: argparse.Namespace) -> int:
         try:
             manifest = explain_dataset(X, explainer, args.out, backend=backend, chunk=args.chunk,
                                        retries=args.retries, parameters=parameters, input_fingerprint=fingerprint,
-                                       overwrite=args.overwrite, threads=args.threads, input_path=str(source.resolve()),
+                                       overwrite=args.overwrite, input_path=str(source.resolve()),
                                        progress=not args.no_progress)
         except DatasetFolderError as exc:
             raise UsageError(str(exc)) from None

@@ -72,7 +72,8 @@ class _Job:
     kind: str
     feature_names: tuple[str, ...]
     output_names: tuple[str, ...]
-    threads: int
+    #: the driver's BLAS/torch thread counts: a float sum over another thread count differs in its last bits
+    threads: dict[str, int]
 
 
 def shard_columns(kind: str, feature_names: Sequence[str], output_names: Sequence[str]) -> list[str]:
@@ -87,18 +88,11 @@ def shard_columns(kind: str, feature_names: Sequence[str], output_names: Sequenc
     return cols + ["latency_s", "worker", "ok", "error"]
 
 
-def _set_threads(n: int) -> None:
-    try:
-        import torch
-    except ImportError:  # pragma: no cover - torch is a dependency
-        return
-    if torch.get_num_threads() != n:
-        torch.set_num_threads(n)
-
-
 def _explain_chunk(task: tuple[int, int, np.ndarray], job: _Job) -> dict[str, Any]:
     """On a worker: explain each row of one shard; a row that raises is recorded (ok false), the rest go on."""
-    _set_threads(job.threads)
+    from ..distributed.threads import use_threads
+
+    use_threads(job.threads)
     _, start, X = task
     n, n_f, n_o = len(X), len(job.feature_names), len(job.output_names)
     bb = job.explainer.black_box_
@@ -258,7 +252,7 @@ def _open_folder(out: Path, manifest: dict[str, Any], overwrite: bool) -> dict[s
 def explain_dataset(states: Any, explainer: Any, out_dir: str | Path, *, backend: Any = None, chunk: int = DEFAULT_CHUNK,
                     retries: int = 1, parameters: Mapping[str, Any] | None = None,
                     input_fingerprint: Mapping[str, Any] | None = None, overwrite: bool = False,
-                    threads: int = 1, progress: bool = True, log: Any = None,
+                    progress: bool = True, log: Any = None,
                     input_path: str | None = None) -> dict[str, Any]:
     """Explain every row of ``states`` with the fitted ``explainer`` into ``out_dir``; returns the manifest.
 
@@ -268,8 +262,8 @@ def explain_dataset(states: Any, explainer: Any, out_dir: str | Path, *, backend
     identify the run: a rerun with equal ones (and equal ``chunk`` and row
     count) resumes, skipping the shards the manifest lists as done whose file
     is there with the recorded SHA-256; other ones are refused unless
-    ``overwrite`` (``input_path`` is only recorded). ``threads``: torch
-    threads per task. A shard whose task fails (a lost worker) is retried
+    ``overwrite`` (``input_path`` is only recorded). Tasks compute with this
+    process's BLAS and torch thread counts. A shard whose task fails (a lost worker) is retried
     ``retries`` times, then recorded as failed; the others go on.
     """
     from ..artifacts import write_json_atomic
@@ -337,7 +331,9 @@ def explain_dataset(states: Any, explainer: Any, out_dir: str | Path, *, backend
 
     bar = tqdm(total=len(X), initial=done_rows, disable=not progress, unit="state", desc=f"explain {explainer.name}",
                file=sys.stderr, smoothing=0.1, dynamic_ncols=True)
-    job = _Job(explainer, kind, features, outputs, int(threads))
+    from ..distributed.threads import driver_threads
+
+    job = _Job(explainer, kind, features, outputs, driver_threads())
     tasks = [(i, shards[i]["rows"][0], X[shards[i]["rows"][0]:shards[i]["rows"][1]]) for i in todo]
     try:
         shared = backend.share(job)

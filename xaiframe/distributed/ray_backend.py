@@ -8,6 +8,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
+import re
 from collections import deque
 from collections.abc import Callable, Iterator, Sequence
 from typing import Any
@@ -58,9 +59,15 @@ class _Shared:
 
 
 def _system_error(exc: BaseException) -> str:
-    """One line for a Ray failure (a lost worker or node): its type and the first line of its message."""
-    lines = str(exc).strip().splitlines()
+    """One line for a Ray failure (a lost worker or node, an argument that cannot be unpickled there)."""
+    cause = getattr(exc, "cause", None)
+    if isinstance(cause, BaseException):  # RayTaskError wraps what went wrong on the worker
+        return error_text(cause)
+    lines = [ln for ln in _ANSI.sub("", str(exc)).strip().splitlines() if ln.strip()]
     return f"{type(exc).__name__}: {lines[0] if lines else ''}"[:500]
+
+
+_ANSI = re.compile(r"\x1b\[[0-9;]*m")
 
 
 # Ray >= 2.5x turns a node address of 127.0.0.1 into this machine's routable address and its servers listen on
