@@ -210,3 +210,37 @@ def test_n_jobs_splits_the_exact_evaluation_across_threads_with_the_same_attribu
 def test_bad_n_jobs_is_a_clear_value_error(bad):
     with pytest.raises(ValueError, match="n_jobs"):
         KernelShapExplainer(n_jobs=bad).validate_params()
+
+
+@pytest.mark.parametrize("n,d,k,seed", [(300, 3, 20, 0), (2000, 9, 100, 1), (50, 4, 50, 2)])
+def test_the_native_background_is_shaps_kmeans_bit_for_bit(n, d, k, seed):
+    import shap
+
+    from xaiframe_shap.background import kmeans_background
+
+    rng = np.random.default_rng(seed)
+    X = rng.normal(size=(n, d))
+    X[:, 0] = np.round(X[:, 0])  # a discrete feature: centres must land on its values
+    ref = shap.kmeans(X, k)
+    got = kmeans_background(X, k)
+    np.testing.assert_array_equal(got.data, ref.data)
+    np.testing.assert_array_equal(got.weights, ref.weights)
+    assert set(np.unique(got.data[:, 0])) <= set(np.unique(X[:, 0]))
+
+
+def test_the_native_backend_does_not_import_shap():
+    import subprocess
+    import sys
+
+    code = ("import sys\n"
+            "from xaiframe import FitData\n"
+            "from xaiframe.plugins import get_environment, load_agent\n"
+            "from xaiframe_shap.explainer import KernelShapExplainer\n"
+            "env = get_environment('pendulum').make_env()\n"
+            "est = KernelShapExplainer(random_state=0, n_background=10, n_background_states=100)\n"
+            "est.fit(load_agent('pendulum'), FitData(domain=env)).explain(env.sample_states(1, __import__('numpy')"
+            ".random.default_rng(0))[0])\n"
+            "print('shap' in sys.modules)\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=False)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "False"

@@ -63,6 +63,7 @@ from xaiframe.explanation import AttributionExplanation
 from xaiframe.limits import MAX_SAMPLES
 from xaiframe.seeding import state_seed
 
+from .background import kmeans_background
 from .sampled import AnytimeKernelShap, ExactKernelShap, varying_features
 
 __all__ = ["KernelShapExplainer", "MAX_L1_ALPHA", "BACKENDS", "MAX_JOBS"]
@@ -190,8 +191,6 @@ class KernelShapExplainer(Explainer):
 
     # ---------------------------------------------------------------- fitting
     def _fit(self, black_box: BlackBox, data: FitData) -> None:
-        import shap
-
         k = self._l1_features() or 0
         if k > black_box.n_features:
             raise ValueError(f"shap_kernel: l1_reg={self.l1_reg!r} selects more features than the black box has "
@@ -199,12 +198,15 @@ class KernelShapExplainer(Explainer):
         rng = np.random.default_rng(self.random_state)
         states = data.sample_background(self.n_background_states, rng, include_trajectories=self.use_trajectory_states)
         self.background_states_ = states
-        self.background_ = shap.kmeans(states, int(self.n_background))
         self.backend_ = "shap" if self.backend == "shap" or not _no_l1(self.l1_reg) else "native"
         if self.backend_ == "shap":
+            import shap
+
+            self.background_ = shap.kmeans(states, int(self.n_background))
             self.explainer_ = shap.KernelExplainer(black_box, self.background_, link="identity")
             self.expected_value_ = np.atleast_1d(np.asarray(self.explainer_.expected_value, dtype=np.float64))
         else:  # E[f] as shap computes it: the weighted sum of the background's outputs
+            self.background_ = kmeans_background(states, int(self.n_background))  # shap.kmeans, without shap
             w = np.asarray(self.background_.weights, dtype=np.float64)
             y0 = black_box(self.background_.data)
             self.expected_value_ = np.sum((y0.T * (w / w.sum())).T, 0)

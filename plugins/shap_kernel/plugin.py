@@ -1,4 +1,4 @@
-"""Registers the Kernel SHAP explainer (``shap_kernel``) with xaiframe; shap itself is imported on ``fit``."""
+"""Registers the Kernel SHAP explainer (``shap_kernel``) with xaiframe; shap itself is imported only by ``backend="shap"``."""
 from __future__ import annotations
 
 from typing import Callable
