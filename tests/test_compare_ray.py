@@ -167,6 +167,24 @@ def test_a_failing_episode_is_listed_and_the_others_are_written(tmp_path):
         toy_run(tmp_path / "inproc", env=StopsAtSeed(bad_seed=6), episodes=3, seed=5)
 
 
+class InterruptsAtSeed(StopsAtSeed):
+    """Ctrl-C while the episode from ``bad_seed`` runs."""
+
+    def step(self, action):
+        if self._seed == self.bad_seed and self._t == self.at:
+            raise KeyboardInterrupt
+        return ToyCartEnv.step(self, action)
+
+
+def test_an_interrupted_fanned_out_run_keeps_the_episodes_written(tmp_path):
+    with pytest.raises(KeyboardInterrupt):
+        toy_run(tmp_path / "run", env=InterruptsAtSeed(bad_seed=7), episode_seeds=[5, 6, 7, 8],
+                backend=LocalBackend())
+    summary = summarize_run(tmp_path / "run")
+    assert summary["episodes"] == 2 and summary["steps"] == 12 and not summary["finished"]
+    assert summary["methods"]["exact"]["n"] == 12 and "missing" not in summary["methods"]["exact"]
+
+
 # ----------------------------------------------------------------------------- Ray
 @pytest.fixture(scope="module")
 def ray_backend():

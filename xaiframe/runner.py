@@ -52,6 +52,13 @@ an interrupted step may leave records without a trajectory row. The summary
 counts only records whose ``(episode, step)`` is in ``trajectory.csv``, so
 ``steps == n + errors`` for every fitted method, interrupted or not.
 
+Fanned out (``backend``, :mod:`xaiframe.distributed.episodes`): the explainers are fitted here, once, and each
+episode (:func:`_explain_episode`, the same code as in-process) runs as a task that keeps its rows in memory
+(:class:`_MemorySink`); the driver writes them through the same writers (:class:`_FileSink`) when the episode
+and every earlier one are done, in episode order, so the folder is that of an in-process run of the same seeds.
+An interrupt then keeps the episodes written; an episode whose agent or environment fails keeps its rows up to
+the failure and is listed in ``failed_episodes``, and the other episodes go on.
+
 The run folder: ``out_dir`` must be empty or absent, unless ``overwrite=True``,
 which first clears it - but only if it is an xaiframe run folder (``run.json``
 of format ``xaiframe-run``); any other non-empty folder is refused and left
