@@ -9,14 +9,20 @@ taken), in the same process, one thread:
 * ``native``: ``LimeExplainer(backend="native")`` (the default) — one
   neighbourhood for all outputs, one forward, one ridge solve for all outputs;
 * ``lime``: ``LimeExplainer(backend="lime")`` — the lime package's
-  ``explain_instance`` once per output (bit-identical to calling it directly);
+  ``explain_instance`` once per output, xaiframe's wrapper sharing one
+  neighbourhood (and one forward) among the outputs;
+* ``lime direct``: the lime package as a user calls it: a
+  ``LimeTabularExplainer`` on the same background and settings,
+  ``explain_instance`` once per output with a predict function for that output
+  (regression mode explains one output a call), so one neighbourhood and one
+  forward per output;
 * ``limit``: what any LIME must do — one forward of a 5 000-row neighbourhood
   (the one native drew for that state) through the black box, plus one
   weighted ridge solve per output (centring, weighted Gram, ``np.linalg.solve``),
   i.e. 5 solves for docking's 5 outputs.
 
 Prints the median over states of the per-state medians and the ratios
-``native / limit`` (target ≤ 1.3) and ``lime / native`` (target ≥ 5)::
+``native / limit`` (target ≤ 1.3) and ``lime direct / native`` (target ≥ 5)::
 
     python benchmarks/bench_lime_native.py [--states 20] [--repeats 3] [--json]
 """
@@ -86,26 +92,39 @@ def main(argv: list[str] | None = None) -> int:
     say(f"docking: {len(X)} states, {n} samples, {len(bb.output_names)} outputs, {len(bb.feature_names)} features; "
         f"{repeats} runs per state; torch threads {torch.get_num_threads()}")
 
-    rows = {"native": [], "lime": [], "limit": []}
+    from lime.lime_tabular import LimeTabularExplainer
+
+    direct = LimeTabularExplainer(native.background_, mode="regression", feature_names=list(bb.feature_names),
+                                  feature_selection="none", random_state=0)
+    outputs = [lambda S, o=o: bb(S)[:, o] for o in range(len(bb.output_names))]
+
+    def lime_direct(x: np.ndarray) -> None:
+        for f in outputs:
+            direct.explain_instance(x, f, num_features=len(bb.feature_names), num_samples=n)
+
+    rows = {"native": [], "lime": [], "lime_direct": [], "limit": []}
     for x in X:
         Z, states = native.native_.draw(np.random.default_rng(0), x, n)
         w = native.native_.kernel(np.sqrt(((Z - Z[0]) ** 2).sum(axis=1)))
         rows["limit"].append(_median_time(lambda: _limit(bb, states, Z, w), repeats))
         rows["native"].append(_median_time(lambda: native.explain(x), repeats))
         rows["lime"].append(_median_time(lambda: lime.explain(x), repeats))
+        rows["lime_direct"].append(_median_time(lambda: lime_direct(x), repeats))
     med = {k: float(np.median(v)) for k, v in rows.items()}
     out = {"env": "docking", "n_states": int(len(X)), "num_samples": n, "repeats": repeats,
            "loadavg_1min": os.getloadavg()[0], "nproc": os.cpu_count(),
            "median_s": med, "native_over_limit": med["native"] / med["limit"],
-           "lime_over_native": med["lime"] / med["native"], "targets": {"native_over_limit": 1.3,
-                                                                        "lime_over_native": 5.0}}
+           "lime_over_native": med["lime"] / med["native"],
+           "lime_direct_over_native": med["lime_direct"] / med["native"],
+           "targets": {"native_over_limit": 1.3, "lime_direct_over_native": 5.0}}
     if args.json:
         print(json.dumps(out, indent=2))
     else:
-        for k in ("limit", "native", "lime"):
-            print(f"{k:8s} {med[k] * 1e3:8.2f} ms per explanation (median of per-state medians)")
+        for k in ("limit", "native", "lime", "lime_direct"):
+            print(f"{k:11s} {med[k] * 1e3:8.2f} ms per explanation (median of per-state medians)")
         print(f"native / limit = {out['native_over_limit']:.2f}x (target <= 1.3x); "
-              f"lime / native = {out['lime_over_native']:.1f}x (target >= 5x); "
+              f"lime direct / native = {out['lime_direct_over_native']:.1f}x (target >= 5x); "
+              f"lime backend / native = {out['lime_over_native']:.1f}x; "
               f"1-min load {out['loadavg_1min']:.2f} on {out['nproc']} cores")
     return 0
 
