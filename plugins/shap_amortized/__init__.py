@@ -1,0 +1,1 @@
+"""``shap_amortized``: Kernel SHAP amortized by a trained network (FastSHAP), one forward per explanation."""
