@@ -93,6 +93,23 @@ def test_backend_runs_tasks_on_two_workers_with_retries_and_lost_workers(backend
         (0, None, 1, "local"), (1, "KeyError: 'no such thing'", 3, "local"), (2, None, 1, "local")]
 
 
+def mark_started(task, folder):
+    Path(folder, f"{task}.started").touch()
+    time.sleep(0.05)
+    return task
+
+
+def test_at_most_twice_the_workers_are_in_flight(backend, tmp_path):
+    outs = backend.run(mark_started, list(range(20)), shared=str(tmp_path))
+    first = next(outs)  # the driver now holds the generator: nothing more may be submitted
+    time.sleep(1.5)  # what was submitted has run by now
+    started = len(list(tmp_path.glob("*.started")))
+    assert first.error is None and started == 2 * backend.workers, started
+    rest = list(outs)
+    assert sorted([first.index] + [o.index for o in rest]) == list(range(20))
+    assert len(list(tmp_path.glob("*.started"))) == 20
+
+
 def _descendants(pid: int) -> set[int]:
     children: dict[int, list[int]] = {}
     for d in Path("/proc").iterdir():
