@@ -214,3 +214,27 @@ def test_ctrl_c_closes_the_session_and_keeps_the_records(tmp_path):
     assert s["live"]["loop"]["interrupted"] is True
     assert s["steps"] > 0 and s["methods"]["lmt"]["n"] > 0
     assert json.loads((out / "run.json").read_text())["finished"] is True
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_setaffinity") or len(os.sched_getaffinity(0)) < 2,
+                    reason="needs CPU affinity and two CPUs")
+def test_loop_cpu_reserves_a_cpu_for_the_loop(tmp_path):
+    from xaiframe.live.loop import run_live
+
+    allowed = sorted(os.sched_getaffinity(0))
+    with pytest.raises(ValueError, match=r"loop_cpu 4096 is not one of this process's CPUs"):
+        run_live("pendulum", ["lmt"], loop_cpu=4096, out_dir=tmp_path / "bad")
+    assert not (tmp_path / "bad").exists()  # refused before any work
+    summary, run_dir = run_live("pendulum", ["lmt"], duration_s=1.0, speed=4, baseline_seconds=0.5,
+                                out_dir=tmp_path / "run", progress=False, log=lambda m: None, fit_episodes=1,
+                                loop_cpu=allowed[0])
+    meta = json.loads((run_dir / "run.json").read_text())
+    assert meta["live"]["loop_cpu"] == allowed[0] and meta["live"]["worker_cpus"] == allowed[1:]
+    assert summary["methods"]["lmt"]["live"]["coverage"] > 0.5
+    assert sorted(os.sched_getaffinity(0)) == allowed  # given back after the run
+
+
+def test_loop_cpu_error_is_one_line(capsys, tmp_path):
+    assert main(["live", "--out", str(tmp_path / "r"), "--loop-cpu", "4096"]) == 2
+    err = capsys.readouterr().err
+    assert "loop_cpu 4096 is not one of this process's CPUs" in err and len(err.strip().splitlines()) == 1

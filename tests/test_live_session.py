@@ -13,7 +13,6 @@ from xaiframe.live import LiveSession, auto_budget
 from xaiframe.live.slot import StateSlot
 from xaiframe.live.stats import period_error_stats
 from xaiframe.records import read_run
-from xaiframe.runner import summarize_run
 
 
 class Sleepy(ExactLinearExplainer):
@@ -228,3 +227,35 @@ def test_auto_budget_and_period_error():
     st = period_error_stats(ticks, 0.1)
     assert st["period_error_s"]["max"] == pytest.approx(0.01)
     assert st["lateness_s"]["max"] == pytest.approx(0.01)
+
+
+class WhereAmI(ExactLinearExplainer):
+    """Reports the CPUs its process may run on (in ``extras``)."""
+
+    name = "toy_where"
+
+    def _explain(self, x):
+        e = super()._explain(x)
+        e.extras["cpus"] = sorted(os.sched_getaffinity(0))
+        return e
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_setaffinity") or len(os.sched_getaffinity(0)) < 2,
+                    reason="needs CPU affinity and two CPUs")
+def test_pinned_workers_and_collector_stay_on_their_cpus(tmp_path):
+    """``cpus`` pins every worker and the collector thread there; ``auto`` budgets count those CPUs only."""
+    import threading
+
+    cpus = sorted(os.sched_getaffinity(0))[1:]
+    s = LiveSession(toy_policy(), ToyCartEnv(), {"a": WhereAmI(), "b": WhereAmI()}, tmp_path / "run", period_s=0.05,
+                    cpus=tuple(cpus))
+    try:
+        got = s.wait(s.submit(_states(1)[0]), timeout=10)
+        assert all(r is not None for r in got.values())
+        # worker i on cpus[i % len(cpus)] alone
+        assert [r.explanation.extras["cpus"] for r in got.values()] == [[cpus[0]], [cpus[1 % len(cpus)]]]
+        collector = next(t for t in threading.enumerate() if t.name == "xaiframe-live-collector")
+        assert sorted(os.sched_getaffinity(collector.native_id)) == cpus
+        assert s.auto_budget_s == auto_budget(0.05, 2, len(cpus))
+    finally:
+        s.close(timeout=5)

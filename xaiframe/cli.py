@@ -818,7 +818,8 @@ def cmd_live(args: argparse.Namespace) -> int:
                                     seed=args.seed, overwrite=args.overwrite, progress=not args.no_progress,
                                     trust_threshold=args.trust_threshold / 100.0,
                                     threads_per_worker=args.threads_per_worker, fit_episodes=args.fit_episodes,
-                                    agent_threads=args.threads, extra_meta=_own_agent_extra(args))
+                                    agent_threads=args.threads, loop_cpu=args.loop_cpu,
+                                    extra_meta=_own_agent_extra(args))
     except LiveFitError as exc:
         print(f"xaiframe: error: {exc}", file=sys.stderr)
         return EXIT_PLUGIN_FAILED
@@ -1127,6 +1128,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "more than PCT %% of an action's range, in (0, 100]")
     p.add_argument("--threads-per-worker", type=count(1, MAX_THREADS), default=1, metavar="N",
                    help=f"compute threads (torch, BLAS) of each explainer process, 1 to {MAX_THREADS}")
+    p.add_argument("--loop-cpu", type=count(0, 1 << 16), default=None, metavar="CPU",
+                   help="reserve this CPU for the control loop (Linux): the loop runs pinned to it, the explainer "
+                        "processes on the other CPUs (default: none reserved; all share every CPU, the loop "
+                        "winning by priority)")
     p.add_argument("--fit-episodes", type=count(0, MAX_FIT_EPISODES), default=None,
                    help=f"agent episodes mixed into the explainers' fitting data, 0 to {MAX_FIT_EPISODES:,} "
                         "(default: the environment's)")

@@ -310,13 +310,27 @@ class _Loop:
         return s
 
 
+def reserve_loop_cpu(loop_cpu: Any) -> tuple[int, ...]:
+    """Check ``loop_cpu`` is one of this process's CPUs and leaves at least one other; the others, sorted."""
+    if not hasattr(os, "sched_setaffinity"):
+        raise ValueError("loop_cpu needs CPU affinity (Linux)")
+    allowed = sorted(os.sched_getaffinity(0))
+    loop_cpu = check_count(loop_cpu, "loop_cpu", 0, 1 << 16)
+    if loop_cpu not in allowed:
+        raise ValueError(f"loop_cpu {loop_cpu} is not one of this process's CPUs {allowed}")
+    if len(allowed) < 2:
+        raise ValueError(f"loop_cpu {loop_cpu} would leave no CPU for the explainers (this process has "
+                         f"{len(allowed)})")
+    return tuple(c for c in allowed if c != loop_cpu)
+
+
 def run_live(env: str | EnvSpec = "pendulum", explainers: Iterable[str] | None = None, *,
              params: Mapping[str, Mapping[str, Any]] | None = None, speed: float = 1.0, episodes: int | None = None,
              duration_s: float | None = None, baseline_seconds: float = 0.0, out_dir: str | Path | None = None,
              seed: int = 0, overwrite: bool = False, progress: bool = True, log: Callable[[str], Any] | None = None,
              trust_threshold: float = DEFAULT_TRUST_THRESHOLD, threads_per_worker: int = 1,
              fit_episodes: int | None = None, close_timeout: float = 10.0,
-             agent_threads: int | None = 1,
+             agent_threads: int | None = 1, loop_cpu: int | None = None,
              extra_meta: Mapping[str, Any] | None = None) -> tuple[dict[str, Any], Path]:
     """Run an environment's agent on a wall clock with explainers attached live (module docstring).
 
@@ -330,7 +344,10 @@ def run_live(env: str | EnvSpec = "pendulum", explainers: Iterable[str] | None =
     ``overwrite``. ``threads_per_worker``: compute threads of each explainer process. ``agent_threads``:
     torch's intra-op threads in this process while the loop runs (the agent's forward pass; restored after;
     ``None`` leaves them: torch's default of one per core made a small policy's forward stall on a loaded
-    machine, which is also why the CLI's ``--threads`` defaults to 1). Returns
+    machine, which is also why the CLI's ``--threads`` defaults to 1). ``loop_cpu``: a CPU reserved for the
+    control loop (Linux): the loop (baseline and attached alike) runs pinned to it and the explainer workers
+    and the session's collector on the process's other CPUs (``None``, the default: all share every CPU,
+    the loop winning by priority). Returns
     ``(summary, run_dir)``. Raises ``ValueError`` for bad arguments before any work (a
     :class:`LiveFitError` when no explainer could be fitted), the runner's ``AgentStepError`` when the agent
     or environment fails, and re-raises ``KeyboardInterrupt`` after closing the session.
@@ -358,6 +375,7 @@ def run_live(env: str | EnvSpec = "pendulum", explainers: Iterable[str] | None =
     close_timeout = _number(close_timeout, "close_timeout", 0.0, 3600.0, low_open=False)
     if agent_threads is not None:
         agent_threads = check_count(agent_threads, "agent_threads", 1, 256)
+    worker_cpus = None if loop_cpu is None else reserve_loop_cpu(loop_cpu)
     _check_extra_meta(extra_meta)
     say = log or (lambda msg: print(msg, file=sys.stderr))
 
@@ -413,13 +431,20 @@ def run_live(env: str | EnvSpec = "pendulum", explainers: Iterable[str] | None =
     gc.freeze()
     old_switch = sys.getswitchinterval()
     sys.setswitchinterval(min(old_switch, SWITCH_INTERVAL_S))
+    old_affinity = None
+    if worker_cpus is not None:  # this thread (the loop) on its CPU; threads it starts re-pin themselves
+        old_affinity = os.sched_getaffinity(0)
+        os.sched_setaffinity(0, {loop_cpu})
     try:
         return _run_phases(environment, black_box, spec, fitted, fit_info, traj, run_dir, period=period, speed=speed,
                            episodes=episodes, duration_s=duration_s, baseline_seconds=baseline_seconds, seed=seed,
                            overwrite=overwrite, progress=progress, say=say, trust_threshold=trust_threshold,
                            threads_per_worker=threads_per_worker, n_fit=n_fit, close_timeout=close_timeout,
-                           agent_threads=agent_threads, extra_meta=extra_meta)
+                           agent_threads=agent_threads, extra_meta=extra_meta, loop_cpu=loop_cpu,
+                           worker_cpus=worker_cpus)
     finally:
+        if old_affinity is not None:
+            os.sched_setaffinity(0, old_affinity)
         sys.setswitchinterval(old_switch)
         gc.unfreeze()
         if old_threads is not None:
@@ -431,7 +456,8 @@ def _run_phases(environment: Any, black_box: BlackBox, spec: EnvSpec, fitted: di
                 episodes: int | None, duration_s: float | None, baseline_seconds: float, seed: int,
                 overwrite: bool, progress: bool, say: Callable[[str], Any], trust_threshold: float,
                 threads_per_worker: int, n_fit: int, close_timeout: float,
-                agent_threads: int | None, extra_meta: Mapping[str, Any] | None = None) -> tuple[dict[str, Any], Path]:
+                agent_threads: int | None, extra_meta: Mapping[str, Any] | None = None, loop_cpu: int | None = None,
+                worker_cpus: tuple[int, ...] | None = None) -> tuple[dict[str, Any], Path]:
     from ..runner import _progress
     from . import LiveSession
 
@@ -460,8 +486,11 @@ def _run_phases(environment: Any, black_box: BlackBox, spec: EnvSpec, fitted: di
                           control_period_s=float(environment.control_period_s), trajectory_states=traj, seed=seed,
                           env_name=spec.name, agent_name=spec.agent_description or black_box.name,
                           trust_threshold=trust_threshold, threads_per_worker=threads_per_worker, log=say,
-                          on_result=on_result)
+                          on_result=on_result, cpus=worker_cpus)
     meta = session.meta
+    if meta is not None:
+        meta["live"]["loop_cpu"] = loop_cpu
+        meta["live"]["worker_cpus"] = None if worker_cpus is None else list(worker_cpus)
     if meta is not None and extra_meta:  # e.g. own_agent: how to rebuild the environment (runner's extra_meta)
         meta.update({k: v for k, v in extra_meta.items()})
     if meta is not None:  # fitted here, before the session: its own fit times and the methods that failed

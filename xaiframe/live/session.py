@@ -25,7 +25,10 @@ staleness is "explanation end - state time". Deadlines are one period,
 
 Threads per worker: ``threads_per_worker`` (default 1) caps torch
 (``torch.set_num_threads``) and the OpenMP/BLAS pools (``threadpoolctl``) in
-each worker; ``cpus`` pins worker ``i`` to ``cpus[i % len(cpus)]``.
+each worker; ``cpus`` pins worker ``i`` to ``cpus[i % len(cpus)]``, and the session's collector thread
+(which receives the results and writes the records) to all of ``cpus``: with ``cpus`` leaving out the
+control loop's CPU (``run_live(loop_cpu=...)``, ``xaiframe live --loop-cpu``) nothing of the explainers
+runs on the loop's core.
 
 Priority: workers run niced (``worker_nice``, default +10) under Linux's
 ``SCHED_BATCH`` policy (no wake-up preemption), so when explainers and the loop
@@ -247,7 +250,7 @@ class LiveSession:
         self._lock = None
         self._traj: TrajectoryWriter | None = None
         self.meta: dict[str, Any] | None = None
-        n_cpus = _cpu_count()
+        n_cpus = len(set(self._cpus)) if self._cpus else _cpu_count()  # the cores the workers get
         self.auto_budget_s = auto_budget(self.period_s, len(explainers), n_cpus, float(auto_budget_share))
 
         # ------------------------------------------------------------ the run folder, fitting
@@ -468,6 +471,11 @@ class LiveSession:
 
     # ------------------------------------------------------------------ the collector thread
     def _collect(self) -> None:
+        if self._cpus:  # off the control loop's CPU too: Linux pins threads one by one
+            try:
+                os.sched_setaffinity(0, set(self._cpus))
+            except (AttributeError, OSError):
+                pass
         while True:
             live = [w for w in self._workers.values() if w.conn is not None]
             if not live:
