@@ -19,9 +19,11 @@ as ``compare`` builds them, into a run folder under ``--out``:
     with true error <= 2 x estimate (an exact answer counts when its true error is below 1e-9).
 (e) ``nproc``, and on the pendulum 1 worker per core (2 explainers: lmt, shap_kernel) against
     oversubscription (the 4 of (a)).
+(f) (a) again with a CPU reserved for the control loop (``loop_cpu``: the loop on the first usable CPU, the
+    four workers and the session's collector on the others; needs two CPUs).
 
 Usage: ``python benchmarks/bench_live.py [--pendulum-seconds 30] [--baseline-seconds 20]
-[--docking-seconds 30] [--parts a,b,c,d,e] [--out DIR]``. Other processes on the machine disturb the
+[--docking-seconds 30] [--parts a,b,c,d,e,f] [--out DIR]``. Other processes on the machine disturb the
 loop too: each phase's 1-minute load average is printed with it.
 """
 from __future__ import annotations
@@ -202,7 +204,7 @@ def main() -> int:
     ap.add_argument("--docking-seconds", type=float, default=30.0, help="each docking run (b), (c), s")
     ap.add_argument("--docking-speed", type=float, default=10.0, help="speed of the docking runs")
     ap.add_argument("--max-shap-states", type=int, default=150, help="states of (b) recomputed in (d)")
-    ap.add_argument("--parts", default="a,b,c,d,e", help="which parts to run")
+    ap.add_argument("--parts", default="a,b,c,d,e,f", help="which parts to run")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=None, help="folder for the run folders (default: a temporary one)")
     ap.add_argument("--run-b", default=None, help="reuse this run folder of (b) for (d) instead of running (b)")
@@ -268,6 +270,16 @@ def main() -> int:
                             for n, m in s["methods"].items() if "live" in m)
             print(f"  {label}: loop p99 {ms(loop['attached']['period_error_s']['p99'])} ({d * 1e3:+.2f} ms vs "
                   f"alone); {per}")
+    if "f" in parts:
+        if cpus < 2:
+            print("\n== (f) skipped: reserving a CPU for the loop needs two usable CPUs")
+        else:
+            loop_cpu = sorted(os.sched_getaffinity(0))[0]
+            s_f, _ = run(f"(f) pendulum, real time, all four, CPU {loop_cpu} reserved for the loop (workers on the "
+                         f"other {cpus - 1})", base / "f-pendulum-4-loop-cpu", env="pendulum", explainers=ALL,
+                         speed=1.0, duration_s=args.pendulum_seconds, baseline_seconds=args.baseline_seconds,
+                         seed=args.seed, loop_cpu=loop_cpu)
+            print("\n".join(loop_lines(s_f) + method_lines(s_f) + pendulum_targets(s_f)))
     print(f"\nrun folders in {base}")
     return 0
 
