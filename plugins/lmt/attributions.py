@@ -32,14 +32,19 @@ __all__ = ["leaf_attributions", "combined_attributions", "FeatureGroups", "Compi
 
 
 def leaf_attributions(coef: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Eq. 8 for leaf coefficients ``coef`` (O, F) at ``x`` (F,) -> ``(I (O, F), zero (O,) bool)``."""
+    """Eq. 8 for leaf coefficients ``coef`` (O, F) at ``x`` (F,) -> ``(I (O, F), zero (O,) bool)``.
+
+    Broadcasts over leading axes. A row whose terms all vanish (a constant
+    leaf function, or ``w x = 0`` term by term) has ``sum |w x| = 0``: it is
+    divided by 1 instead, which leaves its zeros as they are, so one division
+    serves every row (no masked second pass).
+    """
     contrib = coef * x
     denom = np.abs(contrib).sum(axis=-1)
     zero = denom <= 0.0
-    if zero.any():
-        safe = np.where(zero, 1.0, denom)
-        return contrib / safe[..., None] * ~zero[..., None], zero
-    return contrib / denom[..., None], zero
+    denom += zero
+    contrib /= denom[..., None]
+    return contrib, zero
 
 
 def combined_attributions(I: np.ndarray) -> np.ndarray:
@@ -121,31 +126,44 @@ def explain_arrays(trees: Sequence[TreeArrays], X: np.ndarray,
     ``constant_leaf`` and ``saturated`` (n, O; the leaf function left the bounds and was clipped).
     """
     X = np.asarray(X, dtype=np.float64)
-    leaves, coefs, inters = [], [], []
+    leaves, coefs, inters, consts = [], [], [], []
     for t in trees:
         lf = t.apply(X)
         leaves.append(lf)
         coefs.append(t.coef[lf])
         inters.append(t.intercept[lf])
-    coef = np.concatenate(coefs, axis=1)  # (n, O, F)
-    base = np.concatenate(inters, axis=1)
+        consts.append(~np.any(t.coef != 0.0, axis=2)[lf])  # per node first (small), then per row
+    coef = coefs[0] if len(coefs) == 1 else np.concatenate(coefs, axis=1)  # (n, O, F)
+    base = inters[0] if len(inters) == 1 else np.concatenate(inters, axis=1)
+    n, O, F = coef.shape
     contrib = coef * X[:, None, :]
-    pred = contrib.sum(axis=2) + base
+    # sums over the short feature axis as matrix-vector products (a reduction over a length-F last axis is
+    # a slow per-row loop in NumPy)
+    ones = np.ones(F)
+    pred = contrib.reshape(n * O, F) @ ones
+    pred = pred.reshape(n, O) + base
     if bounds is not None:
         clipped = np.clip(pred, bounds[0], bounds[1])
         saturated = clipped != pred
         pred = clipped
     else:
         saturated = np.zeros(pred.shape, dtype=bool)
-    I, zero = leaf_attributions(coef, X[:, None, :])
+    # eq. 8 in place on contrib: I = w x / sum |w x|; rows whose terms all vanish are divided by 1 (stay zeros)
+    absc = np.abs(contrib)
+    denom = (absc.reshape(n * O, F) @ ones).reshape(n, O)
+    zero = denom <= 0.0
+    denom += zero
+    inv = 1.0 / denom
+    contrib *= inv[..., None]
+    absc *= inv[..., None]
     return {
         "leaf": np.stack(leaves, axis=1),
         "coef": coef,
         "prediction": pred,
         "base_values": base,
-        "attributions": I,
-        "combined": combined_attributions(I),
+        "attributions": contrib,
+        "combined": absc.sum(axis=1),  # eq. 12: sum over outputs of |I|
         "zero_attribution": zero,
-        "constant_leaf": ~np.any(coef != 0.0, axis=2),
+        "constant_leaf": consts[0] if len(consts) == 1 else np.concatenate(consts, axis=1),
         "saturated": saturated,
     }

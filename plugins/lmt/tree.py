@@ -82,6 +82,21 @@ def _seed_ints(random_state: Any, n: int) -> list[int]:
     return [int(c.generate_state(1, dtype=np.uint64)[0] >> np.uint64(1)) for c in ss.spawn(n)]
 
 
+def _partition(X: np.ndarray, Y: np.ndarray, start: int, end: int, feature: int, threshold: float) -> int:
+    """Reorder rows ``[start, end)`` of ``X`` and ``Y`` in place so ``x_feature <= threshold`` come first.
+
+    Stable (each side keeps its order); one column at a time, so the scratch
+    memory is one column of the block, not a copy of it. Returns the left count.
+    """
+    go_left = X[start:end, feature] <= threshold
+    order = np.concatenate([np.flatnonzero(go_left), np.flatnonzero(~go_left)])
+    for A in (X, Y):
+        blk = A[start:end]
+        for c in range(A.shape[1]):
+            blk[:, c] = blk[order, c]
+    return int(np.count_nonzero(go_left))
+
+
 def _grow(X: np.ndarray, Y: np.ndarray, cfg: dict[str, Any], seed: int, progress: bool,
           desc: str) -> TreeArrays:
     """Algorithm 1 on normalised outputs ``Y``; returns the tree with coefficients in those units."""
@@ -102,13 +117,18 @@ def _grow(X: np.ndarray, Y: np.ndarray, cfg: dict[str, Any], seed: int, progress
     coef: list[np.ndarray] = []
     intercept: list[np.ndarray] = []
     n_samples: list[int] = []
-    pending: dict[int, tuple[np.ndarray, Split]] = {}  # splittable leaves: samples and their full split
+    pending: dict[int, tuple[int, int, Split]] = {}  # splittable leaves: their rows [start, end) and full split
     heap: list[tuple[float, int]] = []
+    screen = cfg.get("screen")
+    # the rows are kept partitioned in place: every node's samples are one contiguous block of Xp / Yp, so a
+    # node's search reads views and no node copies its data
+    Xp = np.array(X, dtype=np.float64, order="C")
+    Yp = np.array(Y, dtype=np.float64, order="C")
 
-    def add_node(idx: np.ndarray, par: int, d: int) -> int:
+    def add_node(start: int, end: int, par: int, d: int) -> int:
         node = len(feature)
         feats = features_at(ofs, d, split_default)
-        res = search_node(X[idx], Y[idx], reg, feats, grids, M, ridge, rng, jitter)
+        res = search_node(Xp[start:end], Yp[start:end], reg, feats, grids, M, ridge, rng, jitter, screen)
         feature.append(-1)
         threshold.append(np.nan)
         left.append(-1)
@@ -117,17 +137,17 @@ def _grow(X: np.ndarray, Y: np.ndarray, cfg: dict[str, Any], seed: int, progress
         depth.append(d)
         coef.append(res.coef)
         intercept.append(res.intercept)
-        n_samples.append(idx.size)
+        n_samples.append(end - start)
         full, psv = res.best
         if full is not None and full.improvement > tol:
             potential = psv.improvement if (psv is not None and psv.improvement > tol) else full.improvement
             if jitter > 0:
                 potential *= 1.0 + rng.uniform(-jitter, jitter)
-            pending[node] = (idx, full)
+            pending[node] = (start, end, full)
             heapq.heappush(heap, (-potential, node))
         return node
 
-    add_node(np.arange(n_total), -1, 0)
+    add_node(0, n_total, -1, 0)
     n_leaves = 1
     bar = None
     if progress:
@@ -137,13 +157,13 @@ def _grow(X: np.ndarray, Y: np.ndarray, cfg: dict[str, Any], seed: int, progress
     try:
         while n_leaves < cfg["max_leaves"] and heap:
             _, node = heapq.heappop(heap)
-            idx, split = pending.pop(node)
-            go_left = X[idx, split.feature] <= split.threshold
+            start, end, split = pending.pop(node)
+            mid = start + _partition(Xp, Yp, start, end, split.feature, split.threshold)
             feature[node] = split.feature
             threshold[node] = split.threshold
             d = depth[node] + 1
-            left[node] = add_node(idx[go_left], node, d)
-            right[node] = add_node(idx[~go_left], node, d)
+            left[node] = add_node(start, mid, node, d)
+            right[node] = add_node(mid, end, node, d)
             n_leaves += 1
             if bar is not None:
                 bar.update(1)
@@ -230,7 +250,8 @@ class LinearModelTree:
                  validation_fraction: float = 0.2, feature_names: Sequence[str] | None = None,
                  output_names: Sequence[str] | None = None, output_weights: Sequence[float] | None = None,
                  output_bounds: tuple[Sequence[float], Sequence[float]] | None = None,
-                 random_state: Any = None, progress: bool = False) -> None:
+                 random_state: Any = None, progress: bool = False,
+                 screen_features: int | str | None = "auto") -> None:
         self.max_leaves = max_leaves
         self.min_samples_leaf = min_samples_leaf
         self.min_loss_decrease = min_loss_decrease
@@ -250,12 +271,13 @@ class LinearModelTree:
         self.output_bounds = output_bounds
         self.random_state = random_state
         self.progress = progress
+        self.screen_features = screen_features
 
     # ---------------------------------------------------------------- params
     _PARAMS = ("max_leaves", "min_samples_leaf", "min_loss_decrease", "n_thresholds", "n_thresholds_psv",
                "jitter", "ofs", "exclude_features", "multi_output", "ridge", "n_trees", "n_jobs",
                "validation_fraction", "feature_names", "output_names", "output_weights", "output_bounds",
-               "random_state", "progress")
+               "random_state", "progress", "screen_features")
 
     def get_params(self, deep: bool = True) -> dict[str, Any]:
         return {k: getattr(self, k) for k in self._PARAMS}
@@ -289,6 +311,9 @@ class LinearModelTree:
                 raise ValueError(f"{name} must be a number in [{lo}, {hi}], got {v!r}")
         if not (isinstance(self.validation_fraction, (int, float)) and 0.0 < self.validation_fraction < 1.0):
             raise ValueError(f"validation_fraction must be in (0, 1), got {self.validation_fraction!r}")
+        if self.screen_features is not None and not (isinstance(self.screen_features, str)
+                                                     and self.screen_features == "auto"):
+            pos_int("screen_features")
         if self.multi_output not in _MODES:
             raise ValueError(f"multi_output must be one of {_MODES}, got {self.multi_output!r}")
         if self.n_jobs is not None and (not isinstance(self.n_jobs, (int, np.integer)) or isinstance(self.n_jobs, bool)
@@ -405,7 +430,8 @@ class LinearModelTree:
         cfg = {"reg": reg, "split": reg, "ofs": ofs, "min_samples_leaf": int(self.min_samples_leaf),
                "ridge": float(self.ridge), "jitter": float(self.jitter), "n_thresholds": int(self.n_thresholds),
                "n_thresholds_psv": int(self.n_thresholds_psv), "min_loss_decrease": float(self.min_loss_decrease),
-               "max_leaves": int(self.max_leaves)}
+               "max_leaves": int(self.max_leaves),
+               "screen": self.screen_features if self.screen_features in (None, "auto") else int(self.screen_features)}
         seeds = _seed_ints(self.random_state, self.n_trees)
         outputs = [list(range(O))] if self.multi_output == "joint" else [[o] for o in range(O)]
         jobs = [(s, outs) for outs in outputs for s in seeds]
