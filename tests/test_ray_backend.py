@@ -203,6 +203,17 @@ def test_a_lost_worker_fails_only_its_shard_and_a_rerun_redoes_only_that(backend
     pd.testing.assert_frame_equal(stable(read_results(out)), stable(read_results(whole)), check_exact=True)
 
 
+def test_an_explainer_that_cannot_be_pickled_is_one_clear_error(backend, lmt, tmp_path):
+    import threading
+
+    explainer = local_tests.FailOnRow(lmt[0], lmt[1][0])
+    explainer.lock = threading.Lock()
+    with pytest.raises(ValueError, match=r"the fitted lmt cannot be shipped to the ray workers \(pickled\): "
+                                         r"\w+Error: .*lock"):
+        explain_dataset(lmt[1], explainer, tmp_path / "o", backend=backend, progress=False)
+    assert all(s["status"] == "pending" for s in read_manifest(tmp_path / "o")["shards"])
+
+
 def test_cli_ray_missing_and_address_without_ray_are_one_line_errors(lmt, tmp_path, capsys, monkeypatch):
     from xaiframe.cli import main
 

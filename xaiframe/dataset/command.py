@@ -149,7 +149,7 @@ def run(args: argparse.Namespace) -> int:
                                        retries=args.retries, parameters=parameters, input_fingerprint=fingerprint,
                                        overwrite=args.overwrite, input_path=str(source.resolve()),
                                        progress=not args.no_progress)
-        except DatasetFolderError as exc:
+        except ValueError as exc:  # the folder, or an explainer that cannot be shipped
             raise UsageError(str(exc)) from None
     shards = manifest["shards"]
     failed = [s for s in shards if s["status"] != "done"]

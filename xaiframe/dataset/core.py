@@ -336,7 +336,12 @@ def explain_dataset(states: Any, explainer: Any, out_dir: str | Path, *, backend
     job = _Job(explainer, kind, features, outputs, driver_threads())
     tasks = [(i, shards[i]["rows"][0], X[shards[i]["rows"][0]:shards[i]["rows"][1]]) for i in todo]
     try:
-        shared = backend.share(job)
+        try:
+            shared = backend.share(job)
+        except Exception as exc:  # noqa: BLE001 - e.g. an agent holding a lock or a file handle
+            why = error_text(exc.__cause__ or exc).split(" =====")[0]  # not Ray's page-long serializability report
+            raise ValueError(f"the fitted {explainer.name} cannot be shipped to the {backend.name} workers "
+                             f"(pickled): {why}") from None
         for outcome in backend.run(_explain_chunk, tasks, shared=shared, retries=retries):
             i = tasks[outcome.index][0]
             entry = shards[i]
