@@ -30,6 +30,9 @@ from .structure import TreeArrays
 
 __all__ = ["leaf_attributions", "combined_attributions", "FeatureGroups", "CompiledTree", "explain_arrays"]
 
+#: rows per block in :func:`explain_arrays` (the block's temporaries stay in cache)
+_BLOCK = 4096
+
 
 def leaf_attributions(coef: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Eq. 8 for leaf coefficients ``coef`` (O, F) at ``x`` (F,) -> ``(I (O, F), zero (O,) bool)``.
@@ -125,45 +128,65 @@ def explain_arrays(trees: Sequence[TreeArrays], X: np.ndarray,
     ``attributions`` (n, O, F), ``combined`` (n, F), ``zero_attribution``,
     ``constant_leaf`` and ``saturated`` (n, O; the leaf function left the bounds and was clipped).
     """
-    X = np.asarray(X, dtype=np.float64)
-    leaves, coefs, inters, consts = [], [], [], []
-    for t in trees:
-        lf = t.apply(X)
-        leaves.append(lf)
-        coefs.append(t.coef[lf])
-        inters.append(t.intercept[lf])
-        consts.append(~np.any(t.coef != 0.0, axis=2)[lf])  # per node first (small), then per row
-    coef = coefs[0] if len(coefs) == 1 else np.concatenate(coefs, axis=1)  # (n, O, F)
-    base = inters[0] if len(inters) == 1 else np.concatenate(inters, axis=1)
-    n, O, F = coef.shape
-    contrib = coef * X[:, None, :]
-    # sums over the short feature axis as matrix-vector products (a reduction over a length-F last axis is
-    # a slow per-row loop in NumPy)
+    X = np.ascontiguousarray(X, dtype=np.float64)
+    n, F = X.shape
+    O = sum(t.n_outputs for t in trees)
+    leaf = np.zeros((n, len(trees)), dtype=np.int64)
+    coef = np.empty((n, O, F))
+    base = np.empty((n, O))
+    const = np.empty((n, O), dtype=bool)
+    I = np.empty((n, O, F))
+    pred = np.empty((n, O))
+    zero = np.empty((n, O), dtype=bool)
+    comb = np.empty((n, F))
+    absc = np.empty((min(n, _BLOCK), O, F))
     ones = np.ones(F)
-    pred = contrib.reshape(n * O, F) @ ones
-    pred = pred.reshape(n, O) + base
+    tables = [(t, slice(sum(u.n_outputs for u in trees[:i]), sum(u.n_outputs for u in trees[:i + 1])),
+               ~np.any(t.coef != 0.0, axis=2)) for i, t in enumerate(trees)]  # constant leaves per node
+    # everything block by block, so each output array is written once while the block's inputs are in cache.
+    # Eq. 8: I = w x / sum |w x|; a row whose terms all vanish (constant leaf, or w x = 0 term by term) is
+    # divided by 1 and keeps its zeros - one division for every row, no masked second pass. Sums over the
+    # short feature axis are matrix-vector products (a length-F last-axis reduction is a slow per-row loop).
+    for s in range(0, n, _BLOCK):
+        e = min(n, s + _BLOCK)
+        m = e - s
+        for i, (t, o, cst) in enumerate(tables):
+            lf = leaf[s:e, i]
+            if t.feature[0] >= 0:
+                t._apply_block(X[s:e], lf)
+            np.take(t.coef, lf, axis=0, out=coef[s:e, o])
+            np.take(t.intercept, lf, axis=0, out=base[s:e, o])
+            np.take(cst, lf, axis=0, out=const[s:e, o])
+        Ib, ab = I[s:e], absc[:m]
+        np.multiply(coef[s:e], X[s:e, None, :], out=Ib)
+        pred[s:e] = (Ib.reshape(m * O, F) @ ones).reshape(m, O)
+        np.abs(Ib, out=ab)
+        denom = (ab.reshape(m * O, F) @ ones).reshape(m, O)
+        zb = denom <= 0.0
+        zero[s:e] = zb
+        denom += zb
+        inv = (1.0 / denom)[..., None]
+        Ib *= inv
+        ab *= inv
+        cb = comb[s:e]
+        cb[:] = ab[:, 0]
+        for k in range(1, O):
+            cb += ab[:, k]  # eq. 12: sum over outputs of |I|
+    pred += base
     if bounds is not None:
         clipped = np.clip(pred, bounds[0], bounds[1])
         saturated = clipped != pred
         pred = clipped
     else:
         saturated = np.zeros(pred.shape, dtype=bool)
-    # eq. 8 in place on contrib: I = w x / sum |w x|; rows whose terms all vanish are divided by 1 (stay zeros)
-    absc = np.abs(contrib)
-    denom = (absc.reshape(n * O, F) @ ones).reshape(n, O)
-    zero = denom <= 0.0
-    denom += zero
-    inv = 1.0 / denom
-    contrib *= inv[..., None]
-    absc *= inv[..., None]
     return {
-        "leaf": np.stack(leaves, axis=1),
+        "leaf": leaf,
         "coef": coef,
         "prediction": pred,
         "base_values": base,
-        "attributions": contrib,
-        "combined": absc.sum(axis=1),  # eq. 12: sum over outputs of |I|
+        "attributions": I,
+        "combined": comb,
         "zero_attribution": zero,
-        "constant_leaf": consts[0] if len(consts) == 1 else np.concatenate(consts, axis=1),
+        "constant_leaf": const,
         "saturated": saturated,
     }

@@ -408,7 +408,7 @@ def search_node(X: np.ndarray, Y: np.ndarray, reg: np.ndarray, split_features: n
     expl = _explained(G, Cxy, counts, ridge)
     U = uniq.size
     improvement = (expl[:U] + expl[U:])[inverse.ravel()]
-    g_of = gid[fj, kk]
+    g_of = gid[sel[fj], kk]
     for g in range(len(grids)):
         cand = np.flatnonzero(g_of == g)
         if cand.size == 0:

@@ -18,6 +18,10 @@ import numpy as np
 
 __all__ = ["TreeArrays", "PathStep"]
 
+#: rows descended together: the per-level index arrays of a block stay in cache (about 2.5x faster than whole
+#: batches of 100 000 rows)
+_APPLY_BLOCK = 8192
+
 
 @dataclass(frozen=True)
 class PathStep:
@@ -73,16 +77,31 @@ class TreeArrays:
 
     # ------------------------------------------------------------- traversal
     def apply(self, X: np.ndarray) -> np.ndarray:
-        """Leaf node id of every row of ``X`` (vectorised level by level)."""
-        X = np.asarray(X, dtype=np.float64)
-        node = np.zeros(len(X), dtype=np.int64)
-        active = np.flatnonzero(self.feature[node] >= 0)
-        while active.size:
-            nd = node[active]
-            go_left = X[active, self.feature[nd]] <= self.threshold[nd]
-            node[active] = np.where(go_left, self.left[nd], self.right[nd])
-            active = active[self.feature[node[active]] >= 0]
+        """Leaf node id of every row of ``X`` (vectorised level by level, in cache-sized blocks of rows)."""
+        X = np.ascontiguousarray(X, dtype=np.float64)
+        n = len(X)
+        node = np.zeros(n, dtype=np.int64)
+        if n == 0 or self.feature[0] < 0:
+            return node
+        for s in range(0, n, _APPLY_BLOCK):
+            self._apply_block(X[s:s + _APPLY_BLOCK], node[s:s + _APPLY_BLOCK])
         return node
+
+    def _apply_block(self, X: np.ndarray, node: np.ndarray) -> None:
+        """Descend rows ``X`` (m, F) from the root, writing their leaves into ``node`` (m,)."""
+        feature, threshold, left, right = self.feature, self.threshold, self.left, self.right
+        F = X.shape[1]
+        flat = X.ravel()
+        active = np.arange(len(X))
+        nd = node  # all at the root (0)
+        while active.size:
+            f = feature[nd]
+            go_left = flat[active * F + f] <= threshold[nd]
+            nd = np.where(go_left, left[nd], right[nd])
+            node[active] = nd
+            inner = feature[nd] >= 0
+            active = active[inner]
+            nd = nd[inner]
 
     def predict(self, X: np.ndarray) -> np.ndarray:
         """Leaf-function outputs ``(n, n_outputs)``."""
