@@ -24,10 +24,11 @@ from xaiframe_lime.explainer import LimeExplainer
 from xaiframe_lmt.explainer import MAX_EXTRA_COPIES, LMTExplainer
 from xaiframe_lmt.tree import MAX_THRESHOLDS
 from xaiframe_shap.explainer import KernelShapExplainer
+from xaiframe_shap_amortized.explainer import AmortizedShapExplainer
 
 NAN, INF = float("nan"), float("inf")
 EXPLAINERS = {"lmt": LMTExplainer, "cfe": CounterfactualExplainer, "shap_kernel": KernelShapExplainer,
-              "lime": LimeExplainer}
+              "lime": LimeExplainer, "shap_amortized": AmortizedShapExplainer}
 
 #: not a number at all, or not a usable one, whatever the parameter's range
 _NOT_INT = [1.5, "abc", "64", NAN, INF, -INF, [1], {"a": 1}, True, False, 10**30, -10**30]
@@ -129,6 +130,24 @@ BAD: dict[str, dict[str, list]] = {
         "random_state": _BAD_SEED,
         "backend": ["fast", 1, None, True],
     },
+    "shap_amortized": {
+        "time_budget_s": [0, -1, NAN, INF, "fast", True, [1], 3601],
+        "n_background": ints(1, MAX_SAMPLES) + [3000],  # 3000 > n_background_states=2000
+        "n_background_states": ints(1, MAX_SAMPLES) + [50],  # 50 < n_background=100
+        "use_trajectory_states": _NOT_BOOL,
+        "random_state": _BAD_SEED,
+        "width": ints(1, 4096),
+        "depth": ints(1, 8),
+        "epochs": ints(1, 100_000),
+        "batch_size": ints(1, MAX_SAMPLES),
+        "learning_rate": floats(0, -1e-3, 1.5),
+        "n_train_states": ints(2, MAX_SAMPLES),
+        "trajectory_fraction": floats(-0.1, 1.5),
+        "n_holdout_states": ints(0, MAX_SAMPLES),
+        "weights_path": _BAD_PATH,
+        "use_shipped": _NOT_BOOL,
+        "progress": [0, 1, "true", "yes", NAN, [True], {"a": True}],  # None: on a terminal only
+    },
 }
 
 #: values that must pass (a sample of each form the docstrings promise)
@@ -149,6 +168,10 @@ GOOD: dict[str, dict[str, list]] = {
                     "backend": ["native", "shap"], "n_jobs": [1, 2, 64, np.int64(2)]},
     "lime": {"kernel_width": [None, 0.75, 3], "discretizer": ["quartile", "decile"], "num_samples": [2],
              "backend": ["native", "lime"]},
+    "shap_amortized": {"progress": [None, True, np.bool_(False)], "learning_rate": [1e-6, 1], "n_train_states": [2],
+                       "trajectory_fraction": [0, 1], "n_holdout_states": [0], "time_budget_s": [None, "auto", 0.05],
+                       "weights_path": [None, str(Path(__file__).resolve().parents[1] / "plugins" / "shap_amortized"
+                                                  / "weights" / "pendulum.json")]},
 }
 
 

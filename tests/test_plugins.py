@@ -13,7 +13,7 @@ import xaiframe
 from xaiframe import plugins
 
 ROOT = Path(__file__).resolve().parents[1]
-BUILTIN_EXPLAINERS = {"shap_kernel", "lime", "lmt", "cfe"}
+BUILTIN_EXPLAINERS = {"shap_kernel", "lime", "lmt", "cfe", "shap_amortized"}
 
 
 def run_cli(*args, env=None, check=True):

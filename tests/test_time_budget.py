@@ -20,6 +20,7 @@ from xaiframe_lime.explainer import LimeExplainer, min_budget_samples, weighted_
 from xaiframe_lmt.explainer import LMTExplainer
 from xaiframe_shap.explainer import KernelShapExplainer
 from xaiframe_shap.sampled import MIN_PAIRS
+from xaiframe_shap_amortized.explainer import AmortizedShapExplainer
 
 torch.set_num_threads(1)
 
@@ -27,8 +28,10 @@ SHAP = dict(n_background=20, n_background_states=300, random_state=0)
 LIME = dict(num_samples=600, n_background=300, random_state=0)
 LMT = dict(n_samples=1500, max_leaves=8, use_shipped=False)
 CFE = dict(n_samples=1500, max_leaves=12, min_samples_leaf=20)
+AMORT = dict(n_background=8, n_background_states=64, width=16, depth=1, epochs=2, n_train_states=100,
+             n_holdout_states=0, random_state=0)
 BUILTINS = {"shap_kernel": (KernelShapExplainer, SHAP), "lime": (LimeExplainer, LIME), "lmt": (LMTExplainer, LMT),
-            "cfe": (CounterfactualExplainer, CFE)}
+            "cfe": (CounterfactualExplainer, CFE), "shap_amortized": (AmortizedShapExplainer, AMORT)}
 BUDGET_KEYS = ("time_budget_s", "elapsed_s", "budget_met", "quality")
 
 
@@ -283,7 +286,7 @@ def test_lmt_reports_its_budget_in_explain_and_explain_batch(toy_env, toy_bb, to
         assert e.extras["budget_met"] and 0 <= e.extras["elapsed_s"] < 0.01
 
 
-@pytest.mark.parametrize("name", ["lmt", "cfe"])
+@pytest.mark.parametrize("name", ["lmt", "cfe", "shap_amortized"])
 def test_save_fitted_keeps_the_budget(name, tmp_path, toy_bb, toy_data):
     cls, kw = BUILTINS[name]
     est = cls(**kw, time_budget_s="auto").fit(toy_bb, toy_data)

@@ -191,7 +191,7 @@ class AmortizedShapExplainer(Explainer):
         centres = np.asarray(kernel.background_.data, dtype=np.float64)
         weights = np.asarray(kernel.background_.weights, dtype=np.float64)
         expected = np.asarray(kernel.expected_value_, dtype=np.float64)
-        shipped = self._shipped(black_box, data, centres, weights)
+        shipped = self._shipped(black_box, data, centres, weights, expected)
         if shipped is not None:
             return
         rng = np.random.default_rng(self.random_state)
@@ -199,6 +199,9 @@ class AmortizedShapExplainer(Explainer):
         X, n_traj, held = split_training_states(data.domain.sample_states, data.trajectory_states, recipe,
                                                 int(self.n_holdout_states), rng)
         players = game_players(centres, X)
+        if len(players) == 0:
+            raise ValueError("shap_amortized: no feature varies over the background or the training states, so "
+                             "there is nothing to attribute (use more background centres or states)")
         game = ShapleyGame(black_box, centres, weights, expected, players)
         t0 = time.perf_counter()
         phi_star, delta = coalition_targets(game, X, self.progress)
@@ -213,7 +216,8 @@ class AmortizedShapExplainer(Explainer):
                                              "trajectories, not trained on)")
         self._set_model(trained.network, game, "trained", None)
 
-    def _shipped(self, black_box: BlackBox, data: FitData, centres: np.ndarray, weights: np.ndarray) -> Any:
+    def _shipped(self, black_box: BlackBox, data: FitData, centres: np.ndarray, weights: np.ndarray,
+                 expected: np.ndarray) -> Any:
         """Load ``weights/<env>.npz`` when it was trained for this agent, background and recipe; else ``None``."""
         if not self.use_shipped or not data.env_name:
             return None
@@ -229,11 +233,12 @@ class AmortizedShapExplainer(Explainer):
         if saved.centres.shape != centres.shape or not (np.array_equal(saved.centres, centres) and np.array_equal(
                 saved.centre_weights, weights / weights.sum())):
             return None
-        self._use_saved(saved, black_box, "shipped", str(path))
+        self._use_saved(saved, black_box, "shipped", str(path), expected)  # E[f] of this very black box
         return saved
 
-    def _use_saved(self, saved: Any, black_box: BlackBox, source: str, path: str) -> None:
-        expected = np.asarray(saved.expected_value, dtype=np.float64)
+    def _use_saved(self, saved: Any, black_box: BlackBox, source: str, path: str,
+                   expected: np.ndarray | None = None) -> None:
+        expected = np.asarray(saved.expected_value if expected is None else expected, dtype=np.float64)
         game = ShapleyGame(black_box, saved.centres, saved.centre_weights, expected, saved.players)
         self.accuracy_ = saved.meta.get("accuracy")
         self.training_ = dict(saved.meta.get("training") or {})
@@ -249,14 +254,12 @@ class AmortizedShapExplainer(Explainer):
         self.source_ = source
         self.weights_file_ = path
         self.expected_value_ = game.expected_value.copy()
-        self._players = game.players
-        self._m = len(game.players)
-        self._d = game.n_features
-        self._all_players = self._m == self._d
-        others = np.setdiff1d(np.arange(self._d), game.players)
-        self._others = others
-        self._other_values = game.background[0, others]
-        self._other_tol = 1e-08 + 1e-05 * np.abs(self._other_values)
+        self._head = network.attribution_head(game.players, game.n_features)
+        others = np.setdiff1d(np.arange(game.n_features), game.players)
+        c = game.background[0]
+        # (index, the background's one value, isclose's tolerance, name) of each feature that is not a player
+        self._others = [(int(j), float(c[j]), 1e-08 + 1e-05 * abs(float(c[j])), self.feature_names_[j])
+                        for j in others]
         self._extras = {"n_background": len(game.background), "source": source, "backend": "amortized"}
 
     # -------------------------------------------------------------- explaining
@@ -273,19 +276,13 @@ class AmortizedShapExplainer(Explainer):
 
     def _explain_one(self, x: np.ndarray) -> AttributionExplanation:
         prediction = self.black_box_(x[None, :])[0]
-        delta = prediction - self.expected_value_
-        raw = self.network_.forward_one(x)  # (m, o)
-        phi = raw + (delta - raw.sum(axis=0)) / self._m  # FastSHAP's additive efficient normalisation
-        if self._all_players:
-            attributions = np.ascontiguousarray(phi.T)
-        else:
-            attributions = np.zeros((len(delta), self._d))
-            attributions[:, self._players] = phi.T
+        attributions = self._head.explain_one(x, prediction - self.expected_value_)  # efficient, (o, d)
         extras = dict(self._extras)
-        if not self._all_players and len(self._others):
-            out = np.abs(x[self._others] - self._other_values) > self._other_tol
-            if out.any():
-                extras["outside_players"] = [self.feature_names_[i] for i in self._others[out]]
+        if self._others:
+            xl = x.tolist()
+            outside = [name for j, c, tol, name in self._others if abs(xl[j] - c) > tol]
+            if outside:
+                extras["outside_players"] = outside
         return AttributionExplanation(self.name, x, attributions, self.expected_value_, self.feature_names_,
                                       self.output_names_, prediction=prediction, extras=extras)
 
@@ -298,9 +295,8 @@ class AmortizedShapExplainer(Explainer):
         if not len(arr):
             return []
         pred = self.black_box_(arr)
-        phi = predict(self.network_, arr, pred - self.expected_value_)  # (n, m, o)
-        attributions = self.game_.full(phi)  # (n, o, d)
-        outside = self.game_.outside_players(arr) if not self._all_players else None
+        attributions = self._head.explain_many(arr, pred - self.expected_value_)  # (n, o, d)
+        outside = self.game_.outside_players(arr) if self._others else None
         out = []
         for i in range(len(arr)):
             extras = dict(self._extras)
@@ -332,7 +328,7 @@ class AmortizedShapExplainer(Explainer):
         if not hasattr(self, "network_"):
             return {}
         out: dict[str, Any] = {"source": self.source_, "n_background": len(self.game_.background),
-                               "players": [self.feature_names_[i] for i in self._players],
+                               "players": [self.feature_names_[i] for i in self.game_.players],
                                "layers": self.network_.layer_sizes, "expected_value": self.expected_value_.tolist(),
                                "accuracy": self.accuracy_}
         if self.weights_file_ is not None:
@@ -351,15 +347,31 @@ def _recipe_json(recipe: Recipe) -> dict[str, Any]:
 
 def _mismatch(meta: dict[str, Any], black_box: BlackBox, data: FitData) -> str | None:
     """Why a weights file does not fit this black box (names, fingerprint), or ``None``."""
-    from xaiframe_lmt.explainer import fingerprint_matches
-
     if tuple(meta.get("feature_names", ())) != black_box.feature_names:
         return f"trained for features {meta.get('feature_names')}, the black box has {list(black_box.feature_names)}"
     if tuple(meta.get("output_names", ())) != black_box.output_names:
         return f"trained for outputs {meta.get('output_names')}, the black box has {list(black_box.output_names)}"
-    if not fingerprint_matches(meta.get("agent_fingerprint"), black_box):
+    if not _fingerprint_matches(meta.get("agent_fingerprint"), black_box):
         return "trained for another agent (its fingerprint, the actions on probe states, does not match)"
     return None
+
+
+#: relative tolerance of the fingerprint: a float32 network's actions move in their last bits with the BLAS
+#: thread count and batch (measured on docking: up to 8e-5 kN on actions of up to 100 kN, 1e-6 relative)
+FINGERPRINT_RTOL = 1e-4
+
+
+def _fingerprint_matches(fp: Any, black_box: BlackBox) -> bool:
+    """The black box's actions on the fingerprint's probe states, to :data:`FINGERPRINT_RTOL` of each output's scale."""
+    try:
+        X = np.asarray(fp["states"], dtype=np.float64)
+        A = np.asarray(fp["actions"], dtype=np.float64)
+        if X.ndim != 2 or X.shape[1] != black_box.n_features or A.shape != (len(X), black_box.n_outputs):
+            return False
+        scale = np.maximum(np.abs(A).max(axis=0), 1e-12)
+        return bool(np.all(np.abs(black_box(X) - A) <= FINGERPRINT_RTOL * scale))
+    except (KeyError, TypeError, ValueError):
+        return False
 
 
 def weights_metadata(explainer: AmortizedShapExplainer, black_box: BlackBox, env_name: str | None,

@@ -6,7 +6,8 @@ output: the outputs' units differ, kN against degrees on docking). The efficienc
 (:func:`xaiframe_shap_amortized.game.efficient_normalisation`) comes after, with the black box's ``f(x)``.
 
 :class:`AmortizedNetwork` folds the standardisation into the first layer and the output scale into the last
-once, so :meth:`AmortizedNetwork.forward_one` is ``depth + 1`` small matrix products in float64, no torch.
+once; :class:`AttributionHead` also folds the normalisation in, so a step is ``depth + 1`` small matrix products
+in float64 and one add, no torch.
 """
 from __future__ import annotations
 
@@ -15,7 +16,16 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["AmortizedNetwork", "torch_network"]
+__all__ = ["AmortizedNetwork", "AttributionHead", "torch_network"]
+
+
+def hidden(h: np.ndarray, layers: Sequence[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
+    """The hidden ``Linear + ReLU`` layers on ``h`` (one state or a batch); ReLU in place."""
+    for W, b in layers:
+        h = h @ W
+        h += b
+        np.maximum(h, 0.0, out=h)
+    return h
 
 
 class AmortizedNetwork:
@@ -39,31 +49,63 @@ class AmortizedNetwork:
         folded[-1] = (Wl * col_scale[None, :], bl * col_scale)
         self._folded = [(np.ascontiguousarray(W), np.ascontiguousarray(b)) for W, b in folded]
 
+    def attribution_head(self, players: np.ndarray, n_features: int) -> AttributionHead:
+        """The per-step form: efficient attributions ``(n_outputs, n_features)`` with one add after the forward."""
+        return AttributionHead(self._folded, np.asarray(players, dtype=np.int64), int(n_features), self.n_outputs)
+
     @property
     def layer_sizes(self) -> list[list[int]]:
         return [[int(W.shape[0]), int(W.shape[1])] for W, _ in self.layers]
 
     def forward(self, X: np.ndarray) -> np.ndarray:
         """Unnormalised attributions ``(n, m, n_outputs)`` of the states ``X`` ``(n, d)``."""
-        h = np.asarray(X, dtype=np.float64)
-        last = len(self._folded) - 1
-        for i, (W, b) in enumerate(self._folded):
-            h = h @ W
-            h += b
-            if i < last:
-                np.maximum(h, 0.0, out=h)
+        W, b = self._folded[-1]
+        h = hidden(np.asarray(X, dtype=np.float64), self._folded[:-1]) @ W + b
         return h.reshape(len(h), self.n_players, self.n_outputs)
 
-    def forward_one(self, x: np.ndarray) -> np.ndarray:
-        """:meth:`forward` of one state ``(d,)``: ``(m, n_outputs)`` (the per-step path, no batch axis)."""
-        h = x
-        last = len(self._folded) - 1
-        for i, (W, b) in enumerate(self._folded):
-            h = h @ W
-            h += b
-            if i < last:
-                np.maximum(h, 0.0, out=h)
-        return h.reshape(self.n_players, self.n_outputs)
+
+class AttributionHead:
+    """The network with FastSHAP's normalisation and the players' scatter folded into its last layer.
+
+    ``φ = raw + (δ - Σ_j raw_j) / m`` is ``C raw + δ / m`` with the centring ``C = I - 11ᵀ/m`` over the players,
+    and ``C raw`` is linear in the last hidden layer: so the last layer is replaced by its centred version,
+    its columns laid out as the ``(n_outputs, n_features)`` attributions (zero for features that are not
+    players), and :meth:`explain_one` is the forward plus ``δ ⊗ u`` (``u`` = ``1/m`` on the players). The
+    attributions sum to ``δ`` up to rounding (≈ 1e-15 relative).
+    """
+
+    def __init__(self, folded: list[tuple[np.ndarray, np.ndarray]], players: np.ndarray, n_features: int,
+                 n_outputs: int) -> None:
+        m, o, d = len(players), n_outputs, n_features
+        Wl, bl = folded[-1]
+        Wl = Wl.reshape(len(Wl), m, o)
+        bl = bl.reshape(m, o)
+        Wc, bc = Wl - Wl.mean(axis=1, keepdims=True), bl - bl.mean(axis=0, keepdims=True)
+        W_full = np.zeros((len(Wl), o, d))
+        b_full = np.zeros((o, d))
+        W_full[:, :, players] = np.transpose(Wc, (0, 2, 1))
+        b_full[:, players] = bc.T
+        self.hidden = folded[:-1]
+        self.W = np.ascontiguousarray(W_full.reshape(len(Wl), o * d))
+        self.b = b_full.reshape(o * d)
+        self.b_out = b_full
+        self.u = np.zeros(d)
+        self.u[players] = 1.0 / m
+        self.shape = (o, d)
+
+    def explain_one(self, x: np.ndarray, delta: np.ndarray) -> np.ndarray:
+        """Efficient attributions ``(n_outputs, n_features)`` of one state with ``delta = f(x) - E[f]``."""
+        out = (hidden(x, self.hidden) @ self.W).reshape(self.shape)
+        out += self.b_out
+        out += delta[:, None] * self.u
+        return out
+
+    def explain_many(self, X: np.ndarray, delta: np.ndarray) -> np.ndarray:
+        """:meth:`explain_one` of each row: ``(n, n_outputs, n_features)``."""
+        h = hidden(np.asarray(X, dtype=np.float64), self.hidden)
+        out = (h @ self.W + self.b).reshape((len(h),) + self.shape)
+        out += delta[:, :, None] * self.u
+        return out
 
 
 def torch_network(n_in: int, width: int, depth: int, n_out: int) -> Any:
