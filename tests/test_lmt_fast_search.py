@@ -194,3 +194,12 @@ def test_leaf_attributions_of_a_constant_and_a_vanishing_row():
     I, zero = leaf_attributions(coef, np.array([0.0, 0.0, 5.0]))  # every term w x vanishes
     np.testing.assert_array_equal(zero, [True, True, True])
     assert np.all(I == 0.0) and np.all(np.isfinite(I))
+
+
+
+def test_a_singular_system_falls_back_to_the_pseudo_inverse():
+    from xaiframe_lmt import splitting
+
+    G = np.ones((2, 3, 3))  # rank one, no ridge: LAPACK refuses, the pseudo-inverse answers
+    C = np.ones((2, 3, 1))
+    np.testing.assert_allclose(splitting._explained(G, C, np.full(2, 5.0), 0.0), [1.0, 1.0])

@@ -165,9 +165,8 @@ def explain_arrays(trees: Sequence[TreeArrays], X: np.ndarray,
         zb = denom <= 0.0
         zero[s:e] = zb
         denom += zb
-        inv = (1.0 / denom)[..., None]
-        Ib *= inv
-        ab *= inv
+        Ib /= denom[..., None]  # a division, not a reciprocal's product: the same bits as leaf_attributions
+        ab /= denom[..., None]
         cb = comb[s:e]
         cb[:] = ab[:, 0]
         for k in range(1, O):

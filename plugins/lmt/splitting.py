@@ -152,7 +152,11 @@ def _ridge_diag(p: int, ridge: float, n: np.ndarray) -> np.ndarray:
 
 
 def _explained(G: np.ndarray, C: np.ndarray, counts: np.ndarray, ridge: float) -> np.ndarray:
-    """Drop in squared error when each system ``(G (V, p, p), C (V, p, O))`` refits its residuals."""
+    """Drop in squared error when each system ``(G (V, p, p), C (V, p, O))`` refits its residuals.
+
+    ``c^T beta + beta^T Lambda beta`` with ``(G + Lambda) beta = c``: one batched LAPACK solve (a batched
+    Cholesky with substitutions vectorised over the batch was measured slower, 0.4-3x).
+    """
     p = G.shape[-1]
     lam = _ridge_diag(p, ridge, counts)
     idx = np.arange(p)
