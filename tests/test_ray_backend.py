@@ -297,6 +297,7 @@ def _stop(proc: subprocess.Popen) -> None:
 def test_a_two_node_cluster_started_with_ray_start_gives_the_local_results(lmt, tmp_path):
     port = _free_port()
     env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0"}
+    env.pop("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", None)  # the embedded Ray of the module's fixture set it here
     tmp_ray = Path("/tmp") / f"xf-ray-{os.getpid()}-{port}"  # short: Ray's socket paths have a length limit
     common = ["--node-ip-address", "127.0.0.1", "--num-cpus", "1", "--temp-dir", str(tmp_ray)]
     path = local_tests._write_states(tmp_path, np.tile(lmt[1], (2, 1)))
