@@ -271,40 +271,51 @@ def test_cli_a_run_folder_is_explained_from_its_trajectory(tmp_path, capsys):
 
 
 @pytest.mark.slow
-def test_a_run_killed_mid_way_is_finished_by_a_rerun_without_recomputing_shards(lmt, tmp_path):
-    _, X = lmt
-    path = _write_states(tmp_path, np.tile(X, (5, 1)))  # 300 states, LIME ~15 ms each: a few seconds of shards
-    out = tmp_path / "out"
-    cmd = [sys.executable, "-m", "xaiframe", "explain-dataset", str(path), "--method", "lime", "--out", str(out),
-           "--chunk", "10", "--no-progress"]
+def _stop_after(cmd: list[str], out: Path, n_done: int, sig: int) -> subprocess.Popen:
+    """Start ``cmd`` and send ``sig`` once the manifest lists ``n_done`` shards done."""
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     deadline = time.monotonic() + 120
-    done: list[dict] = []
     while time.monotonic() < deadline and proc.poll() is None:
         try:
             done = [s for s in json.loads((out / "manifest.json").read_text())["shards"] if s["status"] == "done"]
         except (OSError, ValueError):
             done = []
-        if len(done) >= 3:
+        if len(done) >= n_done:
             break
         time.sleep(0.05)
-    assert proc.poll() is None, f"the run ended before it could be killed: {proc.stderr.read().decode()[-500:]}"
-    os.kill(proc.pid, signal.SIGKILL)
-    proc.wait()
-    man = read_manifest(out)
-    finished = {s["index"]: s for s in man["shards"] if s["status"] == "done"}
+    assert proc.poll() is None, f"the run ended before it could be stopped: {proc.stderr.read().decode()[-500:]}"
+    os.kill(proc.pid, sig)
+    proc.wait(timeout=60)
+    return proc
+
+
+@pytest.mark.slow
+def test_a_run_killed_or_interrupted_is_finished_by_a_rerun_without_recomputing_shards(lmt, tmp_path):
+    _, X = lmt
+    path = _write_states(tmp_path, np.tile(X, (5, 1)))  # 300 states, LIME ~15 ms each: a few seconds of shards
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "xaiframe", "explain-dataset", str(path), "--method", "lime", "--out", str(out),
+           "--chunk", "10", "--no-progress"]
+    _stop_after(cmd, out, 3, signal.SIGKILL)  # killed: no chance to clean up
+    finished = {s["index"]: s for s in read_manifest(out)["shards"] if s["status"] == "done"}
     assert 3 <= len(finished) < 30
     mtimes = {i: (out / s["file"]).stat().st_mtime_ns for i, s in finished.items()}
+    proc = _stop_after(cmd, out, len(finished) + 2, signal.SIGINT)  # Ctrl-C: finished shards are kept
+    assert proc.returncode == 130 and "interrupted (everything already written is kept)" in proc.stderr.read().decode()
+    man = read_manifest(out)
+    second = set(man["runs"][1]["shards_run"])
+    assert len(man["runs"]) == 2 and len(second) >= 2 and not second & set(finished)
+    assert {i: (out / man["shards"][i]["file"]).stat().st_mtime_ns for i in finished} == mtimes
     rc = subprocess.run(cmd, check=False, capture_output=True, text=True, timeout=300)
     assert rc.returncode == 0, rc.stderr[-500:]
-    man2 = read_manifest(out)
-    assert all(s["status"] == "done" for s in man2["shards"])
-    assert not set(man2["runs"][-1]["shards_run"]) & set(finished)
-    assert sorted(man2["runs"][-1]["shards_run"] + list(finished)) == list(range(30))
-    assert {i: (out / man2["shards"][i]["file"]).stat().st_mtime_ns for i in finished} == mtimes
+    man = read_manifest(out)
+    assert all(s["status"] == "done" for s in man["shards"]) and len(man["runs"]) == 3
+    third = set(man["runs"][2]["shards_run"])
+    assert not third & (set(finished) | second) and third | second | set(finished) == set(range(30))
+    assert {i: (out / man["shards"][i]["file"]).stat().st_mtime_ns for i in finished} == mtimes
     assert not list((out / "shards").glob(".*.tmp"))
     df = read_results(out)
     assert list(df["row"]) == list(range(300)) and df["ok"].all()
-    # the same states (rows r and r + 60 are equal) got the same explanation, before and after the kill
+    # the same states (rows r and r + 60 are equal) got the same explanation, before and after the stops
     a, b = df.iloc[:60].reset_index(drop=True), df.iloc[240:].reset_index(drop=True)
     pd.testing.assert_frame_equal(stable(a).drop(columns="row"), stable(b).drop(columns="row"), check_exact=True)
