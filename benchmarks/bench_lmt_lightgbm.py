@@ -6,8 +6,9 @@ time and peak RSS (``ru_maxrss``) are the method's own:
 * **docking data**: ``--n`` (100 000) states drawn with the docking
   environment's ``sample_states``, labelled by the shipped agent (5 actions),
   20 000 held-out states of the same kind; ``--leaves`` (300) leaves. The
-  LMT with its defaults (``screen_features="auto"``: the exhaustive search at
-  9 features) against LightGBM. Figures: CPU seconds (best of ``--repeats``),
+  LMT with its defaults (``screen_features="auto"``: 4 of the 9 features get
+  the full search at each node) and exhaustive (``screen_features=None``)
+  against LightGBM. Figures: CPU seconds (best of ``--repeats``),
   held-out MAE in % of each output's range (mean and per output), ratios.
 * **30 features**: the same data plus 21 uniform noise features.
 * **1 M rows**: peak RSS of a fit on 1 000 000 rows of the docking-shaped
@@ -165,7 +166,8 @@ def main() -> int:
         base = {"dir": tmp, "x": "X.npy", "y": "Y.npy", "xt": "Xt.npy", "leaves": args.leaves,
                 "repeats": args.repeats}
         rows = [fit_row("LMT (defaults)", {**base, "method": "lmt"}, Yt),
-                fit_row("LMT, screen_features=4", {**base, "method": "lmt", "params": {"screen_features": 4}}, Yt)]
+                fit_row("LMT, exhaustive (screen_features=None)",
+                        {**base, "method": "lmt", "params": {"screen_features": None}}, Yt)]
         if args.compare_src:
             rows.append(fit_row(f"LMT of {args.compare_src}", {**base, "method": "lmt"}, Yt, args.compare_src))
         peer = fit_row("LightGBM, one linear tree per output", {**base, "method": "lgb"}, Yt) if have_lgb else None
@@ -182,7 +184,7 @@ def main() -> int:
             np.save(Path(tmp) / "Xn.npy", Xn)
             np.save(Path(tmp) / "Xtn.npy", Xtn)
             b30 = {**base, "x": "Xn.npy", "xt": "Xtn.npy", "repeats": 1}
-            rows = [fit_row("LMT (defaults: screening to 2 features)", {**b30, "method": "lmt"}, Yt)]
+            rows = [fit_row("LMT (defaults: 2 features get the full search)", {**b30, "method": "lmt"}, Yt)]
             if args.exhaustive_30:
                 rows.append(fit_row("LMT, exhaustive (screen_features=None)",
                                     {**b30, "method": "lmt", "params": {"screen_features": None}}, Yt))

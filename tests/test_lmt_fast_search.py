@@ -85,11 +85,11 @@ def test_screening_that_picked_the_wrong_features_would_be_caught():
     assert res.best[0].improvement < 0.5 * full.best[0].improvement
 
 
-def test_auto_screens_only_many_regressors():
-    assert auto_screen(9) is None and auto_screen(12) is None
+def test_auto_screens_to_four_then_two_features():
+    assert auto_screen(3) == auto_screen(9) == auto_screen(12) == 4
     assert auto_screen(13) == 2 and auto_screen(30) == 2
-    X, Y = _kink_problem(6, 2, 3)
-    a = LinearModelTree(max_leaves=12, random_state=0).fit(X, Y)  # default "auto": exhaustive at 6 features
+    X, Y = _kink_problem(4, 2, 3)
+    a = LinearModelTree(max_leaves=12, random_state=0).fit(X, Y)  # default "auto": 4 candidates, all searched
     b = LinearModelTree(max_leaves=12, random_state=0, screen_features=None).fit(X, Y)
     for name in ("feature", "threshold", "n_samples"):
         np.testing.assert_array_equal(getattr(a.tree_, name), getattr(b.tree_, name))
@@ -203,3 +203,23 @@ def test_a_singular_system_falls_back_to_the_pseudo_inverse():
     G = np.ones((2, 3, 3))  # rank one, no ridge: LAPACK refuses, the pseudo-inverse answers
     C = np.ones((2, 3, 1))
     np.testing.assert_allclose(splitting._explained(G, C, np.full(2, 5.0), 0.0), [1.0, 1.0])
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_kept_thresholds_score_the_same_binned_and_from_sorted_segments(seed, monkeypatch):
+    from xaiframe_lmt import splitting
+
+    F = 10
+    X, Y = _kink_problem(F, seed + 1, seed)
+    args = (X, Y, np.arange(F), np.arange(F), [64, 16], 20, 1e-8)
+    monkeypatch.setattr(splitting, "_KEPT_DIRECT_MIN_P", 10**6)  # binned moments, restricted to the kept
+    binned = search_node(*args, np.random.default_rng(seed), 0.02, screen=3)
+    monkeypatch.setattr(splitting, "_KEPT_DIRECT_MIN_P", 0)  # sorted segments
+    direct = search_node(*args, np.random.default_rng(seed), 0.02, screen=3)
+    monkeypatch.setattr(splitting, "_SORTED_DESIGN_MAX", 0)  # sorted segments gathered one by one
+    gathered = search_node(*args, np.random.default_rng(seed), 0.02, screen=3)
+    for a, b, c in zip(binned.best, direct.best, gathered.best):
+        assert (a.feature, a.threshold, a.n_left, a.n_right) == (b.feature, b.threshold, b.n_left, b.n_right)
+        assert (c.feature, c.threshold) == (b.feature, b.threshold)
+        assert a.improvement == pytest.approx(b.improvement, rel=1e-9)
+        assert c.improvement == pytest.approx(b.improvement, rel=1e-12)

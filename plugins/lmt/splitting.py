@@ -21,17 +21,19 @@ scores every distinct partition. A search costs one pass over the node's data
 plus small p x p solves per threshold, instead of one least-squares refit per
 threshold.
 
-**Screening** (``screen``) for many features: with more candidate split
-features than ``screen``, each feature and threshold is first scored by a
-cheap proxy - the children refit the residuals on ``[1, x_f]`` only (2 x 2
-closed-form fits from per-bin sums of ``1, x_f, x_f^2, r, x_f r``, on a
-strided subsample of large nodes) - and only the ``screen`` best features, at
-the proxy's best quarter of each grid's thresholds, get the full evaluation.
-The full search's Gram work per node grows with ``F_split x p^2`` (``p`` =
-regressors + 1) and its solves with ``F_split x T x p^3``, so this is what
-makes many features affordable; ``"auto"`` (the builder's default) screens
-only beyond 12 regressors, so smaller problems get the exhaustive search and
-the same tree as without screening.
+**Screening** (``screen``): with more candidate split features than
+``screen``, each feature and threshold is first scored by a cheap proxy - the
+children refit the residuals on ``[1, x_f]`` only (2 x 2 closed-form fits from
+per-bin sums of ``1, x_f, x_f^2, r, x_f r``, on a strided subsample of large
+nodes) - and only the ``screen`` best features, at the proxy's best quarter of
+each grid's thresholds, get the full evaluation. The full search's Gram work
+per node grows with ``F_split x p^2`` (``p`` = regressors + 1) and its solves
+with ``F_split x T x p^3``, so this is what makes many features affordable.
+``"auto"`` (the builder's default) keeps 4 features up to 12 regressors and 2
+beyond; nodes with at most 4 candidates (pendulum; docking under its OFS) get
+the exhaustive search. With many regressors the kept thresholds are scored
+from the node's rows sorted by the feature: BLAS Gram products of the row
+segments between consecutive cut points, no per-bin moment vectors.
 
 float32 moments were tried and not kept: the per-bin sums are not where the
 time goes (per-node work and the batched solves are), they gained <= 5 %, and
@@ -55,21 +57,27 @@ __all__ = ["Split", "NodeSearch", "search_node", "fit_node", "auto_screen"]
 _CHUNK = 4096
 #: rows a node's feature screening looks at (an evenly strided subsample of larger nodes)
 _SCREEN_ROWS = 8192
+#: largest sorted copy (elements) of a node's design that a screened node's full evaluation keeps at once
+_SORTED_DESIGN_MAX = 4_000_000
 #: with screening on, the full search of a screened-in feature evaluates only this share of each grid's
 #: thresholds (the proxy's best; at least one)
 _SCREEN_THRESHOLD_SHARE = 0.25
 #: standardised coefficients below this (normalised output per node-std of the
 #: feature) are numerical noise of a constant function and are set to zero
 COEF_TOL = 1e-9
-#: ``screen="auto"``: the full search keeps every candidate feature while the leaf functions have at most this
-#: many regressors, and screens to ``_AUTO_SCREEN_TO`` features beyond (the solves grow with the cube of it)
-_AUTO_FULL_REGRESSORS = 12
-_AUTO_SCREEN_TO = 2
+#: ``screen="auto"``: the full search keeps 4 candidate features while the leaf functions have at most
+#: ``_AUTO_MANY_REGRESSORS`` regressors, 2 beyond (its solves grow with the cube of the regressor count). On the
+#: docking data (9 features, 300 leaves, 8 seeds) 4 of 9 gives the exhaustive search's held-out MAE
+#: (1.745 +- 0.003 % vs 1.746 +- 0.005 %); 3 or 2 of 9 lose 0.01-0.04 points
+_AUTO_MANY_REGRESSORS = 12
+#: with more regressors than this (p - 1), a screened node's kept thresholds are scored from sorted row segments
+#: (BLAS Gram products) instead of per-bin moments: the per-row moment vector has p(p+1)/2 + p O entries
+_KEPT_DIRECT_MIN_P = 13
 
 
-def auto_screen(n_regressors: int) -> int | None:
+def auto_screen(n_regressors: int) -> int:
     """The ``screen`` that ``"auto"`` means for leaf functions with ``n_regressors`` features."""
-    return None if n_regressors <= _AUTO_FULL_REGRESSORS else _AUTO_SCREEN_TO
+    return 4 if n_regressors <= _AUTO_MANY_REGRESSORS else 2
 
 
 @dataclass(frozen=True)
@@ -132,6 +140,17 @@ class _Design:
 
     def cols(self, s: int, e: int) -> np.ndarray:
         return self.X[s:e] if self.all_reg else self.X[s:e, self.reg]
+
+    def rows(self, idx: np.ndarray) -> np.ndarray:
+        """``Z[idx]`` (len(idx), p) float64 for arbitrary row indices."""
+        Xr = self.X[idx] if self.all_reg else self.X[idx][:, self.reg]
+        Z = np.empty((len(idx), self.p))
+        np.subtract(Xr, self.mu, out=Z[:, :-1])
+        Z[:, :-1] /= self.sd
+        if self.any_const:
+            Z[:, :-1][:, self.const] = 0.0
+        Z[:, -1] = 1.0
+        return Z
 
     def chunk(self, s: int, e: int) -> np.ndarray:
         """``Z[s:e]`` (m, p) float64."""
@@ -254,13 +273,13 @@ def _screen_scores(X: np.ndarray, R: np.ndarray, feats: np.ndarray, grid: _Grid,
         n_ = st[0, ..., 0]
         su, suu = st[1, ..., 0], st[2, ..., 0]
         sr, sur = st[0, ..., 1:], st[1, ..., 1:]
+        rr = np.einsum("fko,fko->fk", sr, sr)
+        ru = np.einsum("fko,fko->fk", sr, sur)
+        uu = np.einsum("fko,fko->fk", sur, sur)
         det = n_ * suu - su * su
         ok = det > 1e-12 * np.maximum(n_ * suu, 1e-300)
-        safe = np.where(ok, det, 1.0)
-        two = ((suu[..., None] * sr * sr - 2 * su[..., None] * sr * sur + n_[..., None] * sur * sur).sum(-1)
-               / safe)
-        one = (sr * sr).sum(-1) / np.maximum(n_, 1.0)
-        return np.where(ok, two, one)
+        two = (suu * rr - 2 * su * ru + n_ * uu) / np.where(ok, det, 1.0)
+        return np.where(ok, two, rr / np.maximum(n_, 1.0))
 
     valid = (left[0, ..., 0] >= M_eff) & (right[0, ..., 0] >= M_eff)
     return np.where(valid, expl(left) + expl(right), -np.inf)
@@ -349,6 +368,17 @@ def search_node(X: np.ndarray, Y: np.ndarray, reg: np.ndarray, split_features: n
     Fs = sel.size
     sel_feats = feats[sel]
 
+    if proxy is not None:
+        # only the proxy's best thresholds per feature and grid get the full evaluation
+        keep = np.zeros(proxy.shape, dtype=bool)
+        for g, N in enumerate(grids):
+            pg = np.where(gid[sel] == g, proxy, -np.inf)
+            top = np.argsort(-pg, axis=1, kind="stable")[:, :max(1, int(np.ceil(_SCREEN_THRESHOLD_SHARE * (N + 1))))]
+            np.put_along_axis(keep, top, True, axis=1)
+        if p > _KEPT_DIRECT_MIN_P:
+            best = _search_kept(X, R, D, G0, feats, sel, thr, gid, keep, len(grids), min_samples_leaf, ridge)
+            return NodeSearch(coef, intercept, sse0, best)
+
     # per-bin moments of the selected features, chunked: S[j*B + b] = sum over the bin of [triu(z z^T), z r^T]
     nt = p * (p + 1) // 2
     Cn = nt + p * O
@@ -380,12 +410,6 @@ def search_node(X: np.ndarray, Y: np.ndarray, reg: np.ndarray, split_features: n
     nR = n - nL
     valid = (nL >= min_samples_leaf) & (nR >= min_samples_leaf)
     if proxy is not None:
-        # only the proxy's best thresholds per feature and grid get the full evaluation
-        keep = np.zeros_like(valid)
-        for g, N in enumerate(grids):
-            pg = np.where(gid[sel] == g, proxy, -np.inf)
-            top = np.argsort(-pg, axis=1, kind="stable")[:, :max(1, int(np.ceil(_SCREEN_THRESHOLD_SHARE * (N + 1))))]
-            np.put_along_axis(keep, top, True, axis=1)
         valid &= keep
     best: list[Split | None] = [None] * len(grids)
     if not valid.any():
@@ -422,3 +446,72 @@ def search_node(X: np.ndarray, Y: np.ndarray, reg: np.ndarray, split_features: n
         best[g] = Split(float(improvement[i]), int(feats[j]), float(thr[j, k]), int(nL[fj[i], k]),
                         int(nR[fj[i], k]))
     return NodeSearch(coef, intercept, sse0, best)
+
+
+def _search_kept(X: np.ndarray, R: np.ndarray, D: _Design, G0: np.ndarray, feats: np.ndarray, sel: np.ndarray,
+                 thr: np.ndarray, gid: np.ndarray, keep: np.ndarray, n_grids: int, min_samples_leaf: int,
+                 ridge: float) -> list[Split | None]:
+    """The full evaluation of a screened node: only the kept thresholds ``keep`` (Fs, K) of the features ``sel``.
+
+    With a few dozen candidates per feature, per-bin moments over the whole
+    grid are wasted work: the rows are sorted by the feature once, and the
+    Gram matrices and cross moments of the row segments between consecutive
+    candidate cut points come from BLAS products of the standardised
+    segments; their running sums are each candidate's left child, the node's
+    totals minus them its right child. Same candidates and same scores as the
+    binned search restricted to them.
+    """
+    n, O = R.shape
+    p = D.p
+    best_imp = [-np.inf] * n_grids
+    best: list[Split | None] = [None] * n_grids
+    for jj, j in enumerate(sel):
+        ks = np.flatnonzero(keep[jj])
+        if ks.size == 0:
+            continue
+        x = X[:, feats[j]]
+        order = np.argsort(x, kind="stable")
+        cut = np.searchsorted(x[order], thr[j, ks], side="right")  # n_left of each candidate (x <= t)
+        ok = (cut >= min_samples_leaf) & (n - cut >= min_samples_leaf)
+        ks, cut = ks[ok], cut[ok]
+        if ks.size == 0:
+            continue
+        ucut, inverse = np.unique(cut, return_inverse=True)
+        G = np.empty((2 * ucut.size, p, p))
+        C = np.empty((2 * ucut.size, p, O))
+        g_acc = np.zeros((p, p))
+        c_acc = np.zeros((p, O))
+        # the sorted design at once when it is small, else gathered segment by segment (bounded memory)
+        whole = n * p <= _SORTED_DESIGN_MAX
+        Zs, Rs = (D.rows(order), R[order]) if whole else (None, None)
+        bounds = np.append(ucut, n)
+        start = 0
+        for u, stop in enumerate(bounds):
+            if whole:
+                Z, Rz = Zs[start:stop], Rs[start:stop]
+            else:
+                rows = order[start:stop]
+                Z, Rz = D.rows(rows), R[rows]
+            g_acc += Z.T @ Z
+            c_acc += Z.T @ Rz
+            if u < ucut.size:
+                G[u], C[u] = g_acc, c_acc
+            start = stop
+        c_tot = c_acc
+        U = ucut.size
+        G[U:] = G0 - G[:U]
+        C[U:] = c_tot - C[:U]
+        counts = np.concatenate([ucut, n - ucut]).astype(np.float64)
+        expl = _explained(G, C, counts, ridge)
+        improvement = (expl[:U] + expl[U:])[inverse]
+        g_of = gid[j, ks]
+        for g in range(n_grids):
+            cand = np.flatnonzero(g_of == g)
+            if cand.size == 0:
+                continue
+            i = cand[int(np.argmax(improvement[cand]))]
+            if improvement[i] > best_imp[g]:  # ties: the earlier feature, as in the binned search
+                best_imp[g] = improvement[i]
+                best[g] = Split(float(improvement[i]), int(feats[j]), float(thr[j, ks[i]]), int(cut[i]),
+                                int(n - cut[i]))
+    return best
