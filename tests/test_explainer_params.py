@@ -143,6 +143,7 @@ BAD: dict[str, dict[str, list]] = {
         "learning_rate": floats(0, -1e-3, 1.5),
         "n_train_states": ints(2, MAX_SAMPLES),
         "trajectory_fraction": floats(-0.1, 1.5),
+        "coalitions": ["All", "", "64", 0, 1, 3, 63, 2.0, -2, 100_002, None, True, [2], {"a": 1}, NAN],
         "n_holdout_states": ints(0, MAX_SAMPLES),
         "weights_path": _BAD_PATH,
         "use_shipped": _NOT_BOOL,
@@ -170,6 +171,7 @@ GOOD: dict[str, dict[str, list]] = {
              "backend": ["native", "lime"]},
     "shap_amortized": {"progress": [None, True, np.bool_(False)], "learning_rate": [1e-6, 1], "n_train_states": [2],
                        "trajectory_fraction": [0, 1], "n_holdout_states": [0], "time_budget_s": [None, "auto", 0.05],
+                       "coalitions": ["auto", "all", 2, 64, 100_000, np.int64(8)],
                        "weights_path": [None, str(Path(__file__).resolve().parents[1] / "plugins" / "shap_amortized"
                                                   / "weights" / "pendulum.json")]},
 }

@@ -253,3 +253,53 @@ def test_takes_part_in_compare(tmp_path):
     assert entry["n"] == 5 and entry["errors"] == 0
     assert entry["source"] == "shipped" and entry["accuracy"]["mae_pct_of_mean_l1"] <= 5.0
     assert (run_dir / "records" / "shap_amortized.csv").is_file()
+
+
+# ------------------------------------------------------------------ more players than can be enumerated
+def _wide_additive_box(d: int = 13):
+    names = tuple(f"x{i}" for i in range(d))
+    c = np.linspace(-1.0, 1.0, d)
+
+    def fn(X):
+        return (np.sin(2 * X) * c + X ** 2 * (1 - c)).sum(axis=1, keepdims=True)
+
+    dom = BoxDomain(names, ("y",), np.full(d, -1.0), np.ones(d), np.array([-50.0]), np.array([50.0]))
+    return BlackBox.from_callable(fn, names, ("y",), name="wide additive"), dom, c
+
+
+def test_kernel_samples_are_paired_and_follow_the_shapley_kernel():
+    bb, dom, _ = _wide_additive_box()
+    game = ShapleyGame(bb, dom.sample_states(5, np.random.default_rng(0)), np.ones(5), np.zeros(1), np.arange(13))
+    assert not game.enumerable
+    with pytest.raises(ValueError, match="too many to enumerate"):
+        game.values(dom.sample_states(1, np.random.default_rng(1)))
+    Z = game.sample_coalitions(400, 50, np.random.default_rng(2))
+    assert Z.shape == (400, 100, 13)
+    np.testing.assert_array_equal(Z[:, 50:], ~Z[:, :50])  # each coalition with its complement
+    sizes = Z[:, :50].sum(2).ravel()
+    s = np.arange(1, 13)
+    want = (12 / (s * (13 - s))) / (12 / (s * (13 - s))).sum()
+    got = np.bincount(sizes, minlength=13)[1:] / sizes.size
+    np.testing.assert_allclose(got, want, atol=0.01)  # 20 000 draws: ~0.003 standard error per size
+
+
+def test_sampled_coalitions_recover_an_additive_game_of_13_features():
+    bb, dom, c = _wide_additive_box()
+    est = AmortizedShapExplainer(n_background=10, n_background_states=100, width=128, depth=2, epochs=30,
+                                 batch_size=64, learning_rate=1e-2, n_train_states=2000, n_holdout_states=0,
+                                 random_state=0).fit(bb, FitData(dom))
+    assert "64 paired kernel-sampled coalitions" in est.training_["loss"]
+    with pytest.raises(ValueError, match="coalitions='all' with 13 players"):
+        AmortizedShapExplainer(**{**SMALL, "coalitions": "all"}).fit(bb, FitData(dom))
+    bg, w = est.game_.background, est.game_.weights / est.game_.weights.sum()
+    X = dom.sample_states(200, np.random.default_rng(7))
+    g = lambda V: np.sin(2 * V) * c + V ** 2 * (1 - c)
+    want = g(X) - w @ g(bg)  # (n, 13): g_i(x_i) - E_w[g_i(b_i)]
+    got = np.stack([e.attributions[0] for e in est.explain_batch(X)])
+    l1 = np.abs(want).sum(1).mean()
+    err = np.abs(got - want).sum(1).mean() / l1
+    assert err < 0.15, f"L1 error {100 * err:.2f} %"  # measured 11 %
+    # wrong answers miss by more: an equal split of f(x) - E[f] (97 %), every term relative to 0 (25 %)
+    for wrong in (np.repeat(want.sum(1, keepdims=True) / 13, 13, axis=1), g(X) - g(np.zeros((1, 13)))):
+        assert np.abs(wrong - want).sum(1).mean() / l1 > 0.2
+    np.testing.assert_allclose(got.sum(1), bb(X)[:, 0] - est.expected_value_[0], atol=1e-9)

@@ -9,8 +9,9 @@ After FastSHAP (Jethani et al. 2022). ``fit`` builds ``shap_kernel``'s game - it
   the shipped ``weights/<env>.npz`` when ``use_shipped`` and the file was trained for this very agent (its
   fingerprint: the agent's actions on fixed probe states), on this very background (the centres and weights
   equal) with this recipe; or
-* trains the network (:mod:`xaiframe_shap_amortized.train`): exact coalition values for ``n_train_states``
-  states and FastSHAP's objective, with a progress bar (``progress``; ``None`` = on a terminal only).
+* trains the network (:mod:`xaiframe_shap_amortized.train`): every coalition's value for ``n_train_states``
+  states (or, beyond 11 players, ``coalitions`` of them sampled from the Shapley kernel in pairs) and
+  FastSHAP's objective, with a progress bar (``progress``; ``None`` = on a terminal only).
 
 ``explain(x)`` is then one black-box call for ``f(x)`` and one small NumPy forward: the attributions are the
 network's, shifted by FastSHAP's additive efficient normalisation so that they sum to ``f(x) - E[f]`` exactly,
@@ -49,6 +50,7 @@ from xaiframe.explainer import (
     check_number_param,
     check_path_param,
     check_seed_param,
+    short_repr,
 )
 from xaiframe.explanation import AttributionExplanation
 from xaiframe.limits import MAX_SAMPLES
@@ -60,6 +62,7 @@ from .train import (
     accuracy_report,
     coalition_targets,
     predict,
+    sampled_targets,
     split_training_states,
     train_network,
 )
@@ -77,9 +80,12 @@ SHIPPED_WEIGHTS_DIR = Path(__file__).parent / "weights"
 #: parameters of the background (``shap_kernel``'s, the same names); a shipped file must have been built with them
 BACKGROUND_PARAMS = ("n_background", "n_background_states", "use_trajectory_states", "random_state")
 #: parameters of the training recipe (:class:`~xaiframe_shap_amortized.train.Recipe`)
-RECIPE_PARAMS = ("width", "depth", "epochs", "batch_size", "learning_rate", "n_train_states", "trajectory_fraction")
+RECIPE_PARAMS = ("width", "depth", "epochs", "batch_size", "learning_rate", "n_train_states", "trajectory_fraction",
+                 "coalitions")
 #: most hidden units per layer and hidden layers
 MAX_WIDTH, MAX_DEPTH, MAX_EPOCHS = 4096, 8, 100_000
+#: most sampled coalitions per state
+MAX_COALITIONS = 100_000
 
 
 class AmortizedShapExplainer(Explainer):
@@ -98,6 +104,11 @@ class AmortizedShapExplainer(Explainer):
     n_train_states, trajectory_fraction:
         training states (2..MAX_SAMPLES) and the share of them taken from ``FitData.trajectory_states``
         ([0, 1]; the rest from ``sample_states``).
+    coalitions:
+        ``"auto"`` (every coalition of every training state when the game has at most 11 players, else 64
+        sampled from the Shapley kernel in pairs with their complements), ``"all"`` or an even number of
+        sampled coalitions per state (2..100 000). The held-out report needs the exact values, so a game of more
+        than 11 players has none.
     n_holdout_states:
         trajectory states (from the last tenth, never trained on) for the held-out accuracy report at the end of
         training (0..MAX_SAMPLES; 0: no report).
@@ -119,7 +130,8 @@ class AmortizedShapExplainer(Explainer):
     def __init__(self, n_background: int = 100, n_background_states: int = 2000,
                  use_trajectory_states: bool = False, random_state: int | None = None, width: int = 128,
                  depth: int = 3, epochs: int = 100, batch_size: int = 64, learning_rate: float = 1e-2,
-                 n_train_states: int = 1200, trajectory_fraction: float = 0.5, n_holdout_states: int = 100,
+                 n_train_states: int = 1200, trajectory_fraction: float = 0.5, coalitions: str | int = "auto",
+                 n_holdout_states: int = 100,
                  weights_path: str | None = None, use_shipped: bool = True, progress: bool | None = None,
                  time_budget_s: float | str | None = None) -> None:
         self.n_background = n_background
@@ -133,6 +145,7 @@ class AmortizedShapExplainer(Explainer):
         self.learning_rate = learning_rate
         self.n_train_states = n_train_states
         self.trajectory_fraction = trajectory_fraction
+        self.coalitions = coalitions
         self.n_holdout_states = n_holdout_states
         self.weights_path = weights_path
         self.use_shipped = use_shipped
@@ -155,6 +168,15 @@ class AmortizedShapExplainer(Explainer):
         check_number_param(self.learning_rate, "learning_rate", 0.0, 1.0, low_open=True)
         check_int_param(self.n_train_states, "n_train_states", 2, MAX_SAMPLES)
         check_number_param(self.trajectory_fraction, "trajectory_fraction", 0.0, 1.0)
+        if not (isinstance(self.coalitions, str) and self.coalitions in ("auto", "all")):
+            try:
+                check_int_param(self.coalitions, "coalitions", 2, MAX_COALITIONS)
+            except ValueError:
+                raise ValueError(f"coalitions must be 'auto', 'all' or an even integer from 2 to {MAX_COALITIONS:,} "
+                                 f"(sampled coalitions per state, in pairs), got {short_repr(self.coalitions)}") from None
+            if self.coalitions % 2:
+                raise ValueError(f"coalitions must be even (coalitions are sampled in pairs with their complements), "
+                                 f"got {self.coalitions}")
         check_int_param(self.n_holdout_states, "n_holdout_states", 0, MAX_SAMPLES)
         check_path_param(self.weights_path, "weights_path")
         check_bool_param(self.use_shipped, "use_shipped")
@@ -167,6 +189,7 @@ class AmortizedShapExplainer(Explainer):
         return Recipe(width=int(self.width), depth=int(self.depth), epochs=int(self.epochs),
                       batch_size=int(self.batch_size), learning_rate=float(self.learning_rate),
                       n_train_states=int(self.n_train_states), trajectory_fraction=float(self.trajectory_fraction),
+                      coalitions=self.coalitions if isinstance(self.coalitions, str) else int(self.coalitions),
                       seed=0 if self.random_state is None else int(self.random_state))
 
     # ---------------------------------------------------------------- fitting
@@ -203,13 +226,19 @@ class AmortizedShapExplainer(Explainer):
             raise ValueError("shap_amortized: no feature varies over the background or the training states, so "
                              "there is nothing to attribute (use more background centres or states)")
         game = ShapleyGame(black_box, centres, weights, expected, players)
+        n_sampled = recipe.sampled_coalitions(game)
         t0 = time.perf_counter()
-        phi_star, delta = coalition_targets(game, X, self.progress)
-        values_s = time.perf_counter() - t0
-        trained = train_network(X, phi_star, delta, game, recipe, self.progress)
+        if n_sampled:
+            Z, V, delta = sampled_targets(game, X, n_sampled, rng, self.progress)
+            values_s = time.perf_counter() - t0
+            trained = train_network(X, delta, game, recipe, self.progress, sampled=(Z, V))
+        else:
+            phi_star, delta = coalition_targets(game, X, self.progress)
+            values_s = time.perf_counter() - t0
+            trained = train_network(X, delta, game, recipe, self.progress, phi_star=phi_star)
         self.training_ = {**trained.training, "n_trajectory_states": int(n_traj), "values_time_s": values_s,
-                          "value_rows_per_state": int(len(game.Z) * len(centres))}
-        if len(held):
+                          "value_rows_per_state": int((n_sampled or len(game.Z)) * len(centres))}
+        if len(held) and game.enumerable:  # exact values exist to compare with
             h_star, h_delta = coalition_targets(game, held, self.progress, "amortized SHAP: held-out values")
             self.accuracy_ = accuracy_report(predict(trained.network, held, h_delta), h_star, black_box.output_names,
                                              "held-out agent-trajectory states (the last tenth of the fit "

@@ -25,6 +25,12 @@ value ``φ*`` and
 without the cancellation of expanding the square in float32. ``A`` is ``a I + b 11ᵀ`` for the symmetric
 Shapley kernel, so on efficient ``φ`` this is ``a ‖φ - φ*‖²``: FastSHAP with full enumeration is a regression
 onto the exact values (tested).
+
+With more than :data:`MAX_ENUMERATED_PLAYERS` players (or a number of coalitions asked for), each training
+state gets paired coalitions drawn from the Shapley kernel (:meth:`ShapleyGame.sample_coalitions`) and
+:func:`sampled_fastshap_loss` is the objective: the kernel-weighted sum estimated by a plain mean. FastSHAP
+draws fresh coalitions for every batch; here each coalition costs ``k`` black-box rows, so a state's
+coalitions are drawn once and reused every epoch.
 """
 from __future__ import annotations
 
@@ -34,10 +40,13 @@ from typing import Any
 import numpy as np
 from xaiframe_shap.sampled import exact_map, kernel_weight, shap_order_coalitions
 
-__all__ = ["MAX_ROWS_PER_CALL", "ShapleyGame", "efficient_normalisation", "fastshap_loss", "game_players"]
+__all__ = ["MAX_ENUMERATED_PLAYERS", "MAX_ROWS_PER_CALL", "ShapleyGame", "efficient_normalisation", "fastshap_loss",
+           "game_players", "sampled_fastshap_loss"]
 
 #: most black-box rows per call while computing coalition values (bounds memory: 60 000 x 9 float64 ~ 4 MiB)
 MAX_ROWS_PER_CALL = 60_000
+#: most players whose coalitions are all enumerated (2046 coalitions); beyond, coalitions are sampled
+MAX_ENUMERATED_PLAYERS = 11
 
 
 def _same_as_first(background: np.ndarray, X: np.ndarray) -> np.ndarray:
@@ -68,14 +77,16 @@ class ShapleyGame:
         self.players = np.asarray(players, dtype=np.int64)
         m = len(self.players)
         self.m = m
-        if m >= 2:
+        #: whether every coalition can be enumerated (the exact values and the full objective exist)
+        self.enumerable = m <= MAX_ENUMERATED_PLAYERS
+        if 2 <= m <= MAX_ENUMERATED_PLAYERS:
             self.Z = shap_order_coalitions(m)
             _, self.L, self.a = exact_map(m)
             w_s = kernel_weight(m, self.Z.sum(axis=1))
             self.kernel = w_s / w_s.sum()
             Zf = self.Z.astype(np.float64)
             self.A = Zf.T @ (self.kernel[:, None] * Zf)
-        else:  # nothing to enumerate: the one player (if any) gets f(x) - E[f]
+        else:  # nothing to enumerate (the one player, if any, gets f(x) - E[f]), or too much
             self.Z = np.zeros((0, m), dtype=bool)
             self.L = np.zeros((m, 0))
             self.a = np.ones(m)
@@ -90,22 +101,47 @@ class ShapleyGame:
 
     def values(self, X: np.ndarray) -> np.ndarray:
         """``v(S) - E[f]`` of every coalition (:attr:`Z` order) for each state: ``(n, 2^m - 2, n_outputs)``."""
+        if not self.enumerable:
+            raise ValueError(f"{self.m} players have 2^{self.m} coalitions, too many to enumerate (at most "
+                             f"{MAX_ENUMERATED_PLAYERS} players): sample coalitions instead")
+        return self.coalition_values(X, self.Z)
+
+    def coalition_values(self, X: np.ndarray, masks: np.ndarray) -> np.ndarray:
+        """``v(S) - E[f]`` ``(n, c, n_outputs)`` of coalitions ``masks``: ``(c, m)`` for all states or ``(n, c, m)``."""
         X = np.asarray(X, dtype=np.float64)
-        n_c, k = len(self.Z), len(self.background)
+        masks = np.asarray(masks, dtype=bool)
+        n_c, k = masks.shape[-2], len(self.background)
         out = np.empty((len(X), n_c, len(self.expected_value)))
         if n_c == 0:
             return out
         for lo, hi in self._chunks(len(X), n_c * k):
             rows = np.broadcast_to(self.background, (hi - lo, n_c, k, self.n_features)).copy()
-            take = np.zeros((n_c, self.n_features), dtype=bool)
-            take[:, self.players] = self.Z
-            np.copyto(rows, X[lo:hi, None, None, :], where=take[None, :, None, :])
+            take = np.zeros((hi - lo, n_c, self.n_features), dtype=bool)
+            take[:, :, self.players] = masks if masks.ndim == 2 else masks[lo:hi]
+            np.copyto(rows, X[lo:hi, None, None, :], where=take[:, :, None, :])
             Y = np.asarray(self.black_box(rows.reshape(-1, self.n_features)), dtype=np.float64)
             out[lo:hi] = np.einsum("ncko,k->nco", Y.reshape(hi - lo, n_c, k, -1), self.weights) - self.expected_value
         return out
 
+    def sample_coalitions(self, n_states: int, n_pairs: int, rng: np.random.Generator) -> np.ndarray:
+        """``(n_states, 2 n_pairs, m)`` coalitions from the Shapley kernel, each followed by its complement.
+
+        A coalition of size ``s`` (``1 .. m-1``) has kernel weight ``k(S)``; there are ``C(m, s)`` of them, so the
+        size is drawn with probability proportional to ``(m - 1) / (s (m - s))`` and then the members uniformly.
+        Pairs ``(S, complement)`` (antithetic sampling) cancel much of each other's error; the complement of a
+        coalition drawn from the kernel is one too (the kernel is symmetric in ``s`` and ``m - s``).
+        """
+        m = self.m
+        sizes = np.arange(1, m)
+        p = (m - 1.0) / (sizes * (m - sizes))
+        s = rng.choice(sizes, size=(n_states, n_pairs), p=p / p.sum())
+        rank = np.argsort(np.argsort(rng.random((n_states, n_pairs, m)), axis=2), axis=2)
+        z = rank < s[:, :, None]
+        return np.concatenate([z, ~z], axis=1)
+
     @staticmethod
     def _chunks(n: int, rows_per_state: int) -> Iterator[tuple[int, int]]:
+        """State ranges of at most :data:`MAX_ROWS_PER_CALL` rows (at least one state)."""
         step = max(1, MAX_ROWS_PER_CALL // max(rows_per_state, 1))
         for lo in range(0, n, step):
             yield lo, min(n, lo + step)
@@ -140,3 +176,14 @@ def fastshap_loss(phi: Any, phi_star: Any, A: Any, scale: Any) -> Any:
     """
     e = (phi - phi_star) / scale
     return ((e * (A @ e)).sum((1, 2))).mean()
+
+
+def sampled_fastshap_loss(phi: Any, Z: Any, V: Any, scale: Any) -> Any:
+    """FastSHAP's objective over sampled coalitions: the mean over states and coalitions of
+    ``Σ_o ((v(S) - v(∅) - 1_S·φ_o) / scale_o)²``; the coalitions were drawn from the Shapley kernel
+    (:meth:`ShapleyGame.sample_coalitions`), so plain means stand for the kernel weights.
+
+    ``phi`` ``(n, m, o)`` efficient, ``Z`` ``(n, c, m)`` as floats, ``V`` ``(n, c, o)``; NumPy or torch.
+    """
+    e = (V - Z @ phi) / scale
+    return (e * e).sum(2).mean()

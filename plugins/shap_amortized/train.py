@@ -23,10 +23,21 @@ from typing import Any
 
 import numpy as np
 
-from .game import MAX_ROWS_PER_CALL, ShapleyGame, efficient_normalisation, fastshap_loss
+from .game import (
+    MAX_ROWS_PER_CALL,
+    ShapleyGame,
+    efficient_normalisation,
+    fastshap_loss,
+    sampled_fastshap_loss,
+)
 from .network import AmortizedNetwork, torch_network
 
-__all__ = ["Recipe", "TrainedExplainer", "accuracy_report", "coalition_targets", "progress_bar", "train_network"]
+#: sampled coalitions per state (32 pairs) when the game is too large to enumerate and ``coalitions="auto"``
+AUTO_SAMPLED = 64
+
+__all__ = ["AUTO_SAMPLED", "Recipe", "TrainedExplainer", "accuracy_report", "coalition_targets", "progress_bar",
+           "sampled_targets", "train_network"]
+
 
 @dataclass(frozen=True)
 class Recipe:
@@ -39,7 +50,19 @@ class Recipe:
     learning_rate: float = 1e-2
     n_train_states: int = 1200
     trajectory_fraction: float = 0.5
+    #: ``"auto"`` (every coalition when the game has at most MAX_ENUMERATED_PLAYERS players, else
+    #: :data:`AUTO_SAMPLED` sampled ones), ``"all"`` or an even number of sampled coalitions per state
+    coalitions: str | int = "auto"
     seed: int = 0
+
+    def sampled_coalitions(self, game: ShapleyGame) -> int:
+        """Sampled coalitions per state (0: enumerate them all); ``ValueError`` for "all" on too large a game."""
+        if self.coalitions == "all" or (self.coalitions == "auto" and game.enumerable):
+            if not game.enumerable:
+                raise ValueError(f"shap_amortized: coalitions='all' with {game.m} players is 2^{game.m} coalitions "
+                                 f"per state; give a number of sampled coalitions (or 'auto')")
+            return 0
+        return AUTO_SAMPLED if self.coalitions == "auto" else int(self.coalitions)
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -84,18 +107,40 @@ def output_scale(phi: np.ndarray) -> np.ndarray:
     return np.where(s > 0, s, 1.0)
 
 
-def train_network(X: np.ndarray, phi_star: np.ndarray, delta: np.ndarray, game: ShapleyGame, recipe: Recipe,
-                  progress: bool | None = None) -> TrainedExplainer:
-    """Fit the network to FastSHAP's objective on ``X`` (targets from :func:`coalition_targets`)."""
+def sampled_targets(game: ShapleyGame, X: np.ndarray, n_coalitions: int, rng: np.random.Generator,
+                    progress: bool | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(Z (n, c, m), v(S) - E[f] (n, c, o), delta (n, o))`` for ``n_coalitions`` paired kernel samples per state."""
+    X = np.asarray(X, dtype=np.float64)
+    Z = game.sample_coalitions(len(X), max(1, n_coalitions // 2), rng)
+    V = np.empty((len(X), Z.shape[1], len(game.expected_value)))
+    delta = np.asarray(game.black_box(X), dtype=np.float64) - game.expected_value
+    chunk = max(1, MAX_ROWS_PER_CALL // max(1, Z.shape[1] * len(game.background)))
+    with progress_bar(len(X), "amortized SHAP: coalition values", progress, "state") as bar:
+        for lo in range(0, len(X), chunk):
+            hi = min(len(X), lo + chunk)
+            V[lo:hi] = game.coalition_values(X[lo:hi], Z[lo:hi])
+            bar.update(hi - lo)
+    return Z, V, delta
+
+
+def train_network(X: np.ndarray, delta: np.ndarray, game: ShapleyGame, recipe: Recipe,
+                  progress: bool | None = None, phi_star: np.ndarray | None = None,
+                  sampled: tuple[np.ndarray, np.ndarray] | None = None) -> TrainedExplainer:
+    """Fit the network to FastSHAP's objective on ``X``.
+
+    Either ``phi_star`` (exact values, every coalition: :func:`coalition_targets`) or ``sampled = (Z, V)``
+    (:func:`sampled_targets`).
+    """
     import torch
 
     X = np.asarray(X, dtype=np.float64)
     n, d = X.shape
-    m, o = phi_star.shape[1], phi_star.shape[2]
+    m, o = game.m, len(game.expected_value)
     mean = X.mean(axis=0)
     std = X.std(axis=0)
     std = np.where(std > 0, std, 1.0)
-    scale = output_scale(phi_star)
+    # outputs on one footing: the exact values' mean |φ|, or (sampled) the mean |v(S) - v(∅)| per player
+    scale = output_scale(phi_star) if phi_star is not None else output_scale(sampled[1]) / max(m, 1)
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     t0 = time.perf_counter()
@@ -104,10 +149,20 @@ def train_network(X: np.ndarray, phi_star: np.ndarray, delta: np.ndarray, game: 
         torch.manual_seed(int(recipe.seed))  # the layers' initial weights
         net = torch_network(d, recipe.width, recipe.depth, m * o)
         Xt = torch.tensor((X - mean) / std, dtype=torch.float32)
-        Pt = torch.tensor(phi_star / scale, dtype=torch.float32)
         Dt = torch.tensor(delta / scale, dtype=torch.float32)
-        At = torch.tensor(game.A * (m / np.trace(game.A)), dtype=torch.float32)  # mean diagonal 1: loss ~ MSE
         one = torch.ones(o)
+        if phi_star is not None:
+            Pt = torch.tensor(phi_star / scale, dtype=torch.float32)
+            At = torch.tensor(game.A * (m / np.trace(game.A)), dtype=torch.float32)  # mean diagonal 1: ~ MSE
+
+            def batch_loss(phi: Any, j: Any) -> Any:
+                return fastshap_loss(phi, Pt[j], At, one)
+        else:
+            Zt = torch.tensor(sampled[0], dtype=torch.float32)
+            Vt = torch.tensor(sampled[1] / scale, dtype=torch.float32)
+
+            def batch_loss(phi: Any, j: Any) -> Any:
+                return sampled_fastshap_loss(phi, Zt[j], Vt[j], one)
         opt = torch.optim.Adam(net.parameters(), lr=recipe.learning_rate)
         per_epoch = (n + recipe.batch_size - 1) // recipe.batch_size
         sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=recipe.learning_rate,
@@ -119,8 +174,7 @@ def train_network(X: np.ndarray, phi_star: np.ndarray, delta: np.ndarray, game: 
                 total = 0.0
                 for lo in range(0, n, recipe.batch_size):
                     j = perm[lo:lo + recipe.batch_size]
-                    phi = efficient_normalisation(net(Xt[j]).reshape(-1, m, o), Dt[j])
-                    loss = fastshap_loss(phi, Pt[j], At, one)
+                    loss = batch_loss(efficient_normalisation(net(Xt[j]).reshape(-1, m, o), Dt[j]), j)
                     opt.zero_grad()
                     loss.backward()
                     opt.step()
@@ -136,9 +190,11 @@ def train_network(X: np.ndarray, phi_star: np.ndarray, delta: np.ndarray, game: 
         torch.set_num_threads(threads)
     seconds = time.perf_counter() - t0
     network = AmortizedNetwork(layers, mean, std, scale, m)
+    what = "all coalitions, A-weighted" if phi_star is not None else \
+        f"{sampled[0].shape[1]} paired kernel-sampled coalitions per state"
     return TrainedExplainer(network, {"epoch_losses": losses, "train_time_s": seconds, "n_states": int(n),
                                       "torch_version": version, "threads": 1,
-                                      "loss": "FastSHAP, all coalitions, A-weighted, outputs / output_scale"})
+                                      "loss": f"FastSHAP, {what}, outputs / output_scale"})
 
 
 def predict(network: AmortizedNetwork, X: np.ndarray, delta: np.ndarray) -> np.ndarray:
