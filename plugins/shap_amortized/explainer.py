@@ -196,7 +196,7 @@ class AmortizedShapExplainer(Explainer):
     def _fit(self, black_box: BlackBox, data: FitData) -> None:
         self.control_period_s_ = control_period_of(data.domain)
         self.env_name_ = data.env_name
-        self.domain_ = data.domain  # the agent fingerprint's probe states come from it
+        self.fingerprint_: dict[str, Any] | None = None  # the agent's actions on probe states, for saving
         self.accuracy_: dict[str, Any] | None = None
         self.training_: dict[str, Any] = {}
         if self.weights_path is not None:
@@ -243,6 +243,9 @@ class AmortizedShapExplainer(Explainer):
             self.accuracy_ = accuracy_report(predict(trained.network, held, h_delta), h_star, black_box.output_names,
                                              "held-out agent-trajectory states (the last tenth of the fit "
                                              "trajectories, not trained on)")
+        from xaiframe_lmt.explainer import agent_fingerprint
+
+        self.fingerprint_ = agent_fingerprint(black_box, data.domain)
         self._set_model(trained.network, game, "trained", None)
 
     def _shipped(self, black_box: BlackBox, data: FitData, centres: np.ndarray, weights: np.ndarray,
@@ -271,6 +274,7 @@ class AmortizedShapExplainer(Explainer):
         game = ShapleyGame(black_box, saved.centres, saved.centre_weights, expected, saved.players)
         self.accuracy_ = saved.meta.get("accuracy")
         self.training_ = dict(saved.meta.get("training") or {})
+        self.fingerprint_ = saved.meta["agent_fingerprint"]  # checked against this black box
         self._set_model(saved.network, game, source, path)
 
     def _background_json(self) -> dict[str, Any]:
@@ -406,8 +410,6 @@ def _fingerprint_matches(fp: Any, black_box: BlackBox) -> bool:
 def weights_metadata(explainer: AmortizedShapExplainer, black_box: BlackBox, env_name: str | None,
                      extra: dict[str, Any] | None = None) -> dict[str, Any]:
     """The JSON entries of a fitted explainer's weights file (see :mod:`xaiframe_shap_amortized.weights`)."""
-    from xaiframe_lmt.explainer import agent_fingerprint
-
     game = explainer.game_
     meta: dict[str, Any] = {
         "env": env_name, "feature_names": list(black_box.feature_names),
@@ -416,7 +418,7 @@ def weights_metadata(explainer: AmortizedShapExplainer, black_box: BlackBox, env
         "expected_value": game.expected_value.tolist(),
         "background_params": explainer._background_json(), "recipe": _recipe_json(explainer.recipe()),
         "training": explainer.training_, "accuracy": explainer.accuracy_,
-        "agent_fingerprint": agent_fingerprint(black_box, explainer.domain_),
+        "agent_fingerprint": explainer.fingerprint_,
     }
     meta.update(extra or {})
     return meta
