@@ -49,7 +49,6 @@ from xaiframe.explainer import (
     check_int_param,
     check_number_param,
     check_path_param,
-    check_seed_param,
     short_repr,
 )
 from xaiframe.explanation import AttributionExplanation
@@ -154,13 +153,10 @@ class AmortizedShapExplainer(Explainer):
 
     # ------------------------------------------------------------ validation
     def _validate_params(self) -> None:
-        check_int_param(self.n_background, "n_background", 1, MAX_SAMPLES)
-        check_int_param(self.n_background_states, "n_background_states", 1, MAX_SAMPLES)
-        if self.n_background > self.n_background_states:
-            raise ValueError(f"n_background={self.n_background} must not exceed "
-                             f"n_background_states={self.n_background_states} (k-means needs k <= n)")
-        check_bool_param(self.use_trajectory_states, "use_trajectory_states")
-        check_seed_param(self.random_state)
+        from xaiframe_shap.explainer import KernelShapExplainer
+
+        # the background parameters are shap_kernel's: its own checks, the same messages
+        KernelShapExplainer(**{k: getattr(self, k) for k in BACKGROUND_PARAMS})._validate_params()
         check_int_param(self.width, "width", 1, MAX_WIDTH)
         check_int_param(self.depth, "depth", 1, MAX_DEPTH)
         check_int_param(self.epochs, "epochs", 1, MAX_EPOCHS)
