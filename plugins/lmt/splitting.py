@@ -137,6 +137,7 @@ class _Design:
         self.mu, self.sd, self.const = mu, np.where(const, 1.0, sd), const
         self.any_const = bool(const.any())
         self.p = reg.size + 1
+        self._last: tuple[tuple[int, int], np.ndarray] | None = None
 
     def cols(self, s: int, e: int) -> np.ndarray:
         return self.X[s:e] if self.all_reg else self.X[s:e, self.reg]
@@ -153,7 +154,14 @@ class _Design:
         return Z
 
     def chunk(self, s: int, e: int) -> np.ndarray:
-        """``Z[s:e]`` (m, p) float64."""
+        """``Z[s:e]`` (m, p) float64; a node of one chunk (most nodes) computes it once for all its passes."""
+        if self._last is not None and self._last[0] == (s, e):
+            return self._last[1]
+        Z = self._make(s, e)
+        self._last = ((s, e), Z) if e - s == self.X.shape[0] else None
+        return Z
+
+    def _make(self, s: int, e: int) -> np.ndarray:
         Z = np.empty((e - s, self.p))
         np.subtract(self.cols(s, e), self.mu, out=Z[:, :-1])
         Z[:, :-1] /= self.sd
