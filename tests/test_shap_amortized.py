@@ -303,3 +303,13 @@ def test_sampled_coalitions_recover_an_additive_game_of_13_features():
     for wrong in (np.repeat(want.sum(1, keepdims=True) / 13, 13, axis=1), g(X) - g(np.zeros((1, 13)))):
         assert np.abs(wrong - want).sum(1).mean() / l1 > 0.2
     np.testing.assert_allclose(got.sum(1), bb(X)[:, 0] - est.expected_value_[0], atol=1e-9)
+
+
+def test_train_amortized_refuses_the_package_folder_without_force(capsys):
+    from xaiframe.cli import main
+
+    before = {p.name: p.read_bytes() for p in SHIPPED_WEIGHTS_DIR.iterdir()}
+    assert main(["train-amortized", "--env", "pendulum", "--out", str(SHIPPED_WEIGHTS_DIR), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert "inside the installed package" in err and "--force" in err
+    assert {p.name: p.read_bytes() for p in SHIPPED_WEIGHTS_DIR.iterdir()} == before
