@@ -1,7 +1,7 @@
 """The LMT builder beside LightGBM's linear trees, measured in the same run (issue 15, part 4).
 
 Every measurement runs in its own fresh Python process (one thread), so CPU
-time and peak RSS (``ru_maxrss``) are the method's own:
+time and peak RSS (the process's ``VmHWM``) are the method's own:
 
 * **docking data**: ``--n`` (100 000) states drawn with the docking
   environment's ``sample_states``, labelled by the shipped agent (5 actions),
@@ -50,12 +50,22 @@ CHILD = r"""
 import json, os, resource, sys, time
 sys.path[:0] = json.loads(os.environ["BENCH_SYS_PATH"])
 import numpy as np
+def hwm_mib():
+    # this process's own peak RSS: ru_maxrss would also carry the parent's peak at fork (Linux keeps it across exec)
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 spec = json.loads(sys.argv[1])
 d = spec["dir"]
 X = np.load(os.path.join(d, spec["x"]))
 Y = np.load(os.path.join(d, spec["y"]))
 Xt = np.load(os.path.join(d, spec["xt"])) if spec.get("xt") else None
-loaded = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+loaded = hwm_mib()
 if spec["method"] == "lmt":
     from xaiframe_lmt.tree import LinearModelTree
     import scipy.sparse  # imported by the first node search; not the fit's cost
@@ -80,8 +90,7 @@ for _ in range(spec["repeats"]):
     best = min(best, time.process_time() - c)
 if Xt is not None:
     np.save(os.path.join(d, spec["out"]), predict(model, Xt))
-print(json.dumps({"cpu": best, "loaded_mib": loaded / 1024,
-                  "peak_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+print(json.dumps({"cpu": best, "loaded_mib": loaded, "peak_mib": hwm_mib()}))
 """
 
 

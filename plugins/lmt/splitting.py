@@ -68,10 +68,10 @@ COEF_TOL = 1e-9
 #: ``screen="auto"``: the full search keeps 4 candidate features while the leaf functions have at most
 #: ``_AUTO_MANY_REGRESSORS`` regressors, 2 beyond (its solves grow with the cube of the regressor count). On the
 #: docking data (9 features, 300 leaves, 8 seeds) 4 of 9 gives the exhaustive search's held-out MAE
-#: (1.745 +- 0.003 % vs 1.746 +- 0.005 %); 3 or 2 of 9 lose 0.01-0.04 points
+#: (1.745 +- 0.003 % vs 1.746 +- 0.005 %); 3 of 9 lost about 0.015 points (3 seeds), 2 of 9 about 0.03 (1 seed)
 _AUTO_MANY_REGRESSORS = 12
-#: with more regressors than this (p - 1), a screened node's kept thresholds are scored from sorted row segments
-#: (BLAS Gram products) instead of per-bin moments: the per-row moment vector has p(p+1)/2 + p O entries
+#: with p (regressors + 1) above this, a screened node's kept thresholds are scored from sorted row segments
+#: (BLAS Gram products) instead of per-bin moments, whose per-row vector has p(p+1)/2 + p O entries
 _KEPT_DIRECT_MIN_P = 13
 
 

@@ -236,6 +236,13 @@ class LinearModelTree:
         state unlike its training data otherwise can. The fit is unchanged.
     random_state: int, None or numpy Generator.
     progress: show a tqdm bar on stderr.
+    screen_features: at most this many of a node's candidate split features
+        get the full search, picked by a cheap proxy (the children refit the
+        node's residuals on ``[1, x_f]``), at the proxy's best quarter of each
+        threshold grid; ``"auto"`` = 4 up to 12 regressors, 2 beyond (the full
+        search costs features x thresholds x regressors^3); ``None`` = all
+        (the exhaustive search). Nodes with no more candidates are searched
+        exhaustively either way.
 
     Fitted attributes: ``tree_`` (:class:`TreeArrays`, joint mode; ``None`` in
     separate mode), ``trees_`` (list of one-output trees, separate mode; the
