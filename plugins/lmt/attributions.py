@@ -166,11 +166,7 @@ def explain_arrays(trees: Sequence[TreeArrays], X: np.ndarray,
         zero[s:e] = zb
         denom += zb
         Ib /= denom[..., None]  # a division, not a reciprocal's product: the same bits as leaf_attributions
-        ab /= denom[..., None]
-        cb = comb[s:e]
-        cb[:] = ab[:, 0]
-        for k in range(1, O):
-            cb += ab[:, k]  # eq. 12: sum over outputs of |I|
+        np.einsum("nof,no->nf", ab, 1.0 / denom, out=comb[s:e])  # eq. 12: sum over outputs of |I|
     pred += base
     if bounds is not None:
         clipped = np.clip(pred, bounds[0], bounds[1])
