@@ -3,9 +3,9 @@
 On held-out docking agent-trajectory states (episodes with seeds ``900000 + j``, never trained on), in one
 process, single-threaded (torch and BLAS):
 
-* the step time of ``explain`` (p50 over ``--runs`` rounds of every state, the methods taking turns), for
-  ``shap_amortized``, ``shap_kernel`` (native backend, exact: 254 coalitions x 100 centres) and, as the floor
-  under the amortized one, the one-row black-box call ``f(x)`` that its efficiency normalisation needs;
+* the step time of ``explain`` (p50 over ``--runs`` rounds of every state) of ``shap_amortized`` taking turns
+  with the floor under it, the one-row black-box call ``f(x)`` that its efficiency normalisation needs, and
+  then of ``shap_kernel`` (native backend, exact: 254 coalitions x 100 centres) on its own;
 * the error of ``shap_amortized`` against ``shap_kernel``'s exact attributions on the same states: the mean
   absolute error as a percentage of the exact attributions' mean L1 norm (the issue's target, <= 5 %) and
   the L1 error (per state and output, the sum over features of the absolute errors, as a percentage of the
@@ -80,15 +80,18 @@ def main(argv: list[str] | None = None) -> int:
     report = accuracy_report(np.transpose(approx, (0, 2, 1)), np.transpose(exact, (0, 2, 1)), agent.output_names,
                              f"{len(X)} held-out {args.env} trajectory states")
 
-    calls = {"shap_amortized": amortized.explain, "shap_kernel": kernel.explain,
-             "f(x) alone": lambda x: agent(x[None, :])}
-    times: dict[str, list[float]] = {k: [] for k in calls}
-    for _ in range(args.runs):
-        for x in X:
-            for name, fn in calls.items():
-                t = time.perf_counter_ns()
-                fn(x)
-                times[name].append((time.perf_counter_ns() - t) / 1e3)
+    # the fast two take turns with each other, the exact one runs on its own: its 25 400-row batches evict the
+    # agent's weights (640 KiB) from the caches, which would slow whatever is timed right after it
+    groups = [{"shap_amortized": amortized.explain, "f(x) alone": lambda x: agent(x[None, :])},
+              {"shap_kernel": kernel.explain}]
+    times: dict[str, list[float]] = {k: [] for g in groups for k in g}
+    for calls in groups:
+        for _ in range(args.runs):
+            for x in X:
+                for name, fn in calls.items():
+                    t = time.perf_counter_ns()
+                    fn(x)
+                    times[name].append((time.perf_counter_ns() - t) / 1e3)
     p50 = {k: statistics.median(v) for k, v in times.items()}
     out = {"env": args.env, "states": len(X), "runs": args.runs, "source": amortized.source_,
            "p50_us": p50, "kernel_over_amortized": p50["shap_kernel"] / p50["shap_amortized"],
