@@ -148,6 +148,7 @@ def _tree_with_constant_leaves(seed: int = 0, n_outputs: int = 3) -> tuple[TreeA
 def test_blocked_apply_equals_a_plain_descent():
     t, Xe = _tree_with_constant_leaves()
     Xe = np.concatenate([Xe] * 5)  # more than one apply block
+    Xe[::97, 0] = np.nan  # NaN fails every "x <= t", so it goes right, as the plain descent does
     assert len(Xe) > structure._APPLY_BLOCK
     ref = np.empty(len(Xe), dtype=np.int64)
     for i, x in enumerate(Xe):

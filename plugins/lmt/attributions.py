@@ -142,7 +142,8 @@ def explain_arrays(trees: Sequence[TreeArrays], X: np.ndarray,
     absc = np.empty((min(n, _BLOCK), O, F))
     ones = np.ones(F)
     tables = [(t, slice(sum(u.n_outputs for u in trees[:i]), sum(u.n_outputs for u in trees[:i + 1])),
-               ~np.any(t.coef != 0.0, axis=2)) for i, t in enumerate(trees)]  # constant leaves per node
+               ~np.any(t.coef != 0.0, axis=2), np.stack([t.left, t.right], axis=1).ravel())
+              for i, t in enumerate(trees)]  # per tree: its outputs, constant leaves per node, children
     # everything block by block, so each output array is written once while the block's inputs are in cache.
     # Eq. 8: I = w x / sum |w x|; a row whose terms all vanish (constant leaf, or w x = 0 term by term) is
     # divided by 1 and keeps its zeros - one division for every row, no masked second pass. Sums over the
@@ -150,10 +151,10 @@ def explain_arrays(trees: Sequence[TreeArrays], X: np.ndarray,
     for s in range(0, n, _BLOCK):
         e = min(n, s + _BLOCK)
         m = e - s
-        for i, (t, o, cst) in enumerate(tables):
+        for i, (t, o, cst, child) in enumerate(tables):
             lf = leaf[s:e, i]
             if t.feature[0] >= 0:
-                t._apply_block(X[s:e], lf)
+                t._apply_block(X[s:e], lf, child)
             np.take(t.coef, lf, axis=0, out=coef[s:e, o])
             np.take(t.intercept, lf, axis=0, out=base[s:e, o])
             np.take(cst, lf, axis=0, out=const[s:e, o])

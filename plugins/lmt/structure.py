@@ -83,24 +83,27 @@ class TreeArrays:
         node = np.zeros(n, dtype=np.int64)
         if n == 0 or self.feature[0] < 0:
             return node
+        child = np.stack([self.left, self.right], axis=1).ravel()  # node k's children at 2k (left), 2k + 1
         for s in range(0, n, _APPLY_BLOCK):
-            self._apply_block(X[s:s + _APPLY_BLOCK], node[s:s + _APPLY_BLOCK])
+            self._apply_block(X[s:s + _APPLY_BLOCK], node[s:s + _APPLY_BLOCK], child)
         return node
 
-    def _apply_block(self, X: np.ndarray, node: np.ndarray) -> None:
+    def _apply_block(self, X: np.ndarray, node: np.ndarray, child: np.ndarray | None = None) -> None:
         """Descend rows ``X`` (m, F) from the root, writing their leaves into ``node`` (m,)."""
-        feature, threshold, left, right = self.feature, self.threshold, self.left, self.right
-        F = X.shape[1]
+        if child is None:
+            child = np.stack([self.left, self.right], axis=1).ravel()
+        feature, threshold = self.feature, self.threshold
         flat = X.ravel()
         active = np.arange(len(X))
+        base = active * X.shape[1]  # row offsets into flat, compacted with active
         nd = node  # all at the root (0)
         while active.size:
-            f = feature[nd]
-            go_left = flat[active * F + f] <= threshold[nd]
-            nd = np.where(go_left, left[nd], right[nd])
+            go_right = ~(flat[base + feature[nd]] <= threshold[nd])  # not "x > t": NaN goes right, as before
+            nd = child[2 * nd + go_right]
             node[active] = nd
             inner = feature[nd] >= 0
             active = active[inner]
+            base = base[inner]
             nd = nd[inner]
 
     def predict(self, X: np.ndarray) -> np.ndarray:
