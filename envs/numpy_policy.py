@@ -11,7 +11,8 @@ dispatch for microseconds of arithmetic (a pendulum state: 9 µs here against 53
 against 93 µs), the same is true in a live control loop, where it is the agent's forward that the loop's
 period error measures, and importing torch alone takes about a second and 200+ MiB. Large batches
 (Kernel SHAP's coalitions) run at least as fast as torch with one BLAS thread (docking's 25 400 rows:
-134 ms against 227 ms). Give BLAS one thread (``xaiframe --threads 1``, the default, does) when the
+134 ms against 227 ms). Batches go through in blocks of :data:`BLOCK_ROWS` rows, so memory stays bounded
+and a row's output does not depend on how large a batch it came in beyond its block. Give BLAS one thread (``xaiframe --threads 1``, the default, does) when the
 machine is shared: OpenBLAS threads on a 600-row product cost 25x on a loaded 2-core machine.
 """
 from __future__ import annotations
@@ -20,9 +21,12 @@ from typing import Sequence
 
 import numpy as np
 
-__all__ = ["NumpyPolicy"]
+__all__ = ["NumpyPolicy", "BLOCK_ROWS"]
 
 _F32 = np.float32
+#: rows evaluated at once: a batch's hidden activations stay ~26 MiB a layer (docking's 400 units) whatever its
+#: size; labelling the LMT's 150 000 docking states in one go held 240 MiB a layer and set compare's peak memory
+BLOCK_ROWS = 16_384
 
 
 class NumpyPolicy:
@@ -54,6 +58,15 @@ class NumpyPolicy:
         return self.weights[-1][0].shape[1]
 
     def __call__(self, X: np.ndarray) -> np.ndarray:
+        X = np.asarray(X)
+        if len(X) <= BLOCK_ROWS:
+            return self._forward(X)
+        out = np.empty((len(X), self.n_outputs))
+        for s in range(0, len(X), BLOCK_ROWS):
+            out[s:s + BLOCK_ROWS] = self._forward(X[s:s + BLOCK_ROWS])
+        return out
+
+    def _forward(self, X: np.ndarray) -> np.ndarray:
         h = np.asarray(X, dtype=_F32)
         if self.normalize:
             h = h - self.obs_mean

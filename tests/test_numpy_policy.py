@@ -61,3 +61,15 @@ def test_shipped_agents_act_without_torch():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "False"
+
+
+def test_large_batches_go_through_in_blocks_with_the_same_rows():
+    """Past BLOCK_ROWS a batch is evaluated block by block: each block's rows equal a call on that block alone."""
+    from xaiframe_envs.numpy_policy import BLOCK_ROWS
+
+    policy, _ = load_numpy_policy(AGENT_DIR / "pendulum.npz")
+    X = np.random.default_rng(3).normal(size=(2 * BLOCK_ROWS + 7, policy.n_inputs))
+    out = policy(X)
+    assert out.shape == (len(X), 1)
+    for s in (0, BLOCK_ROWS, 2 * BLOCK_ROWS):
+        np.testing.assert_array_equal(out[s:s + BLOCK_ROWS], policy(X[s:s + BLOCK_ROWS]))
