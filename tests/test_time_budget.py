@@ -168,10 +168,12 @@ def test_shap_tiny_budget_is_sampled_efficient_and_its_error_estimate_is_honest(
 
 def test_shap_budget_is_kept_and_more_time_means_more_coalitions(docking_shap):
     est, X, _ = docking_shap
-    est.set_params(time_budget_s=0.03)
+    # 60 ms: well above the least work a sampled answer takes (2M singletons and complements plus MIN_PAIRS pairs,
+    # 3 400 rows: 18 ms idle, 36 ms on a loaded 2-core machine), so the test is about keeping the budget
+    est.set_params(time_budget_s=0.06)
     try:
-        check_time_budget(est, est.black_box_, FitData(domain=get_environment("docking").make_env()), 0.03, X[:2])
-        est.set_params(time_budget_s=0.03)
+        check_time_budget(est, est.black_box_, FitData(domain=get_environment("docking").make_env()), 0.06, X[:2])
+        est.set_params(time_budget_s=0.06)
         short = est.explain(X[0]).extras["quality"]["n_coalitions"]
         est.set_params(time_budget_s=0.3)
         e = est.explain(X[0])

@@ -970,8 +970,9 @@ def build_parser() -> argparse.ArgumentParser:
     from .plugins import get_plugin_manager
 
     parser = _Parser(prog="xaiframe", description=__doc__.splitlines()[0],
-                     epilog="exit codes: 0 done; 2 bad input (one line on stderr); 3 an explainer failed (the "
-                            "others finished); 1 internal error (a bug: rerun with --debug); 130/143 interrupted")
+                     epilog="exit codes: 0 done; 2 bad input (one line on stderr); 3 an explainer, an episode or a "
+                            "shard failed (the others finished), or with plugins/envs --strict a plugin failed to load; "
+                            "1 internal error (a bug: rerun with --debug); 130/143 interrupted")
     parser.add_argument("--version", action="version", version=f"xaiframe {__version__}")
     _global_options(parser, suppress=False)
     common = _Parser(add_help=False)
