@@ -90,7 +90,7 @@ def shard_columns(kind: str, feature_names: Sequence[str], output_names: Sequenc
 
 def _explain_chunk(task: tuple[int, int, np.ndarray], job: _Job) -> dict[str, Any]:
     """On a worker: explain each row of one shard; a row that raises is recorded (ok false), the rest go on."""
-    from ..distributed.threads import use_threads
+    from ..threads import use_threads
 
     use_threads(job.threads)
     _, start, X = task
@@ -331,7 +331,7 @@ def explain_dataset(states: Any, explainer: Any, out_dir: str | Path, *, backend
 
     bar = tqdm(total=len(X), initial=done_rows, disable=not progress, unit="state", desc=f"explain {explainer.name}",
                file=sys.stderr, smoothing=0.1, dynamic_ncols=True)
-    from ..distributed.threads import driver_threads
+    from ..threads import driver_threads
 
     job = _Job(explainer, kind, features, outputs, driver_threads())
     tasks = [(i, shards[i]["rows"][0], X[shards[i]["rows"][0]:shards[i]["rows"][1]]) for i in todo]

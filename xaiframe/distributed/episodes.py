@@ -26,7 +26,7 @@ from ..runner import (
     _MemorySink,
 )
 from .backend import Backend, TaskOutcome
-from .threads import driver_threads, use_threads
+from ..threads import driver_threads, use_threads
 
 __all__ = ["backend_meta", "explain_episode_task", "fan_out_episodes"]
 
@@ -40,7 +40,7 @@ def explain_episode_task(task: tuple[int, int], shared: tuple[_EpisodeSetup, dic
     """One episode ``(index, reset seed)`` on a worker: its rows in order, its steps, and the agent's or the
     environment's failure (``None`` when the episode ran to its end).
 
-    The worker computes with the driver's thread counts (:mod:`xaiframe.distributed.threads`), so the episode
+    The worker computes with the driver's thread counts (:mod:`xaiframe.threads`), so the episode
     is the one the driver would have run.
     """
     setup, threads = shared
