@@ -40,6 +40,7 @@ __all__ = [
     "register_plugin",
     "reset_plugin_manager",
     "explainers",
+    "environment_with_agent",
     "environments",
     "get_explainer",
     "get_environment",
@@ -248,12 +249,18 @@ def _failed_note() -> str:
         f"{f['name']} ({f['module']}): {f['error']}" for f in failed)
 
 
+def environment_with_agent(name: str) -> EnvSpec:
+    """The installed environment ``name``, which must ship an agent: :class:`UnknownPluginError` for an unknown
+    name, ``ValueError`` when it ships none."""
+    spec = get_environment(name)
+    if spec.load_agent is None:
+        raise ValueError(f"environment {spec.name!r} ships no agent to explain")
+    return spec
+
+
 def load_agent(env_name: str) -> Any:
     """The shipped agent of environment ``env_name`` as a :class:`xaiframe.BlackBox` (physical units)."""
-    spec = get_environment(env_name)
-    if spec.load_agent is None:
-        raise ValueError(f"environment {spec.name!r} ships no agent")
-    return spec.load_agent()
+    return environment_with_agent(env_name).load_agent()
 
 
 def get_explainer(name: str) -> type[Explainer]:

@@ -136,17 +136,15 @@ def build_tree(env_name: str, params: dict[str, Any], episodes: int | None, seed
 
 
     from xaiframe.explainer import FitData
-    from xaiframe.plugins import UnknownPluginError, get_environment
+    from xaiframe.plugins import UnknownPluginError, environment_with_agent
     from xaiframe.rollout import rollout_states
 
     from .explainer import LMTExplainer
 
     try:
-        spec = get_environment(env_name)
-    except UnknownPluginError as exc:
+        spec = environment_with_agent(env_name)
+    except (UnknownPluginError, ValueError) as exc:
         raise UsageError(str(exc)) from None
-    if spec.load_agent is None:
-        raise UsageError(f"environment {spec.name!r} ships no agent to explain")
     env = spec.make_env()
     kwargs = {**spec.explainer_defaults.get("lmt", {}), **params, "use_shipped": False, "progress": progress}
     try:

@@ -73,18 +73,16 @@ def train_for_env(env_name: str, seed: int = 0, params: dict[str, Any] | None = 
     import numpy as np
 
     from xaiframe.explainer import FitData
-    from xaiframe.plugins import UnknownPluginError, get_environment
+    from xaiframe.plugins import UnknownPluginError, environment_with_agent
     from xaiframe.rollout import rollout_states
 
     from .explainer import AmortizedShapExplainer
     from .train import accuracy_report, coalition_targets, predict
 
     try:
-        spec = get_environment(env_name)
-    except UnknownPluginError as exc:
+        spec = environment_with_agent(env_name)
+    except (UnknownPluginError, ValueError) as exc:
         raise UsageError(str(exc)) from None
-    if spec.load_agent is None:
-        raise UsageError(f"environment {spec.name!r} ships no agent to explain")
     env = spec.make_env()
     kwargs = {**(params or {}), "random_state": int(seed), "use_shipped": False, "n_holdout_states": 0,
               "progress": progress}
