@@ -287,17 +287,11 @@ class KernelShapExplainer(Explainer):
         n = int(self.n_jobs)
         if n == 1 or len(rows) < n * MIN_ROWS_PER_JOB:
             return self.black_box_(rows)
-        pool = self._pool.get(os.getpid())  # a pool is this process's: a forked live worker makes its own
+        pools = self.__dict__.setdefault("_pools", {})  # per process: a forked live worker makes its own
+        pool = pools.get(os.getpid())
         if pool is None:
-            pool = self._pool[os.getpid()] = ThreadPoolExecutor(n, thread_name_prefix="shap_kernel")
+            pool = pools[os.getpid()] = ThreadPoolExecutor(n, thread_name_prefix="shap_kernel")
         return np.concatenate(list(pool.map(self.black_box_, np.array_split(rows, n))))
-
-    @property
-    def _pool(self) -> dict[int, ThreadPoolExecutor]:
-        pools = self.__dict__.get("_pools")
-        if pools is None:
-            pools = self.__dict__["_pools"] = {}
-        return pools
 
     def __getstate__(self) -> dict[str, Any]:
         state = dict(self.__dict__)
