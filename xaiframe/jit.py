@@ -1,0 +1,30 @@
+"""Compiled kernels: numba's ``njit`` with xaiframe's settings, for the few loops NumPy cannot make fast.
+
+Where it is used and why: a one-state forward of an MLP (the agent's ``f(x)`` in every control step and
+explanation) spends most of its time in NumPy's per-call overhead around a few microseconds of arithmetic,
+and per-row tree work (traversal, leaf sums) is either a Python loop or a chain of whole-array passes.
+A kernel compiled once does either in one pass.
+
+Settings, the same for every kernel:
+
+* ``cache=True``: compiled code is kept beside the source (or in numba's user cache when that is not
+  writable), so a kernel compiles once per machine, not once per process (about 1 s each the first time);
+* ``nogil=True``: threads (Kernel SHAP's ``n_jobs``, the live server) run kernels side by side;
+* ``error_model="numpy"``: a float division by zero gives inf/nan as in NumPy instead of raising;
+* no ``fastmath``: results are reproducible bit for bit and follow IEEE rounding in the order written.
+
+Import this module (and the kernel modules that use it) lazily, inside the functions that need a kernel:
+``import numba`` alone takes about 0.3 s, which the CLI's start-up (``--help``, ``plugins``) must not pay.
+"""
+from __future__ import annotations
+
+from typing import Any, Callable
+
+import numba
+
+__all__ = ["njit"]
+
+
+def njit(fn: Callable[..., Any]) -> Any:
+    """``numba.njit`` with xaiframe's settings (cached, GIL released, NumPy's float error model)."""
+    return numba.njit(cache=True, nogil=True, error_model="numpy")(fn)
