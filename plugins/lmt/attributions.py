@@ -15,24 +15,27 @@ describe the leaf function, i.e. what pushed the action to its limit. Combined o
 (operator view, Paper C eq. 12): ``I^F = sum_a |I_{a,F}|``. Feature groups
 (Paper C Table 4) sum the attributions of their members.
 
-:class:`CompiledTree` keeps the arrays as Python lists for a lean scalar
-traversal (one step in microseconds); :func:`explain_arrays` is the
-vectorised batch form.
+:func:`explain_arrays` is the batch form: one compiled pass over the rows
+(:mod:`xaiframe_lmt.attribution_kernels`, imported on first use). The
+per-state explanation calls the same kernel, and :func:`leaf_attributions` /
+:func:`combined_attributions` sum in the same order (features left to right,
+outputs in order), so every path gives the same bits. :class:`CompiledTree`
+keeps a tree's decision paths for the records.
 """
 from __future__ import annotations
 
-from typing import Any, Mapping, Sequence
+from typing import TYPE_CHECKING, Any, Mapping, Sequence
 
 import numpy as np
 
 from .ofs import resolve_features
 from .structure import TreeArrays
 
-__all__ = ["leaf_attributions", "combined_attributions", "FeatureGroups", "CompiledTree", "explain_arrays"]
+if TYPE_CHECKING:
+    from .attribution_kernels import PackedTrees
 
-#: rows per block in :func:`explain_arrays` (the block's temporaries stay in cache)
-_BLOCK = 4096
-
+__all__ = ["leaf_attributions", "combined_attributions", "FeatureGroups", "CompiledTree", "explain_arrays",
+           "explain_packed"]
 
 def leaf_attributions(coef: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Eq. 8 for leaf coefficients ``coef`` (O, F) at ``x`` (F,) -> ``(I (O, F), zero (O,) bool)``.
@@ -40,10 +43,14 @@ def leaf_attributions(coef: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.n
     Broadcasts over leading axes. A row whose terms all vanish (a constant
     leaf function, or ``w x = 0`` term by term) has ``sum |w x| = 0``: it is
     divided by 1 instead, which leaves its zeros as they are, so one division
-    serves every row (no masked second pass).
+    serves every row (no masked second pass). The denominator sums the
+    features left to right, as the compiled kernel does (the same bits).
     """
-    contrib = coef * x
-    denom = np.abs(contrib).sum(axis=-1)
+    contrib = np.multiply(coef, x)
+    mag = np.abs(contrib)
+    denom = mag[..., 0].copy() if mag.shape[-1] else np.zeros(mag.shape[:-1])
+    for f in range(1, mag.shape[-1]):
+        denom += mag[..., f]
     zero = denom <= 0.0
     denom += zero
     contrib /= denom[..., None]
@@ -51,8 +58,12 @@ def leaf_attributions(coef: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.n
 
 
 def combined_attributions(I: np.ndarray) -> np.ndarray:
-    """Eq. 12: ``sum_a |I_{a,F}|`` over the output axis (-2)."""
-    return np.abs(I).sum(axis=-2)
+    """Eq. 12: ``sum_a |I_{a,F}|`` over the output axis (-2), outputs in order (the kernel's bits)."""
+    A = np.abs(I)
+    out = np.zeros(A.shape[:-2] + A.shape[-1:])
+    for a in range(A.shape[-2]):
+        out += A[..., a, :]
+    return out
 
 
 class FeatureGroups:
@@ -128,61 +139,50 @@ def explain_arrays(trees: Sequence[TreeArrays], X: np.ndarray,
     ``attributions`` (n, O, F), ``combined`` (n, F), ``zero_attribution``,
     ``constant_leaf`` and ``saturated`` (n, O; the leaf function left the bounds and was clipped).
     """
-    X = np.ascontiguousarray(X, dtype=np.float64)
+    from .attribution_kernels import pack_trees
+
+    return explain_packed(pack_trees(trees), X, bounds)
+
+
+def explain_packed(packed: "PackedTrees", X: np.ndarray, bounds: tuple[np.ndarray, np.ndarray] | None = None,
+                   denominators: bool = False) -> dict[str, np.ndarray]:
+    """:func:`explain_arrays` for trees already packed by :func:`~xaiframe_lmt.attribution_kernels.pack_trees`.
+
+    One compiled pass over the rows: descend, gather the leaf functions, eq. 8/12, prediction and bounds,
+    each output written once. ``denominators=True`` adds ``denominator`` (n, O), the raw ``sum |w x|``
+    (callers check it for overflow).
+    """
+    from .attribution_kernels import explain_rows
+
+    if type(X) is not np.ndarray or X.dtype != np.float64 or not X.flags.c_contiguous:
+        X = np.ascontiguousarray(X, dtype=np.float64)
     n, F = X.shape
-    O = sum(t.n_outputs for t in trees)
-    leaf = np.zeros((n, len(trees)), dtype=np.int64)
-    coef = np.empty((n, O, F))
-    base = np.empty((n, O))
-    const = np.empty((n, O), dtype=bool)
-    I = np.empty((n, O, F))
-    pred = np.empty((n, O))
-    zero = np.empty((n, O), dtype=bool)
-    comb = np.empty((n, F))
-    absc = np.empty((min(n, _BLOCK), O, F))
-    ones = np.ones(F)
-    tables = [(t, slice(sum(u.n_outputs for u in trees[:i]), sum(u.n_outputs for u in trees[:i + 1])),
-               ~np.any(t.coef != 0.0, axis=2), np.stack([t.left, t.right], axis=1).ravel())
-              for i, t in enumerate(trees)]  # per tree: its outputs, constant leaves per node, children
-    # everything block by block, so each output array is written once while the block's inputs are in cache.
-    # Eq. 8: I = w x / sum |w x|; a row whose terms all vanish (constant leaf, or w x = 0 term by term) is
-    # divided by 1 and keeps its zeros - one division for every row, no masked second pass. Sums over the
-    # short feature axis are matrix-vector products (a length-F last-axis reduction is a slow per-row loop).
-    for s in range(0, n, _BLOCK):
-        e = min(n, s + _BLOCK)
-        m = e - s
-        for i, (t, o, cst, child) in enumerate(tables):
-            lf = leaf[s:e, i]
-            if t.feature[0] >= 0:
-                t._apply_block(X[s:e], lf, child)
-            np.take(t.coef, lf, axis=0, out=coef[s:e, o])
-            np.take(t.intercept, lf, axis=0, out=base[s:e, o])
-            np.take(cst, lf, axis=0, out=const[s:e, o])
-        Ib, ab = I[s:e], absc[:m]
-        np.multiply(coef[s:e], X[s:e, None, :], out=Ib)
-        pred[s:e] = (Ib.reshape(m * O, F) @ ones).reshape(m, O)
-        np.abs(Ib, out=ab)
-        denom = (ab.reshape(m * O, F) @ ones).reshape(m, O)
-        zb = denom <= 0.0
-        zero[s:e] = zb
-        denom += zb
-        Ib /= denom[..., None]  # a division, not a reciprocal's product: the same bits as leaf_attributions
-        np.einsum("nof,no->nf", ab, 1.0 / denom, out=comb[s:e])  # eq. 12: sum over outputs of |I|
-    pred += base
-    if bounds is not None:
-        clipped = np.clip(pred, bounds[0], bounds[1])
-        saturated = clipped != pred
-        pred = clipped
-    else:
-        saturated = np.zeros(pred.shape, dtype=bool)
-    return {
-        "leaf": leaf,
-        "coef": coef,
-        "prediction": pred,
-        "base_values": base,
-        "attributions": I,
-        "combined": comb,
-        "zero_attribution": zero,
-        "constant_leaf": const,
-        "saturated": saturated,
-    }
+    if F != packed.n_features:
+        raise ValueError(f"X has {F} features, the tree(s) {packed.n_features}")
+    O = packed.n_outputs
+    low, high = (_NO_BOUNDS, _NO_BOUNDS) if bounds is None else (_bound(bounds[0], O), _bound(bounds[1], O))
+    empty = np.empty
+    leaf, coef, base, const = (empty((n, len(packed.trees)), dtype=np.int64), empty((n, O, F)), empty((n, O)),
+                               empty((n, O), dtype=bool))
+    I, pred, zero, comb, sat = (empty((n, O, F)), empty((n, O)), empty((n, O), dtype=bool), empty((n, F)),
+                                empty((n, O), dtype=bool))
+    denom = empty((n, O) if denominators else (0, 0))
+    explain_rows(X, packed.feature, packed.threshold, packed.left, packed.right, packed.rowstart, packed.trees,
+                 packed.coef, packed.intercept, packed.constant, low, high, bounds is not None,
+                 leaf, coef, base, const, I, pred, zero, comb, sat, denom)
+    out = {"leaf": leaf, "coef": coef, "prediction": pred, "base_values": base, "attributions": I, "combined": comb,
+           "zero_attribution": zero, "constant_leaf": const, "saturated": sat}
+    if denominators:
+        out["denominator"] = denom
+    return out
+
+
+def _bound(b: Any, O: int) -> np.ndarray:
+    """A bound as the kernel takes it: (O,) float64, contiguous and writable (one compiled signature)."""
+    if type(b) is np.ndarray and b.dtype == np.float64 and b.shape == (O,) and b.flags.c_contiguous \
+            and b.flags.writeable:
+        return b
+    return np.array(np.broadcast_to(np.asarray(b, dtype=np.float64), (O,)))
+
+
+_NO_BOUNDS = np.empty(0)

@@ -35,7 +35,7 @@ from xaiframe.explainer import (Explainer, ExplainerTags, FitData, check_bool_pa
 from xaiframe.explanation import AttributionExplanation
 from xaiframe.limits import MAX_ITERATIONS, MAX_JOBS, MAX_LEAVES, MAX_SAMPLES, MAX_TREES
 
-from .attributions import CompiledTree, FeatureGroups, explain_arrays
+from .attributions import CompiledTree, FeatureGroups, explain_packed
 from .fidelity import fidelity_table, format_fidelity
 from .ofs import check_feature_items, check_ofs_spec
 from .serialize import check_tree_file, load_tree, save_tree
@@ -407,8 +407,16 @@ class LMTExplainer(Explainer):
         self._compiled = [CompiledTree(t, tree.feature_names_) for t in self.trees_]
         self._groups = FeatureGroups(self.feature_groups, tree.feature_names_) if self.feature_groups else None
         self._n_features = len(tree.feature_names_)
-        b = tree.bounds()
-        self._low, self._high = (None, None) if b is None else b
+        b = tree.bounds()  # writable float64 copies: the kernel takes them as they are, every call
+        self._bounds = None if b is None else (np.array(b[0], dtype=np.float64), np.array(b[1], dtype=np.float64))
+        self._packed: Any = None  # the trees packed for the kernels, on first use (that imports numba)
+
+    def _packed_trees(self) -> Any:
+        if self._packed is None:
+            from .attribution_kernels import pack_trees
+
+            self._packed = pack_trees(self.trees_)
+        return self._packed
 
     # ----------------------------------------------------------- explain
     def _explain(self, x: np.ndarray) -> AttributionExplanation:
@@ -425,45 +433,21 @@ class LMTExplainer(Explainer):
         return expl
 
     def _explain_tree(self, x: np.ndarray) -> AttributionExplanation:
-        # lean on purpose: a handful of small NumPy calls per step (see benchmarks/bench_lmt_explain.py)
-        xl = x.tolist()
+        # the batch kernel on one row: the same bits as explain_arrays/explain_batch (see attribution_kernels)
+        a = explain_packed(self._packed_trees(), x[None], self._bounds, denominators=True)
+        if not all(d < _INF for d in a["denominator"][0].tolist()):  # sum |w x| overflowed (or is NaN)
+            raise ValueError(_overflow_message(x))
         if self._joint:
-            ct = self._compiled[0]
-            leaf = ct.leaf(xl)
-            W = ct.coef[leaf]
-            b = ct.intercept[leaf]
-            const = ct.constant_lists[leaf]
-            leaf_out: Any = leaf
-            path: Any = ct.path(leaf)
+            leaf_out: Any = int(a["leaf"][0, 0])
+            path: Any = self._compiled[0].path(leaf_out)
         else:
-            leaves = [ct.leaf(xl) for ct in self._compiled]
-            W = np.concatenate([ct.coef[lf] for ct, lf in zip(self._compiled, leaves)])
-            b = np.concatenate([ct.intercept[lf] for ct, lf in zip(self._compiled, leaves)])
-            const = [c for ct, lf in zip(self._compiled, leaves) for c in ct.constant_lists[lf]]
-            leaf_out = leaves
-            path = [ct.path(lf) for ct, lf in zip(self._compiled, leaves)]
-        contrib = W * x
-        mag = np.abs(contrib)
-        denom = _add_reduce(mag, 1)
-        dl = denom.tolist()
-        if 0.0 not in dl and sum(dl) < _INF:  # every eq. 8 denominator positive and finite (the usual case)
-            I = contrib / denom[:, None]
-            comb = _add_reduce(mag / denom[:, None], 0)
-            zero = [False] * len(const)
-        else:
-            if not all(d < _INF for d in dl):
-                raise ValueError(_overflow_message(x))
-            nz = denom > 0.0
-            I = contrib / np.where(nz, denom, 1.0)[:, None] * nz[:, None]
-            comb = _add_reduce(np.abs(I), 0)
-            zero = (~nz).tolist()
-        pred = _add_reduce(contrib, 1) + b
-        if self._low is not None:
-            raw = pred
-            pred = _minimum(_maximum(raw, self._low), self._high)
-            saturated = (pred != raw).tolist()
-        else:
-            saturated = [False] * len(const)
+            leaf_out = a["leaf"][0].tolist()
+            path = [ct.path(lf) for ct, lf in zip(self._compiled, leaf_out)]
+        W, b, I, comb, pred = (a["coef"][0], a["base_values"][0], a["attributions"][0], a["combined"][0],
+                               a["prediction"][0])
+        const = a["constant_leaf"][0].tolist()
+        zero = a["zero_attribution"][0].tolist()
+        saturated = a["saturated"][0].tolist()
         extras: dict[str, Any] = {"leaf": leaf_out, "path": path, "coef": W, "intercept": b, "combined": comb,
                                   "constant_leaf": list(const), "zero_attribution": zero, "saturated": saturated,
                                   "prediction_source": "lmt"}
@@ -479,7 +463,7 @@ class LMTExplainer(Explainer):
 
         self._check_fitted()
         arr = validate_states(X, self.feature_names_)
-        out = explain_arrays(self.trees_, arr, self.tree_model_.bounds())
+        out = explain_packed(self._packed_trees(), arr, self._bounds)
         if self._groups is not None:
             out["group_attributions"] = self._groups.apply(out["attributions"])
             out["group_combined"] = self._groups.apply_combined(out["combined"])
@@ -493,12 +477,11 @@ class LMTExplainer(Explainer):
         arr = validate_states(X, self.feature_names_)
         budget = resolve_budget(self.time_budget_s, self.control_period_s_)
         deadline = Deadline(budget)
-        a = explain_arrays(self.trees_, arr, self.tree_model_.bounds())
+        a = explain_packed(self._packed_trees(), arr, self._bounds, denominators=True)
         # the records are built from these arrays: one vectorised finiteness check stands for explain()'s per record
         finite = (np.isfinite(a["attributions"]).all(axis=(1, 2)) & np.isfinite(a["base_values"]).all(axis=1)
                   & np.isfinite(a["prediction"]).all(axis=1))
-        with np.errstate(over="ignore", invalid="ignore"):
-            overflow = ~np.isfinite(np.abs(a["coef"] * arr[:, None, :]).sum(axis=2)).all(axis=1)
+        overflow = ~(a["denominator"] < _INF).all(axis=1)  # as explain(): sum |w x| overflowed (or is NaN)
         if overflow.any():
             raise ValueError(_overflow_message(arr[int(np.flatnonzero(overflow)[0])]))
         leaves = a["leaf"].tolist()
@@ -618,10 +601,7 @@ class LMTExplainer(Explainer):
         return "\n".join(lines)
 
 
-_add_reduce = np.add.reduce
 _INF = float("inf")
-_minimum = np.minimum
-_maximum = np.maximum
 
 
 def _overflow_message(x: np.ndarray) -> str:

@@ -18,11 +18,6 @@ import numpy as np
 
 __all__ = ["TreeArrays", "PathStep"]
 
-#: rows descended together: the per-level index arrays of a block stay in cache (about 2.5x faster than whole
-#: batches of 100 000 rows)
-_APPLY_BLOCK = 8192
-
-
 @dataclass(frozen=True)
 class PathStep:
     """One decision on the way from the root to a leaf."""
@@ -77,40 +72,32 @@ class TreeArrays:
 
     # ------------------------------------------------------------- traversal
     def apply(self, X: np.ndarray) -> np.ndarray:
-        """Leaf node id of every row of ``X`` (vectorised level by level, in cache-sized blocks of rows)."""
-        X = np.ascontiguousarray(X, dtype=np.float64)
-        n = len(X)
-        node = np.zeros(n, dtype=np.int64)
-        if n == 0 or self.feature[0] < 0:
-            return node
-        child = np.stack([self.left, self.right], axis=1).ravel()  # node k's children at 2k (left), 2k + 1
-        for s in range(0, n, _APPLY_BLOCK):
-            self._apply_block(X[s:s + _APPLY_BLOCK], node[s:s + _APPLY_BLOCK], child)
+        """Leaf node id of every row of ``X`` (one compiled pass; ``x <= t`` goes left, anything else right)."""
+        from .attribution_kernels import apply_rows
+
+        X = _rows(X)
+        node = np.empty(len(X), dtype=np.int64)
+        apply_rows(X, *self._kernel_nodes(), node)
         return node
 
-    def _apply_block(self, X: np.ndarray, node: np.ndarray, child: np.ndarray | None = None) -> None:
-        """Descend rows ``X`` (m, F) from the root, writing their leaves into ``node`` (m,)."""
-        if child is None:
-            child = np.stack([self.left, self.right], axis=1).ravel()
-        feature, threshold = self.feature, self.threshold
-        flat = X.ravel()
-        active = np.arange(len(X))
-        base = active * X.shape[1]  # row offsets into flat, compacted with active
-        nd = node  # all at the root (0)
-        while active.size:
-            go_right = ~(flat[base + feature[nd]] <= threshold[nd])  # not "x > t": NaN goes right, as before
-            nd = child[2 * nd + go_right]
-            node[active] = nd
-            inner = feature[nd] >= 0
-            active = active[inner]
-            base = base[inner]
-            nd = nd[inner]
-
     def predict(self, X: np.ndarray) -> np.ndarray:
-        """Leaf-function outputs ``(n, n_outputs)``."""
-        X = np.asarray(X, dtype=np.float64)
-        leaf = self.apply(X)
-        return np.einsum("nof,nf->no", self.coef[leaf], X) + self.intercept[leaf]
+        """Leaf-function outputs ``(n, n_outputs)``: ``w . x`` summed left to right, then the intercept.
+
+        The same arithmetic as the explanations' predictions (:mod:`~xaiframe_lmt.attribution_kernels`),
+        so the tree as a driver and its explanations agree to the bit.
+        """
+        from .attribution_kernels import predict_rows
+
+        X = _rows(X)
+        out = np.empty((len(X), self.n_outputs))
+        predict_rows(X, *self._kernel_nodes(), np.ascontiguousarray(self.coef, dtype=np.float64),
+                     np.ascontiguousarray(self.intercept, dtype=np.float64), out)
+        return out
+
+    def _kernel_nodes(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """``feature, threshold, left, right`` as the kernels take them (no copy when they already are)."""
+        return (np.ascontiguousarray(self.feature, dtype=np.int64), np.ascontiguousarray(self.threshold, dtype=np.float64),
+                np.ascontiguousarray(self.left, dtype=np.int64), np.ascontiguousarray(self.right, dtype=np.int64))
 
     def path(self, node: int) -> list[PathStep]:
         """The decisions from the root down to ``node``."""
@@ -139,3 +126,11 @@ class TreeArrays:
             else:
                 lo[step.feature] = max(lo[step.feature], step.threshold)
         return lo, hi
+
+
+def _rows(X: np.ndarray) -> np.ndarray:
+    """``X`` as a C-contiguous float64 (n, F) array (a copy only when it is not one already)."""
+    X = np.ascontiguousarray(X, dtype=np.float64)
+    if X.ndim != 2:
+        raise ValueError(f"X must have shape (n, n_features), got {X.shape}")
+    return X
