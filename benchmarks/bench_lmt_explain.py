@@ -8,17 +8,23 @@ vectorised ``explain_arrays`` and the record-building ``explain_batch`` in
 states per second on 100 000 states. Thesis reference: 1.2 ms per LMT
 explanation (Paper B Table 3).
 
-    python benchmarks/bench_lmt_explain.py [--steps 20000] [--leaves 220]
+Then the issue's batch target: ``explain_arrays`` (best of 5, 100 000 states)
+of the docking tree that ``bench_lmt_lightgbm.py`` fits (300 leaves, docking
+OFS, the shipped agent's actions on sampled docking states; the states are
+cached in ``--cache``) against >= 2 M states/s (``--skip-docking`` to leave it out).
+
+    python benchmarks/bench_lmt_explain.py [--steps 20000] [--leaves 220] [--skip-docking]
 """
 from __future__ import annotations
 
 import argparse
 import sys
+import tempfile
 import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).parent))
-from bench_lmt_data import random_mlp, random_mlp_data  # noqa: E402
+from bench_lmt_data import docking_data, random_mlp, random_mlp_data  # noqa: E402
 
 import numpy as np  # noqa: E402
 
@@ -36,6 +42,7 @@ def latency(explainer, X: np.ndarray, steps: int) -> np.ndarray:
 
 
 def throughput(fn, X: np.ndarray, repeats: int = 3) -> float:
+    fn(X[:1000])  # compiled kernels load (or compile) on first use: not timed
     best = np.inf
     for _ in range(repeats):
         t0 = time.perf_counter()
@@ -61,6 +68,9 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=20_000)
     ap.add_argument("--leaves", type=int, default=None, help="build a fresh pendulum tree with this many leaves")
+    ap.add_argument("--skip-docking", action="store_true", help="leave out the 300-leaf docking tree's batch rate")
+    ap.add_argument("--cache", default=str(Path(tempfile.gettempdir()) / "xaiframe-bench-docking"),
+                    help="where the sampled docking states are kept between runs (shared with bench_lmt_lightgbm.py)")
     args = ap.parse_args()
 
     import torch
@@ -97,7 +107,28 @@ def main() -> int:
     print(f"\ntargets: one-step p50 <= 50 µs -> worst {worst_p50:.1f} µs: {'PASS' if worst_p50 <= 50 else 'FAIL'}; "
           f"batched >= 100 000 states/s -> worst {worst_thr:,.0f}/s: {'PASS' if worst_thr >= 1e5 else 'FAIL'}")
     print(f"thesis reference (Paper B Table 3): 1.2 ms per LMT explanation -> {1200 / worst_p50:.0f}x faster")
+    if not args.skip_docking:
+        docking_rate(args.cache)
     return 0
+
+
+def docking_rate(cache: str) -> float:
+    """``explain_arrays`` of bench_lmt_lightgbm.py's docking tree on 100 000 docking states vs the 2 M/s target."""
+    from xaiframe_envs.docking.spec import DOCKING_SPEC
+    from xaiframe_lmt.attributions import explain_arrays
+    from xaiframe_lmt.tree import LinearModelTree
+
+    X, Y, Xt, _ = docking_data(100_000, 20_000, cache=cache)
+    d = DOCKING_SPEC.explainer_defaults["lmt"]
+    tree = LinearModelTree(max_leaves=300, ofs=d["ofs"], exclude_features=d["exclude_features"],
+                           feature_names=list(DOCKING_SPEC.make_env().feature_names), random_state=0).fit(X, Y)
+    const = ~np.any(tree.tree_.coef != 0.0, axis=2)[tree.tree_.apply(Xt)]
+    Xd = np.concatenate([Xt] * (100_000 // len(Xt) + 1))[:100_000]
+    rate = throughput(lambda A: explain_arrays(tree.trees_, A), Xd, repeats=5)
+    print(f"\ndocking tree ({tree.structure()['leaves']} leaves, 5 outputs, {100 * const.mean():.0f} % constant leaf "
+          f"functions): explain_arrays {rate / 1e6:.2f} M states/s (best of 5, 100 000 states) -> target >= 2 M "
+          f"states/s: {'PASS' if rate >= 2e6 else 'FAIL'}")
+    return rate
 
 
 if __name__ == "__main__":
