@@ -25,6 +25,11 @@ fitted from it (learning rate 1); one model per output; ``num_leaves`` =
 ``--leaves``, ``min_data_in_leaf`` 20, one thread. Its leaf models use only
 the features split on along the branch.
 
+Before the timed fits, each LMT child fits a 4-leaf tree on 2 000 rows (not
+timed): it imports numba and loads the compiled split kernels
+(``xaiframe_lmt.split_kernels``; the first build ever on a machine compiles
+them, about a second per kernel, cached on disk afterwards).
+
 ``--compare-src DIR`` also times the LMT of another checkout (``DIR/plugins/lmt``,
 e.g. ``git worktree add /tmp/before <commit>``) in the same run: before/after.
 
@@ -68,7 +73,10 @@ Xt = np.load(os.path.join(d, spec["xt"])) if spec.get("xt") else None
 loaded = hwm_mib()
 if spec["method"] == "lmt":
     from xaiframe_lmt.tree import LinearModelTree
-    import scipy.sparse  # imported by the first node search; not the fit's cost
+    import scipy.sparse  # noqa: F401 - the first node search of older checkouts imports it; not the fit's cost
+    # warm-up, not timed: loads numba and the split kernels (the first build on a machine also compiles them,
+    # ~1 s per kernel, then cached on disk) - a per-process start-up cost, like LightGBM's import
+    LinearModelTree(max_leaves=4, random_state=0, **spec.get("params", {})).fit(X[:2000], Y[:2000])
     def fit():
         return LinearModelTree(max_leaves=spec["leaves"], random_state=0, **spec.get("params", {})).fit(X, Y)
     predict = lambda m, A: m.predict(A)

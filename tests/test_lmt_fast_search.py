@@ -48,7 +48,8 @@ def test_no_improvement_on_a_linear_function():
     res = search_node(X, Y, np.arange(4), np.arange(4), [64, 16], 20, 1e-8, None)
     # only the 1e-8 ridge's shrinkage is left to recover: far below the builder's 1e-10 x n split floor
     assert res.sse < 1e-9
-    assert all(b is not None and 0.0 <= b.improvement <= res.sse for b in res.best)
+    # the children explain (up to rounding) all of the shrinkage's residual, which is linear in x
+    assert all(b is not None and 0.0 <= b.improvement <= res.sse * (1 + 1e-12) for b in res.best)
 
 
 def _kink_problem(n_features: int, kink: int, seed: int) -> tuple[np.ndarray, np.ndarray]:

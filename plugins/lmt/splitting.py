@@ -14,12 +14,16 @@ parent's coefficients instead of toward zero).
 For every candidate split feature the samples are binned by the sorted union
 of the threshold grids (eq. 8, one grid of ``T_s`` and one of ``T_psv``
 thresholds), the per-sample moments ``[triu(z z^T), z r^T]`` are summed per
-bin with one sparse matrix product per chunk of rows, and cumulative sums over
-the bins give each left child's ``G`` and ``c`` at every threshold (the right
-child's are the node's total minus the left). One batched solve per node then
-scores every distinct partition. A search costs one pass over the node's data
-plus small p x p solves per threshold, instead of one least-squares refit per
-threshold.
+bin, and a scan over the bins carries each left child's ``G`` and ``c`` (the
+right child's are the node's total minus the left); each distinct partition's
+two ``p x p`` refits are solved (Cholesky) as the scan reaches it. A search
+costs one pass over the node's data plus small solves per threshold, instead
+of one least-squares refit per threshold. The passes over the rows, the scan
+and the solves are compiled loops (``split_kernels``, numba): NumPy spent the
+time in per-call overhead on a few hundred nodes' small arrays, not in
+arithmetic (docking, 300 leaves: ~2.5x faster, the same tree). The node's
+own SSE is summed from its residuals (``yy - c^T beta`` cancels to rounding
+noise when the node's linear function fits).
 
 **Screening** (``screen``): with more candidate split features than
 ``screen``, each feature and threshold is first scored by a cheap proxy - the
@@ -35,8 +39,7 @@ the exhaustive search. With many regressors the kept thresholds are scored
 from the node's rows sorted by the feature: BLAS Gram products of the row
 segments between consecutive cut points, no per-bin moment vectors.
 
-float32 moments were tried and not kept: the per-bin sums are not where the
-time goes (per-node work and the batched solves are), they gained <= 5 %, and
+float32 moments were tried and not kept (<= 5 % faster in the NumPy search):
 a near-singular child Gram (a feature almost constant in the child) needs the
 float64 cancellation margin.
 
@@ -122,19 +125,11 @@ class _Design:
     builder's arrays).
     """
 
-    def __init__(self, X: np.ndarray, reg: np.ndarray) -> None:
+    def __init__(self, X: np.ndarray, reg: np.ndarray, mu: np.ndarray, sd: np.ndarray, const: np.ndarray) -> None:
         self.X = X
         self.reg = reg
         self.all_reg = reg.size == X.shape[1] and bool(np.all(reg == np.arange(X.shape[1])))
-        n = X.shape[0]
-        mu = X.mean(axis=0)[reg]
-        ss = np.zeros(reg.size)
-        for s, e in _chunks(n):
-            d = self.cols(s, e) - mu
-            ss += np.einsum("nq,nq->q", d, d)
-        sd = np.sqrt(ss / n)
-        const = sd <= 1e-12 * np.maximum(1.0, np.abs(mu))
-        self.mu, self.sd, self.const = mu, np.where(const, 1.0, sd), const
+        self.mu, self.sd, self.const = mu, sd, const  # from split_kernels.node_stats (sd is 1 where const)
         self.any_const = bool(const.any())
         self.p = reg.size + 1
         self._last: tuple[tuple[int, int], np.ndarray] | None = None
@@ -211,88 +206,6 @@ def fit_node(X: np.ndarray, Y: np.ndarray, reg: np.ndarray, ridge: float) -> tup
     return res.coef, res.intercept, res.sse
 
 
-class _Grid:
-    """The union threshold grid of the candidate features and the exact binning of samples into it.
-
-    Bin ``b`` of feature ``j`` holds ``thr[j, b-1] < x <= thr[j, b]`` (the
-    number of thresholds below ``x``). Per grid, with ``|r| < 1/2`` only
-    thresholds ``m`` and ``m + 1`` (``m`` = floor of the grid coordinate) can
-    lie on either side of ``x``, so two exact comparisons replace a binary
-    search; all features of a block of rows are binned in one set of array
-    operations.
-    """
-
-    def __init__(self, lo: np.ndarray, span: np.ndarray, grids: list[int], per_grid: list[np.ndarray]) -> None:
-        self.lo, self.span, self.grids = lo, span, grids
-        # per grid: flattened (Fa, N + 2) thresholds (padded with +inf) and each feature's row offset
-        self.flat = [t.ravel() for t in per_grid]
-        self.base = [np.arange(lo.size, dtype=np.int64) * (N + 2) for N in grids]
-
-    def bins(self, x: np.ndarray, cols: np.ndarray) -> np.ndarray:
-        """Bins (m, len(cols)) int32 of ``x`` (m, len(cols)) for the candidate features ``cols``."""
-        out = np.zeros(x.shape, dtype=np.int32)
-        u = (x - self.lo[cols]) / self.span[cols]
-        for N, flat, base in zip(self.grids, self.flat, self.base):
-            m = np.minimum((u * N).astype(np.int64), N)
-            out += m.astype(np.int32)
-            m += base[cols]
-            out += x > flat[m]
-            m += 1
-            out += x > flat[m]
-        return out
-
-
-def _screen_scores(X: np.ndarray, R: np.ndarray, feats: np.ndarray, grid: _Grid, B: int, K: int,
-                   min_samples_leaf: int) -> np.ndarray:
-    """Proxy score (Fa, K) per candidate feature and threshold: ``expl_L + expl_R`` when the children refit ``R`` on ``[1, u]``.
-
-    ``u = (x_f - lo) / span`` in [0, 1]. Large nodes are scored on an evenly
-    strided subsample of ``_SCREEN_ROWS`` rows (the scores only rank the
-    features; ``min_samples_leaf`` is scaled with the sample). Per (feature,
-    bin) sums of ``1, u, u^2`` times ``[1, r]`` come from one sparse product
-    (three one-hot matrices with weights ``1, u, u^2``); cumulative sums give
-    both children at every threshold and the 2 x 2 fits are closed form.
-    """
-    import scipy.sparse as sp
-
-    n, O = R.shape
-    Fa = feats.size
-    step = max(1, -(-n // _SCREEN_ROWS))
-    cols = np.arange(Fa)
-    x = X[::step, feats]
-    Rs = R[::step]
-    m = x.shape[0]
-    M_eff = min_samples_leaf * m / n
-    rows = grid.bins(x, cols)
-    rows += (cols * B).astype(np.int32)[None, :]
-    u = (x - grid.lo) / grid.span
-    idx = np.concatenate([rows, rows + Fa * B, rows + 2 * Fa * B], axis=1).ravel()
-    data = np.concatenate([np.ones((m, Fa)), u, u * u], axis=1).ravel()
-    Mx = sp.csc_matrix((data, idx, np.arange(0, m * 3 * Fa + 1, 3 * Fa)), shape=(3 * Fa * B, m))
-    W = np.empty((m, 1 + O))
-    W[:, 0] = 1.0
-    W[:, 1:] = Rs
-    acc = (Mx @ W).reshape(3, Fa, B, 1 + O)
-    cs = np.cumsum(acc, axis=2)
-    left = cs[:, :, :K]
-    right = cs[:, :, K:K + 1] - left
-
-    def expl(st: np.ndarray) -> np.ndarray:
-        n_ = st[0, ..., 0]
-        su, suu = st[1, ..., 0], st[2, ..., 0]
-        sr, sur = st[0, ..., 1:], st[1, ..., 1:]
-        rr = np.einsum("fko,fko->fk", sr, sr)
-        ru = np.einsum("fko,fko->fk", sr, sur)
-        uu = np.einsum("fko,fko->fk", sur, sur)
-        det = n_ * suu - su * su
-        ok = det > 1e-12 * np.maximum(n_ * suu, 1e-300)
-        two = (suu * rr - 2 * su * ru + n_ * uu) / np.where(ok, det, 1.0)
-        return np.where(ok, two, rr / np.maximum(n_, 1.0))
-
-    valid = (left[0, ..., 0] >= M_eff) & (right[0, ..., 0] >= M_eff)
-    return np.where(valid, expl(left) + expl(right), -np.inf)
-
-
 def search_node(X: np.ndarray, Y: np.ndarray, reg: np.ndarray, split_features: np.ndarray,
                 grids: list[int], min_samples_leaf: int, ridge: float, rng: np.random.Generator | None,
                 jitter: float = 0.0, screen: int | str | None = None) -> NodeSearch:
@@ -304,45 +217,38 @@ def search_node(X: np.ndarray, Y: np.ndarray, reg: np.ndarray, split_features: n
     ``n = 0..N``, ``r ~ U(-jitter, jitter)`` per threshold); ``screen``: at
     most this many features (the proxy's best) get the full search (None:
     all; ``"auto"``: :func:`auto_screen` of the regressor count). The
-    thresholds drawn from ``rng`` do not depend on ``screen``.
+    thresholds drawn from ``rng`` do not depend on ``screen``. The passes
+    over the rows are compiled kernels (``split_kernels``; the first search
+    in a fresh environment compiles them, about a second each, cached on disk).
     """
-    import scipy.sparse as sp  # here: importing the plugin (xaiframe plugins) does not load scipy
+    from . import split_kernels as sk  # here: importing the plugin (xaiframe plugins) does not load numba
 
+    X = np.ascontiguousarray(X, dtype=np.float64)
+    Y = np.ascontiguousarray(Y, dtype=np.float64)
     reg = np.asarray(reg, dtype=np.int64)
     if screen == "auto":
         screen = auto_screen(reg.size)
     n, F = X.shape
-    O = Y.shape[1]
-    D = _Design(X, reg)
-    p = D.p
-    ym = Y.mean(axis=0)
+    feats = np.asarray(split_features, dtype=np.int64)
+    mu, sd, const, ym, G0, C0, lo, hi = sk.node_stats(X, Y, reg, feats)
+    p = reg.size + 1
 
     # the node's own fit
-    G0 = np.zeros((p, p))
-    C0 = np.zeros((p, O))
-    yy = 0.0
-    for s, e in _chunks(n):
-        Z = D.chunk(s, e)
-        Yc = Y[s:e] - ym
-        G0 += Z.T @ Z
-        C0 += Z.T @ Yc
-        yy += float(np.einsum("no,no->", Yc, Yc))
     lam0 = _ridge_diag(p, ridge, np.array(float(n)))
     beta0 = _solve(G0 + np.diag(lam0), C0)
-    sse0 = max(yy - float(np.sum(C0 * beta0)) - float(np.sum(lam0[:, None] * beta0 * beta0)), 0.0)
-    coef, intercept = _to_raw(beta0, D.mu, D.sd, ym, reg, F)
+    coef, intercept = _to_raw(beta0, mu, sd, ym, reg, F)
 
-    feats = np.asarray(split_features, dtype=np.int64)
+    def own_sse() -> float:  # the split scan sums the residuals' squares itself; other nodes need this pass
+        return float(sk.residual_sse(X, Y, reg, mu, sd, const, ym, beta0))
+
     if not grids or feats.size == 0 or n < 2 * min_samples_leaf:
-        return NodeSearch(coef, intercept, sse0, [None] * len(grids))
+        return NodeSearch(coef, intercept, own_sse(), [None] * len(grids))
 
     # threshold grids per feature (eq. 8): t_n = lo + (n + r_n)(hi - lo)/N, n = 0..N, per grid
-    lo = X.min(axis=0)[feats]
-    hi = X.max(axis=0)[feats]
     usable = hi > lo
     feats, lo, hi = feats[usable], lo[usable], hi[usable]
     if feats.size == 0:
-        return NodeSearch(coef, intercept, sse0, [None] * len(grids))
+        return NodeSearch(coef, intercept, own_sse(), [None] * len(grids))
     Fa = feats.size
     span = hi - lo
     per_grid = []
@@ -353,30 +259,24 @@ def search_node(X: np.ndarray, Y: np.ndarray, reg: np.ndarray, split_features: n
         t = lo[:, None] + pos * (span / N)[:, None]
         # padded with +inf so that index N + 1 is always safe in the binning
         per_grid.append(np.concatenate([t, np.full((Fa, 1), np.inf)], axis=1))
+    grid_n = np.asarray(grids, dtype=np.int64)
+    tpad = np.ascontiguousarray(np.concatenate(per_grid, axis=1))  # (Fa, sum(N + 2)): grid g from goff[g]
+    goff = np.concatenate([[0], np.cumsum(grid_n + 2)[:-1]]).astype(np.int64)
     thr = np.concatenate([t[:, :-1] for t in per_grid], axis=1)
     gid = np.concatenate([np.full(N + 1, g) for g, N in enumerate(grids)])
     order = np.argsort(thr, axis=1, kind="stable")
     thr = np.take_along_axis(thr, order, axis=1)
     gid = gid[order]  # (Fa, K)
     K = thr.shape[1]
-    B = K + 1
 
-    # residuals of the node's fit, kept only as (n, O)
-    R = np.empty((n, O))
-    for s, e in _chunks(n):
-        R[s:e] = (Y[s:e] - ym) - D.chunk(s, e) @ beta0
-
-    grid = _Grid(lo, span, grids, per_grid)
     sel = np.arange(Fa)
-    proxy = None
+    keep = np.ones((Fa, K), dtype=np.bool_)
     if screen is not None and Fa > screen:
-        proxy = _screen_scores(X, R, feats, grid, B, K, min_samples_leaf)
+        step = max(1, -(-n // _SCREEN_ROWS))
+        proxy = sk.screen_scores(X, Y, ym, beta0, mu, sd, const, reg, feats, lo, span, grid_n, tpad, goff, K,
+                                 step, min_samples_leaf)
         sel = np.sort(np.argsort(-proxy.max(axis=1), kind="stable")[:screen])
         proxy = proxy[sel]
-    Fs = sel.size
-    sel_feats = feats[sel]
-
-    if proxy is not None:
         # only the proxy's best thresholds per feature and grid get the full evaluation
         keep = np.zeros(proxy.shape, dtype=bool)
         for g, N in enumerate(grids):
@@ -384,76 +284,22 @@ def search_node(X: np.ndarray, Y: np.ndarray, reg: np.ndarray, split_features: n
             top = np.argsort(-pg, axis=1, kind="stable")[:, :max(1, int(np.ceil(_SCREEN_THRESHOLD_SHARE * (N + 1))))]
             np.put_along_axis(keep, top, True, axis=1)
         if p > _KEPT_DIRECT_MIN_P:
+            D = _Design(X, reg, mu, sd, const)
+            R = np.empty((n, Y.shape[1]))
+            for s, e in _chunks(n):
+                R[s:e] = (Y[s:e] - ym) - D.chunk(s, e) @ beta0
             best = _search_kept(X, R, D, G0, feats, sel, thr, gid, keep, len(grids), min_samples_leaf, ridge)
-            return NodeSearch(coef, intercept, sse0, best)
+            return NodeSearch(coef, intercept, float(np.einsum("no,no->", R, R)), best)
 
-    # per-bin moments of the selected features, chunked: S[j*B + b] = sum over the bin of [triu(z z^T), z r^T]
-    nt = p * (p + 1) // 2
-    Cn = nt + p * O
-    iu0, iu1 = np.triu_indices(p)
-    S = np.zeros((Fs * B, Cn))
-    offs = (np.arange(Fs, dtype=np.int32) * B)[None, :]
-    ones = np.ones(_CHUNK * Fs)
-    for s, e in _chunks(n):
-        m = e - s
-        Z = D.chunk(s, e)
-        rows = grid.bins(X[s:e, sel_feats], sel)
-        rows += offs
-        ZT = Z.T.copy()  # (p, m), rows contiguous
-        Qc = np.empty((m, Cn)).T  # (Cn, m) view of a row-major (m, Cn) block
-        c = 0
-        for a in range(p):
-            np.multiply(ZT[a], ZT[a:], out=Qc[c:c + p - a])
-            c += p - a
-        np.multiply(ZT[:, None, :], R[s:e].T[None, :, :], out=Qc[nt:].reshape(p, O, m))
-        Q = Qc.T
-        M = sp.csc_matrix((ones[:m * Fs], rows.ravel(), np.arange(0, m * Fs + 1, Fs)), shape=(Fs * B, m))
-        S += M @ Q
-    S = S.reshape(Fs, B, Cn)
-    cs = np.cumsum(S, axis=1)
-    left = cs[:, :K]  # x <= thr[k]
-    right = cs[:, K:K + 1] - left  # x > thr[k]: the node's total minus the left
-    count_col = nt - 1  # triu entry (p-1, p-1): sum of 1*1
-    nL = np.rint(left[..., count_col]).astype(np.int64)
-    nR = n - nL
-    valid = (nL >= min_samples_leaf) & (nR >= min_samples_leaf)
-    if proxy is not None:
-        valid &= keep
+    imp, bj, bk, bnl, sse0 = sk.scan_node(X, Y, ym, beta0, mu, sd, const, reg, feats[sel], lo[sel], span[sel], grid_n,
+                                    np.ascontiguousarray(tpad[sel]), goff, np.ascontiguousarray(gid[sel]),
+                                    np.ascontiguousarray(keep), int(min_samples_leaf), float(ridge))
     best: list[Split | None] = [None] * len(grids)
-    if not valid.any():
-        return NodeSearch(coef, intercept, sse0, best)
-    # neighbouring thresholds with no sample between them give the same children: solve each
-    # distinct partition once (its representative is the first threshold of the run)
-    same = np.zeros_like(valid)
-    same[:, 1:] = nL[:, 1:] == nL[:, :-1]
-    k_idx = np.broadcast_to(np.arange(K), (Fs, K))
-    rep = np.maximum.accumulate(np.where(same, 0, k_idx), axis=1)
-    fj, kk = np.nonzero(valid)
-    key = fj * K + rep[fj, kk]
-    uniq, inverse = np.unique(key, return_inverse=True)
-    uj, uk = uniq // K, uniq % K
-
-    stats = np.concatenate([left[uj, uk], right[uj, uk]])  # (2U, Cn)
-    counts = np.concatenate([nL[uj, uk], nR[uj, uk]]).astype(np.float64)
-    V2 = stats.shape[0]
-    full = np.empty((p, p), dtype=np.int64)  # triu column of every (a, b)
-    full[iu0, iu1] = np.arange(nt)
-    full[iu1, iu0] = np.arange(nt)
-    G = stats[:, full.ravel()].reshape(V2, p, p)
-    Cxy = stats[:, nt:].reshape(V2, p, O)
-    expl = _explained(G, Cxy, counts, ridge)
-    U = uniq.size
-    improvement = (expl[:U] + expl[U:])[inverse.ravel()]
-    g_of = gid[sel[fj], kk]
     for g in range(len(grids)):
-        cand = np.flatnonzero(g_of == g)
-        if cand.size == 0:
-            continue
-        i = cand[int(np.argmax(improvement[cand]))]
-        j, k = sel[fj[i]], kk[i]
-        best[g] = Split(float(improvement[i]), int(feats[j]), float(thr[j, k]), int(nL[fj[i], k]),
-                        int(nR[fj[i], k]))
-    return NodeSearch(coef, intercept, sse0, best)
+        if bj[g] >= 0:
+            j, k = sel[bj[g]], int(bk[g])
+            best[g] = Split(float(imp[g]), int(feats[j]), float(thr[j, k]), int(bnl[g]), int(n - bnl[g]))
+    return NodeSearch(coef, intercept, float(sse0), best)
 
 
 def _search_kept(X: np.ndarray, R: np.ndarray, D: _Design, G0: np.ndarray, feats: np.ndarray, sel: np.ndarray,

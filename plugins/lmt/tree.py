@@ -85,16 +85,13 @@ def _seed_ints(random_state: Any, n: int) -> list[int]:
 def _partition(X: np.ndarray, Y: np.ndarray, start: int, end: int, feature: int, threshold: float) -> int:
     """Reorder rows ``[start, end)`` of ``X`` and ``Y`` in place so ``x_feature <= threshold`` come first.
 
-    Stable (each side keeps its order); one column at a time, so the scratch
-    memory is one column of the block, not a copy of it. Returns the left count.
+    Stable (each side keeps its order); one column at a time (a compiled loop,
+    ``split_kernels.partition``), so the scratch memory is one column of the
+    right-going rows, not a copy of the block. Returns the left count.
     """
-    go_left = X[start:end, feature] <= threshold
-    order = np.concatenate([np.flatnonzero(go_left), np.flatnonzero(~go_left)])
-    for A in (X, Y):
-        blk = A[start:end]
-        for c in range(A.shape[1]):
-            blk[:, c] = blk[order, c]
-    return int(np.count_nonzero(go_left))
+    from .split_kernels import partition
+
+    return int(partition(X, Y, int(start), int(end), int(feature), float(threshold)))
 
 
 def _grow(X: np.ndarray, Y: np.ndarray, cfg: dict[str, Any], seed: int, progress: bool,
