@@ -235,10 +235,15 @@ def policy_black_box(path: str | Path, env: Any, name: str | None = None) -> Bla
             f"agent {path} maps {policy.n_inputs} -> {policy.n_outputs}, but the environment has "
             f"{len(env.feature_names)} features and {len(env.action_names)} actions"
         )
-    scale = env.scale_action
+    from xaiframe.environment import XaiEnv
 
-    def act(X: np.ndarray) -> np.ndarray:
-        return scale(policy(X))
+    if getattr(type(env), "scale_action", None) is XaiEnv.scale_action:
+        act = policy.scaled(env.action_low, env.action_high)  # the scaling inside the forward pass, bitwise the same
+    else:
+        scale = env.scale_action
+
+        def act(X: np.ndarray) -> np.ndarray:
+            return scale(policy(X))
 
     return BlackBox.from_callable(act, env.feature_names, env.action_names,
                                   name=name or meta.get("name") or Path(path).stem)

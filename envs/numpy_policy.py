@@ -17,7 +17,8 @@ machine is shared: OpenBLAS threads on a 600-row product cost 25x on a loaded 2-
 """
 from __future__ import annotations
 
-from typing import Sequence
+import copy
+from typing import Any, Sequence
 
 import numpy as np
 
@@ -27,10 +28,15 @@ _F32 = np.float32
 #: rows evaluated at once: a batch's hidden activations stay ~26 MiB a layer (docking's 400 units) whatever its
 #: size; labelling the LMT's 150 000 docking states in one go held 240 MiB a layer and set compare's peak memory
 BLOCK_ROWS = 16_384
+#: :func:`xaiframe_envs.policy_kernel.forward_one`, imported on the first one-state call
+_forward_one_kernel: Any = None
 
 
 class NumpyPolicy:
-    """A deterministic MLP actor, states ``(n, n_in)`` -> actions in [-1, 1] ``(n, n_out)`` (float64 out)."""
+    """A deterministic MLP actor, states ``(n, n_in)`` -> actions in [-1, 1] ``(n, n_out)`` (float64 out).
+
+    :meth:`scaled` gives the same actor with its actions in physical units.
+    """
 
     def __init__(self, weights: Sequence[tuple[np.ndarray, np.ndarray]], activation: str = "tanh",
                  squash: bool = False, obs_mean: np.ndarray | None = None, obs_var: np.ndarray | None = None,
@@ -48,6 +54,8 @@ class NumpyPolicy:
             # as PolicyNetwork: the square root in float64, then stored as float32
             self.obs_std = np.sqrt(np.asarray(obs_var, dtype=np.float64) + epsilon).astype(_F32)
         self.clip_obs = _F32(clip_obs)
+        self._scale: np.ndarray | None = None  # (2, n_out) low, high - low: see scaled()
+        self._kernel_args: tuple | None = None  # the one-state kernel's arguments, built on its first call
 
     @property
     def n_inputs(self) -> int:
@@ -59,12 +67,47 @@ class NumpyPolicy:
 
     def __call__(self, X: np.ndarray) -> np.ndarray:
         X = np.asarray(X)
+        if X.ndim == 2 and len(X) == 1:
+            return self._forward_one(X[0])[None, :]
         if len(X) <= BLOCK_ROWS:
             return self._forward(X)
         out = np.empty((len(X), self.n_outputs))
         for s in range(0, len(X), BLOCK_ROWS):
             out[s:s + BLOCK_ROWS] = self._forward(X[s:s + BLOCK_ROWS])
         return out
+
+    def scaled(self, low: np.ndarray, high: np.ndarray) -> "NumpyPolicy":
+        """This policy with its actions mapped from [-1, 1] to ``[low, high]`` in the same pass.
+
+        The map is :meth:`xaiframe.environment.XaiEnv.scale_action`'s ``low + (a + 1) * 0.5 * (high - low)``
+        in float64, bitwise (its clip is the forward's own last step): a separate call was 4 more array
+        operations, 8 of a one-state docking call's 37 µs.
+        """
+        out = copy.copy(self)
+        low = np.asarray(low, dtype=np.float64)
+        out._scale = np.stack([low, np.asarray(high, dtype=np.float64) - low])
+        if out._scale.shape != (2, self.n_outputs):
+            raise ValueError(f"low/high must have {self.n_outputs} entries, got {low.shape}")
+        out._kernel_args = None
+        return out
+
+    def _forward_one(self, x: np.ndarray) -> np.ndarray:
+        """One state ``(n_in,)`` -> ``(n_out,)``, compiled (:mod:`xaiframe_envs.policy_kernel`).
+
+        A control loop and every per-step explanation call the agent on one state; through NumPy that call
+        was 28 µs on docking, two thirds of it per-operation overhead around a 10 µs product.
+        """
+        global _forward_one_kernel
+        if _forward_one_kernel is None:  # numba is imported on the first one-state call, not at start-up
+            from .policy_kernel import forward_one as _forward_one_kernel
+        if self._kernel_args is None:
+            n = self.n_inputs
+            norm = (np.stack([self.obs_mean, self.obs_std, np.full(n, self.clip_obs, dtype=_F32)]) if self.normalize
+                    else np.zeros((0, n), _F32))
+            self._kernel_args = (norm, tuple(W for W, _ in self.weights), tuple(b for _, b in self.weights),
+                                 np.array([self.activation == "relu", self.squash], dtype=np.int64),
+                                 self._scale if self._scale is not None else np.zeros((0, self.n_outputs)))
+        return _forward_one_kernel(np.ascontiguousarray(x, dtype=np.float64), *self._kernel_args)
 
     def _forward(self, X: np.ndarray) -> np.ndarray:
         # in place throughout, and clipping by minimum/maximum: np.clip's dispatch alone was 3 µs of a 41 µs
@@ -89,4 +132,10 @@ class NumpyPolicy:
             np.tanh(h, out=h)
         np.minimum(h, 1.0, out=h)
         np.maximum(h, -1.0, out=h)
-        return h.astype(np.float64)
+        a = h.astype(np.float64)
+        if self._scale is not None:  # XaiEnv.scale_action's arithmetic, in place and in its order
+            a += 1.0
+            a *= 0.5
+            a *= self._scale[1]
+            a += self._scale[0]
+        return a

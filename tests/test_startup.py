@@ -7,7 +7,7 @@ import sys
 
 import pytest
 
-HEAVY = ("torch", "pandas", "matplotlib", "scipy", "sklearn", "shap", "lime", "pyarrow", "ray", "starlette",
+HEAVY = ("torch", "numba", "pandas", "matplotlib", "scipy", "sklearn", "shap", "lime", "pyarrow", "ray", "starlette",
          "uvicorn", "stable_baselines3", "PIL", "tqdm")
 
 _PROBE = """

@@ -13,6 +13,11 @@ Settings, the same for every kernel:
 * ``error_model="numpy"``: a float division by zero gives inf/nan as in NumPy instead of raising;
 * no ``fastmath``: results are reproducible bit for bit and follow IEEE rounding in the order written.
 
+numba checks a cached kernel against its own source file only: a kernel that calls one from another file
+(:func:`xaiframe.kernels.dense`) is not recompiled when only that other file changes. An install replaces
+every file, so this matters only when editing a checkout: delete the ``__pycache__/*.nbi`` and ``*.nbc``
+files after changing :mod:`xaiframe.kernels`.
+
 Import this module (and the kernel modules that use it) lazily, inside the functions that need a kernel:
 ``import numba`` alone takes about 0.3 s, which the CLI's start-up (``--help``, ``plugins``) must not pay.
 """
