@@ -96,8 +96,23 @@ def test_efficiency_is_exact_and_batch_agrees():
         np.testing.assert_allclose(e.attributions.sum(1), e.prediction - e.base_values, atol=1e-12, rtol=0)
     batch = est.explain_batch(X)
     for x, b in zip(X, batch):
-        np.testing.assert_allclose(b.attributions, est.explain(x).attributions, atol=1e-12)
+        np.testing.assert_array_equal(b.attributions, est.explain(x).attributions)  # one kernel, row by row
         np.testing.assert_allclose(b.attributions.sum(1), b.prediction - b.base_values, atol=1e-12, rtol=0)
+
+
+def test_compiled_head_is_the_network_with_fastshaps_normalisation():
+    """The per-step head (hidden layers in float32, compiled) computes FastSHAP's efficient normalisation of the
+    float64 network's output, to float32 rounding; a head without the normalisation would be far off."""
+    bb, dom = _additive_box()
+    est = AmortizedShapExplainer(**SMALL).fit(bb, FitData(dom, None, "additive"))
+    X = dom.sample_states(50, np.random.default_rng(5))
+    delta = bb(X) - est.expected_value_
+    want = est.game_.full(efficient_normalisation(est.network_.forward(X), delta))  # (n, o, d)
+    got = np.stack([est.explain(x).attributions for x in X])
+    scale = np.abs(want).max()
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-5 * scale)
+    raw = est.game_.full(est.network_.forward(X))
+    assert np.abs(raw - want).max() > 1e-3 * scale
 
 
 def test_a_small_training_run_recovers_closed_form_shapley_values():

@@ -124,7 +124,17 @@ class BlackBox:
         return len(self.output_names)
 
     def __call__(self, X: Any) -> np.ndarray:
-        arr = validate_states(X, self.feature_names)
+        return self.evaluate_valid(validate_states(X, self.feature_names))
+
+    predict = __call__
+
+    def evaluate_valid(self, arr: np.ndarray) -> np.ndarray:
+        """The black box on states that :func:`validate_states` already returned for these feature names.
+
+        For explainers that validated a state once and evaluate it again (a per-step call where the input
+        check is a tenth of a small agent's time); the output is checked as in ``__call__``. Anything else
+        (lists, other dtypes, unchecked values) must go through ``__call__``.
+        """
         out = _as_float_array(self._fn(arr), f"{self.name} output")
         if out.ndim == 1 and self.n_outputs == 1 and out.shape[0] == arr.shape[0]:
             out = out[:, None]
@@ -141,8 +151,6 @@ class BlackBox:
         self.n_calls += 1
         self.n_evaluations += arr.shape[0]
         return out
-
-    predict = __call__
 
     def __repr__(self) -> str:
         return f"BlackBox({self.name!r}, features={list(self.feature_names)}, outputs={list(self.output_names)})"

@@ -284,6 +284,9 @@ class AmortizedShapExplainer(Explainer):
         self.weights_file_ = path
         self.expected_value_ = game.expected_value.copy()
         self._head = network.attribution_head(game.players, game.n_features)
+        # compile (or load from numba's cache) the per-step kernel now: fitting is the slow part, not a first step
+        self._head.explain_one(np.ascontiguousarray(game.background[0], dtype=np.float64), self.expected_value_,
+                               self.expected_value_)
         others = np.setdiff1d(np.arange(game.n_features), game.players)
         c = game.background[0]
         # (index, the background's one value, isclose's tolerance, name) of each feature that is not a player
@@ -304,8 +307,8 @@ class AmortizedShapExplainer(Explainer):
         return expl
 
     def _explain_one(self, x: np.ndarray) -> AttributionExplanation:
-        prediction = self.black_box_(x[None, :])[0]
-        attributions = self._head.explain_one(x, prediction - self.expected_value_)  # efficient, (o, d)
+        prediction = self.black_box_.evaluate_valid(x[None, :])[0]  # explain() validated x
+        attributions = self._head.explain_one(x, prediction, self.expected_value_)  # efficient, (o, d)
         extras = dict(self._extras)
         if self._others:
             xl = x.tolist()

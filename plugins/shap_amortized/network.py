@@ -6,8 +6,9 @@ output: the outputs' units differ, kN against degrees on docking). The efficienc
 (:func:`xaiframe_shap_amortized.game.efficient_normalisation`) comes after, with the black box's ``f(x)``.
 
 :class:`AmortizedNetwork` folds the standardisation into the first layer and the output scale into the last
-once; :class:`AttributionHead` also folds the normalisation in, so a step is ``depth + 1`` small matrix products
-in float64 and one add, no torch.
+once (float64; the training report uses it); :class:`AttributionHead` also folds the normalisation in, so a step
+is ``depth + 1`` small matrix products and one add, no torch, compiled (:mod:`.head_kernel`: the hidden layers
+in float32, the precision the network was trained in, the centred last layer in float64).
 """
 from __future__ import annotations
 
@@ -17,6 +18,7 @@ from typing import Any
 import numpy as np
 
 __all__ = ["AmortizedNetwork", "AttributionHead", "torch_network"]
+
 
 
 def hidden(h: np.ndarray, layers: Sequence[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
@@ -86,6 +88,9 @@ class AttributionHead:
         W_full[:, :, players] = np.transpose(Wc, (0, 2, 1))
         b_full[:, players] = bc.T
         self.hidden = folded[:-1]
+        # the compiled path's hidden layers: float32, the precision the network was trained in
+        self._hidden_w = tuple(np.ascontiguousarray(W, dtype=np.float32) for W, _ in self.hidden)
+        self._hidden_b = tuple(np.ascontiguousarray(b, dtype=np.float32) for _, b in self.hidden)
         self.W = np.ascontiguousarray(W_full.reshape(len(Wl), o * d))
         self.b = b_full.reshape(o * d)
         self.b_out = b_full
@@ -93,19 +98,27 @@ class AttributionHead:
         self.u[players] = 1.0 / m
         self.shape = (o, d)
 
-    def explain_one(self, x: np.ndarray, delta: np.ndarray) -> np.ndarray:
-        """Efficient attributions ``(n_outputs, n_features)`` of one state with ``delta = f(x) - E[f]``."""
-        out = (hidden(x, self.hidden) @ self.W).reshape(self.shape)
-        out += self.b_out
-        out += delta[:, None] * self.u
-        return out
+    def explain_one(self, x: np.ndarray, prediction: np.ndarray, expected: np.ndarray) -> np.ndarray:
+        """Efficient attributions ``(n_outputs, n_features)`` of one state: they sum to ``prediction - expected``.
+
+        Compiled (:mod:`xaiframe_shap_amortized.head_kernel`): the per-step path, where NumPy's per-operation
+        overhead was most of the time. All arguments float64 arrays (``x`` ``(d,)``, the others ``(n_outputs,)``).
+        """
+        return _kernels().attributions_one(x, self._hidden_w, self._hidden_b, self.W, self.b, prediction, expected,
+                                           self.u)
 
     def explain_many(self, X: np.ndarray, delta: np.ndarray) -> np.ndarray:
-        """:meth:`explain_one` of each row: ``(n, n_outputs, n_features)``."""
-        h = hidden(np.asarray(X, dtype=np.float64), self.hidden)
-        out = (h @ self.W + self.b).reshape((len(h),) + self.shape)
-        out += delta[:, :, None] * self.u
-        return out
+        """:meth:`explain_one` of each row, bitwise: ``(n, n_outputs, n_features)``."""
+        return _kernels().attributions_many(np.ascontiguousarray(X, dtype=np.float64), self._hidden_w,
+                                            self._hidden_b, self.W, self.b,
+                                            np.ascontiguousarray(delta, dtype=np.float64), self.u)
+
+
+def _kernels() -> Any:
+    """:mod:`xaiframe_shap_amortized.head_kernel`, imported on the first explanation (numba is not a start-up cost)."""
+    from . import head_kernel
+
+    return head_kernel
 
 
 def torch_network(n_in: int, width: int, depth: int, n_out: int) -> Any:
