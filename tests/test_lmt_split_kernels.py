@@ -185,7 +185,7 @@ def test_node_stats_of_a_constant_column():
 def test_cholesky_refit_equals_lapack(ridge):
     rng = np.random.default_rng(6)
     p, O = 6, 3
-    A, Wt = np.empty((p, p)), np.empty((p, O))
+    A, Wt, Bt, dg = np.empty((p, p)), np.empty((p, O)), np.empty((p, O)), np.empty(p)
     for n in (8, 50, 400):
         Z = np.column_stack([rng.normal(size=(n, p - 1)), np.ones(n)])
         if n == 50:
@@ -193,7 +193,8 @@ def test_cholesky_refit_equals_lapack(ridge):
         R = rng.normal(size=(n, O))
         G = Z.T @ Z
         st = np.concatenate([G[np.triu_indices(p)], (Z.T @ R).ravel()])
-        assert sk._explained(st, float(n), p, O, ridge, A, Wt) == pytest.approx(_child_expl(Z, R, ridge), rel=1e-9)
+        got = sk._explained(st, float(n), p, O, ridge, A, Wt, Bt, dg)
+        assert got == pytest.approx(_child_expl(Z, R, ridge), rel=1e-9)
 
 
 def test_partition_matches_the_reference():

@@ -197,6 +197,8 @@ def screen_scores(X, Y, ym, beta0, mu, sd, const, reg, feats, lo, span, grids, t
     Wd = 3 + 2 * O
     acc = np.zeros((Fa, B, Wd))
     W = np.empty((_BLOCK, p + O))
+    U = np.empty(_BLOCK)
+    bins = np.empty(_BLOCK, dtype=np.int64)
     n_sub = (n + step - 1) // step
     for s0 in range(0, n_sub, _BLOCK):
         m = min(_BLOCK, n_sub - s0)
@@ -207,15 +209,19 @@ def screen_scores(X, Y, ym, beta0, mu, sd, const, reg, feats, lo, span, grids, t
             l = lo[j]
             sp = span[j]
             t = tpad[j]
-            for i in range(m):
+            for i in range(m):  # the block's u and bins first: the sums below then do not wait on them
                 x = X[s + i * step, f]
-                u = (x - l) / sp
-                cell = acc[j, _bin_of(x, u, grids, t, goff)]
+                U[i] = (x - l) / sp
+                bins[i] = _bin_of(x, U[i], grids, t, goff)
+            for i in range(m):
+                u = U[i]
+                w = W[i]
+                cell = acc[j, bins[i]]
                 cell[0] += 1.0
                 cell[1] += u
                 cell[2] += u * u
                 for o in range(O):
-                    r = W[i, p + o]
+                    r = w[p + o]
                     cell[3 + o] += r
                     cell[3 + O + o] += u * r
     m_eff = min_samples_leaf * n_sub / n
@@ -260,66 +266,80 @@ def _proxy_expl(st, O):
 
 
 @njit
-def _explained(st, count, p, O, ridge, A, Wt):
+def _explained(st, count, p, O, ridge, A, Wt, Bt, dg):
     """Drop in squared error when a child with moments ``st`` (``[triu(G), C]``) refits its residuals.
 
     ``c^T beta + beta^T Lambda beta`` with ``(G + Lambda) beta = c``, ``Lambda = ridge * count`` on the
-    feature part: the Cholesky factor ``L`` of ``G + Lambda`` gives ``w = L^-1 c`` (``c^T beta = |w|^2``)
-    and ``beta = L^-T w``. ``A`` (p, p) and ``Wt`` (p, O) are scratch.
+    feature part: the Cholesky factor ``U`` (``U^T U = G + Lambda``) gives ``w = U^-T c``
+    (``c^T beta = |w|^2``, in ``Wt``) and ``beta = U^-1 w`` (in ``Bt``). Right-looking on the upper triangle
+    and with the ``O`` right-hand sides side by side, so the work is independent row updates rather than one
+    chain of dependent operations (the solve was latency-bound); each entry still gets its terms in the
+    textbook order. ``A`` (p, p), ``Wt``/``Bt`` (p, O) and ``dg`` (p) are scratch.
     """
     lam = ridge * count
     c = 0
     for a in range(p):
         for b in range(a, p):
-            A[b, a] = st[c]
+            A[a, b] = st[c]
             c += 1
     for a in range(p - 1):
         A[a, a] += lam
+    for a in range(p):
+        dg[a] = A[a, a]
     nt = c
     for a in range(p):
         for o in range(O):
             Wt[a, o] = st[nt + a * O + o]
-    # Cholesky-Banachiewicz on the lower triangle, column by column; a vanishing pivot drops the regressor
-    for j in range(p):
-        diag = A[j, j]
-        d = diag
-        for k in range(j):
-            d -= A[j, k] * A[j, k]
-        if not d > _PIVOT_TOL * abs(diag):
+    for j in range(p):  # U^T U = A: row j is final once the rows above have been subtracted from it
+        d = A[j, j]
+        if not d > _PIVOT_TOL * abs(dg[j]):
             for i in range(j, p):
-                A[i, j] = 0.0
+                A[j, i] = 0.0
             continue
-        ljj = np.sqrt(d)
-        A[j, j] = ljj
+        ujj = np.sqrt(d)
+        A[j, j] = ujj
         for i in range(j + 1, p):
-            s = A[i, j]
-            for k in range(j):
-                s -= A[i, k] * A[j, k]
-            A[i, j] = s / ljj
+            A[j, i] = A[j, i] / ujj
+        for k in range(j + 1, p):
+            ujk = A[j, k]
+            for i in range(k, p):
+                A[k, i] -= ujk * A[j, i]
+    for a in range(p):  # forward: U^T w = c
+        uaa = A[a, a]
+        if uaa == 0.0:
+            for o in range(O):
+                Wt[a, o] = 0.0
+            continue
+        for o in range(O):
+            Wt[a, o] = Wt[a, o] / uaa
+        for k in range(a + 1, p):
+            uak = A[a, k]
+            for o in range(O):
+                Wt[k, o] -= uak * Wt[a, o]
+    if lam > 0.0:  # back: U beta = w (needed only for the ridge term)
+        for a in range(p - 1, -1, -1):
+            uaa = A[a, a]
+            for o in range(O):
+                Bt[a, o] = Wt[a, o]
+            if uaa == 0.0:
+                for o in range(O):
+                    Bt[a, o] = 0.0
+                continue
+            for k in range(a + 1, p):
+                uak = A[a, k]
+                for o in range(O):
+                    Bt[a, o] -= uak * Bt[k, o]
+            for o in range(O):
+                Bt[a, o] = Bt[a, o] / uaa
     expl = 0.0
     for o in range(O):
-        for a in range(p):  # forward: w = L^-1 c
-            if A[a, a] == 0.0:
-                Wt[a, o] = 0.0
-                continue
-            s = Wt[a, o]
-            for k in range(a):
-                s -= A[a, k] * Wt[k, o]
-            s /= A[a, a]
-            Wt[a, o] = s
-            expl += s * s
+        for a in range(p):
+            if A[a, a] != 0.0:
+                expl += Wt[a, o] * Wt[a, o]
         if lam > 0.0:
-            for a in range(p - 1, -1, -1):  # back: beta = L^-T w (needed only for the ridge term)
-                if A[a, a] == 0.0:
-                    Wt[a, o] = 0.0
-                    continue
-                s = Wt[a, o]
-                for k in range(a + 1, p):
-                    s -= A[k, a] * Wt[k, o]
-                s /= A[a, a]
-                Wt[a, o] = s
-                if a < p - 1:
-                    expl += lam * s * s
+            for a in range(p - 2, -1, -1):
+                if A[a, a] != 0.0:
+                    expl += lam * Bt[a, o] * Bt[a, o]
     return expl
 
 
@@ -390,6 +410,8 @@ def scan_node(X, Y, ym, beta0, mu, sd, const, reg, feats, lo, span, grids, tpad,
     right = np.empty(Cn)
     A = np.empty((p, p))
     Wt = np.empty((p, O))
+    Bt = np.empty((p, O))
+    dg = np.empty(p)
     for j in range(Fs):
         tot[:] = 0.0
         for b in range(B):
@@ -409,8 +431,8 @@ def scan_node(X, Y, ym, beta0, mu, sd, const, reg, feats, lo, span, grids, tpad,
             if nl != last_nl:
                 for w in range(Cn):
                     right[w] = tot[w] - left[w]
-                last_val = (_explained(left, float(nl), p, O, ridge, A, Wt)
-                            + _explained(right, float(nr), p, O, ridge, A, Wt))
+                last_val = (_explained(left, float(nl), p, O, ridge, A, Wt, Bt, dg)
+                            + _explained(right, float(nr), p, O, ridge, A, Wt, Bt, dg))
                 last_nl = nl
             g = thr_gid[j, k]
             if last_val > best_imp[g]:

@@ -265,7 +265,8 @@ def search_node(X: np.ndarray, Y: np.ndarray, reg: np.ndarray, split_features: n
     thr = np.concatenate([t[:, :-1] for t in per_grid], axis=1)
     gid = np.concatenate([np.full(N + 1, g) for g, N in enumerate(grids)])
     order = np.argsort(thr, axis=1, kind="stable")
-    thr = np.take_along_axis(thr, order, axis=1)
+    rows = np.arange(Fa)[:, None]
+    thr = thr[rows, order]
     gid = gid[order]  # (Fa, K)
     K = thr.shape[1]
 
@@ -279,10 +280,11 @@ def search_node(X: np.ndarray, Y: np.ndarray, reg: np.ndarray, split_features: n
         proxy = proxy[sel]
         # only the proxy's best thresholds per feature and grid get the full evaluation
         keep = np.zeros(proxy.shape, dtype=bool)
+        gsel = gid[sel]
         for g, N in enumerate(grids):
-            pg = np.where(gid[sel] == g, proxy, -np.inf)
+            pg = np.where(gsel == g, proxy, -np.inf)
             top = np.argsort(-pg, axis=1, kind="stable")[:, :max(1, int(np.ceil(_SCREEN_THRESHOLD_SHARE * (N + 1))))]
-            np.put_along_axis(keep, top, True, axis=1)
+            keep[rows[:sel.size], top] = True
         if p > _KEPT_DIRECT_MIN_P:
             D = _Design(X, reg, mu, sd, const)
             R = np.empty((n, Y.shape[1]))
