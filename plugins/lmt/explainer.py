@@ -410,6 +410,9 @@ class LMTExplainer(Explainer):
         b = tree.bounds()  # writable float64 copies: the kernel takes them as they are, every call
         self._bounds = None if b is None else (np.array(b[0], dtype=np.float64), np.array(b[1], dtype=np.float64))
         self._packed: Any = None  # the trees packed for the kernels, on first use (that imports numba)
+        # compile (or load from numba's cache) the kernel now, at fit/load: not inside the first explanation,
+        # whose latency the runner and live mode record
+        explain_packed(self._packed_trees(), np.zeros((1, self._n_features)), self._bounds, denominators=True)
 
     def _packed_trees(self) -> Any:
         if self._packed is None:
