@@ -15,7 +15,10 @@ function per output in every node, grown best-first to ``max_leaves`` leaves:
 
 The leaf's full search is computed in the same statistics pass as its
 potential value (see ``splitting.py``); it does not change which tree is
-built, only saves a second pass over the data.
+built, only saves a second pass over the data. The passes over a node's rows
+are compiled (numba, ``split_kernels.py``): the first build on a machine
+compiles them (about a second per kernel, then cached on disk), and the first
+build in a process loads numba and the cached kernels (~0.8 s CPU).
 
 Several outputs share one tree (H-LMT; outputs normalised, loss = mean over
 outputs) or get one tree each (``multi_output="separate"``, "sep. H-LMT").
