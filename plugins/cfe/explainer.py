@@ -276,6 +276,13 @@ class CounterfactualExplainer(Explainer):
         self.objective_ = self._objective(contrast=False)
         self._stats = {"n": 0, "found": 0, "feasible": 0, "leaves": 0}
         self.control_period_s_ = control_period_of(dom)
+        # the tree's compiled kernels (xaiframe_lmt.attribution_kernels) load now, not in the first explanation,
+        # for writable and read-only states (a live worker's states are read-only: another compiled signature)
+        warm = np.zeros((1, tree.n_features))
+        for _ in range(2):
+            tree.apply(warm)
+            tree.predict(warm)
+            warm.setflags(write=False)
 
     def _objective(self, contrast: bool) -> Objective:
         return Objective(float(self.distance_weight), float(self.output_weight), float(self.sparsity_weight),

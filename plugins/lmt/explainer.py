@@ -411,8 +411,12 @@ class LMTExplainer(Explainer):
         self._bounds = None if b is None else (np.array(b[0], dtype=np.float64), np.array(b[1], dtype=np.float64))
         self._packed: Any = None  # the trees packed for the kernels, on first use (that imports numba)
         # compile (or load from numba's cache) the kernel now, at fit/load: not inside the first explanation,
-        # whose latency the runner and live mode record
-        explain_packed(self._packed_trees(), np.zeros((1, self._n_features)), self._bounds, denominators=True)
+        # whose latency the runner and live mode record. Both flavours of input: numba compiles a read-only
+        # array (a live worker's state) as another signature, which cost each worker ~20 ms on its first step
+        warm = np.zeros((1, self._n_features))
+        explain_packed(self._packed_trees(), warm, self._bounds, denominators=True)
+        warm.setflags(write=False)
+        explain_packed(self._packed_trees(), warm, self._bounds, denominators=True)
 
     def _packed_trees(self) -> Any:
         if self._packed is None:

@@ -464,7 +464,10 @@ def _run_phases(environment: Any, black_box: BlackBox, spec: EnvSpec, fitted: di
     # the agent's first one-state call may compile or load its kernel (xaiframe.jit: up to a second the first time
     # on a machine): before any clock starts, and before the workers fork, so that they inherit it
     obs, _ = environment.reset(seed=seed)
-    black_box(np.asarray(obs, dtype=np.float64)[None, :])
+    warm = np.array(obs, dtype=np.float64)[None, :]
+    black_box(warm)
+    warm.setflags(write=False)  # the workers' states are read-only arrays: another compiled signature
+    black_box(warm)
 
     # ------------------------------------------------------------ (a) the loop alone
     loop_info: dict[str, Any] = {"speed": speed, "period_s": period, "spin_s": SPIN_S, "agent_threads": agent_threads}
