@@ -18,18 +18,35 @@ numba checks a cached kernel against its own source file only: a kernel that cal
 every file, so this matters only when editing a checkout: delete the ``__pycache__/*.nbi`` and ``*.nbc``
 files after changing :mod:`xaiframe.kernels`.
 
-Import this module (and the kernel modules that use it) lazily, inside the functions that need a kernel:
-``import numba`` alone takes about 0.3 s, which the CLI's start-up (``--help``, ``plugins``) must not pay.
+Import the kernel modules lazily, inside the functions that need a kernel: ``import numba`` alone takes
+about 0.3 s, which the CLI's start-up (``--help``, ``plugins``) must not pay. This module itself imports numba
+only when :func:`njit` compiles something, so :func:`warm_kernels` costs nothing where no kernel runs.
+
+A read-only array is another compiled signature than a writable one, and a live worker's states are
+read-only: :func:`warm_kernels` compiles (or loads) both where an explainer is fitted, so that neither is
+compiled inside a recorded explanation.
 """
 from __future__ import annotations
 
 from typing import Any, Callable
 
-import numba
+import numpy as np
 
-__all__ = ["njit"]
+__all__ = ["njit", "warm_kernels"]
 
 
 def njit(fn: Callable[..., Any]) -> Any:
     """``numba.njit`` with xaiframe's settings (cached, GIL released, NumPy's float error model)."""
+    import numba
+
     return numba.njit(cache=True, nogil=True, error_model="numpy")(fn)
+
+
+def warm_kernels(call: Callable[[np.ndarray], Any], X: Any) -> None:
+    """``call`` on a float64 copy of ``X``, writable and then read-only: the kernels it reaches are compiled (or
+    loaded from numba's cache) for both signatures now, not on a first step (a live worker's first step was
+    20-130 ms late before)."""
+    warm = np.array(X, dtype=np.float64)
+    call(warm)
+    warm.setflags(write=False)
+    call(warm)

@@ -31,6 +31,7 @@ from xaiframe.explainer import (check_bool_param, check_choice_param, check_int_
                                 check_path_param, check_seed_param, short_repr)
 from xaiframe.budget import Deadline, budget_extras, check_budget_param, control_period_of, resolve_budget, within_budget
 from xaiframe.limits import MAX_LEAVES, MAX_SAMPLES
+from xaiframe.jit import warm_kernels
 
 from .constraints import CONSTRAINTS, check_consistent, enforce, max_residual, resolve_constraints
 from .feature_maps import FEATURE_MAPS, resolve_feature_map
@@ -276,13 +277,8 @@ class CounterfactualExplainer(Explainer):
         self.objective_ = self._objective(contrast=False)
         self._stats = {"n": 0, "found": 0, "feasible": 0, "leaves": 0}
         self.control_period_s_ = control_period_of(dom)
-        # the tree's compiled kernels (xaiframe_lmt.attribution_kernels) load now, not in the first explanation,
-        # for writable and read-only states (a live worker's states are read-only: another compiled signature)
-        warm = np.zeros((1, tree.n_features))
-        for _ in range(2):
-            tree.apply(warm)
-            tree.predict(warm)
-            warm.setflags(write=False)
+        # the tree's compiled kernels (xaiframe_lmt.attribution_kernels) load now, not in the first explanation
+        warm_kernels(lambda w: (tree.apply(w), tree.predict(w)), np.zeros((1, tree.n_features)))
 
     def _objective(self, contrast: bool) -> Objective:
         return Objective(float(self.distance_weight), float(self.output_weight), float(self.sparsity_weight),

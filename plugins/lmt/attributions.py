@@ -94,7 +94,8 @@ class FeatureGroups:
 
 
 class CompiledTree:
-    """One :class:`TreeArrays` prepared for fast single-state explanations."""
+    """One :class:`TreeArrays`'s decision paths for the explanation records (cached per leaf), its constant leaf
+    functions and a scalar traversal (the explanations themselves go through the kernels)."""
 
     def __init__(self, tree: TreeArrays, feature_names: Sequence[str]) -> None:
         self.tree = tree
@@ -103,10 +104,7 @@ class CompiledTree:
         self._threshold = [float(t) for t in tree.threshold.tolist()]
         self._left = tree.left.tolist()
         self._right = tree.right.tolist()
-        self.coef = tree.coef
-        self.intercept = tree.intercept
         self.constant = ~np.any(tree.coef != 0.0, axis=2)  # (n_nodes, O)
-        self.constant_lists = self.constant.tolist()
         self._paths: dict[int, list[dict[str, Any]]] = {}
 
     def leaf(self, x: Sequence[float]) -> int:

@@ -34,6 +34,7 @@ from xaiframe.explainer import (Explainer, ExplainerTags, FitData, check_bool_pa
                                 check_int_param, check_number_param, check_path_param, check_seed_param, short_repr)
 from xaiframe.explanation import AttributionExplanation
 from xaiframe.limits import MAX_ITERATIONS, MAX_JOBS, MAX_LEAVES, MAX_SAMPLES, MAX_TREES
+from xaiframe.jit import warm_kernels
 
 from .attributions import CompiledTree, FeatureGroups, explain_packed
 from .fidelity import fidelity_table, format_fidelity
@@ -410,13 +411,9 @@ class LMTExplainer(Explainer):
         b = tree.bounds()  # writable float64 copies: the kernel takes them as they are, every call
         self._bounds = None if b is None else (np.array(b[0], dtype=np.float64), np.array(b[1], dtype=np.float64))
         self._packed: Any = None  # the trees packed for the kernels, on first use (that imports numba)
-        # compile (or load from numba's cache) the kernel now, at fit/load: not inside the first explanation,
-        # whose latency the runner and live mode record. Both flavours of input: numba compiles a read-only
-        # array (a live worker's state) as another signature, which cost each worker ~20 ms on its first step
-        warm = np.zeros((1, self._n_features))
-        explain_packed(self._packed_trees(), warm, self._bounds, denominators=True)
-        warm.setflags(write=False)
-        explain_packed(self._packed_trees(), warm, self._bounds, denominators=True)
+        # the kernel compiles (or loads) now, at fit/load, not in the first explanation the runner or live mode records
+        warm_kernels(lambda w: explain_packed(self._packed_trees(), w, self._bounds, denominators=True),
+                     np.zeros((1, self._n_features)))
 
     def _packed_trees(self) -> Any:
         if self._packed is None:

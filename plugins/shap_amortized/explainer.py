@@ -53,6 +53,7 @@ from xaiframe.explainer import (
 )
 from xaiframe.explanation import AttributionExplanation
 from xaiframe.limits import MAX_SAMPLES
+from xaiframe.jit import warm_kernels
 
 from .game import ShapleyGame, game_players
 from .network import AmortizedNetwork
@@ -284,12 +285,9 @@ class AmortizedShapExplainer(Explainer):
         self.weights_file_ = path
         self.expected_value_ = game.expected_value.copy()
         self._head = network.attribution_head(game.players, game.n_features)
-        # compile (or load from numba's cache) the per-step kernel now: fitting is the slow part, not a first step;
-        # for a writable and a read-only state (a live worker's), which numba compiles as two signatures
-        warm = np.array(game.background[0], dtype=np.float64)
-        self._head.explain_one(warm, self.expected_value_, self.expected_value_)
-        warm.setflags(write=False)
-        self._head.explain_one(warm, self.expected_value_, self.expected_value_)
+        # the per-step kernel compiles (or loads) now: fitting is the slow part, not a first step
+        warm_kernels(lambda w: self._head.explain_one(w, self.expected_value_, self.expected_value_),
+                     game.background[0])
         others = np.setdiff1d(np.arange(game.n_features), game.players)
         c = game.background[0]
         # (index, the background's one value, isclose's tolerance, name) of each feature that is not a player

@@ -20,7 +20,6 @@ import numpy as np
 __all__ = ["AmortizedNetwork", "AttributionHead", "torch_network"]
 
 
-
 def hidden(h: np.ndarray, layers: Sequence[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
     """The hidden ``Linear + ReLU`` layers on ``h`` (one state or a batch); ReLU in place."""
     for W, b in layers:
@@ -87,16 +86,13 @@ class AttributionHead:
         b_full = np.zeros((o, d))
         W_full[:, :, players] = np.transpose(Wc, (0, 2, 1))
         b_full[:, players] = bc.T
-        self.hidden = folded[:-1]
         # the compiled path's hidden layers: float32, the precision the network was trained in
-        self._hidden_w = tuple(np.ascontiguousarray(W, dtype=np.float32) for W, _ in self.hidden)
-        self._hidden_b = tuple(np.ascontiguousarray(b, dtype=np.float32) for _, b in self.hidden)
+        self._hidden_w = tuple(np.ascontiguousarray(W, dtype=np.float32) for W, _ in folded[:-1])
+        self._hidden_b = tuple(np.ascontiguousarray(b, dtype=np.float32) for _, b in folded[:-1])
         self.W = np.ascontiguousarray(W_full.reshape(len(Wl), o * d))
         self.b = b_full.reshape(o * d)
-        self.b_out = b_full
         self.u = np.zeros(d)
         self.u[players] = 1.0 / m
-        self.shape = (o, d)
 
     def explain_one(self, x: np.ndarray, prediction: np.ndarray, expected: np.ndarray) -> np.ndarray:
         """Efficient attributions ``(n_outputs, n_features)`` of one state: they sum to ``prediction - expected``.

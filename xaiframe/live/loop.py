@@ -66,6 +66,7 @@ from ..artifacts import write_text_atomic
 from ..blackbox import BlackBox, validate_states
 from ..environment import EnvSpec
 from ..explainer import Explainer, FitData
+from ..jit import warm_kernels
 from ..limits import (DEFAULT_DURATION_S, MAX_BASELINE_S, MAX_DURATION_S, MAX_EPISODES, MAX_FIT_EPISODES, MAX_SEED,
                       MAX_SPEED, check_count)
 from ..trust import DEFAULT_TRUST_THRESHOLD, check_trust_threshold
@@ -464,10 +465,7 @@ def _run_phases(environment: Any, black_box: BlackBox, spec: EnvSpec, fitted: di
     # the agent's first one-state call may compile or load its kernel (xaiframe.jit: up to a second the first time
     # on a machine): before any clock starts, and before the workers fork, so that they inherit it
     obs, _ = environment.reset(seed=seed)
-    warm = np.array(obs, dtype=np.float64)[None, :]
-    black_box(warm)
-    warm.setflags(write=False)  # the workers' states are read-only arrays: another compiled signature
-    black_box(warm)
+    warm_kernels(black_box, np.asarray(obs)[None, :])
 
     # ------------------------------------------------------------ (a) the loop alone
     loop_info: dict[str, Any] = {"speed": speed, "period_s": period, "spin_s": SPIN_S, "agent_threads": agent_threads}
