@@ -26,7 +26,7 @@ import torch  # noqa: E402
 from tqdm.auto import tqdm  # noqa: E402
 
 from xaiframe import FitData  # noqa: E402
-from xaiframe.rollout import run_episode  # noqa: E402
+from xaiframe.core.rollout import run_episode  # noqa: E402
 from xaiframe_envs.plugin import PENDULUM_SPEC  # noqa: E402
 from xaiframe_lime.explainer import LimeExplainer  # noqa: E402
 from xaiframe_shap.explainer import KernelShapExplainer  # noqa: E402

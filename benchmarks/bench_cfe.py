@@ -40,7 +40,7 @@ torch.set_num_threads(1)
 
 from xaiframe import BlackBox, BoxDomain, FitData  # noqa: E402
 from xaiframe.plugins import get_environment  # noqa: E402
-from xaiframe.rollout import rollout_states  # noqa: E402
+from xaiframe.core.rollout import rollout_states  # noqa: E402
 from xaiframe_cfe import CounterfactualExplainer  # noqa: E402
 
 TARGET_P50_MS, TARGET_P95_MS, TARGET_VALIDITY = 5.0, 20.0, 0.95

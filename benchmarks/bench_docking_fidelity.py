@@ -25,8 +25,8 @@ import time  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from xaiframe.explainer import FitData  # noqa: E402
-from xaiframe.rollout import rollout_states  # noqa: E402
+from xaiframe.core.explainer import FitData  # noqa: E402
+from xaiframe.core.rollout import rollout_states  # noqa: E402
 from xaiframe_envs.docking import DockingEnv  # noqa: E402
 from xaiframe_envs.docking.evaluate import HELD_OUT_SEED  # noqa: E402
 from xaiframe_envs.docking.fidelity import force_moment_errors, path_comparison  # noqa: E402

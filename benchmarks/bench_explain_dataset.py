@@ -37,13 +37,13 @@ from pathlib import Path
 
 import numpy as np
 
-from xaiframe.cli import _make_explainer
+from xaiframe.cli.common import make_explainer
 from xaiframe.dataset import DEFAULT_CHUNK, explain_dataset, read_results
 from xaiframe.distributed import open_backend
-from xaiframe.explainer import FitData
+from xaiframe.core.explainer import FitData
 from xaiframe.plugins import get_environment
-from xaiframe.rollout import run_episode
-from xaiframe.threads import limit_threads
+from xaiframe.core.rollout import run_episode
+from xaiframe.core.threads import limit_threads
 
 METHODS = ("lmt", "cfe", "lime", "shap_kernel")
 STATE_SEED = 500_000
@@ -129,12 +129,12 @@ def main() -> None:
     t0 = time.perf_counter()
     X = docking_states(env, agent, max(args.states, args.cost_states))
     print(f"{len(X):,} docking states from agent episodes in {time.perf_counter() - t0:.1f} s")
-    from xaiframe.rollout import rollout_states
+    from xaiframe.core.rollout import rollout_states
 
     traj = rollout_states(env, agent, fit_episodes, seed=100_000) if fit_episodes else None
     fitted = {}
     for m in METHODS:
-        e = _make_explainer(spec, m, {}, seed=0, domain=env)
+        e = make_explainer(spec, m, {}, seed=0, domain=env)
         t0 = time.perf_counter()
         e.fit(agent, FitData(domain=env, trajectory_states=traj, env_name=spec.name))
         fitted[m] = e

@@ -1,9 +1,9 @@
-"""Faithfulness and robustness (xaiframe.faithfulness) of shap_kernel, lime and lmt on the shipped agents, with Quantus as a peer.
+"""Faithfulness and robustness (xaiframe.run.faithfulness) of shap_kernel, lime and lmt on the shipped agents, with Quantus as a peer.
 
 For each environment the shipped agent drives one seeded episode; the first
 ``--states`` consecutive states are explained by every method (explainers
 built and fitted as ``xaiframe/runner.py`` does), then - after the timed
-explanations - :func:`xaiframe.faithfulness.evaluate_state` measures every
+explanations - :func:`xaiframe.run.faithfulness.evaluate_state` measures every
 method on the black box with common random numbers (seed
 ``step_seed(0, x)``), level ``full``; the fast part and the
 max-sensitivity part are timed separately. :func:`action_smoothness` runs on
@@ -255,9 +255,9 @@ def bench_env(name: str, n_states: int, args) -> dict:
     import torch
 
     from xaiframe import FitData
-    from xaiframe.faithfulness import FaithfulnessConfig, action_smoothness, aggregate, evaluate_state, step_seed
+    from xaiframe.run.faithfulness import FaithfulnessConfig, action_smoothness, aggregate, evaluate_state, step_seed
     from xaiframe.plugins import get_environment, get_explainer
-    from xaiframe.rollout import rollout_states, run_episode
+    from xaiframe.core.rollout import rollout_states, run_episode
 
     torch.set_num_threads(1)
     spec = get_environment(name)

@@ -43,7 +43,7 @@ import torch  # noqa: E402
 
 from xaiframe import FitData  # noqa: E402
 from xaiframe.plugins import get_environment, get_explainer, load_agent  # noqa: E402
-from xaiframe.rollout import rollout_states, run_episode  # noqa: E402
+from xaiframe.core.rollout import rollout_states, run_episode  # noqa: E402
 
 
 def _median_time(fn, repeats: int) -> float:

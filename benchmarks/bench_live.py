@@ -133,11 +133,11 @@ def run(label: str, out: Path, **kw) -> tuple[dict, Path]:
 
 def shap_honesty(run_dir: Path, max_states: int, seed: int) -> list[str]:
     """Part (d): the budgeted SHAP attributions of a run against full enumeration on the same states."""
-    from xaiframe.explainer import FitData
+    from xaiframe.core.explainer import FitData
     from xaiframe.plugins import get_environment
-    from xaiframe.records import read_run
-    from xaiframe.rollout import rollout_states
-    from xaiframe.live.loop import build_explainers
+    from xaiframe.run.records import read_run
+    from xaiframe.core.rollout import rollout_states
+    from xaiframe.run.runner import build_explainers
 
     meta, _, records = read_run(run_dir)
     df = records.get("shap_kernel")

@@ -78,7 +78,7 @@ def main() -> int:
     torch.set_num_threads(1)
     from xaiframe import BlackBox, BoxDomain, FitData
     from xaiframe.plugins import get_environment
-    from xaiframe.rollout import rollout_states
+    from xaiframe.core.rollout import rollout_states
     from xaiframe_lmt.explainer import LMTExplainer
 
     results = []

@@ -29,9 +29,9 @@ def main() -> int:
     import torch
 
     torch.set_num_threads(1)
-    from xaiframe.explainer import FitData
+    from xaiframe.core.explainer import FitData
     from xaiframe.plugins import get_environment
-    from xaiframe.rollout import rollout_states
+    from xaiframe.core.rollout import rollout_states
     from xaiframe_lmt.explainer import LMTExplainer
     from xaiframe_lmt.fidelity import format_fidelity
 

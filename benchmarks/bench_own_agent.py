@@ -71,7 +71,7 @@ def main(argv: list[str] | None = None) -> int:
 
     import xaiframe
     from xaiframe.plugins import get_explainer
-    from xaiframe.runner import run_explained
+    from xaiframe.run.runner import run_explained
 
     out = Path(args.out)
     (out / "agents").mkdir(parents=True, exist_ok=True)
@@ -92,7 +92,7 @@ def main(argv: list[str] | None = None) -> int:
         X = env.sample_states(1000, np.random.default_rng(0))
         ref, _ = model.predict(X.astype(np.float32), deterministic=True)
         max_diff = float(np.max(np.abs(bb(X) - ref)))
-        from xaiframe.rollout import run_episode
+        from xaiframe.core.rollout import run_episode
 
         returns = [run_episode(env, bb, 1000 + i).ret for i in range(5)]
         explainers = {"lmt": get_explainer("lmt")(max_leaves=args.lmt_leaves), "shap_kernel": get_explainer(

@@ -39,7 +39,7 @@ from xaiframe_shap_amortized.train import accuracy_report
 
 from xaiframe import FitData
 from xaiframe.plugins import get_environment
-from xaiframe.rollout import rollout_states
+from xaiframe.core.rollout import rollout_states
 
 
 def main(argv: list[str] | None = None) -> int:

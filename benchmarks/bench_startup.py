@@ -25,7 +25,7 @@ import tempfile
 import time
 
 HEAVY = ("torch", "pandas", "matplotlib", "scipy")
-_PROBE = ("import json, sys\nfrom xaiframe.cli import main\ntry:\n    main({argv!r})\nexcept SystemExit:\n    pass\n"
+_PROBE = ("import json, sys\nfrom xaiframe.cli.main import main\ntry:\n    main({argv!r})\nexcept SystemExit:\n    pass\n"
           "print(json.dumps(sorted({{m.split('.')[0] for m in sys.modules}} & set({heavy!r}))), file=sys.stderr)\n")
 
 

@@ -5,7 +5,7 @@ docking agent; explainers fitted with the environment's defaults
 (``spec.explainer_defaults``, trajectory states from ``--fit-episodes``
 seeded episodes). Per budget it prints, per method, the mean and p95 of the
 explanation's own elapsed time against the budget and the share of
-explanations that met it (10 % + 2 ms, :mod:`xaiframe.budget`); for
+explanations that met it (10 % + 2 ms, :mod:`xaiframe.core.budget`); for
 ``shap_kernel`` the coalitions evaluated and the honesty of the standard
 error: the true RMS error against full enumeration (the no-budget shap
 answer on the same state) divided by the estimate, and the share of states
@@ -32,7 +32,7 @@ import torch  # noqa: E402
 
 from xaiframe import FitData  # noqa: E402
 from xaiframe.plugins import get_environment, get_explainer  # noqa: E402
-from xaiframe.rollout import rollout_states, run_episode  # noqa: E402
+from xaiframe.core.rollout import rollout_states, run_episode  # noqa: E402
 
 METHODS = ("shap_kernel", "lime", "cfe", "lmt")
 
@@ -40,7 +40,7 @@ METHODS = ("shap_kernel", "lime", "cfe", "lmt")
 def _fit(name: str, spec, bb, data):
     cls = get_explainer(name)
     kwargs = {**spec.explainer_defaults.get(name, {})}
-    if "random_state" in cls._param_names() and name in ("shap_kernel", "lime"):
+    if "random_state" in cls.param_names() and name in ("shap_kernel", "lime"):
         kwargs.setdefault("random_state", 0)
     t = time.perf_counter()
     est = cls(**kwargs).fit(bb, data)

@@ -29,8 +29,8 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from xaiframe.rollout import run_episode, rollout_states  # noqa: E402
-from xaiframe.runner import compare  # noqa: E402
+from xaiframe.core.rollout import run_episode, rollout_states  # noqa: E402
+from xaiframe.run.runner import compare  # noqa: E402
 from xaiframe_envs.docking.spec import DOCKING_SPEC  # noqa: E402
 from xaiframe_lmt.repair import (RunStates, episode_fidelity, format_repair, read_run_states,  # noqa: E402
                                  repair_tree)

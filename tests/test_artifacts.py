@@ -13,11 +13,12 @@ import pytest
 from toy import ExactLinearExplainer, ToyCartEnv, toy_policy
 
 from xaiframe import Counterfactual, CounterfactualExplanation, Explainer, ExplainerTags
-from xaiframe.artifacts import (ArtifactError, check_float_array, check_int, checksum, read_json_artifact,
+from xaiframe.core.artifacts import (ArtifactError, check_float_array, check_int, checksum, read_json_artifact,
                                 write_json_atomic, write_text_atomic)
-from xaiframe.records import (RecordWriter, RunFolderError, RunFolderWarning, TrajectoryWriter, TruncatedRowWarning,
-                              load_run_json, read_run)
-from xaiframe.runner import run_explained, summarize_run
+from xaiframe.run.records import RecordWriter, TrajectoryWriter, load_run_json, read_run
+from xaiframe.run.csv_io import RunFolderError, RunFolderWarning, TruncatedRowWarning
+from xaiframe.run.runner import run_explained
+from xaiframe.run.summarize import summarize_run
 
 REPO = Path(__file__).resolve().parents[1]
 SHIPPED_TREE = REPO / "plugins" / "lmt" / "trees" / "pendulum.json"
@@ -118,7 +119,7 @@ def small_tree(tmp_path_factory):
 
 
 def _edited_tree(small_tree, tmp_path, fn, *, keep_checksum=False):
-    from xaiframe.artifacts import checksum as cs
+    from xaiframe.core.artifacts import checksum as cs
 
     doc = json.loads(small_tree[0].read_text())
     fn(doc)

@@ -16,7 +16,7 @@ from xaiframe_lmt.fanout import TreeJobsFailed, trees_on
 from xaiframe_lmt.serialize import load_tree
 from xaiframe_lmt.tree import LinearModelTree
 
-from xaiframe.cli import main
+from xaiframe.cli.main import main
 from xaiframe.distributed import LocalBackend, TaskOutcome, open_backend
 
 #: fields of a saved tree that say when and how fast it was built (and the checksum over them)

@@ -7,7 +7,7 @@ import torch
 
 from xaiframe import BlackBox, Counterfactual, CounterfactualExplanation, FitData
 from xaiframe.plugins import get_environment, get_explainer
-from xaiframe.rollout import rollout_states
+from xaiframe.core.rollout import rollout_states
 from xaiframe.testing import check_explainer
 from xaiframe_cfe import CircleConstraint, CounterfactualExplainer, describe, format_explanation
 
@@ -258,7 +258,7 @@ def test_format_explanation_for_the_cli(pendulum):
 
 
 def test_cli_explain_prints_the_counterfactual(capsys):
-    from xaiframe.cli import main
+    from xaiframe.cli.main import main
 
     code = main(["explain", "--env", "pendulum", "--method", "cfe", "--state", "0.8,0.6,-1.0",
                  "--set", "cfe.n_samples=2000", "--set", "cfe.max_leaves=32", "--set", "cfe.feature_map=pendulum_angle"])

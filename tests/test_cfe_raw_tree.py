@@ -17,7 +17,7 @@ import torch
 
 from xaiframe import FitData
 from xaiframe.plugins import get_environment
-from xaiframe.rollout import rollout_states
+from xaiframe.core.rollout import rollout_states
 from xaiframe_cfe import CounterfactualExplainer
 from xaiframe_lmt.serialize import save_tree
 from xaiframe_lmt.tree import LinearModelTree
@@ -104,7 +104,7 @@ def test_a_tree_of_other_features_still_fails_clearly(pendulum, tmp_path):
 
 def test_compare_with_one_tree_for_lmt_and_cfe(pendulum, built_tree, tmp_path):
     """``xaiframe compare --tree t.json --explainers lmt,cfe`` through the library: both fit, both explain."""
-    from xaiframe.runner import compare
+    from xaiframe.run.runner import compare
 
     p = str(built_tree)
     summary, run_dir = compare("pendulum", ["lmt", "cfe"], params={"lmt": {"tree_path": p}, "cfe": {"tree_path": p}},
@@ -119,7 +119,7 @@ def test_compare_with_one_tree_for_lmt_and_cfe(pendulum, built_tree, tmp_path):
 
 def test_the_cli_flow(tmp_path, monkeypatch, capsys):
     """build-tree --leaves 64, compare --tree for lmt and cfe, then explain --run reusing the saved trees."""
-    from xaiframe.cli import main
+    from xaiframe.cli.main import main
 
     monkeypatch.chdir(tmp_path)
     assert main(["build-tree", "--env", "pendulum", "--leaves", "64", "--samples", "8000", "--episodes", "2",

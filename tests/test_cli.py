@@ -4,7 +4,7 @@ import json
 import pytest
 from test_plugins import run_cli
 
-from xaiframe.cli import main
+from xaiframe.cli.main import main
 
 
 @pytest.mark.parametrize("args,message", [

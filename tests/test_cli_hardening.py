@@ -14,7 +14,8 @@ from pathlib import Path
 import pytest
 from test_plugins import run_cli
 
-from xaiframe.cli import build_parser, main
+from xaiframe.cli.parser import build_parser
+from xaiframe.cli.main import main
 
 HUGE = "1" + "0" * 30
 LONG = "t" * 10_000
@@ -182,9 +183,9 @@ def test_plugins_list_is_stable_and_sorted():
 
 
 def test_tables_widen_for_long_names():
-    from xaiframe.cli import _table_lines
+    from xaiframe.run.tables import table_lines
 
-    lines = _table_lines(["name", "type"], [["gradient_x_inputexplainer", "explainer"], ["lmt", "explainer"]])
+    lines = table_lines(["name", "type"], [["gradient_x_inputexplainer", "explainer"], ["lmt", "explainer"]])
     assert lines[2].split() == ["gradient_x_inputexplainer", "explainer"]
     assert lines[2].index("explainer", len("gradient_x_inputexplainer")) == lines[3].index("explainer")
 
@@ -334,7 +335,7 @@ def test_a_failing_plugin_gives_exit_3_and_its_first_error(tmp_path):
         "    def _explain(self, x):\n        raise RuntimeError('sensor model missing')\n"
         "@xaiframe.hookimpl\ndef register_explainers(register):\n    register(Broken)\n")
     code = ("import sys; sys.path.insert(0, %r); import failing_plugin; from xaiframe.plugins import register_plugin; "
-            "register_plugin(failing_plugin, 'failing'); from xaiframe.cli import main; sys.exit(main(sys.argv[1:]))"
+            "register_plugin(failing_plugin, 'failing'); from xaiframe.cli.main import main; sys.exit(main(sys.argv[1:]))"
             % str(tmp_path))
     proc = subprocess.run([sys.executable, "-c", code, "compare", "--explainers", "lmt,broken", "--steps", "3",
                            "--out", str(tmp_path / "r"), "--no-progress"], capture_output=True, text=True,

@@ -1,4 +1,4 @@
-"""compare's episodes as backend tasks (``--seeds``, ``--backend ray``; :mod:`xaiframe.distributed.episodes`).
+"""compare's episodes as backend tasks (``--seeds``, ``--backend ray``; :mod:`xaiframe.run.fanout`).
 
 The explainers are fitted once in the driver, each episode runs as a task and the driver writes its rows into
 the one run folder in episode order: the files and the summary's figures must be those of an in-process run of
@@ -22,10 +22,13 @@ sys.path.insert(0, str(Path(__file__).parent))
 import toy
 from toy import ExactLinearExplainer, ToyCartEnv, toy_policy
 
-from xaiframe.cli import main, seed_list
+from xaiframe.cli.main import main
+from xaiframe.cli.common import seed_list
 from xaiframe.distributed import LocalBackend, open_backend
-from xaiframe.limits import MAX_SEED
-from xaiframe.runner import AgentStepError, run_explained, summarize_run
+from xaiframe.core.limits import MAX_SEED
+from xaiframe.run.episode import AgentStepError
+from xaiframe.run.runner import run_explained
+from xaiframe.run.summarize import summarize_run
 
 #: summary fields that are timings (they differ between any two runs, local or not)
 TIMING_KEYS = {"latency_s", "fit_time_s", "deadline_miss_rate", "seconds_per_step"}

@@ -9,7 +9,7 @@ import pytest
 from xaiframe_envs.agent import load_policy
 from xaiframe_envs.docking import DockingEnv
 from xaiframe_envs.docking.spec import DOCKING_AGENT, DOCKING_SPEC
-from xaiframe.rollout import run_episode
+from xaiframe.core.rollout import run_episode
 
 
 @pytest.fixture(scope="module")

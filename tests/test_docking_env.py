@@ -7,7 +7,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from xaiframe.environment import XaiEnv
+from xaiframe.core.environment import XaiEnv
 from xaiframe_envs.docking import SUCCESS_TOLERANCES, DockingEnv
 from xaiframe_envs.docking.harbour import BERTH_CLEARANCE, BERTH_X, BERTH_Y, HULL_OUTLINE, Harbour
 

@@ -108,9 +108,9 @@ def test_spec_is_registered_and_its_explainer_defaults_are_valid():
 
 
 def test_docking_lmt_defaults_fit_the_shipped_agent_weighted_and_clipped():
-    from xaiframe.explainer import FitData
+    from xaiframe.core.explainer import FitData
     from xaiframe.plugins import get_explainer
-    from xaiframe.rollout import rollout_states
+    from xaiframe.core.rollout import rollout_states
     from xaiframe_envs.docking.spec import DOCKING_SPEC
 
     env = DOCKING_SPEC.make_env()

@@ -16,7 +16,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from xaiframe.cli import main
+from xaiframe.cli.main import main
 from xaiframe.dataset import (
     DatasetFolderError,
     explain_dataset,
@@ -24,9 +24,9 @@ from xaiframe.dataset import (
     read_results,
 )
 from xaiframe.dataset import core as dataset_core
-from xaiframe.explainer import FitData
+from xaiframe.core.explainer import FitData
 from xaiframe.plugins import get_environment
-from xaiframe.rollout import rollout_states
+from xaiframe.core.rollout import rollout_states
 
 #: columns that legitimately differ between two runs of the same explanations
 VOLATILE = ("latency_s", "worker")
@@ -34,11 +34,11 @@ VOLATILE = ("latency_s", "worker")
 
 def fitted(method: str, seed: int = 0):
     """``(explainer fitted on the pendulum agent as the CLI fits it, 60 agent states)``."""
-    from xaiframe.cli import _make_explainer
+    from xaiframe.cli.common import make_explainer
 
     spec = get_environment("pendulum")
     env, agent = spec.make_env(), spec.load_agent()
-    explainer = _make_explainer(spec, method, {}, seed=seed, domain=env)
+    explainer = make_explainer(spec, method, {}, seed=seed, domain=env)
     traj = rollout_states(env, agent, 2, seed=seed + 100_000)
     explainer.fit(agent, FitData(domain=env, trajectory_states=traj, env_name=spec.name))
     states = rollout_states(env, agent, 1, seed=7, max_steps=60)

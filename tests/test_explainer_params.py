@@ -16,7 +16,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from xaiframe import BlackBox, FitData
-from xaiframe.limits import MAX_ITERATIONS, MAX_JOBS, MAX_LEAVES, MAX_SAMPLES, MAX_TREES
+from xaiframe.core.limits import MAX_ITERATIONS, MAX_JOBS, MAX_LEAVES, MAX_SAMPLES, MAX_TREES
 from xaiframe.plugins import get_environment
 from xaiframe_cfe import CounterfactualExplainer
 from xaiframe_cfe.explainer import MAX_CANDIDATES_PER_LEAF, MAX_FEATURES_CHANGED
@@ -196,7 +196,7 @@ def _cases(table):
 
 def test_every_parameter_of_every_builtin_has_bad_values():
     for method, cls in EXPLAINERS.items():
-        assert sorted(BAD[method]) == sorted(cls._param_names()), method
+        assert sorted(BAD[method]) == sorted(cls.param_names()), method
 
 
 @pytest.mark.parametrize("method", sorted(EXPLAINERS))
@@ -263,7 +263,7 @@ _json_values = st.recursive(_json_scalars, lambda inner: st.one_of(
     st.lists(inner, max_size=4), st.dictionaries(st.text(max_size=6), inner, max_size=3)), max_leaves=8)
 
 
-@pytest.mark.parametrize("method,param", [(m, p) for m, cls in EXPLAINERS.items() for p in cls._param_names()])
+@pytest.mark.parametrize("method,param", [(m, p) for m, cls in EXPLAINERS.items() for p in cls.param_names()])
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(value=_json_values)
 def test_any_json_value_is_accepted_or_a_value_error(method, param, value):

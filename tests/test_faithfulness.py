@@ -1,11 +1,11 @@
-"""Known answers of xaiframe.faithfulness: linear black boxes with exact (hand-computed) Kernel SHAP."""
+"""Known answers of xaiframe.run.faithfulness: linear black boxes with exact (hand-computed) Kernel SHAP."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
 from xaiframe import BlackBox
-from xaiframe.faithfulness import (FaithfulnessConfig, action_smoothness, aggregate, draw_perturbations,
+from xaiframe.run.faithfulness import (FaithfulnessConfig, action_smoothness, aggregate, draw_perturbations,
                                    evaluate_state, step_seed)
 
 N = 6

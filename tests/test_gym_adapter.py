@@ -14,9 +14,9 @@ from gymnasium.utils.env_checker import check_env
 
 import xaiframe
 from xaiframe import BlackBox
-from xaiframe.gym_adapter import BOUNDS_EPISODES, GymAdapter, GymAdapterError
-from xaiframe.names import is_valid_name
-from xaiframe.own_agent import (
+from xaiframe.agents.gym_adapter import BOUNDS_EPISODES, GymAdapter, GymAdapterError
+from xaiframe.core.names import is_valid_name
+from xaiframe.agents.own_agent import (
     OwnAgentError,
     add_own_agent_options,
     from_gym,
@@ -243,7 +243,7 @@ def test_module_function_agent(tmp_path, monkeypatch):
 
 
 def test_cli_options_and_checks(tmp_path):
-    from xaiframe.cli_errors import UsageError
+    from xaiframe.core.errors import UsageError
 
     p = add_own_agent_options(argparse.ArgumentParser())
     args = p.parse_args(["--gym-id", "Pendulum-v1", "--agent", "tests_missing.zip", "--algo", "sac",
@@ -269,7 +269,7 @@ def test_run_explained_on_a_from_gym_sac_agent(tmp_path):
     from xaiframe_lmt.explainer import LMTExplainer
 
     from xaiframe.plugins import get_explainer
-    from xaiframe.runner import run_explained
+    from xaiframe.run.runner import run_explained
 
     torch.manual_seed(0)
     model = sb3.SAC("MlpPolicy", "Pendulum-v1", seed=0, device="cpu", learning_starts=50, batch_size=32,
@@ -293,7 +293,7 @@ def test_run_explained_on_a_from_gym_sac_agent(tmp_path):
     assert meta["agent"].startswith("SAC from sac.zip") and "nothing unpickled" in meta["agent"]
     assert meta["control_period_s"] == 0.05
     # registered for compare(), which makes its own environment from the spec
-    from xaiframe.runner import compare
+    from xaiframe.run.runner import compare
 
     summary2, run_dir = compare("gym_pendulum_v1", ["lmt"], params={"lmt": {"max_leaves": 8, "n_samples": 4000}},
                                 max_steps=3, fit_episodes=0, out_dir=tmp_path / "cmp", progress=False,

@@ -131,7 +131,7 @@ def test_lime_backend_is_bit_identical_to_the_lime_package(toy, pendulum):
     """``backend="lime"`` is lime's ``explain_instance`` itself, reseeded per state, each output replaying one stream."""
     from lime.lime_tabular import LimeTabularExplainer
 
-    from xaiframe.seeding import state_seed
+    from xaiframe.core.seeding import state_seed
 
     for (bb, data), params in ((toy, {}), (pendulum, {}), (toy, {"discretize_continuous": False})):
         est = LimeExplainer(num_samples=700, n_background=300, random_state=5, backend="lime", **params).fit(bb, data)

@@ -13,9 +13,10 @@ import pandas as pd
 import pytest
 from test_plugins import run_cli
 
-from xaiframe.cli import main
-from xaiframe.records import RunFolderWarning
-from xaiframe.runner import RunFolderNotEmptyError, summarize_run
+from xaiframe.cli.main import main
+from xaiframe.run.csv_io import RunFolderWarning
+from xaiframe.run.folder import RunFolderNotEmptyError
+from xaiframe.run.summarize import summarize_run
 
 pytestmark = pytest.mark.skipif(not hasattr(os, "fork"), reason="live mode forks its workers")
 

@@ -7,7 +7,7 @@ imports, else rows appended at 20 Hz by the runner's writers). For both: the
 page loads with no console errors and no failed requests, the shown step
 advances, enough updates arrive, the numbers shown for a step are the
 records', an untrusted step shows its label text, and a screenshot is not
-blank. The live run also measures what the README reports: updates per
+blank. The live run also measures what the docs report: updates per
 second, gaps in the shown steps, the delay from a row written to the row
 shown, and how busy the browser's main thread is.
 
@@ -194,7 +194,7 @@ def _async(coro):
 def recorded_run(tmp_path_factory):
     """40 steps of the shipped pendulum agent explained by the real lmt and cfe (the shipped tree: fast)."""
     from xaiframe.plugins import get_environment, get_explainer
-    from xaiframe.runner import run_explained
+    from xaiframe.run.runner import run_explained
 
     spec = get_environment("pendulum")
     out = tmp_path_factory.mktemp("page") / "pendulum"
@@ -213,7 +213,7 @@ def browser(tmp_path_factory):
 
 # --------------------------------------------------------------------------- replay
 def test_replay_of_a_recorded_run(recorded_run, browser):
-    from xaiframe.records import read_run
+    from xaiframe.run.records import read_run
     from xaiframe.viz.data import compress_attributions
     from xaiframe_envs.scenes import PENDULUM_GROUPS
 
@@ -359,7 +359,7 @@ class _Writer(threading.Thread):
 
 
 def test_live_run_while_the_page_is_open(tmp_path, browser):
-    from xaiframe.records import read_run
+    from xaiframe.run.records import read_run
 
     out = tmp_path / "live"
     seconds = 8.0

@@ -11,8 +11,8 @@ from toy import ExactLinearExplainer, ToyCartEnv, toy_policy
 
 from xaiframe.live import LiveSession, auto_budget
 from xaiframe.live.slot import StateSlot
-from xaiframe.live.stats import period_error_stats
-from xaiframe.records import read_run
+from xaiframe.run.live_stats import period_error_stats
+from xaiframe.run.records import read_run
 
 
 class Sleepy(ExactLinearExplainer):

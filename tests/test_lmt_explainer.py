@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from xaiframe import BlackBox, BoxDomain, FitData
-from xaiframe.cli import main as cli_main
+from xaiframe.cli.main import main as cli_main
 from xaiframe.plugins import get_explainer
 from xaiframe.testing import check_explainer
 from xaiframe_lmt import explainer as lmt_explainer

@@ -9,8 +9,8 @@ import pytest
 from toy import ToyCartEnv
 
 from xaiframe import BlackBox, FitData
-from xaiframe.cli import main as cli_main
-from xaiframe.runner import run_explained
+from xaiframe.cli.main import main as cli_main
+from xaiframe.run.runner import run_explained
 from xaiframe_lmt.explainer import LMTExplainer
 from xaiframe_lmt.repair import (RepairInputError, episode_fidelity, read_run_states, repair_tree,
                                  untrusted_mask)
@@ -198,7 +198,7 @@ def test_bad_run_folders_give_clear_errors(bump_run, tmp_path):
 # ------------------------------------------------------------------ CLI
 @pytest.fixture(scope="module")
 def pendulum_run(tmp_path_factory):
-    from xaiframe.runner import compare
+    from xaiframe.run.runner import compare
 
     out = tmp_path_factory.mktemp("prun") / "run"
     compare("pendulum", ["lmt"], params={"lmt": {"max_leaves": 6, "n_samples": 2000, "use_shipped": False}},

@@ -145,7 +145,7 @@ def test_version_1_files_still_load():
     """The checksum of a version 1 file covers only its trees (files written before version 2)."""
     import json
 
-    from xaiframe.artifacts import checksum
+    from xaiframe.core.artifacts import checksum
 
     doc = json.loads((Path(__file__).resolve().parents[1] / "plugins/lmt/trees/pendulum.json").read_text())
     doc["format_version"] = 1

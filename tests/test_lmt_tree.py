@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from xaiframe.explainer import NotFittedError
+from xaiframe.core.explainer import NotFittedError
 from xaiframe_lmt.structure import TreeArrays
 from xaiframe_lmt.tree import LinearModelTree
 

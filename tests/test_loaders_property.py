@@ -21,9 +21,11 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from toy import ExactLinearExplainer, ToyCartEnv, toy_policy
 
-from xaiframe.artifacts import ArtifactError
-from xaiframe.records import RunFolderError, load_run_json, read_run
-from xaiframe.runner import run_explained, summarize_run
+from xaiframe.core.artifacts import ArtifactError
+from xaiframe.run.csv_io import RunFolderError
+from xaiframe.run.records import load_run_json, read_run
+from xaiframe.run.runner import run_explained
+from xaiframe.run.summarize import summarize_run
 
 REPO = Path(__file__).resolve().parents[1]
 SETTINGS = dict(deadline=None, max_examples=40, suppress_health_check=[HealthCheck.too_slow])
@@ -140,7 +142,7 @@ def test_tree_json_values(tree_text, mutation):
 @given(mutation=json_mutation)
 def test_tree_json_values_with_a_recomputed_checksum(tree_text, mutation):
     """Edits that keep the checksum valid must still be caught by the schema (or load validly)."""
-    from xaiframe.artifacts import checksum
+    from xaiframe.core.artifacts import checksum
 
     doc = json.loads(_apply_json_mutation(tree_text.decode(), mutation))
     if isinstance(doc, dict) and "trees" in doc:

@@ -19,9 +19,11 @@ from gymnasium import spaces
 from toy import ExactLinearExplainer, FlakyExplainer, ToyCartEnv, toy_policy
 
 from xaiframe import AttributionExplanation, BlackBox, CounterfactualExplanation, ExplainerTags, XaiEnv
-from xaiframe.faithfulness import FaithfulnessConfig, action_smoothness, draw_perturbations, step_seed
-from xaiframe.records import TruncatedRowWarning, read_metrics
-from xaiframe.runner import compare, run_explained, summarize_run
+from xaiframe.run.faithfulness import FaithfulnessConfig, action_smoothness, draw_perturbations, step_seed
+from xaiframe.run.csv_io import TruncatedRowWarning
+from xaiframe.run.records import read_metrics
+from xaiframe.run.runner import compare, run_explained
+from xaiframe.run.summarize import summarize_run
 
 QUIET = {"progress": False, "log": lambda m: None}
 FAST = ("correlation", "infidelity", "infidelity_scaled", "deletion_auc")
@@ -337,7 +339,7 @@ def test_interrupted_run_metrics_read_back(tmp_path):
 
 
 def test_metrics_csv_that_is_damaged_is_a_clear_error(tmp_path):
-    from xaiframe.records import RunFolderError
+    from xaiframe.run.csv_io import RunFolderError
 
     _run(tmp_path, {"exact": ExactLinearExplainer()}, max_steps=3)
     path = tmp_path / "metrics.csv"
@@ -354,7 +356,7 @@ def test_metrics_csv_that_is_damaged_is_a_clear_error(tmp_path):
 
 
 def test_old_run_without_metrics_still_summarises_and_reports(tmp_path):
-    from xaiframe.cli import format_table
+    from xaiframe.run.tables import format_table
     from xaiframe.viz.report import report_html
 
     _run(tmp_path, {"exact": ExactLinearExplainer()}, max_steps=6)
@@ -390,7 +392,7 @@ def test_report_has_the_faithfulness_figure_and_table(tmp_path):
 
 
 def test_cli_table_and_metrics_options(tmp_path, capsys):
-    from xaiframe.cli import main
+    from xaiframe.cli.main import main
 
     for args, message in ((["--metrics", "some"], "invalid choice: 'some'"),
                           (["--metrics-every", "0"], "expected an integer from 1 to 1,000,000, got 0")):

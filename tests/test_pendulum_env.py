@@ -11,7 +11,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 from xaiframe import BlackBox, plugins
-from xaiframe.rollout import run_episode
+from xaiframe.core.rollout import run_episode
 from xaiframe_envs.pendulum import MAX_EPISODE_STEPS, PendulumEnv
 from xaiframe_envs.plugin import PENDULUM_AGENT, PENDULUM_SPEC, load_optional_spec
 from xaiframe_envs.registration import DOCKING_ID, PENDULUM_ID, register_gym_envs

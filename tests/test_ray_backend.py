@@ -215,7 +215,7 @@ def test_an_explainer_that_cannot_be_pickled_is_one_clear_error(backend, lmt, tm
 
 
 def test_cli_ray_missing_and_address_without_ray_are_one_line_errors(lmt, tmp_path, capsys, monkeypatch):
-    from xaiframe.cli import main
+    from xaiframe.cli.main import main
 
     # ray is installed here: a missing one is simulated by hiding the module
     monkeypatch.setitem(sys.modules, "xaiframe.distributed.ray_backend", None)
@@ -329,7 +329,7 @@ def test_a_two_node_cluster_started_with_ray_start_gives_the_local_results(lmt, 
     man = read_manifest(tmp_path / "cluster")
     assert man["runs"][-1]["backend"] == "ray" and man["runs"][-1]["workers"] == 2
     remote = read_results(tmp_path / "cluster")
-    from xaiframe.cli import main
+    from xaiframe.cli.main import main
 
     assert main(["explain-dataset", str(path), *lime, "--out", str(tmp_path / "local"), "--no-progress"]) == 0
     pd.testing.assert_frame_equal(stable(read_results(tmp_path / "local")), stable(remote), check_exact=True)

@@ -5,9 +5,11 @@ import pandas as pd
 import pytest
 from toy import BrokenFitExplainer, ExactLinearExplainer, FlakyExplainer
 
-from xaiframe.records import RunFolderError, read_run
-from xaiframe.runner import run_explained, summarize_run
-from xaiframe.summary import action_change, smoothness
+from xaiframe.run.csv_io import RunFolderError
+from xaiframe.run.records import read_run
+from xaiframe.run.runner import run_explained
+from xaiframe.run.summarize import summarize_run
+from xaiframe.run.summary import action_change, smoothness
 
 SUMMARY_KEYS = {"env", "agent", "episodes", "steps", "control_period_s", "methods"}
 METHOD_KEYS = {"kind", "n", "errors", "latency_s", "deadline_miss_rate", "smoothness"}
@@ -121,7 +123,7 @@ def test_smoothness_definitions():
 
 def test_comparison_is_reproducible_from_its_seed(tmp_path):
     """compare() seeds every explainer that takes random_state from the run's seed."""
-    from xaiframe.runner import compare
+    from xaiframe.run.runner import compare
 
     runs = []
     for i, seed in enumerate((7, 7, 8)):

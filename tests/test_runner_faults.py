@@ -15,12 +15,14 @@ import pandas as pd
 import pytest
 from toy import BrokenFitExplainer, ExactLinearExplainer, FlakyExplainer, ToyCartEnv, toy_policy
 
-import xaiframe.runner as runner_mod
+import xaiframe.run.runner as runner_mod
 from xaiframe import AttributionExplanation, BlackBox, CounterfactualExplanation
-from xaiframe.records import read_run
-from xaiframe.run_lock import LOCK_NAME, RunFolderBusyError
-from xaiframe.runner import (AgentStepError, RunFolderNotEmptyError, RunStorageError, compare, run_explained,
-                             summarize_run)
+from xaiframe.run.records import read_run
+from xaiframe.run.lock import LOCK_NAME, RunFolderBusyError
+from xaiframe.run.episode import AgentStepError
+from xaiframe.run.folder import RunFolderNotEmptyError, RunStorageError
+from xaiframe.run.runner import compare, run_explained
+from xaiframe.run.summarize import summarize_run
 
 ROOT = Path(__file__).resolve().parents[1]
 QUIET = {"progress": False, "log": lambda m: None}
@@ -400,7 +402,7 @@ FSIZE_SCRIPT = textwrap.dedent("""
     import json, resource, signal, sys
     sys.path.insert(0, {tests!r})
     from toy import ExactLinearExplainer, ToyCartEnv, toy_policy
-    from xaiframe.runner import RunStorageError, run_explained
+    from xaiframe.run.runner import RunStorageError, run_explained
     signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
     resource.setrlimit(resource.RLIMIT_FSIZE, (40_000, 40_000))
     try:
@@ -551,7 +553,7 @@ def test_run_interrupted_while_fitting_still_reads_back(tmp_path):
 
 
 def test_a_records_file_cut_short_reports_its_missing_steps(tmp_path):
-    from xaiframe.records import RunFolderWarning
+    from xaiframe.run.csv_io import RunFolderWarning
 
     run = tmp_path / "run"
     _run(run, {"exact": ExactLinearExplainer()}, max_steps=20)
@@ -566,7 +568,7 @@ def test_a_records_file_cut_short_reports_its_missing_steps(tmp_path):
 
 
 def test_duplicated_rows_and_non_finite_trajectory_values_are_refused(tmp_path):
-    from xaiframe.records import RunFolderError
+    from xaiframe.run.csv_io import RunFolderError
 
     run = tmp_path / "run"
     _run(run, {"exact": ExactLinearExplainer()}, max_steps=5)

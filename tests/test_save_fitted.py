@@ -15,7 +15,7 @@ import torch
 
 from xaiframe import Explainer, FitData, NotFittedError
 from xaiframe.plugins import get_environment
-from xaiframe.rollout import rollout_states
+from xaiframe.core.rollout import rollout_states
 from xaiframe_cfe import CounterfactualExplainer
 from xaiframe_cfe.feature_maps import PendulumAngleMap
 from xaiframe_lmt.explainer import LMTExplainer

@@ -19,16 +19,8 @@ import torch
 
 sb3 = pytest.importorskip("stable_baselines3")
 
-from xaiframe.sb3_safe import (
-    ObsNorm,
-    Sb3AgentError,
-    UnsafeAgentError,
-    UnsupportedAgentError,
-    load_sb3_safe,
-    load_sb3_trusted,
-    read_sb3_zip,
-    scan_pickle,
-)
+from xaiframe.agents.sb3_safe import ObsNorm, load_sb3_safe, load_sb3_trusted
+from xaiframe.agents.sb3_zip import Sb3AgentError, UnsafeAgentError, UnsupportedAgentError, read_sb3_zip, scan_pickle
 
 EPS32 = float(np.finfo(np.float32).eps)
 
@@ -119,7 +111,7 @@ def test_non_default_architecture_is_read(agents):
     assert (p.layer_sizes, p.activation) == ([3, 32, 1], "SiLU")
     mc = gym.make("MountainCarContinuous-v0")
     p = load_sb3_safe(agents["ppo_mcar_sde_squash"][2], mc.observation_space, mc.action_space)
-    assert p.squash and p.describe()["loader"].startswith("xaiframe.sb3_safe")
+    assert p.squash and p.describe()["loader"].startswith("xaiframe.agents.sb3_safe")
 
 
 def test_wrong_algo_and_wrong_env_are_refused(agents):
@@ -207,7 +199,7 @@ def test_payload_in_data_is_rejected_and_never_run(agents, tmp_path):
     assert not marker.exists()
 
     from xaiframe import from_gym
-    from xaiframe.own_agent import OwnAgentError
+    from xaiframe.agents.own_agent import OwnAgentError
 
     with pytest.raises(OwnAgentError, match="refused"):
         from_gym("Pendulum-v1", tmp_path / "evil_policy_kwargs.zip", register=False)

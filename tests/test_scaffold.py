@@ -7,8 +7,9 @@ import tomllib
 
 import pytest
 
-from xaiframe.cli import EXIT_USAGE, main
-from xaiframe.scaffold import plugin_files
+from xaiframe.cli.common import EXIT_USAGE
+from xaiframe.cli.main import main
+from xaiframe.cli.scaffold import plugin_files
 
 
 def _env(site=None):

@@ -2,7 +2,7 @@
 
 Every server here binds a loopback address (127.0.0.1, or 127.0.0.2 for the
 token rule) and every client connects to it there; nothing else is reached.
-Run folders are written with the real writers (xaiframe.records), a step at a
+Run folders are written with the real writers (xaiframe.run.records), a step at a
 time, so "a run still being written" is exactly what a runner leaves on disk.
 """
 from __future__ import annotations
@@ -23,13 +23,13 @@ import pytest
 pytest.importorskip("starlette")
 pytest.importorskip("uvicorn")
 
-from xaiframe.explanation import AttributionExplanation  # noqa: E402
-from xaiframe.records import RecordWriter, TrajectoryWriter, write_json  # noqa: E402
-from xaiframe.runner import base_run_meta  # noqa: E402
+from xaiframe.core.explanation import AttributionExplanation  # noqa: E402
+from xaiframe.run.records import RecordWriter, TrajectoryWriter, write_json  # noqa: E402
+from xaiframe.run.folder import base_run_meta  # noqa: E402
 from xaiframe.server import serve_run  # noqa: E402
 from xaiframe.server.feed import RunFeed, clean_shapes  # noqa: E402
 from xaiframe.server.tailer import CsvTail  # noqa: E402
-from xaiframe.trust import Assessment  # noqa: E402
+from xaiframe.run.trust import Assessment  # noqa: E402
 
 FEATURES, ACTIONS = ("x", "y", "theta_dot"), ("torque",)
 
@@ -414,14 +414,15 @@ def test_resume_from_last_event_id_and_reset(tmp_path):
 def test_view_command_prints_the_url(run, capsys):
     import argparse
 
-    from xaiframe.server import commands
+    from xaiframe.cli import view as commands
+    from xaiframe.cli.parser import add_serve_options, view_options
 
     p = argparse.ArgumentParser()
-    commands.configure_view(p)
+    view_options(p)
     args = p.parse_args([str(run.root), "--host", "127.0.0.2"])
     assert commands.run_view(argparse.Namespace(**{**vars(args), "run_dir": run.root / "nope"})) == 2
     live = argparse.ArgumentParser()
-    commands.add_serve_options(live)
+    add_serve_options(live)
     assert commands.start_for_live(run.root, live.parse_args([])) is None
     h = commands.start_for_live(run.root / "not-yet", live.parse_args(["--serve", "--port", "0"]))
     try:

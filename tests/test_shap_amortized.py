@@ -18,7 +18,7 @@ from xaiframe_shap_amortized.game import (
 from xaiframe_shap_amortized.weights import load_weights, weights_paths
 
 from xaiframe import BlackBox, BoxDomain, FitData
-from xaiframe.artifacts import ArtifactError
+from xaiframe.core.artifacts import ArtifactError
 from xaiframe.testing import check_explainer, toy_black_box, toy_domain
 
 #: a recipe small enough for a test (seconds), on a background small enough for exact values to be cheap
@@ -144,7 +144,7 @@ def test_a_small_training_run_recovers_closed_form_shapley_values():
 @pytest.fixture(scope="module")
 def docking():
     from xaiframe.plugins import get_environment
-    from xaiframe.rollout import rollout_states
+    from xaiframe.core.rollout import rollout_states
 
     spec = get_environment("docking")
     env = spec.make_env()
@@ -258,7 +258,7 @@ def test_save_fitted_round_trips_exactly(tmp_path):
 
 
 def test_takes_part_in_compare(tmp_path):
-    from xaiframe.runner import compare
+    from xaiframe.run.runner import compare
 
     summary, run_dir = compare("pendulum", explainers=["shap_amortized", "lmt"], episodes=1, max_steps=5,
                                out_dir=tmp_path / "run", progress=False, fit_episodes=1)
@@ -321,7 +321,7 @@ def test_sampled_coalitions_recover_an_additive_game_of_13_features():
 
 
 def test_train_amortized_refuses_the_package_folder_without_force(capsys):
-    from xaiframe.cli import main
+    from xaiframe.cli.main import main
 
     before = {p.name: p.read_bytes() for p in SHIPPED_WEIGHTS_DIR.iterdir()}
     assert main(["train-amortized", "--env", "pendulum", "--out", str(SHIPPED_WEIGHTS_DIR), "--no-progress"]) == 2

@@ -12,7 +12,7 @@ HEAVY = ("torch", "numba", "pandas", "matplotlib", "scipy", "sklearn", "shap", "
 
 _PROBE = """
 import json, sys
-from xaiframe.cli import main
+from xaiframe.cli.main import main
 try:
     rc = main({argv!r})
 except SystemExit as exc:  # --help

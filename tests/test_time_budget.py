@@ -11,7 +11,7 @@ import torch
 from toy import ExactLinearExplainer
 
 from xaiframe import FitData
-from xaiframe.budget import (BUDGET_ABS_TOL_S, BUDGET_REL_TOL, Deadline, budget_extras, check_budget_param,
+from xaiframe.core.budget import (BUDGET_ABS_TOL_S, BUDGET_REL_TOL, Deadline, budget_extras, check_budget_param,
                              resolve_budget, within_budget)
 from xaiframe.plugins import get_environment
 from xaiframe.testing import ComplianceError, check_time_budget

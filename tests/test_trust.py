@@ -17,9 +17,10 @@ from toy import ExactLinearExplainer, ToyCartEnv, toy_policy
 
 import xaiframe
 from xaiframe import AttributionExplanation, Counterfactual, CounterfactualExplanation, Explainer, ExplainerTags
-from xaiframe.records import read_fallbacks, read_run
-from xaiframe.runner import run_explained, summarize_run
-from xaiframe.trust import assess, check_trust_threshold, gaps, untrusted_label, verdict
+from xaiframe.run.records import read_fallbacks, read_run
+from xaiframe.run.runner import run_explained
+from xaiframe.run.summarize import summarize_run
+from xaiframe.run.trust import assess, check_trust_threshold, gaps, untrusted_label, verdict
 
 SPAN = 4.0  # the toy force range [-2, 2] N
 
@@ -352,14 +353,14 @@ def test_report_shows_the_untrusted_marker_and_the_gap_figure(zone_run):
 # --------------------------------------------------------------------------- CLI
 @pytest.mark.parametrize("value", ["0", "-1", "100.5", "nan", "abc"])
 def test_trust_threshold_bounds(value, capsys):
-    from xaiframe.cli import main
+    from xaiframe.cli.main import main
 
     assert main(["compare", "--trust-threshold", value, "--steps", "1", "--explainers", "lmt"]) == 2
     assert "--trust-threshold" in capsys.readouterr().err
 
 
 def test_cli_fallback_must_be_a_plain_attribution_method(tmp_path, capsys):
-    from xaiframe.cli import main
+    from xaiframe.cli.main import main
 
     assert main(["compare", "--explainers", "lmt", "--fallback", "cfe", "--out", str(tmp_path / "a")]) == 2
     assert "must be an attribution method" in capsys.readouterr().err
@@ -369,7 +370,7 @@ def test_cli_fallback_must_be_a_plain_attribution_method(tmp_path, capsys):
 
 
 def test_cli_compare_with_threshold_and_fallback(tmp_path, capsys):
-    from xaiframe.cli import main
+    from xaiframe.cli.main import main
 
     out = tmp_path / "run"
     assert main(["compare", "--explainers", "lmt", "--steps", "40", "--trust-threshold", "1", "--fallback",
@@ -389,7 +390,7 @@ def test_cli_compare_with_threshold_and_fallback(tmp_path, capsys):
 
 
 def test_format_table_trust_lines_by_hand():
-    from xaiframe.cli import format_table
+    from xaiframe.run.tables import format_table
 
     lat = {"mean": 1e-4, "p50": 1e-4, "p95": 2e-4, "p99": 3e-4, "max": 4e-4}
     summary = {"env": "e", "episodes": 1, "steps": 10, "control_period_s": 1.0, "methods": {"lmt": {

@@ -1,11 +1,14 @@
 """xaiframe: explain reinforcement-learning policies of robots step by step, in real time."""
-from .blackbox import BlackBox, validate_states
-from .environment import BoxDomain, EnvSpec, StateDomain, XaiEnv
-from .explainer import Explainer, ExplainerTags, FitData, NotFittedError
-from .explanation import AttributionExplanation, Counterfactual, CounterfactualExplanation, Explanation
-from .hookspecs import hookimpl
-from .surrogate import Surrogate
-from .own_agent import from_gym
+from xaiframe import compat
+from xaiframe.agents.own_agent import from_gym
+from xaiframe.core.blackbox import BlackBox, validate_states
+from xaiframe.core.environment import BoxDomain, EnvSpec, StateDomain, XaiEnv
+from xaiframe.core.explainer import Explainer, ExplainerTags, FitData, NotFittedError
+from xaiframe.core.explanation import AttributionExplanation, Counterfactual, CounterfactualExplanation, Explanation
+from xaiframe.core.surrogate import Surrogate
+from xaiframe.hookspecs import hookimpl
+
+compat.install()  # the modules that moved in 0.2 keep their old import paths
 
 __version__ = "0.1.0"
 

@@ -1,4 +1,4 @@
 """``python -m xaiframe`` is the ``xaiframe`` command."""
-from .cli import main
+from xaiframe.cli.main import main
 
 raise SystemExit(main())

@@ -16,8 +16,8 @@ from typing import Callable
 
 import pluggy
 
-from .environment import EnvSpec
-from .explainer import Explainer
+from xaiframe.core.environment import EnvSpec
+from xaiframe.core.explainer import Explainer
 
 hookspec = pluggy.HookspecMarker("xaiframe")
 hookimpl = pluggy.HookimplMarker("xaiframe")
@@ -39,5 +39,5 @@ def register_commands(register: Callable[..., None]) -> None:
 
     ``configure(parser)`` adds arguments to an ``argparse`` subparser;
     ``run(args) -> int`` executes the command and returns the exit code. Raise
-    ``xaiframe.cli_errors.UsageError`` for bad input (printed as one line, exit 2).
+    ``xaiframe.core.errors.UsageError`` for bad input (printed as one line, exit 2).
     """

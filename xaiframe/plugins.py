@@ -13,7 +13,7 @@ are loaded exactly like third-party ones. Environment variables:
 A plugin that fails to import or to register is reported in
 :func:`plugin_errors` (messages) and :func:`plugin_failures` (name, module,
 error) and skipped; the others still load. So is an explainer or environment
-whose name does not match :data:`xaiframe.names.NAME_PATTERN` (names become
+whose name does not match :data:`xaiframe.core.names.NAME_PATTERN` (names become
 file names), and an environment whose ``XaiEnv`` class has no positive
 ``control_period_s`` (every explanation would "miss its deadline"). Entry points load in sorted order and
 :func:`explainers` / :func:`environments` are sorted by name, so listings and
@@ -28,10 +28,10 @@ from typing import Any
 
 import pluggy
 
-from . import hookspecs
-from .environment import EnvSpec
-from .explainer import Explainer
-from .names import NAME_PATTERN, is_valid_name
+from xaiframe import hookspecs
+from xaiframe.core.environment import EnvSpec
+from xaiframe.core.explainer import Explainer
+from xaiframe.core.names import NAME_PATTERN, is_valid_name
 
 __all__ = [
     "ENTRY_POINT_GROUP",

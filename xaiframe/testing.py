@@ -31,11 +31,11 @@ temporary folder).
         check_explainer(MyExplainer(random_state=0), xaiframe_black_box, xaiframe_fit_data)
 
 Time budgets: an explainer with a ``time_budget_s`` parameter claims to keep
-a budget (:mod:`xaiframe.budget`). The budget case rejects bad budgets in
+a budget (:mod:`xaiframe.core.budget`). The budget case rejects bad budgets in
 ``validate_params`` (0, -1, NaN, inf, ``"fast"``, ``True``), fits a copy with
 ``"auto"``, then (as a live engine does) sets ``time_budget_s`` to the
 check's budget on the fitted copy and times ``explain`` from outside: each
-state's wall time must be within :func:`xaiframe.budget.within_budget` (10 %
+state's wall time must be within :func:`xaiframe.core.budget.within_budget` (10 %
 + 2 ms), the explanation must report that budget, its own ``elapsed_s`` (not
 more than the wall time), a ``budget_met`` that agrees with it and a
 ``quality`` dict, all JSON-serialisable. A state that overruns is retried
@@ -56,10 +56,12 @@ from typing import Any
 
 import numpy as np
 
-from .blackbox import BlackBox
-from .budget import BUDGET_ABS_TOL_S, BUDGET_REL_TOL, control_period_of, within_budget
-from .explainer import Explainer, FitData, NotFittedError
-from .explanation import AttributionExplanation, CounterfactualExplanation
+from xaiframe.core.blackbox import BlackBox
+from xaiframe.core.budget import BUDGET_ABS_TOL_S, BUDGET_REL_TOL, control_period_of, within_budget
+from xaiframe.core.environment import BoxDomain, EnvSpec, XaiEnv
+from xaiframe.core.explainer import Explainer, FitData, NotFittedError
+from xaiframe.core.explanation import AttributionExplanation, CounterfactualExplanation
+from xaiframe.core.names import check_name
 
 __all__ = ["check_explainer", "check_time_budget", "check_environment", "ComplianceError", "BUDGET_ATTEMPTS",
            "toy_black_box", "toy_domain"]
@@ -104,7 +106,7 @@ def _check_defaults_stored(explainer: Explainer) -> None:
     import inspect
 
     sig = inspect.signature(type(explainer).__init__)
-    names = type(explainer)._param_names()
+    names = type(explainer).param_names()
     defaults = {n: sig.parameters[n].default for n in names}
     if any(d is inspect.Parameter.empty for d in defaults.values()):
         return  # a required parameter: nothing to default-construct
@@ -404,16 +406,15 @@ def check_environment(spec: Any, n_states: int = 64, seed: int = 0, agent_steps:
     """
     from gymnasium.utils.env_checker import check_env
 
-    from .environment import EnvSpec, XaiEnv
-    from .names import is_valid_name
-
     def fail(check: str, detail: str) -> None:
         raise ComplianceError(f"environment {getattr(spec, 'name', spec)!r} fails {check}: {detail}")
 
     if not isinstance(spec, EnvSpec):
         fail("spec", f"expected an xaiframe.EnvSpec, got {type(spec).__name__}")
-    if not is_valid_name(spec.name):
-        fail("name", f"{spec.name!r} must match [a-z][a-z0-9_]{{0,63}} (it becomes part of file names)")
+    try:
+        check_name(spec.name, "environment name")  # the message every other name check gives
+    except ValueError as exc:
+        fail("name", f"{exc} (it becomes part of file names)")
     try:
         env = spec.make_env()
     except Exception as exc:  # noqa: BLE001
@@ -510,8 +511,6 @@ def toy_black_box() -> BlackBox:
 
 def toy_domain() -> Any:
     """The :class:`xaiframe.BoxDomain` of :func:`toy_black_box`: features in [-1, 1], outputs in [-2, 3]."""
-    from .environment import BoxDomain
-
     return BoxDomain(("f0", "f1", "f2"), ("out_a", "out_b"), np.full(3, -1.0), np.ones(3),
                      np.array([-2.0, -2.0]), np.array([2.0, 3.0]))
 

@@ -5,7 +5,7 @@ The explainer is fitted once by the caller and shipped to the workers with
 row is explained on its own with ``explainer.explain(x)``: the built-in
 explainers are deterministic given their ``random_state`` and the state
 (LIME and Kernel SHAP seed each explanation from both, see
-:mod:`xaiframe.seeding`), so the results do not depend on the chunk size, the
+:mod:`xaiframe.core.seeding`), so the results do not depend on the chunk size, the
 order or the worker, and are bitwise the same on every backend (a time budget,
 ``time_budget_s``, makes them depend on the clock instead).
 
@@ -37,7 +37,14 @@ from typing import Any
 
 import numpy as np
 
-from ..validation import error_text
+from xaiframe.core.artifacts import write_bytes_atomic, write_json_atomic
+from xaiframe.core.limits import DEFAULT_CHUNK, MAX_CHUNK, check_count
+from xaiframe.core.threads import driver_threads, use_threads
+from xaiframe.core.validation import error_text
+from xaiframe.dataset.states import file_fingerprint, states_from_frame
+from xaiframe.run.config import RunConfig, resolve_config
+from xaiframe.run.fitted import params_json
+from xaiframe.run.tasks import LocalBackend
 
 __all__ = [
     "DEFAULT_CHUNK",
@@ -55,9 +62,6 @@ FORMAT = "xaiframe-explain-dataset"
 FORMAT_VERSION = 1
 MANIFEST = "manifest.json"
 SHARDS = "shards"
-#: rows per shard: big enough that Ray's per-task cost vanishes, small enough that a lost shard costs little
-DEFAULT_CHUNK = 1000
-MAX_CHUNK = 1_000_000
 
 
 class DatasetFolderError(ValueError):
@@ -90,8 +94,6 @@ def shard_columns(kind: str, feature_names: Sequence[str], output_names: Sequenc
 
 def _explain_chunk(task: tuple[int, int, np.ndarray], job: _Job) -> dict[str, Any]:
     """On a worker: explain each row of one shard; a row that raises is recorded (ok false), the rest go on."""
-    from ..threads import use_threads
-
     use_threads(job.threads)
     _, start, X = task
     n, n_f, n_o = len(X), len(job.feature_names), len(job.output_names)
@@ -153,8 +155,6 @@ def _write_shard(out: Path, i: int, cols: dict[str, Any], worker: str, order: li
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    from ..artifacts import write_bytes_atomic
-
     data = dict(cols)
     data["worker"] = [worker] * len(cols["row"])
     table = pa.table({c: data[c] for c in order})
@@ -166,8 +166,6 @@ def _write_shard(out: Path, i: int, cols: dict[str, Any], worker: str, order: li
 
 
 def _file_sha256(path: Path) -> str | None:
-    from .states import file_fingerprint
-
     try:
         return file_fingerprint(path)["sha256"]
     except OSError:
@@ -249,16 +247,21 @@ def _open_folder(out: Path, manifest: dict[str, Any], overwrite: bool) -> dict[s
     return previous
 
 
-def explain_dataset(states: Any, explainer: Any, out_dir: str | Path, *, backend: Any = None, chunk: int = DEFAULT_CHUNK,
-                    retries: int = 1, parameters: Mapping[str, Any] | None = None,
-                    input_fingerprint: Mapping[str, Any] | None = None, overwrite: bool = False,
-                    progress: bool = True, log: Any = None,
-                    input_path: str | None = None) -> dict[str, Any]:
+#: RunConfig fields explain_dataset has no use for: the explainer comes fitted, the states come given
+DATASET_UNUSED = ("episodes", "max_steps", "seed", "episode_seeds", "fit_episodes", "trust_threshold", "fallback",
+                  "metrics", "metrics_every", "extra_meta")
+
+
+def explain_dataset(states: Any, explainer: Any, out_dir: str | Path, config: RunConfig | None = None, *,
+                    chunk: int = DEFAULT_CHUNK, retries: int = 1, parameters: Mapping[str, Any] | None = None,
+                    input_fingerprint: Mapping[str, Any] | None = None, log: Any = None,
+                    input_path: str | None = None, **options: Any) -> dict[str, Any]:
     """Explain every row of ``states`` with the fitted ``explainer`` into ``out_dir``; returns the manifest.
 
     ``states``: an array ``(n, n_features)`` (or a DataFrame with the feature
-    columns). ``backend``: an open backend (:func:`xaiframe.distributed.open_backend`),
-    default the local one. ``parameters`` (JSON) and ``input_fingerprint``
+    columns). ``config``: a :class:`~xaiframe.run.config.RunConfig`, or its fields as keywords; this mode
+    uses ``backend`` (an open backend, :func:`xaiframe.distributed.open_backend`; default the local
+    one), ``overwrite`` and ``progress``, and refuses the others set. ``parameters`` (JSON) and ``input_fingerprint``
     identify the run: a rerun with equal ones (and equal ``chunk`` and row
     count) resumes, skipping the shards the manifest lists as done whose file
     is there with the recorded SHA-256; other ones are refused unless
@@ -266,12 +269,10 @@ def explain_dataset(states: Any, explainer: Any, out_dir: str | Path, *, backend
     process's BLAS and torch thread counts. A shard whose task fails (a lost worker) is retried
     ``retries`` times, then recorded as failed; the others go on.
     """
-    from ..artifacts import write_json_atomic
-    from ..distributed import LocalBackend
-    from ..limits import check_count
-    from ..runner import params_json
-    from .states import states_from_frame
 
+    config = resolve_config(config, options, "explain_dataset")
+    config.check_unused("explain_dataset", DATASET_UNUSED)
+    backend, overwrite, progress = config.backend, config.overwrite, config.progress
     check_count(chunk, "chunk", 1, MAX_CHUNK)
     check_count(retries, "retries", 0, 100)
     black_box = getattr(explainer, "black_box_", None)
@@ -331,7 +332,6 @@ def explain_dataset(states: Any, explainer: Any, out_dir: str | Path, *, backend
 
     bar = tqdm(total=len(X), initial=done_rows, disable=not progress, unit="state", desc=f"explain {explainer.name}",
                file=sys.stderr, smoothing=0.1, dynamic_ncols=True)
-    from ..threads import driver_threads
 
     job = _Job(explainer, kind, features, outputs, driver_threads())
     tasks = [(i, shards[i]["rows"][0], X[shards[i]["rows"][0]:shards[i]["rows"][1]]) for i in todo]

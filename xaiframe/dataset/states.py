@@ -15,6 +15,9 @@ from typing import Any
 
 import numpy as np
 
+from xaiframe.run.csv_io import RunFolderError
+from xaiframe.run.records import load_run_json
+
 __all__ = ["StatesError", "file_fingerprint", "load_states", "states_from_frame"]
 
 _CSV = (".csv",)
@@ -80,8 +83,6 @@ def load_states(path: str | Path, feature_names: Sequence[str]) -> tuple[np.ndar
 
     p = Path(path)
     if p.is_dir():
-        from ..records import RunFolderError, load_run_json
-
         try:
             meta = load_run_json(p)
         except (RunFolderError, OSError) as exc:

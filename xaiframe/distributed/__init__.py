@@ -20,16 +20,16 @@ processes and machines of the cluster with pickle, so a cluster must only
 span machines and users the user trusts (anyone who can reach the cluster's
 ports can run code on it). Nothing xaiframe stores on disk is pickled: the
 commands write JSON, CSV and parquet only.
+
+Owns the Ray backend and ``open_backend`` with its command-line options; the
+backend interface itself (:class:`Backend`, :class:`TaskOutcome`,
+:class:`LocalBackend`) is :mod:`xaiframe.run.tasks`, so the run library fans
+out without importing Ray. May import: :mod:`xaiframe.run` and
+:mod:`xaiframe.core`; not the other modes, not the command line.
 """
 from __future__ import annotations
 
-from .backend import (
-    BACKENDS,
-    Backend,
-    LocalBackend,
-    TaskOutcome,
-    add_backend_options,
-    open_backend,
-)
+from xaiframe.distributed.backend import BACKENDS, add_backend_options, open_backend
+from xaiframe.run.tasks import Backend, LocalBackend, TaskOutcome
 
 __all__ = ["BACKENDS", "Backend", "LocalBackend", "TaskOutcome", "add_backend_options", "open_backend"]

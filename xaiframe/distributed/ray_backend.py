@@ -15,8 +15,9 @@ from typing import Any
 
 import ray
 
-from ..validation import error_text
-from .backend import TaskOutcome, _check_retries
+from xaiframe.core.errors import UsageError
+from xaiframe.core.validation import error_text
+from xaiframe.run.tasks import TaskOutcome, check_retries
 
 __all__ = ["LOOPBACK", "RayBackend"]
 
@@ -130,8 +131,6 @@ class RayBackend:
                 try:
                     ray.init(address=address, **quiet)
                 except (ConnectionError, ValueError, RuntimeError) as exc:
-                    from ..cli_errors import UsageError
-
                     raise UsageError(f"cannot join the Ray cluster at {address}: {' '.join(str(exc).split())}") \
                         from None
                 cpus = int(ray.cluster_resources().get("CPU", 0))
@@ -157,7 +156,7 @@ class RayBackend:
 
     def run(self, fn: Callable[[Any, Any], Any], tasks: Sequence[Any], shared: Any = None,
             retries: int = 1) -> Iterator[TaskOutcome]:
-        _check_retries(retries)
+        check_retries(retries)
         queue: deque[tuple[int, int]] = deque((i, 1) for i in range(len(tasks)))
         pending: dict[Any, tuple[int, int]] = {}
         limit = 2 * self.workers  # a million tasks must not become a million pending objects

@@ -1,4 +1,15 @@
-"""Live mode: explanations beside a running control loop (:class:`LiveSession`), never in its way."""
-from .session import LiveResult, LiveSession, auto_budget
+"""Live mode: explanations beside a running control loop (:class:`LiveSession`), never in its way.
+
+Owns the wall-clock loop (:mod:`.loop`, ``xaiframe live``), the session that
+feeds the newest state to one worker process per explainer and collects their
+records (:mod:`.session`, :mod:`.slot`, :mod:`.worker`) and what it hands back
+(:mod:`.result`). The run folder, its records and the live run's figures come
+from :mod:`xaiframe.run`.
+
+May import: :mod:`xaiframe.run`, :mod:`xaiframe.core` and the plugin host; not
+the other modes, not the command line.
+"""
+from xaiframe.live.result import LiveResult, auto_budget
+from xaiframe.live.session import LiveSession
 
 __all__ = ["LiveSession", "LiveResult", "auto_budget"]

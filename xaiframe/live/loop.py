@@ -1,7 +1,7 @@
 """The live runner: step an environment on a wall clock, the agent acting on time, explainers beside it.
 
 :func:`run_live` (``xaiframe live``) builds the environment, its shipped
-agent and the explainers exactly as :func:`xaiframe.runner.compare` does
+agent and the explainers exactly as :func:`xaiframe.run.runner.compare` does
 (the environment's ``explainer_defaults`` under ``params``, ``random_state``
 = ``seed``, fit on the valid ranges plus ``fit_episodes`` agent episodes with
 seeds ``seed + 100000 + j``), fits them, and then:
@@ -27,7 +27,7 @@ the environment's step is inside it). A tick found late by more than a
 period is not caught up by bursting: the loop goes on at the next tick still
 in the future, counting an *overrun* and the ticks it skipped.
 
-Both phases' tick times give :func:`xaiframe.live.stats.period_error_stats`
+Both phases' tick times give :func:`xaiframe.run.live_stats.period_error_stats`
 (period error and lateness, lateness against the real schedule even across
 skipped ticks), stored in ``run.json`` and ``summary.json`` under
 ``live.loop``: ``baseline``, ``attached``, ``speed`` (and the machine's load
@@ -62,19 +62,27 @@ from typing import Any, Callable, Iterable, Mapping
 
 import numpy as np
 
-from ..artifacts import write_text_atomic
-from ..blackbox import BlackBox, validate_states
-from ..environment import EnvSpec
-from ..explainer import Explainer, FitData
-from ..jit import warm_kernels
-from ..limits import (DEFAULT_DURATION_S, MAX_BASELINE_S, MAX_DURATION_S, MAX_EPISODES, MAX_FIT_EPISODES, MAX_SEED,
-                      MAX_SPEED, check_count)
-from ..trust import DEFAULT_TRUST_THRESHOLD, check_trust_threshold
-from ..validation import error_text
-from .stats import p50_p99_max, period_error_stats
+from xaiframe.core.artifacts import write_text_atomic
+from xaiframe.core.blackbox import BlackBox, validate_states
+from xaiframe.core.environment import EnvSpec
+from xaiframe.core.explainer import Explainer, FitData
+from xaiframe.core.jit import warm_kernels
+from xaiframe.core.limits import DEFAULT_DURATION_S, MAX_BASELINE_S, MAX_DURATION_S, MAX_SPEED, check_count
+from xaiframe.core.rollout import rollout_states
+from xaiframe.core.validation import error_text
+from xaiframe.live import LiveSession
+from xaiframe.plugins import get_environment
+from xaiframe.run.config import RunConfig, resolve_config
+from xaiframe.run.episode import AgentStepError
+from xaiframe.run.fitted import params_json
+from xaiframe.run.folder import RunFolderNotEmptyError, default_out_dir, foreign_entries, is_run_folder
+from xaiframe.run.live_stats import p50_p99_max, period_error_stats
+from xaiframe.run.loop_file import LOOP_FILE, LOOP_HEAD
+from xaiframe.run.progress import progress_bar
+from xaiframe.run.runner import build_explainers
 
-__all__ = ["run_live", "build_explainers", "MAX_SPEED", "MAX_DURATION_S", "MAX_BASELINE_S", "DEFAULT_DURATION_S",
-           "SPIN_S", "SWITCH_INTERVAL_S", "BASELINE_SEED_OFFSET", "LiveFitError", "LOOP_FILE", "read_loop"]
+__all__ = ["run_live", "MAX_SPEED", "MAX_DURATION_S", "MAX_BASELINE_S", "DEFAULT_DURATION_S",
+           "SPIN_S", "SWITCH_INTERVAL_S", "BASELINE_SEED_OFFSET", "LiveFitError", "LOOP_FILE"]
 
 #: the loop sleeps until this long before a tick and spins the rest
 SPIN_S = 0.0002
@@ -83,9 +91,6 @@ BASELINE_SEED_OFFSET = 200_000
 #: the interpreter's thread switch interval while the loop runs (default 5 ms): the session's collector thread
 #: holding the GIL no longer keeps the loop thread waiting for up to 5 ms after a system call
 SWITCH_INTERVAL_S = 0.0005
-#: every tick of both phases, in the run folder
-LOOP_FILE = "loop.csv"
-_LOOP_HEAD = "phase,tick,scheduled_s,acted_s\n"
 
 
 class LiveFitError(ValueError):
@@ -101,37 +106,8 @@ def _number(value: Any, name: str, low: float, high: float, *, low_open: bool) -
     return v
 
 
-def build_explainers(spec: EnvSpec, names: Iterable[str] | None, params: Mapping[str, Mapping[str, Any]] | None,
-                     seed: int) -> dict[str, Explainer]:
-    """The explainers ``compare`` would build: environment defaults under ``params``, ``random_state`` = ``seed``."""
-    from ..plugins import explainers as installed, get_explainer
-
-    names = list(names) if names is not None else sorted(installed())
-    if not names:
-        raise ValueError("no explainers to run (none installed or none given)")
-    if len(set(names)) != len(names):
-        raise ValueError(f"explainers named twice: {', '.join(sorted({n for n in names if names.count(n) > 1}))}")
-    classes = {n: get_explainer(n) for n in names}  # unknown names fail before any work
-    params = dict(params or {})
-    unknown = set(params) - set(classes)
-    if unknown:
-        raise ValueError(f"parameters given for explainers not in the run: {', '.join(sorted(unknown))}")
-    out: dict[str, Explainer] = {}
-    for n, cls in classes.items():
-        kwargs = {**spec.explainer_defaults.get(n, {}), **dict(params.get(n, {}))}
-        if "random_state" in cls._param_names():
-            kwargs.setdefault("random_state", seed)
-        try:
-            out[n] = cls(**kwargs)
-        except TypeError as exc:
-            raise ValueError(f"bad parameters for explainer {n!r}: {exc}") from None
-    return out
-
-
 def _precheck_out(out: Path, overwrite: bool) -> None:
-    """The run folder checks of the session's ``_open_run_folder`` that need no lock, before the long fitting."""
-    from ..runner import RunFolderNotEmptyError, _foreign_entries, _is_run_folder
-
+    """The run folder checks of :func:`xaiframe.run.folder.open_run_folder` that need no lock, before the long fitting."""
     if out.exists() and not out.is_dir():
         raise RunFolderNotEmptyError(f"output folder {out} exists and is not a folder")
     if not out.is_dir():
@@ -143,52 +119,21 @@ def _precheck_out(out: Path, overwrite: bool) -> None:
     if not overwrite:
         raise RunFolderNotEmptyError(f"output folder {out} is not empty ({shown}); choose a new folder, or overwrite "
                                      f"the run in it (--overwrite; overwrite=True in the library)")
-    if not _is_run_folder(out):
+    if not is_run_folder(out):
         raise RunFolderNotEmptyError(f"refusing to overwrite {out}: it is not an xaiframe run folder and holds "
                                      f"{shown}; nothing was deleted")
-    foreign = _foreign_entries(out)
+    foreign = foreign_entries(out)
     if foreign:
         raise RunFolderNotEmptyError(f"refusing to overwrite {out}: besides the run it holds files xaiframe did not "
                                      f"write ({', '.join(foreign[:5])}); move them away first; nothing was deleted")
 
 
 def _loop_csv(loops: Mapping[str, "_Loop"]) -> str:
-    lines = [_LOOP_HEAD]
+    lines = [LOOP_HEAD]
     for phase, lp in loops.items():
         t0 = lp.t0
         lines += [f"{phase},{k},{s - t0:.9f},{a - t0:.9f}\n" for k, (s, a) in enumerate(zip(lp.scheduled, lp.ticks))]
     return "".join(lines)
-
-
-def read_loop(run_dir: str | Path) -> dict[str, dict[str, np.ndarray]] | None:
-    """``{phase: {"scheduled_s": ..., "acted_s": ...}}`` from a live run's ``loop.csv``; ``None`` when there is none.
-
-    A damaged file is a :class:`xaiframe.records.RunFolderError`."""
-    import pandas as pd
-
-    from ..records import RunFolderError
-
-    path = Path(run_dir) / LOOP_FILE
-    if not path.is_file():
-        return None
-    try:
-        df = pd.read_csv(path, dtype={"phase": str})
-    except (ValueError, OSError) as exc:
-        raise RunFolderError(path, None, f"cannot be read: {exc}") from None
-    missing = [c for c in ("phase", "tick", "scheduled_s", "acted_s") if c not in df.columns]
-    if missing:
-        raise RunFolderError(path, None, f"lacks the column(s) {', '.join(missing)}")
-    out: dict[str, dict[str, np.ndarray]] = {}
-    for phase, g in df.groupby("phase", sort=False):
-        try:
-            sched = g["scheduled_s"].to_numpy(dtype=np.float64)
-            acted = g["acted_s"].to_numpy(dtype=np.float64)
-        except (ValueError, TypeError):
-            raise RunFolderError(path, str(phase), "holds a time that is not a number") from None
-        if not (np.all(np.isfinite(sched)) and np.all(np.isfinite(acted))):
-            raise RunFolderError(path, str(phase), "holds a non-finite time")
-        out[str(phase)] = {"scheduled_s": sched, "acted_s": acted}
-    return out
 
 
 def _loadavg() -> float | None:
@@ -229,8 +174,6 @@ class _Loop:
         self.loadavg = _loadavg()
 
     def _reset(self) -> np.ndarray:
-        from ..runner import AgentStepError
-
         seed = self.seed0 + self.episodes_started
         try:
             obs, _ = self.env.reset(seed=seed)
@@ -240,8 +183,6 @@ class _Loop:
         return obs
 
     def run(self, *, episodes: int | None, duration_s: float | None) -> None:
-        from ..runner import AgentStepError
-
         features = self.bb.feature_names
         period = self.period
         clock = time.monotonic
@@ -325,18 +266,22 @@ def reserve_loop_cpu(loop_cpu: Any) -> tuple[int, ...]:
     return tuple(c for c in allowed if c != loop_cpu)
 
 
-def run_live(env: str | EnvSpec = "pendulum", explainers: Iterable[str] | None = None, *,
-             params: Mapping[str, Mapping[str, Any]] | None = None, speed: float = 1.0, episodes: int | None = None,
-             duration_s: float | None = None, baseline_seconds: float = 0.0, out_dir: str | Path | None = None,
-             seed: int = 0, overwrite: bool = False, progress: bool = True, log: Callable[[str], Any] | None = None,
-             trust_threshold: float = DEFAULT_TRUST_THRESHOLD, threads_per_worker: int = 1,
-             fit_episodes: int | None = None, close_timeout: float = 10.0,
-             agent_threads: int | None = 1, loop_cpu: int | None = None,
-             extra_meta: Mapping[str, Any] | None = None) -> tuple[dict[str, Any], Path]:
+#: RunConfig fields live mode has no use for (an offline run's step limit, seed list, fallback, metrics, backend)
+LIVE_UNUSED = ("max_steps", "episode_seeds", "fallback", "metrics", "metrics_every", "backend")
+
+
+def run_live(env: str | EnvSpec = "pendulum", explainers: Iterable[str] | None = None,
+             config: RunConfig | None = None, *, params: Mapping[str, Mapping[str, Any]] | None = None,
+             speed: float = 1.0, duration_s: float | None = None, baseline_seconds: float = 0.0,
+             out_dir: str | Path | None = None, log: Callable[[str], Any] | None = None,
+             threads_per_worker: int = 1, close_timeout: float = 10.0, agent_threads: int | None = 1,
+             loop_cpu: int | None = None, **options: Any) -> tuple[dict[str, Any], Path]:
     """Run an environment's agent on a wall clock with explainers attached live (module docstring).
 
     ``env``: an installed environment's name or its :class:`EnvSpec`; ``explainers``: plugin names (default:
-    every installed one); ``params[name]``: constructor parameters over the environment's defaults (a
+    every installed one); ``config``: a :class:`~xaiframe.run.config.RunConfig` or its fields as keywords
+    (live mode uses ``seed``, ``episodes``, ``fit_episodes``, ``trust_threshold``, ``overwrite``,
+    ``progress`` and ``extra_meta``, and refuses the others set); ``params[name]``: constructor parameters over the environment's defaults (a
     ``time_budget_s="auto"`` becomes :func:`~xaiframe.live.auto_budget` per worker). ``speed`` in
     ``(0, MAX_SPEED]``: simulated seconds per wall-clock second (1 = real time). ``episodes`` (1 to
     ``MAX_EPISODES``) or ``duration_s`` (seconds, ``(0, MAX_DURATION_S]``), not both; neither:
@@ -353,31 +298,26 @@ def run_live(env: str | EnvSpec = "pendulum", explainers: Iterable[str] | None =
     :class:`LiveFitError` when no explainer could be fitted), the runner's ``AgentStepError`` when the agent
     or environment fails, and re-raises ``KeyboardInterrupt`` after closing the session.
     """
-    from ..plugins import get_environment
-    from ..rollout import rollout_states
-    from ..runner import AgentStepError, _check_extra_meta, default_out_dir, params_json
 
     # ------------------------------------------------------------ arguments, before any work
+    config = resolve_config(config, options, "run_live")
+    config.check_unused("live mode", LIVE_UNUSED)
+    episodes, seed, fit_episodes = config.episodes, config.seed, config.fit_episodes
+    overwrite, progress, trust_threshold, extra_meta = (config.overwrite, config.progress, config.trust_threshold,
+                                                        config.extra_meta)
     speed = _number(speed, "speed", 0.0, MAX_SPEED, low_open=True)
     if episodes is not None and duration_s is not None:
         raise ValueError("give episodes or duration_s, not both")
-    if episodes is not None:
-        episodes = check_count(episodes, "episodes", 1, MAX_EPISODES)
-    elif duration_s is not None:
+    if duration_s is not None:
         duration_s = _number(duration_s, "duration_s", 0.0, MAX_DURATION_S, low_open=True)
-    else:
+    elif episodes is None:
         duration_s = DEFAULT_DURATION_S
     baseline_seconds = _number(baseline_seconds, "baseline_seconds", 0.0, MAX_BASELINE_S, low_open=False)
-    seed = check_count(seed, "seed", 0, MAX_SEED)
     threads_per_worker = check_count(threads_per_worker, "threads_per_worker", 1, 256)
-    if fit_episodes is not None:
-        fit_episodes = check_count(fit_episodes, "fit_episodes", 0, MAX_FIT_EPISODES)
-    trust_threshold = check_trust_threshold(trust_threshold)
     close_timeout = _number(close_timeout, "close_timeout", 0.0, 3600.0, low_open=False)
     if agent_threads is not None:
         agent_threads = check_count(agent_threads, "agent_threads", 1, 256)
     worker_cpus = None if loop_cpu is None else reserve_loop_cpu(loop_cpu)
-    _check_extra_meta(extra_meta)
     say = log or (lambda msg: print(msg, file=sys.stderr))
 
     spec = env if isinstance(env, EnvSpec) else get_environment(env)
@@ -459,10 +399,8 @@ def _run_phases(environment: Any, black_box: BlackBox, spec: EnvSpec, fitted: di
                 threads_per_worker: int, n_fit: int, close_timeout: float,
                 agent_threads: int | None, extra_meta: Mapping[str, Any] | None = None, loop_cpu: int | None = None,
                 worker_cpus: tuple[int, ...] | None = None) -> tuple[dict[str, Any], Path]:
-    from ..runner import _progress
-    from . import LiveSession
 
-    # the agent's first one-state call may compile or load its kernel (xaiframe.jit: up to a second the first time
+    # the agent's first one-state call may compile or load its kernel (xaiframe.core.jit: up to a second the first time
     # on a machine): before any clock starts, and before the workers fork, so that they inherit it
     obs, _ = environment.reset(seed=seed)
     warm_kernels(black_box, np.asarray(obs)[None, :])
@@ -472,7 +410,7 @@ def _run_phases(environment: Any, black_box: BlackBox, spec: EnvSpec, fitted: di
     baseline: _Loop | None = None
     if baseline_seconds > 0:
         say(f"baseline: the control loop alone for {baseline_seconds:g} s (period {period * 1e3:.3g} ms)")
-        bar = _progress(int(baseline_seconds / period), progress, f"baseline {spec.name}")
+        bar = progress_bar(int(baseline_seconds / period), progress, f"baseline {spec.name}")
         baseline = _Loop(environment, black_box, period, seed + BASELINE_SEED_OFFSET, submit=None, bar=bar,
                          postfix=None)
         try:
@@ -525,7 +463,7 @@ def _run_phases(environment: Any, black_box: BlackBox, spec: EnvSpec, fitted: di
     say(f"live: {', '.join(fitted)} beside the loop for {what} at speed {speed:g} (period {period * 1e3:.3g} ms)")
     attached = _Loop(environment, black_box, period, seed, submit=submit, bar=None, postfix=postfix)
     interrupted: BaseException | None = None
-    bar = _progress(total, progress, f"live {spec.name}")
+    bar = progress_bar(total, progress, f"live {spec.name}")
     attached.bar = bar
     try:
         attached.run(episodes=episodes, duration_s=duration_s)

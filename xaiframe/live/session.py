@@ -9,7 +9,7 @@ thread pools couple it to the loop. A worker that becomes free takes the
 newest state (latest wins; the states it skipped are counted), explains it,
 and sends back the finished record; a collector thread here writes it to the
 run folder (the offline runner's format plus the live columns of
-:mod:`xaiframe.records`), keeps the newest explanation per method for
+:mod:`xaiframe.run.records`), keeps the newest explanation per method for
 :meth:`latest`, wakes :meth:`wait` and :meth:`results`, and calls
 ``on_result``. A worker that dies is restarted (the step it was explaining
 gets an error record; restarts are counted in ``run.json`` and the summary)
@@ -56,15 +56,20 @@ from typing import Any, Callable, Iterator, Mapping
 
 import numpy as np
 
-from ..blackbox import BlackBox, validate_states
-from ..explainer import Explainer, FitData
-from ..limits import MAX_SEED, check_count
-from ..names import check_name
-from ..records import KINDS, RecordWriter, TrajectoryWriter, write_json
-from ..trust import DEFAULT_TRUST_THRESHOLD, check_trust_threshold
-from ..validation import error_text
-from .slot import StateSlot, WakePipe
-from .worker import WorkerConfig, unpack_message, worker_main
+from xaiframe.core.blackbox import BlackBox, validate_states
+from xaiframe.core.explainer import Explainer, FitData
+from xaiframe.core.limits import MAX_SEED, check_count
+from xaiframe.core.names import check_name
+from xaiframe.core.validation import error_text
+from xaiframe.live.result import LiveResult, auto_budget, usable_cpu_count
+from xaiframe.live.slot import StateSlot, WakePipe
+from xaiframe.live.worker import WorkerConfig, unpack_message, worker_main
+from xaiframe.plugins import environment_name_of
+from xaiframe.run.fitted import params_json, safe_extras, save_fitted
+from xaiframe.run.folder import base_run_meta, open_run_folder
+from xaiframe.run.records import KINDS, RecordWriter, TrajectoryWriter, write_json
+from xaiframe.run.summarize import summarize_run
+from xaiframe.run.trust import DEFAULT_TRUST_THRESHOLD, check_trust_threshold
 
 __all__ = ["LiveSession", "LiveResult", "auto_budget"]
 
@@ -72,69 +77,6 @@ __all__ = ["LiveSession", "LiveResult", "auto_budget"]
 _RING = 4096
 #: results kept for :meth:`LiveSession.results` when nobody is reading them yet
 _RESULTS_KEPT = 10_000
-
-
-class LiveResult:
-    """One finished explanation of a live session (or the error instead of one).
-
-    ``explanation`` is unpickled from the worker's bytes the first time it is read (the collector thread
-    only passes the bytes on, so it holds the control loop's GIL for as short a time as possible).
-    """
-
-    __slots__ = ("method", "seq", "episode", "step", "ok", "error", "state_time", "end_time", "latency_s",
-                 "staleness_s", "skipped_before", "worker", "trusted", "trust_reason", "_payload", "_explanation")
-
-    def __init__(self, method: str, seq: int, episode: int, step: int, explanation: Any = None, ok: bool = False,
-                 error: str = "", state_time: float = 0.0, end_time: float = 0.0, latency_s: float = 0.0,
-                 staleness_s: float = 0.0, skipped_before: int = 0, worker: int = 0, trusted: bool | None = None,
-                 trust_reason: str = "", payload: bytes = b"") -> None:
-        self.method, self.seq, self.episode, self.step = method, seq, episode, step
-        self.ok, self.error = ok, error
-        #: the state's time and the explanation's end, ``time.monotonic()`` seconds
-        self.state_time, self.end_time = state_time, end_time
-        self.latency_s, self.staleness_s = latency_s, staleness_s
-        self.skipped_before, self.worker = skipped_before, worker
-        self.trusted, self.trust_reason = trusted, trust_reason
-        self._payload, self._explanation = payload, explanation
-
-    @property
-    def explanation(self) -> Any:
-        """The explanation (an :class:`~xaiframe.AttributionExplanation` or counterfactual one), or ``None``."""
-        if self._explanation is None and self._payload:
-            import pickle
-
-            self._explanation = pickle.loads(self._payload)  # our own worker's bytes, in this process's pipe
-            self._payload = b""
-        return self._explanation
-
-    @property
-    def age_s(self) -> float:
-        """Seconds since the explained state was produced (grows while it stays the newest)."""
-        return time.monotonic() - self.state_time
-
-    def __repr__(self) -> str:
-        return (f"LiveResult({self.method!r}, step={self.step}, ok={self.ok}, staleness_s={self.staleness_s:.4f}, "
-                f"skipped_before={self.skipped_before})")
-
-
-def auto_budget(period_s: float, n_workers: int, n_cpus: int | None = None, share: float = 0.8) -> float:
-    """``time_budget_s="auto"`` in live mode: ``share`` of one period divided among the workers sharing a core.
-
-    With ``w`` workers on ``c`` cores, ``ceil(w / c)`` share each core; each
-    gets ``share * period_s / ceil(w / c)`` of wall time per explanation, so
-    all of them can finish every period; the rest of the period (20 %) is the
-    margin for waking, sending and the control loop itself.
-    """
-    n_cpus = n_cpus or _cpu_count()
-    return share * float(period_s) / max(1, math.ceil(n_workers / max(1, n_cpus)))
-
-
-def _cpu_count() -> int:
-    try:
-        return len(os.sched_getaffinity(0))
-    except (AttributeError, OSError):
-        return os.cpu_count() or 1
-
 
 
 class _Worker:
@@ -250,18 +192,14 @@ class LiveSession:
         self._lock = None
         self._traj: TrajectoryWriter | None = None
         self.meta: dict[str, Any] | None = None
-        n_cpus = len(set(self._cpus)) if self._cpus else _cpu_count()  # the cores the workers get
+        n_cpus = len(set(self._cpus)) if self._cpus else usable_cpu_count()  # the cores the workers get
         self.auto_budget_s = auto_budget(self.period_s, len(explainers), n_cpus, float(auto_budget_share))
 
         # ------------------------------------------------------------ the run folder, fitting
         if not env_name:
-            from ..plugins import environment_name_of
-
             env_name = environment_name_of(domain) or type(domain).__name__
         if self.out is not None:
-            from ..runner import _open_run_folder, base_run_meta
-
-            self._lock = _open_run_folder(self.out, overwrite, self._say)
+            self._lock = open_run_folder(self.out, overwrite, self._say)
             self.meta = base_run_meta(domain, env_name=env_name,
                                       agent_name=agent_name or black_box.name, seed=seed,
                                       control_period_s=self.control_period_s, trust_threshold=trust_threshold)
@@ -303,8 +241,6 @@ class LiveSession:
 
     def _fit_one(self, name: str, explainer: Explainer, data: FitData, a_low: np.ndarray, a_high: np.ndarray,
                  trust_threshold: float) -> None:
-        from ..runner import params_json
-
         kind = explainer.tags.kind
         surrogate = bool(getattr(explainer.tags, "surrogate", False))
         entry: dict[str, Any] = {"kind": kind, "class": f"{type(explainer).__module__}.{type(explainer).__name__}",
@@ -323,12 +259,11 @@ class LiveSession:
                 self.meta["methods"][name] = entry
                 self._save_meta()
             return
-        from ..runner import _safe_extras, _save_fitted
 
-        entry["extras"] = _safe_extras(explainer)
+        entry["extras"] = safe_extras(explainer)
         writer = None
         if self.out is not None:
-            _save_fitted(explainer, name, self.out, entry, self._say)
+            save_fitted(explainer, name, self.out, entry, self._say)
             writer = RecordWriter(self.out / "records" / f"{name}.csv", name, kind, self.features, self.outputs,
                                   surrogate=surrogate, live=True)
         auto = self.auto_budget_s if getattr(explainer, "time_budget_s", None) == "auto" else None
@@ -674,8 +609,6 @@ class LiveSession:
                 self._traj.close()
             if self.meta is None or self.out is None:
                 return None
-            from ..runner import summarize_run
-
             live = self.meta["live"]
             live["submitted"] = self._seq
             live["killed_at_close"] = killed

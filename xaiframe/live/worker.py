@@ -28,11 +28,12 @@ from typing import Any
 
 import numpy as np
 
-from ..explanation import explanation_problem
-from ..records import RecordWriter
-from ..threads import limit_threads
-from ..validation import error_text
-from .slot import StateSlot, WakePipe
+from xaiframe.core.explanation import explanation_problem
+from xaiframe.core.threads import limit_threads
+from xaiframe.core.validation import error_text
+from xaiframe.live.slot import StateSlot, WakePipe
+from xaiframe.run.records import RecordWriter
+from xaiframe.run.trust import assess
 
 __all__ = ["WorkerConfig", "worker_main", "limit_threads", "pack_message", "unpack_message"]
 
@@ -107,7 +108,6 @@ def yield_to_control_loop(nice: int) -> None:
             pass
 
 
-
 def worker_main(config: WorkerConfig, explainer: Any, slot: StateSlot, wake: WakePipe, conn: Any,
                 busy: Any, last_seq: int) -> None:
     """The worker's loop (runs in the child process until the slot says stop).
@@ -126,7 +126,6 @@ def worker_main(config: WorkerConfig, explainer: Any, slot: StateSlot, wake: Wak
             pass
     if config.auto_budget_s is not None and getattr(explainer, "time_budget_s", None) == "auto":
         explainer.set_params(time_budget_s=config.auto_budget_s)
-    from ..trust import assess  # the surrogate's verdict, as the offline runner computes it
 
     formatter = RecordWriter(None, config.method, config.kind, config.feature_names, config.output_names,
                              surrogate=config.surrogate, live=True)

@@ -15,7 +15,7 @@ bars in the operator groups or for all features, the counterfactual
 sentence and overlay and the LMT's decision path; a timeline of latency or
 staleness and trust; play/pause, a step slider, speed, and keys (space,
 ←/→). ``xaiframe view RUN_DIR`` and ``xaiframe live --serve`` use it
-(:mod:`xaiframe.server.commands`).
+(:mod:`xaiframe.cli.view`).
 
 Why this server library. The page needs a push stream to several clients
 at 20 Hz, clean shutdown from a background thread, and a server that is
@@ -36,6 +36,10 @@ rebinding); any other address needs a token (random when not given), checked
 in constant time on every request and stream; only the run folder's own files
 are read (regular files whose real path is inside it) and only the package's
 own assets are served, looked up by exact name.
+
+May import: :mod:`xaiframe.viz` (the sentences and tree paths the page shows),
+:mod:`xaiframe.run`, :mod:`xaiframe.core` and the plugin host; not the command
+line.
 """
 from typing import Any
 
@@ -45,7 +49,7 @@ __all__ = ["serve_run", "ServerHandle", "DEFAULT_HOST"]
 def __getattr__(name: str) -> Any:
     """The server itself is imported on first use, so ``xaiframe --help`` (which adds ``view``) stays light."""
     if name in __all__:
-        from . import app
+        from xaiframe.server import app  # lazy: starlette and uvicorn load only when a page is served
 
         return getattr(app, name)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

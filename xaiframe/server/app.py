@@ -42,7 +42,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from .feed import RunFeed
+from xaiframe.server.feed import RunFeed
 
 __all__ = ["serve_run", "ServerHandle", "build_app", "DEFAULT_HOST", "POLL_S", "TOKEN_COOKIE"]
 
@@ -420,7 +420,7 @@ def serve_run(run_dir: str | Path, host: str = DEFAULT_HOST, port: int = 0, toke
 
 def _warm_up() -> None:
     """Import what the feed needs once, before serving (so the first poll of a live run is not 2 s late)."""
-    with contextlib.suppress(Exception):
+    with contextlib.suppress(Exception):  # lazy on purpose: this function exists to pay these imports early
         import xaiframe.viz.counterfactual  # noqa: F401
         import xaiframe.viz.data  # noqa: F401
         import xaiframe.viz.tree  # noqa: F401

@@ -25,7 +25,7 @@ code. Items (JSON objects, non-finite numbers as ``null``):
     live), ``ready`` (the first step index at which it was available:
     ``i + floor(stale / period)``), ``trusted`` (true/false; null for methods
     that are not surrogates), ``label`` (the untrusted label views use,
-    ``xaiframe.trust.untrusted_label``) and ``reason``; for attributions the
+    ``xaiframe.run.trust.untrusted_label``) and ``reason``; for attributions the
     raw ``attr`` (outputs x features), ``groups`` (operator shares,
     ``xaiframe.viz.data.compress_attributions``), ``features`` (each
     feature's share), ``base``, ``pred`` and, for tree surrogates, ``rules``
@@ -53,10 +53,15 @@ from typing import Any, Callable
 
 import numpy as np
 
-from ..artifacts import ArtifactError, parse_json_text
-from ..environment import SCENE_ROLES, SCENE_SHAPE_TYPES
-from ..records import check_run_meta
-from .tailer import CsvTail, read_small_file
+from xaiframe.core.artifacts import ArtifactError, parse_json_text
+from xaiframe.core.environment import SCENE_ROLES, SCENE_SHAPE_TYPES
+from xaiframe.plugins import get_environment
+from xaiframe.run.records import check_run_meta
+from xaiframe.run.trust import untrusted_label
+from xaiframe.server.tailer import CsvTail, read_small_file
+from xaiframe.viz.counterfactual import counterfactual_sentence, engineered_sentence
+from xaiframe.viz.data import compress_attributions
+from xaiframe.viz.tree import feature_name, leaf_function_text
 
 __all__ = ["RunFeed", "clean_shapes", "dumps"]
 
@@ -511,15 +516,11 @@ class RunFeed:
         return item
 
     def _shares(self, attr: np.ndarray, feats: list[str]) -> dict[str, Any]:
-        from ..viz.data import compress_attributions
-
         groups = getattr(self, "_groups_cache", None) or {f: [f] for f in feats}
         return {"groups": _vec(compress_attributions(attr, feats, groups)),
                 "features": _vec(compress_attributions(attr, feats, {f: [f] for f in feats}))}
 
     def _label(self, method: str, row: dict[str, str], acts: list[str]) -> str:
-        from ..trust import untrusted_label
-
         pct = [_cell(row.get(f"gap_pct.{o}", "")) for o in acts]
         if any(p is not None for p in pct):
             j = max(range(len(acts)), key=lambda k: -1.0 if pct[k] is None else pct[k])
@@ -529,8 +530,6 @@ class RunFeed:
 
     def _counterfactual(self, row: dict[str, str], extras: dict[str, Any], x: np.ndarray, a: np.ndarray,
                         feats: list[str], acts: list[str], meta: dict[str, Any]) -> dict[str, Any]:
-        from ..viz.counterfactual import _engineered_sentence, counterfactual_sentence
-
         found = (_cell(row.get("found", "")) or 0) > 0
         out: dict[str, Any] = {"found": found, "valid": (_cell(row.get("valid", "")) or 0) > 0,
                                "feasible": (_cell(row.get("feasible", "")) or 0) > 0}
@@ -550,7 +549,7 @@ class RunFeed:
             da = cf_a - a
             out["sentence"] = counterfactual_sentence(feats, funits, cf_x - x, sspan, acts, aunits, da, aspan)
             try:
-                eng = _engineered_sentence(extras, acts, aunits, da, aspan)
+                eng = engineered_sentence(extras, acts, aunits, da, aspan)
             except (TypeError, ValueError):
                 eng = None
             if eng:
@@ -625,8 +624,6 @@ def _extras(text: str) -> dict[str, Any]:
 def _rules(extras: dict[str, Any], feats: list[str], units: list[str], acts: list[str],
            state: np.ndarray) -> dict[str, Any] | None:
     """The decision path of a tree surrogate's record (as :mod:`xaiframe.viz.tree` reads it), or ``None``."""
-    from ..viz.tree import _feature_name, leaf_function_text
-
     path = extras.get("path")
     if not isinstance(path, list) or not path:
         return None
@@ -643,7 +640,7 @@ def _rules(extras: dict[str, Any], feats: list[str], units: list[str], acts: lis
         for p in chain:
             if not isinstance(p, dict):
                 return None
-            f = _feature_name(p, feats)
+            f = feature_name(p, feats)
             k = feats.index(f)
             u = units[k] if k < len(units) and units[k] not in ("", "-", None) else ""
             steps.append({"f": f, "thr": _num(p.get("threshold")), "v": _num(state[k]), "left": bool(p.get("went_left")),
@@ -660,8 +657,6 @@ def _rules(extras: dict[str, Any], feats: list[str], units: list[str], acts: lis
 
 def _installed_spec(env_name: str) -> Any:
     try:
-        from ..plugins import get_environment
-
         return get_environment(env_name)
     except Exception:  # noqa: BLE001 - an environment that is not installed has no scene: the page draws bars
         return None

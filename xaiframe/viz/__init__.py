@@ -5,8 +5,11 @@ Every function reads a run folder (or a :class:`RunView` from
 canvas (no window is ever opened); ``animate_episode`` and ``write_report``
 write a GIF and a self-contained HTML file.
 
-Names are imported on first use, so ``import xaiframe.viz.commands`` (done by
-every CLI start) does not pay for matplotlib.
+Names are imported on first use, so ``import xaiframe.viz`` (done by the
+``report`` and ``animate`` commands) does not pay for matplotlib.
+
+May import: :mod:`xaiframe.run` (the run folder and its tables), :mod:`xaiframe.core`
+and the plugin host; not the other modes, not the command line.
 """
 from __future__ import annotations
 

@@ -16,10 +16,11 @@ from pathlib import Path
 
 import numpy as np
 
-from .data import RunView, load_run
-from .developer import developer_view, set_cursor_label
-from .operator import draw_operator_frame
-from .style import new_figure
+from xaiframe.core.artifacts import write_bytes_atomic
+from xaiframe.viz.data import RunView, load_run
+from xaiframe.viz.developer import developer_view, set_cursor_label
+from xaiframe.viz.operator import draw_operator_frame
+from xaiframe.viz.style import new_figure
 
 __all__ = ["animate_episode", "VIEWS"]
 
@@ -101,8 +102,6 @@ def animate_episode(run: str | Path | RunView, method: str, out: str | Path, *, 
         bar.update(1)
     bar.close()
     import io
-
-    from ..artifacts import write_bytes_atomic
 
     buf = io.BytesIO()
     images[0].save(buf, format="GIF", save_all=True, append_images=images[1:], duration=int(round(1000.0 / fps)),

@@ -7,8 +7,8 @@ from typing import Any, Sequence
 import numpy as np
 from matplotlib.figure import Figure
 
-from .data import RunView, load_run
-from .style import NEGATIVE, POSITIVE, label_with_unit, new_figure
+from xaiframe.viz.data import RunView, load_run
+from xaiframe.viz.style import NEGATIVE, POSITIVE, label_with_unit, new_figure
 
 __all__ = ["attribution_bars", "draw_bars", "sign_legend"]
 

@@ -27,8 +27,10 @@ from pathlib import Path
 import numpy as np
 from matplotlib.figure import Figure
 
-from .data import RunView, load_run, normalise_attributions, step_runs
-from .style import NEGATIVE, OVERLAY, POSITIVE, feature_colors, new_figure
+from xaiframe.run.records import read_metrics
+from xaiframe.run.summary import records_in_trajectory
+from xaiframe.viz.data import RunView, load_run, normalise_attributions, step_runs
+from xaiframe.viz.style import NEGATIVE, OVERLAY, POSITIVE, feature_colors, new_figure
 
 __all__ = ["latency_figure", "smoothness_figure", "fidelity_figure", "step_changes", "run_fidelity", "gap_figure",
            "faithfulness_figure", "METRIC_TITLES"]
@@ -245,12 +247,10 @@ METRIC_TITLES = {
 def faithfulness_figure(run: str | Path | RunView, *, episode: int = 0, dpi: float = 100.0) -> Figure:
     """The attribution methods on the faithfulness metrics over ``episode``: one panel per metric, one line each.
 
-    Reads ``metrics.csv`` (:func:`xaiframe.records.read_metrics`); ``ValueError`` when the run has none
+    Reads ``metrics.csv`` (:func:`xaiframe.run.records.read_metrics`); ``ValueError`` when the run has none
     or no measured step in ``episode``. ``fig.xai_series[(metric, method)] = (steps, values)`` are the
     plotted (recorded) numbers.
     """
-    from ..records import read_metrics
-    from ..summary import records_in_trajectory
 
     rv = load_run(run)
     df = read_metrics(rv.path, rv.meta)

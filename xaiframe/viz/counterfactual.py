@@ -15,9 +15,9 @@ from typing import Sequence
 import numpy as np
 from matplotlib.figure import Figure
 
-from .data import RunView, load_run
-from .operator import _scene
-from .style import OVERLAY, label_with_unit, new_figure
+from xaiframe.viz.data import RunView, load_run
+from xaiframe.viz.operator import scene_of
+from xaiframe.viz.style import OVERLAY, label_with_unit, new_figure
 
 __all__ = ["counterfactual_view", "counterfactual_sentence", "changed"]
 
@@ -88,7 +88,7 @@ def counterfactual_view(run: str | Path | RunView, method: str, step: int | None
     fig.suptitle(f"counterfactual · {method} · step {step} (t = {float(row['sim_time_s']):.1f} s)", fontsize=12,
                  x=0.02, ha="left")
     if not found:
-        _scene(sax, rv, states, actions, idx)
+        scene_of(sax, rv, states, actions, idx)
         message = rv.extras(method, episode, step).get("message") or "no counterfactual found"
         tax.text(0.02, 0.5, _wrap(f"No counterfactual for this step: {message}", 60), fontsize=12, va="center")
         return fig
@@ -98,7 +98,7 @@ def counterfactual_view(run: str | Path | RunView, method: str, step: int | None
                  + " · ".join(flags), fontsize=12, x=0.02, ha="left")
     cf_state = np.array([row[f"cf_state.{f}"] for f in feats], dtype=np.float64)
     cf_action = np.array([row[f"cf_action.{a}"] for a in acts], dtype=np.float64)
-    _scene(sax, rv, states, actions, idx, overlay=(cf_state, cf_action))
+    scene_of(sax, rv, states, actions, idx, overlay=(cf_state, cf_action))
     sspan, aspan = rv.state_high - rv.state_low, rv.action_high - rv.action_low
     ds, da = cf_state - state, cf_action - action
     cs, ca = changed(ds, sspan), changed(da, aspan)
@@ -123,7 +123,7 @@ def counterfactual_view(run: str | Path | RunView, method: str, step: int | None
             if c == 0:
                 cell.set_text_props(ha="left")
     sentence = counterfactual_sentence(feats, rv.feature_units, ds, sspan, acts, rv.action_units, da, aspan)
-    engineered = _engineered_sentence(rv.extras(method, episode, step), acts, rv.action_units, da, aspan)
+    engineered = engineered_sentence(rv.extras(method, episode, step), acts, rv.action_units, da, aspan)
     if engineered is None:
         txt.text(0.01, 0.5, _wrap(sentence, 115), fontsize=12, va="center", color="#222222")
     else:  # the surrogate searched in engineered features (e.g. the pendulum's angle): say it in those first
@@ -135,7 +135,7 @@ def counterfactual_view(run: str | Path | RunView, method: str, step: int | None
     return fig
 
 
-def _engineered_sentence(extras: dict, action_names: Sequence[str], action_units: Sequence[str], da: np.ndarray,
+def engineered_sentence(extras: dict, action_names: Sequence[str], action_units: Sequence[str], da: np.ndarray,
                          action_span: np.ndarray) -> str | None:
     """The sentence in the explainer's engineered features, when its ``extras`` record them.
 

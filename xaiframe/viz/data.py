@@ -1,13 +1,13 @@
 """A run folder as the views need it: arrays per method and episode, the environment's drawing hooks.
 
-Everything is read through :func:`xaiframe.records.read_run`, so a folder
+Everything is read through :func:`xaiframe.run.records.read_run`, so a folder
 that is missing files, holds another format version or fails the run
-folder's schema fails with :class:`xaiframe.records.RunFolderError` (a
+folder's schema fails with :class:`xaiframe.run.records.RunFolderError` (a
 ``ValueError``) before anything is drawn. ``summary.json`` is read through
-:mod:`xaiframe.artifacts` and checked for what the report uses; when it is
+:mod:`xaiframe.core.artifacts` and checked for what the report uses; when it is
 missing (an interrupted run) or damaged (not JSON, not an object, fields of
 the wrong type) it is recomputed from the records - they are the source of
-truth - with a :class:`xaiframe.records.RunFolderWarning` saying why.
+truth - with a :class:`xaiframe.run.records.RunFolderWarning` saying why.
 A record's ``extras`` is always a dict: empty when blank, and a
 ``RunFolderError`` naming the file, method, episode and step when it is not
 a JSON object. The
@@ -26,8 +26,12 @@ from typing import Any, Callable
 import numpy as np
 import pandas as pd
 
-from ..artifacts import ArtifactError, parse_json_text, read_json_artifact
-from ..records import RunFolderError, RunFolderWarning, read_fallbacks, read_run
+from xaiframe.core.artifacts import ArtifactError, parse_json_text, read_json_artifact
+from xaiframe.plugins import get_environment
+from xaiframe.run.csv_io import RunFolderError, RunFolderWarning
+from xaiframe.run.records import read_fallbacks, read_run
+from xaiframe.run.summarize import summarize_run
+from xaiframe.run.trust import DEFAULT_TRUST_THRESHOLD, record_gaps, untrusted_label
 
 __all__ = ["RunView", "load_run", "RunFolderError", "normalise_attributions", "compress_attributions",
            "StepTrust", "step_runs"]
@@ -65,8 +69,6 @@ class StepTrust:
 
     def at(self, step: int) -> tuple[bool, str] | None:
         """``(trusted, label)`` of ``step`` (label empty when trusted), ``None`` when it has no record."""
-        from ..trust import untrusted_label
-
         hit = np.flatnonzero(self.steps == step)
         if not hit.size:
             return None
@@ -112,8 +114,6 @@ def compress_attributions(attr: np.ndarray, feature_names: list[str],
 
 def _spec_hooks(env_name: str) -> tuple[dict[str, list[str]], Callable[..., None] | None]:
     try:
-        from ..plugins import get_environment
-
         spec = get_environment(env_name)
     except Exception:  # noqa: BLE001 - an environment that is not installed just has no hooks
         return {}, None
@@ -137,14 +137,10 @@ class RunView:
     @property
     def trust_threshold(self) -> float:
         """The run's trust threshold (a fraction of the action range; the default for runs before it existed)."""
-        from ..trust import DEFAULT_TRUST_THRESHOLD
-
         return float(self.meta.get("trust_threshold") or DEFAULT_TRUST_THRESHOLD)
 
     def trust(self, method: str, episode: int = 0) -> StepTrust | None:
         """A surrogate's gaps and verdicts over ``episode`` (``None`` for other methods, or when not derivable)."""
-        from ..trust import record_gaps
-
         if not self.is_surrogate(method):
             return None
         df = self.method_rows(method, episode)
@@ -383,7 +379,7 @@ def _summary_problem(s: Any) -> tuple[str | None, str] | None:
             if not isinstance(fb.get("latency_s", {}), dict):
                 return f"{where}.fallback.latency_s", "must be an object"
         lv = e.get("live")
-        if lv is not None:  # a live run's per-method figures (xaiframe.live.stats.live_method_stats)
+        if lv is not None:  # a live run's per-method figures (xaiframe.run.live_stats.live_method_stats)
             if not isinstance(lv, dict):
                 return f"{where}.live", "must be an object"
             for k in ("coverage", "deadline_miss_rate", "deadline_s", "explained", "skipped", "restarts"):
@@ -458,7 +454,6 @@ def load_run(run_dir: str | Path | RunView, *, feature_groups: dict[str, list[st
     meta, trajectory, records = read_run(path)
     summary = _read_summary(path)
     if summary is None:  # an interrupted run, or a damaged summary.json: summarise what is there
-        from ..runner import summarize_run
 
         summary = summarize_run(path)
     groups, scene = _spec_hooks(str(meta.get("env", "")))

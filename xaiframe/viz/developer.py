@@ -9,7 +9,7 @@ bottom row shows the states over time, each scaled to its valid range so
 features of very different units share one panel. A feature has the same
 colour in every panel.
 
-Trust: the steps on which a surrogate is untrusted (:mod:`xaiframe.trust`)
+Trust: the steps on which a surrogate is untrusted (:mod:`xaiframe.run.trust`)
 are hatched in its attribution panels and in the action panels, its column
 title says on what share of the steps, and with ``cursor_step`` on an
 untrusted step a framed label across the top says so in words
@@ -23,8 +23,8 @@ from typing import Sequence
 import numpy as np
 from matplotlib.figure import Figure
 
-from .data import RunView, load_run, normalise_attributions, step_runs
-from .style import AGENT, feature_colors, feature_styles, label_with_unit, new_figure
+from xaiframe.viz.data import RunView, load_run, normalise_attributions, step_runs
+from xaiframe.viz.style import AGENT, feature_colors, feature_styles, label_with_unit, new_figure
 
 __all__ = ["developer_view", "set_cursor_label"]
 

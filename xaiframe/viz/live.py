@@ -26,8 +26,9 @@ from typing import Any
 import numpy as np
 from matplotlib.figure import Figure
 
-from .data import RunView, load_run
-from .style import NEGATIVE, POSITIVE, feature_colors, new_figure
+from xaiframe.run.loop_file import LOOP_FILE, read_loop
+from xaiframe.viz.data import RunView, load_run
+from xaiframe.viz.style import NEGATIVE, POSITIVE, feature_colors, new_figure
 
 __all__ = ["is_live", "live_period_s", "staleness_figure", "coverage_figure", "loop_figure", "loop_period_errors"]
 
@@ -162,8 +163,6 @@ def coverage_figure(run: str | Path | RunView, *, dpi: float = 100.0) -> Figure:
 
 def loop_period_errors(rv: RunView) -> dict[str, dict[str, np.ndarray]]:
     """``{phase: {"time_s", "period_error_s"}}`` of the loop's ticks (``loop.csv``); ``ValueError`` when absent."""
-    from ..live.loop import LOOP_FILE, read_loop
-
     _check_live(rv)
     loops = read_loop(rv.path)
     if not loops:

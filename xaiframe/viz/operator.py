@@ -10,7 +10,7 @@ Environments without a scene get a panel of their state within its valid range.
 
 Trust: on a step where a surrogate method (the LMT) is untrusted (its
 prediction is off the agent's action by more than the run's threshold, see
-:mod:`xaiframe.trust`) the view says so in words across the top, in a framed
+:mod:`xaiframe.run.trust`) the view says so in words across the top, in a framed
 label an operator cannot miss ("UNTRUSTED: lmt off by 48 % of range on a2"),
 and does not present the surrogate's story as the agent's: when the run's
 fallback explained that step, its attributions are drawn instead (the title
@@ -25,8 +25,8 @@ from typing import Any
 import numpy as np
 from matplotlib.figure import Figure
 
-from .data import RunView, compress_attributions, load_run
-from .style import POSITIVE, label_with_unit, new_figure
+from xaiframe.viz.data import RunView, compress_attributions, load_run
+from xaiframe.viz.style import POSITIVE, label_with_unit, new_figure
 
 __all__ = ["operator_view", "draw_operator_frame", "draw_state_panel"]
 
@@ -51,7 +51,7 @@ def draw_state_panel(ax: Any, rv: RunView, state: np.ndarray, overlay: np.ndarra
     ax.set_title("state within its valid range", fontsize=10)
 
 
-def _scene(ax: Any, rv: RunView, states: np.ndarray, actions: np.ndarray, idx: int,
+def scene_of(ax: Any, rv: RunView, states: np.ndarray, actions: np.ndarray, idx: int,
            overlay: tuple[np.ndarray, np.ndarray] | None = None) -> None:
     if rv.draw_scene is not None:
         rv.draw_scene(ax, states, actions, idx, overlay=overlay)
@@ -104,7 +104,7 @@ def draw_operator_frame(fig: Figure, rv: RunView, method: str, episode: int, ste
     sax, bax = axes
     sax.clear()
     bax.clear()
-    _scene(sax, rv, states, actions, idx)
+    scene_of(sax, rv, states, actions, idx)
     names = list(rv.groups())
     y = np.arange(len(names))[::-1]
     doubtful = bool(label) and fb_row is None  # the surrogate's own story on a step it is not trusted on

@@ -37,16 +37,19 @@ from typing import Any, Callable
 import numpy as np
 from matplotlib.figure import Figure
 
-from ..artifacts import write_text_atomic
-from .bars import attribution_bars
-from .comparison import faithfulness_figure, fidelity_figure, gap_figure, latency_figure, smoothness_figure
-from .counterfactual import counterfactual_view
-from .data import RunView, load_run, step_runs
-from .developer import developer_view
-from .live import coverage_figure, is_live, live_period_s, loop_figure, staleness_figure
-from .operator import operator_view
-from .style import figure_png
-from .tree import has_tree_path, tree_path_view
+from xaiframe.core.artifacts import write_text_atomic
+from xaiframe.run.summary import episode_fidelity, records_in_trajectory
+from xaiframe.run.tables import counterfactual_rates, loop_p99_change, loop_phases, trust_line
+from xaiframe.viz.animate import animate_episode
+from xaiframe.viz.bars import attribution_bars
+from xaiframe.viz.comparison import faithfulness_figure, fidelity_figure, gap_figure, latency_figure, smoothness_figure
+from xaiframe.viz.counterfactual import counterfactual_view
+from xaiframe.viz.data import RunView, load_run, step_runs
+from xaiframe.viz.developer import developer_view
+from xaiframe.viz.live import coverage_figure, is_live, live_period_s, loop_figure, staleness_figure
+from xaiframe.viz.operator import operator_view
+from xaiframe.viz.style import figure_png
+from xaiframe.viz.tree import has_tree_path, tree_path_view
 
 __all__ = ["write_report", "report_html"]
 
@@ -140,8 +143,6 @@ def _comparison_section(rv: RunView, episode: int = 0) -> str:
         miss = e.get("deadline_miss_rate", float("nan"))
         extra = ""
         if e.get("kind") == "counterfactual":
-            from ..cli import counterfactual_rates
-
             extra = html.escape(counterfactual_rates(e))
         rows.append([html.escape(name), html.escape(e.get("kind", "")), _fmt(e.get("n")), _fmt(e.get("errors")),
                      _fmt_s(lat.get("mean")), _fmt_s(lat.get("p50")), _fmt_s(lat.get("p95")), _fmt_s(lat.get("p99")),
@@ -206,26 +207,16 @@ def _live_section(rv: RunView) -> str:
            "explanation end − the state's time (what an operator's screen lags behind); over period: share of "
            "explanations staler than one period; budget: the median time budget and the share that met it.</p>"]
     loop = live.get("loop") if isinstance(live.get("loop"), dict) else {}
-    lrows = []
-    for phase, label in (("baseline", "loop alone"), ("attached", "explainers attached")):
-        ph = loop.get(phase)
-        if not isinstance(ph, dict):
-            continue
-        pe = ph.get("period_error_s") if isinstance(ph.get("period_error_s"), dict) else {}
-        la = ph.get("lateness_s") if isinstance(ph.get("lateness_s"), dict) else {}
-        lrows.append([label, _fmt(ph.get("ticks")), _ms(pe.get("p50")), _ms(pe.get("p99")), _ms(pe.get("max")),
-                      _ms(la.get("p99")), _fmt(ph.get("overruns")), _fmt(ph.get("loadavg_1min"), ".2f")])
+    lrows = [[ph["label"], _fmt(ph["ticks"]), _ms(ph["p50"]), _ms(ph["p99"]), _ms(ph["max"]), _ms(ph["late_p99"]),
+              _fmt(ph["overruns"]), _fmt(ph["loadavg"], ".2f")] for ph in loop_phases(loop)]
     if lrows:
         out.append(_table(["control loop", "ticks", "period error p50 ms", "p99", "max", "lateness p99",
                            "overruns", "load avg"], lrows))
-        b, a = loop.get("baseline"), loop.get("attached")
         note = ("No baseline was measured (<code>--baseline-seconds S</code> runs the loop alone first)."
-                if not isinstance(b, dict) else "")
-        try:
-            d = a["period_error_s"]["p99"] - b["period_error_s"]["p99"]  # type: ignore[index]
-            note = f"Period error p99 with the explainers minus without: {d * 1e3:+.2f} ms."
-        except (KeyError, TypeError):
-            pass
+                if not isinstance(loop.get("baseline"), dict) else "")
+        change = loop_p99_change(loop)
+        if change is not None:
+            note = f"Period error p99 with the explainers minus without: {change * 1e3:+.2f} ms."
         out.append(f"<p class='meta'>Period error: |time between two ticks − period|; lateness: tick − its "
                    f"scheduled time; overruns: ticks found late by more than a period (skipped, never caught up "
                    f"in a burst); load avg: the machine's 1-minute load when the phase began. {note}"
@@ -274,8 +265,6 @@ def _faithfulness_section(rv: RunView) -> str:
 
 def _episode_fidelity(rv: RunView, name: str) -> dict[str, Any] | None:
     """The summary's ``episode_fidelity`` of a surrogate, recomputed from the records when the summary predates it."""
-    from ..summary import episode_fidelity, records_in_trajectory
-
     e = rv.summary.get("methods", {}).get(name, {})
     if isinstance(e.get("episode_fidelity"), dict):
         return e["episode_fidelity"]
@@ -288,8 +277,6 @@ def _episode_fidelity(rv: RunView, name: str) -> dict[str, Any] | None:
 
 def _trust_section(rv: RunView, episode: int, max_ranges: int = 12) -> str:
     """Per surrogate: held-out vs on-episode fidelity, an UNTRUSTED note and the untrusted steps with reasons."""
-    from ..cli import trust_line
-
     out = []
     for name in rv.methods():
         if not rv.is_surrogate(name):
@@ -342,8 +329,6 @@ def _trust_section(rv: RunView, episode: int, max_ranges: int = 12) -> str:
 
 def _animation_uri(rv: RunView, method: str, episode: int, dpi: float, max_frames: int) -> str:
     """The operator view of the episode as an embedded GIF (the explanation moving with the system)."""
-    from .animate import animate_episode
-
     with tempfile.TemporaryDirectory() as tmp:
         path = animate_episode(rv, method, Path(tmp) / "episode.gif", episode=episode, max_frames=max_frames,
                                dpi=min(dpi, 60.0), progress=False)

@@ -10,7 +10,6 @@ nothing ever tries to open a window.
 from __future__ import annotations
 
 import io
-from typing import Sequence
 
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg

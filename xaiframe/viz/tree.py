@@ -17,8 +17,8 @@ import numpy as np
 from matplotlib.figure import Figure
 from matplotlib.patches import FancyBboxPatch
 
-from .data import RunView, load_run
-from .style import POSITIVE, new_figure
+from xaiframe.viz.data import RunView, load_run
+from xaiframe.viz.style import POSITIVE, new_figure
 
 #: text colour of "no, right" (a darker orange than the bars, readable on white)
 _RIGHT_TEXT = "#A65E00"
@@ -48,7 +48,7 @@ def leaf_function_text(output: str, coef: np.ndarray, intercept: float, feature_
     return f"{output} = " + " ".join(parts) + (f"  (+{more} more)" if more > 0 else "")
 
 
-def _feature_name(step: dict[str, Any], feature_names: list[str]) -> str:
+def feature_name(step: dict[str, Any], feature_names: list[str]) -> str:
     f = step.get("feature", step.get("feature_name"))
     if isinstance(f, (int, np.integer)) and not isinstance(f, bool):
         if not 0 <= int(f) < len(feature_names):
@@ -64,7 +64,7 @@ def _draw_path(ax: Any, y: float, path: list[dict[str, Any]], leaf: Any, fn_line
     """Draw one root-to-leaf chain starting at height ``y`` (inches from the top); returns the next free ``y``."""
     n = len(path)
     for k, p in enumerate(path):
-        f = _feature_name(p, feats)
+        f = feature_name(p, feats)
         i = feats.index(f)
         thr = float(p["threshold"])
         left = bool(p["went_left"])

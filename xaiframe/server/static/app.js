@@ -235,7 +235,7 @@
     }
   }
 
-  // one shape of the documented vocabulary (xaiframe.environment.EnvSpec) into group g
+  // one shape of the documented vocabulary (xaiframe.core.environment.EnvSpec) into group g
   function drawShape(g, sh, overlay, k) {
     const role = ROLE[overlay ? "overlay" : sh.role] || ROLE.label;
     const stroke = overlay ? role.stroke : sh.stroke || role.stroke;

@@ -1,0 +1,559 @@
+"""Explain your own agent without writing a plugin: a gymnasium environment plus an agent file.
+
+:func:`from_gym` (exported as ``xaiframe.from_gym``) wraps a gymnasium
+environment with Box observations and actions in a
+:class:`xaiframe.agents.gym_adapter.GymAdapter` and loads the agent as a
+:class:`xaiframe.BlackBox` in the environment's physical action units::
+
+    env, black_box = xaiframe.from_gym("Pendulum-v1", "sac.zip")
+    run_explained(env, black_box, {"lmt": LMTExplainer(max_leaves=64)}, "runs/mine")
+
+``agent`` is one of
+
+* a stable-baselines3 zip: loaded by :mod:`xaiframe.agents.sb3_safe` without
+  unpickling anything (``algo`` inferred from the zip); ``trust_agent=True``
+  uses SB3's own ``ALGO.load`` instead, which unpickles (and so runs) code in
+  the file, after a warning;
+* a torch state dict with an architecture description: the path of a JSON
+  file (or of the ``.pt``/``.pth`` with the JSON beside it, same stem) of
+  format ``xaiframe-torch-policy`` version 1 (:data:`TORCH_POLICY_DOC`);
+* ``"module:function"``: ``function()`` (no required arguments) returns the
+  policy, or ``function`` is the policy when it takes the observations;
+* a :class:`xaiframe.BlackBox`, an SB3 model object, or a callable.
+
+A policy given as a callable maps observations ``(n, n_features)`` to
+physical actions ``(n, n_actions)`` (the environment's own action space); the
+black box clips them to the action bounds, as the environment applies them.
+
+An :class:`xaiframe.EnvSpec` is built on the fly (:func:`spec_name` of the
+gymnasium id, e.g. ``gym_pendulum_v1``) and, unless ``register=False``,
+registered in the process's plugin manager, so ``compare(spec.name, ...)``,
+``environment_name_of`` and ``run.json`` know it; its ``agent_description``
+(also the black box's name, which ``run.json`` stores as ``agent``) says what
+the agent is, which file (sha256) and how it was loaded. :func:`resolve` is
+the one call the command line makes; :func:`add_own_agent_options` adds its
+options to a command.
+"""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import importlib
+import inspect
+import os
+import re
+import sys
+import warnings
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any, Mapping
+
+import gymnasium as gym
+import numpy as np
+
+from xaiframe import plugins
+from xaiframe.agents.gym_adapter import STATE_BOUNDS, GymAdapter, GymAdapterError
+from xaiframe.core.argtypes import bounded_float, names, readable_file, text
+from xaiframe.core.artifacts import read_json_artifact
+from xaiframe.core.blackbox import BlackBox
+from xaiframe.core.environment import EnvSpec
+from xaiframe.core.errors import UsageError
+from xaiframe.core.limits import MAX_SEED, check_count
+from xaiframe.core.names import is_valid_name
+from xaiframe.hookspecs import hookimpl
+from xaiframe.plugins import environments, get_plugin_manager, plugin_errors, register_plugin
+
+__all__ = [
+    "ALGO_CHOICES",
+    "TORCH_POLICY_DOC",
+    "TORCH_POLICY_FORMAT",
+    "OwnAgentError",
+    "add_own_agent_options",
+    "from_gym",
+    "load_agent",
+    "own_agent_requested",
+    "resolve",
+    "resolve_args",
+    "spec_name",
+    "unregister",
+]
+
+ALGO_CHOICES = ("ppo", "a2c", "sac", "td3", "ddpg")
+TORCH_POLICY_FORMAT = "xaiframe-torch-policy"
+TORCH_POLICY_VERSION = 1
+#: the architecture description of a torch state-dict agent
+TORCH_POLICY_DOC = """\
+{"format": "xaiframe-torch-policy", "format_version": 1,
+ "weights": "actor.pt",             # the state dict (torch.save(module.state_dict())), relative to this file
+ "layers": ["net.0", "net.2"],      # optional: the Linear layers in order, as state-dict prefixes
+                                    #   (default: every 2-D '*.weight' in the file's order)
+ "activation": "tanh",              # between layers: a torch.nn name (tanh, relu, elu, leakyrelu, gelu, silu, ...)
+ "output": "tanh",                  # on the last layer: "tanh" or "none"
+ "units": "policy",                 # "policy": outputs in [-1, 1], clipped and scaled to the action space;
+                                    # "physical": outputs in the action space's units, clipped to its bounds
+ "obs_mean": [...], "obs_std": [...]}   # optional: the network sees (obs - obs_mean) / obs_std"""
+_MODULE_FN = re.compile(r"[A-Za-z_][\w.]*:[A-Za-z_][\w.]*")
+
+
+class OwnAgentError(ValueError):
+    """A problem with the environment or the agent given to :func:`from_gym` (one line, names the input)."""
+
+
+def spec_name(gym_id: str) -> str:
+    """An xaiframe environment name for a gymnasium id: ``Pendulum-v1`` -> ``gym_pendulum_v1``."""
+    s = re.sub(r"[^a-z0-9]+", "_", str(gym_id).lower()).strip("_")
+    name = ("gym_" + s)[:64].rstrip("_") or "gym_env"
+    if not is_valid_name(name):  # pragma: no cover - the substitution above always gives a valid name
+        name = "gym_env"
+    return name
+
+
+# ---------------------------------------------------------------------------------------------- agents
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with path.open("rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _clipped(fn: Callable[[np.ndarray], Any], low: np.ndarray, high: np.ndarray,
+             n_out: int) -> Callable[[np.ndarray], np.ndarray]:
+    def call(X: np.ndarray) -> np.ndarray:
+        out = np.asarray(fn(X), dtype=np.float64)
+        if out.ndim == 1 and n_out == 1 and out.shape[0] == len(X):
+            out = out[:, None]
+        if out.shape != (len(X), n_out):
+            raise ValueError(f"the agent returned shape {out.shape} for {len(X)} states, expected {(len(X), n_out)} "
+                             f"(a policy callable must take a batch (n, n_features) and return (n, n_actions))")
+        return np.clip(out, low, high)
+
+    return call
+
+
+def _load_torch_policy(path: Path, env: GymAdapter) -> tuple[Callable[[np.ndarray], np.ndarray], str]:
+    import torch
+
+    if path.suffix.lower() in (".pt", ".pth"):
+        doc_path = path.with_suffix(".json")
+        if not doc_path.exists():
+            raise OwnAgentError(f"{path}: a torch state dict needs its architecture description {doc_path.name} "
+                                f"beside it:\n{TORCH_POLICY_DOC}")
+    else:
+        doc_path = path
+    doc = read_json_artifact(doc_path, what="agent description", format=TORCH_POLICY_FORMAT,
+                             versions={TORCH_POLICY_VERSION})
+    weights = doc.get("weights")
+    if not isinstance(weights, str) or not weights:
+        raise OwnAgentError(f"{doc_path}: weights: the state-dict file name is required")
+    wpath = (doc_path.parent / weights) if not Path(weights).is_absolute() else Path(weights)
+    if not wpath.is_file():
+        raise OwnAgentError(f"{doc_path}: weights: {wpath} not found")
+    try:
+        state = torch.load(wpath, map_location="cpu", weights_only=True)
+    except Exception as exc:  # noqa: BLE001 - weights_only refuses anything but tensors
+        raise OwnAgentError(f"{wpath}: not a plain tensor state dict (torch.load weights_only=True: "
+                            f"{str(exc).strip().splitlines()[0][:200] if str(exc).strip() else type(exc).__name__})")
+    if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
+        raise OwnAgentError(f"{wpath}: expected a state dict (name -> tensor)")
+    layers = doc.get("layers")
+    if layers is None:
+        layers = [k[:-len(".weight")] for k, v in state.items() if k.endswith(".weight") and v.ndim == 2]
+    if not isinstance(layers, list) or not layers or not all(isinstance(s, str) for s in layers):
+        raise OwnAgentError(f"{doc_path}: layers: a non-empty list of state-dict prefixes")
+    act_name = str(doc.get("activation", "tanh")).lower()
+    from xaiframe.agents.sb3_safe import ACTIVATIONS  # lazy: the SB3 loader (pickletools, zip checks) costs start-up
+
+    acts = {a.lower(): a for a in ACTIVATIONS}
+    if act_name not in acts:
+        raise OwnAgentError(f"{doc_path}: activation {act_name!r} unknown; known: {', '.join(sorted(acts))}")
+    output = doc.get("output", "none")
+    units = doc.get("units", "policy")
+    if output not in ("tanh", "none") or units not in ("policy", "physical"):
+        raise OwnAgentError(f"{doc_path}: output must be 'tanh' or 'none', units 'policy' or 'physical'")
+    Ws = []
+    for prefix in layers:
+        W, b = state.get(f"{prefix}.weight"), state.get(f"{prefix}.bias")
+        if W is None or W.ndim != 2:
+            raise OwnAgentError(f"{doc_path}: layers: {prefix}.weight is not a 2-D tensor in {wpath.name}")
+        Ws.append((W.detach().float(), None if b is None else b.detach().float()))
+    n_in, n_out = len(env.feature_names), len(env.action_names)
+    dim = n_in
+    for W, b in Ws:
+        if W.shape[1] != dim or (b is not None and tuple(b.shape) != (W.shape[0],)):
+            raise OwnAgentError(f"{doc_path}: layers do not chain from {n_in} observations ({W.shape[1]} after "
+                                f"{dim})")
+        dim = W.shape[0]
+    if dim != n_out:
+        raise OwnAgentError(f"{doc_path}: the network outputs {dim} actions, the environment takes {n_out}")
+    mean = np.asarray(doc.get("obs_mean", np.zeros(n_in)), dtype=np.float64)
+    std = np.asarray(doc.get("obs_std", np.ones(n_in)), dtype=np.float64)
+    if mean.shape != (n_in,) or std.shape != (n_in,) or not (std > 0).all():
+        raise OwnAgentError(f"{doc_path}: obs_mean/obs_std need {n_in} entries, obs_std > 0")
+    act = getattr(torch.nn, acts[act_name])()
+    import torch.nn.functional as F
+
+    def policy(X: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            t = torch.as_tensor((X - mean) / std).float()
+            for i, (W, b) in enumerate(Ws):
+                t = F.linear(t, W, b)
+                if i < len(Ws) - 1:
+                    t = act(t)
+            if output == "tanh":
+                t = torch.tanh(t)
+            out = t.double().numpy()
+        return env.scale_action(out) if units == "policy" else out
+
+    desc = (f"torch MLP from {wpath.name} (sha256 {_sha256(wpath)[:12]}; {[n_in] + [int(W.shape[0]) for W, _ in Ws]}, "
+            f"{acts[act_name]}, output {output}, {units} units)")
+    return policy, desc
+
+
+def _import_callable(spec: str) -> Any:
+    mod_name, _, attr = spec.partition(":")
+    added = False
+    if os.getcwd() not in sys.path and "" not in sys.path:
+        sys.path.insert(0, os.getcwd())
+        added = True
+    try:
+        obj: Any = importlib.import_module(mod_name)
+    except ImportError as exc:
+        raise OwnAgentError(f"agent {spec!r}: cannot import {mod_name}: {exc}") from None
+    finally:
+        if added:
+            sys.path.remove(os.getcwd())
+    for part in attr.split("."):
+        try:
+            obj = getattr(obj, part)
+        except AttributeError:
+            raise OwnAgentError(f"agent {spec!r}: {mod_name} has no {attr}") from None
+    if not callable(obj):
+        raise OwnAgentError(f"agent {spec!r}: {attr} is not callable")
+    try:
+        sig = inspect.signature(obj)
+        required = [p for p in sig.parameters.values() if p.default is p.empty and
+                    p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD)]
+    except (TypeError, ValueError):
+        required = [None]
+    if not required and not isinstance(obj, type):
+        obj = obj()  # a factory
+    return obj
+
+
+def load_agent(agent: Any, env: GymAdapter, *, algo: str | None = None, trust_agent: bool = False,
+               obs_norm: Any = None) -> BlackBox:
+    """``agent`` (module docstring) as a BlackBox on ``env``'s names, in physical units; its name describes it."""
+    features, actions = env.feature_names, env.action_names
+    low, high = env.action_low, env.action_high
+    n_out = len(actions)
+    if algo is not None and str(algo).lower() not in ALGO_CHOICES:
+        raise OwnAgentError(f"algo must be one of {', '.join(ALGO_CHOICES)}, got {algo!r}")
+    from xaiframe.agents import sb3_safe  # lazy: the SB3 loader (pickletools, zip checks) costs every CLI start-up
+
+    if isinstance(agent, (str, os.PathLike)):
+        path = Path(agent)
+        if path.is_file() or str(agent).lower().endswith((".zip", ".json", ".pt", ".pth")):
+            if not path.is_file():
+                raise OwnAgentError(f"agent file {path} not found")
+            if path.suffix.lower() == ".zip":
+                if trust_agent:
+                    model = sb3_safe.load_sb3_trusted(path, algo)
+                    fn = sb3_safe.sb3_model_callable(model)
+                    desc = (f"{type(model).__name__} from {path.name} (sha256 {_sha256(path)[:12]}; stable-baselines3 "
+                            f"load, trusted: unpickled)")
+                    if obs_norm is not None:
+                        norm = sb3_safe.load_obs_norm(obs_norm, len(features), trust=True)
+                        inner = fn
+                        fn = lambda X: inner(norm(X))
+                    return BlackBox.from_callable(_clipped(fn, low, high, n_out), features, actions, name=desc)
+                try:
+                    policy = sb3_safe.load_sb3_safe(path, env.observation_space, env.env.action_space, algo=algo,
+                                           obs_norm=obs_norm)
+                except sb3_safe.Sb3AgentError as exc:
+                    raise OwnAgentError(str(exc)) from None
+                d = policy.describe()
+                desc = (f"{policy.algo.upper()} from {path.name} (sha256 {policy.sha256[:12]}; stable-baselines3 "
+                        f"{policy.sb3_version or '?'} MlpPolicy {d['layers']} {policy.activation}, {d['output']}; "
+                        f"safe loader, nothing unpickled)")
+                return BlackBox.from_callable(lambda X: policy(X).astype(np.float64), features, actions, name=desc)
+            if trust_agent:
+                pass  # torch files are read with weights_only either way
+            fn, desc = _load_torch_policy(path, env)
+            return BlackBox.from_callable(_clipped(fn, low, high, n_out), features, actions, name=desc)
+        if isinstance(agent, str) and _MODULE_FN.fullmatch(agent):
+            obj = _import_callable(agent)
+            bb = load_agent(obj, env, algo=algo, trust_agent=trust_agent, obs_norm=obs_norm)
+            bb.name = f"{agent} ({bb.name})" if bb.name not in ("callable",) else agent
+            return bb
+        raise OwnAgentError(f"agent {str(agent)!r} is neither a file (an SB3 .zip, a torch policy .json/.pt) nor "
+                            f"module:function")
+    if isinstance(agent, BlackBox):
+        if agent.n_features != len(features) or agent.n_outputs != n_out:
+            raise OwnAgentError(f"the black box takes {agent.n_features} features and gives {agent.n_outputs} "
+                                f"actions, the environment has {len(features)} and {n_out}")
+        if agent.feature_names == features and agent.output_names == actions:
+            return agent
+        return BlackBox.from_callable(agent, features, actions, name=agent.name)
+    if hasattr(agent, "predict") and hasattr(agent, "policy") and hasattr(agent, "action_space"):
+        return BlackBox.from_callable(_clipped(sb3_safe.sb3_model_callable(agent), low, high, n_out), features, actions,
+                                      name=f"{type(agent).__name__} model object")
+    if callable(agent):
+        return BlackBox.from_callable(_clipped(agent, low, high, n_out), features, actions,
+                                      name=getattr(agent, "__qualname__", None) or type(agent).__name__)
+    raise OwnAgentError(f"agent must be a file path, module:function, a BlackBox or a callable, got "
+                        f"{type(agent).__name__}")
+
+
+# ---------------------------------------------------------------------------------------------- env + spec
+def _make_env_factory(env_id_or_env: Any) -> tuple[Callable[[], gym.Env], str | None]:
+    if isinstance(env_id_or_env, str):
+        gym_id = env_id_or_env
+        return (lambda: gym.make(gym_id)), gym_id
+    if isinstance(env_id_or_env, gym.Env):
+        import copy
+
+        spec = getattr(env_id_or_env, "spec", None)
+        first = [env_id_or_env]
+        try:  # a pristine copy to make further instances from, when gymnasium cannot make one from its spec
+            template = copy.deepcopy(env_id_or_env) if spec is None else None
+        except Exception:  # noqa: BLE001 - not copyable: further adapters share the given instance
+            template = None
+
+        def make() -> gym.Env:
+            if first:  # the given instance for the first adapter; fresh ones after (from its gymnasium spec)
+                return first.pop()
+            if spec is not None:
+                return gym.make(spec)
+            return copy.deepcopy(template) if template is not None else env_id_or_env
+
+        return make, getattr(spec, "id", None)
+    raise OwnAgentError(f"env must be a gymnasium id or a gymnasium.Env, got {type(env_id_or_env).__name__}")
+
+
+def _register(spec: EnvSpec) -> None:
+
+    class _OwnAgentPlugin:
+        @hookimpl
+        def register_environments(self, register: Callable[[EnvSpec], None]) -> None:
+            register(spec)
+
+    pname = f"{_PLUGIN_PREFIX}{spec.name}"
+    pm = get_plugin_manager()
+    if pm.get_plugin(pname) is not None:
+        pm.unregister(name=pname)
+    register_plugin(_OwnAgentPlugin(), name=pname)
+
+
+_PLUGIN_PREFIX = "xaiframe-own-agent:"
+
+
+def unregister(name: str | None = None) -> list[str]:
+    """Forget environments registered by :func:`resolve`/:func:`from_gym` (``name``, or all); returns their names."""
+    pm = plugins.get_plugin_manager()
+    gone = []
+    for plugin_name, _plugin in list(pm.list_name_plugin()):
+        if plugin_name and plugin_name.startswith(_PLUGIN_PREFIX) and name in (None, plugin_name[len(_PLUGIN_PREFIX):]):
+            pm.unregister(name=plugin_name)
+            gone.append(plugin_name[len(_PLUGIN_PREFIX):])
+    if gone:
+        plugins._registry = None  # the registry is rebuilt from the remaining plugins on next use
+    return gone
+
+
+def resolve(gym_id: Any, agent_path: Any, algo: str | None = None, features: Sequence[str] | str | None = None,
+            control_period_s: float | None = None, state_bounds: str = "space", trust_agent: bool = False,
+            seed: int = 0, *, actions: Sequence[str] | str | None = None, obs_norm: Any = None,
+            register: bool = True) -> tuple[GymAdapter, BlackBox, EnvSpec]:
+    """``(env, black_box, spec)`` for a gymnasium id (or env) and an agent; see the module docstring.
+
+    ``state_bounds``: ``"space"`` (finite observation-space bounds, the agent's rollout percentiles for the
+    rest) or ``"rollouts"`` (rollout percentiles for every feature); ``seed`` seeds those rollouts. Every
+    problem is an :class:`OwnAgentError` (a ``ValueError``) naming the input.
+    """
+    if state_bounds not in STATE_BOUNDS:
+        raise OwnAgentError(f"state_bounds must be one of {', '.join(STATE_BOUNDS)}, got {state_bounds!r}")
+    try:
+        seed = check_count(seed, "seed", 0, MAX_SEED)
+    except ValueError as exc:
+        raise OwnAgentError(str(exc)) from None
+    make_inner, gid = _make_env_factory(gym_id)
+    try:
+        inner = make_inner()
+    except gym.error.Error as exc:
+        raise OwnAgentError(f"gymnasium cannot make {gym_id!r}: {exc}") from None
+    try:
+        env = GymAdapter(inner, feature_names=features, action_names=actions, control_period_s=control_period_s,
+                         state_bounds=state_bounds)
+    except GymAdapterError as exc:
+        raise OwnAgentError(f"{gid or type(inner).__name__}: {exc}") from None
+    black_box = load_agent(agent_path, env, algo=algo, trust_agent=trust_agent, obs_norm=obs_norm)
+    bounds_info: dict[str, Any] = {}
+    if env.needs_state_bounds:
+        try:
+            bounds_info = env.fit_state_bounds(black_box, seed=seed)
+        except Exception as exc:  # noqa: BLE001 - the agent or the environment failed: say where
+            raise OwnAgentError(f"the agent's rollouts for the state bounds failed: {type(exc).__name__}: "
+                                f"{exc}") from None
+    name = spec_name(gid or type(inner.unwrapped).__name__)
+
+    existing = environments().get(name)
+    if existing is not None and not existing.plugin.startswith(_PLUGIN_PREFIX):
+        name = (name[:58] + "_agent")
+    fixed = dict(feature_names=env.feature_names, action_names=env.action_names,
+                 control_period_s=env.control_period_s if env.control_period_source == "argument" else None,
+                 state_bounds=state_bounds, state_low=env.state_low.copy(), state_high=env.state_high.copy())
+    sources = list(env.bounds_source)
+
+    def __init__(self: GymAdapter, _inner: gym.Env | None = None) -> None:
+        GymAdapter.__init__(self, _inner if _inner is not None else make_inner(), **fixed)
+        self.bounds_source = list(sources)
+
+    # the class carries what its instances have, as plugin environments' classes do (the plugin manager checks
+    # the class's control_period_s at registration)
+    cls = type(name, (GymAdapter,), {
+        "__init__": __init__, "__module__": __name__,
+        "__doc__": f"{gid}: GymAdapter with the valid ranges fixed by from_gym",
+        "feature_names": env.feature_names, "feature_units": env.feature_units, "action_names": env.action_names,
+        "action_units": env.action_units, "action_low": env.action_low.copy(), "action_high": env.action_high.copy(),
+        "state_low": env.state_low.copy(), "state_high": env.state_high.copy(),
+        "control_period_s": float(env.control_period_s)})
+    env_out = cls(inner)
+    if bounds_info:
+        black_box_desc = (f"; state ranges of {', '.join(bounds_info['features'])} from {bounds_info['episodes']} "
+                          f"agent episodes ({bounds_info['steps']} steps, seeds {bounds_info['seeds'][0]}-"
+                          f"{bounds_info['seeds'][1]}, percentiles {bounds_info['percentiles'][0]:g}-"
+                          f"{bounds_info['percentiles'][1]:g} %)")
+    else:
+        black_box_desc = ""
+    d = env_out.describe()
+    spec = EnvSpec(
+        name=name, make_env=cls, load_agent=lambda: black_box, gym_id=gid,
+        description=(f"gymnasium {gid or d['class']} through xaiframe's GymAdapter (control period "
+                     f"{env_out.control_period_s:g} s from {env_out.control_period_source}; state bounds "
+                     f"'{state_bounds}'{black_box_desc})"),
+        agent_description=black_box.name,
+    )
+    env_out.own_agent_spec = spec
+    env_out.bounds_info = bounds_info
+    # what resolve() was given, JSON-ready: a command can store it in run.json and resolve() again later
+    env_out.own_agent_args = {
+        "gym_id": gid, "agent": _recorded_path(agent_path),
+        "algo": algo, "features": list(env_out.feature_names), "actions": list(env_out.action_names),
+        "control_period_s": control_period_s, "state_bounds": state_bounds, "trust_agent": bool(trust_agent),
+        "seed": seed, "obs_norm": _recorded_path(obs_norm),
+        "state_low": env_out.state_low.tolist(), "state_high": env_out.state_high.tolist(),
+        "bounds": bounds_info}
+    if register:
+        _register(spec)
+        if environments().get(name) is None or environments()[name].obj is not spec:
+            why = [e for e in plugin_errors() if repr(name) in e]
+            warnings.warn(f"the environment {name!r} could not be registered for compare(): "
+                          f"{why[-1] if why else 'unknown reason'}", UserWarning, stacklevel=2)
+    return env_out, black_box, spec
+
+
+def _recorded_path(value: Any) -> str | None:
+    """A path or ``module:function`` as run.json records it: an existing file made absolute (so a command in
+    another folder finds it again), anything else as given; ``None`` for objects."""
+    if not isinstance(value, (str, os.PathLike)):
+        return None
+    p = Path(value)
+    return str(p.resolve()) if p.exists() else str(value)
+
+
+def resolve_recorded(recipe: Mapping[str, Any]) -> tuple[GymAdapter, BlackBox, EnvSpec]:
+    """:func:`resolve` again from ``env.own_agent_args`` as a run stored it (run.json's ``own_agent``)."""
+    try:
+        return resolve(recipe["gym_id"], recipe["agent"], algo=recipe.get("algo"), features=recipe.get("features"),
+                       control_period_s=recipe.get("control_period_s"),
+                       state_bounds=recipe.get("state_bounds", "space"), trust_agent=bool(recipe.get("trust_agent")),
+                       seed=int(recipe.get("seed") or 0), actions=recipe.get("actions"),
+                       obs_norm=recipe.get("obs_norm"))
+    except (KeyError, TypeError) as exc:
+        raise OwnAgentError(f"a recorded own agent lacks or mistypes {exc}") from None
+
+
+def from_gym(env_id_or_env: Any, agent: Any, *, algo: str | None = None,
+             features: Sequence[str] | str | None = None, control_period_s: float | None = None,
+             state_bounds: str = "space", trust_agent: bool = False, seed: int = 0,
+             actions: Sequence[str] | str | None = None, obs_norm: Any = None,
+             register: bool = True) -> tuple[GymAdapter, BlackBox]:
+    """``(env, black_box)`` for ``run_explained``: your gymnasium environment and agent (module docstring).
+
+    The environment's :class:`xaiframe.EnvSpec` is ``env.own_agent_spec`` (registered for ``compare`` unless
+    ``register=False``).
+    """
+    env, black_box, _spec = resolve(env_id_or_env, agent, algo=algo, features=features,
+                                    control_period_s=control_period_s, state_bounds=state_bounds,
+                                    trust_agent=trust_agent, seed=seed, actions=actions, obs_norm=obs_norm,
+                                    register=register)
+    return env, black_box
+
+
+# ---------------------------------------------------------------------------------------------- command line
+def add_own_agent_options(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """Add ``--gym-id --agent --algo --features --actions --control-period --state-bounds --obs-norm
+    --trust-agent`` to a command's parser (all default to "not given"; check with :func:`resolve_args`)."""
+    g = parser.add_argument_group("your own agent (instead of --env)")
+    g.add_argument("--gym-id", type=text("a gymnasium id"), default=None, metavar="ID",
+                   help="a gymnasium environment with Box observations and actions, e.g. Pendulum-v1 (with "
+                        "--agent; default: none, use --env)")
+    g.add_argument("--agent", type=text("an agent"), default=None, metavar="PATH|MODULE:FUNCTION",
+                   help="the agent: a stable-baselines3 .zip (read without unpickling), a torch policy .json "
+                        "(+ state dict) or module:function returning a callable obs -> action (with --gym-id; default: "
+                        "none, the environment's shipped agent)")
+    g.add_argument("--algo", choices=ALGO_CHOICES, default=None,
+                   help="algorithm of an SB3 zip (default: inferred from the zip)")
+    g.add_argument("--features", type=names, default=None, metavar="A,B,...",
+                   help="feature names, one per observation entry (default: obs0, obs1, ...)")
+    g.add_argument("--actions", type=names, default=None, metavar="A,B,...",
+                   help="action names, one per action entry (default: act0, act1, ...)")
+    g.add_argument("--control-period", type=bounded_float(0.0, 3600.0, low_open=True), default=None, metavar="S",
+                   help="seconds per step, in (0, 3600] (default: the environment's dt, else "
+                        "1/metadata['render_fps'])")
+    g.add_argument("--state-bounds", choices=STATE_BOUNDS, default="space",
+                   help="valid state ranges: 'space' = the observation space where finite, the 0.5-99.5 %% "
+                        "percentiles of 10 seeded agent episodes elsewhere; 'rollouts' = those percentiles for "
+                        "every feature (default: space)")
+    g.add_argument("--obs-norm", type=text("a file"), default=None, metavar="FILE",
+                   help="observation statistics of an agent trained under VecNormalize: .npz or .json with mean, "
+                        "var (optional clip_obs, epsilon); a .pkl only with --trust-agent (default: none)")
+    g.add_argument("--trust-agent", action="store_true",
+                   help="load an SB3 zip with stable-baselines3's own loader, which unpickles (runs) code in the "
+                        "file: only for files you made or trust (default: the safe loader)")
+    return parser
+
+
+_DEPENDENT = ("algo", "features", "actions", "control_period", "obs_norm")
+
+
+def own_agent_requested(args: argparse.Namespace) -> bool:
+    """True when the command line asks for an own agent (``--gym-id`` or ``--agent`` given)."""
+    return getattr(args, "gym_id", None) is not None or getattr(args, "agent", None) is not None
+
+
+def resolve_args(args: argparse.Namespace, seed: int | None = None,
+                 register: bool = True) -> tuple[GymAdapter, BlackBox, EnvSpec]:
+    """:func:`resolve` from the options of :func:`add_own_agent_options`; bad input is a ``UsageError``."""
+
+    gid, agent = getattr(args, "gym_id", None), getattr(args, "agent", None)
+    if gid is None or agent is None:
+        given = [f"--{k.replace('_', '-')}" for k in _DEPENDENT if getattr(args, k, None) is not None]
+        if gid is None and agent is None:
+            if given or getattr(args, "trust_agent", False):
+                raise UsageError(f"{(given or ['--trust-agent'])[0]} needs --gym-id and --agent")
+            raise UsageError("give --gym-id and --agent")
+        raise UsageError("--gym-id needs --agent" if agent is None else "--agent needs --gym-id")
+    if not _MODULE_FN.fullmatch(agent) or Path(agent).exists():
+        readable_file(agent, "agent file --agent")
+    if getattr(args, "obs_norm", None) is not None:
+        readable_file(args.obs_norm, "--obs-norm file")
+    try:
+        return resolve(gid, agent, algo=args.algo, features=args.features, control_period_s=args.control_period,
+                       state_bounds=args.state_bounds, trust_agent=bool(args.trust_agent),
+                       seed=int(seed if seed is not None else getattr(args, "seed", None) or 0),
+                       actions=getattr(args, "actions", None), obs_norm=getattr(args, "obs_norm", None),
+                       register=register)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None

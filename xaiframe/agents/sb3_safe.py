@@ -1,0 +1,459 @@
+"""Load a stable-baselines3 zip without unpickling it: the deterministic actor rebuilt in plain torch.
+
+An SB3 zip holds a ``data`` JSON document, ``policy.pth`` (the policy's
+``state_dict``) and optimizer states. Several ``data`` fields (the policy
+class, ``policy_kwargs`` with classes in it, the spaces, schedules) are stored
+as ``{":serialized:": BASE64_CLOUDPICKLE, ...readable parts...}``;
+``SB3.load`` unpickles them, so loading a zip from the internet runs whatever
+code the file carries. This module never does:
+
+* ``data`` is parsed as JSON; of a serialised field only the readable parts
+  SB3 writes next to the pickle are used (``policy_kwargs["net_arch"]``, the
+  activation's class *name*, ``squash_output``, ``use_sde``, ...). Each
+  pickle is only *scanned* (:func:`scan_pickle`, :mod:`pickletools`: opcodes
+  are listed, nothing is executed) for the classes and functions it would
+  import; a file whose pickles import anything beyond the plain SB3, torch,
+  numpy, gymnasium and collections classes a normal SB3 save holds (e.g.
+  ``os.system``, ``builtins.eval``, or code stored by value, such as a lambda
+  learning-rate schedule) is refused with :class:`UnsafeAgentError`.
+* ``policy.pth`` is read with ``torch.load(..., weights_only=True)``: tensors
+  only; any other pickled object is refused.
+* the observation and action spaces are the environment's (checked against
+  the readable shapes and bounds in ``data``).
+
+Supported (:func:`load_sb3_safe`): PPO and A2C with ``MlpPolicy``
+(``ActorCriticPolicy``; Gaussian or gSDE, ``squash_output`` with gSDE), SAC
+(``SACPolicy``, also with gSDE and ``clip_mean``), TD3 and DDPG
+(``TD3Policy``), with any ``net_arch`` (a list, or a dict with ``pi``/``vf`` or
+``pi``/``qf``) and a parameter-free activation (:data:`ACTIVATIONS`). The
+deterministic action is SB3's ``model.predict(obs, deterministic=True)``: the
+observation cast to float32, the actor's mean (``tanh`` of it for squashed
+policies), then clipped to the action space (Gaussian) or rescaled from
+``[-1, 1]`` to it (squashed: SAC, TD3, DDPG, gSDE with ``squash_output``),
+the same float32 arithmetic as SB3's. MlpPolicy does no observation
+normalisation for Box observations (``normalize_images`` only touches image
+spaces, which are refused here); agents trained under ``VecNormalize`` need
+its statistics (``obs_norm``: an ``.npz``/``.json`` with ``mean``, ``var``,
+optional ``clip_obs`` and ``epsilon``).
+
+Refused with :class:`UnsupportedAgentError` (each message suggests
+``trust_agent``): CNN and MultiInput policies, custom feature extractors,
+images, Dict or non-1-D observations, non-Box actions, unknown activations,
+layers other than Linear (LayerNorm, BatchNorm), a ``vecnormalize.pkl`` next
+to the zip without ``obs_norm``. :func:`load_sb3_trusted` is SB3's own
+``ALGO.load`` behind a :class:`UserWarning` that says it unpickles code.
+"""
+from __future__ import annotations
+
+import re
+import warnings
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from xaiframe.agents.sb3_zip import (
+    ALGOS,
+    TRUST_HINT,
+    Sb3AgentError,
+    Sb3Archive,
+    UnsafeAgentError,
+    UnsupportedAgentError,
+    infer_algo,
+    infer_algo_from_json,
+    read_sb3_zip,
+    readable_value,
+    scan_pickle,
+)
+from xaiframe.core.artifacts import read_json_artifact
+
+__all__ = [
+    "ACTIVATIONS",
+    "ALGOS",
+    "ObsNorm",
+    "SafeSb3Policy",
+    "Sb3AgentError",
+    "Sb3Archive",
+    "UnsafeAgentError",
+    "UnsupportedAgentError",
+    "infer_algo",
+    "load_obs_norm",
+    "load_sb3_safe",
+    "load_sb3_trusted",
+    "read_sb3_zip",
+    "scan_pickle",
+]
+
+#: activation class names (``torch.nn``) accepted: parameter-free, built with their defaults as SB3 does
+ACTIVATIONS = ("Tanh", "ReLU", "ELU", "LeakyReLU", "GELU", "SiLU", "Mish", "SELU", "CELU", "Sigmoid", "Softplus",
+               "Softsign", "Hardtanh", "ReLU6", "Hardswish", "Hardsigmoid", "Tanhshrink", "LogSigmoid", "Identity")
+_DEFAULT_ACTIVATION = {"ActorCriticPolicy": "Tanh", "SACPolicy": "ReLU", "TD3Policy": "ReLU"}
+
+
+# ---------------------------------------------------------------------------------------------- obs normalisation
+@dataclass
+class ObsNorm:
+    """``VecNormalize``'s observation normalisation: ``clip((obs - mean) / sqrt(var + epsilon), ±clip_obs)``."""
+
+    mean: np.ndarray
+    var: np.ndarray
+    clip_obs: float = 10.0
+    epsilon: float = 1e-8
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        return np.clip((obs - self.mean) / np.sqrt(self.var + self.epsilon), -self.clip_obs, self.clip_obs)
+
+
+def load_obs_norm(path: str | Path, n_obs: int, trust: bool = False) -> ObsNorm:
+    """Observation statistics from ``.npz``/``.json`` (``mean``, ``var``, optional ``clip_obs``, ``epsilon``).
+
+    A ``vecnormalize.pkl`` (SB3's own, a pickle) only with ``trust=True``.
+    """
+    p = Path(path)
+    if p.suffix.lower() == ".pkl":
+        if not trust:
+            raise UnsafeAgentError(f"{p}: a pickle (VecNormalize.save); the safe loader does not unpickle. Export "
+                                   f"its statistics: np.savez('norm.npz', mean=venv.obs_rms.mean, "
+                                   f"var=venv.obs_rms.var, clip_obs=venv.clip_obs, epsilon=venv.epsilon), or "
+                                   f"{TRUST_HINT}")
+        import pickle
+
+        warnings.warn(f"unpickling {p} (trust_agent): this runs any code the file carries", UserWarning,
+                      stacklevel=2)
+        with p.open("rb") as f:
+            vn = pickle.load(f)
+        if not getattr(vn, "norm_obs", True):
+            return ObsNorm(np.zeros(n_obs), np.ones(n_obs) - 1e-8, float("inf"), 1e-8)
+        mean, var = vn.obs_rms.mean, vn.obs_rms.var
+        clip, eps = float(vn.clip_obs), float(vn.epsilon)
+    elif p.suffix.lower() == ".npz":
+        try:
+            with np.load(p, allow_pickle=False) as z:
+                mean, var = z["mean"], z["var"]
+                clip = float(z["clip_obs"]) if "clip_obs" in z else 10.0
+                eps = float(z["epsilon"]) if "epsilon" in z else 1e-8
+        except (OSError, KeyError, ValueError) as exc:
+            raise Sb3AgentError(f"{p}: observation statistics: {exc}") from None
+    elif p.suffix.lower() == ".json":
+        doc = read_json_artifact(p, what="observation statistics")
+        if not isinstance(doc, dict) or "mean" not in doc or "var" not in doc:
+            raise Sb3AgentError(f"{p}: observation statistics need 'mean' and 'var'")
+        mean, var = doc["mean"], doc["var"]
+        clip, eps = float(doc.get("clip_obs", 10.0)), float(doc.get("epsilon", 1e-8))
+    else:
+        raise Sb3AgentError(f"{p}: observation statistics must be .npz or .json (or .pkl with trust)")
+    mean, var = np.asarray(mean, dtype=np.float64).reshape(-1), np.asarray(var, dtype=np.float64).reshape(-1)
+    if mean.shape != (n_obs,) or var.shape != (n_obs,):
+        raise Sb3AgentError(f"{p}: mean/var must have {n_obs} entries (one per observation), got "
+                            f"{mean.shape[0]}/{var.shape[0]}")
+    if not (np.isfinite(mean).all() and np.isfinite(var).all() and (var >= 0).all()) or not clip > 0 \
+            or not eps > 0:
+        raise Sb3AgentError(f"{p}: mean/var must be finite (var >= 0), clip_obs and epsilon positive")
+    return ObsNorm(mean, var, clip, eps)
+
+
+# ---------------------------------------------------------------------------------------------- the policy
+class SafeSb3Policy:
+    """The deterministic actor of an SB3 policy, rebuilt from its weights: observations -> physical actions.
+
+    ``__call__(obs)`` takes ``(n, n_obs)`` (or ``(n_obs,)``) and returns ``(n, n_actions)`` float32, equal to
+    ``model.predict(obs, deterministic=True)``. ``describe()`` says what was rebuilt.
+    """
+
+    def __init__(self, *, algo: str, policy_class: str, hidden: list[tuple[Any, Any]], head: tuple[Any, Any],
+                 activation: str, squash: bool, mean_clip: float | None, action_low: np.ndarray,
+                 action_high: np.ndarray, obs_norm: ObsNorm | None = None, source: str = "",
+                 sb3_version: str = "", sha256: str = "") -> None:
+        import torch
+
+        self.algo = algo
+        self.policy_class = policy_class
+        self.activation = activation
+        self.squash = bool(squash)
+        self.mean_clip = mean_clip
+        self.obs_norm = obs_norm
+        self.source = source
+        self.sb3_version = sb3_version
+        self.sha256 = sha256
+        self._hidden = [(W.detach().to(torch.float32).contiguous(), None if b is None else
+                         b.detach().to(torch.float32).contiguous()) for W, b in hidden]
+        self._head = (head[0].detach().to(torch.float32).contiguous(),
+                      None if head[1] is None else head[1].detach().to(torch.float32).contiguous())
+        self._act = getattr(torch.nn, activation)()
+        self.action_low = np.asarray(action_low, dtype=np.float32)
+        self.action_high = np.asarray(action_high, dtype=np.float32)
+        self.n_obs = int(self._hidden[0][0].shape[1] if self._hidden else self._head[0].shape[1])
+        self.n_actions = int(self._head[0].shape[0])
+
+    @property
+    def layer_sizes(self) -> list[int]:
+        return [self.n_obs] + [int(W.shape[0]) for W, _ in self._hidden] + [self.n_actions]
+
+    def describe(self) -> dict[str, Any]:
+        return {"algo": self.algo, "policy_class": self.policy_class, "layers": self.layer_sizes,
+                "activation": self.activation, "output": "tanh, rescaled to the action space" if self.squash
+                else "mean, clipped to the action space", "obs_norm": self.obs_norm is not None,
+                "file": self.source, "sha256": self.sha256, "sb3_version": self.sb3_version,
+                "loader": "xaiframe.agents.sb3_safe (nothing unpickled)"}
+
+    def policy_output(self, obs: Any) -> np.ndarray:
+        """The network's output before the action-space mapping (tanh applied for squashed policies)."""
+        import torch
+        import torch.nn.functional as F
+
+        x = np.asarray(obs)
+        if x.ndim == 1:
+            x = x[None, :]
+        if self.obs_norm is not None:
+            x = self.obs_norm(np.asarray(x, dtype=np.float64))
+        with torch.no_grad():
+            t = torch.from_numpy(np.array(x, dtype=np.float32))  # a copy: the runner's states are read-only
+            for W, b in self._hidden:
+                t = self._act(F.linear(t, W, b))
+            t = F.linear(t, *self._head)
+            if self.mean_clip is not None:
+                t = F.hardtanh(t, -self.mean_clip, self.mean_clip)
+            if self.squash:
+                t = torch.tanh(t)
+            return t.numpy()
+
+    def __call__(self, obs: Any) -> np.ndarray:
+        a = self.policy_output(obs)
+        if self.squash:  # SB3's BasePolicy.unscale_action, in the action space's float32
+            return self.action_low + (0.5 * (a + 1.0) * (self.action_high - self.action_low))
+        return np.clip(a, self.action_low, self.action_high)
+
+
+def _parse_array(text: Any) -> np.ndarray | None:
+    """``'[-1. -1. -8.]'`` (numpy's str of a small array, as SB3 writes bounds) as floats; None if elided."""
+    if not isinstance(text, str) or "..." in text:
+        return None
+    parts = text.replace("[", " ").replace("]", " ").split()
+    try:
+        return np.array([float(s) for s in parts], dtype=np.float64)
+    except ValueError:
+        return None
+
+
+def _check_space(archive: Sb3Archive, key: str, space: Any, what: str) -> None:
+    saved = readable_value(archive.data.get(key))
+    if not isinstance(saved, dict):
+        return
+    t = str(saved.get(":type:", ""))
+    if t and "Box" not in t:
+        raise UnsupportedAgentError(f"{archive.path}: the agent's {what} space is {t}; the safe loader supports "
+                                    f"Box spaces only. {TRUST_HINT}")
+    shape = saved.get("_shape")
+    if isinstance(shape, list) and tuple(shape) != tuple(space.shape):
+        raise Sb3AgentError(f"{archive.path}: the agent was trained on {what}s of shape {tuple(shape)}, the "
+                            f"environment's are {tuple(space.shape)}")
+    for bound in ("low", "high"):
+        arr = _parse_array(saved.get(bound))
+        if arr is None or arr.size != int(np.prod(space.shape)):
+            continue
+        env_b = np.asarray(getattr(space, bound), dtype=np.float64).reshape(-1)
+        both_inf = np.isinf(arr) & np.isinf(env_b) & (np.sign(arr) == np.sign(env_b))
+        close = np.isclose(arr, env_b, rtol=1e-6, atol=1e-6) | both_inf
+        if not close.all():
+            raise Sb3AgentError(f"{archive.path}: the agent was trained with {what} {bound} {arr.tolist()}, the "
+                                f"environment has {env_b.tolist()}; wrap the environment the way it was trained "
+                                f"(e.g. RescaleAction) and pass that environment")
+
+
+def _linear(state: dict[str, Any], prefix: str, used: set[str], path: Path) -> tuple[Any, Any]:
+    wk, bk = f"{prefix}.weight", f"{prefix}.bias"
+    if wk not in state:
+        raise UnsupportedAgentError(f"{path}: policy.pth has no {wk}. {TRUST_HINT}")
+    W = state[wk]
+    if W.ndim != 2:
+        raise UnsupportedAgentError(f"{path}: {wk} has shape {tuple(W.shape)}, not a Linear layer's. {TRUST_HINT}")
+    b = state.get(bk)
+    if b is not None and tuple(b.shape) != (W.shape[0],):
+        raise Sb3AgentError(f"{path}: {bk} has shape {tuple(b.shape)}, expected ({W.shape[0]},)")
+    used.update({wk} | ({bk} if b is not None else set()))
+    return W, b
+
+
+def _sequential(state: dict[str, Any], prefix: str, used: set[str], path: Path) -> list[tuple[Any, Any]]:
+    """Linear layers ``prefix.0, prefix.2, ...`` (an activation between each): SB3's ``create_mlp`` layout."""
+    idx = sorted({int(m.group(1)) for k in state if (m := re.fullmatch(re.escape(prefix) + r"\.(\d+)\.\w+", k))})
+    if idx != list(range(0, 2 * len(idx), 2)):
+        raise UnsupportedAgentError(f"{path}: the layers under {prefix} are {idx}, not Linear layers with one "
+                                    f"activation between each (LayerNorm/BatchNorm/Dropout?). {TRUST_HINT}")
+    return [_linear(state, f"{prefix}.{i}", used, path) for i in idx]
+
+
+def _activation(archive: Sb3Archive) -> str:
+    raw = archive.policy_kwargs.get("activation_fn")
+    if raw is None:
+        return _DEFAULT_ACTIVATION[archive.policy_class]
+    m = re.fullmatch(r"<class 'torch\.nn\.modules\.\w+\.(\w+)'>", str(raw))
+    if not m or m.group(1) not in ACTIVATIONS:
+        raise UnsupportedAgentError(f"{archive.path}: activation {raw!r} is not one the safe loader knows "
+                                    f"(torch.nn {', '.join(ACTIVATIONS)}). {TRUST_HINT}")
+    return m.group(1)
+
+
+_KNOWN_KWARGS = {"net_arch", "activation_fn", "use_sde", "log_std_init", "squash_output", "full_std", "use_expln",
+                 "clip_mean", "ortho_init", "optimizer_class", "optimizer_kwargs", "n_critics",
+                 "share_features_extractor", "normalize_images", "features_extractor_class",
+                 "features_extractor_kwargs", "lr_schedule", "sde_net_arch"}
+
+
+def _net_arch_pi(net_arch: Any) -> list[int] | None:
+    if isinstance(net_arch, list) and all(isinstance(v, int) for v in net_arch):
+        return net_arch
+    if isinstance(net_arch, dict) and isinstance(net_arch.get("pi"), list):
+        return net_arch["pi"]
+    return None
+
+
+def load_sb3_safe(path: str | Path, observation_space: Any, action_space: Any, *, algo: str | None = None,
+                  obs_norm: str | Path | ObsNorm | None = None) -> SafeSb3Policy:
+    """The deterministic actor of the SB3 zip at ``path`` for these spaces, without unpickling anything.
+
+    ``algo`` (``ppo``, ``a2c``, ``sac``, ``td3``, ``ddpg``) is inferred from the zip when ``None`` and must
+    agree with it otherwise. Raises :class:`UnsafeAgentError`, :class:`UnsupportedAgentError` or
+    :class:`Sb3AgentError` (all ``ValueError``).
+    """
+    from gymnasium import spaces
+
+    archive = read_sb3_zip(path)
+    p = archive.path
+    if not isinstance(observation_space, spaces.Box) or len(observation_space.shape) != 1:
+        raise UnsupportedAgentError(f"{p}: the safe loader supports flat Box observations only, the environment's "
+                                    f"are {observation_space}. {TRUST_HINT}")
+    if not isinstance(action_space, spaces.Box) or len(action_space.shape) != 1:
+        raise UnsupportedAgentError(f"{p}: the safe loader supports flat Box actions only, the environment's are "
+                                    f"{action_space}. {TRUST_HINT}")
+    pc = archive.policy_class
+    if pc not in _DEFAULT_ACTIVATION:
+        what = "a CNN policy" if "Cnn" in pc else "a MultiInput (Dict observation) policy" if "MultiInput" in pc \
+            else f"policy class {pc!r}"
+        raise UnsupportedAgentError(f"{p}: {what}; the safe loader rebuilds MlpPolicy of PPO, A2C, SAC, TD3 and "
+                                    f"DDPG only. {TRUST_HINT}")
+    inferred = infer_algo(archive)
+    if algo is not None:
+        algo = str(algo).lower()
+        if algo not in ALGOS:
+            raise Sb3AgentError(f"unknown algorithm {algo!r}; known: {', '.join(ALGOS)}")
+        if ALGOS[algo] != pc:
+            raise Sb3AgentError(f"{p}: saved by an algorithm with {pc} (looks like {inferred}), not {algo}")
+    else:
+        algo = inferred
+    unknown = sorted(set(archive.policy_kwargs) - _KNOWN_KWARGS)
+    if unknown:
+        raise UnsupportedAgentError(f"{p}: policy_kwargs {', '.join(unknown)} are not ones the safe loader knows "
+                                    f"the effect of. {TRUST_HINT}")
+    fe = archive.policy_kwargs.get("features_extractor_class")
+    if fe is not None and "FlattenExtractor" not in str(fe):
+        raise UnsupportedAgentError(f"{p}: custom features extractor {fe}. {TRUST_HINT}")
+    _check_space(archive, "observation_space", observation_space, "observation")
+    _check_space(archive, "action_space", action_space, "action")
+    if obs_norm is None:
+        for name in ("vecnormalize.pkl", "vec_normalize.pkl"):
+            if (p.parent / name).exists():
+                raise UnsupportedAgentError(
+                    f"{p}: {p.parent / name} lies next to the agent: it was probably trained under VecNormalize, "
+                    f"whose observation statistics the policy needs. Pass them (obs_norm / --obs-norm: an .npz or "
+                    f".json with mean and var), or {TRUST_HINT} (and the .pkl)")
+    elif not isinstance(obs_norm, ObsNorm):
+        obs_norm = load_obs_norm(obs_norm, int(observation_space.shape[0]))
+
+    kw, d, state = archive.policy_kwargs, archive.data, archive.state_dict
+    activation = _activation(archive)
+    use_sde = bool(d.get("use_sde", False) or kw.get("use_sde", False))
+    used: set[str] = set()
+    mean_clip = None
+    if pc == "ActorCriticPolicy":
+        hidden = _sequential(state, "mlp_extractor.policy_net", used, p)
+        head = _linear(state, "action_net", used, p)
+        squash = bool(use_sde and kw.get("squash_output", False))
+        allowed = ("mlp_extractor.value_net.", "value_net.", "log_std")
+    elif pc == "SACPolicy":
+        hidden = _sequential(state, "actor.latent_pi", used, p)
+        if use_sde and "actor.mu.0.weight" in state:
+            head = _linear(state, "actor.mu.0", used, p)
+            mean_clip = float(kw.get("clip_mean", 2.0))
+        else:
+            head = _linear(state, "actor.mu", used, p)
+        squash = True
+        allowed = ("actor.log_std", "critic.", "critic_target.")
+    else:  # TD3Policy (TD3, DDPG): mu = Linear, act, ..., Linear, Tanh
+        layers = _sequential(state, "actor.mu", used, p)
+        hidden, head = layers[:-1], layers[-1]
+        squash = True
+        allowed = ("actor_target.", "critic.", "critic_target.")
+    leftover = sorted(k for k in state if k not in used and not k.startswith(allowed))
+    if leftover:
+        raise UnsupportedAgentError(f"{p}: policy.pth holds parameters the safe loader does not know how to use "
+                                    f"({', '.join(leftover[:5])}{', ...' if len(leftover) > 5 else ''}): a custom "
+                                    f"features extractor or layer. {TRUST_HINT}")
+    # shapes chain from the observation to the action
+    n_obs, n_act = int(observation_space.shape[0]), int(action_space.shape[0])
+    dims = [n_obs]
+    for W, _ in hidden + [head]:
+        if int(W.shape[1]) != dims[-1]:
+            raise Sb3AgentError(f"{p}: the actor's layers do not chain: a layer takes {int(W.shape[1])} inputs "
+                                f"after {dims[-1]} (the environment has {n_obs} observations)")
+        dims.append(int(W.shape[0]))
+    if dims[-1] != n_act:
+        raise Sb3AgentError(f"{p}: the actor outputs {dims[-1]} actions, the environment takes {n_act}")
+    pi = _net_arch_pi(kw.get("net_arch"))
+    if pi is not None and list(pi) != dims[1:-1]:
+        raise Sb3AgentError(f"{p}: policy_kwargs.net_arch says hidden layers {list(pi)}, policy.pth has "
+                            f"{dims[1:-1]}")
+    for W, b in hidden + [head]:
+        for t in (W, b):
+            if t is not None and not bool(np.isfinite(t.detach().cpu().numpy()).all()):
+                raise Sb3AgentError(f"{p}: the actor's weights contain NaN or inf")
+    low, high = np.asarray(action_space.low), np.asarray(action_space.high)
+    if squash and not (np.isfinite(low).all() and np.isfinite(high).all()):
+        raise UnsupportedAgentError(f"{p}: a squashed policy needs finite action bounds, the environment's are "
+                                    f"{low}..{high}")
+    return SafeSb3Policy(algo=algo, policy_class=pc, hidden=hidden, head=head, activation=activation, squash=squash,
+                         mean_clip=mean_clip, action_low=low, action_high=high, obs_norm=obs_norm, source=str(p),
+                         sb3_version=archive.sb3_version, sha256=archive.sha256)
+
+
+# ---------------------------------------------------------------------------------------------- trusted path
+def _algo_class(algo: str) -> Any:
+    import stable_baselines3 as sb3
+
+    return {"ppo": sb3.PPO, "a2c": sb3.A2C, "sac": sb3.SAC, "td3": sb3.TD3, "ddpg": sb3.DDPG}[algo]
+
+
+def load_sb3_trusted(path: str | Path, algo: str | None = None, env: Any = None) -> Any:
+    """SB3's own ``ALGO.load(path)`` (``device="cpu"``), after a :class:`UserWarning`: it unpickles code.
+
+    ``algo`` is inferred from the zip (read safely first) when ``None``.
+    """
+    p = Path(path)
+    if algo is None:
+        try:
+            algo = infer_algo(read_sb3_zip(p))
+        except Sb3AgentError:  # pickled code, a CNN policy, ...: the readable JSON still names the policy's module
+            algo = infer_algo_from_json(p)
+    algo = str(algo).lower()
+    if algo not in ALGOS:
+        raise Sb3AgentError(f"unknown algorithm {algo!r}; known: {', '.join(ALGOS)}")
+    warnings.warn(f"loading {p} with stable-baselines3's own {algo.upper()}.load (trust_agent): it unpickles the "
+                  f"cloudpickled parts of the file, which runs any code they carry; only do this for files you "
+                  f"made or trust", UserWarning, stacklevel=2)
+    return _algo_class(algo).load(str(p), env=env, device="cpu")
+
+
+def sb3_model_callable(model: Any) -> Callable[[np.ndarray], np.ndarray]:
+    """``obs -> model.predict(obs, deterministic=True)`` clipped to the action space, ``(n, n_actions)`` float32."""
+    space = model.action_space
+    low, high = space.low, space.high
+    n_out = int(np.prod(space.shape))
+
+    def fn(X: np.ndarray) -> np.ndarray:
+        a, _ = model.predict(np.asarray(X, dtype=np.float32), deterministic=True)
+        return np.clip(np.asarray(a).reshape(len(X), n_out), low, high)
+
+    return fn
+

@@ -1,0 +1,418 @@
+"""A stable-baselines3 zip read without unpickling it: members bounded in size, the pickled ``data`` only
+*scanned* against an allow-list of globals, its JSON and the policy's tensors returned as data
+(:func:`read_sb3_zip`), and the algorithm inferred from them (:func:`infer_algo`).
+
+:mod:`xaiframe.agents.sb3_safe` rebuilds the actor from what this returns."""
+from __future__ import annotations
+
+import base64
+import binascii
+import hashlib
+import io
+import json
+import pickletools
+import re
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+#: algorithms this module knows, with the policy class each one's MlpPolicy is
+ALGOS = {"ppo": "ActorCriticPolicy", "a2c": "ActorCriticPolicy", "sac": "SACPolicy", "td3": "TD3Policy",
+         "ddpg": "TD3Policy"}
+
+
+#: largest member of the zip read into memory (a zip bomb is refused before it is inflated)
+MAX_MEMBER_BYTES = 256 * 1024 * 1024
+
+
+TRUST_HINT = ("if you trust this file (you trained it yourself), load it with SB3's own loader: trust_agent=True "
+               "(CLI --trust-agent), which unpickles the code inside it")
+
+
+class Sb3AgentError(ValueError):
+    """An SB3 zip that cannot be loaded safely: ``"FILE: problem"``."""
+
+
+class UnsafeAgentError(Sb3AgentError):
+    """The zip carries pickled code (or objects other than tensors in ``policy.pth``): refused, nothing run."""
+
+
+class UnsupportedAgentError(Sb3AgentError):
+    """A policy the safe loader cannot rebuild (CNN, Dict observations, an unknown activation, ...)."""
+
+
+# ---------------------------------------------------------------------------------------------- pickle scan
+_CLOUDPICKLE_MODULE = "cloudpickle.cloudpickle"
+
+
+_CP_NAMES = {"_make_function", "_builtin_type", "_function_setstate", "_make_cell", "_make_empty_cell", "subimport",
+             "_make_dict_keys", "_make_dict_values", "_make_dict_items"}
+
+
+_CLASS = r"[A-Z][A-Za-z0-9_]*"
+
+
+_SB3 = r"(?:stable_baselines3|sb3_contrib)"
+
+
+_NP_CORE = r"numpy(?:\._core|\.core)?(?:\.multiarray|\.numeric)?"
+
+
+#: (module regex, name regex) pairs a normal SB3 save's pickles import: data classes, no functions that act
+_ALLOWED_GLOBALS = [
+    (_SB3 + r"(?:\.\w+)*\.policies", _CLASS),
+    (_SB3 + r"\.common\.(?:buffers|type_aliases|noise|distributions|torch_layers|policies)", _CLASS),
+    (_SB3 + r"\.common\.utils", r"[A-Z]\w*Schedule"),
+    (_SB3 + r"\.her\.her_replay_buffer", _CLASS),
+    (r"torch\.nn\.modules\.(?:activation|linear|flatten|normalization|dropout|batchnorm|container)", _CLASS),
+    (r"torch\.optim(?:\.\w+)?", _CLASS),
+    (r"torch", r"(?:float16|float32|float64|bfloat16|int32|int64|bool|device|Size)"),
+    (r"gymnasium\.spaces(?:\.\w+)?", _CLASS),
+    (r"gym\.spaces(?:\.\w+)?", _CLASS),
+    (_NP_CORE, r"(?:_reconstruct|_frombuffer|scalar|dtype|ndarray)"),
+    (r"numpy", r"(?:dtype|ndarray|float16|float32|float64|int8|int16|int32|int64|uint8|bool_)"),
+    (r"numpy\.dtypes", r"\w+DType"),
+    (r"numpy\.random\._pickle", r"__(?:bit_generator|generator|randomstate)_ctor"),
+    (r"numpy\.random\._(?:pcg64|mt19937|philox|sfc64)", _CLASS),
+    (r"numpy\.random\.bit_generator", r"(?:SeedSequence|__pyx_unpickle_SeedSequence)"),
+    (r"numpy\.random(?:\.mtrand)?", r"(?:RandomState|Generator)"),
+    (r"collections", r"(?:deque|OrderedDict|defaultdict)"),
+    (r"builtins", r"(?:set|frozenset|slice|range|complex|bytearray|float|int|bool|str|bytes|list|tuple|dict|object)"),
+    (r"copyreg", r"_reconstructor"),
+    (re.escape(_CLOUDPICKLE_MODULE), "|".join(sorted(_CP_NAMES))),
+]
+
+
+_ALLOWED_RE = [(re.compile(m), re.compile(n)) for m, n in _ALLOWED_GLOBALS]
+
+
+def _allowed(module: str, name: str) -> bool:
+    return any(m.fullmatch(module) and n.fullmatch(name) for m, n in _ALLOWED_RE)
+
+
+class _Tag:
+    """What the scan knows of one value on the simulated pickle stack."""
+
+    __slots__ = ("kind", "value")
+
+    def __init__(self, kind: str, value: Any = None) -> None:
+        self.kind, self.value = kind, value  # kind: str, global, tuple, btype, func, obj, mark
+
+
+_MARK = _Tag("mark")
+
+
+_OBJ = _Tag("obj")
+
+
+#: cloudpickle's helpers for functions stored by value: building a function (or a cell) runs none of its code
+_CLOUDPICKLE = _CLOUDPICKLE_MODULE
+
+
+#: ``types`` names ``_builtin_type`` may fetch: data, or (the function types) functions that must never be called
+_BTYPES_DATA = {"CodeType", "CellType", "ModuleType", "MappingProxyType", "SimpleNamespace"}
+
+
+_BTYPES_FUNC = {"FunctionType", "LambdaType", "MethodType"}
+
+
+#: modules a by-value function's globals may import (``subimport``): data and maths libraries
+_SUBIMPORT_OK = re.compile(r"(?:numpy|math|torch|stable_baselines3|sb3_contrib|gymnasium|collections)(?:\.\w+)*")
+
+
+_STRING_OPS = {"SHORT_BINUNICODE", "BINUNICODE", "BINUNICODE8", "UNICODE", "SHORT_BINSTRING", "BINSTRING", "STRING"}
+
+
+_GET_OPS = {"BINGET", "LONG_BINGET", "GET"}
+
+
+_PUT_OPS = {"BINPUT", "LONG_BINPUT", "PUT"}
+
+
+_TUPLE_OPS = {"EMPTY_TUPLE": 0, "TUPLE1": 1, "TUPLE2": 2, "TUPLE3": 3}
+
+
+def _call(fn: _Tag, args: _Tag) -> _Tag:
+    """The value a call (REDUCE/NEWOBJ/OBJ) makes, or ``ValueError`` when it would run code."""
+    items = args.value if args.kind == "tuple" else None
+    first = items[0] if items else None
+    if fn.kind == "global":
+        module, name = fn.value
+        if module == _CLOUDPICKLE:
+            if name == "_make_function":
+                return _Tag("func")
+            if name == "_builtin_type":
+                return _Tag("btype", first.value if first is not None and first.kind == "str" else None)
+            if name == "subimport":
+                mod = first.value if first is not None and first.kind == "str" else None
+                if mod is None or not _SUBIMPORT_OK.fullmatch(mod):
+                    raise ValueError(f"imports the module {mod!r} (cloudpickle.subimport)")
+        return _OBJ
+    if fn.kind == "btype":
+        if fn.value in _BTYPES_DATA:
+            return _OBJ
+        if fn.value in _BTYPES_FUNC:
+            return _Tag("func")
+        raise ValueError(f"builds types.{fn.value} (cloudpickle._builtin_type)")
+    if fn.kind == "func":
+        raise ValueError("calls a function stored by value in the file while loading (code runs)")
+    raise ValueError("calls an object that is not a known class or function")
+
+
+def scan_pickle(payload: bytes) -> list[tuple[str, str]]:
+    """The ``(module, name)`` globals a pickle would import, read from its opcodes without executing it.
+
+    The pickle machine's stack is simulated (:mod:`pickletools` lists the opcodes; nothing is
+    unpickled) to know what every call (``REDUCE``, ``NEWOBJ``, ``OBJ``, ``INST``) would call. Raises
+    ``ValueError`` for a stream that is not a readable pickle, an import whose name is computed instead
+    of pushed as a plain string, an import outside the allow-list, a call of anything but an imported
+    class or function (in particular of a function stored by value: a lambda or closure may be *built*,
+    as cloudpickle stores learning-rate schedules, but calling it while loading runs its code), a
+    ``cloudpickle.subimport`` of a module other than numpy/math/torch/SB3/gymnasium, and persistent ids
+    or extension codes.
+    """
+    found: list[tuple[str, str]] = []
+    stack: list[_Tag] = []
+    memo: dict[Any, _Tag] = {}
+
+    def pop(n: int = 1) -> list[_Tag]:
+        if n > len(stack):
+            raise ValueError("stack underflow")
+        out = stack[len(stack) - n:]
+        del stack[len(stack) - n:]
+        return out
+
+    def pop_mark() -> list[_Tag]:
+        for i in range(len(stack) - 1, -1, -1):
+            if stack[i] is _MARK:
+                out = stack[i + 1:]
+                del stack[i:]
+                return out
+        raise ValueError("no MARK on the stack")
+
+    def imported(module: str, name: str) -> _Tag:
+        if not _allowed(module, name):
+            raise ValueError(f"imports {module}.{name}")
+        found.append((module, name))
+        return _Tag("global", (module, name))
+
+    try:
+        for op, arg, _pos in pickletools.genops(payload):
+            name = op.name
+            if name in _STRING_OPS:
+                stack.append(_Tag("str", arg if isinstance(arg, str) else
+                                  arg.decode("latin-1") if isinstance(arg, bytes) else str(arg)))
+            elif name == "MARK":
+                stack.append(_MARK)
+            elif name == "MEMOIZE":
+                memo[len(memo)] = stack[-1] if stack else _OBJ
+            elif name in _PUT_OPS:
+                memo[arg] = stack[-1] if stack else _OBJ
+            elif name in _GET_OPS:
+                if arg not in memo:
+                    raise ValueError(f"memo {arg} read before it is written")
+                stack.append(memo[arg])
+            elif name == "DUP":
+                stack.append(stack[-1] if stack else _OBJ)
+            elif name == "STACK_GLOBAL":
+                mod, attr = pop(2)
+                if mod.kind != "str" or attr.kind != "str":
+                    raise ValueError("an import (STACK_GLOBAL) whose module or name is computed, not a plain string")
+                stack.append(imported(mod.value, attr.value))
+            elif name == "GLOBAL":
+                module, _, attr = str(arg).partition(" ")
+                stack.append(imported(module, attr))
+            elif name == "INST":
+                module, _, attr = str(arg).partition(" ")
+                args = pop_mark()
+                stack.append(_call(imported(module, attr), _Tag("tuple", args)))
+            elif name == "OBJ":
+                items = pop_mark()
+                if not items:
+                    raise ValueError("OBJ without a class")
+                stack.append(_call(items[0], _Tag("tuple", items[1:])))
+            elif name == "REDUCE":
+                fn, args = pop(2)
+                stack.append(_call(fn, args))
+            elif name in ("NEWOBJ", "NEWOBJ_EX"):
+                parts = pop(2 if name == "NEWOBJ" else 3)
+                cls = parts[0]
+                if cls.kind != "global":
+                    raise ValueError("creates an instance of a class that is not imported by name")
+                stack.append(_OBJ)
+            elif name in _TUPLE_OPS:
+                stack.append(_Tag("tuple", pop(_TUPLE_OPS[name]) if _TUPLE_OPS[name] else []))
+            elif name == "TUPLE":
+                stack.append(_Tag("tuple", pop_mark()))
+            elif name in ("PERSID", "BINPERSID", "EXT1", "EXT2", "EXT4"):
+                raise ValueError(f"uses {name} (objects from outside the pickle)")
+            elif name in ("PROTO", "FRAME", "STOP"):
+                pass
+            else:  # generic stack effect from pickletools' description of the opcode
+                before = op.stack_before
+                if pickletools.markobject in before:
+                    below = before.index(pickletools.markobject)
+                    pop_mark()
+                    pop(below)
+                else:
+                    pop(len(before))
+                stack.extend([_OBJ] * len(op.stack_after))
+    except ValueError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - pickletools raises various errors on garbage
+        raise ValueError(f"not a readable pickle ({type(exc).__name__}: {exc})") from None
+    return found
+
+
+# ---------------------------------------------------------------------------------------------- the archive
+@dataclass
+class Sb3Archive:
+    """What :func:`read_sb3_zip` read from an SB3 zip (nothing unpickled)."""
+
+    path: Path
+    data: dict[str, Any]
+    state_dict: dict[str, Any]
+    policy_class: str
+    policy_kwargs: dict[str, Any]
+    sb3_version: str
+    sha256: str
+    imports: dict[str, list[tuple[str, str]]] = field(default_factory=dict)
+
+
+def read_member(zf: zipfile.ZipFile, name: str, path: Path, limit: int = MAX_MEMBER_BYTES) -> bytes:
+    try:
+        info = zf.getinfo(name)
+    except KeyError:
+        raise Sb3AgentError(f"{path}: not a stable-baselines3 zip: no '{name}' inside "
+                            f"(members: {', '.join(zf.namelist()[:10]) or 'none'})") from None
+    if info.file_size > limit:
+        raise Sb3AgentError(f"{path}: {name} is {info.file_size:,} bytes inflated, more than {limit:,}")
+    try:
+        with zf.open(info) as f:
+            blob = f.read(limit + 1)
+    except (zipfile.BadZipFile, OSError, EOFError, RuntimeError, NotImplementedError) as exc:
+        raise Sb3AgentError(f"{path}: {name} cannot be read: {exc}") from None
+    if len(blob) > limit:
+        raise Sb3AgentError(f"{path}: {name} is more than {limit:,} bytes inflated")
+    return blob
+
+
+def readable_value(value: Any) -> Any:
+    """A ``data`` field without its pickle: the readable parts SB3 writes next to ``:serialized:``."""
+    if isinstance(value, dict) and ":serialized:" in value:
+        return {k: v for k, v in value.items() if k != ":serialized:"}
+    return value
+
+
+def read_sb3_zip(path: str | Path) -> Sb3Archive:
+    """Read an SB3 zip's JSON ``data`` and ``policy.pth`` (tensors only); scan every pickle, unpickle none.
+
+    Raises :class:`UnsafeAgentError` for pickled code or non-tensor weights, :class:`Sb3AgentError` for a
+    file that is not a readable SB3 zip.
+    """
+    import torch
+
+    p = Path(path)
+    try:
+        raw = p.read_bytes() if p.stat().st_size <= MAX_MEMBER_BYTES else None
+    except OSError as exc:
+        raise Sb3AgentError(f"{p}: cannot read: {exc.strerror or exc}") from None
+    if raw is None:
+        raise Sb3AgentError(f"{p}: larger than {MAX_MEMBER_BYTES:,} bytes")
+    sha = hashlib.sha256(raw).hexdigest()
+    try:
+        zf = zipfile.ZipFile(io.BytesIO(raw))
+    except zipfile.BadZipFile as exc:
+        raise Sb3AgentError(f"{p}: not a zip file ({exc})") from None
+    with zf:
+        text = read_member(zf, "data", p, 64 * 1024 * 1024)
+        try:
+            data = json.loads(text.decode("utf-8"))
+        except (UnicodeDecodeError, ValueError, RecursionError) as exc:
+            raise Sb3AgentError(f"{p}: data: not JSON ({exc})") from None
+        if not isinstance(data, dict):
+            raise Sb3AgentError(f"{p}: data: expected a JSON object, got {type(data).__name__}")
+        imports: dict[str, list[tuple[str, str]]] = {}
+        for key, value in data.items():
+            if not (isinstance(value, dict) and ":serialized:" in value):
+                continue
+            blob = value[":serialized:"]
+            if not isinstance(blob, str):
+                raise Sb3AgentError(f"{p}: data.{key}: ':serialized:' is not a base64 string")
+            try:
+                payload = base64.b64decode(blob.encode("ascii"), validate=True)
+            except (binascii.Error, UnicodeEncodeError, ValueError):
+                raise Sb3AgentError(f"{p}: data.{key}: ':serialized:' is not valid base64") from None
+            try:
+                globals_ = scan_pickle(payload)
+            except ValueError as exc:
+                raise UnsafeAgentError(f"{p}: data.{key}: the pickled part {exc} when SB3's load unpickles it "
+                                       f"(code, not data); refused without running anything. {TRUST_HINT}") from None
+            imports[key] = globals_
+        pth = read_member(zf, "policy.pth", p)
+        try:
+            state = torch.load(io.BytesIO(pth), map_location="cpu", weights_only=True)
+        except Exception as exc:  # noqa: BLE001 - UnpicklingError, RuntimeError, EOFError ...: all mean "refused"
+            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            raise UnsafeAgentError(f"{p}: policy.pth: not a plain tensor state dict (torch.load with "
+                                   f"weights_only=True refused it: {first[:300]}); refused. {TRUST_HINT}") from None
+        if not isinstance(state, dict) or not all(isinstance(k, str) and isinstance(v, torch.Tensor)
+                                                  for k, v in state.items()):
+            raise UnsafeAgentError(f"{p}: policy.pth: expected a dict of name -> tensor, got "
+                                   f"{type(state).__name__}; refused")
+        version = ""
+        if "_stable_baselines3_version" in zf.namelist():
+            version = read_member(zf, "_stable_baselines3_version", p, 1024).decode("utf-8", "replace").strip()
+
+    pc = data.get("policy_class")
+    policy_class = ""
+    pc_globals = imports.get("policy_class", [])
+    if pc_globals:
+        policy_class = pc_globals[0][1]
+    elif isinstance(pc, dict):  # readable parts only: "<function ActorCriticPolicy.__init__ at 0x...>"
+        m = re.match(r"<function (\w+)\.__init__", str(pc.get("__init__", "")))
+        policy_class = m.group(1) if m else ""
+    if not policy_class:
+        raise Sb3AgentError(f"{p}: data.policy_class: cannot tell the policy class")
+    kwargs = readable_value(data.get("policy_kwargs") or {})
+    if not isinstance(kwargs, dict):
+        raise Sb3AgentError(f"{p}: data.policy_kwargs: expected an object, got {type(kwargs).__name__}")
+    kwargs = {k: v for k, v in kwargs.items() if k != ":type:"}
+    return Sb3Archive(p, data, state, policy_class, kwargs, version, sha, imports)
+
+
+def infer_algo(archive: Sb3Archive) -> str:
+    """The algorithm that saved the zip, from its hyper-parameters (SB3 does not store the algorithm's name)."""
+    d = archive.data
+    pc = archive.policy_class
+    if pc == "SACPolicy":
+        return "sac"
+    if pc == "TD3Policy":
+        # DDPG is TD3 with policy_delay=1, no target smoothing noise clip and one critic (SB3's DDPG defaults)
+        if d.get("policy_delay") == 1 and d.get("target_noise_clip") == 0.0 and \
+                archive.policy_kwargs.get("n_critics") == 1:
+            return "ddpg"
+        return "td3"
+    if pc.endswith(("ActorCriticPolicy", "ActorCriticCnnPolicy")):
+        return "ppo" if "clip_range" in d or "n_epochs" in d else "a2c"
+    raise UnsupportedAgentError(f"{archive.path}: policy class {pc!r} is not one the safe loader knows "
+                                f"({', '.join(sorted(set(ALGOS.values())))}). {TRUST_HINT}")
+
+
+def infer_algo_from_json(p: Path) -> str:
+    try:
+        with zipfile.ZipFile(p) as zf:
+            data = json.loads(read_member(zf, "data", p, 64 * 1024 * 1024))
+    except (zipfile.BadZipFile, ValueError, OSError) as exc:
+        raise Sb3AgentError(f"{p}: cannot tell the algorithm ({exc}); give it (algo=..., CLI --algo)") from None
+    pc = readable_value(data.get("policy_class", {}))
+    module = str(pc.get("__module__", "")) if isinstance(pc, dict) else ""
+    if ".sac." in module:
+        return "sac"
+    if ".td3." in module:
+        return "ddpg" if data.get("policy_delay") == 1 and data.get("target_noise_clip") == 0.0 else "td3"
+    if module.startswith("stable_baselines3.common"):
+        return "ppo" if "clip_range" in data else "a2c"
+    raise Sb3AgentError(f"{p}: cannot tell the algorithm from policy module {module!r}; give it (algo=..., "
+                        f"CLI --algo)")

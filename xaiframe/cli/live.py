@@ -1,0 +1,46 @@
+"""``xaiframe live``: the agent on a wall clock, explainers beside it in their own processes."""
+from __future__ import annotations
+
+import argparse
+import sys
+
+from xaiframe.cli.common import EXIT_PLUGIN_FAILED, apply_tree, check_set_names, env_spec, make_explainer, parse_sets
+from xaiframe.cli.runs import checked_config, finish_run, own_agent_extra, run_explainers, run_folder
+from xaiframe.cli.view import start_for_live
+from xaiframe.core.errors import UsageError
+from xaiframe.live.loop import LiveFitError, run_live
+from xaiframe.run.tables import format_live_table
+
+
+def cmd_live(args: argparse.Namespace) -> int:
+    spec = env_spec(args)  # first: an own agent's recipe (own_agent_extra) is read here
+    config = checked_config(episodes=args.episodes, seed=args.seed, fit_episodes=args.fit_episodes,
+                            trust_threshold=args.trust_threshold / 100.0, overwrite=args.overwrite,
+                            progress=not args.no_progress, extra_meta=own_agent_extra(args))
+    names = run_explainers(args, spec)  # --explainers itself refuses a name given twice
+    sets = parse_sets(args.set)
+    check_set_names(sets, names, "live run")
+    apply_tree(sets, args.tree, names)
+    domain = spec.make_env()
+    for n in names:  # every typed parameter checked before any work (run_live builds them again the same way)
+        make_explainer(spec, n, sets.get(n, {}), seed=args.seed, domain=domain)
+    out = run_folder(args, spec)
+    duration = args.duration if args.episodes is None else None
+    try:
+        page = start_for_live(out, args)  # prints the URL; None without --serve
+    except (ValueError, OSError) as exc:
+        raise UsageError(f"--serve: {exc}") from None
+    try:
+        summary, run_dir = run_live(spec, names, config, params=sets, speed=args.speed, duration_s=duration,
+                                    baseline_seconds=args.baseline_seconds, out_dir=out,
+                                    threads_per_worker=args.threads_per_worker, agent_threads=args.threads,
+                                    loop_cpu=args.loop_cpu)
+    except LiveFitError as exc:
+        print(f"xaiframe: error: {exc}", file=sys.stderr)
+        return EXIT_PLUGIN_FAILED
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    finally:
+        if page is not None:
+            page.stop()
+    return finish_run(args, summary, run_dir, format_live_table(summary))

@@ -1,0 +1,67 @@
+"""``xaiframe view RUN_DIR``, and the live page started beside ``xaiframe live --serve``.
+
+The options are in :mod:`xaiframe.cli.parser` (``view_options``, ``add_serve_options``); this module
+runs the commands. The server itself (starlette, uvicorn) is imported when a page is served.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+from typing import Any, TextIO
+
+from xaiframe import server  # its names load starlette on first use (xaiframe.server.__getattr__)
+
+__all__ = ["run_view", "start_for_live"]
+
+
+def _say_url(handle: Any, what: str, out: TextIO) -> None:
+    print(f"{what} at {handle.url}", file=out, flush=True)
+    if handle.token:
+        print(f"the page needs its token (it is in the URL above): {handle.token}", file=out, flush=True)
+
+
+def run_view(args: argparse.Namespace, out: TextIO | None = None) -> int:
+    """``xaiframe view``: serve ``args.run_dir`` until Ctrl-C; returns the exit code."""
+    out = out or sys.stdout
+    run_dir = Path(args.run_dir)
+    if not run_dir.is_dir():
+        print(f"xaiframe view: error: {run_dir} is not a run folder (no such directory)", file=sys.stderr)
+        return 2
+    if not (run_dir / "run.json").exists():
+        print(f"xaiframe view: {run_dir} has no run.json yet; the page waits for it", file=sys.stderr)
+    try:
+        handle = server.serve_run(run_dir, host=args.host, port=args.port, token=args.token, open_browser=args.open)
+    except ValueError as exc:
+        print(f"xaiframe view: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:
+        print(f"xaiframe view: error: cannot serve on {args.host}:{args.port}: {exc}", file=sys.stderr)
+        return 1
+    _say_url(handle, f"serving {run_dir}", out)
+    print("Ctrl-C to stop", file=out, flush=True)
+    try:
+        while handle.running:
+            time.sleep(0.25)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        handle.stop()
+    return 0
+
+
+def start_for_live(run_dir: str | Path, args: argparse.Namespace, out: TextIO | None = None) -> Any:
+    """Start the page's server on ``run_dir`` (which the live run may not have created yet) when ``--serve``.
+
+    Returns the :class:`~xaiframe.server.ServerHandle` (call ``stop()`` when the run is over; the page
+    keeps the finished run for replay until then) or ``None`` without ``--serve``. Raises ``ValueError``
+    for a bad host/token and ``OSError`` when the port cannot be bound.
+    """
+    if not getattr(args, "serve", False):
+        return None
+    handle = server.serve_run(run_dir, host=getattr(args, "serve_host", "127.0.0.1"), port=getattr(args, "serve_port", 0),
+                       token=getattr(args, "serve_token", None), open_browser=getattr(args, "serve_open", False),
+                       must_exist=False)
+    _say_url(handle, "live page", out or sys.stderr)
+    return handle
