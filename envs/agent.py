@@ -12,8 +12,8 @@ same arithmetic in NumPy (:mod:`xaiframe_envs.numpy_policy`), which is what
 to [-1, 1], then the environment's ``scale_action``): explaining a shipped
 agent needs no torch. Reading the files needs no torch either.
 
-Both files are checked through :mod:`xaiframe.artifacts` before a network is
-built; every problem is an :class:`xaiframe.artifacts.ArtifactError` (a
+Both files are checked through :mod:`xaiframe.core.artifacts` before a network is
+built; every problem is an :class:`xaiframe.core.artifacts.ArtifactError` (a
 ``ValueError``) ``"{file}: {field}: {problem}"``. The JSON must be strict
 (no NaN), at most 256 MiB and 64 levels deep, format ``xaiframe-policy``
 version 1 (the integer); ``layers`` a non-empty list (at most
@@ -28,6 +28,7 @@ number finite with ``|v| <= 1e15``.
 """
 from __future__ import annotations
 
+import io
 import tokenize
 import zipfile
 from pathlib import Path
@@ -35,19 +36,23 @@ from typing import Any
 
 import numpy as np
 
-from xaiframe.artifacts import (MAX_BYTES, ArtifactError, check_bool, check_choice, check_file, check_float, check_int,
-                                check_str, check_type, field, read_json_artifact, sub_field, write_bytes_atomic,
-                                write_json_atomic)
-from xaiframe.blackbox import BlackBox
+from xaiframe.core.artifacts import (MAX_BYTES, ArtifactError, check_bool, check_choice, check_file, check_float,
+                                     check_int, check_str, check_type, field, read_json_artifact, sub_field,
+                                     write_bytes_atomic, write_json_atomic)
+from xaiframe.core.blackbox import BlackBox
+from xaiframe.core.environment import XaiEnv
 
 from .numpy_policy import NumpyPolicy
 
-__all__ = ["POLICY_FORMAT", "POLICY_VERSION", "AGENT_DIR", "export_sb3_policy", "read_policy", "load_policy",
-           "load_numpy_policy", "policy_black_box"]
+__all__ = ["POLICY_FORMAT", "POLICY_VERSION", "AGENT_DIR", "PENDULUM_AGENT", "DOCKING_AGENT", "export_sb3_policy",
+           "read_policy", "load_policy", "load_numpy_policy", "policy_black_box"]
 
 POLICY_FORMAT = "xaiframe-policy"
 POLICY_VERSION = 1
 AGENT_DIR = Path(__file__).parent / "agents"
+#: the shipped agents' files (paths without suffix: ``.npz`` weights, ``.json`` metadata)
+PENDULUM_AGENT = AGENT_DIR / "pendulum"
+DOCKING_AGENT = AGENT_DIR / "docking"
 ACTIVATIONS = ("relu", "tanh")
 #: most layers and widest layer an agent file may describe
 MAX_LAYERS = 64
@@ -85,8 +90,6 @@ def export_sb3_policy(model: Any, path: str | Path, metadata: dict[str, Any] | N
     if obs_rms is not None:
         arrays["obs_mean"] = np.asarray(obs_rms.mean, dtype=np.float64)
         arrays["obs_var"] = np.asarray(obs_rms.var, dtype=np.float64)
-    import io
-
     buf = io.BytesIO()
     np.savez(buf, **arrays)
     write_bytes_atomic(path.with_suffix(".npz"), buf.getvalue())
@@ -214,7 +217,7 @@ def read_policy(path: str | Path) -> tuple[dict[str, Any], dict[str, Any]]:
 def load_policy(path: str | Path) -> tuple[Any, dict[str, Any]]:
     """Rebuild an exported actor as a ``torch.nn.Module`` (:class:`xaiframe_envs.torch_policy.PolicyNetwork`)."""
     kwargs, meta = read_policy(path)
-    from .torch_policy import PolicyNetwork
+    from .torch_policy import PolicyNetwork  # lazy: torch, only for the torch module (the NumPy forward needs none)
 
     net = PolicyNetwork(**kwargs)
     net.eval()
@@ -235,8 +238,6 @@ def policy_black_box(path: str | Path, env: Any, name: str | None = None) -> Bla
             f"agent {path} maps {policy.n_inputs} -> {policy.n_outputs}, but the environment has "
             f"{len(env.feature_names)} features and {len(env.action_names)} actions"
         )
-    from xaiframe.environment import XaiEnv
-
     if getattr(type(env), "scale_action", None) is XaiEnv.scale_action:
         act = policy.scaled(env.action_low, env.action_high)  # the scaling inside the forward pass, bitwise the same
     else:

@@ -79,7 +79,7 @@ class NumpyPolicy:
     def scaled(self, low: np.ndarray, high: np.ndarray) -> "NumpyPolicy":
         """This policy with its actions mapped from [-1, 1] to ``[low, high]`` in the same pass.
 
-        The map is :meth:`xaiframe.environment.XaiEnv.scale_action`'s ``low + (a + 1) * 0.5 * (high - low)``
+        The map is :meth:`xaiframe.core.environment.XaiEnv.scale_action`'s ``low + (a + 1) * 0.5 * (high - low)``
         in float64, bitwise (its clip is the forward's own last step): a separate call was 4 more array
         operations, 8 of a one-state docking call's 37 µs.
         """
@@ -98,8 +98,8 @@ class NumpyPolicy:
         was 28 µs on docking, two thirds of it per-operation overhead around a 10 µs product.
         """
         global _forward_one_kernel
-        if _forward_one_kernel is None:  # numba is imported on the first one-state call, not at start-up
-            from .policy_kernel import forward_one as _forward_one_kernel
+        if _forward_one_kernel is None:
+            from .policy_kernel import forward_one as _forward_one_kernel  # lazy: numba, on the first one-state call
         if self._kernel_args is None:
             n = self.n_inputs
             norm = (np.stack([self.obs_mean, self.obs_std, np.full(n, self.clip_obs, dtype=_F32)]) if self.normalize

@@ -10,18 +10,24 @@ than ``x`` and ``y`` independently.
 """
 from __future__ import annotations
 
-from typing import Any
+import math
+from typing import Any, Sequence
 
 import numpy as np
 from gymnasium import spaces
 from gymnasium.envs.classic_control.pendulum import PendulumEnv as _GymPendulum
 
-from xaiframe.environment import XaiEnv
+from xaiframe.core.environment import XaiEnv
 
-__all__ = ["PendulumEnv", "MAX_EPISODE_STEPS", "pendulum_scene", "pendulum_scene_shapes"]
+from .scene_style import FORCE, OVERLAY, ROD, step_row
+
+__all__ = ["PendulumEnv", "MAX_EPISODE_STEPS", "PENDULUM_GROUPS", "draw_pendulum", "pendulum_scene",
+           "pendulum_scene_shapes"]
 
 #: gymnasium's time limit for Pendulum-v1 (applied here, so ``make_env`` needs no TimeLimit wrapper)
 MAX_EPISODE_STEPS = 200
+#: compressed features of the pendulum operator view: the angle is carried by (x, y) together
+PENDULUM_GROUPS: dict[str, list[str]] = {"Angle": ["x", "y"], "Angular velocity": ["theta_dot"]}
 
 
 class PendulumEnv(XaiEnv):
@@ -105,6 +111,11 @@ class PendulumEnv(XaiEnv):
             raise RuntimeError("call reset() first")
         return float(self._inner.state[0])
 
+    @property
+    def physical_state(self) -> np.ndarray:
+        """gymnasium's own state ``[θ, θ̇]`` as float64 (θ unnormalised, as gymnasium integrates it)."""
+        return np.asarray(self._inner.state, dtype=np.float64)
+
     def current_state(self) -> np.ndarray:
         """The last observation ``[x, y, theta_dot]`` as float64 (exactly what the agent saw)."""
         if self._obs is None:
@@ -124,6 +135,73 @@ class PendulumEnv(XaiEnv):
         """Observations ``(cos θ, sin θ, θ̇)`` for angles and angular velocities (for plots and counterfactuals)."""
         theta, theta_dot = np.broadcast_arrays(np.asarray(theta, dtype=np.float64), np.asarray(theta_dot, dtype=np.float64))
         return np.stack([np.cos(theta), np.sin(theta), theta_dot], axis=-1)
+
+
+# ------------------------------------------------------------------ operator view (EnvSpec.draw_scene)
+def _pendulum_tip(state: np.ndarray) -> tuple[float, float]:
+    """Plot coordinates of the tip: upright (theta = 0) is up, positive theta turns counter-clockwise.
+
+    Not projected onto the unit circle: an infeasible counterfactual (x² + y² ≠ 1, Paper E §4) shows as a
+    rod that is too long or too short against the dotted circle.
+    """
+    return -float(state[1]), float(state[0])
+
+
+def _torque_arc(ax: Any, torque: float, max_torque: float, radius: float, colour: str, style: str = "-",
+                label: str | None = None) -> None:
+    """An arc around the pivot whose length shows |torque|, arrow head in its direction (CCW = positive)."""
+    frac = min(abs(torque) / max_torque, 1.0) if max_torque > 0 else 0.0
+    if frac < 1e-3:
+        ax.plot([0], [-radius], marker="o", color=colour, markersize=4)
+        return
+    span = math.radians(270.0) * frac  # centred below the pivot: the upright rod stays in the gap
+    start = -math.pi / 2 - math.copysign(span / 2, torque)
+    t = start + np.linspace(0.0, math.copysign(span, torque), 60)
+    xs, ys = radius * np.cos(t), radius * np.sin(t)
+    ax.plot(xs[:-3], ys[:-3], color=colour, lw=3, ls=style, solid_capstyle="butt", label=label)
+    ax.annotate("", xy=(xs[-1], ys[-1]), xytext=(xs[-4], ys[-4]),
+                arrowprops=dict(arrowstyle="-|>,head_width=0.5,head_length=0.9", color=colour, lw=3))
+
+
+def draw_pendulum(ax: Any, states: Any, actions: Any, step: int, overlay: tuple[Any, Any] | None = None,
+                  max_torque: float = 2.0) -> None:
+    """The pendulum at ``states[step]``: rod from the pivot, the torque as an arc, the tip's recent trace."""
+    s = step_row(states, step)
+    a = np.asarray(actions, dtype=np.float64).reshape(len(np.asarray(states)), -1)[step]
+    all_states = np.asarray(states, dtype=np.float64)
+    ax.set_aspect("equal")
+    ax.set_xlim(-1.35, 1.35)
+    ax.set_ylim(-1.35, 1.35)
+    ax.set_xticks([])
+    ax.set_yticks([])
+    ax.add_patch(_circle((0, 0), 1.0, fill=False, ec="#DDDDDD", lw=1, ls=":"))
+    # recent tip trace: where the rod has been over the last 10 steps
+    lo = max(0, step - 10)
+    trace = np.array([_pendulum_tip(r) for r in all_states[lo:step + 1]])
+    if len(trace) > 1:
+        ax.plot(trace[:, 0], trace[:, 1], color=ROD, alpha=0.35, lw=2)
+    tx, ty = _pendulum_tip(s)
+    ax.plot([0, tx], [0, ty], color=ROD, lw=7, solid_capstyle="round", label="actual")
+    ax.plot([tx], [ty], marker="o", color=ROD, markersize=12)
+    _torque_arc(ax, float(a[0]), max_torque, 0.28, FORCE)
+    if overlay is not None:
+        cs = np.asarray(overlay[0], dtype=np.float64)
+        ca = np.asarray(overlay[1], dtype=np.float64).reshape(-1)
+        ox, oy = _pendulum_tip(cs)
+        ax.plot([0, ox], [0, oy], color=OVERLAY, lw=5, ls=(0, (3, 1.5)), label="counterfactual")
+        ax.plot([ox], [oy], marker="o", color=OVERLAY, markersize=10)
+        _torque_arc(ax, float(ca[0]), max_torque, 0.42, OVERLAY, style="--")
+        ax.text(0.0, -1.22, f"torque {float(a[0]):+.2f} N·m", color=FORCE, ha="right", fontsize=10)
+        ax.text(0.08, -1.22, f"counterfactual {float(ca[0]):+.2f} N·m", color=OVERLAY, ha="left", fontsize=10)
+    else:
+        ax.text(0.0, -1.22, f"torque {float(a[0]):+.2f} N·m", color=FORCE, ha="center", fontsize=10)
+    ax.plot([0], [0], marker="o", color="#333333", markersize=8)
+
+
+def _circle(xy: Sequence[float], r: float, **kw: Any) -> Any:
+    from matplotlib.patches import Circle
+
+    return Circle(xy, r, **kw)
 
 
 # ------------------------------------------------------------------ browser scene (EnvSpec.scene, scene_shapes)

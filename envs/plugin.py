@@ -1,7 +1,8 @@
 """The built-in environment plugin: registers the Pendulum (and, once installed, Docking) EnvSpecs.
 
-Heavy imports (torch for the agent, stable-baselines3 for training) happen
-only when an agent is loaded or trained, so listing plugins stays fast.
+The shipped agent runs as a NumPy forward pass (no torch); the heavy imports
+(torch and stable-baselines3 for training) happen only when an agent is
+trained, so listing plugins stays fast.
 
 To add an environment, append its ``(module, attribute)`` to
 :data:`OPTIONAL_SPECS` (or its spec to :data:`SPECS` if it can always be
@@ -14,41 +15,38 @@ from __future__ import annotations
 
 import importlib
 import json
-from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
 
 import xaiframe
-from xaiframe.environment import EnvSpec
+from xaiframe.core.blackbox import BlackBox
+from xaiframe.core.environment import EnvSpec
 
-from .pendulum import PendulumEnv, pendulum_scene, pendulum_scene_shapes
+from .agent import PENDULUM_AGENT, policy_black_box
+from .pendulum import PENDULUM_GROUPS, PendulumEnv, draw_pendulum, pendulum_scene, pendulum_scene_shapes
 from .registration import PENDULUM_ID, register_gym_envs
-from .scenes import PENDULUM_GROUPS, draw_pendulum
 
-__all__ = ["PENDULUM_SPEC", "SPECS", "OPTIONAL_SPECS", "load_optional_spec", "register_environments"]
-
-_AGENT_DIR = Path(__file__).parent / "agents"  # == xaiframe_envs.agent.AGENT_DIR, without importing torch
-PENDULUM_AGENT = _AGENT_DIR / "pendulum"
+__all__ = ["PENDULUM_SPEC", "PENDULUM_AGENT", "SPECS", "OPTIONAL_SPECS", "load_optional_spec",
+           "register_environments"]
 
 
-def _load_pendulum_agent():
+def _load_pendulum_agent() -> BlackBox:
     """The shipped PPO actor as a BlackBox in N·m (loaded from npz + JSON, offline)."""
-    from .agent import policy_black_box
-
     return policy_black_box(PENDULUM_AGENT, PendulumEnv(), name="pendulum PPO")
 
 
 def _train_pendulum_agent(out_dir: Any = None, seed: int = 0, total_timesteps: int | None = None,
                           progress: bool = True) -> dict:
-    from .train_pendulum import train_pendulum_agent
+    """Train a pendulum agent with stable-baselines3 (``xaiframe train-agent --env pendulum``)."""
+    from .train_pendulum import train_pendulum_agent  # lazy: torch and stable-baselines3, only to train
 
     return train_pendulum_agent(out_dir, seed, total_timesteps, progress)
 
 
 def _pendulum_episode_metrics(env: PendulumEnv, info: dict, terminated: bool, truncated: bool) -> dict:
     """How upright the pendulum ended: final angle from upright (degrees) and angular velocity."""
-    inner_state = np.asarray(env.unwrapped._inner.state, dtype=np.float64)
+    inner_state = env.unwrapped.physical_state
     angle = (inner_state[0] + np.pi) % (2 * np.pi) - np.pi
     return {"final_angle_deg": float(np.degrees(angle)), "final_theta_dot": float(inner_state[1])}
 

@@ -1,4 +1,4 @@
-"""The shipped actor's forward pass on one state, compiled (see :mod:`xaiframe.jit`).
+"""The shipped actor's forward pass on one state, compiled (see :mod:`xaiframe.core.jit`).
 
 :class:`xaiframe_envs.numpy_policy.NumpyPolicy` calls it for one-row inputs, the agent call of every control
 step and of every per-step explanation. In NumPy that call is about 15 array operations, each with ~1 µs of
@@ -16,8 +16,8 @@ from typing import Any
 
 import numpy as np
 
-from xaiframe.jit import njit
-from xaiframe.kernels import dense
+from xaiframe.core.jit import njit
+from xaiframe.core.kernels import dense
 
 __all__ = ["forward_one"]
 
@@ -30,7 +30,7 @@ def forward_one(x: Any, norm: Any, weights: Any, biases: Any, flags: Any, scale:
     * ``weights``/``biases``: tuples of float32 ``(n_in, n_out)`` matrices and ``(n_out,)`` vectors, per layer;
     * ``flags``: int64 ``[relu, squash]`` (hidden activation ReLU, else tanh; tanh on the output);
     * ``scale``: float64 ``(2, n_out)`` rows low, high - low: the action ``a`` in [-1, 1] becomes
-      ``low + (a + 1) * 0.5 * (high - low)`` as :meth:`xaiframe.environment.XaiEnv.scale_action` computes it
+      ``low + (a + 1) * 0.5 * (high - low)`` as :meth:`xaiframe.core.environment.XaiEnv.scale_action` computes it
       (``(0, n_out)``: the action in [-1, 1]).
 
     Comparisons are written so that a NaN passes through (as ``np.maximum``/``np.minimum`` let it), and the

@@ -40,8 +40,8 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.utils import set_random_seed
 from tqdm.auto import tqdm
 
-from xaiframe.blackbox import BlackBox
-from xaiframe.rollout import run_episode
+from xaiframe.core.blackbox import BlackBox
+from xaiframe.core.rollout import run_episode
 
 from .agent import AGENT_DIR, export_sb3_policy, policy_black_box
 from .pendulum import PendulumEnv

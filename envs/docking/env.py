@@ -46,7 +46,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from xaiframe.environment import XaiEnv
+from xaiframe.core.environment import XaiEnv
 
 from .dynamics import VesselModel
 from .harbour import Harbour, default_harbour
@@ -275,6 +275,6 @@ class DockingEnv(XaiEnv):
         if self.render_mode is None:
             gym.logger.warn("render() called without render_mode; pass render_mode='rgb_array'")
             return None
-        from .render import render_top_view
+        from .render import render_top_view  # lazy: PIL loads only to render, not with the environment
 
         return render_top_view(self.harbour, self.vessel_state, self._last_action)

@@ -1,12 +1,15 @@
 """Evaluate a controller (agent or surrogate tree, as a BlackBox in physical units) on seeded docking starts."""
 from __future__ import annotations
 
+import argparse
+import json
 from typing import Any, Callable
 
 import numpy as np
 
-from xaiframe.rollout import Episode, run_episode
+from xaiframe.core.rollout import Episode, run_episode
 
+from ..agent import DOCKING_AGENT, policy_black_box
 from .env import DockingEnv
 
 __all__ = ["HELD_OUT_SEED", "episode_metrics", "evaluate_controller", "run_episodes"]
@@ -72,9 +75,6 @@ def evaluate_controller(controller: Callable[[np.ndarray], np.ndarray], episodes
 
 def main(argv: list[str] | None = None) -> int:
     """``python -m xaiframe_envs.docking.evaluate``: the shipped agent on seeded held-out starts, as JSON."""
-    import argparse
-    import json
-
     import torch
 
     p = argparse.ArgumentParser(description="evaluate the shipped docking agent on seeded starts")
@@ -84,9 +84,6 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
-    from ..agent import policy_black_box
-    from .spec import DOCKING_AGENT
-
     agent = policy_black_box(args.agent or DOCKING_AGENT, DockingEnv(), name="docking PPO")
     print(json.dumps(evaluate_controller(agent, args.episodes, args.seed, progress=not args.no_progress)))
     return 0

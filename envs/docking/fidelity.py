@@ -18,9 +18,11 @@ from typing import Any, Callable
 
 import numpy as np
 
+from ..scene_style import BERTH, FORCE, LAND, PATH, ROD, WATER
 from .dynamics import thrust_to_tau
 from .env import DockingEnv
 from .evaluate import HELD_OUT_SEED, episode_metrics, run_episodes
+from .harbour import default_harbour
 
 __all__ = ["force_moment_errors", "path_distance", "path_comparison", "path_comparison_figure"]
 
@@ -112,15 +114,13 @@ def path_comparison_figure(result: dict[str, Any], max_episodes: int = 30, dpi: 
     from matplotlib.lines import Line2D
     from matplotlib.patches import Polygon
 
-    from ..scenes import _BERTH, _FORCE, _LAND, _PATH, _ROD, _WATER, _docking_geometry
-
     if "paths" not in result:
         raise ValueError("path_comparison_figure needs path_comparison(..., keep_paths=True)")
     rows, paths = result["per_episode"], result["paths"]
     failed = [i for i, r in enumerate(rows) if not r["tree_success"]]
     chosen = failed[:max_episodes]
     chosen += [i for i in range(len(rows)) if i not in set(chosen)][: max(0, max_episodes - len(chosen))]
-    harbour = _docking_geometry()[0]
+    harbour = default_harbour()
     fig = Figure(figsize=(11.0, 6.5), dpi=dpi)
     axes = fig.subplots(1, 2, gridspec_kw={"width_ratios": [1.0, 1.15]})
     pts = [np.array([harbour.berth[:2]])] + [p[:, :2] for i in chosen for p in paths[i]]
@@ -129,30 +129,30 @@ def path_comparison_figure(result: dict[str, Any], max_episodes: int = 30, dpi: 
     views = [(allp.min(axis=0) - 40.0, allp.max(axis=0) + 40.0, "all drawn starts"),
              (np.array([bx - 90.0, by - 110.0]), np.array([bx + 90.0, by + 30.0]), "at the berth")]
     for ax, (lo, hi, what) in zip(axes, views):
-        ax.set_facecolor(_WATER)
+        ax.set_facecolor(WATER)
         for poly in harbour.obstacles.values():
-            ax.add_patch(Polygon(poly[:, ::-1], closed=True, fc=_LAND, ec="#8C7F66", lw=1, zorder=1))
-        ax.add_patch(Polygon(harbour.hull_world(*harbour.berth)[:, ::-1], closed=True, fill=False, ec=_BERTH,
+            ax.add_patch(Polygon(poly[:, ::-1], closed=True, fc=LAND, ec="#8C7F66", lw=1, zorder=1))
+        ax.add_patch(Polygon(harbour.hull_world(*harbour.berth)[:, ::-1], closed=True, fill=False, ec=BERTH,
                              lw=2, ls="--", zorder=2))
         for i in sorted(chosen):
             pa, pt = paths[i]
             bad = not rows[i]["tree_success"]
-            ax.plot(pa[:, 1], pa[:, 0], color=_PATH, lw=1.6, zorder=3)
-            ax.plot(pt[:, 1], pt[:, 0], color=_FORCE if bad else _ROD, lw=1.4 if bad else 1.0, ls="--", zorder=4)
+            ax.plot(pa[:, 1], pa[:, 0], color=PATH, lw=1.6, zorder=3)
+            ax.plot(pt[:, 1], pt[:, 0], color=FORCE if bad else ROD, lw=1.4 if bad else 1.0, ls="--", zorder=4)
             ax.plot(pa[0, 1], pa[0, 0], marker="o", color="#333333", markersize=3, zorder=5)
             if bad:
                 ax.add_patch(Polygon(harbour.hull_world(*pt[-1, :3])[:, ::-1], closed=True, fill=False,
-                                     ec=_FORCE, lw=1.2, zorder=6))
-                ax.plot(pt[-1, 1], pt[-1, 0], marker="x", color=_FORCE, markersize=7, mew=2, zorder=7)
+                                     ec=FORCE, lw=1.2, zorder=6))
+                ax.plot(pt[-1, 1], pt[-1, 0], marker="x", color=FORCE, markersize=7, mew=2, zorder=7)
         ax.set_xlim(lo[1], hi[1])
         ax.set_ylim(lo[0], hi[0])
         ax.set_aspect("equal")
         ax.set_xlabel("east [m]")
         ax.set_ylabel("north [m]")
         ax.set_title(what, fontsize=9)
-    handles = [Line2D([], [], color=_PATH, lw=1.6, label="agent"),
-               Line2D([], [], color=_ROD, lw=1.0, ls="--", label="tree (docked)"),
-               Line2D([], [], color=_FORCE, lw=1.4, ls="--", marker="x", label="tree (failed; hull where it ended)")]
+    handles = [Line2D([], [], color=PATH, lw=1.6, label="agent"),
+               Line2D([], [], color=ROD, lw=1.0, ls="--", label="tree (docked)"),
+               Line2D([], [], color=FORCE, lw=1.4, ls="--", marker="x", label="tree (failed; hull where it ended)")]
     axes[0].legend(handles=handles, loc="lower left", fontsize=8, framealpha=0.9)
     n = len(rows)
     fig.suptitle(f"agent and tree from the same starts ({len(chosen)} of {n} drawn, every tree failure among "

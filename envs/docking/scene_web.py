@@ -1,6 +1,6 @@
 """The docking scene for the browser (:attr:`xaiframe.EnvSpec.scene` / ``scene_shapes``): JSON shapes, no matplotlib.
 
-The same picture as :func:`xaiframe_envs.scenes.draw_docking`, drawn by the page
+The same picture as :func:`xaiframe_envs.docking.scene.draw_docking`, drawn by the page
 from plain shapes: the harbour from above, north up (page ``x`` = east, page
 ``y`` = north, metres), the quay, shore and south mole as land, the berth as a
 dashed hull outline; per step the vessel's hull at its pose, the path so far
@@ -16,9 +16,9 @@ from typing import Any
 
 import numpy as np
 
-from ..scenes import docking_pose
 from .dynamics import THRUSTER_POSITIONS, TUNNEL_ANGLE_DEG
 from .harbour import default_harbour
+from .scene import docking_pose
 
 __all__ = ["docking_scene", "docking_scene_shapes", "METRES_PER_KN"]
 

@@ -2,20 +2,19 @@
 from __future__ import annotations
 
 import json
-from pathlib import Path
 from typing import Any
 
-from xaiframe.environment import EnvSpec
+from xaiframe.core.blackbox import BlackBox
+from xaiframe.core.environment import EnvSpec
 
-from ..scenes import draw_docking
+from ..agent import DOCKING_AGENT, policy_black_box
 from .env import DockingEnv
 from .evaluate import episode_metrics
 from .feasibility import OBSTACLE_CONSISTENCY
+from .scene import DOCKING_GROUPS, draw_docking
 from .scene_web import docking_scene, docking_scene_shapes
 
 __all__ = ["DOCKING_SPEC", "DOCKING_AGENT", "DOCKING_OFS", "DOCKING_FEATURE_GROUPS", "load_docking_agent"]
-
-DOCKING_AGENT = Path(__file__).resolve().parent.parent / "agents" / "docking"
 
 #: Ordered feature splitting for docking (Paper C §3.2): splits near the root use the pose relative to
 #: the berth only; the obstacle features join from depth 2 and the velocities from depth 4 (the groups
@@ -27,21 +26,18 @@ DOCKING_OFS: dict[int, list[str]] = {
 }
 
 
-#: compressed features for the operator view (Paper C Table 4)
-DOCKING_FEATURE_GROUPS: dict[str, list[str]] = {
-    "Distance": ["x~", "y~"], "Heading": ["psi~"], "Obstacle": ["d_obs", "psi~_obs"], "Velocity": ["u", "v", "r"],
-}
+#: compressed features for the operator view (Paper C Table 4): :data:`xaiframe_envs.docking.scene.DOCKING_GROUPS`
+DOCKING_FEATURE_GROUPS: dict[str, list[str]] = DOCKING_GROUPS
 
 
-def load_docking_agent():
+def load_docking_agent() -> BlackBox:
     """The shipped PPO actor as a BlackBox in physical units (kN, deg), loaded offline from npz + JSON."""
-    from ..agent import policy_black_box
-
     return policy_black_box(DOCKING_AGENT, DockingEnv(), name="docking PPO")
 
 
 def _train(out_dir: Any = None, seed: int = 0, total_timesteps: int | None = None, progress: bool = True) -> dict:
-    from .train import train_docking_agent
+    """Train a docking agent with stable-baselines3 (``xaiframe train-agent --env docking``)."""
+    from .train import train_docking_agent  # lazy: torch and stable-baselines3, only to train
 
     cmd = f"xaiframe train-agent --env docking --seed {seed}" + (f" --timesteps {total_timesteps}"
                                                                   if total_timesteps else "")

@@ -15,7 +15,7 @@ not fit in the budget (see :meth:`xaiframe_cfe.search.LeafIndex.search`); the
 best valid counterfactual found so far is returned (``found=False`` with a
 message when there is none yet). ``extras`` then carry ``complete`` and
 ``time_budget_s``, ``elapsed_s``, ``budget_met``, ``quality = {"complete",
-"leaves_searched", "leaves_total"}`` (:mod:`xaiframe.budget`). ``None`` (the
+"leaves_searched", "leaves_total"}`` (:mod:`xaiframe.core.budget`). ``None`` (the
 default) searches as before.
 """
 from __future__ import annotations
@@ -27,13 +27,18 @@ import numpy as np
 
 from xaiframe import (BlackBox, Counterfactual, CounterfactualExplanation, Explainer, ExplainerTags, FitData,
                       validate_states)
-from xaiframe.explainer import (check_bool_param, check_choice_param, check_int_param, check_number_param,
-                                check_path_param, check_seed_param, short_repr)
-from xaiframe.budget import Deadline, budget_extras, check_budget_param, control_period_of, resolve_budget, within_budget
-from xaiframe.limits import MAX_LEAVES, MAX_SAMPLES
-from xaiframe.jit import warm_kernels
+from xaiframe.core.budget import (Deadline, budget_extras, check_budget_param, control_period_of, resolve_budget,
+                                  within_budget)
+from xaiframe.core.explainer import (check_bool_param, check_choice_param, check_int_param, check_number_param,
+                                     check_path_param, check_seed_param, short_repr)
+from xaiframe.core.jit import warm_kernels
+from xaiframe.core.limits import MAX_LEAVES, MAX_SAMPLES
+from xaiframe_lmt.serialize import check_tree_file, load_tree, save_tree
+from xaiframe_lmt.structure import TreeArrays
+from xaiframe_lmt.tree import LinearModelTree
 
 from .constraints import CONSTRAINTS, check_consistent, enforce, max_residual, resolve_constraints
+from .describe import format_explanation as format_counterfactuals
 from .feature_maps import FEATURE_MAPS, resolve_feature_map
 from .search import Evaluation, LeafIndex
 from .solver import NORMS, Objective
@@ -165,8 +170,6 @@ class CounterfactualExplainer(Explainer):
         _check_feature_map_param(self.feature_map)
         check_path_param(self.tree_path, "tree_path")
         if self.tree_path is not None:
-            from xaiframe_lmt.serialize import check_tree_file
-
             check_tree_file(self.tree_path, "tree_path")
         check_int_param(self.max_leaves, "max_leaves", 1, MAX_LEAVES)
         check_int_param(self.min_samples_leaf, "min_samples_leaf", 1, MAX_SAMPLES)
@@ -286,18 +289,15 @@ class CounterfactualExplainer(Explainer):
                          self.action_high_ - self.action_low_, contrast=contrast,
                          output_change_fraction=float(self.validity_threshold))
 
-    def _build_tree(self, Z: np.ndarray, Y: np.ndarray, names: Sequence[str]):
-        from xaiframe_lmt.tree import LinearModelTree
-
+    def _build_tree(self, Z: np.ndarray, Y: np.ndarray, names: Sequence[str]) -> TreeArrays:
+        """One joint LMT over the search space ``Z`` (``names``), labelled with the black box's actions ``Y``."""
         est = LinearModelTree(max_leaves=int(self.max_leaves), min_samples_leaf=int(self.min_samples_leaf),
                               feature_names=tuple(names), output_names=self.output_names_,
                               random_state=self.random_state, progress=bool(self.progress))
         return est.fit(Z, Y).tree_
 
-    def _load_tree(self, path: Any, raw_names: Sequence[str]):
+    def _load_tree(self, path: Any, raw_names: Sequence[str]) -> LinearModelTree:
         """The saved estimator (one joint tree); its feature names are checked by :meth:`_check_tree_names`."""
-        from xaiframe_lmt.serialize import load_tree
-
         if not isinstance(path, (str, Path)):
             raise ValueError(f"tree_path must be a path, got {path!r}")
         est = load_tree(path)
@@ -477,9 +477,6 @@ class CounterfactualExplainer(Explainer):
         object rather than a registered name (it cannot be written as JSON).
         """
         self._check_fitted()
-        from xaiframe_lmt.serialize import save_tree
-        from xaiframe_lmt.tree import LinearModelTree
-
         if self.map_ is None:
             fmap: Any = None
         else:
@@ -501,9 +498,7 @@ class CounterfactualExplainer(Explainer):
     @staticmethod
     def format_explanation(expl: CounterfactualExplanation, env: Any = None) -> str:
         """Multi-line text for the CLI (see :func:`xaiframe_cfe.describe.format_explanation`)."""
-        from .describe import format_explanation
-
-        return format_explanation(expl, env)
+        return format_counterfactuals(expl, env)
 
 
 # ------------------------------------------------------------------ parameter checks without the black box

@@ -14,7 +14,7 @@ a batch together, one vectorised pass per support size), optionally pushes
 the candidates onto user constraints, keeps the best few per leaf and sends
 them to the black box in *one* call. It stops as soon as ``num_exp`` leaves
 gave a valid counterfactual or ``max_leaves`` leaves were searched — or,
-given a :class:`~xaiframe.budget.Deadline`, when the next batch would not fit
+given a :class:`~xaiframe.core.budget.Deadline`, when the next batch would not fit
 in what is left of it (timed per leaf from the batches so far; a batch is cut
 to what fits): the result is then ``complete=False`` with the best of the
 leaves searched so far. The first batch is searched whatever the budget,
@@ -27,7 +27,7 @@ from typing import Callable
 
 import numpy as np
 
-from xaiframe.budget import Deadline
+from xaiframe.core.budget import Deadline
 
 from .ordering import LeafOrder
 from .solver import Objective, box_vertex_choices, face_candidates

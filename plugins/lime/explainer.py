@@ -68,13 +68,13 @@ from typing import Any
 
 import numpy as np
 
-from xaiframe.blackbox import BlackBox
-from xaiframe.budget import Deadline, budget_extras, check_budget_param, control_period_of, resolve_budget, within_budget
-from xaiframe.explainer import (Explainer, ExplainerTags, FitData, check_bool_param, check_choice_param,
+from xaiframe.core.blackbox import BlackBox
+from xaiframe.core.budget import Deadline, budget_extras, check_budget_param, control_period_of, resolve_budget, within_budget
+from xaiframe.core.explainer import (Explainer, ExplainerTags, FitData, check_bool_param, check_choice_param,
                                 check_int_param, check_number_param, check_seed_param)
-from xaiframe.explanation import AttributionExplanation
-from xaiframe.limits import MAX_SAMPLES
-from xaiframe.seeding import state_seed
+from xaiframe.core.explanation import AttributionExplanation
+from xaiframe.core.limits import MAX_SAMPLES
+from xaiframe.core.seeding import state_seed
 
 __all__ = ["LimeExplainer", "MIN_KERNEL_WIDTH", "MAX_KERNEL_WIDTH", "min_budget_samples", "weighted_ridge"]
 
@@ -142,7 +142,7 @@ class LimeExplainer(Explainer):
         explain time, so ``set_params`` on a fitted explainer works.
 
     ``validate_params()`` checks them before any work: ``num_samples`` and ``n_background`` integers from 2
-    to ``xaiframe.limits.MAX_SAMPLES``, ``kernel_width`` None or a number in
+    to ``xaiframe.core.limits.MAX_SAMPLES``, ``kernel_width`` None or a number in
     [:data:`MIN_KERNEL_WIDTH`, :data:`MAX_KERNEL_WIDTH`], the flags true/false, ``discretizer`` a known one
     (``"entropy"`` only without discretization: it needs class labels, which regression does not have),
     ``random_state`` None or 0..2**32 - 1, ``backend`` ``"native"`` or ``"lime"``, ``time_budget_s`` None, ``"auto"`` or a number in (0, 3600].

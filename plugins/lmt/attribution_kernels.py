@@ -23,7 +23,7 @@ from typing import NamedTuple, Sequence
 
 import numpy as np
 
-from xaiframe.jit import njit
+from xaiframe.core.jit import njit
 
 __all__ = ["PackedTrees", "pack_trees", "explain_rows", "apply_rows", "predict_rows"]
 

@@ -137,7 +137,7 @@ def explain_arrays(trees: Sequence[TreeArrays], X: np.ndarray,
     ``attributions`` (n, O, F), ``combined`` (n, F), ``zero_attribution``,
     ``constant_leaf`` and ``saturated`` (n, O; the leaf function left the bounds and was clipped).
     """
-    from .attribution_kernels import pack_trees
+    from .attribution_kernels import pack_trees  # lazy: numba, at the first tree pass, not at 'xaiframe --help'
 
     return explain_packed(pack_trees(trees), X, bounds)
 
@@ -150,7 +150,7 @@ def explain_packed(packed: "PackedTrees", X: np.ndarray, bounds: tuple[np.ndarra
     each output written once. ``denominators=True`` adds ``denominator`` (n, O), the raw ``sum |w x|``
     (callers check it for overflow).
     """
-    from .attribution_kernels import explain_rows
+    from .attribution_kernels import explain_rows  # lazy: numba, at the first tree pass, not at 'xaiframe --help'
 
     if type(X) is not np.ndarray or X.dtype != np.float64 or not X.flags.c_contiguous:
         X = np.ascontiguousarray(X, dtype=np.float64)

@@ -26,23 +26,41 @@ import sys
 import time
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
-from xaiframe.cli import check_not_in_package
-from xaiframe.cli_errors import UsageError
-from xaiframe.cli_types import bounded_float, count, readable_file, seed as seed_type, text, writable_file
-from xaiframe.limits import (MAX_FIT_EPISODES, MAX_ITERATIONS, MAX_JOBS, MAX_LEAVES, MAX_SAMPLES, MAX_SEED,
-                             MAX_TREES)
+import numpy as np
 
-__all__ = ["HELP", "configure", "run", "build_tree"]
+from xaiframe.agents.own_agent import add_own_agent_options, own_agent_requested, resolve_args
+from xaiframe.cli.common import check_not_in_package
+from xaiframe.core.argtypes import (bounded_float, count, names as name_list, parse_float, readable_file,
+                                    seed as seed_type, text, writable_file)
+from xaiframe.core.blackbox import BlackBox
+from xaiframe.core.environment import EnvSpec
+from xaiframe.core.errors import UsageError
+from xaiframe.core.explainer import FitData
+from xaiframe.core.limits import (MAX_FIT_EPISODES, MAX_ITERATIONS, MAX_JOBS, MAX_LEAVES, MAX_SAMPLES, MAX_SEED,
+                                  MAX_TREES)
+from xaiframe.core.rollout import rollout_states
+from xaiframe.distributed import add_backend_options, open_backend
+from xaiframe.plugins import UnknownPluginError, environment_with_agent
+from xaiframe.run.records import load_run_json
+
+from .explainer import MAX_EXTRA_COPIES, LMTExplainer, agent_fingerprint, json_roundtrip
+from .fanout import TreeJobsFailed, trees_on
+from .fidelity import format_fidelity
+from .repair import (DEFAULT_EXTRA_COPIES, DEFAULT_EXTRA_RADIUS, DEFAULT_TRUST_THRESHOLD_PCT, check_agent_matches,
+                     collect_runs, evaluate_repair, format_repair, old_tree_of_run, prior_extra_states,
+                     tree_params_of)
+from .rules import export_text
+from .serialize import load_tree, save_tree
+
+__all__ = ["HELP", "configure", "run", "build_tree", "parse_weights"]
 
 HELP = "build a linear model tree of an environment's agent, print its fidelity and save it (JSON)"
 
 
-
 def configure(parser: argparse.ArgumentParser) -> None:
-    from xaiframe.own_agent import add_own_agent_options
-
+    """The ``build-tree`` options (argparse)."""
     parser.add_argument("--env", type=text("an environment name"),
                         help="environment name (default: pendulum; with --add-states, the run's)")
     add_own_agent_options(parser)  # --gym-id/--agent: a tree of your own SB3 agent, no plugin needed
@@ -82,12 +100,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
                                                              "(rebuilding the shipped tree)")
     parser.add_argument("--rules", action="store_true", help="also print the tree's rules")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-    from xaiframe.distributed import add_backend_options
-
     add_backend_options(parser)  # --backend ray: the --seeds trees of each iteration are Ray tasks
-    from .explainer import MAX_EXTRA_COPIES
-    from .repair import DEFAULT_EXTRA_COPIES, DEFAULT_EXTRA_RADIUS, DEFAULT_TRUST_THRESHOLD_PCT
-
     rep = parser.add_argument_group("trust-driven repair")
     rep.add_argument("--add-states", type=text("a run folder"), action="append", metavar="RUN_DIR",
                      help="rebuild with the untrusted states of this run folder's lmt records added (repeatable; "
@@ -108,8 +121,6 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 def parse_weights(spec: str) -> dict[str, float]:
     """``'a1=4,a2=8'`` -> ``{"a1": 4.0, "a2": 8.0}``; a clear error for anything else (ASCII numbers, each output once)."""
-    from xaiframe.cli_types import parse_float
-
     out: dict[str, float] = {}
     for part in (p.strip() for p in spec.split(",")):
         if not part:
@@ -127,20 +138,13 @@ def parse_weights(spec: str) -> dict[str, float]:
 
 
 def build_tree(env_name: str, params: dict[str, Any], episodes: int | None, seed: int, progress: bool,
-               before_fit: Any = None):
-    """Fit an ``LMTExplainer`` (never from the shipped tree) on the environment's agent; returns it and the env.
+               before_fit: Callable[[BlackBox, Any], None] | None = None
+               ) -> tuple[LMTExplainer, Any, EnvSpec, BlackBox]:
+    """Fit an ``LMTExplainer`` (never from the shipped tree) on the environment's agent.
 
-    ``before_fit(agent, env)``, when given, runs after the agent is loaded and before any rollout (a check
-    that raises ``ValueError`` becomes a ``UsageError``).
+    Returns ``(explainer, env, spec, agent)``. ``before_fit(agent, env)``, when given, runs after the agent is
+    loaded and before any rollout (a check that raises ``ValueError`` becomes a ``UsageError``).
     """
-
-
-    from xaiframe.explainer import FitData
-    from xaiframe.plugins import UnknownPluginError, environment_with_agent
-    from xaiframe.rollout import rollout_states
-
-    from .explainer import LMTExplainer
-
     try:
         spec = environment_with_agent(env_name)
     except (UnknownPluginError, ValueError) as exc:
@@ -174,19 +178,13 @@ def build_tree(env_name: str, params: dict[str, Any], episodes: int | None, seed
 
 
 def run(args: argparse.Namespace) -> int:
-    from .explainer import agent_fingerprint
-    from .fidelity import format_fidelity
-    from .rules import export_text
-    from .serialize import save_tree
-
+    """``xaiframe build-tree``: build (or, with ``--add-states``, repair) a tree, print it, save it."""
     if not args.add_states:
         for flag in ("tree", "trust_threshold", "extra_copies", "extra_radius"):
             if getattr(args, flag) is not None:
                 raise UsageError(f"--{flag.replace('_', '-')} only applies to a repair: give --add-states RUN_DIR")
     repair = _prepare_repair(args) if args.add_states else None
     env_name = args.env or (repair["runs"][0].env if repair else "pendulum")
-    from xaiframe.own_agent import own_agent_requested, resolve_args
-
     if own_agent_requested(args):  # your own agent: its environment is registered for this process
         if args.env is not None:
             raise UsageError("give --env or --gym-id with --agent, not both")
@@ -202,8 +200,6 @@ def run(args: argparse.Namespace) -> int:
         if v is not None:
             params[key] = v
     if args.exclude:
-        from xaiframe.cli_types import names as name_list
-
         try:
             params["exclude_features"] = name_list(args.exclude)
         except argparse.ArgumentTypeError as exc:
@@ -224,20 +220,14 @@ def run(args: argparse.Namespace) -> int:
         check_not_in_package(out, args.force)
     before_fit = None
     if repair is not None:
-        from .repair import check_agent_matches
-
         params.update(extra_states=repair["extra_states"], extra_copies=repair["extra_copies"],
                       extra_radius=repair["extra_radius"])
 
         def before_fit(agent: Any, env: Any) -> None:
             for r in repair["runs"]:
                 check_agent_matches(agent, r)
-    from .fanout import TreeJobsFailed, trees_on
-
     with contextlib.ExitStack() as stack:
         if args.backend != "local" or args.address is not None or args.workers is not None:
-            from xaiframe.distributed import open_backend
-
             if args.jobs != 1:
                 raise UsageError("--jobs sizes a build on this machine; with --backend ray the Ray workers build "
                                  "the trees")
@@ -257,8 +247,6 @@ def run(args: argparse.Namespace) -> int:
     print(format_fidelity(explainer.fidelity_, getattr(env, "action_units", None)))
     repair_info = None
     if repair is not None:
-        from .repair import evaluate_repair, format_repair
-
         res = evaluate_repair(repair["old_tree"], explainer, repair["runs"], repair["threshold"], elapsed)
         print(f"old tree {repair['old_path']} -> new tree:")
         print(format_repair(res, getattr(env, "action_units", None)))
@@ -266,13 +254,11 @@ def run(args: argparse.Namespace) -> int:
     if args.rules:
         print(export_text(tree))
     if out is not None:
-        from .explainer import _json_roundtrip
-
         meta = {
             "env": spec.name,
             "agent": agent.name,
             "agent_fingerprint": agent_fingerprint(agent, env),
-            "explainer_params": {k: _json_roundtrip(v) for k, v in explainer.get_params().items()
+            "explainer_params": {k: json_roundtrip(v) for k, v in explainer.get_params().items()
                                  if k != "extra_states"},
             "fidelity": explainer.fidelity_,
             "history": explainer.history_,
@@ -297,11 +283,6 @@ def run(args: argparse.Namespace) -> int:
 
 def _prepare_repair(args: argparse.Namespace) -> dict[str, Any]:
     """``--add-states`` checked before any work: the run folders, their untrusted states, the old tree."""
-    from .repair import (DEFAULT_EXTRA_COPIES, DEFAULT_EXTRA_RADIUS, collect_runs, old_tree_of_run,
-                         prior_extra_states, tree_params_of)
-    from .serialize import load_tree
-    from xaiframe.records import load_run_json
-
     dirs = [Path(d) for d in args.add_states]
     try:
         runs = collect_runs(dirs, threshold_pct=args.trust_threshold, env=args.env)
@@ -315,8 +296,6 @@ def _prepare_repair(args: argparse.Namespace) -> dict[str, Any]:
     if tuple(old_tree.feature_names_) != r0.feature_names or tuple(old_tree.output_names_) != r0.output_names:
         raise UsageError(f"--tree {old_path}: has features {list(old_tree.feature_names_)} -> "
                          f"{list(old_tree.output_names_)}, the run {list(r0.feature_names)} -> {list(r0.output_names)}")
-    import numpy as np
-
     new = np.concatenate([r.untrusted_states for r in runs])
     if len(new) == 0:
         thr = r0.threshold_pct

@@ -18,31 +18,38 @@ loads it instead of rebuilding.
 Time budget: ``time_budget_s`` (seconds, or ``"auto"`` = the domain's control
 period) changes nothing in the answer, a tree look-up being microseconds:
 the explanation only reports it (``time_budget_s``, ``elapsed_s``,
-``budget_met`` and ``quality = {"in_budget"}``, see :mod:`xaiframe.budget`),
+``budget_met`` and ``quality = {"in_budget"}``, see :mod:`xaiframe.core.budget`),
 so every built-in answers the same questions about its deadline.
 """
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Any, ClassVar, Mapping, Sequence
 
 import numpy as np
 
-from xaiframe.blackbox import BlackBox
-from xaiframe.budget import Deadline, budget_extras, check_budget_param, control_period_of, resolve_budget, within_budget
-from xaiframe.explainer import (Explainer, ExplainerTags, FitData, check_bool_param, check_choice_param,
-                                check_int_param, check_number_param, check_path_param, check_seed_param, short_repr)
-from xaiframe.explanation import AttributionExplanation
-from xaiframe.limits import MAX_ITERATIONS, MAX_JOBS, MAX_LEAVES, MAX_SAMPLES, MAX_TREES
-from xaiframe.jit import warm_kernels
+from xaiframe.core.blackbox import BlackBox, validate_states
+from xaiframe.core.budget import (Deadline, budget_extras, check_budget_param, control_period_of, resolve_budget,
+                                  within_budget)
+from xaiframe.core.explainer import (Explainer, ExplainerTags, FitData, check_bool_param, check_choice_param,
+                                     check_int_param, check_number_param, check_path_param, check_seed_param,
+                                     short_repr)
+from xaiframe.core.explanation import AttributionExplanation
+from xaiframe.core.jit import warm_kernels
+from xaiframe.core.limits import MAX_ITERATIONS, MAX_JOBS, MAX_LEAVES, MAX_SAMPLES, MAX_TREES
+from xaiframe.plugins import get_environment
 
 from .attributions import CompiledTree, FeatureGroups, explain_packed
 from .fidelity import fidelity_table, format_fidelity
-from .ofs import check_feature_items, check_ofs_spec
+from .iterative import build_iteratively
+from .ofs import check_feature_items, check_ofs_spec, parse_ofs, resolve_features
+from .rules import leaf_function_text
 from .serialize import check_tree_file, load_tree, save_tree
 from .tree import MAX_THRESHOLDS, LinearModelTree
 
-__all__ = ["LMTExplainer", "SHIPPED_TREE_DIR", "TREE_AFFECTING_PARAMS", "agent_fingerprint", "fingerprint_matches"]
+__all__ = ["LMTExplainer", "SHIPPED_TREE_DIR", "TREE_AFFECTING_PARAMS", "agent_fingerprint", "fingerprint_matches",
+           "json_roundtrip"]
 
 SHIPPED_TREE_DIR = Path(__file__).parent / "trees"
 #: parameters that change which tree ``fit`` builds (the shipped tree must match them)
@@ -108,7 +115,7 @@ class LMTExplainer(Explainer):
     explanation reports elapsed time against it; read at explain time).
 
     ``validate_params()`` checks every parameter before any work: counts are
-    integers within ``xaiframe.limits`` (``max_leaves`` 1..``MAX_LEAVES``,
+    integers within ``xaiframe.core.limits`` (``max_leaves`` 1..``MAX_LEAVES``,
     ``min_samples_leaf`` and ``n_samples`` 1..``MAX_SAMPLES``, ``iterations``
     1..``MAX_ITERATIONS``, ``n_trees`` 1..``MAX_TREES``, ``n_jobs`` None or a
     non-zero integer within ±``MAX_JOBS``), ``n_thresholds`` /
@@ -202,8 +209,6 @@ class LMTExplainer(Explainer):
                                  "tree_path (a loaded tree is not rebuilt)")
 
     def _validate_names(self, feature_names: tuple[str, ...], output_names: tuple[str, ...]) -> None:
-        from .ofs import parse_ofs, resolve_features
-
         excl = resolve_features(self.exclude_features or [], feature_names, "exclude_features")
         if len(set(excl)) >= len(feature_names):
             raise ValueError(f"exclude_features leaves no feature to build on (features: {', '.join(feature_names)})")
@@ -301,13 +306,9 @@ class LMTExplainer(Explainer):
                 sets["Y_train"] = np.concatenate([sets["Y_train"], black_box(X_e)])
                 self.n_extra_ = int(len(X_e))
             if self.iterations > 1:
-                from .iterative import build_iteratively
-
                 env = None
                 if data.env_name:
                     try:
-                        from xaiframe.plugins import get_environment
-
                         env = get_environment(data.env_name).make_env()
                     except Exception:  # noqa: BLE001 - rollouts are optional
                         env = None
@@ -341,10 +342,6 @@ class LMTExplainer(Explainer):
 
     def _extra_training_states(self, black_box: BlackBox, X_random: np.ndarray, fn: Sequence[str]) -> np.ndarray:
         """``extra_states`` checked against the black box's features, each with ``extra_copies - 1`` copies or neighbours."""
-        from xaiframe.blackbox import validate_states
-
-        from .ofs import resolve_features
-
         X = validate_states(self.extra_states, fn, what="extra_states")
         k = int(self.extra_copies)
         if k == 1:
@@ -393,7 +390,7 @@ class LMTExplainer(Explainer):
         tree, meta = load_tree(path, with_metadata=True)
         params = meta.get("explainer_params", {})
         mine = self.get_params()
-        if not all(_same(params.get(k), _json_roundtrip(mine[k])) for k in TREE_AFFECTING_PARAMS):
+        if not all(_same(params.get(k), json_roundtrip(mine[k])) for k in TREE_AFFECTING_PARAMS):
             return None, {}
         if not fingerprint_matches(meta.get("agent_fingerprint"), black_box):
             return None, {}
@@ -417,7 +414,7 @@ class LMTExplainer(Explainer):
 
     def _packed_trees(self) -> Any:
         if self._packed is None:
-            from .attribution_kernels import pack_trees
+            from .attribution_kernels import pack_trees  # lazy: numba, when the tree is fitted or loaded, not at start-up
 
             self._packed = pack_trees(self.trees_)
         return self._packed
@@ -463,8 +460,6 @@ class LMTExplainer(Explainer):
 
     def explain_arrays(self, X: Any) -> dict[str, np.ndarray]:
         """Vectorised explanation of many states as arrays (leaf, prediction, attributions, combined, ...)."""
-        from xaiframe.blackbox import validate_states
-
         self._check_fitted()
         arr = validate_states(X, self.feature_names_)
         out = explain_packed(self._packed_trees(), arr, self._bounds)
@@ -475,8 +470,6 @@ class LMTExplainer(Explainer):
 
     def explain_batch(self, X: Any) -> list[AttributionExplanation]:
         """Explain each row of ``X``: the tree work is vectorised, then one record per state."""
-        from xaiframe.blackbox import validate_states
-
         self._check_fitted()
         arr = validate_states(X, self.feature_names_)
         budget = resolve_budget(self.time_budget_s, self.control_period_s_)
@@ -540,14 +533,14 @@ class LMTExplainer(Explainer):
         path = Path(f"{path_prefix}.tree.json")
         path.parent.mkdir(parents=True, exist_ok=True)
         meta = {"saved_by": f"{type(self).__name__}.save_fitted", "source": self.source_,
-                "explainer_params": {k: _json_roundtrip(v) for k, v in self.get_params().items()},
+                "explainer_params": {k: json_roundtrip(v) for k, v in self.get_params().items()},
                 "fidelity": self.fidelity_, "n_train": self.n_train_, "history": self.history_}
         if self.tree_metadata_:
             meta["original_metadata"] = {k: v for k, v in self.tree_metadata_.items() if k != "agent_fingerprint"}
         save_tree(path, self.tree_model_, metadata=meta)
         out: dict[str, Any] = {"tree_path": str(path), "clip_to_action_range": bool(self.clip_to_action_range)}
         if self.feature_groups is not None:
-            groups = _json_roundtrip(self.feature_groups)
+            groups = json_roundtrip(self.feature_groups)
             if isinstance(groups, dict):
                 out["feature_groups"] = groups
         if self.time_budget_s is not None:
@@ -580,8 +573,6 @@ class LMTExplainer(Explainer):
     @staticmethod
     def format_explanation(expl: AttributionExplanation, env: Any = None) -> str:
         """Developer view of one explanation: state, path, leaf functions and attributions."""
-        from .rules import leaf_function_text
-
         ex = expl.extras
         lines = ["state: " + ", ".join(f"{f}={v:.4g}" for f, v in zip(expl.feature_names, expl.state))]
         paths = ex["path"] if isinstance(ex["leaf"], list) else [ex["path"]]
@@ -665,9 +656,8 @@ def _check_extra_states(X: Any) -> None:
         raise ValueError(f"extra_states row {i} is not finite: {short_repr(arr[i].tolist())}")
 
 
-def _json_roundtrip(v: Any) -> Any:
-    import json
-
+def json_roundtrip(v: Any) -> Any:
+    """``v`` as it reads back from JSON (tuples become lists, ...); ``repr(v)`` when JSON cannot hold it."""
     try:
         return json.loads(json.dumps(v))
     except (TypeError, ValueError):

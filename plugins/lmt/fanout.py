@@ -6,7 +6,7 @@ What is independent fans out: the ``n_trees`` seeds of a fit (``--seeds``; times
 disagrees with the agent, so round k + 1 needs round k; within every round its ``n_trees`` trees fan out. (With
 ``--seeds 1`` there is one tree per round and nothing to fan out.) The driver keeps the seeds, the data and the
 choice of the best tree, and the workers compute with its thread counts
-(:mod:`xaiframe.threads`), so the tree - and the saved file, but its build time and date - is
+(:mod:`xaiframe.core.threads`), so the tree - and the saved file, but its build time and date - is
 the one a local build makes.
 """
 from __future__ import annotations
@@ -17,7 +17,7 @@ from contextlib import contextmanager
 from typing import Any
 
 from xaiframe.distributed import Backend
-from xaiframe.threads import driver_threads, use_threads
+from xaiframe.core.threads import driver_threads, use_threads
 
 from .structure import TreeArrays
 from .tree import TREE_JOBS

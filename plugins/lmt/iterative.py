@@ -16,8 +16,9 @@ from typing import Any, Callable
 
 import numpy as np
 
-from xaiframe.blackbox import BlackBox
-from xaiframe.environment import StateDomain
+from xaiframe.core.blackbox import BlackBox
+from xaiframe.core.environment import StateDomain
+from xaiframe.core.rollout import run_episode
 
 from .tree import LinearModelTree
 
@@ -51,8 +52,6 @@ def validation_score(est: LinearModelTree, X: np.ndarray, Y: np.ndarray, span: n
 def _tree_failure_states(env: Any, black_box: BlackBox, est: LinearModelTree, seeds: list[int],
                          max_steps: int | None) -> np.ndarray:
     """States of episodes the tree drives worse than the agent (lower return, or terminated where the agent was not)."""
-    from xaiframe.rollout import run_episode
-
     def tree_policy(x: np.ndarray) -> np.ndarray:
         return est.predict(x)
 

@@ -5,16 +5,17 @@ from typing import Callable
 
 import xaiframe
 
+from .cli import HELP, configure, run
 from .explainer import LMTExplainer
 
 
 @xaiframe.hookimpl
 def register_explainers(register: Callable) -> None:
+    """The ``lmt`` explainer."""
     register(LMTExplainer)
 
 
 @xaiframe.hookimpl
 def register_commands(register: Callable) -> None:
-    from .cli import HELP, configure, run
-
+    """``xaiframe build-tree``."""
     register("build-tree", HELP, configure, run)

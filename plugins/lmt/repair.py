@@ -8,6 +8,9 @@ verdict (a ``trusted`` column, threshold of the run) it is used as written;
 for older run folders, or when another threshold is asked for, it is computed
 here from ``pred``/``action`` and ``run.json``'s ``action_low``/``action_high``
 (an error row, ``ok = 0``, is untrusted: the tree gave nothing to trust).
+The gap is :func:`xaiframe.run.trust.gaps`'s, the one definition the runner's
+``gap_pct`` columns use; outputs without a finite positive action range are
+left out of the verdict (their gap is NaN here).
 
 :func:`read_run_states` reads one run folder; :func:`repair_tree` rebuilds
 the tree with the untrusted states added to its training data
@@ -33,15 +36,22 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from xaiframe.blackbox import BlackBox
+from xaiframe.core.blackbox import BlackBox
+from xaiframe.core.explainer import FitData
+from xaiframe.run.records import load_run_json, read_run
+from xaiframe.run.trust import DEFAULT_TRUST_THRESHOLD, check_trust_threshold, gaps
+
+from .explainer import TREE_AFFECTING_PARAMS, LMTExplainer
+from .serialize import load_tree
 
 __all__ = ["DEFAULT_TRUST_THRESHOLD_PCT", "DEFAULT_EXTRA_COPIES", "DEFAULT_EXTRA_RADIUS", "RepairInputError",
            "RunStates", "RepairResult", "read_run_states", "old_tree_of_run", "check_agent_matches",
            "episode_fidelity", "repair_tree", "evaluate_repair", "format_repair", "collect_runs", "tree_params_of",
-           "prior_extra_states", "gap_pct", "untrusted_mask"]
+           "prior_extra_states", "gap_pct", "judged_outputs", "untrusted_mask"]
 
 #: a step is untrusted when the tree is further than this from the agent on any output, in % of the action range
-DEFAULT_TRUST_THRESHOLD_PCT = 5.0
+#: (the runner's default, :data:`xaiframe.run.trust.DEFAULT_TRUST_THRESHOLD`, as a percentage: 5 %)
+DEFAULT_TRUST_THRESHOLD_PCT = 100.0 * DEFAULT_TRUST_THRESHOLD
 #: each untrusted state counts this many times in the rebuild (itself and its neighbours; benchmarks/README.md)
 DEFAULT_EXTRA_COPIES = 20
 #: the neighbours' spread, as a fraction of each feature's spread over the random training states
@@ -74,21 +84,25 @@ class RunStates:
 
     @property
     def untrusted_states(self) -> np.ndarray:
+        """The states of the untrusted steps ``(n_untrusted, n_features)``."""
         return self.states[self.untrusted]
 
     @property
     def untrusted_share(self) -> float:
+        """Fraction of the run's steps that are untrusted (0 for a run without steps)."""
         return float(self.untrusted.mean()) if len(self.untrusted) else 0.0
 
 
-def _span(low: np.ndarray, high: np.ndarray) -> np.ndarray:
+def judged_outputs(low: Any, high: Any) -> np.ndarray:
+    """Outputs whose action range ``high - low`` is a finite positive number: only their gap has a percentage."""
     span = np.asarray(high, dtype=np.float64) - np.asarray(low, dtype=np.float64)
-    return np.where(np.isfinite(span) & (span > 0), span, np.nan)
+    return np.isfinite(span) & (span > 0)
 
 
-def gap_pct(pred: np.ndarray, actions: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
-    """|tree - agent| in % of each output's action range (NaN where the range is not a finite positive number)."""
-    return 100.0 * np.abs(np.asarray(pred, dtype=np.float64) - actions) / _span(low, high)
+def gap_pct(pred: Any, actions: Any, low: Any, high: Any) -> np.ndarray:
+    """|tree - agent| in % of each output's action range (:func:`xaiframe.run.trust.gaps`), NaN where the range
+    is not a finite positive number (:func:`judged_outputs`)."""
+    return np.where(judged_outputs(low, high), gaps(pred, actions, low, high)[1], np.nan)
 
 
 def untrusted_mask(gap: np.ndarray, threshold_pct: float, judged: np.ndarray | None = None) -> np.ndarray:
@@ -128,11 +142,9 @@ def read_run_states(run_dir: str | Path, *, threshold_pct: float | None = None, 
     :data:`DEFAULT_TRUST_THRESHOLD_PCT`; a number always recomputes it from
     ``pred``/``action``. ``env``, ``feature_names`` and ``output_names``, when
     given, must be the run's. Raises :class:`RepairInputError` (or the run
-    reader's :class:`xaiframe.records.RunFolderError`, both ``ValueError``)
+    reader's :class:`xaiframe.run.records.RunFolderError`, both ``ValueError``)
     naming the folder and the problem.
     """
-    from xaiframe.records import load_run_json, read_run
-
     if threshold_pct is not None and not (isinstance(threshold_pct, (int, float)) and not isinstance(threshold_pct, bool)
                                           and math.isfinite(threshold_pct) and 0 < threshold_pct <= 100):
         raise RepairInputError(f"trust threshold must be a number in (0, 100] % of the action range, "
@@ -172,7 +184,7 @@ def read_run_states(run_dir: str | Path, *, threshold_pct: float | None = None, 
         raise RepairInputError(f"{path}: row {i + 1}: the state or the agent's action is not finite")
     low, high = np.asarray(meta["action_low"], dtype=np.float64), np.asarray(meta["action_high"], dtype=np.float64)
     gap = gap_pct(pred, actions, low, high)
-    judged = np.isfinite(_span(low, high))
+    judged = judged_outputs(low, high)
     if threshold_pct is None and "trusted" in rec.columns:
         trusted = _parse_trusted(rec["trusted"], path)
         thr, source = _run_threshold(meta), "trusted column"
@@ -185,11 +197,12 @@ def read_run_states(run_dir: str | Path, *, threshold_pct: float | None = None, 
 
 
 def _run_threshold(meta: Mapping[str, Any]) -> float:
-    """The threshold (in %) the runner judged the steps with: run.json's ``trust_threshold`` is a fraction."""
-    v = meta.get("trust_threshold")
-    if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and 0 < v <= 1:
-        return 100.0 * float(v)
-    return DEFAULT_TRUST_THRESHOLD_PCT
+    """The threshold (in %) the runner judged the steps with: run.json's ``trust_threshold`` is a fraction
+    (checked as the runner checks it, :func:`xaiframe.run.trust.check_trust_threshold`; else the default)."""
+    try:
+        return 100.0 * check_trust_threshold(meta.get("trust_threshold"))
+    except ValueError:
+        return DEFAULT_TRUST_THRESHOLD_PCT
 
 
 def old_tree_of_run(run_dir: str | Path) -> Path:
@@ -220,7 +233,7 @@ def episode_fidelity(tree: Any, run: RunStates | Sequence[RunStates], threshold_
     P = tree.predict(X)
     gap = gap_pct(P, A, r0.action_low, r0.action_high)
     err = np.abs(P - A)
-    judged = np.isfinite(_span(r0.action_low, r0.action_high))
+    judged = judged_outputs(r0.action_low, r0.action_high)
     out = {"n_states": int(len(X)), "untrusted_share": float(untrusted_mask(gap, threshold_pct, judged).mean()),
            "outputs": {o: {"mae": float(err[:, i].mean()), "mae_pct": float(np.nanmean(gap[:, i])),
                            "max_pct": float(np.nanmax(gap[:, i]))} for i, o in enumerate(r0.output_names)}}
@@ -311,11 +324,6 @@ def repair_tree(black_box: BlackBox, env: Any, run_dirs: Sequence[str | Path] | 
     folders without lmt records, of another environment or feature names, of
     another agent, or without an untrusted state.
     """
-    from xaiframe.explainer import FitData
-
-    from .explainer import LMTExplainer
-    from .serialize import load_tree
-
     runs = collect_runs(run_dirs, threshold_pct=threshold_pct, env=env_name or None,
                         feature_names=black_box.feature_names, output_names=black_box.output_names)
     thr = runs[0].threshold_pct if threshold_pct is None else float(threshold_pct)
@@ -347,8 +355,6 @@ def repair_tree(black_box: BlackBox, env: Any, run_dirs: Sequence[str | Path] | 
 
 def tree_params_of(meta: Mapping[str, Any]) -> dict[str, Any]:
     """The tree-affecting LMT parameters recorded in a tree file's metadata (empty when it has none)."""
-    from .explainer import TREE_AFFECTING_PARAMS
-
     params = meta.get("explainer_params") if isinstance(meta, Mapping) else None
     if not isinstance(params, Mapping):
         orig = meta.get("original_metadata") if isinstance(meta, Mapping) else None

@@ -55,7 +55,7 @@ def tree_text(tree: TreeArrays, feature_names: Sequence[str], output_names: Sequ
 
 def export_text(est: LinearModelTree, decimals: int = 3, max_depth: int | None = None) -> str:
     """The whole fitted estimator as text (one block per tree in separate mode)."""
-    est._check_fitted()
+    est.check_fitted()
     if est.tree_ is not None:
         return tree_text(est.tree_, est.feature_names_, est.output_names_, decimals, max_depth)
     return "\n\n".join(f"tree for {o}:\n" + tree_text(t, est.feature_names_, [o], decimals, max_depth)

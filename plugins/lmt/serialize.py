@@ -30,15 +30,15 @@ so an edit to ``params.output_bounds``, ``mode``, the names or the metadata
 (the agent fingerprint) is caught like an edit to a coefficient. Version 1
 files still load; their checksum covers only ``trees``.
 
-Files are read through :mod:`xaiframe.artifacts`; every problem is an
-:class:`xaiframe.artifacts.ArtifactError` (a ``ValueError``) whose message is
+Files are read through :mod:`xaiframe.core.artifacts`; every problem is an
+:class:`xaiframe.core.artifacts.ArtifactError` (a ``ValueError``) whose message is
 ``"{file}: {field}: {problem}"``, e.g. ``tree.json: trees[0].coef[3][0][1]: is
 NaN, expected a finite number``. Rejected: a missing, unreadable, oversized
 (256 MiB), too deeply nested (64 levels), truncated or non-strict JSON file
 (NaN/Infinity); another ``format`` or a ``format_version`` that is not the
 integer 1 or 2 (``1.0`` and ``true`` are rejected); a missing or wrong
 ``checksum`` (required); wrong types or shapes; numbers that are not finite
-or have ``|v| > 1e15`` (:data:`xaiframe.artifacts.MAX_ABS`); node indices out
+or have ``|v| > 1e15`` (:data:`xaiframe.core.artifacts.MAX_ABS`); node indices out
 of range, negative ``n_samples``, a structure that is not a binary tree
 rooted at node 0; ``params`` of the wrong type or range. :func:`save_tree`
 checks the document with the same rules before writing (a NaN coefficient
@@ -53,7 +53,7 @@ from typing import Any
 
 import numpy as np
 
-from xaiframe.artifacts import (MAX_ABS, ArtifactError, check_choice, check_dict, check_float, check_float_array,
+from xaiframe.core.artifacts import (MAX_ABS, ArtifactError, check_choice, check_dict, check_float, check_float_array,
                                 check_header, check_int, check_int_array, check_str_list, checksum, field,
                                 read_json_artifact, sub_field, verify_checksum, write_json_atomic)
 
@@ -73,15 +73,15 @@ MAX_NAMES = 100_000
 MAX_N_SAMPLES = 10**15
 
 
-def _jsonable(v: Any) -> Any:
+def jsonable(v: Any) -> Any:
     if isinstance(v, dict):
-        return {str(k): _jsonable(x) for k, x in v.items()}
+        return {str(k): jsonable(x) for k, x in v.items()}
     if isinstance(v, (list, tuple)):
-        return [_jsonable(x) for x in v]
+        return [jsonable(x) for x in v]
     if isinstance(v, np.ndarray):
-        return _jsonable(v.tolist())
+        return jsonable(v.tolist())
     if isinstance(v, np.generic):
-        return _jsonable(v.item())
+        return jsonable(v.item())
     if isinstance(v, float) and not math.isfinite(v):
         return None
     if v is None or isinstance(v, (bool, int, float, str)):
@@ -98,7 +98,7 @@ def _tree_payload(t: TreeArrays) -> dict[str, Any]:
 
 
 def _tree_doc(est: LinearModelTree, metadata: dict[str, Any] | None, source: str) -> dict[str, Any]:
-    est._check_fitted()
+    est.check_fitted()
     trees = [_tree_payload(t) for t in est.trees_]
     doc: dict[str, Any] = {
         "format": TREE_FORMAT,
@@ -106,9 +106,9 @@ def _tree_doc(est: LinearModelTree, metadata: dict[str, Any] | None, source: str
         "mode": "joint" if est.tree_ is not None else "separate",
         "feature_names": list(est.feature_names_),
         "output_names": list(est.output_names_),
-        "params": _jsonable({k: v for k, v in est.get_params().items()
+        "params": jsonable({k: v for k, v in est.get_params().items()
                              if k not in ("feature_names", "output_names", "progress", "n_jobs")}),
-        "metadata": _jsonable(metadata or {}),
+        "metadata": jsonable(metadata or {}),
         "trees": trees,
     }
     doc["checksum"] = checksum(doc, path=source)
@@ -119,7 +119,7 @@ def tree_to_dict(est: LinearModelTree, metadata: dict[str, Any] | None = None) -
     """The JSON document of a fitted estimator (see the module docstring).
 
     A tree holding a value JSON cannot store (NaN or inf in a coefficient)
-    raises :class:`~xaiframe.artifacts.ArtifactError` naming the field.
+    raises :class:`~xaiframe.core.artifacts.ArtifactError` naming the field.
     """
     return _tree_doc(est, metadata, "<tree>")
 
@@ -243,7 +243,7 @@ _PARAMS = {
 def tree_from_dict(doc: Any, source: str = "<dict>") -> tuple[LinearModelTree, dict[str, Any]]:
     """Rebuild a fitted estimator from a JSON document; returns ``(estimator, metadata)``.
 
-    Every problem raises :class:`~xaiframe.artifacts.ArtifactError` (a
+    Every problem raises :class:`~xaiframe.core.artifacts.ArtifactError` (a
     ``ValueError``) naming ``source``, the field and the problem.
     """
     src = str(source)

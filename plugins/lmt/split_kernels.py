@@ -20,13 +20,13 @@ gives the pseudo-inverse's answer for the consistent systems these are.
 
 The thresholds are binned exactly as ``splitting._Grid`` does it (two comparisons per grid), so every
 candidate split has exactly the rows the NumPy search gave it. The kernels compile on first use (about a
-second each, cached on disk by :mod:`xaiframe.jit`); import this module lazily (``numba`` takes 0.3 s).
+second each, cached on disk by :mod:`xaiframe.core.jit`); import this module lazily (``numba`` takes 0.3 s).
 """
 from __future__ import annotations
 
 import numpy as np
 
-from xaiframe.jit import njit
+from xaiframe.core.jit import njit
 
 __all__ = ["node_stats", "residual_sse", "screen_scores", "scan_node", "partition"]
 

@@ -221,7 +221,7 @@ def search_node(X: np.ndarray, Y: np.ndarray, reg: np.ndarray, split_features: n
     over the rows are compiled kernels (``split_kernels``; the first search
     in a fresh environment compiles them, about a second each, cached on disk).
     """
-    from . import split_kernels as sk  # here: importing the plugin (xaiframe plugins) does not load numba
+    from . import split_kernels as sk  # lazy: numba, at the first tree pass, not at 'xaiframe --help'
 
     X = np.ascontiguousarray(X, dtype=np.float64)
     Y = np.ascontiguousarray(Y, dtype=np.float64)

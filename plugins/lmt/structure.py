@@ -73,7 +73,7 @@ class TreeArrays:
     # ------------------------------------------------------------- traversal
     def apply(self, X: np.ndarray) -> np.ndarray:
         """Leaf node id of every row of ``X`` (one compiled pass; ``x <= t`` goes left, anything else right)."""
-        from .attribution_kernels import apply_rows
+        from .attribution_kernels import apply_rows  # lazy: numba, at the first tree pass, not at 'xaiframe --help'
 
         X = _rows(X)
         node = np.empty(len(X), dtype=np.int64)
@@ -86,7 +86,7 @@ class TreeArrays:
         The same arithmetic as the explanations' predictions (:mod:`~xaiframe_lmt.attribution_kernels`),
         so the tree as a driver and its explanations agree to the bit.
         """
-        from .attribution_kernels import predict_rows
+        from .attribution_kernels import predict_rows  # lazy: numba, at the first tree pass, not at 'xaiframe --help'
 
         X = _rows(X)
         out = np.empty((len(X), self.n_outputs))

@@ -35,6 +35,8 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
+from xaiframe.core.explainer import NotFittedError
+
 from .ofs import OFSSpec, features_at, parse_ofs, resolve_features
 from .splitting import Split, search_node
 from .structure import TreeArrays
@@ -92,7 +94,7 @@ def _partition(X: np.ndarray, Y: np.ndarray, start: int, end: int, feature: int,
     ``split_kernels.partition``), so the scratch memory is one column of the
     right-going rows, not a copy of the block. Returns the left count.
     """
-    from .split_kernels import partition
+    from .split_kernels import partition  # lazy: numba, at the first tree pass, not at 'xaiframe --help'
 
     return int(partition(X, Y, int(start), int(end), int(feature), float(threshold)))
 
@@ -510,14 +512,13 @@ class LinearModelTree:
         return est
 
     # --------------------------------------------------------------- predict
-    def _check_fitted(self) -> None:
+    def check_fitted(self) -> None:
+        """``NotFittedError`` unless the tree is built or loaded."""
         if not hasattr(self, "trees_"):
-            from xaiframe.explainer import NotFittedError
-
             raise NotFittedError("LinearModelTree is not fitted yet: call fit(X, Y) first")
 
     def _check_X(self, X: Any) -> np.ndarray:
-        self._check_fitted()
+        self.check_fitted()
         if np.iscomplexobj(X):  # np.asarray(..., float64) would drop the imaginary part with only a warning
             raise ValueError("X must be real numbers, got complex values")
         try:
@@ -551,7 +552,7 @@ class LinearModelTree:
 
     def structure(self) -> dict[str, int]:
         """Number of leaves, min/max leaf depth, number of prediction functions, nodes."""
-        self._check_fitted()
+        self.check_fitted()
         return structure_stats(self.trees_)
 
     @property

@@ -22,11 +22,21 @@ import time
 from pathlib import Path
 from typing import Any
 
-from xaiframe.cli import check_not_in_package
-from xaiframe.cli_errors import UsageError
-from xaiframe.cli_types import count, text
-from xaiframe.cli_types import seed as seed_type
-from xaiframe.limits import MAX_FIT_EPISODES, MAX_SAMPLES
+import numpy as np
+
+from xaiframe.cli.common import check_not_in_package
+from xaiframe.core.argtypes import count, text
+from xaiframe.core.argtypes import seed as seed_type
+from xaiframe.core.blackbox import BlackBox
+from xaiframe.core.errors import UsageError
+from xaiframe.core.explainer import FitData
+from xaiframe.core.limits import MAX_FIT_EPISODES, MAX_SAMPLES
+from xaiframe.core.rollout import rollout_states
+from xaiframe.plugins import UnknownPluginError, environment_with_agent
+
+from .explainer import AmortizedShapExplainer, weights_metadata
+from .train import accuracy_report, coalition_targets, predict
+from .weights import save_weights
 
 __all__ = ["FIT_SEED_OFFSET", "HELP", "HOLDOUT_SEED_OFFSET", "configure", "run", "train_for_env"]
 
@@ -41,6 +51,7 @@ DEFAULT_HOLDOUT_STATES = 200
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
+    """The ``train-amortized`` options (argparse)."""
     parser.add_argument("--env", type=text("an environment name"), default="pendulum",
                         help="environment name (default: pendulum)")
     parser.add_argument("--seed", type=seed_type(), default=0, help="random state of the background and the "
@@ -64,21 +75,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 def train_for_env(env_name: str, seed: int = 0, params: dict[str, Any] | None = None,
                   episodes: int = DEFAULT_EPISODES, holdout_episodes: int = DEFAULT_HOLDOUT_EPISODES,
-                  holdout_states: int = DEFAULT_HOLDOUT_STATES, progress: bool | None = None) -> tuple[Any, Any]:
+                  holdout_states: int = DEFAULT_HOLDOUT_STATES,
+                  progress: bool | None = None) -> tuple[AmortizedShapExplainer, BlackBox]:
     """Train (never load) the explainer for ``env_name``'s agent and measure it on held-out episodes.
 
     Returns ``(explainer, black box)``; ``explainer.accuracy_`` is the held-out report and
     ``explainer.training_["total_time_s"]`` the whole fit (background, coalition values, training).
     """
-    import numpy as np
-
-    from xaiframe.explainer import FitData
-    from xaiframe.plugins import UnknownPluginError, environment_with_agent
-    from xaiframe.rollout import rollout_states
-
-    from .explainer import AmortizedShapExplainer
-    from .train import accuracy_report, coalition_targets, predict
-
     try:
         spec = environment_with_agent(env_name)
     except (UnknownPluginError, ValueError) as exc:
@@ -112,9 +115,7 @@ def train_for_env(env_name: str, seed: int = 0, params: dict[str, Any] | None = 
 
 
 def run(args: argparse.Namespace) -> int:
-    from .explainer import weights_metadata
-    from .weights import save_weights
-
+    """``xaiframe train-amortized``: train, save ``ENV.npz`` + ``ENV.json``, print the report as JSON."""
     if not args.out.strip():
         raise UsageError("--out: an empty path is not a folder; name the folder for the weights")
     check_not_in_package(args.out, args.force)

@@ -32,8 +32,8 @@ from typing import Any
 
 import numpy as np
 
-from xaiframe.blackbox import BlackBox, validate_states
-from xaiframe.budget import (
+from xaiframe.core.blackbox import BlackBox, validate_states
+from xaiframe.core.budget import (
     Deadline,
     budget_extras,
     check_budget_param,
@@ -41,7 +41,7 @@ from xaiframe.budget import (
     resolve_budget,
     within_budget,
 )
-from xaiframe.explainer import (
+from xaiframe.core.explainer import (
     Explainer,
     ExplainerTags,
     FitData,
@@ -49,11 +49,14 @@ from xaiframe.explainer import (
     check_int_param,
     check_number_param,
     check_path_param,
+    check_seed_param,
     short_repr,
 )
-from xaiframe.explanation import AttributionExplanation
-from xaiframe.limits import MAX_SAMPLES
-from xaiframe.jit import warm_kernels
+from xaiframe.core.explanation import AttributionExplanation
+from xaiframe.core.jit import warm_kernels
+from xaiframe.core.limits import MAX_SAMPLES
+from xaiframe_lmt.explainer import agent_fingerprint
+from xaiframe_shap.explainer import KernelShapExplainer, check_background_params
 
 from .game import ShapleyGame, game_players
 from .network import AmortizedNetwork
@@ -154,10 +157,9 @@ class AmortizedShapExplainer(Explainer):
 
     # ------------------------------------------------------------ validation
     def _validate_params(self) -> None:
-        from xaiframe_shap.explainer import KernelShapExplainer
-
         # the background parameters are shap_kernel's: its own checks, the same messages
-        KernelShapExplainer(**{k: getattr(self, k) for k in BACKGROUND_PARAMS})._validate_params()
+        check_background_params(self.n_background, self.n_background_states, self.use_trajectory_states)
+        check_seed_param(self.random_state)
         check_int_param(self.width, "width", 1, MAX_WIDTH)
         check_int_param(self.depth, "depth", 1, MAX_DEPTH)
         check_int_param(self.epochs, "epochs", 1, MAX_EPOCHS)
@@ -203,8 +205,6 @@ class AmortizedShapExplainer(Explainer):
                 raise ValueError(f"shap_amortized: weights_path {self.weights_path}: {problem}")
             self._use_saved(saved, black_box, "loaded", str(self.weights_path))
             return
-        from xaiframe_shap.explainer import KernelShapExplainer
-
         kernel = KernelShapExplainer(n_background=self.n_background, n_background_states=self.n_background_states,
                                      use_trajectory_states=self.use_trajectory_states,
                                      random_state=self.random_state, backend="native").fit(black_box, data)
@@ -240,8 +240,6 @@ class AmortizedShapExplainer(Explainer):
             self.accuracy_ = accuracy_report(predict(trained.network, held, h_delta), h_star, black_box.output_names,
                                              "held-out agent-trajectory states (the last tenth of the fit "
                                              "trajectories, not trained on)")
-        from xaiframe_lmt.explainer import agent_fingerprint
-
         self.fingerprint_ = agent_fingerprint(black_box, data.domain)
         self._set_model(trained.network, game, "trained", None)
 

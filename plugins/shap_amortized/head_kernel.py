@@ -1,4 +1,4 @@
-"""Efficient attributions through the attribution head, compiled (see :mod:`xaiframe.jit`).
+"""Efficient attributions through the attribution head, compiled (see :mod:`xaiframe.core.jit`).
 
 :meth:`xaiframe_shap_amortized.network.AttributionHead.explain_one` is a handful of small products and adds:
 through NumPy about 18 µs on docking, most of it per-operation dispatch; compiled, one pass. The hidden ReLU
@@ -14,8 +14,8 @@ from typing import Any
 
 import numpy as np
 
-from xaiframe.jit import njit
-from xaiframe.kernels import dense
+from xaiframe.core.jit import njit
+from xaiframe.core.kernels import dense
 
 __all__ = ["attributions_one", "attributions_many"]
 

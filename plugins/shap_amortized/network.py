@@ -112,7 +112,7 @@ class AttributionHead:
 
 def _kernels() -> Any:
     """:mod:`xaiframe_shap_amortized.head_kernel`, imported on the first explanation (numba is not a start-up cost)."""
-    from . import head_kernel
+    from . import head_kernel  # lazy: numba, at the first forward pass, not at 'xaiframe --help'
 
     return head_kernel
 

@@ -5,16 +5,17 @@ from collections.abc import Callable
 
 import xaiframe
 
+from .cli import HELP, configure, run
 from .explainer import AmortizedShapExplainer
 
 
 @xaiframe.hookimpl
 def register_explainers(register: Callable) -> None:
+    """The ``shap_amortized`` explainer."""
     register(AmortizedShapExplainer)
 
 
 @xaiframe.hookimpl
 def register_commands(register: Callable) -> None:
-    from .cli import HELP, configure, run
-
+    """``xaiframe train-amortized``."""
     register("train-amortized", HELP, configure, run)

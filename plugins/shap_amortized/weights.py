@@ -27,7 +27,7 @@ No pickle: the npz holds plain float arrays read with ``np.load(allow_pickle=Fal
 ``input_mean``/``input_std`` ``(d,)`` (``std > 0``) and ``output_scale`` ``(n_outputs,)`` (``> 0``) float64.
 
 Every problem - a missing or truncated file, a flipped byte in either, an edited number, a wrong shape, a
-non-finite value, another format or version - is an :class:`xaiframe.artifacts.ArtifactError` (a
+non-finite value, another format or version - is an :class:`xaiframe.core.artifacts.ArtifactError` (a
 ``ValueError``) ``"{file}: {field}: {problem}"``.
 """
 from __future__ import annotations
@@ -41,7 +41,7 @@ from typing import Any
 
 import numpy as np
 
-from xaiframe.artifacts import (
+from xaiframe.core.artifacts import (
     ArtifactError,
     check_choice,
     check_float_array,

@@ -38,7 +38,7 @@ instead of shap: the exact answer when every coalition fits in the budget
 batches until the budget ends, with a standard error per attribution.
 ``extras`` then carry ``time_budget_s``, ``elapsed_s``, ``budget_met`` and
 ``quality = {"exact", "n_coalitions", "std_error", "std_error_per_output"}``
-(see :mod:`xaiframe.budget`). ``None`` (the default) is the shap path below.
+(see :mod:`xaiframe.core.budget`). ``None`` (the default) is the shap path below.
 
 Seeding: shap samples coalitions with NumPy's global generator. Each
 explanation seeds it from ``(random_state, x)`` and restores the previous
@@ -55,18 +55,18 @@ from typing import Any
 
 import numpy as np
 
-from xaiframe.blackbox import BlackBox
-from xaiframe.budget import Deadline, budget_extras, check_budget_param, control_period_of, resolve_budget, within_budget
-from xaiframe.explainer import (Explainer, ExplainerTags, FitData, check_bool_param, check_int_param,
+from xaiframe.core.blackbox import BlackBox
+from xaiframe.core.budget import Deadline, budget_extras, check_budget_param, control_period_of, resolve_budget, within_budget
+from xaiframe.core.explainer import (Explainer, ExplainerTags, FitData, check_bool_param, check_int_param,
                                 check_choice_param, check_number_param, check_seed_param, short_repr)
-from xaiframe.explanation import AttributionExplanation
-from xaiframe.limits import MAX_SAMPLES
-from xaiframe.seeding import state_seed
+from xaiframe.core.explanation import AttributionExplanation
+from xaiframe.core.limits import MAX_SAMPLES
+from xaiframe.core.seeding import state_seed
 
 from .background import kmeans_background
 from .sampled import AnytimeKernelShap, ExactKernelShap, varying_features
 
-__all__ = ["KernelShapExplainer", "MAX_L1_ALPHA", "BACKENDS", "MAX_JOBS"]
+__all__ = ["KernelShapExplainer", "MAX_L1_ALPHA", "BACKENDS", "MAX_JOBS", "check_background_params"]
 
 #: the ``backend`` choices: xaiframe's own estimator (the default) and the shap package
 BACKENDS = ("native", "shap")
@@ -78,6 +78,21 @@ MAX_JOBS = 64
 MIN_ROWS_PER_JOB = 2048
 #: largest Lasso alpha for ``l1_reg``: attributions are in action units, so a larger one zeroes them all
 MAX_L1_ALPHA = 1e6
+
+
+def check_background_params(n_background: Any, n_background_states: Any, use_trajectory_states: Any) -> None:
+    """The k-means background's parameters as :class:`KernelShapExplainer` checks them; ``ValueError`` naming one.
+
+    ``n_background`` and ``n_background_states`` integers from 1 to ``MAX_SAMPLES`` with ``n_background <=
+    n_background_states``, ``use_trajectory_states`` true/false. ``shap_amortized`` builds this very background
+    and checks its parameters here too (the same messages).
+    """
+    check_int_param(n_background, "n_background", 1, MAX_SAMPLES)
+    check_int_param(n_background_states, "n_background_states", 1, MAX_SAMPLES)
+    if n_background > n_background_states:
+        raise ValueError(f"n_background={n_background} must not exceed "
+                         f"n_background_states={n_background_states} (k-means needs k <= n)")
+    check_bool_param(use_trajectory_states, "use_trajectory_states")
 
 
 class KernelShapExplainer(Explainer):
@@ -117,7 +132,7 @@ class KernelShapExplainer(Explainer):
         complements plus ``2 * MIN_PAIRS`` sampled ones are evaluated whatever the budget).
 
     ``validate_params()`` checks them before any work: ``backend`` ``"native"`` or ``"shap"``, ``n_jobs`` an integer from 1 to :data:`MAX_JOBS`, ``n_background`` and ``n_background_states`` integers
-    from 1 to ``xaiframe.limits.MAX_SAMPLES`` with ``n_background <= n_background_states``, ``nsamples``
+    from 1 to ``xaiframe.core.limits.MAX_SAMPLES`` with ``n_background <= n_background_states``, ``nsamples``
     ``"auto"`` or an integer from 1 to ``MAX_SAMPLES``, ``l1_reg`` one of the forms above (``k >= 1``, alpha
     up to :data:`MAX_L1_ALPHA`), ``use_trajectory_states`` true/false, ``random_state`` None or 0..2**32 - 1,
     ``time_budget_s`` None, ``"auto"`` or a number in (0, 3600] (only with ``l1_reg`` false: the anytime
@@ -147,12 +162,7 @@ class KernelShapExplainer(Explainer):
     def _validate_params(self) -> None:
         check_choice_param(self.backend, "backend", BACKENDS)
         check_int_param(self.n_jobs, "n_jobs", 1, MAX_JOBS)
-        check_int_param(self.n_background, "n_background", 1, MAX_SAMPLES)
-        check_int_param(self.n_background_states, "n_background_states", 1, MAX_SAMPLES)
-        if self.n_background > self.n_background_states:
-            raise ValueError(f"n_background={self.n_background} must not exceed "
-                             f"n_background_states={self.n_background_states} (k-means needs k <= n)")
-        check_bool_param(self.use_trajectory_states, "use_trajectory_states")
+        check_background_params(self.n_background, self.n_background_states, self.use_trajectory_states)
         if not (isinstance(self.nsamples, str) and self.nsamples == "auto"):
             try:
                 check_int_param(self.nsamples, "nsamples", 1, MAX_SAMPLES)

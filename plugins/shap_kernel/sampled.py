@@ -55,7 +55,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from xaiframe.budget import Deadline
+from xaiframe.core.budget import Deadline
 
 __all__ = ["AnytimeKernelShap", "AnytimeResult", "ExactKernelShap", "MIN_PAIRS", "MAX_BATCH_PAIRS", "EXACT_MARGIN",
            "varying_features", "kernel_weight", "exact_map", "shap_order_coalitions"]
