@@ -33,7 +33,8 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import numpy as np
 from xaiframe_shap.explainer import KernelShapExplainer
-from xaiframe_shap_amortized.cli import HOLDOUT_SEED_OFFSET, train_for_env
+from xaiframe_shap_amortized.cli import HOLDOUT_SEED_OFFSET
+from xaiframe_shap_amortized.train_command import train_for_env
 from xaiframe_shap_amortized.explainer import AmortizedShapExplainer
 from xaiframe_shap_amortized.train import accuracy_report
 

@@ -34,7 +34,7 @@ def pendulum():
 @pytest.fixture(scope="module")
 def built_tree(pendulum, tmp_path_factory):
     """A real 64-leaf pendulum tree, built the way ``xaiframe build-tree --leaves 64`` builds it (fewer states)."""
-    from xaiframe_lmt.cli import build_tree
+    from xaiframe_lmt.build_command import build_tree
 
     explainer, env, spec, agent = build_tree("pendulum", {"max_leaves": 64, "n_samples": 8000, "random_state": 0},
                                              episodes=2, seed=0, progress=False)

@@ -45,7 +45,7 @@ def test_builtins_come_from_entry_points():
 
 
 def test_core_never_imports_a_plugin_by_name():
-    for path in (ROOT / "xaiframe").glob("*.py"):
+    for path in (ROOT / "xaiframe").rglob("*.py"):  # every package of the core
         text = path.read_text()
         for pkg in ("xaiframe_lmt", "xaiframe_cfe", "xaiframe_shap", "xaiframe_lime", "xaiframe_envs"):
             assert f"import {pkg}" not in text and f"from {pkg}" not in text, f"{path.name} imports {pkg}"
@@ -234,3 +234,29 @@ def test_unknown_name_in_xaiframe_plugins_is_exit_2_in_one_line(args):
     assert proc.returncode == 2 and proc.stdout == ""
     assert proc.stderr.strip().splitlines() == [proc.stderr.strip()]
     assert proc.stderr.startswith("xaiframe: error: XAIFRAME_PLUGINS names 'limee'") and "installed: " in proc.stderr
+
+
+def test_a_plugin_command_can_be_named_by_its_import_path(fresh_plugins, capsys):
+    """``register(name, help, configure, "module:function")``: the command's module is imported when it runs."""
+    import sys
+    import types
+
+    from xaiframe.cli.main import main
+
+    command = types.ModuleType("xaiframe_test_command")
+    command.run = lambda args: print(f"ran with {args.times}") or 0
+    sys.modules["xaiframe_test_command"] = command
+    plugin = types.ModuleType("cmdplugin")
+
+    @xaiframe.hookimpl
+    def register_commands(register):
+        register("say-hi", "say hi", lambda p: p.add_argument("--times", type=int, default=1),
+                 "xaiframe_test_command:run")
+
+    plugin.register_commands = register_commands
+    plugins.register_plugin(plugin, name="cmdplugin")
+    try:
+        assert main(["say-hi", "--times", "3"]) == 0
+        assert "ran with 3" in capsys.readouterr().out
+    finally:
+        del sys.modules["xaiframe_test_command"]

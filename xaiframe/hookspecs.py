@@ -38,6 +38,8 @@ def register_commands(register: Callable[..., None]) -> None:
     """Register extra CLI subcommands: ``register(name, help, configure, run)``.
 
     ``configure(parser)`` adds arguments to an ``argparse`` subparser;
-    ``run(args) -> int`` executes the command and returns the exit code. Raise
-    ``xaiframe.core.errors.UsageError`` for bad input (printed as one line, exit 2).
+    ``run(args) -> int`` executes the command and returns the exit code: a function, or its import
+    path ``"package.module:function"``, imported only when the command runs (every ``xaiframe``
+    start builds the parser, so ``configure``'s module should be light and the command's own module
+    need not be). Raise ``xaiframe.core.errors.UsageError`` for bad input (printed as one line, exit 2).
     """

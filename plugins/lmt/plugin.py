@@ -5,7 +5,7 @@ from typing import Callable
 
 import xaiframe
 
-from .cli import HELP, configure, run
+from .cli import HELP, configure
 from .explainer import LMTExplainer
 
 
@@ -18,4 +18,4 @@ def register_explainers(register: Callable) -> None:
 @xaiframe.hookimpl
 def register_commands(register: Callable) -> None:
     """``xaiframe build-tree``."""
-    register("build-tree", HELP, configure, run)
+    register("build-tree", HELP, configure, "xaiframe_lmt.build_command:run")  # imported when it runs

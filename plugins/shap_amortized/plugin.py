@@ -5,7 +5,7 @@ from collections.abc import Callable
 
 import xaiframe
 
-from .cli import HELP, configure, run
+from .cli import HELP, configure
 from .explainer import AmortizedShapExplainer
 
 
@@ -18,4 +18,4 @@ def register_explainers(register: Callable) -> None:
 @xaiframe.hookimpl
 def register_commands(register: Callable) -> None:
     """``xaiframe train-amortized``."""
-    register("train-amortized", HELP, configure, run)
+    register("train-amortized", HELP, configure, "xaiframe_shap_amortized.train_command:run")  # imported when it runs

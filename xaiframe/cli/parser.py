@@ -277,7 +277,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func="xaiframe.cli.dataset:run")
 
     def register(name: str, help: str, configure: Callable[[argparse.ArgumentParser], None],
-                 run: Callable[[argparse.Namespace], int]) -> None:
+                 run: Callable[[argparse.Namespace], int] | str) -> None:
         if name in sub.choices:
             print(f"warning: a plugin tried to register command {name!r} twice; ignored", file=sys.stderr)
             return
