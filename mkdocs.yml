@@ -38,6 +38,7 @@ nav:
   - CLI reference: cli.md
   - Benchmarks: benchmarks.md
   - API reference: api.md
+  - Architecture: architecture.md
 
 hooks:
   - docs/hooks/cli_reference.py
