@@ -17,6 +17,8 @@ import pandas as pd
 import pytest
 
 from xaiframe.cli.main import main
+from xaiframe.core.explainer import FitData
+from xaiframe.core.rollout import rollout_states
 from xaiframe.dataset import (
     DatasetFolderError,
     explain_dataset,
@@ -24,9 +26,7 @@ from xaiframe.dataset import (
     read_results,
 )
 from xaiframe.dataset import core as dataset_core
-from xaiframe.core.explainer import FitData
 from xaiframe.plugins import get_environment
-from xaiframe.core.rollout import rollout_states
 
 #: columns that legitimately differ between two runs of the same explanations
 VOLATILE = ("latency_s", "worker")
@@ -319,3 +319,182 @@ def test_a_run_killed_or_interrupted_is_finished_by_a_rerun_without_recomputing_
     # the same states (rows r and r + 60 are equal) got the same explanation, before and after the stops
     a, b = df.iloc[:60].reset_index(drop=True), df.iloc[240:].reset_index(drop=True)
     pd.testing.assert_frame_equal(stable(a).drop(columns="row"), stable(b).drop(columns="row"), check_exact=True)
+
+
+# ------------------------------------------------------- inputs whose columns cannot be told apart (issue 23, item 4)
+def _raw(text: str):
+    return lambda path: path.write_text(text)
+
+
+def _parquet_with(names: list[str]):
+    def write(path: Path) -> None:
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        pq.write_table(pa.Table.from_arrays([pa.array([0.1, 0.2]) for _ in names], names=names), path)
+    return write
+
+
+@pytest.mark.parametrize("name, write, message", [
+    # pandas took the first two of five values as an index and explained (0.5, 9, 9)
+    ("ragged.csv", _raw("x,y,theta_dot\n0.7,0.1,0.5,9,9\n0.2,0.3,0.1,9,9\n"),
+     "line 2 (counted from 1) holds 5 values but the header names 3 columns"),
+    ("longer.csv", _raw("x,y,theta_dot\n0.7,0.1,0.5\n0.2,0.3,0.1,4\n"), "line 3 (counted from 1) holds 4 values"),
+    ("shorter.csv", _raw("x,y,theta_dot,note\n0.7,0.1,0.5,a\n\n0.2,0.3,0.1\n"),
+     "line 4 (counted from 1) holds 3 values but the header names 4 columns"),
+    ("dup.csv", _raw("x,y,theta_dot,x\n0.7,0.1,0.5,0.9\n0.2,0.3,0.1,0.4\n"),  # pandas renamed the second x.1
+     "the header names column 'x' more than once"),
+    ("dupextra.csv", _raw("note,x,y,theta_dot,note\na,0.7,0.1,0.5,b\n"), "names column 'note' more than once"),
+    ("dup.parquet", _parquet_with(["x", "y", "theta_dot", "x"]), "column 'x' appears more than once"),
+    ("inf.csv", _raw("x,y,theta_dot\n0.7,0.1,0.5\n0.2,0.3,1e400\n"), ("column 'theta_dot', row 1 (0-based, header "
+                                                                      "not counted) is inf (states must be finite)")),
+])
+def test_cli_states_whose_columns_cannot_be_told_apart_are_exit_2(name, write, message, tmp_path, capsys):
+    path = tmp_path / name
+    write(path)
+    assert main(["explain-dataset", str(path), "--method", "lmt", "--out", str(tmp_path / "o"), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert str(path) in err and message in err and err.count("\n") == 1, err
+    assert not (tmp_path / "o").exists()
+
+
+def test_a_valid_csv_with_quotes_blank_lines_and_a_bom_is_read_as_pandas_reads_it(tmp_path):
+    from xaiframe.dataset import load_states
+
+    path = tmp_path / "s.csv"
+    path.write_text('\ufeffnote,x,y,theta_dot\n"a, b",0.1,0.2,0.3\n\n"multi\nline",0.4,0.5,0.6\r\n', encoding="utf-8")
+    X, source = load_states(path, ("x", "y", "theta_dot"))
+    assert source == path and X.tolist() == [[0.1, 0.2, 0.3], [0.4, 0.5, 0.6]]
+
+
+# ------------------------------------------------------------------------ a manifest trusted too far (issue 23, item 4)
+@pytest.fixture(scope="module")
+def finished(lmt, tmp_path_factory):
+    """``(a finished folder of 60 states in 3 shards of 20, its states CSV)``, to be copied, not changed."""
+    _, X = lmt
+    root = tmp_path_factory.mktemp("finished")
+    csv = _write_states(root, X)
+    assert main(["explain-dataset", str(csv), "--method", "lmt", "--out", str(root / "out"), "--chunk", "20",
+                 "--no-progress"]) == 0
+    return root / "out", csv
+
+
+def _copy(finished, tmp_path: Path) -> Path:
+    import shutil
+
+    return Path(shutil.copytree(finished[0], tmp_path / "out"))
+
+
+def _edit(out: Path, change) -> None:
+    man = json.loads((out / "manifest.json").read_text())
+    change(man)
+    (out / "manifest.json").write_text(json.dumps(man))
+
+
+def _rerun(finished, out: Path, *extra: str) -> int:
+    return main(["explain-dataset", str(finished[1]), "--method", "lmt", "--out", str(out), "--chunk", "20",
+                 "--no-progress", *extra])
+
+
+@pytest.mark.parametrize("change, message", [
+    (lambda m: m.update(shards={"a": 1}), """'shards' is {"a": 1}, not a list of its 3 shard entries"""),
+    (lambda m: m["shards"][0].update(file="../../../../etc/passwd"),
+     """shard entry 0's 'file' is "../../../../etc/passwd", expected "shards/part-00000.parquet\""""),
+    (lambda m: m["shards"].__setitem__(2, dict(m["shards"][1])), "shard entry 2's 'index' is 1, expected 2"),
+    (lambda m: m["shards"].append(dict(m["shards"][1])), "'shards' is a list of 4, not a list of its 3 shard"),
+    (lambda m: m["shards"][1].update(rows=[0, 40]), "shard entry 1's 'rows' is [0, 40], expected [20, 40]"),
+    (lambda m: m["shards"][1].update(sha256=None), "shard entry 1 is done but its 'sha256' is not a SHA-256"),
+    (lambda m: m["shards"][1].update(n_ok="20"), "shard entry 1 is done but its 'n_ok' is not a row count"),
+    (lambda m: m.update(runs={}), "'runs' is not a list of run entries"),
+    (lambda m: m.update(chunk=20.0), "'chunk' is 20.0, not a positive integer"),
+    (lambda m: m.update(columns=m["columns"][:-1]), "'columns' are not the shard columns"),
+    (lambda m: m.update(kind=None), "'kind' is null"),
+])
+def test_a_damaged_manifest_is_one_line_exit_2_and_a_clear_read_results_error(change, message, finished, tmp_path,
+                                                                              capsys):
+    out = _copy(finished, tmp_path)
+    _edit(out, change)
+    with pytest.raises(DatasetFolderError, match="damaged or edited: ") as info:
+        read_results(out)
+    assert message in str(info.value) and str(out / "manifest.json") in str(info.value)
+    capsys.readouterr()
+    assert _rerun(finished, out) == 2
+    err = capsys.readouterr().err
+    assert message in err and "--overwrite" in err and err.count("\n") == 1, err  # refused before the fit
+    assert _rerun(finished, out, "--overwrite") == 0  # an explain-dataset folder all the same: started again
+    pd.testing.assert_frame_equal(stable(read_results(out)), stable(read_results(finished[0])), check_exact=True)
+
+
+def _swap_in(out: Path, i: int, raw: bytes) -> None:
+    """Shard ``i``'s file replaced by ``raw``, and the manifest's checksum made to match it."""
+    import hashlib
+
+    (out / f"shards/part-{i:05d}.parquet").write_bytes(raw)
+    _edit(out, lambda m: m["shards"][i].update(sha256=hashlib.sha256(raw).hexdigest()))
+
+
+def _bytes(out: Path, i: int) -> bytes:
+    return (out / f"shards/part-{i:05d}.parquet").read_bytes()
+
+
+def _foreign_columns(out: Path, i: int) -> bytes:
+    import io
+
+    import pyarrow.parquet as pq
+
+    table = pq.read_table(out / f"shards/part-{i:05d}.parquet").drop_columns(["latency_s"])
+    sink = io.BytesIO()
+    pq.write_table(table, sink)
+    return sink.getvalue()
+
+
+@pytest.mark.parametrize("tamper, message", [
+    # another shard's file with its checksum: read_results returned rows 20-39 twice and 0-19 not at all
+    (lambda out: _swap_in(out, 0, _bytes(out, 1)), ("part-00000.parquet: holds rows 20 to 39, not shard 0's rows "
+                                                    "0 to 19")),
+    (lambda out: _swap_in(out, 1, b"PAR1 not really"), "part-00001.parquet: cannot be read as parquet"),
+    (lambda out: _swap_in(out, 2, _foreign_columns(out, 2)), ("part-00002.parquet: holds other columns than the "
+                                                             "manifest's (missing 'latency_s')")),
+])
+def test_a_shard_file_with_a_matching_checksum_but_not_its_rows_is_refused_and_redone(tamper, message, finished,
+                                                                                       tmp_path):
+    out = _copy(finished, tmp_path)
+    tamper(out)
+    with pytest.raises(DatasetFolderError, match=message.replace("(", r"\(").replace(")", r"\)")):
+        read_results(out)
+    assert _rerun(finished, out) == 0  # the rerun redoes that shard only
+    man = read_manifest(out)
+    assert len(man["runs"][-1]["shards_run"]) == 1
+    pd.testing.assert_frame_equal(stable(read_results(out)), stable(read_results(finished[0])), check_exact=True)
+
+
+def test_a_shard_file_linked_out_of_the_folder_is_not_read_and_is_replaced(finished, tmp_path):
+    out = _copy(finished, tmp_path)
+    outside = tmp_path / "elsewhere.parquet"
+    outside.write_bytes(_bytes(out, 0))  # even with the recorded checksum
+    (out / "shards/part-00000.parquet").unlink()
+    (out / "shards/part-00000.parquet").symlink_to(outside)
+    with pytest.raises(DatasetFolderError, match=r"part-00000.parquet: resolves to .*elsewhere.parquet, outside the "
+                                                 r"folder"):
+        read_results(out)
+    before = outside.read_bytes()
+    assert _rerun(finished, out) == 0
+    assert read_manifest(out)["runs"][-1]["shards_run"] == [0]
+    assert not (out / "shards/part-00000.parquet").is_symlink() and outside.read_bytes() == before
+    pd.testing.assert_frame_equal(stable(read_results(out)), stable(read_results(finished[0])), check_exact=True)
+
+
+def test_a_shards_folder_linked_elsewhere_is_refused_and_nothing_there_is_touched(finished, tmp_path, capsys):
+    out = _copy(finished, tmp_path)
+    elsewhere = tmp_path / "elsewhere"
+    (out / "shards").rename(elsewhere)
+    (out / "shards").symlink_to(elsewhere)
+    (elsewhere / ".mine.tmp").write_text("not a run's temporary file")  # a resume deleted .*.tmp in shards/
+    with pytest.raises(DatasetFolderError, match="outside the folder"):
+        read_results(out)
+    capsys.readouterr()
+    for extra in ((), ("--overwrite",)):
+        assert _rerun(finished, out, *extra) == 2
+        err = capsys.readouterr().err
+        assert "shards is a symbolic link" in err and err.count("\n") == 1, err
+    assert (elsewhere / ".mine.tmp").exists() and len(list(elsewhere.glob("*.parquet"))) == 3

@@ -39,9 +39,12 @@ stable = local_tests.stable
 
 @pytest.fixture(scope="module")
 def backend():
+    from xaiframe.distributed import reaper
+
     with open_backend("ray", workers=2) as b:
         yield b
     assert not ray.is_initialized()  # the embedded Ray it started is shut down
+    assert not [p for p, t in reaper.tagged().items() if t.startswith(f"{os.getpid()}:")]  # every process of it
 
 
 @pytest.fixture(scope="module")
@@ -159,6 +162,22 @@ def test_the_embedded_ray_listens_on_loopback_only(backend):
     sockets = _listening(_descendants(os.getpid()) | {os.getpid()})
     assert len(sockets) >= 3, sockets  # the GCS, the raylet, workers
     assert all(a in ("127.0.0.1", "::ffff:127.0.0.1", "::1") for a, _ in sockets), sockets
+
+
+def test_the_embedded_rays_processes_carry_its_tag_and_a_watcher_waits_next_to_it(backend):
+    from xaiframe.distributed import reaper
+
+    list(backend.run(square_or_fail, [1, 2, 3, 4], shared={"offset": 0}))  # workers are up
+    assert reaper.TAG_VAR not in os.environ  # only while ray.init started the cluster: nothing else gets it
+    mine = {p for p, t in reaper.tagged().items() if t.startswith(f"{os.getpid()}:")}
+    tree = _descendants(os.getpid())
+    assert len(mine) >= 4 and mine <= tree, (mine, tree)  # the GCS, the raylet, its agents and workers
+    titled = [p for p in mine if Path(f"/proc/{p}/cmdline").read_bytes().startswith(b"ray::")]
+    assert len(titled) >= 3  # ray::DashboardAgent, ray::RuntimeEnvAgent, ray::IDLE: titles did not wipe the tag
+    watchers = [p for p in tree - mine if b"reaper.py" in Path(f"/proc/{p}/cmdline").read_bytes()]
+    assert len(watchers) == 1 and os.getsid(watchers[0]) == watchers[0]  # its own session: a Ctrl-C misses it
+    assert not set(reaper.reap_stale()) & tree  # this driver runs: its cluster is not stale
+    assert mine <= _descendants(os.getpid())
 
 
 def test_explain_dataset_on_ray_equals_the_local_backend_bitwise(backend, lmt, shap, tmp_path):

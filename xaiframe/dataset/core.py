@@ -22,6 +22,14 @@ Shard columns: ``row`` (0-based index into the input), ``state.<feature>``,
 none), then ``latency_s`` (the explain call alone), ``worker``, ``ok`` and
 ``error`` (null when ok). A row whose explanation raised has ``ok`` false,
 the error, and NaN results; the shard's other rows are unaffected.
+
+Nothing in a folder is trusted beyond what it can be checked against: the
+manifest's fields are checked when it is read (the shard table lists shard
+``i`` at position ``i`` with the file ``shards/part-<i>.parquet`` and the row
+range ``[i*chunk, min(n_rows, (i+1)*chunk))``), and a done shard's file, on
+resuming and in :func:`read_results`, must resolve inside the folder (no
+symbolic link out of it), have the recorded SHA-256, the manifest's columns
+and exactly its own rows in its ``row`` column.
 """
 from __future__ import annotations
 
@@ -41,7 +49,7 @@ from xaiframe.core.artifacts import write_bytes_atomic, write_json_atomic
 from xaiframe.core.limits import DEFAULT_CHUNK, MAX_CHUNK, check_count
 from xaiframe.core.threads import driver_threads, use_threads
 from xaiframe.core.validation import error_text
-from xaiframe.dataset.states import file_fingerprint, states_from_frame
+from xaiframe.dataset.states import states_from_frame
 from xaiframe.run.config import RunConfig, resolve_config
 from xaiframe.run.fitted import params_json
 from xaiframe.run.tasks import LocalBackend
@@ -66,6 +74,10 @@ SHARDS = "shards"
 
 class DatasetFolderError(ValueError):
     """The output folder holds something else, or a run with other arguments or input (one line)."""
+
+
+class _DamagedManifest(DatasetFolderError):
+    """An explain-dataset manifest (format and version right) whose fields do not hold together."""
 
 
 @dataclass(frozen=True)
@@ -165,27 +177,127 @@ def _write_shard(out: Path, i: int, cols: dict[str, Any], worker: str, order: li
     return hashlib.sha256(raw).hexdigest(), len(raw)
 
 
-def _file_sha256(path: Path) -> str | None:
+def _shard_table(out: Path, entry: Mapping[str, Any], columns: Sequence[str], *, rows_only: bool = False) -> Any:
+    """A done shard's table (only its ``row`` column with ``rows_only``), its file checked against the manifest.
+
+    The file must resolve inside ``out`` and be a regular file with the
+    recorded SHA-256, the columns ``columns`` and, in its ``row`` column,
+    exactly the entry's row range; :class:`DatasetFolderError` otherwise.
+    """
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    path = out / entry["file"]
     try:
-        return file_fingerprint(path)["sha256"]
+        real = path.resolve(strict=True)
+    except (OSError, RuntimeError):  # RuntimeError: a symbolic link loop
+        real = None
+    if real is not None and not real.is_relative_to(out.resolve()):
+        raise DatasetFolderError(f"{path}: resolves to {real}, outside the folder (a shard file must be in the "
+                                 f"folder's {SHARDS}/, not a link out of it)")
+    try:
+        if real is None or not real.is_file():
+            raise FileNotFoundError(path)
+        raw = real.read_bytes()
     except OSError:
-        return None
+        raw = None
+    if raw is None or hashlib.sha256(raw).hexdigest() != entry["sha256"]:
+        raise DatasetFolderError(f"{path}: missing or not the file the manifest recorded (SHA-256 differs)")
+    try:
+        names = pq.read_schema(pa.BufferReader(raw)).names
+        if names != list(columns):
+            raise DatasetFolderError(f"{path}: holds other columns than the manifest's "
+                                     f"({_column_difference(names, columns)})")
+        table = pq.read_table(pa.BufferReader(raw), columns=["row"] if rows_only else None)
+    except DatasetFolderError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - pyarrow's errors for a file that is not parquet
+        raise DatasetFolderError(f"{path}: cannot be read as parquet: {' '.join(str(exc).split())[:200]}") from None
+    start, stop = entry["rows"]
+    got = table.column("row")
+    values = got.to_numpy(zero_copy_only=False) if got.null_count == 0 and pa.types.is_integer(got.type) else None
+    if values is None or len(values) != stop - start or not np.array_equal(values, np.arange(start, stop)):
+        held = (f"rows {values[0]} to {values[-1]}" if values is not None and len(values) else
+                "no rows" if values is not None else f"a {got.type} row column with {got.null_count} nulls")
+        raise DatasetFolderError(f"{path}: holds {held}, not shard {entry['index']}'s rows {start} to {stop - 1} "
+                                 f"(a file of another shard or run?)")
+    return table
+
+
+def _column_difference(names: Sequence[str], columns: Sequence[str]) -> str:
+    extra, missing = [c for c in names if c not in columns], [c for c in columns if c not in names]
+    if extra or missing:
+        return "; ".join(f"{what} {', '.join(map(repr, cols[:3]))}{' ...' if len(cols) > 3 else ''}"
+                         for what, cols in (("extra", extra), ("missing", missing)) if cols)
+    return "the same names, another order or repeated"
+
+
+def _is_int(v: Any, low: int, high: int | None = None) -> bool:
+    return type(v) is int and v >= low and (high is None or v <= high)
+
+
+def _manifest_problem(m: Mapping[str, Any]) -> str | None:
+    """What does not hold together in a manifest of format version 1 (``None``: nothing)."""
+    for key in ("chunk", "n_rows", "n_shards"):
+        if not _is_int(m.get(key), 1, MAX_CHUNK if key == "chunk" else None):
+            return f"{key!r} is {json.dumps(m.get(key))[:40]}, not a positive integer"
+    chunk, n_rows = m["chunk"], m["n_rows"]
+    if m["n_shards"] != math.ceil(n_rows / chunk):
+        return f"'n_shards' is {m['n_shards']}, but {n_rows} rows in chunks of {chunk} make {math.ceil(n_rows / chunk)}"
+    if m.get("kind") not in ("attribution", "counterfactual"):
+        return f"'kind' is {json.dumps(m.get('kind'))[:40]}, not 'attribution' or 'counterfactual'"
+    for key in ("feature_names", "output_names"):
+        names = m.get(key)
+        if not isinstance(names, list) or not names or not all(isinstance(n, str) for n in names):
+            return f"{key!r} is not a list of names"
+    if m.get("columns") != shard_columns(m["kind"], m["feature_names"], m["output_names"]):
+        return "'columns' are not the shard columns of its kind, features and outputs"
+    if not isinstance(m.get("runs"), list) or not all(isinstance(r, dict) for r in m["runs"]):
+        return "'runs' is not a list of run entries"
+    shards = m.get("shards")
+    if not isinstance(shards, list) or len(shards) != m["n_shards"]:
+        what = f"a list of {len(shards)}" if isinstance(shards, list) else f"{json.dumps(shards)[:40]}"
+        return f"'shards' is {what}, not a list of its {m['n_shards']} shard entries"
+    for i, s in enumerate(shards):
+        rows = [i * chunk, min(n_rows, (i + 1) * chunk)]
+        if not isinstance(s, dict):
+            return f"shard entry {i} is not an object"
+        for key, want in (("index", i), ("file", _shard_name(i)), ("rows", rows)):
+            if s.get(key) != want or type(s.get(key)) is not type(want) \
+                    or (key == "rows" and not all(type(r) is int for r in s["rows"])):
+                return f"shard entry {i}'s {key!r} is {json.dumps(s.get(key))[:60]}, expected {json.dumps(want)}"
+        if s.get("status") not in ("pending", "done", "failed") or not _is_int(s.get("attempts"), 0):
+            return f"shard entry {i}'s 'status' or 'attempts' is not one a run writes"
+        if s["status"] == "done":
+            sha = s.get("sha256")
+            if not (isinstance(sha, str) and len(sha) == 64 and all(c in "0123456789abcdef" for c in sha)):
+                return f"shard entry {i} is done but its 'sha256' is not a SHA-256"
+            if not _is_int(s.get("n_ok"), 0, rows[1] - rows[0]):
+                return f"shard entry {i} is done but its 'n_ok' is not a row count of the shard"
+    return None
 
 
 def read_manifest(out_dir: str | Path) -> dict[str, Any]:
-    """The manifest of an explain-dataset folder, checked to be one (:class:`DatasetFolderError` otherwise)."""
+    """The manifest of an explain-dataset folder, checked to be one (:class:`DatasetFolderError` otherwise).
+
+    Besides the format and version, the fields the folder is read by (the
+    chunking, the columns, the shard table) are checked to hold together.
+    """
     path = Path(out_dir) / MANIFEST
     try:
         manifest = json.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise DatasetFolderError(f"{out_dir}: no {MANIFEST} (not an explain-dataset folder)") from None
-    except (OSError, ValueError) as exc:
-        raise DatasetFolderError(f"{path}: cannot be read: {exc}") from None
+    except (OSError, ValueError, RecursionError) as exc:  # RecursionError: JSON nested beyond any manifest
+        raise DatasetFolderError(f"{path}: cannot be read: {' '.join(str(exc).split())[:200]}") from None
     if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
         raise DatasetFolderError(f"{path}: not an explain-dataset manifest (format {FORMAT!r} expected)")
     if manifest.get("version") != FORMAT_VERSION:
         raise DatasetFolderError(f"{path}: format version {manifest.get('version')!r}; this xaiframe reads version "
                                  f"{FORMAT_VERSION}")
+    problem = _manifest_problem(manifest)
+    if problem is not None:
+        raise _DamagedManifest(f"{path}: damaged or edited: {problem}")
     return manifest
 
 
@@ -213,6 +325,10 @@ def check_out_dir(out_dir: str | Path, identity: Mapping[str, Any], overwrite: b
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise DatasetFolderError(f"{out} is a file, not a folder")
+    shards_dir = out / SHARDS
+    if shards_dir.is_symlink() or (shards_dir.exists() and not shards_dir.is_dir()):
+        raise DatasetFolderError(f"{shards_dir} is a {'symbolic link' if shards_dir.is_symlink() else 'file'}; the "
+                                 f"shards are written into the folder's own {SHARDS}/ folder: give another --out")
     entries = sorted(p.name for p in out.iterdir()) if out.is_dir() else []
     if MANIFEST not in entries:
         foreign = [e for e in entries if e != SHARDS]
@@ -220,7 +336,12 @@ def check_out_dir(out_dir: str | Path, identity: Mapping[str, Any], overwrite: b
             raise DatasetFolderError(f"{out} is not empty and holds no explain-dataset run ({', '.join(foreign[:3])}"
                                      f"{' ...' if len(foreign) > 3 else ''}); give a new or empty folder")
         return None
-    previous = read_manifest(out)
+    try:
+        previous = read_manifest(out)
+    except _DamagedManifest as exc:
+        if overwrite:  # an explain-dataset folder all the same: overwrite replaces what such a run writes
+            return None
+        raise DatasetFolderError(f"{exc}; give another --out, or --overwrite to start it again") from None
     now = _identity(json.loads(json.dumps(dict(identity))))  # tuples as lists, as the file holds them
     if _identity(previous) == now:
         return previous
@@ -307,12 +428,14 @@ def explain_dataset(states: Any, explainer: Any, out_dir: str | Path, config: Ru
     shards = [{"index": i, "file": _shard_name(i), "rows": [i * chunk, min(len(X), (i + 1) * chunk)],
                "status": "pending", "attempts": 0, "error": None, "worker": None, "sha256": None, "n_ok": None}
               for i in range(n_shards)]
-    if previous is not None:
-        manifest["runs"] = list(previous.get("runs", []))
-        for old in previous.get("shards", []):
-            i = old.get("index")
-            if isinstance(i, int) and 0 <= i < n_shards and old.get("status") == "done" \
-                    and old.get("sha256") and _file_sha256(out / _shard_name(i)) == old["sha256"]:
+    if previous is not None:  # checked by read_manifest: shard i at position i, with its file and rows
+        manifest["runs"] = list(previous["runs"])
+        for i, old in enumerate(previous["shards"]):
+            if old["status"] == "done":
+                try:
+                    _shard_table(out, old, columns, rows_only=True)
+                except DatasetFolderError:
+                    continue  # missing, foreign or damaged: redone (written over, a link replaced by the file)
                 shards[i] = old
     manifest["shards"] = shards
     todo = [s["index"] for s in shards if s["status"] != "done"]
@@ -366,23 +489,18 @@ def explain_dataset(states: Any, explainer: Any, out_dir: str | Path, config: Ru
 def read_results(out_dir: str | Path, *, include_failed_rows: bool = True) -> Any:
     """The done shards of an explain-dataset folder as one pandas DataFrame, ordered by ``row``.
 
-    A shard file whose SHA-256 differs from the manifest's is an error (a
-    partial or foreign file); shards not done are absent (check
+    A damaged manifest, or a done shard's file that resolves outside the
+    folder, differs from the recorded SHA-256 (a partial or foreign file) or
+    holds other columns or rows than its own, is a :class:`DatasetFolderError`
+    (one line); shards not done are absent (check
     ``read_manifest(out_dir)["shards"]``).
     """
     import pandas as pd
-    import pyarrow.parquet as pq
 
     out = Path(out_dir)
     manifest = read_manifest(out)
-    frames = []
-    for s in manifest["shards"]:
-        if s.get("status") != "done":
-            continue
-        path = out / s["file"]
-        if _file_sha256(path) != s.get("sha256"):
-            raise DatasetFolderError(f"{path}: missing or not the file the manifest recorded (SHA-256 differs)")
-        frames.append(pq.read_table(path).to_pandas())
+    frames = [_shard_table(out, s, manifest["columns"]).to_pandas()
+              for s in manifest["shards"] if s["status"] == "done"]
     if not frames:
         return pd.DataFrame(columns=manifest.get("columns", []))
     df = pd.concat(frames, ignore_index=True).sort_values("row", kind="stable").reset_index(drop=True)

@@ -2,12 +2,16 @@
 
 Columns are matched by the environment's feature names (extra columns are
 ignored); a missing column, a value that is not a number, NaN or inf is a
-:class:`StatesError` naming the file, the column and the row. The input's
-fingerprint (size + SHA-256 of the file's bytes) lets a rerun tell it is
-resuming on the same data.
+:class:`StatesError` naming the file, the column and the row. So is a file
+whose columns cannot be told apart: a header naming a column twice (CSV or
+parquet), or a CSV row with more or fewer values than the header (pandas
+would shift a longer row's values under the wrong columns, taking the first
+ones as an index). The input's fingerprint (size + SHA-256 of the file's
+bytes) lets a rerun tell it is resuming on the same data.
 """
 from __future__ import annotations
 
+import csv
 import hashlib
 from collections.abc import Sequence
 from pathlib import Path
@@ -62,7 +66,7 @@ def states_from_frame(frame: Any, feature_names: Sequence[str], where: str) -> n
             r = int(bad[0])
             raw = col.iloc[r]
             what = "is empty or NaN" if _is_nan_like(raw) else (
-                f"is {raw!r} (states must be finite)" if isinstance(raw, (int, float, np.number))
+                f"is {float(raw)!r} (states must be finite)" if isinstance(raw, (int, float, np.number))
                 else f"is {str(raw)[:40]!r}, not a number")
             raise StatesError(f"{where}: column {f!r}, row {r} (0-based, header not counted) {what}"
                               + (f"; {bad.size} such rows" if bad.size > 1 else ""))
@@ -75,6 +79,57 @@ def _is_nan_like(v: Any) -> bool:
         return v is None or (isinstance(v, (float, np.floating)) and np.isnan(v)) or str(v).strip() == ""
     except (TypeError, ValueError):
         return False
+
+
+def _duplicate(names: Sequence[str]) -> str | None:
+    seen: set[str] = set()
+    for name in names:
+        if name in seen:
+            return name
+        seen.add(name)
+    return None
+
+
+def _check_csv_shape(path: Path) -> None:
+    """Every row of the CSV holds as many values as its header names columns, each named once (else StatesError).
+
+    Read with the dialect pandas reads it with (comma, double quotes, blank
+    lines skipped, a UTF-8 BOM dropped); the row lengths are counted in C (a
+    million rows of 9 values: about 4 s), the offending line looked for only
+    when there is one.
+    """
+    limit = csv.field_size_limit(2**31 - 1)  # pandas has no limit on a field's length
+    try:
+        with open(path, newline="", encoding="utf-8-sig") as fh:
+            rows = csv.reader(fh)
+            header = next((r for r in rows if r), None)
+            if header is None:
+                return  # pandas says the file is empty
+            name = _duplicate(header)
+            if name is not None:
+                raise StatesError(f"{path}: the header names column {name!r} more than once (the columns must be "
+                                  f"told apart; rename or drop one)")
+            if set(map(len, rows)) <= {0, len(header)}:  # 0: a blank line, skipped
+                return
+            fh.seek(0)
+            rows = csv.reader(fh)
+            next(r for r in rows if r)
+            for row in rows:
+                if row and len(row) != len(header):
+                    raise StatesError(
+                        f"{path}: line {rows.line_num} (counted from 1) holds {len(row)} values but the header "
+                        f"names {len(header)} columns ({', '.join(header)[:80]}); every row needs one value per column")
+    finally:
+        csv.field_size_limit(limit)
+
+
+def _check_parquet_columns(path: Path) -> None:
+    """The parquet file names each column once (else StatesError); reads its schema only."""
+    import pyarrow.parquet as pq
+
+    name = _duplicate(pq.read_schema(path).names)
+    if name is not None:
+        raise StatesError(f"{path}: column {name!r} appears more than once (the columns must be told apart)")
 
 
 def load_states(path: str | Path, feature_names: Sequence[str]) -> tuple[np.ndarray, Path]:
@@ -98,14 +153,16 @@ def load_states(path: str | Path, feature_names: Sequence[str]) -> tuple[np.ndar
     suffix = p.suffix.lower()
     try:
         if suffix in _CSV:
-            frame = pd.read_csv(p, low_memory=False)
+            _check_csv_shape(p)
+            frame = pd.read_csv(p, low_memory=False, index_col=False)  # never an index taken from extra values
         elif suffix in _PARQUET:
+            _check_parquet_columns(p)
             frame = pd.read_parquet(p, engine="pyarrow")
         else:
             raise StatesError(f"{p}: expected a .csv or .parquet file of states, or a run folder")
     except StatesError:
         raise
-    except (OSError, ValueError, pd.errors.ParserError) as exc:
+    except (OSError, ValueError, csv.Error, pd.errors.ParserError) as exc:
         raise StatesError(f"{p}: cannot be read as {'CSV' if suffix in _CSV else 'parquet'}: "
                           f"{' '.join(str(exc).split())[:300]}") from None
     except Exception as exc:  # noqa: BLE001 - pyarrow's own errors (a truncated or foreign file)

@@ -13,7 +13,10 @@ process, so nothing changes for a user on one machine and Ray is not needed.
 The ``ray`` backend needs the optional extra (``pip install 'xaiframe[ray]'``);
 without ``address`` it starts an embedded Ray on this machine bound to
 127.0.0.1 only and shuts it down afterwards, with ``address`` it joins an
-existing cluster (``ray start --head`` ...) and leaves it running.
+existing cluster (``ray start --head`` ...) and leaves it running. An
+embedded Ray does not outlive its driver, SIGKILL included: its processes
+are tagged, a watcher reaps them when the driver is gone, and the next start
+reaps a stale one (:mod:`.reaper`, Linux).
 
 Trust boundary: Ray moves tasks, the shared object and results between the
 processes and machines of the cluster with pickle, so a cluster must only

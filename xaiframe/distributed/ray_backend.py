@@ -1,7 +1,9 @@
 """The Ray backend: tasks on Ray workers, at most ``2 x workers`` in flight, retried here so attempts are counted.
 
 Imported only for ``--backend ray`` (``import ray`` fails here when the extra
-is missing; :func:`open_backend` turns that into a one-line error).
+is missing; :func:`open_backend` turns that into a one-line error). An
+embedded Ray does not outlive its driver, however that ends: its processes
+are tagged, watched and swept (:mod:`.reaper`).
 """
 from __future__ import annotations
 
@@ -9,6 +11,7 @@ import contextlib
 import logging
 import os
 import re
+import subprocess
 from collections import deque
 from collections.abc import Callable, Iterator, Sequence
 from typing import Any
@@ -17,6 +20,7 @@ import ray
 
 from xaiframe.core.errors import UsageError
 from xaiframe.core.validation import error_text
+from xaiframe.distributed.reaper import TAG_ENVIRONMENT, TAG_VAR, new_tag, reap_stale, start_watcher
 from xaiframe.run.tasks import TaskOutcome, check_retries
 
 __all__ = ["LOOPBACK", "RayBackend"]
@@ -107,15 +111,43 @@ def _restore(saved: tuple[str | None, Any] | None) -> None:
         ray_constants.ENABLE_RAY_CLUSTER = const
 
 
+@contextlib.contextmanager
+def _tagged_environment(tag: str) -> Iterator[None]:
+    """The tag (and ``SPT_NOENV``) in this process's environment for the ``with`` block only (see :mod:`.reaper`)."""
+    values = {**TAG_ENVIRONMENT, TAG_VAR: tag}
+    saved = {k: os.environ.get(k) for k in values}
+    os.environ.update(values)
+    try:
+        yield
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+def _release(watcher: subprocess.Popen | None, timeout: float = 10.0) -> None:
+    """Close the watcher's pipe (it reaps the cluster's leftovers and exits) and wait a while for it."""
+    if watcher is None:
+        return
+    with contextlib.suppress(OSError):
+        watcher.stdin.close()
+    with contextlib.suppress(subprocess.TimeoutExpired):
+        watcher.wait(timeout=timeout)  # else it finishes on its own
+
+
 class RayBackend:
     """Runs ``fn(task, shared)`` as Ray tasks; see :func:`xaiframe.distributed.open_backend`."""
 
     name = "ray"
 
-    def __init__(self, workers: int, started: bool, restore: tuple[str | None, Any] | None) -> None:
+    def __init__(self, workers: int, started: bool, restore: tuple[str | None, Any] | None,
+                 watcher: subprocess.Popen | None = None) -> None:
         self.workers = workers
         self._started = started
         self._restore = restore
+        self._watcher = watcher
         self._remote = ray.remote(num_cpus=1, max_retries=0)(_call)
 
     @classmethod
@@ -126,6 +158,7 @@ class RayBackend:
             return cls(max(1, int(ray.cluster_resources().get("CPU", 0))), started=False, restore=None)
         quiet = {"logging_level": logging.WARNING, "log_to_driver": False}
         restore = _loopback_only() if address is None or _is_loopback(address) else None
+        watcher = None
         try:
             if address is not None:
                 try:
@@ -135,19 +168,26 @@ class RayBackend:
                         from None
                 cpus = int(ray.cluster_resources().get("CPU", 0))
             else:  # "local": a new instance even when a 'ray start' cluster runs on this machine
-                ray.init(address="local", num_cpus=workers, include_dashboard=False,
-                         _node_ip_address=LOOPBACK, **quiet)
+                reap_stale()  # an embedded Ray left by a driver that died, its watcher with it
+                tag = new_tag()
+                watcher = start_watcher(tag)
+                with _tagged_environment(tag):  # inherited by the GCS and the raylet, so by all they start
+                    ray.init(address="local", num_cpus=workers, include_dashboard=False,
+                             _node_ip_address=LOOPBACK, **quiet)
                 cpus = workers
         except BaseException:
             _restore(restore)
+            _release(watcher)  # what a half-started Ray left is reaped
             raise
-        return cls(max(1, cpus), started=True, restore=restore)
+        return cls(max(1, cpus), started=True, restore=restore, watcher=watcher)
 
     def close(self) -> None:
         """Shut down the Ray this backend started (a joined cluster keeps running)."""
         if self._started and ray.is_initialized():
             ray.shutdown()
         self._started = False
+        _release(self._watcher)  # it reaps anything the shutdown left, then exits
+        self._watcher = None
         _restore(self._restore)
         self._restore = None
 
