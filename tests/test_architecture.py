@@ -140,6 +140,6 @@ def test_every_package_says_what_it_owns():
         for init in sorted(folder.rglob("__init__.py")):
             doc = ast.get_docstring(ast.parse(init.read_text()))
             if init.parent.name in {"core", "run", "agents", "cli", "live", "server", "viz", "dataset",
-                                    "distributed"}:
+                                    "distributed", "export"}:
                 assert doc and "May import" in doc, f"{init.relative_to(ROOT)}: no docstring saying what it owns " \
                                                     f"and what it may import"
