@@ -33,6 +33,10 @@ registered in the process's plugin manager, so ``compare(spec.name, ...)``,
 the agent is, which file (sha256) and how it was loaded. :func:`resolve` is
 the one call the command line makes; :func:`add_own_agent_options` adds its
 options to a command.
+
+:func:`resolve_recorded` rebuilds a run from its recorded ``own_agent``; a
+run folder is data, so it imports or unpickles nothing the caller has not
+named again (:func:`check_recorded`, docs/own-agent.md).
 """
 from __future__ import annotations
 
@@ -42,6 +46,7 @@ import importlib
 import inspect
 import os
 import re
+import shlex
 import sys
 import warnings
 from collections.abc import Callable, Sequence
@@ -63,20 +68,9 @@ from xaiframe.core.names import is_valid_name
 from xaiframe.hookspecs import hookimpl
 from xaiframe.plugins import environments, get_plugin_manager, plugin_errors, register_plugin
 
-__all__ = [
-    "ALGO_CHOICES",
-    "TORCH_POLICY_DOC",
-    "TORCH_POLICY_FORMAT",
-    "OwnAgentError",
-    "add_own_agent_options",
-    "from_gym",
-    "load_agent",
-    "own_agent_requested",
-    "resolve",
-    "resolve_args",
-    "spec_name",
-    "unregister",
-]
+__all__ = ["ALGO_CHOICES", "TORCH_POLICY_DOC", "TORCH_POLICY_FORMAT", "OwnAgentError", "RecordedCodeError",
+           "add_own_agent_options", "check_recorded", "from_gym", "given_own_agent_options", "load_agent",
+           "own_agent_requested", "resolve", "resolve_args", "resolve_recorded", "spec_name", "unregister"]
 
 ALGO_CHOICES = ("ppo", "a2c", "sac", "td3", "ddpg")
 TORCH_POLICY_FORMAT = "xaiframe-torch-policy"
@@ -97,6 +91,29 @@ _MODULE_FN = re.compile(r"[A-Za-z_][\w.]*:[A-Za-z_][\w.]*")
 
 class OwnAgentError(ValueError):
     """A problem with the environment or the agent given to :func:`from_gym` (one line, names the input)."""
+
+
+class RecordedCodeError(OwnAgentError):
+    """A recorded recipe (run.json's ``own_agent``) would run code the current command line has not allowed."""
+
+
+def _why(exc: BaseException) -> str:
+    """``Type: first line of the message`` (at most 200 characters) of an exception from code xaiframe called."""
+    msg = str(exc).strip()
+    return f"{type(exc).__name__}: {msg.splitlines()[0][:200]}" if msg else type(exc).__name__
+
+
+_AGENT_SUFFIXES = (".zip", ".json", ".pt", ".pth")  # read as files (never imported), found or not
+
+
+def _agent_kind(agent: Any) -> str:
+    """How :func:`load_agent` takes ``agent``: ``"file"`` (read, never imported), ``"module"`` (``module:function``:
+    imported and called), ``"other"`` (a string it refuses) or ``"object"``."""
+    if not isinstance(agent, (str, os.PathLike)):
+        return "object"
+    if Path(agent).is_file() or str(agent).lower().endswith(_AGENT_SUFFIXES):
+        return "file"
+    return "module" if isinstance(agent, str) and _MODULE_FN.fullmatch(agent) else "other"
 
 
 def spec_name(gym_id: str) -> str:
@@ -220,6 +237,8 @@ def _import_callable(spec: str) -> Any:
         obj: Any = importlib.import_module(mod_name)
     except ImportError as exc:
         raise OwnAgentError(f"agent {spec!r}: cannot import {mod_name}: {exc}") from None
+    except Exception as exc:  # noqa: BLE001 - the module's own code failed as it was imported
+        raise OwnAgentError(f"agent {spec!r}: importing {mod_name} failed: {_why(exc)}") from None
     finally:
         if added:
             sys.path.remove(os.getcwd())
@@ -237,8 +256,38 @@ def _import_callable(spec: str) -> Any:
     except (TypeError, ValueError):
         required = [None]
     if not required and not isinstance(obj, type):
-        obj = obj()  # a factory
+        try:
+            obj = obj()  # a factory
+        except Exception as exc:  # noqa: BLE001 - the user's factory failed
+            raise OwnAgentError(f"agent {spec!r}: {attr}() failed: {_why(exc)}") from None
     return obj
+
+
+def _no_obs_norm(obs_norm: Any, what: str) -> None:  # obs_norm is not silently ignored
+    if obs_norm is not None:
+        raise OwnAgentError(f"obs_norm (--obs-norm) goes with a stable-baselines3 agent (a zip or a model object), "
+                            f"not {what}: a torch policy's JSON has obs_mean/obs_std, a callable normalises itself")
+
+
+def _sb3_object(model: Any, env: GymAdapter, obs_norm: Any, trust: bool, where: str = "") -> Callable[..., Any]:
+    """An SB3 model object as ``obs -> action``, its observation shape checked, ``obs_norm`` applied when given."""
+    from xaiframe.agents import sb3_safe  # lazy: the SB3 loader (pickletools, zip checks) costs start-up
+
+    shape, want = getattr(getattr(model, "observation_space", None), "shape", None), env.observation_space.shape
+    if shape is not None and tuple(shape) != tuple(want):
+        raise OwnAgentError(f"{where}the agent was trained on observations of shape {tuple(shape)}, the "
+                            f"environment's are {tuple(want)}")
+    fn = sb3_safe.sb3_model_callable(model)
+    if obs_norm is None:
+        return fn
+    try:
+        norm = sb3_safe.load_obs_norm(obs_norm, len(env.feature_names), trust=trust)
+    except ValueError as exc:
+        raise OwnAgentError(str(exc)) from None
+    except Exception as exc:  # noqa: BLE001 - unreadable, or an unpickled object that is not VecNormalize's
+        raise OwnAgentError(f"obs_norm {obs_norm}: not the observation statistics of a VecNormalize "
+                            f"(VecNormalize.save): {_why(exc)}") from None
+    return lambda X: fn(norm(X))
 
 
 def load_agent(agent: Any, env: GymAdapter, *, algo: str | None = None, trust_agent: bool = False,
@@ -251,44 +300,47 @@ def load_agent(agent: Any, env: GymAdapter, *, algo: str | None = None, trust_ag
         raise OwnAgentError(f"algo must be one of {', '.join(ALGO_CHOICES)}, got {algo!r}")
     from xaiframe.agents import sb3_safe  # lazy: the SB3 loader (pickletools, zip checks) costs every CLI start-up
 
-    if isinstance(agent, (str, os.PathLike)):
+    kind = _agent_kind(agent)
+    if kind == "file":
         path = Path(agent)
-        if path.is_file() or str(agent).lower().endswith((".zip", ".json", ".pt", ".pth")):
-            if not path.is_file():
-                raise OwnAgentError(f"agent file {path} not found")
-            if path.suffix.lower() == ".zip":
-                if trust_agent:
-                    model = sb3_safe.load_sb3_trusted(path, algo)
-                    fn = sb3_safe.sb3_model_callable(model)
-                    desc = (f"{type(model).__name__} from {path.name} (sha256 {_sha256(path)[:12]}; stable-baselines3 "
-                            f"load, trusted: unpickled)")
-                    if obs_norm is not None:
-                        norm = sb3_safe.load_obs_norm(obs_norm, len(features), trust=True)
-                        inner = fn
-                        fn = lambda X: inner(norm(X))
-                    return BlackBox.from_callable(_clipped(fn, low, high, n_out), features, actions, name=desc)
-                try:
-                    policy = sb3_safe.load_sb3_safe(path, env.observation_space, env.env.action_space, algo=algo,
-                                           obs_norm=obs_norm)
-                except sb3_safe.Sb3AgentError as exc:
-                    raise OwnAgentError(str(exc)) from None
-                d = policy.describe()
-                desc = (f"{policy.algo.upper()} from {path.name} (sha256 {policy.sha256[:12]}; stable-baselines3 "
-                        f"{policy.sb3_version or '?'} MlpPolicy {d['layers']} {policy.activation}, {d['output']}; "
-                        f"safe loader, nothing unpickled)")
-                return BlackBox.from_callable(lambda X: policy(X).astype(np.float64), features, actions, name=desc)
+        if not path.is_file():
+            raise OwnAgentError(f"agent file {path} not found")
+        if path.suffix.lower() == ".zip":
             if trust_agent:
-                pass  # torch files are read with weights_only either way
-            fn, desc = _load_torch_policy(path, env)
-            return BlackBox.from_callable(_clipped(fn, low, high, n_out), features, actions, name=desc)
-        if isinstance(agent, str) and _MODULE_FN.fullmatch(agent):
-            obj = _import_callable(agent)
-            bb = load_agent(obj, env, algo=algo, trust_agent=trust_agent, obs_norm=obs_norm)
-            bb.name = f"{agent} ({bb.name})" if bb.name not in ("callable",) else agent
-            return bb
+                try:
+                    model = sb3_safe.load_sb3_trusted(path, algo)
+                except ValueError as exc:
+                    raise OwnAgentError(str(exc)) from None
+                except Exception as exc:  # noqa: BLE001 - SB3's own loader on a file it cannot read
+                    raise OwnAgentError(f"{path}: stable-baselines3 cannot load it (trust_agent): "
+                                        f"{_why(exc)}") from None
+                fn = _sb3_object(model, env, obs_norm, trust=True, where=f"{path}: ")
+                desc = (f"{type(model).__name__} from {path.name} (sha256 {_sha256(path)[:12]}; stable-baselines3 "
+                        f"load, trusted: unpickled)")
+                return BlackBox.from_callable(_clipped(fn, low, high, n_out), features, actions, name=desc)
+            try:
+                policy = sb3_safe.load_sb3_safe(path, env.observation_space, env.env.action_space, algo=algo,
+                                                obs_norm=obs_norm)
+            except sb3_safe.Sb3AgentError as exc:
+                raise OwnAgentError(str(exc)) from None
+            d = policy.describe()
+            desc = (f"{policy.algo.upper()} from {path.name} (sha256 {policy.sha256[:12]}; stable-baselines3 "
+                    f"{policy.sb3_version or '?'} MlpPolicy {d['layers']} {policy.activation}, {d['output']}; "
+                    f"safe loader, nothing unpickled)")
+            return BlackBox.from_callable(lambda X: policy(X).astype(np.float64), features, actions, name=desc)
+        _no_obs_norm(obs_norm, "a torch policy")  # torch files are read with weights_only, trusted or not
+        fn, desc = _load_torch_policy(path, env)
+        return BlackBox.from_callable(_clipped(fn, low, high, n_out), features, actions, name=desc)
+    if kind == "module":
+        obj = _import_callable(agent)
+        bb = load_agent(obj, env, algo=algo, trust_agent=trust_agent, obs_norm=obs_norm)
+        bb.name = f"{agent} ({bb.name})" if bb.name not in ("callable",) else agent
+        return bb
+    if kind == "other":
         raise OwnAgentError(f"agent {str(agent)!r} is neither a file (an SB3 .zip, a torch policy .json/.pt) nor "
                             f"module:function")
     if isinstance(agent, BlackBox):
+        _no_obs_norm(obs_norm, "a BlackBox")
         if agent.n_features != len(features) or agent.n_outputs != n_out:
             raise OwnAgentError(f"the black box takes {agent.n_features} features and gives {agent.n_outputs} "
                                 f"actions, the environment has {len(features)} and {n_out}")
@@ -296,9 +348,10 @@ def load_agent(agent: Any, env: GymAdapter, *, algo: str | None = None, trust_ag
             return agent
         return BlackBox.from_callable(agent, features, actions, name=agent.name)
     if hasattr(agent, "predict") and hasattr(agent, "policy") and hasattr(agent, "action_space"):
-        return BlackBox.from_callable(_clipped(sb3_safe.sb3_model_callable(agent), low, high, n_out), features, actions,
-                                      name=f"{type(agent).__name__} model object")
+        return BlackBox.from_callable(_clipped(_sb3_object(agent, env, obs_norm, trust_agent), low, high, n_out),
+                                      features, actions, name=f"{type(agent).__name__} model object")
     if callable(agent):
+        _no_obs_norm(obs_norm, "a callable policy")
         return BlackBox.from_callable(_clipped(agent, low, high, n_out), features, actions,
                                       name=getattr(agent, "__qualname__", None) or type(agent).__name__)
     raise OwnAgentError(f"agent must be a file path, module:function, a BlackBox or a callable, got "
@@ -306,10 +359,25 @@ def load_agent(agent: Any, env: GymAdapter, *, algo: str | None = None, trust_ag
 
 
 # ---------------------------------------------------------------------------------------------- env + spec
+def _gym_make(gym_id: str) -> gym.Env:
+    """``gym.make(gym_id)``, every failure an :class:`OwnAgentError` (``module:EnvId`` imports ``module`` first)."""
+    if not gym_id.strip() or gym_id.count(":") > 1:
+        raise OwnAgentError(f"gym id {gym_id!r}: give a registered id (e.g. Pendulum-v1) or module:EnvId")
+    try:
+        return gym.make(gym_id)
+    except gym.error.Error as exc:
+        raise OwnAgentError(f"gymnasium cannot make {gym_id!r}: {exc}") from None
+    except ImportError as exc:  # the module of module:EnvId; gymnasium's message says more after its first sentence
+        raise OwnAgentError(f"gymnasium cannot make {gym_id!r}: cannot import {gym_id.partition(':')[0]} "
+                            f"({str(exc).split('. ')[0]})") from None
+    except Exception as exc:  # noqa: BLE001 - the environment's (or its module's) own code failed
+        raise OwnAgentError(f"gymnasium cannot make {gym_id!r}: {_why(exc)}") from None
+
+
 def _make_env_factory(env_id_or_env: Any) -> tuple[Callable[[], gym.Env], str | None]:
     if isinstance(env_id_or_env, str):
         gym_id = env_id_or_env
-        return (lambda: gym.make(gym_id)), gym_id
+        return (lambda: _gym_make(gym_id)), gym_id
     if isinstance(env_id_or_env, gym.Env):
         import copy
 
@@ -378,10 +446,7 @@ def resolve(gym_id: Any, agent_path: Any, algo: str | None = None, features: Seq
     except ValueError as exc:
         raise OwnAgentError(str(exc)) from None
     make_inner, gid = _make_env_factory(gym_id)
-    try:
-        inner = make_inner()
-    except gym.error.Error as exc:
-        raise OwnAgentError(f"gymnasium cannot make {gym_id!r}: {exc}") from None
+    inner = make_inner()
     try:
         env = GymAdapter(inner, feature_names=features, action_names=actions, control_period_s=control_period_s,
                          state_bounds=state_bounds)
@@ -458,18 +523,85 @@ def _recorded_path(value: Any) -> str | None:
     another folder finds it again), anything else as given; ``None`` for objects."""
     if not isinstance(value, (str, os.PathLike)):
         return None
-    p = Path(value)
-    return str(p.resolve()) if p.exists() else str(value)
+    return str(Path(value).resolve()) if Path(value).exists() else str(value)
 
 
-def resolve_recorded(recipe: Mapping[str, Any]) -> tuple[GymAdapter, BlackBox, EnvSpec]:
-    """:func:`resolve` again from ``env.own_agent_args`` as a run stored it (run.json's ``own_agent``)."""
+def _arg(value: str) -> str:
+    """``value`` as the user would type it after a flag (shell-quoted; ``repr`` when it holds control characters)."""
+    return shlex.quote(value) if value.isprintable() else repr(value)
+
+
+def _same(given: Any, recorded: str) -> bool:
+    """``given`` (the command line) names what ``recorded`` names: the same string, or the same file."""
     try:
-        return resolve(recipe["gym_id"], recipe["agent"], algo=recipe.get("algo"), features=recipe.get("features"),
-                       control_period_s=recipe.get("control_period_s"),
-                       state_bounds=recipe.get("state_bounds", "space"), trust_agent=bool(recipe.get("trust_agent")),
-                       seed=int(recipe.get("seed") or 0), actions=recipe.get("actions"),
-                       obs_norm=recipe.get("obs_norm"))
+        return str(given) == recorded or os.path.samefile(given, recorded)
+    except (OSError, TypeError, ValueError):
+        return False
+
+
+def check_recorded(recipe: Mapping[str, Any], *, gym_id: str | None = None, agent: Any = None,
+                   obs_norm: Any = None, trust_agent: bool = False) -> dict[str, Any]:
+    """:func:`resolve`'s arguments from a recorded recipe (run.json's ``own_agent``), code confirmed by the caller.
+
+    Nothing recorded runs code (docs/own-agent.md): a ``module:function`` agent needs ``agent`` equal to it, a
+    ``module:EnvId`` gym id ``gym_id`` equal to it, an SB3 zip unpickled ``trust_agent`` and ``agent`` naming it, a
+    pickled ``obs_norm`` ``trust_agent`` and ``obs_norm`` naming it, else :class:`RecordedCodeError` names the flag.
+    Given values must name what the recipe does (same string or file) and are what is loaded; trust is the caller's,
+    never the recipe's. Files read without code (safe SB3 loader, torch ``weights_only``) are read where recorded.
+    """
+    where = "run.json's own_agent"
+    if not isinstance(recipe, Mapping):
+        raise OwnAgentError(f"{where} is not an object")
+    rec_gym, rec_agent, rec_norm, rec_trust = (recipe.get(k) for k in ("gym_id", "agent", "obs_norm", "trust_agent"))
+    if not (isinstance(rec_gym, str) and rec_gym and isinstance(rec_agent, str) and rec_agent and isinstance(
+            rec_norm, (str, type(None))) and isinstance(rec_trust, (bool, type(None)))):
+        raise OwnAgentError(f"{where} needs gym_id and agent (non-empty strings), obs_norm a string or null, "
+                            f"trust_agent true or false")
+    for flag, given, recorded in (("--gym-id", gym_id, rec_gym), ("--agent", agent, rec_agent),
+                                  ("--obs-norm", obs_norm, rec_norm)):
+        if given is not None and (recorded is None or not _same(given, recorded)):
+            raise OwnAgentError(f"{flag} {str(given)!r} is not the run's ({where}.{flag[2:].replace('-', '_')} is "
+                                f"{recorded!r}); give the run's or leave {flag} out")
+    refuse = "; a run folder cannot allow that"
+    if ":" in rec_gym and gym_id is None:
+        raise RecordedCodeError(f"{where}.gym_id {rec_gym!r} makes gymnasium import the module "
+                                f"{rec_gym.partition(':')[0]!r}, which runs its code{refuse}: give --gym-id "
+                                f"{_arg(rec_gym)} again to allow it")
+    kind = _agent_kind(rec_agent)
+    sb3_zip = kind == "file" and Path(rec_agent).suffix.lower() == ".zip"  # as load_agent tells a zip
+    if kind == "module" and agent is None:
+        mod, _, fn = rec_agent.partition(":")
+        raise RecordedCodeError(f"{where}.agent {rec_agent!r} imports the module {mod!r} and calls {fn}, which runs "
+                                f"code{refuse}: give --agent {_arg(rec_agent)} again to allow it")
+    if rec_trust and not trust_agent and sb3_zip:
+        raise RecordedCodeError(f"{where}.trust_agent is true: stable-baselines3's own loader unpickles the agent "
+                                f"{rec_agent!r}, which runs any code in it{refuse}: give --trust-agent --agent "
+                                f"{_arg(rec_agent)} to allow it (or set trust_agent to false to use the safe loader)")
+    if trust_agent and sb3_zip and agent is None:
+        raise RecordedCodeError(f"--trust-agent unpickles the run's agent {rec_agent!r}, which runs any code in it, "
+                                f"and a run folder cannot choose the file: name it with --agent {_arg(rec_agent)} too")
+    if rec_norm is not None and Path(rec_norm).suffix.lower() not in (".npz", ".json") and not (
+            trust_agent and obs_norm is not None):  # a .pkl (VecNormalize.save) is unpickled
+        raise RecordedCodeError(f"{where}.obs_norm {rec_norm!r} is not .npz/.json statistics but a pickle "
+                                f"(VecNormalize.save): unpickling it runs any code in it{refuse}: give --trust-agent "
+                                f"--obs-norm {_arg(rec_norm)} to allow it")
+    seed = recipe.get("seed") or 0
+    if agent is None:  # a Path, never taken for module:function (should the file vanish before it is read)
+        agent = Path(rec_agent)
+    return {"gym_id": gym_id if gym_id is not None else rec_gym, "agent_path": agent, "algo": recipe.get("algo"),
+            "features": recipe.get("features"), "actions": recipe.get("actions"),
+            "control_period_s": recipe.get("control_period_s"), "state_bounds": recipe.get("state_bounds") or "space",
+            "trust_agent": bool(trust_agent), "seed": seed, "obs_norm": obs_norm if obs_norm is not None else rec_norm}
+
+
+def resolve_recorded(recipe: Mapping[str, Any], *, gym_id: str | None = None, agent: Any = None,
+                     obs_norm: Any = None, trust_agent: bool = False,
+                     register: bool = True) -> tuple[GymAdapter, BlackBox, EnvSpec]:
+    """:func:`resolve` again from ``env.own_agent_args`` as a run stored it (run.json's ``own_agent``), code in it
+    only when the keyword arguments (the caller's command line) name it again (:func:`check_recorded`)."""
+    kwargs = check_recorded(recipe, gym_id=gym_id, agent=agent, obs_norm=obs_norm, trust_agent=trust_agent)
+    try:
+        return resolve(**kwargs, register=register)
     except (KeyError, TypeError) as exc:
         raise OwnAgentError(f"a recorded own agent lacks or mistypes {exc}") from None
 
@@ -512,7 +644,7 @@ def add_own_agent_options(parser: argparse.ArgumentParser) -> argparse.ArgumentP
     g.add_argument("--control-period", type=bounded_float(0.0, 3600.0, low_open=True), default=None, metavar="S",
                    help="seconds per step, in (0, 3600] (default: the environment's dt, else "
                         "1/metadata['render_fps'])")
-    g.add_argument("--state-bounds", choices=STATE_BOUNDS, default="space",
+    g.add_argument("--state-bounds", choices=STATE_BOUNDS, default=None,
                    help="valid state ranges: 'space' = the observation space where finite, the 0.5-99.5 %% "
                         "percentiles of 10 seeded agent episodes elsewhere; 'rollouts' = those percentiles for "
                         "every feature (default: space)")
@@ -520,17 +652,26 @@ def add_own_agent_options(parser: argparse.ArgumentParser) -> argparse.ArgumentP
                    help="observation statistics of an agent trained under VecNormalize: .npz or .json with mean, "
                         "var (optional clip_obs, epsilon); a .pkl only with --trust-agent (default: none)")
     g.add_argument("--trust-agent", action="store_true",
-                   help="load an SB3 zip with stable-baselines3's own loader, which unpickles (runs) code in the "
-                        "file: only for files you made or trust (default: the safe loader)")
+                   help="load an SB3 zip (and a .pkl --obs-norm) with stable-baselines3's own loader, which "
+                        "unpickles (runs) code in the file: only for files you made or trust; a run folder's "
+                        "trust_agent needs it again, with --agent naming the file (default: the safe loader)")
     return parser
 
 
-_DEPENDENT = ("algo", "features", "actions", "control_period", "obs_norm")
+_OPTIONS = ("gym_id", "agent", "algo", "features", "actions", "control_period", "state_bounds", "obs_norm",
+            "trust_agent")
+#: the options that may confirm a run folder's recipe (:func:`check_recorded`); the others come from the recipe
+CONFIRMING = ("--gym-id", "--agent", "--obs-norm", "--trust-agent")
+
+
+def given_own_agent_options(args: argparse.Namespace) -> list[str]:
+    """The options of :func:`add_own_agent_options` given on the command line, as flags (``--gym-id``, ...)."""
+    return [f"--{k.replace('_', '-')}" for k in _OPTIONS if getattr(args, k, None) not in (None, False)]
 
 
 def own_agent_requested(args: argparse.Namespace) -> bool:
-    """True when the command line asks for an own agent (``--gym-id`` or ``--agent`` given)."""
-    return getattr(args, "gym_id", None) is not None or getattr(args, "agent", None) is not None
+    """True when any own-agent option is given: :func:`resolve_args` then builds it or says what is missing."""
+    return bool(given_own_agent_options(args))
 
 
 def resolve_args(args: argparse.Namespace, seed: int | None = None,
@@ -538,12 +679,11 @@ def resolve_args(args: argparse.Namespace, seed: int | None = None,
     """:func:`resolve` from the options of :func:`add_own_agent_options`; bad input is a ``UsageError``."""
 
     gid, agent = getattr(args, "gym_id", None), getattr(args, "agent", None)
+    given, one = given_own_agent_options(args), len(given_own_agent_options(args)) == 1
+    if gid is None and agent is None:
+        raise UsageError(f"{', '.join(given)} need{'s' * one} --gym-id and --agent (your own agent); leave "
+                         f"{'it' if one else 'them'} out otherwise" if given else "give --gym-id and --agent")
     if gid is None or agent is None:
-        given = [f"--{k.replace('_', '-')}" for k in _DEPENDENT if getattr(args, k, None) is not None]
-        if gid is None and agent is None:
-            if given or getattr(args, "trust_agent", False):
-                raise UsageError(f"{(given or ['--trust-agent'])[0]} needs --gym-id and --agent")
-            raise UsageError("give --gym-id and --agent")
         raise UsageError("--gym-id needs --agent" if agent is None else "--agent needs --gym-id")
     if not _MODULE_FN.fullmatch(agent) or Path(agent).exists():
         readable_file(agent, "agent file --agent")
@@ -551,7 +691,7 @@ def resolve_args(args: argparse.Namespace, seed: int | None = None,
         readable_file(args.obs_norm, "--obs-norm file")
     try:
         return resolve(gid, agent, algo=args.algo, features=args.features, control_period_s=args.control_period,
-                       state_bounds=args.state_bounds, trust_agent=bool(args.trust_agent),
+                       state_bounds=args.state_bounds or "space", trust_agent=bool(args.trust_agent),
                        seed=int(seed if seed is not None else getattr(args, "seed", None) or 0),
                        actions=getattr(args, "actions", None), obs_norm=getattr(args, "obs_norm", None),
                        register=register)

@@ -7,7 +7,14 @@ import sys
 from pathlib import Path
 from typing import Any, Sequence
 
-from xaiframe.agents.own_agent import own_agent_requested, resolve_args, resolve_recorded
+from xaiframe.agents.own_agent import (
+    CONFIRMING,
+    RecordedCodeError,
+    given_own_agent_options,
+    own_agent_requested,
+    resolve_args,
+    resolve_recorded,
+)
 from xaiframe.core.argtypes import count, parse_set_value, readable_file
 from xaiframe.core.errors import UsageError
 from xaiframe.core.limits import MAX_EPISODES, MAX_SAMPLES, MAX_SEED
@@ -48,22 +55,43 @@ def env_spec(args: argparse.Namespace, default: str = "pendulum"):
     """The command's environment: ``--gym-id``/``--agent`` (an own agent, registered for this process; its
     rebuild recipe kept in ``args.own_agent_meta`` for run.json) or ``--env`` (default ``default``)."""
     args.own_agent_meta = None
-    if own_agent_requested(args):
+    if own_agent_requested(args):  # any own-agent option, --algo alone too: refused, never ignored
         if getattr(args, "env", None) is not None:
-            raise UsageError("give --env or --gym-id with --agent, not both")
+            whole = getattr(args, "gym_id", None) is not None or getattr(args, "agent", None) is not None
+            raise UsageError("give --env or --gym-id with --agent, not both" if whole else
+                             f"{', '.join(given_own_agent_options(args))}: own-agent options go with --gym-id and "
+                             f"--agent, not with --env; leave them out")
         env, _, spec = resolve_args(args)
         args.own_agent_meta = env.own_agent_args
         return spec
     return get_env(getattr(args, "env", None) or default)
 
 
-def spec_of_run(meta: dict[str, Any]):
-    """The environment of a run folder: installed by name, or rebuilt from its ``own_agent`` recipe."""
-    if meta["env"] in environments() or not isinstance(meta.get("own_agent"), dict):
-        return get_env(meta["env"])
+def spec_of_run(meta: dict[str, Any], args: argparse.Namespace | None = None):
+    """The environment of a run folder: installed by name, or rebuilt from its ``own_agent`` recipe.
 
+    The recipe imports and unpickles nothing that ``args`` (the command line, :data:`CONFIRMING` options) do not
+    name again (:func:`xaiframe.agents.own_agent.check_recorded`); the other own-agent options come from the
+    recipe and are refused here, as every own-agent option is for a run of an installed environment.
+    """
+    given = given_own_agent_options(args) if args is not None else []
+    them = "it" if len(given) == 1 else "them"
+    if meta["env"] in environments() or not isinstance(meta.get("own_agent"), dict):
+        if given:
+            raise UsageError(f"{', '.join(given)}: the run is of the installed environment {meta['env']!r}, not of "
+                             f"your own agent; leave {them} out")
+        return get_env(meta["env"])
+    fixed = [f for f in given if f not in CONFIRMING]
+    if fixed:
+        raise UsageError(f"{', '.join(fixed)}: the run's own agent is rebuilt as run.json's own_agent records it; "
+                         f"leave {'it' if len(fixed) == 1 else 'them'} out (only {', '.join(CONFIRMING)} may be "
+                         f"given, to allow what a run folder cannot)")
     try:
-        _, _, spec = resolve_recorded(meta["own_agent"])
+        _, _, spec = resolve_recorded(meta["own_agent"], gym_id=getattr(args, "gym_id", None),
+                                      agent=getattr(args, "agent", None), obs_norm=getattr(args, "obs_norm", None),
+                                      trust_agent=bool(getattr(args, "trust_agent", False)))
+    except RecordedCodeError as exc:
+        raise UsageError(str(exc)) from None
     except ValueError as exc:
         raise UsageError(f"the run's own agent cannot be rebuilt from run.json's own_agent: {exc}") from None
     return spec

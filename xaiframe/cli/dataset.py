@@ -12,7 +12,6 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from xaiframe.agents.own_agent import own_agent_requested
 from xaiframe.cli.common import (
     EXIT_OK,
     EXIT_PLUGIN_FAILED,
@@ -45,13 +44,16 @@ def _spec_and_states(args: argparse.Namespace) -> tuple[Any, Any, Any, Path]:
     """The environment (from the options, or the run folder's) and the checked states with their file."""
 
     path = Path(args.states)
-    if path.is_dir() and args.env is None and not own_agent_requested(args):
+    # a run folder's environment, unless --env or a whole own agent (--gym-id and --agent) replaces it; own-agent
+    # options short of that confirm what its recorded recipe may not do alone (spec_of_run)
+    own = args.gym_id is not None and args.agent is not None
+    if path.is_dir() and args.env is None and not own:
         try:
             meta = load_run_json(path)
         except (RunFolderError, OSError) as exc:
             raise UsageError(f"{path} is a folder but not a run folder: {exc}") from None
         args.own_agent_meta = meta.get("own_agent") if isinstance(meta.get("own_agent"), dict) else None
-        spec = spec_of_run(meta)
+        spec = spec_of_run(meta, args)
     else:
         spec = env_spec(args)
         meta = _run_meta(path) if path.is_dir() else None

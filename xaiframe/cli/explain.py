@@ -83,7 +83,7 @@ def cmd_explain(args: argparse.Namespace) -> int:
         run_dir, meta, x = state_from_run(args)
         if args.env is not None and get_env(args.env).name != meta["env"]:
             raise UsageError(f"--env {args.env} but {run_dir} is a run of {meta['env']!r}; leave --env out")
-        spec = spec_of_run(meta)
+        spec = spec_of_run(meta, args)  # own-agent options only confirm the recorded recipe
         env = spec.make_env()
         if tuple(env.feature_names) != tuple(meta["feature_names"]):
             raise UsageError(f"{run_dir} has features {meta['feature_names']}, but the installed {spec.name} "

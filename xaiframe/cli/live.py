@@ -5,6 +5,7 @@ import argparse
 import sys
 
 from xaiframe.cli.common import EXIT_PLUGIN_FAILED, apply_tree, check_set_names, env_spec, make_explainer, parse_sets
+from xaiframe.cli.parser import check_serve_options
 from xaiframe.cli.runs import checked_config, finish_run, own_agent_extra, run_explainers, run_folder
 from xaiframe.cli.view import start_for_live
 from xaiframe.core.errors import UsageError
@@ -13,6 +14,7 @@ from xaiframe.run.tables import format_live_table
 
 
 def cmd_live(args: argparse.Namespace) -> int:
+    check_serve_options(args)  # --port/--open/--serve-host/--serve-token without --serve: refused, not ignored
     spec = env_spec(args)  # first: an own agent's recipe (own_agent_extra) is read here
     config = checked_config(episodes=args.episodes, seed=args.seed, fit_episodes=args.fit_episodes,
                             trust_threshold=args.trust_threshold / 100.0, overwrite=args.overwrite,

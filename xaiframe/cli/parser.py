@@ -356,18 +356,36 @@ def view_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--open", action="store_true", help="open the page in the default browser")
 
 
+#: the options that only mean something with ``--serve``: their ``dest`` and flag
+SERVE_OPTIONS = (("serve_port", "--port"), ("serve_open", "--open"), ("serve_host", "--serve-host"),
+                 ("serve_token", "--serve-token"))
+
+
 def add_serve_options(parser: argparse.ArgumentParser) -> None:
-    """``--serve [--port P] [--open] [--serve-host H] [--serve-token T]`` for ``xaiframe live``."""
+    """``--serve [--port P] [--open] [--serve-host H] [--serve-token T]`` for ``xaiframe live``.
+
+    The four options after ``--serve`` are absent from the namespace unless given (``argparse.SUPPRESS``; the
+    page's server takes its own defaults), so a command can refuse them without ``--serve``
+    (:func:`check_serve_options`)."""
     g = parser.add_argument_group("live page")
     g.add_argument("--serve", action="store_true", help="serve the live page of the run while it goes")
-    g.add_argument("--port", dest="serve_port", type=port_number, default=0,
+    g.add_argument("--port", dest="serve_port", type=port_number, default=argparse.SUPPRESS,
                    help="the page's port with --serve, 0 = a free one (default: 0)")
-    g.add_argument("--open", dest="serve_open", action="store_true",
+    g.add_argument("--open", dest="serve_open", action="store_true", default=argparse.SUPPRESS,
                    help="with --serve: open the page in the default browser")
-    g.add_argument("--serve-host", dest="serve_host", default="127.0.0.1",
+    g.add_argument("--serve-host", dest="serve_host", default=argparse.SUPPRESS,
                    help="with --serve: address to bind (default: 127.0.0.1; any other needs a token)")
-    g.add_argument("--serve-token", dest="serve_token", default=None,
+    g.add_argument("--serve-token", dest="serve_token", default=argparse.SUPPRESS,
                    help="with --serve: the page's token (default: none on 127.0.0.1, random elsewhere)")
+
+
+def check_serve_options(args: argparse.Namespace) -> None:
+    """Refuse ``--port/--open/--serve-host/--serve-token`` without ``--serve`` (they would do nothing)."""
+    given = [flag for dest, flag in SERVE_OPTIONS if hasattr(args, dest)]
+    if given and not getattr(args, "serve", False):
+        one = len(given) == 1
+        raise UsageError(f"{', '.join(given)} go{'es' if one else ''} with --serve (the live page): add --serve or "
+                         f"leave {'it' if one else 'them'} out")
 
 
 def dataset_options(p: argparse.ArgumentParser) -> None:
