@@ -517,3 +517,16 @@ def test_cmd_export_prints_one_line_and_refuses_to_overwrite(tmp_path, capsys):
                                       time_base="yesterday"))
     with pytest.raises(UsageError, match="no such directory"):
         cmd_export(argparse.Namespace(run_dir=str(tmp_path / "nope"), mcap=str(tmp_path / "o.mcap"), overwrite=False))
+
+
+def test_the_export_command_is_wired_into_the_cli(tmp_path, capsys):
+    """``xaiframe export RUN --mcap OUT`` through the real parser and dispatch; bad input is exit 2."""
+    from xaiframe.cli.main import main
+
+    run = _make_run(tmp_path / "run")
+    out = tmp_path / "out.mcap"
+    assert main(["export", str(run), "--mcap", str(out)]) == 0
+    assert out.is_file() and "/xaiframe/state" in capsys.readouterr().out
+    assert main(["export", str(run), "--mcap", str(out)]) == 2  # exists, no --overwrite
+    assert "--overwrite" in capsys.readouterr().err
+    assert main(["export", str(run), "--mcap", str(out), "--overwrite", "--time-base", "sim"]) == 0

@@ -271,6 +271,11 @@ def build_parser() -> argparse.ArgumentParser:
     view_options(p)
     p.set_defaults(func="xaiframe.cli.view:run_view")
 
+    p = add("export", "write a run folder's explanations as an MCAP file for Foxglove, each message stamped with its "
+                      "state's own time (docs/robots.md)")
+    export_options(p)
+    p.set_defaults(func="xaiframe.cli.export:cmd_export")
+
     p = add("explain-dataset", ("explain every state of a CSV/parquet file or a run folder with one method, in resumable parquet shards, "
         "in this process or on Ray"))
     dataset_options(p)
@@ -419,3 +424,17 @@ def dataset_options(p: argparse.ArgumentParser) -> None:
                         "0 to 100 (default 1)")
     add_backend_options(p)
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def export_options(parser: argparse.ArgumentParser) -> None:
+    """Arguments of ``xaiframe export``."""
+    parser.add_argument("run_dir", type=text("a run folder"),
+                        help="a run folder written by 'xaiframe compare' or 'xaiframe live'")
+    parser.add_argument("--mcap", type=text("a path"), required=True, metavar="OUT.mcap",
+                        help="the MCAP file to write (its folder is created; no default)")
+    parser.add_argument("--overwrite", action="store_true", help="replace OUT.mcap if it exists (only by a complete file)")
+    parser.add_argument("--time-base", default="auto", metavar="BASE",
+                        help="the messages' log time: auto (state for a live run, run otherwise), state (the recorded "
+                             "state_time_ns), run (run start + episode offset + sim_time_s), sim (the same from 0), "
+                             "or an integer t0 in ns since the epoch (e.g. the bag's start)")
+    parser.add_argument("--force", action="store_true", help="allow --mcap inside the installed package")
