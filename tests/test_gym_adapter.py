@@ -16,15 +16,8 @@ import xaiframe
 from xaiframe import BlackBox
 from xaiframe.agents.gym_adapter import BOUNDS_EPISODES, GymAdapter, GymAdapterError
 from xaiframe.core.names import is_valid_name
-from xaiframe.agents.own_agent import (
-    OwnAgentError,
-    add_own_agent_options,
-    from_gym,
-    resolve,
-    resolve_args,
-    spec_name,
-    unregister,
-)
+from xaiframe.agents.own_agent import OwnAgentError, from_gym, resolve, spec_name, unregister
+from xaiframe.agents.options import add_own_agent_options, resolve_args
 
 
 @pytest.fixture(autouse=True)

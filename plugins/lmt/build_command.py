@@ -13,7 +13,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from xaiframe.agents.own_agent import own_agent_requested, resolve_args
+from xaiframe.agents.options import own_agent_requested, resolve_args
 from xaiframe.cli.common import check_not_in_package
 from xaiframe.core.argtypes import names as name_list
 from xaiframe.core.argtypes import readable_file, writable_file
@@ -43,6 +43,8 @@ from .repair import (
 )
 from .rules import export_text
 from .serialize import load_tree, save_tree
+
+__all__ = ["build_tree", "run"]
 
 
 def build_tree(env_name: str, params: dict[str, Any], episodes: int | None, seed: int, progress: bool,

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import argparse
 
-from xaiframe.agents.own_agent import add_own_agent_options
+from xaiframe.agents.options import add_own_agent_options
 from xaiframe.core.argtypes import bounded_float, count, parse_float, text
 from xaiframe.core.argtypes import seed as seed_type
 from xaiframe.core.errors import UsageError
@@ -40,7 +40,7 @@ from xaiframe.distributed import add_backend_options
 from .explainer import MAX_EXTRA_COPIES
 from .repair import DEFAULT_EXTRA_COPIES, DEFAULT_EXTRA_RADIUS, DEFAULT_TRUST_THRESHOLD_PCT
 
-__all__ = ["HELP", "configure", "run", "build_tree", "parse_weights"]
+__all__ = ["HELP", "configure", "parse_weights"]
 
 HELP = "build a linear model tree of an environment's agent, print its fidelity and save it (JSON)"
 

@@ -20,7 +20,7 @@ from xaiframe.core.argtypes import count, text
 from xaiframe.core.argtypes import seed as seed_type
 from xaiframe.core.limits import MAX_FIT_EPISODES, MAX_SAMPLES
 
-__all__ = ["FIT_SEED_OFFSET", "HELP", "HOLDOUT_SEED_OFFSET", "configure", "run", "train_for_env"]
+__all__ = ["FIT_SEED_OFFSET", "HELP", "HOLDOUT_SEED_OFFSET", "configure"]
 
 HELP = "train the amortized SHAP explainer (FastSHAP) of an environment's agent and save it (npz + JSON)"
 #: trajectory episodes for training start at ``seed + FIT_SEED_OFFSET`` (the runner's fit episodes do too)

@@ -31,6 +31,8 @@ from .explainer import AmortizedShapExplainer, weights_metadata
 from .train import accuracy_report, coalition_targets, predict
 from .weights import save_weights
 
+__all__ = ["train_for_env", "run"]
+
 
 def train_for_env(env_name: str, seed: int = 0, params: dict[str, Any] | None = None,
                   episodes: int = DEFAULT_EPISODES, holdout_episodes: int = DEFAULT_HOLDOUT_EPISODES,

@@ -7,14 +7,8 @@ import sys
 from pathlib import Path
 from typing import Any, Sequence
 
-from xaiframe.agents.own_agent import (
-    CONFIRMING,
-    RecordedCodeError,
-    given_own_agent_options,
-    own_agent_requested,
-    resolve_args,
-    resolve_recorded,
-)
+from xaiframe.agents.options import CONFIRMING, given_own_agent_options, own_agent_requested, resolve_args
+from xaiframe.agents.own_agent import RecordedCodeError, resolve_recorded
 from xaiframe.core.argtypes import count, parse_set_value, readable_file
 from xaiframe.core.errors import UsageError
 from xaiframe.core.limits import MAX_EPISODES, MAX_SAMPLES, MAX_SEED

@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from xaiframe import __version__
-from xaiframe.agents.own_agent import add_own_agent_options
+from xaiframe.agents.options import add_own_agent_options
 from xaiframe.cli.common import EXIT_PLUGIN_FAILED, seed_list
 from xaiframe.core.argtypes import bounded_float, count, text
 from xaiframe.core.argtypes import names as _names
