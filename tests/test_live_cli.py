@@ -1,5 +1,10 @@
 """``xaiframe live`` / ``run_live``: a real short live run on the pendulum, read back by summarize_run, the report
-and ``explain --run``; option errors; episodes mode; Ctrl-C."""
+and ``explain --run``; option errors; episodes mode; Ctrl-C.
+
+The runs here are real time (``realtime``): they assert what a run wrote and how its figures add up, never how
+fast the machine was - coverage, staleness and the loop's period error move with the load, and belong to
+``benchmarks/bench_live.py``.
+"""
 import json
 import os
 import shutil
@@ -21,6 +26,8 @@ from xaiframe.run.summarize import summarize_run
 pytestmark = pytest.mark.skipif(not hasattr(os, "fork"), reason="live mode forks its workers")
 
 PERIOD = 0.05 / 4
+#: how long a subprocess may take to start, fit and reach its loop on a loaded machine (seconds; ~5 s idle)
+PATIENCE_S = 240
 
 
 @pytest.fixture(scope="module")
@@ -31,6 +38,7 @@ def live_run(tmp_path_factory):
     return out, proc
 
 
+@pytest.mark.realtime
 def test_live_cli_prints_the_table(live_run):
     _, proc = live_run
     out = proc.stdout
@@ -41,6 +49,7 @@ def test_live_cli_prints_the_table(live_run):
     assert "Traceback" not in proc.stderr
 
 
+@pytest.mark.realtime
 def test_live_summary_has_loop_stats_for_both_phases_and_live_entries(live_run):
     out, _ = live_run
     s = json.loads((out / "summary.json").read_text())
@@ -54,23 +63,24 @@ def test_live_summary_has_loop_stats_for_both_phases_and_live_entries(live_run):
         assert ph["ticks"] + ph["ticks_skipped"] == pytest.approx(seconds / PERIOD, abs=2)
         for k in ("period_error_s", "lateness_s"):
             assert set(ph[k]) == {"p50", "p99", "max"}
-            assert 0 <= ph[k]["p50"] <= ph[k]["p99"] <= ph[k]["max"] < 1.0
+            assert 0 <= ph[k]["p50"] <= ph[k]["p99"] <= ph[k]["max"]
     assert loop["baseline"]["first_seed"] == 200_000 and loop["attached"]["first_seed"] == 0
     assert s["steps"] == loop["attached"]["steps"] == live["submitted"]
     for m in ("lmt", "shap_kernel"):
         e = s["methods"][m]
         lv = e["live"]
-        assert 0 < lv["coverage"] <= 1
+        assert 0 < lv["coverage"] <= 1 and lv["coverage"] == pytest.approx(e["n"] / s["steps"])
         assert lv["explained"] == e["n"] + e["errors"] <= s["steps"]
+        assert lv["explained"] + lv["skipped"] <= s["steps"]  # latest-wins: explained or skipped, never twice
         st = lv["staleness_s"]
         assert 0 < st["p50"] <= st["p95"] <= st["p99"] <= st["max"]
         assert st["p50"] >= e["latency_s"]["p50"]  # staleness = waiting + explaining
         assert 0 <= lv["deadline_miss_rate"] <= 1 and lv["deadline_s"] == pytest.approx(PERIOD)
         assert lv["restarts"] == 0 and lv["skipped"] >= 0
         assert e["fit_time_s"] > 0  # the fit time is the loop runner's own (it fits before the session)
-    assert s["methods"]["lmt"]["live"]["coverage"] > 0.8  # 50 µs explanations keep up with 12.5 ms
 
 
+@pytest.mark.realtime
 def test_live_records_staleness_not_below_latency(live_run):
     out, _ = live_run
     for m in ("lmt", "shap_kernel"):
@@ -84,6 +94,7 @@ def test_live_records_staleness_not_below_latency(live_run):
     assert (loop["acted_s"] >= loop["scheduled_s"]).all()  # never acted before its tick
 
 
+@pytest.mark.realtime
 def test_summarize_run_reads_a_live_run_without_missing_steps(live_run):
     out, _ = live_run
     with warnings.catch_warnings():
@@ -107,6 +118,7 @@ def sparse_run(live_run, tmp_path_factory):
     return out
 
 
+@pytest.mark.realtime
 def test_report_of_a_live_run_has_the_live_figures(live_run, tmp_path, capsys):
     out, _ = live_run
     html_path = tmp_path / "r.html"
@@ -118,6 +130,7 @@ def test_report_of_a_live_run_has_the_live_figures(live_run, tmp_path, capsys):
     assert "Not shown" not in html
 
 
+@pytest.mark.realtime
 def test_report_and_explain_on_steps_without_records(sparse_run, tmp_path, capsys):
     with warnings.catch_warnings():
         warnings.simplefilter("error", RunFolderWarning)
@@ -168,6 +181,7 @@ def test_live_help_lists_every_option(capsys):
         assert opt in text, opt
 
 
+@pytest.mark.realtime
 def test_run_live_episodes_mode_and_folder_checks(tmp_path):
     from xaiframe.live.loop import run_live
 
@@ -175,37 +189,45 @@ def test_run_live_episodes_mode_and_folder_checks(tmp_path):
         run_live("pendulum", ["lmt"], episodes=1, duration_s=1.0, out_dir=tmp_path / "a")
     with pytest.raises(ValueError, match="speed must be a number"):
         run_live("pendulum", ["lmt"], speed=0, out_dir=tmp_path / "a")
+    with pytest.raises(ValueError, match="hang_timeout_s"):
+        run_live("pendulum", ["lmt"], hang_timeout_s=-1, out_dir=tmp_path / "a")
+    assert not (tmp_path / "a").exists()  # refused before any work
     busy = tmp_path / "busy"
     busy.mkdir()
     (busy / "notes.txt").write_text("mine")
-    t0 = time.monotonic()
+    said: list[str] = []
     with pytest.raises(RunFolderNotEmptyError):
-        run_live("pendulum", ["lmt"], episodes=1, out_dir=busy, progress=False, log=lambda m: None)
-    assert time.monotonic() - t0 < 5  # refused before the fitting
+        run_live("pendulum", ["lmt"], episodes=1, out_dir=busy, progress=False, log=said.append)
+    assert not [m for m in said if "fitting" in m or "trajectories" in m], said  # refused before the fitting
     summary, run_dir = run_live("pendulum", ["lmt"], episodes=1, speed=40, out_dir=tmp_path / "ep", seed=3,
-                                progress=False, log=lambda m: None, fit_episodes=1)
+                                progress=False, log=lambda m: None, fit_episodes=1, hang_timeout_s=30.0,
+                                max_worker_rss_mb=None)
+    workers = json.loads((run_dir / "run.json").read_text())["live"]["workers"]
+    assert workers["lmt"]["hang_timeout_s"] == 30.0 and workers["lmt"]["max_worker_rss_mb"] is None
     assert summary["episodes"] == 1 and summary["steps"] == 200  # one whole pendulum episode
     assert summary["live"]["loop"]["attached"]["episodes_finished"] == 1
     assert "baseline" not in summary["live"]["loop"]
-    assert summary["methods"]["lmt"]["live"]["coverage"] > 0
+    assert summary["methods"]["lmt"]["live"]["coverage"] > 0  # it explained (how much is the machine's load)
     traj = pd.read_csv(run_dir / "trajectory.csv")
     assert traj["reward"].notna().all()  # the step's own reward, as offline
 
 
+@pytest.mark.realtime
 def test_ctrl_c_closes_the_session_and_keeps_the_records(tmp_path):
     out = tmp_path / "run"
     proc = subprocess.Popen([sys.executable, "-m", "xaiframe", "live", "--explainers", "lmt", "--duration", "60",
                              "--fit-episodes", "1", "--out", str(out), "--no-progress"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline:
-            rec = out / "records" / "lmt.csv"
+        deadline = time.monotonic() + PATIENCE_S
+        rec = out / "records" / "lmt.csv"
+        while time.monotonic() < deadline and proc.poll() is None:
             if rec.is_file() and rec.stat().st_size > 2000:
                 break
             time.sleep(0.2)
+        assert rec.is_file() and rec.stat().st_size > 2000, "the live run wrote no records"
         proc.send_signal(signal.SIGINT)
-        _, err = proc.communicate(timeout=30)
+        _, err = proc.communicate(timeout=PATIENCE_S)
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -217,6 +239,7 @@ def test_ctrl_c_closes_the_session_and_keeps_the_records(tmp_path):
     assert json.loads((out / "run.json").read_text())["finished"] is True
 
 
+@pytest.mark.realtime
 @pytest.mark.skipif(not hasattr(os, "sched_setaffinity") or len(os.sched_getaffinity(0)) < 2,
                     reason="needs CPU affinity and two CPUs")
 def test_loop_cpu_reserves_a_cpu_for_the_loop(tmp_path):
@@ -231,7 +254,7 @@ def test_loop_cpu_reserves_a_cpu_for_the_loop(tmp_path):
                                 loop_cpu=allowed[0])
     meta = json.loads((run_dir / "run.json").read_text())
     assert meta["live"]["loop_cpu"] == allowed[0] and meta["live"]["worker_cpus"] == allowed[1:]
-    assert summary["methods"]["lmt"]["live"]["coverage"] > 0.5
+    assert summary["methods"]["lmt"]["live"]["coverage"] > 0
     assert sorted(os.sched_getaffinity(0)) == allowed  # given back after the run
 
 

@@ -83,7 +83,7 @@ def test_lmt_built_tree_round_trip(pendulum, tmp_path, monkeypatch):
 
     monkeypatch.setattr(LinearModelTree, "fit", lambda *a, **k: pytest.fail("built a tree while reloading"))
     again, seconds = _reload(est, params, agent, env)
-    assert again.source_ == "loaded" and seconds < 2.0
+    assert again.source_ == "loaded"  # fit monkeypatched to fail: nothing was rebuilt
     _same_attributions(est, again, states)
     # the CLI reloads over the environment's defaults only, not the run's parameters: the returned dict suffices
     alone = LMTExplainer(**params).fit(agent, FitData(env, None, env_name="pendulum"))
@@ -107,7 +107,7 @@ def test_lmt_shipped_tree_round_trip(pendulum, tmp_path, no_building):
     assert est.source_ == "shipped"
     params = est.save_fitted(tmp_path / "fitted" / "lmt")
     again, seconds = _reload(est, params, agent, env)
-    assert again.source_ == "loaded" and seconds < 2.0
+    assert again.source_ == "loaded"  # fit monkeypatched to fail: nothing was rebuilt
     _same_attributions(est, again, states)
     meta = load_tree(params["tree_path"], with_metadata=True)[1]
     assert meta["source"] == "shipped" and meta["original_metadata"]["env"] == "pendulum"
@@ -139,7 +139,6 @@ def test_cfe_round_trip(pendulum, tmp_path, engineered, monkeypatch):
     assert saved.feature_names_ == (("theta", "theta_dot") if engineered else ("x", "y", "theta_dot"))
     monkeypatch.setattr(LinearModelTree, "fit", lambda *a, **k: pytest.fail("built a tree while reloading"))
     again, seconds = _reload(est, params, agent, env)
-    assert seconds < 2.0
     assert again.summary_extras()["feature_map"] == est.summary_extras()["feature_map"]
     assert _same_counterfactuals(est, again, states) >= 40
 

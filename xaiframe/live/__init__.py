@@ -2,8 +2,10 @@
 
 Owns the wall-clock loop (:mod:`.loop`, ``xaiframe live``), the session that
 feeds the newest state to one worker process per explainer and collects their
-records (:mod:`.session`, :mod:`.slot`, :mod:`.worker`) and what it hands back
-(:mod:`.result`). The run folder, its records and the live run's figures come
+records (:mod:`.session`, its argument checks :mod:`.inputs`, its collector
+thread :mod:`.collector`, :mod:`.slot`, :mod:`.worker`), what keeps the
+workers in bounds - parent death, hangs, memory (:mod:`.watchdog`) - and what
+it hands back (:mod:`.result`). The run folder, its records and the live run's figures come
 from :mod:`xaiframe.run`.
 
 May import: :mod:`xaiframe.run`, :mod:`xaiframe.core` and the plugin host; not

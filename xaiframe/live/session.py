@@ -13,7 +13,11 @@ run folder (the offline runner's format plus the live columns of
 :meth:`latest`, wakes :meth:`wait` and :meth:`results`, and calls
 ``on_result``. A worker that dies is restarted (the step it was explaining
 gets an error record; restarts are counted in ``run.json`` and the summary)
-and the session goes on. :meth:`close` stops the workers within its timeout
+and the session goes on; so is one whose explanation runs past
+``hang_timeout_s`` (killed: a ``hang``) and one that grew past
+``max_worker_rss_mb`` (between explanations: a ``memory`` restart, no step
+lost), and workers end with the process that holds the session, even when it
+is killed (:mod:`xaiframe.live.watchdog`). :meth:`close` stops the workers within its timeout
 (killing those that do not stop), writes every finished record, and the
 summary; nothing finished is lost, and a killed session's folder still reads
 back (records stream to disk as they arrive).
@@ -36,21 +40,20 @@ compete for the cores the loop wins: on the 2-core test machine, four workers
 on the pendulum leave the loop's lateness p99 at the loop-alone baseline.
 
 Start method: workers are forked (POSIX), so the black box and the fitted
-explainers need not be picklable; restarts fork from the collector thread
-(as ``multiprocessing.Pool`` does).
+explainers need not be picklable; every worker, the first ones and restarts,
+is forked from the collector thread (as ``multiprocessing.Pool`` does), which
+lives as long as the session: Linux's parent-death signal is tied to the
+thread that forked.
 """
 from __future__ import annotations
 
-import math
 import multiprocessing as mp
 import os
 import sys
 import threading
 import time
-import warnings
 from collections import OrderedDict, deque
 from datetime import datetime, timezone
-from multiprocessing.connection import wait as wait_ready
 from pathlib import Path
 from typing import Any, Callable, Iterator, Mapping
 
@@ -61,9 +64,12 @@ from xaiframe.core.explainer import Explainer, FitData
 from xaiframe.core.limits import MAX_SEED, check_count
 from xaiframe.core.names import check_name
 from xaiframe.core.validation import error_text
+from xaiframe.live.collector import RESULTS_KEPT, RING, Collector, WorkerHandle
+from xaiframe.live.inputs import check_action, check_label, check_reward, state_time_ns
 from xaiframe.live.result import LiveResult, auto_budget, usable_cpu_count
-from xaiframe.live.slot import StateSlot, WakePipe
-from xaiframe.live.worker import WorkerConfig, unpack_message, worker_main
+from xaiframe.live.slot import StateSlot
+from xaiframe.live.watchdog import check_hang_timeout, check_rss_limit, hang_timeout_for
+from xaiframe.live.worker import WorkerConfig
 from xaiframe.plugins import environment_name_of
 from xaiframe.run.fitted import params_json, safe_extras, save_fitted
 from xaiframe.run.folder import base_run_meta, open_run_folder
@@ -73,31 +79,7 @@ from xaiframe.run.trust import DEFAULT_TRUST_THRESHOLD, check_trust_threshold
 
 __all__ = ["LiveSession", "LiveResult", "auto_budget"]
 
-#: submitted states kept in memory so a crashed worker's step still gets its (error) record
-_RING = 4096
-#: results kept for :meth:`LiveSession.results` when nobody is reading them yet
-_RESULTS_KEPT = 10_000
-
-
-class _Worker:
-    """The session's handle on one method's worker process (replaced on restart)."""
-
-    def __init__(self, method: str, explainer: Explainer, config: WorkerConfig, writer: RecordWriter | None) -> None:
-        self.method, self.explainer, self.config, self.writer = method, explainer, config, writer
-        self.process: Any = None
-        self.conn: Any = None
-        self.wake: WakePipe | None = None
-        self.busy: Any = None
-        self.pid = 0
-        self.ready = threading.Event()
-        self.restarts = 0
-        self.crashes: list[str] = []
-        self.last_seq = -1
-        self.failed = ""  # set when it died more often than max_restarts: no more restarts
-        self.stopped = False
-
-
-class LiveSession:
+class LiveSession(Collector):
     """Explain the states a control loop submits, each explainer in its own process, latest state first.
 
     Parameters
@@ -120,7 +102,14 @@ class LiveSession:
     threads_per_worker, cpus, worker_nice:
         thread cap, CPU pinning and priority of the workers (module docstring).
     max_restarts:
-        restarts of one worker before its method is given up (the others go on).
+        restarts of one worker after a crash or a hang before its method is given up (the others go on).
+    hang_timeout_s:
+        seconds an explanation may run before its worker is killed and restarted; ``"auto"`` (default): 20 x the
+        longer of the method's time budget and the period, at least 2 s with a budget, 10 s without; ``None``: no
+        limit (:mod:`xaiframe.live.watchdog`).
+    max_worker_rss_mb:
+        a worker's memory limit (resident set, MB), checked after each explanation: over it, the worker is
+        replaced by a fresh one; ``"auto"`` (default): twice its RSS at start, at least 1024 MB; ``None``: none.
     on_result:
         ``callable(LiveResult)`` called (in the collector thread: keep it quick) for every finished record.
     auto_budget_share:
@@ -134,7 +123,8 @@ class LiveSession:
                  on_result: Callable[[LiveResult], Any] | None = None, overwrite: bool = False, seed: int = 0,
                  env_name: str = "", agent_name: str = "", trust_threshold: float = DEFAULT_TRUST_THRESHOLD,
                  auto_budget_share: float = 0.8, log: Callable[[str], Any] | None = None,
-                 ready_timeout: float = 60.0, worker_nice: int = 10) -> None:
+                 ready_timeout: float = 60.0, worker_nice: int = 10, hang_timeout_s: float | str | None = "auto",
+                 max_worker_rss_mb: float | str | None = "auto") -> None:
         if not isinstance(black_box, BlackBox):
             raise TypeError(f"black_box must be an xaiframe BlackBox, got {type(black_box).__name__}")
         if not isinstance(explainers, Mapping) or not explainers:
@@ -169,6 +159,8 @@ class LiveSession:
             raise ValueError(f"auto_budget_share must be in (0, 1], got {auto_budget_share!r}")
         if on_result is not None and not callable(on_result):
             raise TypeError("on_result must be callable")
+        self._hang_timeout = check_hang_timeout(hang_timeout_s)
+        self._rss_limit = check_rss_limit(max_worker_rss_mb)
         if "fork" not in mp.get_all_start_methods():
             raise RuntimeError("LiveSession needs the 'fork' start method (Linux, macOS)")
         self._ctx = mp.get_context("fork")
@@ -181,7 +173,7 @@ class LiveSession:
         self._closed = False
         self._cond = threading.Condition()
         self._latest: dict[str, LiveResult] = {}
-        self._results: deque[LiveResult] = deque(maxlen=_RESULTS_KEPT)
+        self._results: deque[LiveResult] = deque(maxlen=RESULTS_KEPT)
         self._ring: OrderedDict[int, tuple] = OrderedDict()
         self._by_seq: dict[tuple[str, int], LiveResult] = {}
         self._seq = 0
@@ -206,8 +198,9 @@ class LiveSession:
             self.meta["metrics"] = {"level": "none", "every": 1}
             self.meta["live"] = {"period_s": self.period_s, "speed": self.control_period_s / self.period_s,
                                  "nproc": n_cpus, "threads_per_worker": threads_per_worker,
-                                 "auto_budget_s": self.auto_budget_s, "workers": {}}
-        self._workers: dict[str, _Worker] = {}
+                                 "auto_budget_s": self.auto_budget_s, "hang_timeout_s": self._hang_timeout,
+                                 "max_worker_rss_mb": self._rss_limit, "workers": {}}
+        self._workers: dict[str, WorkerHandle] = {}
         try:
             if self.out is not None:
                 self._save_meta()
@@ -223,11 +216,15 @@ class LiveSession:
                     f"{n}: {e['fit_error']}" for n, e in (self.meta or {}).get("methods", {}).items()))
             # ------------------------------------------------------------ the workers
             self._slot = StateSlot(len(self.features), len(self.outputs), self._ctx)
-            for w in self._workers.values():
-                self._start(w)
+            self._spawned = threading.Event()
+            self._spawn_error: BaseException | None = None
             self._collector = threading.Thread(target=self._collect, name="xaiframe-live-collector", daemon=True)
-            self._collector.start()
+            self._collector.start()  # it forks the workers
             deadline = time.monotonic() + ready_timeout
+            if not self._spawned.wait(ready_timeout):
+                raise RuntimeError(f"the worker processes were not started within {ready_timeout:g} s")
+            if self._spawn_error is not None:
+                raise self._spawn_error
             for w in self._workers.values():
                 w.ready.wait(max(0.0, deadline - time.monotonic()))
         except BaseException:
@@ -235,10 +232,7 @@ class LiveSession:
             raise
 
     # ------------------------------------------------------------------ setup
-    def _save_meta(self) -> None:
-        if self.out is not None and self.meta is not None:
-            write_json(self.out / "run.json", self.meta)
-
+    # ------------------------------------------------------------------ setup
     def _fit_one(self, name: str, explainer: Explainer, data: FitData, a_low: np.ndarray, a_high: np.ndarray,
                  trust_threshold: float) -> None:
         kind = explainer.tags.kind
@@ -266,49 +260,43 @@ class LiveSession:
             save_fitted(explainer, name, self.out, entry, self._say)
             writer = RecordWriter(self.out / "records" / f"{name}.csv", name, kind, self.features, self.outputs,
                                   surrogate=surrogate, live=True)
-        auto = self.auto_budget_s if getattr(explainer, "time_budget_s", None) == "auto" else None
+        budget = getattr(explainer, "time_budget_s", None)
+        auto = self.auto_budget_s if budget == "auto" else None
         if auto is not None:
             entry["time_budget_s"] = auto
+        budget_s = auto if auto is not None else (float(budget) if isinstance(budget, (int, float)) and
+                                                  not isinstance(budget, bool) else None)
         config = WorkerConfig(method=name, kind=kind, surrogate=surrogate, feature_names=self.features,
                               output_names=self.outputs, action_low=a_low, action_high=a_high,
                               control_period_s=self.control_period_s, trust_threshold=trust_threshold,
-                              threads=self._threads, auto_budget_s=auto, nice=self._nice)
-        self._workers[name] = _Worker(name, explainer, config, writer)
+                              threads=self._threads, auto_budget_s=auto, nice=self._nice, parent_pid=os.getpid(),
+                              max_rss_mb=self._rss_limit)
+        w = WorkerHandle(name, explainer, config, writer)
+        w.hang_timeout_s = hang_timeout_for(self._hang_timeout, budget_s=budget_s, period_s=self.period_s)
+        self._workers[name] = w
         if self.meta is not None:
             self.meta["methods"][name] = entry
-            self.meta["live"]["workers"][name] = {"restarts": 0, "crashes": [], "pids": []}
+            self.meta["live"]["workers"][name] = {
+                "restarts": 0, "restart_reasons": {}, "crashes": [], "memory_restarts": [], "pids": [],
+                "hang_timeout_s": w.hang_timeout_s,
+                "max_worker_rss_mb": self._rss_limit}  # "auto" until the worker says what it came to
             self._save_meta()
-
-    def _start(self, w: _Worker) -> None:
-        """Fork ``w``'s process (again, after a crash); it continues after the newest step it handled."""
-        index = list(self._workers).index(w.method)
-        if self._cpus:
-            w.config.cpus = (self._cpus[index % len(self._cpus)],)
-        parent_end, child_end = self._ctx.Pipe(duplex=False)
-        wake = WakePipe()
-        busy = self._ctx.RawArray("q", 2)
-        busy[0] = -1
-        w.ready.clear()
-        p = self._ctx.Process(target=worker_main, name=f"xaiframe-live-{w.method}", daemon=True,
-                              args=(w.config, w.explainer, self._slot, wake, child_end, busy, w.last_seq))
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", DeprecationWarning)  # fork with the collector thread running
-            p.start()
-        child_end.close()  # only the worker holds the write end: its death is an EOF here
-        os.close(wake.r)  # the worker's end
-        w.process, w.conn, w.wake, w.busy, w.pid = p, parent_end, wake, busy, p.pid
-        if self.meta is not None:
-            self.meta["live"]["workers"][w.method]["pids"].append(p.pid)
 
     # ------------------------------------------------------------------ the control loop's side
     def submit(self, state: Any, t: float | None = None, *, action: Any = None, reward: float = float("nan"),
                episode: int = 0, step: int | None = None) -> int:
         """Hand the newest state to the explainers; returns its sequence number (for :meth:`wait`).
 
-        ``t`` is when the state was produced (``time.monotonic()`` seconds; default now). ``action`` is the
-        agent's action at it (physical units; default: the black box is called here, in the caller's
-        thread). ``episode``/``step`` label its records (default: episode 0, step = sequence number);
-        they must increase. Call it from one thread.
+        ``t`` is when the state was produced (``time.monotonic()`` seconds, not after now; default now).
+        ``action`` is the agent's action at it (physical units; default: the black box is called here, in the
+        caller's thread). ``episode``/``step`` label its records (integers from 0 to 10**12; default: episode 0,
+        step = sequence number); ``(episode, step)`` must increase. ``reward`` (a number; NaN: unknown) goes to
+        ``trajectory.csv``. Call it from one thread.
+
+        Raises ``TypeError`` for an argument of the wrong kind (a bool, a string, ``None`` where a number or an
+        integer is meant) and ``ValueError`` for one out of range (a state or action of the wrong shape or not
+        finite, a negative, non-finite or future ``t``, a negative ``step``, a step not after the previous one),
+        all before anything is published; a refused state takes no sequence number.
         """
         if self._closed:
             raise RuntimeError("this LiveSession is closed")
@@ -317,24 +305,13 @@ class LiveSession:
         if x.shape[0] != 1:
             raise ValueError(f"submit takes one state of shape ({len(self.features)},), got {np.shape(state)}")
         x = x[0]
-        if action is None:
-            a = self.black_box(x[None, :])[0]
-        else:
-            a = np.asarray(action, dtype=np.float64).reshape(-1)
-            if a.shape != (len(self.outputs),) or not np.all(np.isfinite(a)):
-                raise ValueError(f"action must be {len(self.outputs)} finite numbers ({', '.join(self.outputs)}), "
-                                 f"got {np.shape(action)}")
+        t_mono = state_time_ns(t, now_mono)
         seq = self._seq
-        step = seq if step is None else step
-        if not (isinstance(episode, (int, np.integer)) and isinstance(step, (int, np.integer))) or episode < 0 \
-                or step < 0:
-            raise ValueError(f"episode and step must be non-negative integers, got {episode!r}, {step!r}")
-        key = (int(episode), int(step))
+        key = (check_label(episode, "episode"), check_label(seq if step is None else step, "step"))
         if self._last_key is not None and key <= self._last_key:
             raise ValueError(f"episode/step {key} does not come after the previous {self._last_key}")
-        t_mono = now_mono if t is None else int(float(t) * 1e9)
-        if t is not None and not math.isfinite(float(t)):
-            raise ValueError(f"t must be a finite time.monotonic() value, got {t!r}")
+        reward = check_reward(reward)
+        a = self.black_box(x[None, :])[0] if action is None else check_action(action, self.outputs)
         t_wall = time.time_ns() - (time.monotonic_ns() - t_mono)
         self._slot.publish(seq, t_mono, t_wall, key[0], key[1], x, a)
         for w in self._workers.values():
@@ -343,11 +320,11 @@ class LiveSession:
         self._seq += 1
         self._last_key = key
         self._ring[seq] = (key[0], key[1], x, a, t_wall, t_mono)
-        if len(self._ring) > _RING:
+        if len(self._ring) > RING:
             self._ring.popitem(last=False)
         if self._traj is not None and not self._storage_error:
             try:
-                self._traj.write(key[0], key[1], key[1] * self.control_period_s, float(reward), x, a)
+                self._traj.write(key[0], key[1], key[1] * self.control_period_s, reward, x, a)
             except OSError as exc:  # the loop keeps running; the session reports it and stops writing
                 self._storage_error = f"cannot write trajectory.csv: {exc}"
                 self._say(f"warning: {self._storage_error}; records are no longer written")
@@ -404,169 +381,24 @@ class LiveSession:
                 item = self._results.popleft()
             yield item
 
-    # ------------------------------------------------------------------ the collector thread
-    def _collect(self) -> None:
-        if self._cpus:  # off the control loop's CPU too: Linux pins threads one by one
-            try:
-                os.sched_setaffinity(0, set(self._cpus))
-            except (AttributeError, OSError):
-                pass
-        while True:
-            live = [w for w in self._workers.values() if w.conn is not None]
-            if not live:
-                if self._closed:
-                    return
-                time.sleep(0.05)
-                continue
-            handles: list[Any] = [w.conn for w in live] + [w.process.sentinel for w in live]
-            try:
-                ready = wait_ready(handles, timeout=0.1)
-            except OSError:  # a handle closed under us (close() killing): look again
-                continue
-            for w in live:
-                if w.conn in ready:
-                    self._drain(w)
-            for w in live:
-                if w.conn is not None and w.process.sentinel in ready:
-                    self._drain(w)
-                    self._worker_died(w)
-
-    def _drain(self, w: _Worker) -> None:
-        """Read every complete message ``w`` sent; EOF (it died) just stops reading."""
-        conn = w.conn
-        try:
-            while conn is not None and conn.poll(0):
-                self._handle(w, *unpack_message(conn.recv_bytes()))
-        except (EOFError, OSError):
-            pass
-        except Exception as exc:  # noqa: BLE001 - a garbled message (killed mid-send) is dropped
-            self._say(f"warning: {w.method}: a message from its worker could not be read: {error_text(exc)}")
-
-    def _handle(self, w: _Worker, info: dict[str, Any], row: bytes, payload: bytes) -> None:
-        tag = info.get("tag")
-        if tag == "ready":
-            w.ready.set()
-            return
-        if tag == "stopped":
-            w.stopped = True
-            with self._cond:
-                self._cond.notify_all()
-            return
-        self._write_row(w, row)
-        result = LiveResult(method=w.method, seq=info["seq"], episode=info["episode"], step=info["step"],
-                            payload=payload, ok=bool(info["ok"]), error=info["error"],
-                            state_time=info["t_mono_ns"] * 1e-9, end_time=info["end_mono_ns"] * 1e-9,
-                            latency_s=info["latency_s"], staleness_s=info["staleness_s"],
-                            skipped_before=info["skipped_before"], worker=info["worker"], trusted=info["trusted"],
-                            trust_reason=info["trust_reason"])
-        self._publish(w, result)
-
-    def _publish(self, w: _Worker, result: LiveResult) -> None:
-        with self._cond:
-            w.last_seq = max(w.last_seq, result.seq)
-            if result.ok:
-                self._latest[w.method] = result
-            self._by_seq[(w.method, result.seq)] = result
-            if len(self._by_seq) > _RING * max(1, len(self._workers)):
-                for k in list(self._by_seq)[: len(self._by_seq) // 2]:
-                    del self._by_seq[k]
-            self._results.append(result)
-            self._cond.notify_all()
-        if self._on_result is not None:
-            try:
-                self._on_result(result)
-            except Exception as exc:  # noqa: BLE001 - a user's callback must not stop the collector
-                if not self._callback_error:
-                    self._callback_error = error_text(exc)
-                    self._say(f"warning: on_result raised (reported once): {self._callback_error}")
-
-    def _write_row(self, w: _Worker, text: str | bytes) -> None:
-        if w.writer is None or self._storage_error:
-            return
-        try:
-            w.writer.write_text(text)
-        except OSError as exc:
-            self._storage_error = f"cannot write records/{w.method}.csv: {exc}"
-            self._say(f"warning: {self._storage_error}; records are no longer written")
-
-    def _lost_step(self, w: _Worker, why: str) -> None:
-        """An error record for the step ``w`` was explaining when it died (if that state is still known)."""
-        seq = int(w.busy[0]) if w.busy is not None else -1
-        if seq < 0:
-            return
-        w.busy[0] = -1
-        item = self._ring.get(seq)
-        if item is None:
-            w.last_seq = max(w.last_seq, seq)
-            return
-        episode, step, x, a, t_wall, t_mono = item
-        now_wall, now_mono = time.time_ns(), time.monotonic_ns()
-        started = int(w.busy[1])
-        latency = max(0.0, (now_mono - started) * 1e-9)
-        err = f"{w.method}: {why}"
-        if w.writer is not None:
-            row = w.writer.format_row(episode, step, step * self.control_period_s,
-                                      now_wall - int(latency * 1e9), now_wall, latency, x, a, None, err,
-                                      live=(t_wall, (now_mono - t_mono) * 1e-9, 0, w.pid))
-            self._write_row(w, row)
-        self._publish(w, LiveResult(method=w.method, seq=seq, episode=episode, step=step, explanation=None, ok=False,
-                                    error=err, state_time=t_mono * 1e-9, end_time=now_mono * 1e-9,
-                                    latency_s=latency, staleness_s=(now_mono - t_mono) * 1e-9, skipped_before=0,
-                                    worker=w.pid))
-
-    def _worker_died(self, w: _Worker) -> None:
-        w.process.join(0.5)
-        code = w.process.exitcode
-        self._release(w)
-        if w.stopped or self._closed:
-            return
-        why = f"its worker process {w.pid} died (exit code {code}) while explaining this step; it was restarted"
-        w.crashes.append(f"pid {w.pid}: exit code {code}")
-        if w.restarts >= self._max_restarts:
-            why = f"its worker process {w.pid} died (exit code {code}); restarted {w.restarts} times already, " \
-                  f"the method is given up"
-            w.failed = why
-        self._lost_step(w, why)
-        self._say(f"warning: {w.method}: worker {w.pid} died (exit code {code}); "
-                  f"{'given up' if w.failed else 'restarting'}")
-        if self.meta is not None:
-            entry = self.meta["live"]["workers"][w.method]
-            entry["crashes"] = list(w.crashes)
-        if w.failed:
-            if self.meta is not None:
-                self.meta["live"]["workers"][w.method]["failed"] = w.failed
-            with self._cond:
-                self._cond.notify_all()
-            return
-        w.restarts += 1
-        if self.meta is not None:
-            self.meta["live"]["workers"][w.method]["restarts"] = w.restarts
-        self._start(w)
-
-    def _release(self, w: _Worker) -> None:
-        for obj in (w.conn,):
-            try:
-                obj.close()
-            except Exception:  # noqa: BLE001
-                pass
-        if w.wake is not None:
-            try:
-                os.close(w.wake.w)
-            except OSError:
-                pass
-        w.conn, w.wake = None, None
-
     # ------------------------------------------------------------------ ending
     @property
     def restarts(self) -> dict[str, int]:
+        """Worker restarts per method so far (crashes, hangs and memory; ``run.json`` has them by reason)."""
         return {n: w.restarts for n, w in self._workers.items()}
+
+    @property
+    def worker_pids(self) -> dict[str, int]:
+        """The process id of each method's current worker."""
+        return {n: w.pid for n, w in self._workers.items()}
 
     def close(self, timeout: float = 10.0, live_info: Mapping[str, Any] | None = None) -> dict[str, Any] | None:
         """Stop the workers (each finishes its current explanation and the newest state if it has not explained
         it yet; those still busy at ``timeout`` s are killed
         and their step gets an error record), write everything received, ``run.json`` (``finished``, plus
         ``live_info`` under ``live``) and ``summary.json``; returns the summary (``None`` without a run folder).
-        Safe to call twice."""
+        Returns after ``timeout`` plus at most about 1.5 s of killing (0.2 s to terminate, 0.5 s to kill, 0.5 s
+        for the collector thread), plus writing the summary. Safe to call twice."""
         if self._closed:
             return getattr(self, "_summary", None)
         end = time.monotonic() + max(0.0, float(timeout))

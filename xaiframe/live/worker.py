@@ -12,8 +12,11 @@ copy, check the explanation, compute a surrogate's trust verdict against the
 agent's action (outside the timed window), format the record row (the same
 format as the offline runner's, plus the live columns) and send it with the
 explanation through its pipe. Before explaining it writes the state's
-sequence number into shared memory, so that if it dies mid-explanation the
-session knows which step was lost.
+sequence number and start into shared memory, so that if it dies (or hangs)
+mid-explanation the session knows which step was lost and for how long it has
+been at it. It dies with the session's process, and after each explanation
+checks its own memory against its limit (:mod:`xaiframe.live.watchdog`): over
+it, it tells the session and exits, to be replaced by a fresh fork.
 """
 from __future__ import annotations
 
@@ -32,6 +35,7 @@ from xaiframe.core.explanation import explanation_problem
 from xaiframe.core.threads import limit_threads
 from xaiframe.core.validation import error_text
 from xaiframe.live.slot import StateSlot, WakePipe
+from xaiframe.live.watchdog import RssProbe, auto_rss_limit_mb, die_with_parent
 from xaiframe.run.records import RecordWriter
 from xaiframe.run.trust import assess
 
@@ -86,6 +90,10 @@ class WorkerConfig:
     nice: int = 10
     #: a float replacing ``time_budget_s="auto"`` in this worker (``None``: leave the explainer as it is)
     auto_budget_s: float | None = None
+    #: the session's process: the worker exits when it is no longer its parent
+    parent_pid: int = 0
+    #: the worker's memory limit in MB (``"auto"``: from its RSS at start, :func:`auto_rss_limit_mb`; ``None``: none)
+    max_rss_mb: float | str | None = "auto"
 
 
 def yield_to_control_loop(nice: int) -> None:
@@ -115,6 +123,7 @@ def worker_main(config: WorkerConfig, explainer: Any, slot: StateSlot, wake: Wak
     On stop it still explains the newest state if it has not yet (the session publishes nothing after
     ``close``), so the last state a loop submitted before closing gets its explanation.
     """
+    die_with_parent(config.parent_pid or os.getppid())
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the session's to handle
     signal.signal(signal.SIGTERM, signal.SIG_DFL)  # not the CLI's handler inherited by the fork: a quiet exit
     yield_to_control_loop(config.nice)
@@ -127,10 +136,24 @@ def worker_main(config: WorkerConfig, explainer: Any, slot: StateSlot, wake: Wak
     if config.auto_budget_s is not None and getattr(explainer, "time_budget_s", None) == "auto":
         explainer.set_params(time_budget_s=config.auto_budget_s)
 
+    pid = os.getpid()
+    rss = RssProbe()
+    start_mb = rss()
+    limit = config.max_rss_mb
+    if limit == "auto":
+        limit = None if start_mb is None else auto_rss_limit_mb(start_mb)
+    try:
+        conn.send_bytes(pack_message({"tag": "ready", "pid": pid, "rss_mb": start_mb, "max_rss_mb": limit}))
+        _serve(config, explainer, slot, wake, conn, busy, last_seq, pid, rss, limit)
+    except (BrokenPipeError, ConnectionError, EOFError):  # the session is gone: nobody to send to
+        os._exit(0)
+
+
+def _serve(config: WorkerConfig, explainer: Any, slot: StateSlot, wake: WakePipe, conn: Any, busy: Any,
+           last_seq: int, pid: int, rss: RssProbe, limit: float | None) -> None:
     formatter = RecordWriter(None, config.method, config.kind, config.feature_names, config.output_names,
                              surrogate=config.surrogate, live=True)
-    pid = os.getpid()
-    conn.send_bytes(pack_message({"tag": "ready", "pid": pid}))
+    explained = 0
     while True:
         item = slot.take(last_seq)
         if item is None:
@@ -139,7 +162,8 @@ def worker_main(config: WorkerConfig, explainer: Any, slot: StateSlot, wake: Wak
             wake.wait(0.25)
             continue
         skipped = item.seq - last_seq - 1
-        busy[0], busy[1] = item.seq, time.monotonic_ns()
+        busy[1] = time.monotonic_ns()  # the start first: whoever sees the new seq sees its start
+        busy[0] = item.seq
         x = item.state.copy()
         x.setflags(write=False)
         wall0 = time.time_ns()
@@ -186,5 +210,12 @@ def worker_main(config: WorkerConfig, explainer: Any, slot: StateSlot, wake: Wak
         conn.send_bytes(pack_message(message, row, expl))
         busy[0] = -1
         last_seq = item.seq
+        explained += 1
+        if limit is not None and not slot.stopping:
+            now_mb = rss()
+            if now_mb is not None and now_mb > limit:  # between explanations: nothing is lost by ending here
+                conn.send_bytes(pack_message({"tag": "memory", "pid": pid, "rss_mb": now_mb, "max_rss_mb": limit,
+                                              "explained": explained}))
+                return
     conn.send_bytes(pack_message({"tag": "stopped", "pid": pid}))
 

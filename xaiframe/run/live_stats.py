@@ -5,9 +5,12 @@ of the run's steps that got a successful explanation), ``explained``
 (records, errors included), staleness p50/p95/p99/max (explanation end -
 state time, successful records), ``deadline_miss_rate`` (share of
 successful records whose staleness exceeds one period), ``skipped`` (states
-the worker skipped: latest-wins), ``restarts`` and, when the explanations
-had a time budget, ``budget`` (the budget, share of explanations that met
-it, and the mean of the method's quality estimate).
+the worker skipped: latest-wins), ``restarts`` (its worker restarted, for
+any reason) with ``restart_reasons`` (``{"crash": n, "hang": n, "memory":
+n}``, the reasons that occurred) and ``failed`` (why the method was given up,
+when it was) when given ``run.json``'s entry of the worker, and, when the
+explanations had a time budget, ``budget`` (the budget, share of explanations
+that met it, and the mean of the method's quality estimate).
 
 The loop (:func:`period_error_stats`): a control loop ticking at times
 ``t_k`` meant to be ``t_0 + k * period``; its *period error* at tick ``k`` is
@@ -17,6 +20,7 @@ Both are reported as p50/p99/max in seconds.
 from __future__ import annotations
 
 import json
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -58,8 +62,24 @@ def _budget_stats(extras: pd.Series) -> dict[str, Any] | None:
             "quality_mean": {k: float(np.nanmean(v)) for k, v in quality.items()}}
 
 
-def live_method_stats(records: pd.DataFrame, n_steps: int, period_s: float, restarts: int = 0) -> dict[str, Any]:
-    """The live figures of one method's records (module docstring)."""
+def _restarts(worker: Any) -> tuple[int, dict[str, int], str]:
+    """``(restarts, restart_reasons, failed)`` of a restart count or of ``run.json``'s ``live.workers`` entry."""
+    if isinstance(worker, Mapping):
+        n = worker.get("restarts", 0)
+        reasons = worker.get("restart_reasons")
+        reasons = {str(k): int(v) for k, v in reasons.items() if isinstance(v, int) and not isinstance(v, bool)} \
+            if isinstance(reasons, Mapping) else {}
+        failed = worker.get("failed")
+        return (int(n) if isinstance(n, int) and not isinstance(n, bool) else 0), reasons, \
+            (str(failed) if failed else "")
+    return (int(worker) if isinstance(worker, (int, np.integer)) and not isinstance(worker, bool) else 0), {}, ""
+
+
+def live_method_stats(records: pd.DataFrame, n_steps: int, period_s: float,
+                      restarts: int | Mapping[str, Any] = 0) -> dict[str, Any]:
+    """The live figures of one method's records (module docstring); ``restarts``: the count, or the worker's
+    entry in ``run.json`` (``live.workers.<method>``) for the reasons too."""
+    n_restarts, reasons, failed = _restarts(restarts)
     ok = records[records["ok"] == 1] if len(records) else records
     stale = ok["staleness_s"].to_numpy(dtype=np.float64) if "staleness_s" in ok else np.zeros(0)
     out: dict[str, Any] = {
@@ -69,8 +89,12 @@ def live_method_stats(records: pd.DataFrame, n_steps: int, period_s: float, rest
         "deadline_s": float(period_s),
         "deadline_miss_rate": float(np.mean(stale > period_s)) if stale.size else float("nan"),
         "skipped": int(records["skipped_before"].sum()) if "skipped_before" in records and len(records) else 0,
-        "restarts": int(restarts),
+        "restarts": n_restarts,
     }
+    if isinstance(restarts, Mapping):
+        out["restart_reasons"] = reasons
+    if failed:
+        out["failed"] = failed
     if "extras" in ok and len(ok):
         budget = _budget_stats(ok["extras"])
         if budget is not None:
