@@ -270,13 +270,14 @@ def test_metrics_none_costs_no_black_box_evaluation(tmp_path):
 
 
 def test_the_metrics_are_outside_the_timed_explanations(tmp_path):
-    # the black box sleeps 0.2 s only on batches of >= 50 rows: only the metrics' batched call has that many
-    bb = linear_bb(sleep_rows=50, sleep_s=0.2)
+    # the black box sleeps 1 s only on batches of >= 50 rows: only the metrics' batched call has that many, so a
+    # latency under the sleep (a 3-feature linear explanation, however busy the machine) shows it was not timed
+    bb = linear_bb(sleep_rows=50, sleep_s=1.0)
     _run(tmp_path, {"exact3": Exact3()}, env=Linear3Env(), bb=bb, max_steps=4)
     rec = pd.read_csv(tmp_path / "records" / "exact3.csv")
-    assert (rec["latency_s"] < 0.1).all()
+    assert (rec["latency_s"] < 1.0).all()
     m = _metrics(tmp_path)
-    assert len(m) == 4 and (m["seconds"] >= 0.2).all()  # the sleep happened, in the metrics
+    assert len(m) == 4 and (m["seconds"] >= 1.0).all()  # the sleep happened, in the metrics
     # the next step's explanation started after the previous step's metrics ended
     gaps = np.diff(rec["wall_start_ns"].to_numpy()) * 1e-9
     assert (gaps >= 0.2).all()

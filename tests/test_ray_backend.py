@@ -105,7 +105,10 @@ def mark_started(task, folder):
 def test_at_most_twice_the_workers_are_in_flight(backend, tmp_path):
     outs = backend.run(mark_started, list(range(20)), shared=str(tmp_path))
     first = next(outs)  # the driver now holds the generator: nothing more may be submitted
-    time.sleep(1.5)  # what was submitted has run by now
+    deadline = time.monotonic() + 60  # what was submitted runs; however busy the machine, wait for all of it
+    while len(list(tmp_path.glob("*.started"))) < 2 * backend.workers and time.monotonic() < deadline:
+        time.sleep(0.05)
+    time.sleep(0.5)  # and give a third submission (there must be none) the time to show
     started = len(list(tmp_path.glob("*.started")))
     assert first.error is None and started == 2 * backend.workers, started
     rest = list(outs)

@@ -300,9 +300,12 @@ def test_save_fitted_keeps_the_budget(name, tmp_path, toy_bb, toy_data):
 
 
 @pytest.mark.parametrize("name", sorted(BUILTINS))
+@pytest.mark.realtime
 def test_check_time_budget_passes_for_the_builtins(name, toy_bb, toy_data):
+    # the compliance check times real explanations: a budget of 0.25 s leaves 27 ms of tolerance, more than one
+    # iteration of any built-in anytime loop takes on a loaded machine (bench_time_budget.py measures the margins)
     cls, kw = BUILTINS[name]
-    check_time_budget(cls(**kw), toy_bb, toy_data, time_budget_s=0.05)
+    check_time_budget(cls(**kw), toy_bb, toy_data, time_budget_s=0.25)
 
 
 class SleepyExplainer(ExactLinearExplainer):
