@@ -33,6 +33,7 @@ nav:
   - Live mode and the live page: live.md
   - Trust and faithfulness: trust.md
   - Scale-out: scale-out.md
+  - Robot logs in (rosbag2, MCAP, ROS 1): robot-logs.md
   - Robots (MCAP, Foxglove): robots.md
   - The run folder: run-folder.md
   - Writing a plugin: plugins.md

@@ -26,6 +26,7 @@ from xaiframe.cli.common import (
     parse_sets,
     spec_of_run,
 )
+from xaiframe.cli.map_bag import bag_states, bag_summary_lines
 from xaiframe.cli.runs import checked_config
 from xaiframe.core.errors import UsageError
 from xaiframe.core.explainer import FitData
@@ -42,8 +43,11 @@ __all__ = ["run"]
 
 def _spec_and_states(args: argparse.Namespace) -> tuple[Any, Any, Any, Path]:
     """The environment (from the options, or the run folder's) and the checked states with their file."""
-
     path = Path(args.states)
+    if args.map is not None:  # a robot log: the environment from the options, the states from the map
+        spec = env_spec(args)
+        env = spec.make_env()
+        return spec, env, bag_states(path, args.map, env), path
     # a run folder's environment, unless --env or a whole own agent (--gym-id and --agent) replaces it; own-agent
     # options short of that confirm what its recorded recipe may not do alone (spec_of_run)
     own = args.gym_id is not None and args.agent is not None
@@ -90,10 +94,12 @@ def run(args: argparse.Namespace) -> int:
     parameters = {"env": spec.name, "own_agent": getattr(args, "own_agent_meta", None),
                   "agent": getattr(agent, "name", None), "method": args.method,
                   "params": params_json(explainer), "seed": int(args.seed), "fit_episodes": int(fit_episodes)}
-    fingerprint = file_fingerprint(source)
+    bag = args.map is not None
+    fingerprint = X.fingerprint() if bag else file_fingerprint(source)
+    n_rows = X.n_rows if bag else len(X)
     try:  # a rerun that would be refused is refused before the fit
         check_out_dir(args.out, {"parameters": parameters, "input": fingerprint, "chunk": args.chunk,
-                                 "n_rows": len(X)}, args.overwrite)
+                                 "n_rows": n_rows, **({"batch": True} if args.batch else {})}, args.overwrite)
     except DatasetFolderError as exc:
         raise UsageError(str(exc)) from None
     with open_backend(args.backend, address=args.address, workers=args.workers) as backend:
@@ -110,9 +116,13 @@ def run(args: argparse.Namespace) -> int:
             config = checked_config(backend=backend, overwrite=args.overwrite, progress=not args.no_progress)
             manifest = explain_dataset(X, explainer, args.out, config, chunk=args.chunk, retries=args.retries,
                                        parameters=parameters, input_fingerprint=fingerprint,
-                                       input_path=str(source.resolve()))
+                                       input_path=str(source.resolve()), batch=args.batch,
+                                       input_report=X.report() if bag else None)
         except ValueError as exc:  # the folder, or an explainer that cannot be shipped
             raise UsageError(str(exc)) from None
+    if bag:  # the states made and skipped, and the action trust line
+        for line in bag_summary_lines(X, args.out, env):
+            print(line, file=sys.stderr)
     shards = manifest["shards"]
     failed = [s for s in shards if s["status"] != "done"]
     n_ok = sum(s["n_ok"] or 0 for s in shards if s["status"] == "done")

@@ -14,7 +14,9 @@ Folder layout (format ``xaiframe-explain-dataset`` version 1)::
     manifest.json                 parameters, input fingerprint, shard table (rewritten atomically after each shard)
     shards/part-00000.parquet     one file per shard, written atomically as it finishes
 
-Shard columns: ``row`` (0-based index into the input), ``state.<feature>``,
+Shard columns: ``row`` (0-based index into the input), the source's extra
+columns (a robot log's ``state_time_ns`` and ``logged.<output>``, see
+:class:`StateStream`; none for an array), ``state.<feature>``,
 ``pred.<output>`` (the black box's output), then for attribution methods
 ``attr.<output>.<feature>`` and ``base.<output>``, for counterfactual methods
 ``cf.found``, ``cf.count``, ``cf.state.<feature>``, ``cf.action.<output>``,
@@ -22,6 +24,17 @@ Shard columns: ``row`` (0-based index into the input), ``state.<feature>``,
 none), then ``latency_s`` (the explain call alone), ``worker``, ``ok`` and
 ``error`` (null when ok). A row whose explanation raised has ``ok`` false,
 the error, and NaN results; the shard's other rows are unaffected.
+
+The states may also come as a :class:`StateStream` (a robot log, read by
+:mod:`.bag`): counted first, then read again shard by shard as the backend
+asks for them, so no more than a few shards' states are ever held; a
+resumed run reads the stream again and explains only the shards not done.
+``batch=True`` explains a shard at once where the explainer has a
+vectorised ``explain_arrays`` (lmt): the same attributions bit for bit as
+one ``explain(x)`` per row, the black box called once for the shard (its
+``pred`` may differ from the one-state forward in the last bits: BLAS
+blocking), ``latency_s`` the shard's explain time per row; rows the batch
+cannot give finite results for are explained one by one as without it.
 
 Nothing in a folder is trusted beyond what it can be checked against: the
 manifest's fields are checked when it is read (the shard table lists shard
@@ -38,7 +51,7 @@ import json
 import math
 import sys
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -50,6 +63,7 @@ from xaiframe.core.limits import DEFAULT_CHUNK, MAX_CHUNK, check_count
 from xaiframe.core.threads import driver_threads, use_threads
 from xaiframe.core.validation import error_text
 from xaiframe.dataset.states import states_from_frame
+from xaiframe.dataset.stream import StateStream, StreamTasks, check_states, is_stream
 from xaiframe.run.config import RunConfig, resolve_config
 from xaiframe.run.fitted import params_json
 from xaiframe.run.tasks import LocalBackend
@@ -60,7 +74,9 @@ __all__ = [
     "FORMAT_VERSION",
     "MAX_CHUNK",
     "DatasetFolderError",
+    "StateStream",
     "explain_dataset",
+    "iter_results",
     "read_manifest",
     "read_results",
     "shard_columns",
@@ -90,11 +106,14 @@ class _Job:
     output_names: tuple[str, ...]
     #: the driver's BLAS/torch thread counts: a float sum over another thread count differs in its last bits
     threads: dict[str, int]
+    #: explain a shard at once through ``explain_arrays`` where the explainer has it (see the module docstring)
+    batch: bool = False
 
 
-def shard_columns(kind: str, feature_names: Sequence[str], output_names: Sequence[str]) -> list[str]:
-    """The column names of a shard, in order (see the module docstring)."""
-    cols = ["row", *(f"state.{f}" for f in feature_names), *(f"pred.{o}" for o in output_names)]
+def shard_columns(kind: str, feature_names: Sequence[str], output_names: Sequence[str],
+                  extra: Sequence[str] = ()) -> list[str]:
+    """The column names of a shard, in order (see the module docstring); ``extra``: a stream's extra columns."""
+    cols = ["row", *extra, *(f"state.{f}" for f in feature_names), *(f"pred.{o}" for o in output_names)]
     if kind == "attribution":
         cols += [f"attr.{o}.{f}" for o in output_names for f in feature_names]
         cols += [f"base.{o}" for o in output_names]
@@ -104,10 +123,39 @@ def shard_columns(kind: str, feature_names: Sequence[str], output_names: Sequenc
     return cols + ["latency_s", "worker", "ok", "error"]
 
 
-def _explain_chunk(task: tuple[int, int, np.ndarray], job: _Job) -> dict[str, Any]:
-    """On a worker: explain each row of one shard; a row that raises is recorded (ok false), the rest go on."""
+def _batch(X: np.ndarray, job: _Job) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float] | None:
+    """``(pred, attributions, base values, rows finite, explain seconds per row)`` of a shard at once, or ``None``.
+
+    ``None`` (the rows explained one by one) unless ``job.batch``, an attribution explainer with
+    ``explain_arrays`` and no time budget, and results of the right shapes.
+    """
+    ex = job.explainer
+    arrays = getattr(ex, "explain_arrays", None)
+    if not job.batch or job.kind != "attribution" or arrays is None or getattr(ex, "time_budget_s", None) is not None:
+        return None
+    n, n_f, n_o = len(X), len(job.feature_names), len(job.output_names)
+    try:
+        pred = np.asarray(ex.black_box_(X), dtype=np.float64)
+        t0 = time.perf_counter()
+        a = arrays(X)
+        per_row = (time.perf_counter() - t0) / max(n, 1)
+        attr = np.asarray(a["attributions"], dtype=np.float64)
+        base = np.asarray(a["base_values"], dtype=np.float64)
+    except Exception:  # noqa: BLE001 - row by row then, where each row's own error is recorded
+        return None
+    if pred.shape != (n, n_o) or attr.shape != (n, n_o, n_f) or base.shape != (n, n_o):
+        return None
+    fine = np.isfinite(pred).all(axis=1) & np.isfinite(attr).all(axis=(1, 2)) & np.isfinite(base).all(axis=1)
+    return pred, attr, base, fine, per_row
+
+
+def _explain_chunk(task: tuple[Any, ...], job: _Job) -> dict[str, Any]:
+    """On a worker: explain each row of one shard; a row that raises is recorded (ok false), the rest go on.
+
+    ``task``: ``(shard index, first row, states)``, and from a stream its extra columns (passed through).
+    """
     use_threads(job.threads)
-    _, start, X = task
+    start, X = task[1], task[2]
     n, n_f, n_o = len(X), len(job.feature_names), len(job.output_names)
     bb = job.explainer.black_box_
     pred = np.full((n, n_o), np.nan)
@@ -121,7 +169,14 @@ def _explain_chunk(task: tuple[int, int, np.ndarray], job: _Job) -> dict[str, An
         found, count = np.zeros(n, dtype=bool), np.zeros(n, dtype=np.int64)
         cf_state, cf_action = np.full((n, n_f), np.nan), np.full((n, n_o), np.nan)
         valid, feasible, cost = np.zeros(n, dtype=bool), np.zeros(n, dtype=bool), np.full(n, np.nan)
-    for r in range(n):
+    batch = _batch(X, job)
+    rows: Any = range(n)
+    if batch is not None:
+        b_pred, b_attr, b_base, fine, per_row = batch
+        pred[fine], attr[fine], base[fine], latency[fine], ok[fine] = (b_pred[fine], b_attr[fine], b_base[fine],
+                                                                       per_row, True)
+        rows = np.flatnonzero(~fine).tolist()
+    for r in rows:
         x = X[r]
         try:
             p = np.asarray(bb(x[None, :]), dtype=np.float64)[0]
@@ -143,6 +198,8 @@ def _explain_chunk(task: tuple[int, int, np.ndarray], job: _Job) -> dict[str, An
         except Exception as exc:  # noqa: BLE001 - one state's failure is that row's record, not the shard's
             errors[r] = error_text(exc)
     cols: dict[str, Any] = {"row": np.arange(start, start + n, dtype=np.int64)}
+    if len(task) > 3:
+        cols.update(task[3])
     cols.update({f"state.{f}": X[:, j] for j, f in enumerate(job.feature_names)})
     cols.update({f"pred.{o}": pred[:, k] for k, o in enumerate(job.output_names)})
     if attribution:
@@ -171,7 +228,9 @@ def _write_shard(out: Path, i: int, cols: dict[str, Any], worker: str, order: li
     data["worker"] = [worker] * len(cols["row"])
     table = pa.table({c: data[c] for c in order})
     sink = pa.BufferOutputStream()
-    pq.write_table(table, sink)
+    # dictionary encoding for the two text columns only: tried on every float column it costs ~5x the write
+    # time of a wide shard and makes the file larger (the values read back are the same either way)
+    pq.write_table(table, sink, use_dictionary=["worker", "error"])
     raw = sink.getvalue().to_pybytes()
     write_bytes_atomic(out / _shard_name(i), raw)
     return hashlib.sha256(raw).hexdigest(), len(raw)
@@ -250,8 +309,11 @@ def _manifest_problem(m: Mapping[str, Any]) -> str | None:
         names = m.get(key)
         if not isinstance(names, list) or not names or not all(isinstance(n, str) for n in names):
             return f"{key!r} is not a list of names"
-    if m.get("columns") != shard_columns(m["kind"], m["feature_names"], m["output_names"]):
-        return "'columns' are not the shard columns of its kind, features and outputs"
+    extra = m.get("extra_columns", [])
+    if not isinstance(extra, list) or not all(isinstance(n, str) for n in extra) or len(set(extra)) != len(extra):
+        return "'extra_columns' is not a list of distinct names"
+    if m.get("columns") != shard_columns(m["kind"], m["feature_names"], m["output_names"], extra):
+        return "'columns' are not the shard columns of its kind, features, outputs and extra columns"
     if not isinstance(m.get("runs"), list) or not all(isinstance(r, dict) for r in m["runs"]):
         return "'runs' is not a list of run entries"
     shards = m.get("shards")
@@ -303,7 +365,7 @@ def read_manifest(out_dir: str | Path) -> dict[str, Any]:
 
 def _identity(manifest: Mapping[str, Any]) -> dict[str, Any]:
     """What must be equal for a rerun to resume: the parameters, the input and its chunking."""
-    return {k: manifest.get(k) for k in ("parameters", "input", "chunk", "n_rows")}
+    return {k: manifest.get(k) for k in ("parameters", "input", "chunk", "n_rows", "batch")}
 
 
 def _first_difference(a: Any, b: Any, where: str = "") -> str:
@@ -317,7 +379,7 @@ def _first_difference(a: Any, b: Any, where: str = "") -> str:
 def check_out_dir(out_dir: str | Path, identity: Mapping[str, Any], overwrite: bool = False) -> dict[str, Any] | None:
     """Read-only: the previous manifest to resume from (``None``: none, or one ``overwrite`` will replace).
 
-    ``identity`` holds ``parameters``, ``input``, ``chunk`` and ``n_rows``;
+    ``identity`` holds ``parameters``, ``input``, ``chunk``, ``n_rows`` (and ``batch`` when true);
     a folder holding other files, or a run with another identity (without
     ``overwrite``), is a :class:`DatasetFolderError`. The command calls this
     before fitting, so a refused rerun costs nothing.
@@ -376,11 +438,15 @@ DATASET_UNUSED = ("episodes", "max_steps", "seed", "episode_seeds", "fit_episode
 def explain_dataset(states: Any, explainer: Any, out_dir: str | Path, config: RunConfig | None = None, *,
                     chunk: int = DEFAULT_CHUNK, retries: int = 1, parameters: Mapping[str, Any] | None = None,
                     input_fingerprint: Mapping[str, Any] | None = None, log: Any = None,
-                    input_path: str | None = None, **options: Any) -> dict[str, Any]:
+                    input_path: str | None = None, batch: bool = False, input_report: Mapping[str, Any] | None = None,
+                    **options: Any) -> dict[str, Any]:
     """Explain every row of ``states`` with the fitted ``explainer`` into ``out_dir``; returns the manifest.
 
     ``states``: an array ``(n, n_features)`` (or a DataFrame with the feature
-    columns). ``config``: a :class:`~xaiframe.run.config.RunConfig`, or its fields as keywords; this mode
+    columns), or a :class:`StateStream` (its fingerprint is the default
+    ``input_fingerprint``; its extra columns go into the shards; ``input_report``, JSON,
+    is recorded as the manifest's ``input_report``). ``batch``: see the module docstring
+    (recorded, and part of what a rerun must repeat to resume). ``config``: a :class:`~xaiframe.run.config.RunConfig`, or its fields as keywords; this mode
     uses ``backend`` (an open backend, :func:`xaiframe.distributed.open_backend`; default the local
     one), ``overwrite`` and ``progress``, and refuses the others set. ``parameters`` (JSON) and ``input_fingerprint``
     identify the run: a rerun with equal ones (and equal ``chunk`` and row
@@ -400,32 +466,46 @@ def explain_dataset(states: Any, explainer: Any, out_dir: str | Path, config: Ru
     if black_box is None:
         raise ValueError("explain_dataset needs a fitted explainer (call fit(black_box, data) first)")
     features, outputs = tuple(black_box.feature_names), tuple(black_box.output_names)
-    if hasattr(states, "columns"):
-        states = states_from_frame(states, features, "states")
-    X = np.ascontiguousarray(states, dtype=np.float64)
-    if X.ndim != 2 or X.shape[1] != len(features) or len(X) == 0:
-        raise ValueError(f"states must be a non-empty array of shape (n, {len(features)}), got {X.shape}")
-    if not np.all(np.isfinite(X)):
-        r = int(np.flatnonzero(~np.isfinite(X).all(axis=1))[0])
-        raise ValueError(f"states: row {r} holds NaN or inf")
+    stream = states if is_stream(states) else None
+    extra: tuple[str, ...] = ()
+    if stream is not None:
+        extra = tuple(stream.extra_columns)
+        n_rows = int(stream.n_rows)
+        if n_rows == 0:
+            raise ValueError("states: the stream holds no states")
+        fingerprint = dict(input_fingerprint) if input_fingerprint is not None else dict(stream.fingerprint())
+        X = None
+    else:
+        if hasattr(states, "columns"):
+            states = states_from_frame(states, features, "states")
+        X = np.ascontiguousarray(states, dtype=np.float64)
+        check_states(X, len(features))
+        n_rows = len(X)
+        fingerprint = dict(input_fingerprint) if input_fingerprint is not None else {
+            "array_sha256": hashlib.sha256(X.tobytes()).hexdigest(), "shape": list(X.shape)}
     backend = backend or LocalBackend()
     kind = explainer.tags.kind
     out = Path(out_dir)
-    n_shards = math.ceil(len(X) / chunk)
-    columns = shard_columns(kind, features, outputs)
+    n_shards = math.ceil(n_rows / chunk)
+    columns = shard_columns(kind, features, outputs, extra)
     manifest: dict[str, Any] = {
         "format": FORMAT, "version": FORMAT_VERSION,
         "parameters": dict(parameters) if parameters is not None else {
             "method": explainer.name, "params": params_json(explainer), "black_box": black_box.name},
-        "input": dict(input_fingerprint) if input_fingerprint is not None else {
-            "array_sha256": hashlib.sha256(X.tobytes()).hexdigest(), "shape": list(X.shape)},
-        "input_path": input_path, "chunk": int(chunk), "n_rows": len(X), "n_shards": n_shards, "kind": kind,
+        "input": fingerprint,
+        "input_path": input_path, "chunk": int(chunk), "n_rows": n_rows, "n_shards": n_shards, "kind": kind,
         "feature_names": list(features), "output_names": list(outputs), "columns": columns,
         "shards": [], "runs": [],
     }
+    if extra:  # absent for an array: its manifest as before
+        manifest["extra_columns"] = list(extra)
+    if batch:
+        manifest["batch"] = True
+    if input_report is not None:
+        manifest["input_report"] = dict(input_report)
     json.dumps(manifest, allow_nan=False)  # parameters JSON cannot hold fail here, before any work
     previous = _open_folder(out, manifest, overwrite)
-    shards = [{"index": i, "file": _shard_name(i), "rows": [i * chunk, min(len(X), (i + 1) * chunk)],
+    shards = [{"index": i, "file": _shard_name(i), "rows": [i * chunk, min(n_rows, (i + 1) * chunk)],
                "status": "pending", "attempts": 0, "error": None, "worker": None, "sha256": None, "n_ok": None}
               for i in range(n_shards)]
     if previous is not None:  # checked by read_manifest: shard i at position i, with its file and rows
@@ -453,11 +533,16 @@ def explain_dataset(states: Any, explainer: Any, out_dir: str | Path, config: Ru
         say(f"resuming: {n_shards - len(todo)} of {n_shards} shards already done")
     from tqdm.auto import tqdm
 
-    bar = tqdm(total=len(X), initial=done_rows, disable=not progress, unit="state", desc=f"explain {explainer.name}",
+    bar = tqdm(total=n_rows, initial=done_rows, disable=not progress, unit="state", desc=f"explain {explainer.name}",
                file=sys.stderr, smoothing=0.1, dynamic_ncols=True)
 
-    job = _Job(explainer, kind, features, outputs, driver_threads())
-    tasks = [(i, shards[i]["rows"][0], X[shards[i]["rows"][0]:shards[i]["rows"][1]]) for i in todo]
+    job = _Job(explainer, kind, features, outputs, driver_threads(), bool(batch))
+    tasks: Sequence[Any]
+    if stream is not None:
+        tasks = StreamTasks(stream, chunk, todo, shards, len(features), extra)
+    else:
+        assert X is not None
+        tasks = [(i, shards[i]["rows"][0], X[shards[i]["rows"][0]:shards[i]["rows"][1]]) for i in todo]
     try:
         try:
             shared = backend.share(job)
@@ -484,6 +569,16 @@ def explain_dataset(states: Any, explainer: Any, out_dir: str | Path, config: Ru
     finally:
         bar.close()
     return manifest
+
+
+def iter_results(out_dir: str | Path, columns: Sequence[str] | None = None) -> Iterator[Any]:
+    """The done shards of a folder one at a time as DataFrames (``columns`` only), checked as by :func:`read_results`."""
+    out = Path(out_dir)
+    manifest = read_manifest(out)
+    for s in manifest["shards"]:
+        if s["status"] == "done":
+            table = _shard_table(out, s, manifest["columns"])
+            yield (table.select(list(columns)) if columns is not None else table).to_pandas()
 
 
 def read_results(out_dir: str | Path, *, include_failed_rows: bool = True) -> Any:
