@@ -296,7 +296,8 @@ def test_unsupported_policies_are_refused_with_a_hint(agents, tmp_path):
     with pytest.raises(UnsupportedAgentError, match="CNN.*trust_agent"):
         load_sb3_safe(bad, env.observation_space, env.action_space)
 
-    def odd_activation(d):
+    def odd_activation(d):  # readable only (no pickled copy that would disagree with it)
+        d["policy_kwargs"].pop(":serialized:")
         d["policy_kwargs"]["activation_fn"] = "<class 'mymodule.Swish'>"
 
     bad = _rewrite(src, tmp_path / "act.zip", odd_activation)
@@ -342,3 +343,123 @@ def test_vecnormalize_stats(agents, tmp_path):
     norm = ObsNorm(mean, var, 5.0, 1e-8)
     ref, _ = sb3_load(path, algo).predict(norm(X), deterministic=True)
     np.testing.assert_allclose(policy(X), ref, rtol=4 * EPS32, atol=8 * EPS32)
+
+
+# ------------------------------------------------------------------------------------------ sizes and shapes
+def _state(path: Path) -> dict:
+    with zipfile.ZipFile(path) as z:
+        return torch.load(io.BytesIO(z.read("policy.pth")), weights_only=True)
+
+
+def _deflated_pth(state: dict) -> bytes:
+    """``torch.save(state)`` with every member of its zip deflated (a zero tensor shrinks ~1000 times)."""
+    buf = io.BytesIO()
+    torch.save(state, buf)
+    out = io.BytesIO()
+    with zipfile.ZipFile(io.BytesIO(buf.getvalue())) as zin, zipfile.ZipFile(out, "w", zipfile.ZIP_DEFLATED) as zout:
+        for info in zin.infolist():
+            zout.writestr(info.filename, zin.read(info.filename))
+    return out.getvalue()
+
+
+def test_deflated_tensor_in_policy_pth_is_refused_before_it_is_inflated(agents, tmp_path, monkeypatch):
+    """Issue 23: a 114 KB zip whose policy.pth deflates a 1 GiB tensor passed (peak RSS 1.28 GB). Here the
+    limit is lowered to 1 MiB so the bomb (a 16 MiB zero tensor, KBs in the zip) stays small."""
+    from xaiframe.agents import sb3_zip
+
+    monkeypatch.setattr(sb3_zip, "MAX_TENSOR_BYTES", 1024 * 1024, raising=False)
+    env = gym.make("Pendulum-v1")
+    src = agents["a2c_pendulum_default"][2]
+    assert load_sb3_safe(src, env.observation_space, env.action_space).layer_sizes == [3, 64, 64, 1]
+    state = _state(src)
+    state["log_std"] = torch.zeros(4 * 1024 * 1024)  # 16 MiB of float32, not used by the actor
+    pth = _deflated_pth(state)
+    bad = _rewrite(src, tmp_path / "bomb.zip", member=("policy.pth", pth))
+    assert len(pth) < 100_000 and bad.stat().st_size < src.stat().st_size + 100_000  # KBs on disk
+    with pytest.raises(Sb3AgentError, match=r"policy.pth: its members are 16,\d\d\d,\d\d\d bytes inflated .*more than "
+                                            r"the limit of 1,048,576; refused before inflating"):
+        load_sb3_safe(bad, env.observation_space, env.action_space)
+    # the default limit (256 MiB) is the one in force otherwise
+    monkeypatch.undo()
+    assert sb3_zip.MAX_TENSOR_BYTES == 256 * 1024 * 1024
+
+
+def test_declared_storage_and_tensor_sizes_are_checked(agents, tmp_path):
+    env = gym.make("Pendulum-v1")
+    src = agents["a2c_pendulum_default"][2]
+    state = _state(src)
+    # a weight whose shape is far larger than its data (a zero stride): 64 x 3 from one float
+    expanded = dict(state)
+    expanded["mlp_extractor.policy_net.0.weight"] = torch.zeros(1).expand(64, 3)
+    buf = io.BytesIO()
+    torch.save(expanded, buf)
+    bad = _rewrite(src, tmp_path / "expanded.zip", member=("policy.pth", buf.getvalue()))
+    with pytest.raises(UnsafeAgentError, match=r"a tensor of shape \(64, 3\) \(192 elements from 0\) is larger than "
+                                              r"its storage of 1"):
+        load_sb3_safe(bad, env.observation_space, env.action_space)
+    # a storage member shorter than its declaration
+    buf = io.BytesIO()
+    torch.save(state, buf)
+    out = io.BytesIO()
+    with zipfile.ZipFile(io.BytesIO(buf.getvalue())) as zin, zipfile.ZipFile(out, "w") as zout:
+        for info in zin.infolist():
+            blob = zin.read(info.filename)
+            zout.writestr(info.filename, blob[:-4] if info.filename.endswith("/data/1") else blob)
+    bad = _rewrite(src, tmp_path / "short.zip", member=("policy.pth", out.getvalue()))
+    with pytest.raises(UnsafeAgentError, match=r"storage '1' is declared as \d+ x 4 bytes, its member holds"):
+        load_sb3_safe(bad, env.observation_space, env.action_space)
+    # policy.pth that is not torch's zip format (a legacy or foreign file) is not handed to torch
+    bad = _rewrite(src, tmp_path / "legacy.zip", member=("policy.pth", b"\x80\x02}q\x00."))
+    with pytest.raises(UnsafeAgentError, match="not a state dict in torch's zip format"):
+        load_sb3_safe(bad, env.observation_space, env.action_space)
+
+
+def test_hidden_layer_removed_is_refused_like_sb3_does(agents, tmp_path):
+    """Issue 23: without net_arch in policy_kwargs the loader ran a [3, 64, 1] actor where SB3 builds [3, 64, 64, 1]."""
+    env = gym.make("Pendulum-v1")
+    for case, prefix in (("a2c_pendulum_default", "mlp_extractor.policy_net.2."),
+                         ("ddpg_pendulum_default", None), ("td3_mcar", None)):
+        algo, gid, src = agents[case]
+        env = gym.make(gid)
+        state = _state(src)
+        if prefix is None:  # TD3Policy: actor.mu = Linear, act, Linear, act, Linear, Tanh; drop the middle Linear
+            idx = sorted({int(k.split(".")[2]) for k in state if k.startswith("actor.mu.")})
+            keep = {k: v for k, v in state.items() if not k.startswith(f"actor.mu.{idx[1]}.")}
+            state = {(f"actor.mu.{idx[1]}." + k.split(".", 3)[3] if k.startswith(f"actor.mu.{idx[2]}.") else k): v
+                     for k, v in keep.items()}
+            state = {k: v for k, v in state.items() if not k.startswith("actor_target.")}
+            w = state[f"actor.mu.{idx[1]}.weight"]
+            state[f"actor.mu.{idx[1]}.weight"] = w[:, :state["actor.mu.0.weight"].shape[0]].clone() \
+                if w.shape[1] >= state["actor.mu.0.weight"].shape[0] else torch.zeros(w.shape[0], state[
+                    "actor.mu.0.weight"].shape[0])
+        else:
+            state = {k: v for k, v in state.items() if not k.startswith(prefix)}
+        buf = io.BytesIO()
+        torch.save(state, buf)
+        bad = _rewrite(src, tmp_path / f"{case}_cut.zip", member=("policy.pth", buf.getvalue()))
+        with pytest.raises(Sb3AgentError, match=r"hidden layers \[\d+\], .* says \[\d+, \d+\]"):
+            load_sb3_safe(bad, env.observation_space, env.action_space)
+        with pytest.raises(RuntimeError, match="state_dict"):  # and SB3's own load refuses the same file
+            sb3_load(bad, algo)
+
+
+def test_readable_policy_kwargs_must_agree_with_the_pickled_ones(agents, tmp_path):
+    """SB3 loads the pickled policy_kwargs; an edited readable copy beside it must not change what is built."""
+    env = gym.make("Pendulum-v1")
+    src = agents["ppo_pendulum_elu_dict"][2]
+    archive = read_sb3_zip(src)
+    assert archive.policy_kwargs["net_arch"] == {"pi": [32, 16], "vf": [16]}
+    assert archive.policy_kwargs["activation_fn"] == "<class 'torch.nn.modules.activation.ELU'>"
+
+    def edit(d):
+        d["policy_kwargs"]["activation_fn"] = "<class 'torch.nn.modules.activation.Tanh'>"
+
+    bad = _rewrite(src, tmp_path / "edited.zip", edit)
+    with pytest.raises(Sb3AgentError, match="activation_fn: the readable value .*Tanh.* is not the pickled one"):
+        load_sb3_safe(bad, env.observation_space, env.action_space)
+
+    def hide(d):
+        del d["policy_kwargs"]["net_arch"]
+
+    archive = read_sb3_zip(_rewrite(src, tmp_path / "hidden.zip", hide))
+    assert archive.policy_kwargs["net_arch"] == {"pi": [32, 16], "vf": [16]}  # read from the pickle

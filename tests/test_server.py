@@ -429,3 +429,116 @@ def test_view_command_prints_the_url(run, capsys):
         assert h.url.startswith("http://127.0.0.1:") and "live page at" in capsys.readouterr().err
     finally:
         h.stop()
+
+
+# --------------------------------------------------------------------------- slow and half-open clients
+def _closed_by_server(s: socket.socket, timeout: float) -> bytes | None:
+    """What the server sent before closing ``s`` (``None``: still open after ``timeout`` seconds)."""
+    s.settimeout(timeout)
+    got = b""
+    try:
+        while True:
+            b = s.recv(4096)
+            if not b:
+                return got
+            got += b
+    except socket.timeout:
+        return None
+    except ConnectionResetError:
+        return got
+
+
+def test_half_open_connections_are_capped_and_timed_out(run):
+    """Issue 23: 100 half-open connections were held forever. Now: at most max_connections at once (the rest
+    get 503 and are closed), and each must complete its headers within header_timeout seconds."""
+    with serve_run(run.root, header_timeout=5.0, max_connections=8) as h:  # 5 s: all 20 arrive before any times out
+        socks = []
+        for k in range(20):
+            s = socket.create_connection(("127.0.0.1", h.port), timeout=5)
+            if k % 2:
+                s.sendall(b"GET /api/status HTTP/1.1\r\nHost: 127.0.0.1\r\n")  # headers never finished
+            socks.append(s)
+            time.sleep(0.02)  # accepted one by one (the count is the server's, in its own thread)
+        outcomes = [_closed_by_server(s, 60) for s in socks]
+        assert all(o is not None for o in outcomes), "a connection was held open"
+        busy = [o for o in outcomes if o.startswith(b"HTTP/1.1 503")]
+        assert len(busy) == 12 and all(b"too many connections" in o for o in busy)
+        assert [o for o in outcomes if not o.startswith(b"HTTP/1.1 503")] == [b""] * 8  # timed out: closed
+        for s in socks:
+            s.close()
+        assert _get(h.url + "api/status")[0] == 200  # the server serves on
+
+
+def test_kept_alive_connection_gets_the_header_timeout_again(run):
+    with serve_run(run.root, header_timeout=2.0) as h:
+        # a stream outlives the header timeout (it is a response, not a wait for headers)
+        c = SSEClient("127.0.0.1", h.port)
+        assert c.wait_for(lambda items: len(_steps(items)) == 10, 60)
+        time.sleep(4.5)
+        run.step(10)
+        assert c.wait_for(lambda items: len(_steps(items)) == 11, 60)
+        c.close()
+        s = socket.create_connection(("127.0.0.1", h.port), timeout=5)
+        s.sendall(f"GET /api/status HTTP/1.1\r\nHost: 127.0.0.1:{h.port}\r\n\r\n".encode())
+        first = b""
+        while b'"run"' not in first:
+            first += s.recv(4096)
+        assert first.startswith(b"HTTP/1.1 200")
+        s.sendall(b"GET /api/status HTTP/1.1\r\n")  # the next request, trickled and never finished
+        assert _closed_by_server(s, 60) == b""
+        s.close()
+    with pytest.raises(ValueError, match="max_connections"):
+        serve_run(run.root, max_connections=0)
+    with pytest.raises(ValueError, match="header_timeout"):
+        serve_run(run.root, header_timeout=0)
+
+
+def test_defaults_of_the_guards():
+    from xaiframe.server import app
+
+    assert (app.HEADER_TIMEOUT_S, app.MAX_CONNECTIONS) == (10.0, 64)
+
+
+@pytest.mark.parametrize("how", ["unresolvable host", "port in use"])
+def test_view_exits_2_with_one_line_for_a_bad_address(run, how):
+    """Issue 23 item 4: these were exit 1 (and the live --serve form said "[Errno 98]")."""
+    import subprocess
+    import sys
+
+    busy = socket.socket()
+    busy.bind(("127.0.0.1", 0))
+    busy.listen(1)
+    try:
+        args = ["--host", "nosuch.invalid"] if how == "unresolvable host" else ["--port", str(busy.getsockname()[1])]
+        r = subprocess.run([sys.executable, "-c", "import sys; from xaiframe.cli import main; sys.exit(main())",
+                            "view", str(run.root), *args],
+                           capture_output=True, text=True, timeout=120)
+    finally:
+        busy.close()
+    assert r.returncode == 2, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("xaiframe view: error: "), r.stderr
+    if how == "unresolvable host":
+        assert "--host nosuch.invalid: no such address" in lines[0]
+    else:
+        assert f"--port {args[1]}: 127.0.0.1:{args[1]} is already in use; choose another port, or 0" in lines[0]
+    assert "internal error" not in r.stderr and "Errno" not in r.stderr
+
+
+def test_live_serve_says_the_same_line(run):
+    import argparse
+
+    from xaiframe.cli import view as commands
+    from xaiframe.cli.parser import add_serve_options
+
+    busy = socket.socket()
+    busy.bind(("127.0.0.1", 0))
+    busy.listen(1)
+    p = argparse.ArgumentParser()
+    add_serve_options(p)
+    try:
+        with pytest.raises(OSError) as info:
+            commands.start_for_live(run.root, p.parse_args(["--serve", "--port", str(busy.getsockname()[1])]))
+    finally:
+        busy.close()
+    assert str(info.value).startswith("--port ") and "already in use" in str(info.value)

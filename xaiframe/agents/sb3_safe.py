@@ -17,7 +17,14 @@ code the file carries. This module never does:
   ``os.system``, ``builtins.eval``, or code stored by value, such as a lambda
   learning-rate schedule) is refused with :class:`UnsafeAgentError`.
 * ``policy.pth`` is read with ``torch.load(..., weights_only=True)``: tensors
-  only; any other pickled object is refused.
+  only; any other pickled object is refused. Before that its nested zip's
+  members and the tensor sizes it declares are checked (at most
+  ``MAX_TENSOR_BYTES``, 256 MiB, inflated; each tensor inside its storage), so
+  a few-KB file cannot inflate to gigabytes.
+* the rebuilt actor must be the network SB3 builds from the zip: its hidden
+  layers equal ``policy_kwargs["net_arch"]`` (the policy class's default,
+  :data:`DEFAULT_PI`, when none is recorded), so weights with a layer removed
+  are refused as SB3's own load refuses them.
 * the observation and action spaces are the environment's (checked against
   the readable shapes and bounds in ``data``).
 
@@ -72,6 +79,7 @@ from xaiframe.core.artifacts import read_json_artifact
 __all__ = [
     "ACTIVATIONS",
     "ALGOS",
+    "DEFAULT_PI",
     "ObsNorm",
     "SafeSb3Policy",
     "Sb3AgentError",
@@ -83,6 +91,7 @@ __all__ = [
     "load_sb3_safe",
     "load_sb3_trusted",
     "read_sb3_zip",
+    "recorded_pi",
     "scan_pickle",
 ]
 
@@ -302,12 +311,41 @@ _KNOWN_KWARGS = {"net_arch", "activation_fn", "use_sde", "log_std_init", "squash
                  "features_extractor_kwargs", "lr_schedule", "sde_net_arch"}
 
 
-def _net_arch_pi(net_arch: Any) -> list[int] | None:
-    if isinstance(net_arch, list) and all(isinstance(v, int) for v in net_arch):
-        return net_arch
-    if isinstance(net_arch, dict) and isinstance(net_arch.get("pi"), list):
-        return net_arch["pi"]
-    return None
+#: the actor's hidden layers SB3 builds for an MlpPolicy when ``policy_kwargs`` has no ``net_arch``
+#: (``ActorCriticPolicy``: ``dict(pi=[64, 64], vf=[64, 64])``; ``SACPolicy``: ``[256, 256]``; ``TD3Policy``, also
+#: DDPG's: ``[400, 300]``)
+DEFAULT_PI = {"ActorCriticPolicy": [64, 64], "SACPolicy": [256, 256], "TD3Policy": [400, 300]}
+
+
+def _layer_list(v: Any) -> bool:
+    return isinstance(v, list) and all(isinstance(x, int) and not isinstance(x, bool) and x > 0 for x in v)
+
+
+def recorded_pi(archive: Sb3Archive) -> tuple[list[int], str]:
+    """The actor's hidden layer sizes SB3 builds from the zip's ``policy_kwargs``, and where they come from.
+
+    As SB3's policies read ``net_arch``: absent or ``None``, the policy class's default (:data:`DEFAULT_PI`);
+    a list, the same layers for the actor and the critic; a dict, its ``pi`` (``ActorCriticPolicy``: ``[]``
+    when absent; SAC and TD3 need ``pi`` and ``qf``); ``[dict(pi=..., vf=...)]``, the form before SB3 1.8.
+    Anything else (shared layers before the ``dict``) is refused as unsupported.
+    """
+    pc, kw = archive.policy_class, archive.policy_kwargs
+    net_arch = kw.get("net_arch")
+    if net_arch is None:
+        return list(DEFAULT_PI[pc]), f"SB3's default for {pc} (the zip records no net_arch)"
+    if pc == "ActorCriticPolicy" and isinstance(net_arch, list) and len(net_arch) == 1 and \
+            isinstance(net_arch[0], dict):
+        net_arch = net_arch[0]
+    pi: Any = None
+    if _layer_list(net_arch):
+        pi = net_arch
+    elif isinstance(net_arch, dict) and (pc == "ActorCriticPolicy" or {"pi", "qf"} <= set(net_arch)):
+        pi = net_arch.get("pi", [])
+    if not _layer_list(pi):
+        raise UnsupportedAgentError(f"{archive.path}: policy_kwargs.net_arch {net_arch!r:.200} is not a layout the "
+                                    f"safe loader rebuilds (a list of layer sizes, or a dict with 'pi'). "
+                                    f"{TRUST_HINT}")
+    return list(pi), "the zip's policy_kwargs.net_arch"
 
 
 def load_sb3_safe(path: str | Path, observation_space: Any, action_space: Any, *, algo: str | None = None,
@@ -401,10 +439,11 @@ def load_sb3_safe(path: str | Path, observation_space: Any, action_space: Any, *
         dims.append(int(W.shape[0]))
     if dims[-1] != n_act:
         raise Sb3AgentError(f"{p}: the actor outputs {dims[-1]} actions, the environment takes {n_act}")
-    pi = _net_arch_pi(kw.get("net_arch"))
-    if pi is not None and list(pi) != dims[1:-1]:
-        raise Sb3AgentError(f"{p}: policy_kwargs.net_arch says hidden layers {list(pi)}, policy.pth has "
-                            f"{dims[1:-1]}")
+    pi, source = recorded_pi(archive)
+    if pi != dims[1:-1]:  # SB3 builds the network from net_arch and refuses weights of another shape
+        raise Sb3AgentError(f"{p}: policy.pth's actor has hidden layers {dims[1:-1]}, {source} says {pi}: the "
+                            f"network SB3 builds from this zip is not the one its weights describe (SB3's own load "
+                            f"refuses it too); refused")
     for W, b in hidden + [head]:
         for t in (W, b):
             if t is not None and not bool(np.isfinite(t.detach().cpu().numpy()).all()):

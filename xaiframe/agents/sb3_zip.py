@@ -2,6 +2,12 @@
 *scanned* against an allow-list of globals, its JSON and the policy's tensors returned as data
 (:func:`read_sb3_zip`), and the algorithm inferred from them (:func:`infer_algo`).
 
+``policy.pth`` is a zip too (torch's format, members possibly deflated): before torch reads it, its members'
+inflated sizes and the storages and tensor shapes its ``data.pkl`` declares are checked against
+:data:`MAX_TENSOR_BYTES` and against each other (:func:`check_tensor_zip`). Where ``policy_kwargs`` is
+pickled, its plain values are read from the pickle's opcodes (:func:`pickle_data`, nothing unpickled) and
+must agree with the readable copy beside it (:func:`merge_pickled_kwargs`): SB3 builds from the pickle.
+
 :mod:`xaiframe.agents.sb3_safe` rebuilds the actor from what this returns."""
 from __future__ import annotations
 
@@ -10,6 +16,7 @@ import binascii
 import hashlib
 import io
 import json
+import math
 import pickletools
 import re
 import zipfile
@@ -21,10 +28,12 @@ from typing import Any
 ALGOS = {"ppo": "ActorCriticPolicy", "a2c": "ActorCriticPolicy", "sac": "SACPolicy", "td3": "TD3Policy",
          "ddpg": "TD3Policy"}
 
-
 #: largest member of the zip read into memory (a zip bomb is refused before it is inflated)
 MAX_MEMBER_BYTES = 256 * 1024 * 1024
-
+#: largest total, inflated, of the members of ``policy.pth`` (itself a zip) and of the tensors its pickle declares
+MAX_TENSOR_BYTES = 256 * 1024 * 1024
+#: largest ``data.pkl`` inside ``policy.pth`` (a policy's is a few KB)
+MAX_TENSOR_PICKLE_BYTES = 16 * 1024 * 1024
 
 TRUST_HINT = ("if you trust this file (you trained it yourself), load it with SB3's own loader: trust_agent=True "
                "(CLI --trust-agent), which unpickles the code inside it")
@@ -45,19 +54,15 @@ class UnsupportedAgentError(Sb3AgentError):
 # ---------------------------------------------------------------------------------------------- pickle scan
 _CLOUDPICKLE_MODULE = "cloudpickle.cloudpickle"
 
-
 _CP_NAMES = {"_make_function", "_builtin_type", "_function_setstate", "_make_cell", "_make_empty_cell", "subimport",
              "_make_dict_keys", "_make_dict_values", "_make_dict_items"}
-
 
 _CLASS = r"[A-Z][A-Za-z0-9_]*"
 
 
 _SB3 = r"(?:stable_baselines3|sb3_contrib)"
 
-
 _NP_CORE = r"numpy(?:\._core|\.core)?(?:\.multiarray|\.numeric)?"
-
 
 #: (module regex, name regex) pairs a normal SB3 save's pickles import: data classes, no functions that act
 _ALLOWED_GLOBALS = [
@@ -83,7 +88,6 @@ _ALLOWED_GLOBALS = [
     (re.escape(_CLOUDPICKLE_MODULE), "|".join(sorted(_CP_NAMES))),
 ]
 
-
 _ALLOWED_RE = [(re.compile(m), re.compile(n)) for m, n in _ALLOWED_GLOBALS]
 
 
@@ -99,36 +103,26 @@ class _Tag:
     def __init__(self, kind: str, value: Any = None) -> None:
         self.kind, self.value = kind, value  # kind: str, global, tuple, btype, func, obj, mark
 
-
 _MARK = _Tag("mark")
 
-
 _OBJ = _Tag("obj")
-
 
 #: cloudpickle's helpers for functions stored by value: building a function (or a cell) runs none of its code
 _CLOUDPICKLE = _CLOUDPICKLE_MODULE
 
-
 #: ``types`` names ``_builtin_type`` may fetch: data, or (the function types) functions that must never be called
 _BTYPES_DATA = {"CodeType", "CellType", "ModuleType", "MappingProxyType", "SimpleNamespace"}
 
-
 _BTYPES_FUNC = {"FunctionType", "LambdaType", "MethodType"}
-
 
 #: modules a by-value function's globals may import (``subimport``): data and maths libraries
 _SUBIMPORT_OK = re.compile(r"(?:numpy|math|torch|stable_baselines3|sb3_contrib|gymnasium|collections)(?:\.\w+)*")
 
-
 _STRING_OPS = {"SHORT_BINUNICODE", "BINUNICODE", "BINUNICODE8", "UNICODE", "SHORT_BINSTRING", "BINSTRING", "STRING"}
-
 
 _GET_OPS = {"BINGET", "LONG_BINGET", "GET"}
 
-
 _PUT_OPS = {"BINPUT", "LONG_BINPUT", "PUT"}
-
 
 _TUPLE_OPS = {"EMPTY_TUPLE": 0, "TUPLE1": 1, "TUPLE2": 2, "TUPLE3": 3}
 
@@ -265,6 +259,225 @@ def scan_pickle(payload: bytes) -> list[tuple[str, str]]:
     return found
 
 
+# ---------------------------------------------------------------------------------------------- pickle data
+class PickleGlobal(tuple):
+    """``(module, name)`` of an import in a pickle read by :func:`pickle_data` (nothing is imported)."""
+
+
+class PickleOpaque:
+    """A value :func:`pickle_data` does not build: an object a call, a class or a buffer would make."""
+
+    def __repr__(self) -> str:
+        return "<opaque>"
+
+
+class PicklePersistent(tuple):
+    """A persistent id (``BINPERSID``) in a pickle read by :func:`pickle_data`: what it refers to, as data."""
+
+_INT_OPS = {"INT", "BININT", "BININT1", "BININT2", "LONG", "LONG1", "LONG4", "FLOAT", "BINFLOAT"}
+_CONST_OPS = {"NONE": None, "NEWTRUE": True, "NEWFALSE": False}
+
+
+def pickle_data(payload: bytes) -> tuple[Any, list[tuple[PickleGlobal, Any]]]:
+    """The plain data in a pickle, read from its opcodes without unpickling: ``(value, calls)``.
+
+    Strings, numbers, booleans, ``None``, lists, tuples and dicts are built as they would be; an import is a
+    :class:`PickleGlobal`, a persistent id a :class:`PicklePersistent`, anything a call or a class would
+    make a :class:`PickleOpaque` (an empty ``collections.OrderedDict()`` is a dict). ``calls`` lists every
+    call (``REDUCE``) of an import with its arguments. Nothing is imported, no code runs; ``ValueError``
+    for a stream that is not a readable pickle.
+    """
+    stack: list[Any] = []
+    memo: dict[Any, Any] = {}
+    calls: list[tuple[PickleGlobal, Any]] = []
+
+    def pop(n: int = 1) -> list[Any]:
+        if n > len(stack):
+            raise ValueError("stack underflow")
+        out = stack[len(stack) - n:]
+        del stack[len(stack) - n:]
+        return out
+
+    def pop_mark() -> list[Any]:
+        for i in range(len(stack) - 1, -1, -1):
+            if stack[i] is _MARK:
+                out = stack[i + 1:]
+                del stack[i:]
+                return out
+        raise ValueError("no MARK on the stack")
+
+    try:
+        for op, arg, _pos in pickletools.genops(payload):
+            name = op.name
+            if name in _STRING_OPS:
+                stack.append(arg if isinstance(arg, str) else arg.decode("latin-1") if isinstance(arg, bytes)
+                             else str(arg))
+            elif name in _INT_OPS:
+                stack.append(arg)
+            elif name in _CONST_OPS:
+                stack.append(_CONST_OPS[name])
+            elif name == "MARK":
+                stack.append(_MARK)
+            elif name in ("PROTO", "FRAME", "STOP"):
+                pass
+            elif name == "MEMOIZE":
+                memo[len(memo)] = stack[-1]
+            elif name in _PUT_OPS:
+                memo[arg] = stack[-1]
+            elif name in _GET_OPS:
+                if arg not in memo:
+                    raise ValueError(f"memo {arg} read before it is written")
+                stack.append(memo[arg])
+            elif name in ("EMPTY_LIST", "EMPTY_DICT"):
+                stack.append([] if name == "EMPTY_LIST" else {})
+            elif name in _TUPLE_OPS:
+                stack.append(tuple(pop(_TUPLE_OPS[name])) if _TUPLE_OPS[name] else ())
+            elif name in ("TUPLE", "LIST"):
+                items = pop_mark()
+                stack.append(tuple(items) if name == "TUPLE" else items)
+            elif name == "DICT":
+                items = pop_mark()
+                stack.append(dict(zip(items[::2], items[1::2])))
+            elif name in ("APPEND", "APPENDS"):
+                items = pop() if name == "APPEND" else pop_mark()
+                if stack and isinstance(stack[-1], list):
+                    stack[-1].extend(items)
+            elif name in ("SETITEM", "SETITEMS"):
+                items = pop(2) if name == "SETITEM" else pop_mark()
+                if stack and isinstance(stack[-1], dict):
+                    for k, v in zip(items[::2], items[1::2]):
+                        try:
+                            stack[-1][k] = v
+                        except TypeError:  # an unhashable key: not plain data
+                            stack[-1][repr(k)] = PickleOpaque()
+            elif name == "GLOBAL":
+                module, _, attr = str(arg).partition(" ")
+                stack.append(PickleGlobal((module, attr)))
+            elif name == "STACK_GLOBAL":
+                mod, attr = pop(2)
+                stack.append(PickleGlobal((str(mod), str(attr))))
+            elif name == "REDUCE":
+                fn, args = pop(2)
+                if isinstance(fn, PickleGlobal):
+                    calls.append((fn, args))
+                empty_dict = fn == ("collections", "OrderedDict") and args == ()
+                stack.append({} if empty_dict else PickleOpaque())
+            elif name == "BINPERSID":
+                pid = pop()[0]
+                stack.append(PicklePersistent(pid if isinstance(pid, tuple) else (pid,)))
+            elif name == "PERSID":
+                stack.append(PicklePersistent((arg,)))
+            elif name == "BUILD":
+                pop()
+            elif name == "POP":
+                pop()
+            elif name == "POP_MARK":
+                pop_mark()
+            elif name == "DUP":
+                stack.append(stack[-1])
+            else:  # objects (NEWOBJ, OBJ, INST, sets, buffers, ...): the generic stack effect, an opaque value
+                before = op.stack_before
+                if pickletools.markobject in before:
+                    below = before.index(pickletools.markobject)
+                    pop_mark()
+                    pop(below)
+                else:
+                    pop(len(before))
+                stack.extend(PickleOpaque() for _ in op.stack_after)
+    except ValueError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - pickletools raises various errors on garbage
+        raise ValueError(f"not a readable pickle ({type(exc).__name__}: {exc})") from None
+    if len(stack) != 1:
+        raise ValueError(f"not a readable pickle ({len(stack)} values left on the stack)")
+    return stack[0], calls
+
+#: bytes per element of the storage classes a torch state dict's pickle names
+_STORAGE_BYTES = {"DoubleStorage": 8, "FloatStorage": 4, "HalfStorage": 2, "BFloat16Storage": 2, "LongStorage": 8,
+                  "IntStorage": 4, "ShortStorage": 2, "CharStorage": 1, "ByteStorage": 1, "BoolStorage": 1,
+                  "ComplexDoubleStorage": 16, "ComplexFloatStorage": 8, "UntypedStorage": 1}
+#: how a plain tensor of a state dict is rebuilt (a Parameter wraps one)
+_TENSOR_CALLS = {("torch._utils", "_rebuild_tensor_v2"), ("torch._utils", "_rebuild_parameter")}
+
+
+def _is_int(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def check_tensor_zip(pth: bytes, path: Path, limit: int | None = None) -> None:
+    """``policy.pth`` checked before torch reads it: a zip (torch's format) whose members and declared tensors fit.
+
+    ``policy.pth`` is itself a zip: its members (``data.pkl``, one ``data/<key>`` per storage) may be
+    deflated, so its size says nothing about what inflating it takes. Checked from the central directory and
+    the pickle's opcodes (:func:`pickle_data`; nothing inflated but ``data.pkl``, nothing unpickled): the
+    members' inflated sizes add up to at most ``limit`` (default :data:`MAX_TENSOR_BYTES`), no name twice;
+    every storage the pickle declares is a known dtype, its member exists and holds exactly the declared
+    bytes; every tensor lies inside its storage (no shape larger than the data, e.g. a zero stride); the
+    declared tensors add up to at most ``limit``. Raises :class:`UnsafeAgentError` for a file that is not
+    a plain tensor state dict, :class:`Sb3AgentError` for one too large to load.
+    """
+    limit = MAX_TENSOR_BYTES if limit is None else limit
+    where = f"{path}: policy.pth"
+    try:
+        zf = zipfile.ZipFile(io.BytesIO(pth))
+    except (zipfile.BadZipFile, ValueError) as exc:
+        raise UnsafeAgentError(f"{where}: not a state dict in torch's zip format ({exc}); refused. "
+                               f"{TRUST_HINT}") from None
+    with zf:
+        infos = zf.infolist()
+        names = [i.filename for i in infos]
+        if len(set(names)) != len(names):
+            raise UnsafeAgentError(f"{where}: a member name appears twice in its zip; refused. {TRUST_HINT}")
+        inflated = sum(i.file_size for i in infos)
+        if inflated > limit:
+            raise Sb3AgentError(f"{where}: its members are {inflated:,} bytes inflated ({len(pth):,} in the file), "
+                                f"more than the limit of {limit:,}; refused before inflating them")
+        pkl = [n for n in names if n == "data.pkl" or n.endswith("/data.pkl")]
+        if len(pkl) != 1:
+            raise UnsafeAgentError(f"{where}: {'no' if not pkl else 'more than one'} data.pkl in its zip; refused")
+        prefix = pkl[0][:-len("data.pkl")]
+        blob = read_member(zf, pkl[0], path, MAX_TENSOR_PICKLE_BYTES)
+    try:
+        calls = pickle_data(blob)[1]
+    except ValueError as exc:
+        raise UnsafeAgentError(f"{where}: {pkl[0]}: {exc}; refused") from None
+    sizes = {i.filename: i.file_size for i in infos}
+    storages: dict[str, int] = {}
+    declared = 0
+    for fn, args in calls:
+        if fn[0] == "torch._utils" and tuple(fn) not in _TENSOR_CALLS:
+            raise UnsafeAgentError(f"{where}: rebuilds a tensor with {fn[0]}.{fn[1]}, not as a plain tensor; "
+                                   f"refused. {TRUST_HINT}")
+        if tuple(fn) != ("torch._utils", "_rebuild_tensor_v2"):
+            continue
+        if not (isinstance(args, tuple) and len(args) >= 4 and isinstance(args[0], PicklePersistent)):
+            raise UnsafeAgentError(f"{where}: a tensor without its storage; refused")
+        pid, offset, shape = args[0], args[1], args[2]
+        if not (len(pid) == 5 and pid[0] == "storage" and isinstance(pid[1], PickleGlobal) and
+                pid[1][0] == "torch" and pid[1][1] in _STORAGE_BYTES and isinstance(pid[2], str) and
+                _is_int(pid[4]) and pid[4] >= 0):
+            raise UnsafeAgentError(f"{where}: a storage declared as {tuple(pid)!r:.200}, not a plain tensor "
+                                   f"storage; refused")
+        key, elem, numel = pid[2], _STORAGE_BYTES[pid[1][1]], pid[4]
+        if key not in storages:
+            member = f"{prefix}data/{key}"
+            if member not in sizes:
+                raise UnsafeAgentError(f"{where}: storage {key!r} has no member {member} in its zip; refused")
+            if sizes[member] != numel * elem:
+                raise UnsafeAgentError(f"{where}: storage {key!r} is declared as {numel:,} x {elem} bytes, its "
+                                       f"member holds {sizes[member]:,}; refused")
+            storages[key] = numel
+        if not (_is_int(offset) and isinstance(shape, tuple) and all(_is_int(d) and d >= 0 for d in shape)):
+            raise UnsafeAgentError(f"{where}: a tensor with a malformed offset or shape; refused")
+        n = math.prod(shape)
+        if n and (offset < 0 or offset + n > numel):
+            raise UnsafeAgentError(f"{where}: a tensor of shape {shape} ({n:,} elements from {offset:,}) is larger "
+                                   f"than its storage of {numel:,}; refused")
+        declared += n * elem
+        if declared > limit:
+            raise Sb3AgentError(f"{where}: its tensors are more than the limit of {limit:,} bytes; refused")
+
+
 # ---------------------------------------------------------------------------------------------- the archive
 @dataclass
 class Sb3Archive:
@@ -334,6 +547,7 @@ def read_sb3_zip(path: str | Path) -> Sb3Archive:
         if not isinstance(data, dict):
             raise Sb3AgentError(f"{p}: data: expected a JSON object, got {type(data).__name__}")
         imports: dict[str, list[tuple[str, str]]] = {}
+        payloads: dict[str, bytes] = {}
         for key, value in data.items():
             if not (isinstance(value, dict) and ":serialized:" in value):
                 continue
@@ -350,7 +564,9 @@ def read_sb3_zip(path: str | Path) -> Sb3Archive:
                 raise UnsafeAgentError(f"{p}: data.{key}: the pickled part {exc} when SB3's load unpickles it "
                                        f"(code, not data); refused without running anything. {TRUST_HINT}") from None
             imports[key] = globals_
+            payloads[key] = payload
         pth = read_member(zf, "policy.pth", p)
+        check_tensor_zip(pth, p)
         try:
             state = torch.load(io.BytesIO(pth), map_location="cpu", weights_only=True)
         except Exception as exc:  # noqa: BLE001 - UnpicklingError, RuntimeError, EOFError ...: all mean "refused"
@@ -379,7 +595,54 @@ def read_sb3_zip(path: str | Path) -> Sb3Archive:
     if not isinstance(kwargs, dict):
         raise Sb3AgentError(f"{p}: data.policy_kwargs: expected an object, got {type(kwargs).__name__}")
     kwargs = {k: v for k, v in kwargs.items() if k != ":type:"}
+    if "policy_kwargs" in payloads:
+        kwargs = merge_pickled_kwargs(kwargs, payloads["policy_kwargs"], p)
     return Sb3Archive(p, data, state, policy_class, kwargs, version, sha, imports)
+
+_UNKNOWN = PickleOpaque()
+
+
+def _as_readable(v: Any) -> Any:
+    """A value read by :func:`pickle_data` as SB3 writes it readably (a class as ``"<class 'm.Name'>"``)."""
+    if isinstance(v, PickleGlobal):
+        return f"<class '{v[0]}.{v[1]}'>"
+    if isinstance(v, (PickleOpaque, PicklePersistent)):
+        return _UNKNOWN
+    if isinstance(v, (list, tuple)):
+        items = [_as_readable(x) for x in v]
+        return _UNKNOWN if any(x is _UNKNOWN for x in items) else items
+    if isinstance(v, dict):
+        out = {k: _as_readable(x) for k, x in v.items()}
+        return _UNKNOWN if any(x is _UNKNOWN for x in out.values()) or not all(isinstance(k, str) for k in out) \
+            else out
+    return v
+
+
+def merge_pickled_kwargs(readable: dict[str, Any], payload: bytes, path: Path) -> dict[str, Any]:
+    """``policy_kwargs`` as SB3's load would see them: the pickled values (read as data, nothing unpickled).
+
+    SB3 loads the pickled part and ignores the readable copies written beside it, so a readable value that
+    disagrees with the pickled one is refused (the file was edited), and a pickled one the readable part
+    lacks is added; values that are not plain data (objects) keep their readable form.
+    """
+    try:
+        pickled = pickle_data(payload)[0]
+    except ValueError:
+        return readable
+    if not isinstance(pickled, dict):
+        return readable
+    out = dict(readable)
+    for k, v in pickled.items():
+        value = _as_readable(v)
+        if not isinstance(k, str) or value is _UNKNOWN:
+            continue
+        if isinstance(v, PickleGlobal) and str(out.get(k, "")).startswith("<function "):
+            continue  # a function: its readable form is "<function name at 0x...>", no class to compare
+        if k in out and out[k] != value:
+            raise Sb3AgentError(f"{path}: data.policy_kwargs.{k}: the readable value {out[k]!r:.120} is not the "
+                                f"pickled one SB3 loads ({value!r:.120}): the file was edited; refused")
+        out[k] = value
+    return out
 
 
 def infer_algo(archive: Sb3Archive) -> str:

@@ -61,6 +61,8 @@ MAX_DEPTH = 64
 MAX_ABS = 1e15
 #: longest list of names (features, actions, outputs) accepted
 MAX_LIST = 100_000
+#: bytes read at a time from a file that grows while it is read
+_READ_CHUNK = 1 << 20
 
 _MISSING = object()
 
@@ -160,16 +162,30 @@ def check_file(path: Any, *, what: str = "file", max_bytes: int = MAX_BYTES,
 
 def read_bytes_artifact(path: Any, *, what: str = "file", max_bytes: int = MAX_BYTES,
                         error: type[ArtifactError] = ArtifactError) -> bytes:
-    """The bytes of ``path``, with the path/presence/size checks of :func:`read_json_artifact`."""
+    """The bytes of ``path``, with the path/presence/size checks of :func:`read_json_artifact`.
+
+    Memory in proportion to the file: the file's own size (``fstat`` of the open file) is read, not
+    ``max_bytes``; what a writer appends meanwhile is read after it in chunks, up to the limit.
+    """
     p = check_file(path, what=what, max_bytes=max_bytes, error=error)
     try:
         with open(p, "rb") as fh:
-            data = fh.read(max_bytes + 1)
+            size = os.fstat(fh.fileno()).st_size
+            if size > max_bytes:
+                raise error(p, None, f"{what} is {size:,} bytes, more than the limit of {max_bytes:,} bytes")
+            chunks = [fh.read(size + 1)]  # one byte more: tells a file that grew (or reports no size)
+            total = len(chunks[0])
+            while total > size and total <= max_bytes:
+                more = fh.read(min(_READ_CHUNK, max_bytes + 1 - total))
+                if not more:
+                    break
+                chunks.append(more)
+                total += len(more)
     except OSError as exc:
         raise error(p, None, f"{what} cannot be read: {exc.strerror or exc}") from None
-    if len(data) > max_bytes:
+    if total > max_bytes:
         raise error(p, None, f"{what} is more than the limit of {max_bytes:,} bytes")
-    return data
+    return chunks[0] if len(chunks) == 1 else b"".join(chunks)
 
 
 # a JSON string: quote, then runs of ordinary characters and escapes (linear time, no backtracking)

@@ -91,6 +91,15 @@ def one_line_error(error: Any) -> str:
     return str(error).replace("\r\n", " ").replace("\n", " ").replace("\r", " ")
 
 
+def _lines(text: str) -> Iterator[str]:
+    """The lines of ``text`` (each with its ``"\\n"``) one at a time, as iterating ``io.StringIO(text)`` gives them."""
+    pos = 0
+    while pos < len(text):
+        end = text.find("\n", pos) + 1 or len(text)
+        yield text[pos:end]
+        pos = end
+
+
 def read_csv_table(path: Path, *, required: Sequence[str], ints: dict[str, tuple[int, int]],
                    floats: Sequence[str] = (), blank_floats: Sequence[str] = (), strings: Sequence[str] = (),
                    na_strict: bool = True) -> pd.DataFrame:
@@ -105,10 +114,12 @@ def read_csv_table(path: Path, *, required: Sequence[str], ints: dict[str, tuple
 
     with as_run_error():
         data = read_bytes_artifact(path, what=path.name, max_bytes=MAX_CSV_BYTES)
-        try:
-            text = data.decode("utf-8")
-        except UnicodeDecodeError as exc:
-            raise RunFolderError(path, None, f"is not UTF-8 text (byte {exc.start})") from None
+    # memory in proportion to the file: the bytes once, checked as UTF-8 text once, and parsed from the bytes
+    # themselves (no text copy of the whole file is kept while pandas parses)
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise RunFolderError(path, None, f"is not UTF-8 text (byte {exc.start})") from None
     if not text.strip():
         raise RunFolderError(path, None, "is empty (not even a header row)")
     if not text.endswith("\n"):
@@ -116,15 +127,16 @@ def read_csv_table(path: Path, *, required: Sequence[str], ints: dict[str, tuple
         if cut == 0:
             raise RunFolderError(path, None, "holds only an incomplete header row (interrupted while writing?)")
         line = text.count("\n", 0, cut) + 1
-        dropped = text[cut:]
-        warnings.warn(f"{path}: line {line}: dropped an incomplete last row ({len(dropped)} characters, "
+        dropped = len(text) - cut
+        warnings.warn(f"{path}: line {line}: dropped an incomplete last row ({dropped} characters, "
                       f"written when the run was interrupted); the {line - 2} complete row(s) before it are kept",
                       TruncatedRowWarning, stacklevel=3)
-        text = text[:cut]
+        data = data[:data.rfind(b"\n") + 1]  # the same cut in bytes ("\n" is one byte in UTF-8)
     try:
-        header = next(csv.reader(io.StringIO(text)))
+        header = next(csv.reader(_lines(text)))
     except (csv.Error, StopIteration) as exc:
         raise RunFolderError(path, "header", f"cannot be parsed: {exc}") from None
+    del text
     dup = sorted({c for c in header if header.count(c) > 1})
     if dup:
         raise RunFolderError(path, "header", f"has duplicate columns {dup[:10]}")
@@ -132,11 +144,12 @@ def read_csv_table(path: Path, *, required: Sequence[str], ints: dict[str, tuple
     if missing:
         raise RunFolderError(path, None, f"lacks columns {missing[:10]}{' ...' if len(missing) > 10 else ''}")
     try:
-        df = pd.read_csv(io.StringIO(text), dtype=str, keep_default_na=False, na_filter=False,
-                         engine="c", on_bad_lines="error")
+        df = pd.read_csv(io.BytesIO(data), dtype=str, keep_default_na=False, na_filter=False,
+                         engine="c", on_bad_lines="error", encoding="utf-8")
     except Exception as exc:  # noqa: BLE001 - pandas raises many types for damaged CSV
         msg = str(exc).strip().replace("\n", " ")
         raise RunFolderError(path, None, f"cannot be parsed as CSV: {type(exc).__name__}: {msg[:300]}") from None
+    del data
     out = pd.DataFrame(index=df.index)
     for c in df.columns:
         col = df[c]

@@ -4,9 +4,12 @@
 offline ``compare`` run, finished or interrupted, or a live run still being
 written) and returns a handle with the page's ``url`` and ``stop()``. The
 server tails the folder's files (:mod:`xaiframe.server.tailer`: new complete
-CSV rows every ~25 ms, a partial last row held back until it completes),
-turns them into JSON items (:mod:`xaiframe.server.feed`) and streams them
-to the page over Server-Sent Events (:mod:`xaiframe.server.app`). The page
+CSV rows every ~25 ms, a partial last row held back until it completes,
+indexed in bulk), keeps them as a log of items built from their rows when
+asked for (:mod:`xaiframe.server.feed`, :mod:`xaiframe.server.items`) and
+streams them to the page over Server-Sent Events (:mod:`xaiframe.server.app`;
+a long run's page gets its last steps, asks for blocks of steps and the run
+downsampled: neither side holds a day-long run whole). The page
 (``static/``: HTML, JS and CSS served from the package, nothing from a CDN)
 draws the environment's scene (``EnvSpec.scene`` / ``scene_shapes``, or
 state bars for an environment without one), the agent's action and, per
@@ -33,7 +36,8 @@ static files and JSON.
 
 Security: ``127.0.0.1`` by default (Host header checked against DNS
 rebinding); any other address needs a token (random when not given), checked
-in constant time on every request and stream; only the run folder's own files
+in constant time on every request and stream; a connection has 10 s to send
+its headers and at most 64 are served at once; only the run folder's own files
 are read (regular files whose real path is inside it) and only the package's
 own assets are served, looked up by exact name.
 

@@ -8,9 +8,13 @@ Routes (GET/HEAD only; anything else is 405):
 ``/favicon.ico``      the page's icon
 ``/api/stream``       Server-Sent Events: ``event: items``, ``data:`` a JSON array of feed items
                       (:mod:`xaiframe.server.feed`), ``id:`` the position after them; ``?from=N`` or the
-                      ``Last-Event-ID`` header resumes there. A comment line every 10 s keeps it open.
-``/api/items``        the same items as one JSON array (``?from=N&limit=M``), for tools and tests
-``/api/status``       ``{"items", "steps", "clients", "run"}``
+                      ``Last-Event-ID`` header resumes there; ``?tail=K&block=B`` starts at the last ``K``
+                      steps (the page: a long run is not sent whole), after a prelude of the current ``meta``,
+                      ``status`` and the records just before. A comment line every 10 s keeps it open.
+``/api/window``       the items of steps ``?from=I&to=J`` (at most 2000) as one JSON array (:meth:`RunFeed.window`)
+``/api/history``      the whole run downsampled to ``?buckets=B`` spans (:meth:`RunFeed.history`), for the timeline
+``/api/items``        the log's items as one JSON array (``?from=N&limit=M``, at most 20 000), for tools and tests
+``/api/status``       ``{"items", "steps", "clients", "run", "finished"}``
 
 Security. Bound to ``127.0.0.1`` (the default) no token is needed, but the
 ``Host`` header must name a loopback address or ``localhost`` (a web page
@@ -42,17 +46,24 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from xaiframe.server.feed import RunFeed
+from xaiframe.server.feed import RunFeed, dumps
 
-__all__ = ["serve_run", "ServerHandle", "build_app", "DEFAULT_HOST", "POLL_S", "TOKEN_COOKIE"]
+__all__ = ["serve_run", "ServerHandle", "build_app", "guarded_protocol", "DEFAULT_HOST", "POLL_S", "TOKEN_COOKIE",
+           "HEADER_TIMEOUT_S", "MAX_CONNECTIONS"]
 
 DEFAULT_HOST = "127.0.0.1"
 #: seconds between two polls of the run folder
 POLL_S = 0.025
 #: name of the cookie that carries the token after the first request (the port is appended)
 TOKEN_COOKIE = "xaiframe_token"
+#: seconds a connection has to send a request's complete headers (from connecting, or from the end of the
+#: previous response on a kept-alive connection); then it is closed (slow or half-open clients)
+HEADER_TIMEOUT_S = 10.0
+#: connections served at once; one more is answered ``503`` and closed (a page uses one stream and a few requests)
+MAX_CONNECTIONS = 64
 _HEARTBEAT_S = 10.0
-_BATCH = 2000
+#: log entries per stream message (built from the rows when not cached: small batches reach the page sooner)
+_BATCH = 500
 _CSP = ("default-src 'none'; script-src 'self'; style-src 'self'; img-src 'self' data:; connect-src 'self'; "
         "font-src 'self'; base-uri 'none'; form-action 'none'; frame-ancestors 'none'")
 _SECURITY_HEADERS = [
@@ -233,33 +244,77 @@ def build_app(feed: RunFeed, token: str | None = None, *, cookie: str = TOKEN_CO
     async def favicon(request: Request) -> Response:
         return asset("icon.svg")
 
-    async def items(request: Request) -> Response:
+    def items(request: Request) -> Response:  # sync: starlette runs it in a thread (items are built from rows)
         start = _int_param(request.query_params.get("from"), 0, 0, 10**12)
-        limit = _int_param(request.query_params.get("limit"), 100_000, 1, 1_000_000)
+        limit = _int_param(request.query_params.get("limit"), 10_000, 1, 20_000)  # built from rows: bounded
         if start is None or limit is None:
             return PlainTextResponse("from/limit must be non-negative integers", status_code=400)
         body = "[" + ",".join(feed.items_from(start, limit)) + "]"
         return Response(body, media_type="application/json")
 
+    def window(request: Request) -> Response:
+        i0 = _int_param(request.query_params.get("from"), 0, 0, 10**12)
+        i1 = _int_param(request.query_params.get("to"), (i0 or 0) + 250, 0, 10**12)
+        if i0 is None or i1 is None or i1 < i0:
+            return PlainTextResponse("from/to must be non-negative integers, from <= to", status_code=400)
+        return Response("[" + ",".join(feed.window(i0, i1)) + "]", media_type="application/json")
+
+    def history(request: Request) -> Response:
+        buckets = _int_param(request.query_params.get("buckets"), 1000, 1, 10_000)
+        if buckets is None:
+            return PlainTextResponse("buckets must be an integer from 1 to 10000", status_code=400)
+        return Response(dumps(feed.history(buckets)), media_type="application/json")
+
     async def status(request: Request) -> Response:
         return JSONResponse({"items": len(feed), "steps": feed.n_steps, "clients": notifier.clients,
-                             "run": feed.root.name})
+                             "run": feed.root.name, "finished": feed.finished})
 
     async def stream(request: Request) -> Response:
-        start = _int_param(request.query_params.get("from") or request.headers.get("last-event-id"), 0, 0, 10**12)
-        if start is None:
-            return PlainTextResponse("from must be a non-negative integer", status_code=400)
+        resume = request.query_params.get("from") or request.headers.get("last-event-id")
+        start = _int_param(resume, 0, 0, 10**12)
+        tail = _int_param(request.query_params.get("tail"), -1, 0, 10**12)
+        block = _int_param(request.query_params.get("block"), 1, 1, 10**6)
+        if start is None or tail is None or block is None:
+            return PlainTextResponse("from, tail and block must be non-negative integers", status_code=400)
+
+        # all: every item from `start`; a page's first connection (tail=K) follows the last K steps of a run
+        # once it is read (before that, and with tail=0, the meta/status items only): a long run is not sent
+        # whole, a page that falls behind jumps to the last steps again, and after a reset it gets all of the
+        # new run
+        mode = "all" if resume or tail < 0 else "ctrl" if tail == 0 else "wait"
+        lag_max = 2 * max(tail, block)
 
         async def events():
-            pos = start
+            nonlocal mode
+            pos, prelude, first, base = start, [], 0, feed.log_base
+            if mode == "wait" and feed.caught_up:
+                mode = "tail"
+                pos, prelude, first = await asyncio.to_thread(feed.tail, tail, block)
+            elif mode != "all":
+                pos, prelude = len(feed), feed.current()
             notifier.clients += 1
             try:
                 yield "retry: 1000\n\n"
+                if prelude:
+                    yield f"event: items\ndata: [{','.join(prelude)}]\n\n"
                 while notifier.stopping is None or not notifier.stopping.is_set():
-                    batch = feed.items_from(pos, _BATCH)
-                    if batch:
-                        pos += len(batch)
-                        yield f"id: {pos}\nevent: items\ndata: [{','.join(batch)}]\n\n"
+                    if (mode == "wait" and feed.caught_up) or (mode == "tail" and feed.lag(pos) > lag_max):
+                        mode, base = "tail", feed.log_base
+                        pos, prelude, first = await asyncio.to_thread(feed.tail, tail, block)
+                        if prelude:
+                            yield f"event: items\ndata: [{','.join(prelude)}]\n\n"
+                    if mode == "tail" and feed.log_base != base:  # the folder was written anew: all of the new run
+                        mode, first = "all", 0
+                    if mode in ("ctrl", "wait"):
+                        batch, nxt, reset = feed.ctrl_from(pos)
+                        if reset:
+                            mode, first = "all", 0
+                    else:
+                        batch, nxt = await asyncio.to_thread(feed.entries_from, pos, _BATCH, first)
+                    if nxt > pos:
+                        pos = nxt
+                        if batch:
+                            yield f"id: {pos}\nevent: items\ndata: [{','.join(batch)}]\n\n"
                         continue
                     ev = notifier.event
                     if ev is None:
@@ -289,7 +344,8 @@ def build_app(feed: RunFeed, token: str | None = None, *, cookie: str = TOKEN_CO
                 notifier.stopping.set()
 
     routes = [Route("/", index), Route("/static/{name}", static), Route("/favicon.ico", favicon),
-              Route("/api/stream", stream), Route("/api/items", items), Route("/api/status", status)]
+              Route("/api/stream", stream), Route("/api/items", items), Route("/api/status", status),
+              Route("/api/window", window), Route("/api/history", history)]
     app = Starlette(routes=routes, lifespan=lifespan)
     app.state.notifier = notifier
     return _Guard(app, token, cookie, check_host)
@@ -327,6 +383,75 @@ class ServerHandle:
         return f"ServerHandle({self.url!r}, running={self.running})"
 
 
+_BUSY = (b"HTTP/1.1 503 Service Unavailable\r\ncontent-type: text/plain; charset=utf-8\r\ncontent-length: 21\r\n"
+         b"connection: close\r\n\r\ntoo many connections\n")
+
+
+def guarded_protocol(header_timeout: float = HEADER_TIMEOUT_S, max_connections: int = MAX_CONNECTIONS) -> type:
+    """uvicorn's HTTP/1.1 protocol (h11) with a header timeout and a connection cap, for ``Config(http=...)``.
+
+    uvicorn has neither: a connection that sends nothing, or its headers a byte at a time, is held forever
+    (its keep-alive timeout starts only after a response). Here every connection must complete a request's
+    headers within ``header_timeout`` seconds of connecting, and again of the end of each response it is
+    kept alive for; a connection in the middle of a request or a response (a stream) is never cut. A
+    connection beyond ``max_connections`` open at once is answered ``503`` and closed at once.
+    """
+    import h11
+    from uvicorn.protocols.http.h11_impl import H11Protocol
+
+    class GuardedH11Protocol(H11Protocol):
+        refused = False
+        header_timer: asyncio.TimerHandle | None = None
+
+        def connection_made(self, transport: Any) -> None:  # type: ignore[override]
+            if len(self.connections) >= max_connections:
+                self.refused = True
+                transport.write(_BUSY)
+                transport.close()
+                return
+            super().connection_made(transport)
+            self._arm()
+
+        def _arm(self) -> None:
+            self._disarm()
+            self.header_timer = self.loop.call_later(header_timeout, self._header_timeout)
+
+        def _disarm(self) -> None:
+            if self.header_timer is not None:
+                self.header_timer.cancel()
+                self.header_timer = None
+
+        def _header_timeout(self) -> None:
+            self.header_timer = None
+            # their IDLE: no request's headers since the connection opened or the last response ended; our
+            # DONE: the response is over and the client still sends (a slow body). A response being sent
+            # (a stream) or a request being answered is left alone.
+            waiting = self.conn.their_state is h11.IDLE or self.conn.our_state is h11.DONE
+            if waiting and not self.transport.is_closing():
+                self.transport.close()
+
+        def data_received(self, data: bytes) -> None:
+            if not self.refused:
+                super().data_received(data)
+
+        def on_response_complete(self) -> None:
+            super().on_response_complete()
+            if not self.transport.is_closing():
+                self._arm()  # kept alive: the next request's headers have the same time
+
+        def eof_received(self) -> None:
+            if not self.refused:
+                super().eof_received()
+
+        def connection_lost(self, exc: Exception | None) -> None:
+            if self.refused:
+                return
+            self._disarm()
+            super().connection_lost(exc)
+
+    return GuardedH11Protocol
+
+
 def _bind(host: str, port: int) -> socket.socket:
     infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM, proto=socket.IPPROTO_TCP)
     if not infos:
@@ -356,13 +481,16 @@ def _poll_loop(feed: RunFeed, stop: threading.Event, poll_s: float) -> None:
 
 def serve_run(run_dir: str | Path, host: str = DEFAULT_HOST, port: int = 0, token: str | None = None,
               open_browser: bool = False, *, poll_s: float = POLL_S, must_exist: bool = True,
-              spec_lookup: Any = None, start_timeout: float = 15.0) -> ServerHandle:
+              spec_lookup: Any = None, start_timeout: float = 15.0, header_timeout: float = HEADER_TIMEOUT_S,
+              max_connections: int = MAX_CONNECTIONS) -> ServerHandle:
     """Serve the page for ``run_dir`` in background threads; returns a :class:`ServerHandle`.
 
     ``port`` 0 picks a free port. ``host`` other than ``127.0.0.1`` needs a token: ``token`` or, when
     ``None``, a random one (in ``handle.url`` and ``handle.token``). A token given with ``127.0.0.1`` is
     checked too. ``must_exist=False`` serves a folder that a live run has not created yet (the page waits
-    for its ``run.json``). ``open_browser`` opens the URL in the default browser.
+    for its ``run.json``). ``open_browser`` opens the URL in the default browser. ``header_timeout`` and
+    ``max_connections``: see :func:`guarded_protocol`. Binding errors are ``OSError`` (``socket.gaierror``
+    for a host that does not resolve).
     """
     run_dir = Path(run_dir)
     if must_exist and not run_dir.is_dir():
@@ -374,6 +502,10 @@ def serve_run(run_dir: str | Path, host: str = DEFAULT_HOST, port: int = 0, toke
     if token is not None and (not isinstance(token, str) or len(token) < 8 or not token.isprintable()
                               or any(c in token for c in " ;,&=#%")):
         raise ValueError("token must be at least 8 printable characters without spaces or ; , & = # %")
+    if not (isinstance(header_timeout, (int, float)) and 0 < header_timeout <= 3600):
+        raise ValueError(f"header_timeout must be a number of seconds from 0 to 3600, got {header_timeout!r}")
+    if isinstance(max_connections, bool) or not isinstance(max_connections, int) or max_connections < 1:
+        raise ValueError(f"max_connections must be a positive integer, got {max_connections!r}")
     if host != DEFAULT_HOST and token is None:
         token = secrets.token_urlsafe(24)
     import uvicorn
@@ -385,7 +517,8 @@ def serve_run(run_dir: str | Path, host: str = DEFAULT_HOST, port: int = 0, toke
     app = build_app(feed, token, cookie=f"{TOKEN_COOKIE}_{actual_port}", check_host=token is None,
                     notifier=notifier)
     config = uvicorn.Config(app, log_level="warning", access_log=False, lifespan="on", ws="none",
-                            timeout_graceful_shutdown=1, timeout_keep_alive=5)
+                            http=guarded_protocol(header_timeout, max_connections), timeout_graceful_shutdown=1,
+                            timeout_keep_alive=5)
     server = uvicorn.Server(config)
     stop = threading.Event()
     _warm_up()

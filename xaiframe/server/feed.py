@@ -1,11 +1,12 @@
-"""A run folder as an append-only list of JSON items: what the page's stream sends, in the order it sends it.
+"""A run folder as an append-only log of JSON items: what the page's stream sends, in the order it sends it.
 
 :class:`RunFeed` polls one run folder (:mod:`xaiframe.server.tailer`) and
-appends an item per thing it learns. Items are immutable once appended, so
+appends an entry per thing it learns. Entries are immutable once appended, so
 every client gets the same stream from any position, a client that
 reconnects resumes where it stopped (``Last-Event-ID``), and a finished run,
 an interrupted one and one still being written are all served by the same
-code. Items (JSON objects, non-finite numbers as ``null``):
+code. Items (JSON objects, non-finite numbers as ``null``; built by
+:mod:`xaiframe.server.items`):
 
 ``meta``
     the run: environment, agent, feature/action names, units and bounds,
@@ -37,209 +38,180 @@ code. Items (JSON objects, non-finite numbers as ``null``):
 ``fallback``
     the fallback's attribution of a step its surrogate ``m`` was untrusted on.
 ``status``
-    ``finished``, row counts, held-back bytes, problems (files refused, rows
-    that could not be read); sent when any of it changes.
+    ``finished``, ``steps``, row counts, held-back bytes, ``indexed`` (the share
+    of the files read so far), problems (files refused, rows that could not be
+    read); sent when any of it changes.
 ``reset``
     the folder was written anew (``--overwrite``): the page starts over.
+``tail``
+    only at the start of a stream that begins at the last steps (``from``: the first of them); the
+    records that follow it in the same message are of the steps before ``from``.
+
+Memory in proportion to a run's length, not its items: the feed keeps an index
+of the rows (offsets, a few numbers per row, found in bulk by
+:class:`~xaiframe.server.tailer.CsvRows`) and one small log entry per item; an
+item's JSON is built from its row when it is asked for (a bounded cache holds
+the recent ones, the newest are built as they arrive). A page asks for what it
+shows: the stream from the last steps on (:meth:`RunFeed.tail`), a block of
+steps (:meth:`RunFeed.window`) and the whole run downsampled for its
+timeline (:meth:`RunFeed.history`).
 """
 from __future__ import annotations
 
-import json
-import math
 import threading
 import time
+from collections import OrderedDict
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
 from xaiframe.core.artifacts import ArtifactError, parse_json_text
-from xaiframe.core.environment import SCENE_ROLES, SCENE_SHAPE_TYPES
 from xaiframe.plugins import get_environment
 from xaiframe.run.records import check_run_meta
-from xaiframe.run.trust import untrusted_label
-from xaiframe.server.tailer import CsvTail, read_small_file
-from xaiframe.viz.counterfactual import counterfactual_sentence, engineered_sentence
-from xaiframe.viz.data import compress_attributions
-from xaiframe.viz.tree import feature_name, leaf_function_text
+from xaiframe.server.items import ItemBuilder, clean_shapes, dumps
+from xaiframe.server.tailer import CsvRows, RowBatch, read_small_file
 
-__all__ = ["RunFeed", "clean_shapes", "dumps"]
+__all__ = ["CARRY", "ITEM_CACHE", "MAX_WINDOW", "RunFeed", "clean_shapes", "dumps"]
 
-_MAX_SHAPES = 2000
-_MAX_POINTS = 5000
-_MAX_TEXT = 200
-
-
-def _num(v: Any) -> float | None:
-    try:
-        f = float(v)
-    except (TypeError, ValueError):
-        return None
-    return f if math.isfinite(f) else None
+#: items (JSON text) kept built; older ones are built again from their rows when asked for
+ITEM_CACHE = 20_000
+#: most steps one :meth:`RunFeed.window` returns
+MAX_WINDOW = 2000
+#: records per method before a window's first step that come with it (the explanation shown there may be older)
+CARRY = 8
+#: new log entries built as they arrive (a larger backlog is built when asked for)
+_PREBUILD = 512
+_CTRL, _STEP, _REC, _FALLBACK = 0, 1, 2, 3
+_KEY_E = 1 << 32  # a step's key: episode * 2**32 + step
+_RESET = dumps({"type": "reset"})
 
 
-def _cell(v: str) -> float | None:
-    """A CSV cell as a number (``None`` for empty or non-finite)."""
-    if v == "":
-        return None
-    return _num(v)
+class _Grow:
+    """A 1-D numpy array that grows by appending (capacity doubles)."""
+
+    def __init__(self, dtype: Any) -> None:
+        self._a = np.empty(256, dtype=dtype)
+        self.n = 0
+
+    def extend(self, values: Any) -> None:
+        v = np.asarray(values, dtype=self._a.dtype)
+        need = self.n + len(v)
+        if need > len(self._a):
+            bigger = np.empty(max(need, 2 * len(self._a)), dtype=self._a.dtype)
+            bigger[:self.n] = self._a[:self.n]
+            self._a = bigger
+        self._a[self.n:need] = v
+        self.n = need
+
+    @property
+    def a(self) -> np.ndarray:
+        return self._a[:self.n]
+
+    @property
+    def capacity_bytes(self) -> int:
+        return int(self._a.nbytes)
+
+    def __len__(self) -> int:
+        return self.n
 
 
-def _vec(a: Any) -> list[float | None]:
-    return [_num(x) for x in np.asarray(a, dtype=np.float64).reshape(-1).tolist()]
+class _Rows:
+    """The index of one records (or fallback) file: per row its offset, length, step index (-1 while it waits
+    for its step), timeline value (staleness, else latency), ``ok`` and ``trusted`` (1, 0, -1: none)."""
+
+    def __init__(self, tail: CsvRows) -> None:
+        self.tail = tail
+        self.off, self.len, self.i = _Grow(np.int64), _Grow(np.int32), _Grow(np.int64)
+        self.val, self.ok, self.trusted = _Grow(np.float32), _Grow(np.bool_), _Grow(np.int8)
+        self.pending = np.zeros(0, np.int64)  # row numbers waiting for their step
+        self.pending_keys = np.zeros(0, np.int64)
+
+    def add(self, batch: RowBatch) -> tuple[np.ndarray, np.ndarray]:
+        """Index ``batch``; returns ``(row numbers, step keys)`` of its rows (key -1: not a step)."""
+        f = batch.fields
+        keys = _keys(f["episode"], f["step"])
+        first = len(self.off)
+        self.off.extend(batch.offsets)
+        self.len.extend(batch.lengths)
+        self.i.extend(np.full(len(batch), -1))
+        self.ok.extend(f["ok"] == ord("1"))
+        if "latency_s" in f:
+            stale = f["staleness_s"]
+            self.val.extend(np.where(np.isfinite(stale), stale, f["latency_s"]))
+            t = f["trusted"]
+            self.trusted.extend(np.where(t == ord("1"), 1, np.where(t == ord("0"), 0, -1)))
+        return np.arange(first, first + len(batch), dtype=np.int64), keys
 
 
-def dumps(obj: Any) -> str:
-    """Compact JSON (no NaN: the browser's ``JSON.parse`` refuses it)."""
-    return json.dumps(obj, separators=(",", ":"), ensure_ascii=False, allow_nan=False)
-
-
-def _colour(v: Any) -> str | None:
-    if not isinstance(v, str):
-        return None
-    if v == "none":
-        return v
-    if len(v) in (4, 7) and v[0] == "#" and all(c in "0123456789abcdefABCDEF" for c in v[1:]):
-        return v
-    return None
-
-
-_STYLE_KEYS = ("width", "opacity")
-
-
-def _clean_shape(sh: Any) -> dict[str, Any] | None:
-    """A shape of the documented vocabulary with only its known keys and finite numbers; ``None`` if malformed."""
-    if not isinstance(sh, dict):
-        return None
-    t = sh.get("type")
-    if t not in SCENE_SHAPE_TYPES:
-        return None
-    out: dict[str, Any] = {"type": t}
-
-    def nums(*keys: str) -> bool:
-        for k in keys:
-            v = _num(sh.get(k))
-            if v is None:
-                return False
-            out[k] = round(v, 6)
-        return True
-
-    if t in ("line", "arrow"):
-        if not nums("x1", "y1", "x2", "y2"):
-            return None
-    elif t in ("polyline", "polygon"):
-        pts = sh.get("points")
-        if not isinstance(pts, (list, tuple)) or not 1 <= len(pts) <= _MAX_POINTS:
-            return None
-        clean = []
-        for p in pts:
-            if not isinstance(p, (list, tuple)) or len(p) != 2:
-                return None
-            x, y = _num(p[0]), _num(p[1])
-            if x is None or y is None:
-                return None
-            clean.append([round(x, 6), round(y, 6)])
-        out["points"] = clean
-    elif t == "circle":
-        if not nums("cx", "cy", "r"):
-            return None
-    elif t == "text":
-        if not nums("x", "y"):
-            return None
-        out["text"] = str(sh.get("text", ""))[:_MAX_TEXT]
-        size = _num(sh.get("size"))
-        if size is not None and 4 <= size <= 64:
-            out["size"] = size
-        if sh.get("anchor") in ("start", "middle", "end"):
-            out["anchor"] = sh["anchor"]
-    elif t == "trace":
-        if not nums("x", "y"):
-            return None
-        tid = sh.get("id")
-        if not isinstance(tid, str) or not tid or len(tid) > 64:
-            return None
-        out["id"] = tid
-        mp = _num(sh.get("max_points"))
-        if mp is not None and mp >= 2:
-            out["max_points"] = int(mp)
-    if sh.get("role") in SCENE_ROLES:
-        out["role"] = sh["role"]
-    for k in ("stroke", "fill"):
-        c = _colour(sh.get(k))
-        if c is not None:
-            out[k] = c
-    for k in _STYLE_KEYS:
-        v = _num(sh.get(k))
-        if v is not None and v >= 0:
-            out[k] = min(v, 1.0) if k == "opacity" else min(v, 50.0)
-    if sh.get("dash") is True:
-        out["dash"] = True
-    return out
-
-
-def clean_shapes(shapes: Any) -> tuple[list[dict[str, Any]], int]:
-    """``(valid shapes, number dropped)`` of an environment's shape list."""
-    if not isinstance(shapes, (list, tuple)):
-        return [], 1 if shapes is not None else 0
-    out, dropped = [], 0
-    for sh in list(shapes)[:_MAX_SHAPES]:
-        c = _clean_shape(sh)
-        if c is None:
-            dropped += 1
-        else:
-            out.append(c)
-    return out, dropped + max(0, len(shapes) - _MAX_SHAPES)
-
-
-def _clean_scene(scene: Any) -> tuple[dict[str, Any] | None, int]:
-    if not isinstance(scene, dict):
-        return None, 0
-    vb = scene.get("viewBox")
-    if not isinstance(vb, (list, tuple)) or len(vb) != 4:
-        return None, 1
-    v = [_num(x) for x in vb]
-    if any(x is None for x in v) or v[2] <= 0 or v[3] <= 0:
-        return None, 1
-    shapes, dropped = clean_shapes(scene.get("shapes", []))
-    out: dict[str, Any] = {"viewBox": v, "shapes": shapes}
-    bg = scene.get("background")
-    if bg in SCENE_ROLES or _colour(bg):
-        out["background"] = bg
-    cu = scene.get("closeup")
-    if isinstance(cu, dict) and isinstance(cu.get("trace"), str) and (_num(cu.get("size")) or 0) > 0:
-        out["closeup"] = {"trace": cu["trace"][:64], "size": _num(cu["size"])}
-    legend = scene.get("legend")
-    if isinstance(legend, (list, tuple)):
-        out["legend"] = [[str(r), str(t)[:_MAX_TEXT]] for r, t in
-                         (x for x in legend if isinstance(x, (list, tuple)) and len(x) == 2)
-                         if r in SCENE_ROLES][:20]
-    return out, dropped
+def _keys(e: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """A step's key, episode * 2**32 + step (-1 where either is not an integer in range)."""
+    return np.where((e >= 0) & (e < 2**30) & (s >= 0) & (s < _KEY_E), e * _KEY_E + s, -1)
 
 
 class RunFeed:
-    """The items of one run folder (module docstring); :meth:`poll` reads what is new and appends items.
+    """The items of one run folder (module docstring); :meth:`poll` reads what is new and appends entries.
 
     ``spec_lookup(env_name)`` returns the environment's :class:`xaiframe.EnvSpec` or ``None`` (default: the
-    installed plugins). Thread-safe: one thread polls, any thread reads :meth:`items_from`.
+    installed plugins). Thread-safe: one thread polls, any thread reads.
     """
 
     def __init__(self, run_dir: str | Path, spec_lookup: Callable[[str], Any] | None = None) -> None:
         self.root = Path(run_dir).resolve()
         self._lookup = spec_lookup or _installed_spec
-        self._lock = threading.Lock()
-        self._items: list[str] = []
+        self._lock = threading.RLock()  # the index and the log
+        self._build_lock = threading.Lock()  # building items (reads rows, runs the environment's scene code)
         self._listeners: list[Callable[[], None]] = []
-        self._reset_state()
+        self._cache: OrderedDict[tuple[int, int, int], str] = OrderedDict()
+        self._log_base = 0
+        self._last_meta: str | None = None
+        self._last_status: str | None = None
         self.problems: dict[str, str] = {}
+        self.caught_up = False
+        self._reset_state()
+
+    # ---------------------------------------------------------------- state
+    def _reset_state(self) -> None:
+        with self._lock:
+            self.meta: dict[str, Any] | None = None
+            self._meta_key: Any = None
+            self._meta_sig: Any = None
+            self._spec: Any = None
+            self._builder: ItemBuilder | None = None
+            self._traj: CsvRows | None = None
+            self._recs: dict[str, _Rows] = {}
+            self._fallbacks: dict[str, _Rows] = {}
+            self._t_off, self._t_len, self._t_key = _Grow(np.int64), _Grow(np.int32), _Grow(np.int64)
+            self._t_log = _Grow(np.int64)  # log position of each step's entry
+            self._sorted: tuple[np.ndarray, np.ndarray] | None = None  # keys sorted, and their step indices
+            self._monotonic = True
+            self._log_kind, self._log_a, self._log_m = _Grow(np.uint8), _Grow(np.int64), _Grow(np.int16)
+            self._ctrl: dict[int, str] = {}
+            self._mcodes: dict[tuple[int, str], int] = {}
+            self._mnames: list[tuple[int, str]] = []
+            self._status_sig: Any = None
+            self._summary_seen = False
+            self._history: tuple[Any, dict[str, Any]] | None = None
+            self._cache.clear()
 
     # ---------------------------------------------------------------- reading
     def __len__(self) -> int:
-        return len(self._items)
+        return self._log_base + len(self._log_kind)
 
-    def items_from(self, pos: int, limit: int = 1000) -> list[str]:
-        """Items ``pos, pos+1, ...`` (at most ``limit``) as JSON text."""
-        with self._lock:
-            return self._items[pos:pos + limit]
+    @property
+    def n_steps(self) -> int:
+        return len(self._t_off)
+
+    @property
+    def log_base(self) -> int:
+        """Position of the oldest entry held: the last ``reset`` (what came before it is gone)."""
+        return self._log_base
+
+    @property
+    def finished(self) -> bool:
+        """The run says it finished (``run.json``), or has its ``summary.json``."""
+        return bool(self.meta and self.meta.get("finished")) or self._summary_seen
 
     def add_listener(self, fn: Callable[[], None]) -> None:
         """``fn()`` is called (in the polling thread) after new items were appended."""
@@ -249,46 +221,239 @@ class RunFeed:
         if fn in self._listeners:
             self._listeners.remove(fn)
 
-    @property
-    def n_steps(self) -> int:
-        return len(self._index)
+    def items_from(self, pos: int, limit: int = 1000) -> list[str]:
+        """Items ``pos, pos+1, ...`` (at most ``limit`` entries) as JSON text (a reset drops what came before)."""
+        return self.entries_from(pos, limit)[0]
 
-    # ---------------------------------------------------------------- state
-    def _reset_state(self) -> None:
-        self.meta: dict[str, Any] | None = None
-        self._meta_key: Any = None
-        self._meta_sig: Any = None
-        self._spec: Any = None
-        self._traj: CsvTail | None = None
-        self._recs: dict[str, CsvTail] = {}
-        self._fallbacks: dict[str, CsvTail] = {}
-        self._index: dict[tuple[int, int], int] = {}
-        self._ep_last: dict[int, int] = {}
-        self._pending: list[tuple[str, str, dict[str, str]]] = []  # (kind, method, row) waiting for their step
-        self._status_sig: Any = None
-        self._summary_seen = False
-        self._shape_drops = 0
-        self._scene_error = ""
-
-    def _append(self, items: list[dict[str, Any]]) -> None:
-        if not items:
-            return
-        text = [dumps(it) for it in items]
+    def entries_from(self, pos: int, limit: int = 1000, min_step: int = 0) -> tuple[list[str], int]:
+        """``(items, next position)`` of up to ``limit`` log entries from ``pos`` (an entry whose row can no
+        longer be read gives no item, so there may be fewer items than entries). With ``min_step``, the
+        steps before it and their records and fallbacks are skipped (not built)."""
         with self._lock:
-            self._items.extend(text)
+            if pos < self._log_base:  # a reset since: what follows is a new run, from its first step
+                pos, min_step = self._log_base, 0
+            k0 = pos - self._log_base
+            k1 = min(len(self._log_kind), k0 + max(0, limit))
+            kinds, refs, codes = self._log_kind.a[k0:k1], self._log_a.a[k0:k1], self._log_m.a[k0:k1]
+            keep = np.ones(len(kinds), dtype=bool)
+            if min_step > 0:
+                steps = kinds == _STEP
+                keep[steps] = refs[steps] >= min_step
+                for code in np.unique(codes[(kinds == _REC) | (kinds == _FALLBACK)]).tolist():
+                    kind, name = self._mnames[code]
+                    sel = (codes == code) & (kinds == kind)
+                    rows = (self._recs if kind == _REC else self._fallbacks)[name]
+                    keep[sel] = rows.i.a[refs[sel]] >= min_step
+            entries = [(k0 + self._log_base + j, int(kinds[j]), int(refs[j]), int(codes[j]))
+                       for j in np.flatnonzero(keep).tolist()]
+            ctrl = {p: self._ctrl[p] for p, kd, _a, _m in entries if kd == _CTRL}
+            nxt = k1 + self._log_base
+        refs = [(kd, m, a) for _p, kd, a, m in entries if kd != _CTRL]
+        built = self._build(refs)
+        out = [ctrl[p] if kd == _CTRL else built.get((kd, m, a)) for p, kd, a, m in entries]
+        return [t for t in out if t is not None], nxt
+
+    def tail(self, steps: int, block: int = 1) -> tuple[int, list[str], int]:
+        """Where a page that shows the last ``steps`` steps starts the stream: ``(position, prelude items, first
+        step)`` (read on with ``entries_from(position, min_step=first step)``: the log there also holds older
+        steps' records).
+
+        The first step is aligned down to a multiple of ``block``. From step 0 that is the whole log (no
+        prelude); later, the prelude is the current ``meta``, the last ``status``, a ``tail`` item (``from``:
+        the first step) and the records of the :data:`CARRY` steps before it (what is shown at the first step
+        may be an older explanation).
+        """
+        with self._lock:
+            n = self.n_steps
+            s0 = max(0, n - max(0, steps))
+            s0 -= s0 % max(1, block)
+            if s0 == 0:
+                return self._log_base, [], 0
+            pos = int(self._t_log.a[s0]) if s0 < n else len(self)
+            prelude = [t for t in (self._last_meta, self._last_status) if t is not None]
+            prelude.append(dumps({"type": "tail", "from": s0}))
+            refs = self._carry(s0)
+        built = self._build(refs)
+        return pos, prelude + [t for r in refs if (t := built.get(r)) is not None], s0
+
+    def memory(self) -> dict[str, int]:
+        """What the feed holds: ``steps``, log ``entries``, ``items`` built and kept (at most :data:`ITEM_CACHE`),
+        ``index_bytes`` (the row index and the log, allocated)."""
+        with self._lock:
+            arrays = [self._t_off, self._t_len, self._t_key, self._t_log, self._log_kind, self._log_a, self._log_m]
+            for rows in [*self._recs.values(), *self._fallbacks.values()]:
+                arrays += [rows.off, rows.len, rows.i, rows.val, rows.ok, rows.trusted]
+            return {"steps": self.n_steps, "entries": len(self), "items": len(self._cache),
+                    "index_bytes": sum(g.capacity_bytes for g in arrays)}
+
+    def current(self) -> list[str]:
+        """The newest ``meta`` and ``status`` items (what a page that skips the log needs first)."""
+        with self._lock:
+            return [t for t in (self._last_meta, self._last_status) if t is not None]
+
+    def ctrl_from(self, pos: int) -> tuple[list[str], int, bool]:
+        """``(items, next position, reset)``: the ``meta``/``status``/``reset`` items from ``pos`` on (the rows'
+        items skipped); it stops after a ``reset`` (``reset`` True: what follows is a new run)."""
+        with self._lock:
+            pos = max(pos, self._log_base)
+            k0 = pos - self._log_base
+            kinds = self._log_kind.a[k0:]
+            out = []
+            for k in np.flatnonzero(kinds == _CTRL).tolist():
+                text = self._ctrl[pos + k]
+                out.append(text)
+                if text == _RESET:
+                    return out, pos + k + 1, True
+            return out, pos + len(kinds), False
+
+    def lag(self, pos: int) -> int:
+        """Steps of the log after position ``pos`` (how far a stream at ``pos`` is behind the run)."""
+        with self._lock:
+            return self.n_steps - int(np.searchsorted(self._t_log.a, pos))
+
+    def window(self, i0: int, i1: int) -> list[str]:
+        """The ``step`` items of steps ``i0 .. i1 - 1`` (at most :data:`MAX_WINDOW`), the ``rec`` and
+        ``fallback`` items of those steps, and the records of the :data:`CARRY` steps before ``i0``."""
+        with self._lock:
+            i0 = max(0, int(i0))
+            i1 = min(self.n_steps, int(i1), i0 + MAX_WINDOW)
+            refs: list[tuple[int, int, int]] = [(_STEP, 0, i) for i in range(i0, i1)]
+            for kind, table in ((_REC, self._recs), (_FALLBACK, self._fallbacks)):
+                for m, rows in table.items():
+                    ii = rows.i.a
+                    hit = np.flatnonzero((ii >= i0) & (ii < i1))
+                    hit = hit[np.argsort(ii[hit], kind="stable")]
+                    refs += [(kind, self._mcode(kind, m), r) for r in hit.tolist()]
+            refs = self._carry(i0) + refs
+        built = self._build(refs)
+        return [t for r in refs if (t := built.get(r)) is not None]
+
+    def history(self, buckets: int = 1000) -> dict[str, Any]:
+        """The whole run downsampled to at most ``buckets`` spans of steps, per method: records, the largest and
+        smallest staleness (latency offline), untrusted and failed records (for the page's timeline)."""
+        with self._lock:
+            n = self.n_steps
+            b = max(1, min(int(buckets), n or 1))
+            key = (n, b, tuple((m, len(r.off), len(r.pending)) for m, r in self._recs.items()))
+            if self._history is not None and self._history[0] == key:
+                return self._history[1]
+            out: dict[str, Any] = {"n": n, "buckets": b, "methods": {}}
+            for m, rows in self._recs.items():
+                ii = rows.i.a
+                sel = ii >= 0
+                k = (ii[sel] * b // max(n, 1)).astype(np.int64)
+                vals = rows.val.a[sel].astype(np.float64)
+                hi, lo = np.full(b, np.nan), np.full(b, np.nan)
+                fin = np.isfinite(vals)
+                np.fmax.at(hi, k[fin], vals[fin])
+                np.fmin.at(lo, k[fin], vals[fin])
+
+                def nums(a: np.ndarray) -> list[float | None]:
+                    return [None if not np.isfinite(v) else float(v) for v in a.tolist()]
+
+                out["methods"][m] = {
+                    "count": np.bincount(k, minlength=b).tolist(), "max": nums(hi), "min": nums(lo),
+                    "untrusted": np.bincount(k, weights=rows.trusted.a[sel] == 0, minlength=b).astype(int).tolist(),
+                    "errors": np.bincount(k, weights=~rows.ok.a[sel], minlength=b).astype(int).tolist()}
+            self._history = (key, out)
+            return out
+
+    # ---------------------------------------------------------------- building items
+    def _mcode(self, kind: int, m: str) -> int:
+        code = self._mcodes.get((kind, m))
+        if code is None:
+            code = self._mcodes[(kind, m)] = len(self._mnames)
+            self._mnames.append((kind, m))
+        return code
+
+    def _carry(self, i0: int) -> list[tuple[int, int, int]]:
+        refs = []
+        for m, rows in self._recs.items():
+            ii = rows.i.a
+            before = np.flatnonzero((ii >= 0) & (ii < i0))
+            if len(before):
+                last = before[np.argsort(ii[before], kind="stable")[-CARRY:]]
+                refs += [(_REC, self._mcode(_REC, m), r) for r in last.tolist()]
+        return refs
+
+    def _build(self, refs: list[tuple[int, int, int]]) -> dict[tuple[int, int, int], str]:
+        """JSON text of the items ``(kind, method code, step index or row number)``, from the cache or the rows."""
+        out: dict[tuple[int, int, int], str] = {}
+        if not refs:
+            return out
+        with self._build_lock:
+            missing = []
+            with self._lock:
+                for r in refs:
+                    t = self._cache.get(r)
+                    if t is None:
+                        missing.append(r)
+                    else:
+                        self._cache.move_to_end(r)
+                        out[r] = t
+                if not missing:
+                    return out
+                builder, traj = self._builder, self._traj
+                jobs: dict[Any, list[tuple[tuple[int, int, int], int, int, Any]]] = {}
+                for r in set(missing):
+                    kind, m, a = r
+                    if kind == _STEP:
+                        if a < self.n_steps:
+                            jobs.setdefault(("traj",), []).append((r, int(self._t_off.a[a]), int(self._t_len.a[a]),
+                                                                   int(self._t_key.a[a])))
+                        continue
+                    km = self._mnames[m] if m < len(self._mnames) else None
+                    rows = (self._recs if kind == _REC else self._fallbacks).get(km[1]) if km else None
+                    if rows is not None and a < len(rows.off):
+                        jobs.setdefault((kind, km[1]), []).append((r, int(rows.off.a[a]), int(rows.len.a[a]),
+                                                                   int(rows.i.a[a])))
+                tails = {key: (traj if key == ("traj",) else (self._recs if key[0] == _REC else
+                                                              self._fallbacks)[key[1]].tail) for key in jobs}
+            if builder is None:
+                return out
+            for key, items in jobs.items():
+                items.sort(key=lambda j: j[1])
+                tail = tails[key]
+                parsed = tail.read([j[1] for j in items], [j[2] for j in items]) if tail is not None else []
+                header = tail.header or [] if tail is not None else []
+                for (r, _off, _len, extra), fields in zip(items, parsed):
+                    if fields is None:
+                        continue
+                    row = dict(zip(header, fields))
+                    try:
+                        if key == ("traj",):
+                            item = builder.step_item(r[2], row, extra // _KEY_E, extra % _KEY_E)
+                        elif key[0] == _REC:
+                            item = builder.rec_item(key[1], row, extra)
+                        else:
+                            item = builder.fallback_item(key[1], row, extra)
+                    except Exception as exc:  # noqa: BLE001 - a damaged row is reported, not fatal
+                        self.problems[f"row {key[-1]}"] = (f"{tail.path.name}: a row could not be read: "
+                                                           f"{type(exc).__name__}: {exc}")[:300]
+                        continue
+                    if item is not None:
+                        out[r] = dumps(item)
+            with self._lock:
+                for r in missing:
+                    if r in out:
+                        self._cache[r] = out[r]
+                while len(self._cache) > ITEM_CACHE:
+                    self._cache.popitem(last=False)
+        return out
 
     # ---------------------------------------------------------------- polling
     def poll(self) -> bool:
-        """Read what is new in the folder; True when items were appended."""
-        before = len(self._items)
-        out: list[dict[str, Any]] = []
-        self._poll_meta(out)
+        """Read what is new in the folder; True when entries were appended."""
+        before = len(self)
+        self._poll_meta()
         if self.meta is not None:
-            self._poll_rows(out)
-        self._poll_status(out)
-        self._append(out)
-        added = len(self._items) > before
+            self._poll_rows()
+        self._poll_status()
+        added = len(self) > before
         if added:
+            new = len(self) - before
+            if new <= _PREBUILD:  # the live edge: built now, so every stream sends text it already has
+                self.entries_from(before, new)
             for fn in list(self._listeners):
                 try:
                     fn()
@@ -296,13 +461,37 @@ class RunFeed:
                     pass
         return added
 
+    def _append_ctrl(self, item: dict[str, Any]) -> None:
+        text = dumps(item)
+        with self._lock:
+            self._ctrl[len(self)] = text
+            self._log_kind.extend([_CTRL])
+            self._log_a.extend([0])
+            self._log_m.extend([0])
+            if item["type"] == "meta":
+                self._last_meta = text
+            elif item["type"] == "status":
+                self._last_status = text
+
+    def _append(self, kind: int, m: int, a: np.ndarray) -> None:
+        self._log_kind.extend(np.full(len(a), kind, dtype=np.uint8))
+        self._log_a.extend(a)
+        self._log_m.extend(np.full(len(a), m, dtype=np.int16))
+
     def _problem(self, key: str, text: str) -> None:
         if text:
             self.problems[key] = text
         else:
             self.problems.pop(key, None)
 
-    def _poll_meta(self, out: list[dict[str, Any]]) -> None:
+    def _restart(self) -> None:
+        with self._lock:
+            base = len(self)
+            self._reset_state()
+            self._log_base = base
+        self._append_ctrl({"type": "reset"})
+
+    def _poll_meta(self) -> None:
         path = self.root / "run.json"
         try:
             st = path.stat()
@@ -326,333 +515,159 @@ class RunFeed:
                tuple((m, i.get("kind")) for m, i in meta["methods"].items()),
                dumps(meta.get("fallback")) if isinstance(meta.get("fallback"), dict) else None)
         if self.meta is not None and sig[:3] != self._meta_sig[:3]:
-            # another run in the same folder (overwrite): everything starts over
-            self._reset_state()
+            self._restart()  # another run in the same folder (overwrite): everything starts over
             self._meta_key = key
-            out.append({"type": "reset"})
         changed = sig != self._meta_sig
         self.meta, self._meta_sig = meta, sig
         if changed:
-            if self._spec is None:
-                self._spec = self._lookup(str(meta.get("env", "")))
-            out.append(self._meta_item(meta))
+            with self._build_lock:
+                if self._spec is None:
+                    self._spec = self._lookup(str(meta.get("env", "")))
+                if self._builder is None:
+                    self._builder = ItemBuilder(meta, self._spec)
+                item = self._builder.meta_item(meta)
+            self._append_ctrl(item)
+        elif self._builder is not None:
+            self._builder.meta = meta
 
-    def _groups(self, meta: dict[str, Any]) -> dict[str, list[str]]:
-        feats = list(meta["feature_names"])
-        groups = dict(getattr(self._spec, "feature_groups", None) or {})
-        if groups and all(isinstance(v, (list, tuple)) and all(f in feats for f in v) for v in groups.values()):
-            return {str(k): list(v) for k, v in groups.items()}
-        return {f: [f] for f in feats}
-
-    def _meta_item(self, meta: dict[str, Any]) -> dict[str, Any]:
-        scene = None
-        fn = getattr(self._spec, "scene", None)
-        if callable(fn) and callable(getattr(self._spec, "scene_shapes", None)):
-            try:
-                scene, dropped = _clean_scene(fn(dict(meta)))
-                self._shape_drops += dropped
-                self._scene_error = "" if scene is not None else "the environment's scene is not a valid scene"
-            except Exception as exc:  # noqa: BLE001 - an outside plugin's scene must not take the page down
-                self._scene_error = f"the environment's scene failed: {type(exc).__name__}: {exc}"[:300]
-        live = meta.get("live") if isinstance(meta.get("live"), dict) else None
-        fb = meta.get("fallback") if isinstance(meta.get("fallback"), dict) else {}
-        self._groups_cache = self._groups(meta)
-        return {
-            "type": "meta", "env": str(meta.get("env", "")), "agent": str(meta.get("agent", "")),
-            "feature_names": list(meta["feature_names"]), "feature_units": list(meta.get("feature_units") or []),
-            "action_names": list(meta["action_names"]), "action_units": list(meta.get("action_units") or []),
-            "state_low": _vec(meta["state_low"]), "state_high": _vec(meta["state_high"]),
-            "action_low": _vec(meta["action_low"]), "action_high": _vec(meta["action_high"]),
-            "control_period_s": float(meta["control_period_s"]),
-            "live": None if live is None else {"period_s": _num(live.get("period_s")),
-                                                "speed": _num(live.get("speed"))},
-            "methods": [{"name": m, "kind": str(i.get("kind")), "surrogate": bool((i.get("tags") or {}).get(
-                "surrogate", False)), "fit_error": str(i.get("fit_error") or "")}
-                for m, i in meta["methods"].items()],
-            "groups": [[g, fs] for g, fs in self._groups_cache.items()],
-            "fallback": str(fb["method"]) if "method" in fb else None,
-            "trust_threshold_pct": 100.0 * float(meta.get("trust_threshold") or 0.05),
-            "scene": scene, "started_at": str(meta.get("started_at", "")),
-        }
-
-    def _poll_rows(self, out: list[dict[str, Any]]) -> None:
+    def _poll_rows(self) -> None:
         meta = self.meta
         assert meta is not None
         if self._traj is None:
-            self._traj = CsvTail(self.root, self.root / "trajectory.csv")
+            self._traj = CsvRows(self.root, self.root / "trajectory.csv", {"episode": "int", "step": "int"})
+        want = {"episode": "int", "step": "int", "ok": "flag", "latency_s": "float", "staleness_s": "float",
+                "trusted": "flag"}
         for m in meta["methods"]:  # names are checked against NAME_PATTERN by check_run_meta: no path parts
             if m not in self._recs:
-                self._recs[m] = CsvTail(self.root, self.root / "records" / f"{m}.csv")
+                self._recs[m] = _Rows(CsvRows(self.root, self.root / "records" / f"{m}.csv", want))
         fb = meta.get("fallback") if isinstance(meta.get("fallback"), dict) else {}
         for s in fb.get("surrogates", []) or []:
             if s in meta["methods"] and s not in self._fallbacks:
-                self._fallbacks[s] = CsvTail(self.root, self.root / "records" / f"{s}_fallback.csv")
-        rows, reset = self._traj.poll()
+                self._fallbacks[s] = _Rows(CsvRows(self.root, self.root / "records" / f"{s}_fallback.csv",
+                                                   {"episode": "int", "step": "int", "ok": "flag"}))
+        batch, reset = self._traj.poll()
         if reset:
-            self._restart(out)
+            self._restart()
             return
         self._problem("trajectory.csv", "trajectory.csv " + self._traj.refused if self._traj.refused else "")
-        if rows:
-            self._steps(rows, out)
-        for m, tail in self._recs.items():
-            rows, reset = tail.poll()
-            if reset:
-                self._restart(out)
-                return
-            self._problem(f"records/{m}.csv", f"records/{m}.csv {tail.refused}" if tail.refused else "")
-            self._pending.extend(("rec", m, dict(zip(tail.header or [], r))) for r in rows)
-        for m, tail in self._fallbacks.items():
-            rows, reset = tail.poll()
-            if not reset:
-                self._pending.extend(("fallback", m, dict(zip(tail.header or [], r))) for r in rows)
-        if self._pending:
-            waiting = []
-            for kind, m, row in self._pending:
-                key = (_int(row.get("episode")), _int(row.get("step")))
-                i = self._index.get(key)
-                if i is None:
-                    waiting.append((kind, m, row))
+        if batch is not None and len(batch):
+            self._steps(batch)
+        new: dict[tuple[int, str], tuple[np.ndarray, np.ndarray]] = {}
+        for kind, table in ((_REC, self._recs), (_FALLBACK, self._fallbacks)):
+            for m, rows in table.items():
+                got, reset = rows.tail.poll()
+                if reset:
+                    if kind == _REC:
+                        self._restart()
+                        return
                     continue
-                try:
-                    item = self._rec_item(m, row, i) if kind == "rec" else self._fallback_item(m, row, i)
-                except Exception as exc:  # noqa: BLE001 - a damaged row is counted, not fatal
-                    self._problem(f"row {m}", f"records/{m}.csv: a row could not be read: {type(exc).__name__}: "
-                                              f"{exc}"[:300])
-                    continue
-                if item is not None:
-                    out.append(item)
-            self._pending = waiting
+                if kind == _REC:
+                    self._problem(f"records/{m}.csv", f"records/{m}.csv {rows.tail.refused}"
+                                  if rows.tail.refused else "")
+                if got is not None and len(got):
+                    if kind == _FALLBACK:  # a failed fallback explanation has no item
+                        got = got.select(got.fields["ok"] == ord("1"))
+                    with self._lock:
+                        new[(kind, m)] = rows.add(got)
+        with self._lock:
+            for kind, table in ((_REC, self._recs), (_FALLBACK, self._fallbacks)):
+                for m, rows in table.items():
+                    got_rows, got_keys = new.get((kind, m), (np.zeros(0, np.int64), np.zeros(0, np.int64)))
+                    bad = got_keys < 0
+                    rows.tail.bad_rows += int(bad.sum())
+                    cand = np.concatenate([rows.pending, got_rows[~bad]])
+                    keys = np.concatenate([rows.pending_keys, got_keys[~bad]])
+                    if not len(cand):
+                        continue
+                    steps = self._find(keys)
+                    hit = steps >= 0
+                    rows.i.a[cand[hit]] = steps[hit]
+                    rows.pending, rows.pending_keys = cand[~hit], keys[~hit]
+                    self._append(kind, self._mcode(kind, m), cand[hit])
 
-    def _restart(self, out: list[dict[str, Any]]) -> None:
-        self._reset_state()
-        out.append({"type": "reset"})
+    def _find(self, keys: np.ndarray) -> np.ndarray:
+        """The step index of each key (-1: no such step yet)."""
+        if self._monotonic:
+            sk, order = self._t_key.a, None
+        else:
+            if self._sorted is None:
+                order = np.argsort(self._t_key.a, kind="stable")
+                self._sorted = (self._t_key.a[order], order)
+            sk, order = self._sorted
+        if not len(sk) or not len(keys):
+            return np.full(len(keys), -1, dtype=np.int64)
+        pos = np.minimum(np.searchsorted(sk, keys), len(sk) - 1)
+        hit = sk[pos] == keys
+        idx = pos if order is None else order[pos]
+        return np.where(hit, idx, -1)
 
-    def _steps(self, rows: list[list[str]], out: list[dict[str, Any]]) -> None:
+    def _steps(self, batch: RowBatch) -> None:
         meta = self.meta
         assert meta is not None and self._traj is not None
-        header = self._traj.header or []
-        col = {c: k for k, c in enumerate(header)}
-        feats, acts = list(meta["feature_names"]), list(meta["action_names"])
-        try:
-            fi = [col[f] for f in feats]
-            ai = [col[f"action.{a}"] for a in acts]
-            ei, si = col["episode"], col["step"]
-        except KeyError as exc:
-            self._problem("trajectory.csv", f"trajectory.csv lacks column {exc}")
+        header = set(self._traj.header or [])
+        need = ["episode", "step", *meta["feature_names"], *(f"action.{a}" for a in meta["action_names"])]
+        lacking = [c for c in need if c not in header]
+        if lacking:
+            self._problem("trajectory.csv", f"trajectory.csv lacks column {lacking[0]!r}")
             return
-        ti, ri = col.get("sim_time_s"), col.get("reward")
-        shapes_fn = getattr(self._spec, "scene_shapes", None) if callable(getattr(self._spec, "scene", None)) \
-            else None
-        for r in rows:
-            e, s = _int(r[ei]), _int(r[si])
-            if e is None or s is None or (e, s) in self._index:
-                self._traj.bad_rows += 1
-                continue
-            x = [_cell(r[k]) for k in fi]
-            a = [_cell(r[k]) for k in ai]
-            i = len(self._index)
-            self._index[(e, s)] = i
-            self._ep_last[e] = i
-            item: dict[str, Any] = {"type": "step", "i": i, "e": e, "s": s,
-                                    "t": _cell(r[ti]) if ti is not None else None,
-                                    "r": _cell(r[ri]) if ri is not None else None, "x": x, "a": a}
-            if shapes_fn is not None and None not in x and None not in a:
-                item["shapes"] = self._shapes(shapes_fn, x, a, False)
-            out.append(item)
-
-    def _shapes(self, fn: Callable[..., Any], x: list, a: list, overlay: bool) -> list[dict[str, Any]]:
-        try:
-            raw = fn(np.asarray(x, dtype=np.float64), np.asarray(a, dtype=np.float64), overlay=overlay)
-        except Exception as exc:  # noqa: BLE001
-            self._scene_error = f"the environment's scene_shapes failed: {type(exc).__name__}: {exc}"[:300]
-            return []
-        shapes, dropped = clean_shapes(raw)
-        self._shape_drops += dropped
-        return shapes
-
-    # ---------------------------------------------------------------- records
-    def _rec_item(self, method: str, row: dict[str, str], i: int) -> dict[str, Any] | None:
-        meta = self.meta
-        assert meta is not None
-        info = meta["methods"].get(method, {})
-        kind = str(info.get("kind"))
-        surrogate = bool((info.get("tags") or {}).get("surrogate", False))
-        feats, acts = list(meta["feature_names"]), list(meta["action_names"])
-        ok = row.get("ok") == "1"
-        lat = _cell(row.get("latency_s", ""))
-        stale = _cell(row.get("staleness_s", "")) if "staleness_s" in row else None
-        live = meta.get("live") if isinstance(meta.get("live"), dict) else None
-        period = _num((live or {}).get("period_s")) or float(meta["control_period_s"])
-        ready = i  # offline runs explain each step before the next one: the record belongs to its own step
-        if stale is not None and period > 0:  # live: the first step at which it was finished
-            ready = i + int(math.floor(max(stale, 0.0) / period))
-        item: dict[str, Any] = {
-            "type": "rec", "m": method, "kind": kind, "i": i, "e": _int(row.get("episode")),
-            "s": _int(row.get("step")), "ok": ok, "err": row.get("error", "")[:500], "lat": lat, "stale": stale,
-            "skip": _int(row.get("skipped_before")) if row.get("skipped_before") else None, "ready": ready,
-        }
-        trusted_cell = row.get("trusted", "")
-        trusted = None if not surrogate or trusted_cell == "" else trusted_cell == "1"
-        item["trusted"] = trusted
-        item["reason"] = row.get("trust_reason", "")[:500]
-        item["label"] = self._label(method, row, acts) if trusted is False else ""
-        if not ok:
-            return item
-        x = np.array([_cell(row.get(f"state.{f}", "")) for f in feats], dtype=np.float64)
-        a = np.array([_cell(row.get(f"action.{o}", "")) for o in acts], dtype=np.float64)
-        extras = _extras(row.get("extras", ""))
-        if kind == "attribution":
-            attr = np.array([[_cell(row.get(f"attr.{o}.{f}", "")) for f in feats] for o in acts], dtype=np.float64)
-            attr = np.where(np.isfinite(attr), attr, 0.0)
-            item.update(self._shares(attr, feats))
-            item["attr"] = [_vec(r) for r in attr]
-            item["base"] = [_cell(row.get(f"base.{o}", "")) for o in acts]
-            item["pred"] = [_cell(row.get(f"pred.{o}", "")) for o in acts]
-            rules = _rules(extras, feats, list(meta.get("feature_units") or [""] * len(feats)), acts, x)
-            if rules is not None:
-                item["rules"] = rules
-        else:
-            item.update(self._counterfactual(row, extras, x, a, feats, acts, meta))
-        return item
-
-    def _shares(self, attr: np.ndarray, feats: list[str]) -> dict[str, Any]:
-        groups = getattr(self, "_groups_cache", None) or {f: [f] for f in feats}
-        return {"groups": _vec(compress_attributions(attr, feats, groups)),
-                "features": _vec(compress_attributions(attr, feats, {f: [f] for f in feats}))}
-
-    def _label(self, method: str, row: dict[str, str], acts: list[str]) -> str:
-        pct = [_cell(row.get(f"gap_pct.{o}", "")) for o in acts]
-        if any(p is not None for p in pct):
-            j = max(range(len(acts)), key=lambda k: -1.0 if pct[k] is None else pct[k])
-            return untrusted_label(method, acts[j], float(pct[j]))
-        reason = row.get("trust_reason", "")
-        return f"UNTRUSTED: {method}: {reason}" if reason else f"UNTRUSTED: {method}"
-
-    def _counterfactual(self, row: dict[str, str], extras: dict[str, Any], x: np.ndarray, a: np.ndarray,
-                        feats: list[str], acts: list[str], meta: dict[str, Any]) -> dict[str, Any]:
-        found = (_cell(row.get("found", "")) or 0) > 0
-        out: dict[str, Any] = {"found": found, "valid": (_cell(row.get("valid", "")) or 0) > 0,
-                               "feasible": (_cell(row.get("feasible", "")) or 0) > 0}
-        if not found:
-            msg = extras.get("message")
-            out["sentence"] = f"No counterfactual for this step: {msg}" if isinstance(msg, str) and msg \
-                else "No counterfactual found for this step."
-            return out
-        cf_x = np.array([_cell(row.get(f"cf_state.{f}", "")) for f in feats], dtype=np.float64)
-        cf_a = np.array([_cell(row.get(f"cf_action.{o}", "")) for o in acts], dtype=np.float64)
-        out["cf_x"], out["cf_a"] = _vec(cf_x), _vec(cf_a)
-        sspan = np.asarray(meta["state_high"], dtype=np.float64) - np.asarray(meta["state_low"], dtype=np.float64)
-        aspan = np.asarray(meta["action_high"], dtype=np.float64) - np.asarray(meta["action_low"], dtype=np.float64)
-        funits = list(meta.get("feature_units") or [""] * len(feats))
-        aunits = list(meta.get("action_units") or [""] * len(acts))
-        if np.isfinite(cf_x).all() and np.isfinite(cf_a).all() and np.isfinite(x).all() and np.isfinite(a).all():
-            da = cf_a - a
-            out["sentence"] = counterfactual_sentence(feats, funits, cf_x - x, sspan, acts, aunits, da, aspan)
-            try:
-                eng = engineered_sentence(extras, acts, aunits, da, aspan)
-            except (TypeError, ValueError):
-                eng = None
-            if eng:
-                out["engineered"] = eng
-            fn = getattr(self._spec, "scene_shapes", None) if callable(getattr(self._spec, "scene", None)) \
-                else None
-            if fn is not None:
-                out["overlay"] = self._shapes(fn, _vec(cf_x), _vec(cf_a), True)
-        return out
-
-    def _fallback_item(self, surrogate: str, row: dict[str, str], i: int) -> dict[str, Any] | None:
-        meta = self.meta
-        assert meta is not None
-        if row.get("ok") != "1":
-            return None
-        feats, acts = list(meta["feature_names"]), list(meta["action_names"])
-        attr = np.array([[_cell(row.get(f"attr.{o}.{f}", "")) for f in feats] for o in acts], dtype=np.float64)
-        attr = np.where(np.isfinite(attr), attr, 0.0)
-        item = {"type": "fallback", "m": surrogate, "fb": row.get("method", ""), "i": i,
-                "e": _int(row.get("episode")), "s": _int(row.get("step")), "lat": _cell(row.get("latency_s", ""))}
-        item.update(self._shares(attr, feats))
-        return item
+        keys = _keys(batch.fields["episode"], batch.fields["step"])
+        with self._lock:
+            ok = keys >= 0
+            ok &= self._find(keys) < 0  # a step that is already there
+            _, first = np.unique(keys, return_index=True)
+            once = np.zeros(len(keys), dtype=bool)
+            once[first] = True
+            ok &= once  # twice in this batch
+            self._traj.bad_rows += int((~ok).sum())
+            k = keys[ok]
+            if not len(k):
+                return
+            last = self._t_key.a[-1] if len(self._t_key) else -1
+            if self._monotonic and not (k[0] > last and (len(k) < 2 or bool(np.all(np.diff(k) > 0)))):
+                self._monotonic = False
+            self._sorted = None
+            n0 = self.n_steps
+            self._t_off.extend(batch.offsets[ok])
+            self._t_len.extend(batch.lengths[ok])
+            self._t_key.extend(k)
+            self._t_log.extend(len(self) + np.arange(len(k)))
+            self._append(_STEP, 0, np.arange(n0, n0 + len(k)))
 
     # ---------------------------------------------------------------- status
-    def _poll_status(self, out: list[dict[str, Any]]) -> None:
+    def _poll_status(self) -> None:
         finished = bool(self.meta and self.meta.get("finished"))
         if not self._summary_seen:
             try:
                 self._summary_seen = (self.root / "summary.json").is_file()
             except OSError:
                 pass
-        tails = ([self._traj] if self._traj else []) + list(self._recs.values()) + list(self._fallbacks.values())
+        tails = ([self._traj] if self._traj else []) + [r.tail for r in self._recs.values()] + \
+            [r.tail for r in self._fallbacks.values()]
         bad = sum(t.bad_rows for t in tails)
         held = sum(1 for t in tails if t.pending_bytes)
+        size = sum(t.size for t in tails)
+        indexed = 1.0 if not size else min(1.0, sum(min(t.offset, t.size) for t in tails) / size)
         problems = dict(self.problems)
         if bad:
             problems["rows"] = f"{bad} row(s) could not be read and were skipped"
-        if self._shape_drops:
-            problems["shapes"] = f"{self._shape_drops} malformed scene shape(s) dropped"
-        if self._scene_error:
-            problems["scene"] = self._scene_error
+        builder = self._builder
+        if builder is not None and builder.shape_drops:
+            problems["shapes"] = f"{builder.shape_drops} malformed scene shape(s) dropped"
+        if builder is not None and builder.scene_error:
+            problems["scene"] = builder.scene_error
+        waiting = sum(len(r.pending) for r in self._recs.values()) + \
+            sum(len(r.pending) for r in self._fallbacks.values())
+        #: every byte of the folder's files read (a stream that follows the last steps waits for it)
+        self.caught_up = indexed >= 1.0
         sig = (finished, self._summary_seen, self.meta is not None, held, tuple(sorted(problems.items())),
-               len(self._pending))
+               waiting, round(indexed, 2) if indexed < 1 else 1.0, self.n_steps if indexed < 1 else None)
         if sig == self._status_sig:
             return
         self._status_sig = sig
-        out.append({"type": "status", "finished": finished or self._summary_seen, "has_meta": self.meta is not None,
-                    "steps": len(self._index), "held_back": held, "waiting_records": len(self._pending),
-                    "problems": [v for _, v in sorted(problems.items())], "time": time.time()})
-
-
-def _int(v: Any) -> int | None:
-    try:
-        f = float(v)
-    except (TypeError, ValueError):
-        return None
-    if not math.isfinite(f) or f != int(f):
-        return None
-    return int(f)
-
-
-def _extras(text: str) -> dict[str, Any]:
-    if not text or not text.strip():
-        return {}
-    try:
-        v = json.loads(text, parse_constant=lambda c: None)
-    except (ValueError, RecursionError):
-        return {}
-    return v if isinstance(v, dict) else {}
-
-
-def _rules(extras: dict[str, Any], feats: list[str], units: list[str], acts: list[str],
-           state: np.ndarray) -> dict[str, Any] | None:
-    """The decision path of a tree surrogate's record (as :mod:`xaiframe.viz.tree` reads it), or ``None``."""
-    path = extras.get("path")
-    if not isinstance(path, list) or not path:
-        return None
-    chains = path if isinstance(path[0], list) else [path]
-    leaves = extras.get("leaf")
-    leaves = leaves if isinstance(leaves, list) else [leaves] * len(chains)
-    coef = np.asarray(extras.get("coef", []), dtype=np.float64) if extras.get("coef") is not None else np.zeros(0)
-    icpt = np.asarray(extras.get("intercept", []), dtype=np.float64).reshape(-1) \
-        if extras.get("intercept") is not None else np.zeros(0)
-    has_fn = coef.shape == (len(acts), len(feats)) and icpt.shape == (len(acts),)
-    out_chains = []
-    for j, chain in enumerate(chains):
-        steps = []
-        for p in chain:
-            if not isinstance(p, dict):
-                return None
-            f = feature_name(p, feats)
-            k = feats.index(f)
-            u = units[k] if k < len(units) and units[k] not in ("", "-", None) else ""
-            steps.append({"f": f, "thr": _num(p.get("threshold")), "v": _num(state[k]), "left": bool(p.get("went_left")),
-                          "unit": u or "", "node": _int(p.get("node"))})
-        fns = []
-        if has_fn:
-            outs = range(len(acts)) if len(chains) == 1 else [j] if j < len(acts) else []
-            fns = [leaf_function_text(acts[o], coef[o], float(icpt[o]), feats, state) for o in outs]
-        out_chains.append({"output": acts[j] if len(chains) > 1 and j < len(acts) else None,
-                           "leaf": leaves[j] if j < len(leaves) and isinstance(leaves[j], (int, str)) else None,
-                           "path": steps, "functions": fns})
-    return {"chains": out_chains}
+        self._append_ctrl({"type": "status", "finished": finished or self._summary_seen,
+                           "has_meta": self.meta is not None, "steps": self.n_steps, "held_back": held,
+                           "waiting_records": waiting, "indexed": round(indexed, 4),
+                           "problems": [v for _, v in sorted(problems.items())], "time": time.time()})
 
 
 def _installed_spec(env_name: str) -> Any:

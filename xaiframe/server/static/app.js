@@ -1,17 +1,13 @@
 // xaiframe live page: draws the run folder's stream (Server-Sent Events of JSON items) in SVG and canvas.
 // Every text taken from the data is set with textContent / setAttribute: names are never parsed as HTML.
+// What it holds is bounded (store.js): a short run whole; of a long one the last steps from the stream,
+// blocks of steps asked for where the page is (/api/window) and the run downsampled for the timeline.
 "use strict";
 (function () {
-  const SVGNS = "http://www.w3.org/2000/svg";
-  // Okabe-Ito
-  const ROLE = {
-    agent: { stroke: "#0072B2", fill: "#0072B2" }, force: { stroke: "#D55E00", fill: "#D55E00" },
-    overlay: { stroke: "#CC79A7", fill: "#CC79A7" }, water: { stroke: "none", fill: "#EAF3FA" },
-    land: { stroke: "#8C7F66", fill: "#CFC6B4" }, berth: { stroke: "#009E73", fill: "#009E73" },
-    path: { stroke: "#56B4E9", fill: "none" }, guide: { stroke: "#999999", fill: "none" },
-    pivot: { stroke: "#333333", fill: "#333333" }, label: { stroke: "#222222", fill: "#222222" },
-  };
-  const LANE_COLOURS = ["#0072B2", "#E69F00", "#009E73", "#CC79A7", "#56B4E9", "#D55E00", "#000000"];
+  const { ROLE, svg, drawShape, pxScale } = XaiScene;
+  const BLOCK = XaiStore.BLOCK;
+  const SMALL_RUN = (XaiStore.BLOCK * XaiStore.MAX_BLOCKS) / 2; // steps: a run this short is streamed whole
+  const HISTORY_BUCKETS = 1000; // the timeline's spans of steps
 
   const $ = (id) => document.getElementById(id);
   const params = new URLSearchParams(location.search);
@@ -20,26 +16,23 @@
 
   const dbg = (window.__xai = {
     items: 0, batches: 0, updates: 0, renders: 0, shown: [], errors: [], firstItemAt: null, lastBatchAt: 0,
-    renderMs: [], receivedAt: {}, renderedAt: {},
+    renderMs: [], receivedAt: {}, renderedAt: {}, windows: 0, histories: 0,
   });
   window.addEventListener("error", (e) => dbg.errors.push(String(e.message)));
 
   const S = {
-    meta: null, steps: [], recs: {}, fb: {}, epFirst: {}, epLast: {}, cur: -1, playing: false, follow: false,
+    meta: null, store: new XaiStore(), fetching: new Set(), carryTo: null, histAt: -Infinity, histBusy: false,
+    cur: -1, playing: false, follow: false,
     followSet: false, acc: 0, lastT: 0, finished: false, dirtyTimeline: true, status: null, lastDataAt: 0,
     allFeatures: false, showCf: true, ui: {}, lastRendered: -2,
   };
+  const timeline = new XaiTimeline($("timeline"));
 
   // ------------------------------------------------------------------ helpers
   function el(tag, cls, text) {
     const e = document.createElement(tag);
     if (cls) e.className = cls;
     if (text !== undefined && text !== null) e.textContent = String(text);
-    return e;
-  }
-  function svg(tag, attrs) {
-    const e = document.createElementNS(SVGNS, tag);
-    for (const k in attrs) if (attrs[k] !== undefined && attrs[k] !== null) e.setAttribute(k, String(attrs[k]));
     return e;
   }
   function fmt(v) {
@@ -56,8 +49,18 @@
   const unitOf = (units, k) => (units && units[k] && units[k] !== "-" ? units[k] : "");
 
   // ------------------------------------------------------------------ the stream
-  function connect() {
-    const es = new EventSource(withToken("/api/stream"));
+  // a short run (or one not started) streams whole, as written; a long one from its last block on (a finished
+  // one from its end: the page starts at step 0 and asks for the blocks it shows)
+  async function start() {
+    let st = null;
+    try { st = await (await fetch(withToken("/api/status"))).json(); } catch (e) { dbg.errors.push("status: " + e); }
+    const whole = !st || st.steps <= SMALL_RUN;
+    S.store.fromStart = whole;
+    connect(whole ? "/api/stream" : "/api/stream?tail=" + (st.finished ? 0 : BLOCK) + "&block=" + BLOCK);
+  }
+
+  function connect(url) {
+    const es = new EventSource(withToken(url));
     es.addEventListener("open", () => setConn("connected"));
     es.addEventListener("error", () => setConn(es.readyState === 2 ? "disconnected" : "reconnecting…"));
     es.addEventListener("items", (ev) => {
@@ -67,6 +70,7 @@
       if (dbg.firstItemAt === null) dbg.firstItemAt = now;
       dbg.batches += 1; dbg.lastBatchAt = now;
       for (const it of arr) { dbg.items += 1; handle(it, now); }
+      S.carryTo = null; // a tail's records come in its own message
       S.lastDataAt = Date.now();
     });
   }
@@ -76,38 +80,37 @@
     switch (it.type) {
       case "meta": onMeta(it); break;
       case "reset": onReset(); break;
+      case "tail": S.carryTo = it.from; break;
       case "step": onStep(it, now); break;
       case "rec": onRec(it); break;
-      case "fallback": (S.fb[it.m] = S.fb[it.m] || {})[it.i] = it; break;
+      case "fallback": S.store.addFallback(it); break;
       case "status": onStatus(it); break;
     }
   }
 
   function onReset() {
-    S.steps = []; S.recs = {}; S.fb = {}; S.epFirst = {}; S.epLast = {}; S.cur = -1; S.lastRendered = -2;
+    S.store.reset(); S.store.fromStart = true; // what follows a reset is the new run from its first step
+    S.cur = -1; S.lastRendered = -2;
     S.dirtyTimeline = true; S.finished = false;
     if (S.meta) onMeta(S.meta);
   }
 
   function onStep(it, now) {
-    S.steps[it.i] = it;
-    if (!(it.e in S.epFirst)) S.epFirst[it.e] = it.i;
-    S.epLast[it.e] = Math.max(S.epLast[it.e] ?? -1, it.i);
-    it.traces = {};
-    for (const sh of it.shapes || []) if (sh.type === "trace") it.traces[sh.id] = sh;
+    S.store.addStep(it, true);
     dbg.receivedAt[it.i] = Date.now();
-    $("slider").max = String(Math.max(0, S.steps.length - 1));
+    if (it.i % 1000 === 0) prune(it.i);
+    setSteps();
     S.dirtyTimeline = true;
+  }
+  function setSteps() { $("slider").max = String(Math.max(0, S.store.n - 1)); }
+  // the page's own measurements stay bounded too
+  function prune(i) {
+    for (const o of [dbg.receivedAt, dbg.renderedAt]) for (const k in o) if (k < i - 20000) delete o[k];
   }
 
   function onRec(it) {
-    const list = (S.recs[it.m] = S.recs[it.m] || []);
-    if (!list.length || list[list.length - 1].i <= it.i) list.push(it);
-    else { // out of order (rare): keep the list sorted by step index
-      let k = list.length;
-      while (k > 0 && list[k - 1].i > it.i) k--;
-      list.splice(k, 0, it);
-    }
+    if (S.carryTo !== null && it.i < S.carryTo) S.store.addCarry(S.carryTo, it);
+    else if (!S.store.addRec(it)) return; // a step the page does not hold: it comes with its block when needed
     S.dirtyTimeline = true;
     if (it.i === S.cur || it.ready <= S.cur) S.lastRendered = -2; // the shown step may change
   }
@@ -115,6 +118,7 @@
   function onStatus(it) {
     S.status = it;
     S.finished = !!it.finished;
+    if (it.steps > S.store.n) { S.store.n = it.steps; setSteps(); S.dirtyTimeline = true; }
     const p = $("problems");
     if (it.problems && it.problems.length) { p.hidden = false; p.textContent = "⚠ " + it.problems.join(" · "); }
     else p.hidden = true;
@@ -132,6 +136,8 @@
     m.className = "badge";
     if (S.finished) { m.textContent = (live ? "live run · " : "") + "finished · replay"; m.classList.add("finished"); }
     else if (S.meta) { m.textContent = live ? "live" : "being written"; m.classList.add("live"); }
+    const st = S.status;
+    if (st && st.indexed !== undefined && st.indexed < 1) m.textContent += " · reading " + Math.floor(100 * st.indexed) + " %";
   }
 
   // ------------------------------------------------------------------ meta: build the page
@@ -235,73 +241,15 @@
     }
   }
 
-  // one shape of the documented vocabulary (xaiframe.core.environment.EnvSpec) into group g
-  function drawShape(g, sh, overlay, k) {
-    const role = ROLE[overlay ? "overlay" : sh.role] || ROLE.label;
-    const stroke = overlay ? role.stroke : sh.stroke || role.stroke;
-    let fill = overlay ? "none" : sh.fill || role.fill;
-    const common = {
-      stroke: stroke, "stroke-width": sh.width !== undefined ? sh.width : 2, "vector-effect": "non-scaling-stroke",
-      "stroke-dasharray": sh.dash || overlay ? "6 4" : null, opacity: sh.opacity, "stroke-linecap": "round",
-      "stroke-linejoin": "round",
-    };
-    const kk = k || 1;
-    let e = null;
-    switch (sh.type) {
-      case "line":
-        e = svg("line", Object.assign({ x1: sh.x1, y1: -sh.y1, x2: sh.x2, y2: -sh.y2 }, common)); break;
-      case "polyline":
-        e = svg("polyline", Object.assign({ points: sh.points.map((p) => p[0] + "," + -p[1]).join(" "), fill: "none" },
-                                          common)); break;
-      case "polygon":
-        e = svg("polygon", Object.assign({ points: sh.points.map((p) => p[0] + "," + -p[1]).join(" "), fill: fill },
-                                         common)); break;
-      case "circle":
-        if (sh.role === "guide" || sh.role === "path") fill = sh.fill || "none";
-        e = svg("circle", Object.assign({ cx: sh.cx, cy: -sh.cy, r: sh.r, fill: fill }, common)); break;
-      case "arrow": {
-        const dx = sh.x2 - sh.x1, dy = sh.y2 - sh.y1, len = Math.hypot(dx, dy);
-        const grp = svg("g", {});
-        grp.appendChild(svg("line", Object.assign({ x1: sh.x1, y1: -sh.y1, x2: sh.x2, y2: -sh.y2 }, common)));
-        if (len > 0) {
-          const hl = Math.min(len * 0.45, (sh.head || 0) || 12 * kk), hw = hl * 0.55;
-          const ux = dx / len, uy = dy / len;
-          const bx = sh.x2 - ux * hl, by = sh.y2 - uy * hl;
-          const pts = [[sh.x2, sh.y2], [bx - uy * hw, by + ux * hw], [bx + uy * hw, by - ux * hw]];
-          grp.appendChild(svg("polygon", { points: pts.map((p) => p[0] + "," + -p[1]).join(" "), fill: stroke,
-                                           stroke: "none", opacity: sh.opacity }));
-        }
-        e = grp; break;
-      }
-      case "text": {
-        if (overlay === "closeup") return;
-        e = svg("text", { x: sh.x, y: -sh.y, fill: overlay ? role.fill : sh.fill || role.fill,
-                          "font-size": (sh.size || 12) * kk, "text-anchor": sh.anchor || "start" });
-        e.textContent = sh.text;
-        break;
-      }
-      default: return; // traces are drawn by drawTraces
-    }
-    g.appendChild(e);
-  }
-
-  // world units per CSS pixel of an svg (for text sizes and arrow heads)
-  function pxScale(svgEl, vb) {
-    const r = svgEl.getBoundingClientRect();
-    if (!r.width || !r.height) return vb[2] / 400;
-    return Math.max(vb[2] / r.width, vb[3] / r.height);
-  }
-
   function drawTraces(g, j) {
-    const cur = S.steps[j];
+    const cur = S.store.step(j);
     if (!cur) return;
-    const first = S.epFirst[cur.e];
     for (const id in cur.traces) {
       const t = cur.traces[id];
-      const lo = t.max_points ? Math.max(first, j - t.max_points + 1) : first;
+      const lo = S.store.episodeStart(j, t.max_points ? t.max_points - 1 : BLOCK * XaiStore.MAX_BLOCKS);
       const pts = [];
       for (let k = lo; k <= j; k++) {
-        const p = S.steps[k] && S.steps[k].traces[id];
+        const s = S.store.step(k), p = s && s.traces[id];
         if (p) pts.push(p.x + "," + -p.y);
       }
       if (pts.length > 1) {
@@ -374,32 +322,59 @@
     return { box, rows };
   }
 
-  // ------------------------------------------------------------------ which explanation is shown at step j
-  function latestRec(m, j) {
-    const list = S.recs[m];
-    if (!list || !list.length || !S.steps[j]) return null;
-    const e = S.steps[j].e;
-    let lo = 0, hi = list.length - 1, at = -1;
-    while (lo <= hi) { const mid = (lo + hi) >> 1; if (list[mid].i <= j) { at = mid; lo = mid + 1; } else hi = mid - 1; }
-    const last = S.epLast[e];
-    for (let k = at; k >= 0 && k > at - 64; k--) {
-      const r = list[k];
-      if (r.e !== e) return null;
-      if (r.ready <= j || (j === last && S.finished)) return r;
-    }
-    return null;
+  // ------------------------------------------------------------------ the blocks the page asks for
+  // step j's block (and the neighbour it is near) held, else asked for; false while j's block is missing
+  function ensure(j) {
+    const b = Math.floor(j / BLOCK), store = S.store;
+    const want = [b];
+    if (b > 0 && j - b * BLOCK < 64) want.push(b - 1); // the explanation shown may be from the block before
+    if ((b + 1) * BLOCK < store.n && (b + 1) * BLOCK - j < 100) want.push(b + 1); // playing on
+    let ready = true;
+    for (const k of want) if (!store.has(k)) { fetchBlock(k); if (k === b) ready = false; }
+    store.pinned = [b - 1, b, b + 1, Math.floor((store.n - 1) / BLOCK)]; // and the live edge
+    store.evict();
+    return ready;
+  }
+
+  async function fetchBlock(b) {
+    if (S.fetching.has(b)) return;
+    S.fetching.add(b);
+    try {
+      const r = await fetch(withToken("/api/window?from=" + b * BLOCK + "&to=" + (b + 1) * BLOCK));
+      const items = await r.json();
+      dbg.items += items.length; dbg.windows += 1;
+      S.store.addWindow(b, items);
+      S.lastRendered = -2; S.dirtyTimeline = true;
+    } catch (e) { dbg.errors.push("window " + b + ": " + e); }
+    finally { S.fetching.delete(b); }
+  }
+
+  // the run downsampled, asked for again when it grew by 1 % (at most every 2 s) or finished
+  async function refreshHistory() {
+    const store = S.store, h = store.history, now = performance.now();
+    if (S.histBusy || (store.fromStart && !store.dropped) || now - S.histAt < 2000) return;
+    if (h && h.n === store.n && (!S.finished || h.finished)) return;
+    if (h && store.n - h.n < Math.max(20, 0.01 * store.n) && !S.finished) return;
+    S.histBusy = true; S.histAt = now;
+    try {
+      const got = await (await fetch(withToken("/api/history?buckets=" + HISTORY_BUCKETS))).json();
+      got.finished = S.finished;
+      store.history = got; dbg.histories += 1; S.dirtyTimeline = true;
+    } catch (e) { dbg.errors.push("history: " + e); }
+    finally { S.histBusy = false; }
   }
 
   // ------------------------------------------------------------------ render one step
   function render(j) {
     const t0 = performance.now();
-    const st = S.steps[j];
+    if (!ensure(j)) return; // asked for: rendered when it is here
+    const st = S.store.step(j);
     if (!st || !S.meta) return;
     const meta = S.meta;
     $("episode").textContent = String(st.e);
     $("step").textContent = String(st.s);
     $("simtime").textContent = st.t === null ? "–" : st.t.toFixed(2);
-    $("position").textContent = (j + 1) + " / " + S.steps.length;
+    $("position").textContent = (j + 1) + " / " + S.store.n;
     const slider = $("slider");
     if (document.activeElement !== slider || S.playing || S.follow) slider.value = String(j);
     S.ui.actionCells.forEach((td, k) => { td.textContent = fmt(st.a[k]); });
@@ -407,7 +382,7 @@
 
     let overlay = null, overlayX = null;
     for (const m of meta.methods) {
-      const r = latestRec(m.name, j);
+      const r = S.store.latestRec(m.name, j, S.finished);
       renderCard(S.ui.cards[m.name], r, j, st);
       if (r && r.ok && r.kind === "counterfactual" && r.found && S.showCf && !overlay) {
         overlay = r.overlay || null; overlayX = r.cf_x || null;
@@ -500,7 +475,7 @@
     ui.error.textContent = r.ok ? "" : "explanation failed: " + r.err;
     if (!r.ok) { setBars(ui, null, false, false); return; }
     if (r.kind === "attribution") {
-      const fb = r.trusted === false && S.fb[r.m] ? S.fb[r.m][r.i] : null;
+      const fb = r.trusted === false ? S.store.fallback(r.m, r.i) : null;
       const src = fb || r;
       setBars(ui, src, r.trusted === false && !fb, !!fb);
       ui.note.textContent = fb ? "bars: the fallback " + fb.fb + " (the surrogate is not trusted here)"
@@ -561,7 +536,7 @@
     }
   }
   // the state/action the record explained (its own step's trajectory row)
-  function st_at(r, key, k) { const s = S.steps[r.i]; return s ? s[key][k] : null; }
+  function st_at(r, key, k) { const s = S.store.step(r.i); return s ? s[key][k] : null; }
 
   function setBars(ui, src, doubtful, fallback) {
     if (!ui.groupBars) return;
@@ -577,67 +552,6 @@
     });
   }
 
-  // ------------------------------------------------------------------ the timeline (canvas)
-  let tlBase = null;
-  function drawTimelineBase() {
-    const c = $("timeline");
-    const w = Math.max(200, Math.floor(c.clientWidth)), h = 120;
-    const dpr = window.devicePixelRatio || 1;
-    if (c.width !== Math.floor(w * dpr)) { c.width = Math.floor(w * dpr); c.height = Math.floor(h * dpr); }
-    tlBase = tlBase || document.createElement("canvas");
-    tlBase.width = c.width; tlBase.height = c.height;
-    const g = tlBase.getContext("2d");
-    g.setTransform(dpr, 0, 0, dpr, 0, 0);
-    g.clearRect(0, 0, w, h);
-    g.fillStyle = "#ffffff"; g.fillRect(0, 0, w, h);
-    if (!S.meta) return;
-    const methods = S.meta.methods.map((m) => m.name);
-    const n = Math.max(S.steps.length, 2);
-    const left = 90, right = w - 6, lanes = Math.max(1, methods.length), laneH = (h - 4) / lanes;
-    const X = (i) => left + (right - left) * (i / (n - 1));
-    const live = S.meta.live;
-    const period = live ? live.period_s : S.meta.control_period_s;
-    const lmin = Math.log10(1e-5), lmax = Math.log10(Math.max(10 * period, 1e-3));
-    g.font = "12px system-ui, sans-serif";
-    methods.forEach((m, k) => {
-      const y0 = 2 + k * laneH, y1 = y0 + laneH - 3;
-      g.fillStyle = k % 2 ? "#f6f6f6" : "#fbfbfb"; g.fillRect(left, y0, right - left, laneH - 2);
-      g.fillStyle = "#222"; g.textBaseline = "middle"; g.fillText(m, 4, y0 + laneH / 2);
-      const Y = (s) => y1 - (y1 - y0 - 6) * ((Math.log10(Math.max(s, 1e-5)) - lmin) / (lmax - lmin));
-      // one control period
-      g.strokeStyle = "#999"; g.setLineDash([2, 3]); g.beginPath();
-      g.moveTo(left, Y(period)); g.lineTo(right, Y(period)); g.stroke(); g.setLineDash([]);
-      const list = S.recs[m] || [];
-      g.strokeStyle = LANE_COLOURS[k % LANE_COLOURS.length]; g.lineWidth = 1.5; g.beginPath();
-      let started = false;
-      for (const r of list) {
-        const v = r.stale !== null && r.stale !== undefined ? r.stale : r.lat;
-        if (v === null || v === undefined) continue;
-        const x = X(r.i), y = Y(v);
-        if (!started) { g.moveTo(x, y); started = true; } else g.lineTo(x, y);
-      }
-      g.stroke();
-      g.fillStyle = "#D55E00";
-      for (const r of list) if (r.trusted === false) g.fillRect(X(r.i) - 1, y0, Math.max(2, (right - left) / n), 7);
-      g.fillStyle = "#000";
-      for (const r of list) if (!r.ok) g.fillRect(X(r.i) - 1, y1 - 4, 3, 4);
-    });
-    tlBase.meta = { left, right, n };
-  }
-  function drawTimeline(j) {
-    const c = $("timeline");
-    const g = c.getContext("2d");
-    if (S.dirtyTimeline || !tlBase) { drawTimelineBase(); S.dirtyTimeline = false; S.tlAt = performance.now(); }
-    g.setTransform(1, 0, 0, 1, 0, 0);
-    g.clearRect(0, 0, c.width, c.height);
-    g.drawImage(tlBase, 0, 0);
-    if (!tlBase.meta || j < 0) return;
-    const dpr = window.devicePixelRatio || 1;
-    const { left, right, n } = tlBase.meta;
-    const x = (left + (right - left) * (j / (n - 1))) * dpr;
-    g.strokeStyle = "#000"; g.lineWidth = 2 * dpr; g.beginPath(); g.moveTo(x, 0); g.lineTo(x, c.height); g.stroke();
-  }
-
   // ------------------------------------------------------------------ playback
   function setPlaying(p) {
     S.playing = p;
@@ -650,15 +564,17 @@
     if (f) setPlaying(false);
   }
   function seek(j) {
-    if (!S.steps.length) return;
-    S.cur = Math.max(0, Math.min(S.steps.length - 1, j));
+    if (!S.store.n) return;
+    S.cur = Math.max(0, Math.min(S.store.n - 1, j));
+    ensure(S.cur);
   }
 
   function frame(now) {
     const dt = S.lastT ? Math.min(0.25, (now - S.lastT) / 1000) : 0;
     S.lastT = now;
-    const n = S.steps.length;
-    if (n) {
+    const n = S.store.n;
+    const reading = S.status && S.status.indexed < 1; // the server is still reading the run: its end is not known
+    if (n && !(S.follow && reading)) {
       if (S.cur < 0) S.cur = S.follow ? n - 1 : 0;
       if (S.follow) {
         const gap = n - 1 - S.cur;
@@ -669,12 +585,17 @@
         S.acc += dt * Number($("speed").value) / period;
         const adv = Math.floor(S.acc);
         if (adv > 0) {
-          S.acc -= adv;
-          if (S.cur + adv <= n - 1) S.cur += adv;
-          else { S.cur = n - 1; if (S.finished) setPlaying(false); }
+          const to = Math.min(S.cur + adv, n - 1);
+          if (!ensure(to)) S.acc = Math.min(S.acc, 1); // its block is on its way: wait for it
+          else {
+            S.acc -= adv;
+            S.cur = to;
+            if (to === n - 1 && S.finished) setPlaying(false);
+          }
         }
       }
       if (S.cur !== S.lastRendered) render(S.cur);
+      refreshHistory();
       if (S.dirtyTimeline && (!S.tlAt || now - S.tlAt > 250)) drawTimeline(S.cur);
       else if (S.cur !== S.tlCur) drawTimeline(S.cur);
       S.tlCur = S.cur;
@@ -684,7 +605,7 @@
 
   function togglePlay() {
     if (S.follow) { setFollow(false); setPlaying(false); return; }
-    if (!S.playing && S.cur >= S.steps.length - 1 && S.finished) S.cur = 0;
+    if (!S.playing && S.cur >= S.store.n - 1 && S.finished) S.cur = 0;
     setPlaying(!S.playing);
   }
   function step(d) { setFollow(false); setPlaying(false); seek(S.cur + d); }
@@ -698,11 +619,10 @@
     $("allfeat").addEventListener("change", (e) => { S.allFeatures = e.target.checked; S.lastRendered = -2; });
     $("showcf").addEventListener("change", (e) => { S.showCf = e.target.checked; S.lastRendered = -2; });
     $("timeline").addEventListener("click", (e) => {
-      if (!tlBase || !tlBase.meta) return;
-      const r = e.target.getBoundingClientRect();
-      const { left, right, n } = tlBase.meta;
+      const j = timeline.stepAt(e.clientX - e.target.getBoundingClientRect().left);
+      if (j === null) return;
       setFollow(false);
-      seek(Math.round(((e.clientX - r.left) - left) / (right - left) * (n - 1)));
+      seek(j);
     });
     document.addEventListener("keydown", (e) => {
       if (e.target && e.target.tagName === "SELECT") return;
@@ -734,8 +654,14 @@
     return out;
   };
   dbg.seek = (j) => { setFollow(false); setPlaying(false); seek(j); };
+  dbg.held = () => S.store.stats(); // what the page holds (bounded: store.js)
+
+  function drawTimeline(j) {
+    timeline.draw(S, j, S.dirtyTimeline);
+    if (S.dirtyTimeline) { S.dirtyTimeline = false; S.tlAt = performance.now(); }
+  }
 
   wire();
-  connect();
+  start();
   requestAnimationFrame(frame);
 })();
