@@ -172,9 +172,21 @@ def test_hung_explanation_is_killed_recorded_and_its_worker_restarted(tmp_path, 
     assert w["hang_timeout_s"] == 0.5 and "hang_timeout_s" in w["crashes"][0]
     assert meta["live"]["workers"]["ok"]["restarts"] == 0
     lv = summary["methods"]["hangs"]["live"]
-    assert lv["restarts"] == 1
+    assert lv["restarts"] == 1 and lv["restart_reasons"] == {"hang": 1}  # the summary says why
     assert summary["methods"]["hangs"]["errors"] == 1 and "hang_timeout_s" in summary["methods"]["hangs"]["first_error"]
     assert summary["methods"]["ok"]["live"]["coverage"] == 1.0  # the other method never noticed
+    # so do the live table and the live page (its status item lists the restarted worker with the run's problems)
+    from xaiframe.run.tables import format_live_table
+    from xaiframe.server.feed import RunFeed, worker_restart_lines
+
+    assert "hangs: its worker was restarted 1 time(s) (hang 1)" in format_live_table(summary)
+    assert worker_restart_lines(meta) == [("hangs", "hangs: its worker was restarted 1 time(s) (hang 1)")]
+    import json
+
+    feed = RunFeed(tmp_path / "run")
+    feed.poll()
+    status = [json.loads(t) for t in feed.current() if '"type":"status"' in t]
+    assert status and "hangs: its worker was restarted 1 time(s) (hang 1)" in status[-1]["problems"]
 
 
 def test_a_hang_past_max_restarts_gives_the_method_up(tmp_path):

@@ -102,11 +102,11 @@ def summarize_run(run_dir: str | Path) -> dict[str, Any]:
         entry["fit_time_s"] = info.get("fit_time_s")
         missing = len(trajectory) - int(entry.get("n", 0)) - int(entry.get("errors", 0))
         if live_meta is not None:  # a live run explains the steps its workers took: the others were skipped
-
-            restarts = live_meta.get("workers", {}).get(method, {}).get("restarts", 0)
+            workers = live_meta.get("workers") if isinstance(live_meta.get("workers"), dict) else {}
+            worker = workers.get(method) if isinstance(workers.get(method), dict) else {}
             entry["live"] = live_method_stats(rec, len(trajectory), float(live_meta.get("period_s") or
                                                                           meta["control_period_s"]),
-                                              int(restarts) if isinstance(restarts, int) else 0)
+                                              worker)  # restarts with their reasons (crash, hang, memory)
             missing = 0
         if missing > 0:  # the runner writes a record for every step: rows are gone (a cut or damaged file)
             entry["missing"] = missing

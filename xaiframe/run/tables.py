@@ -205,6 +205,11 @@ def format_live_table(summary: dict[str, Any]) -> str:
                      fmt_ms(b.get("time_budget_s")) if b else "-", pct(b.get("met_rate")) if b else "-"])
         if m.get("errors") and m.get("first_error"):
             failed.append(f"{name}: failed on {m['errors']} explained step(s); first error: {m['first_error']}")
+        reasons = lv.get("restart_reasons") if isinstance(lv.get("restart_reasons"), dict) else {}
+        if lv.get("restarts") and reasons:  # why a worker was restarted: it crashed, hung or outgrew its memory
+            failed.append(f"{name}: its worker was restarted {lv['restarts']} time(s) (" +
+                          ", ".join(f"{k} {v}" for k, v in sorted(reasons.items())) + ")" +
+                          (f"; given up: {lv['failed']}" if lv.get("failed") else ""))
     per = f"{period * 1e3:.3g} ms" if isinstance(period, (int, float)) else "?"
     sp = f"{speed:g}" if isinstance(speed, (int, float)) else "?"
     lines = [f"{summary.get('env')} live: {summary.get('steps', 0)} steps in {summary.get('episodes', 0)} episode(s), "

@@ -650,6 +650,8 @@ class RunFeed:
         problems = dict(self.problems)
         if bad:
             problems["rows"] = f"{bad} row(s) could not be read and were skipped"
+        for name, line in worker_restart_lines(self.meta):  # a live run's restarted workers, with why
+            problems[f"restarts {name}"] = line
         builder = self._builder
         if builder is not None and builder.shape_drops:
             problems["shapes"] = f"{builder.shape_drops} malformed scene shape(s) dropped"
@@ -668,6 +670,26 @@ class RunFeed:
                            "has_meta": self.meta is not None, "steps": self.n_steps, "held_back": held,
                            "waiting_records": waiting, "indexed": round(indexed, 4),
                            "problems": [v for _, v in sorted(problems.items())], "time": time.time()})
+
+
+def worker_restart_lines(meta: Any) -> list[tuple[str, str]]:
+    """``(method, line)`` for each live worker ``run.json`` says was restarted or given up, e.g.
+    ``"lmt: its worker was restarted 2 times (hang 1, memory 1)"``; the page shows them with the run's problems."""
+    live = meta.get("live") if isinstance(meta, dict) else None
+    workers = live.get("workers") if isinstance(live, dict) else None
+    out = []
+    for name, w in sorted(workers.items()) if isinstance(workers, dict) else ():
+        if not isinstance(w, dict):
+            continue
+        n = w.get("restarts") if isinstance(w.get("restarts"), int) and not isinstance(w.get("restarts"), bool) else 0
+        reasons = w.get("restart_reasons") if isinstance(w.get("restart_reasons"), dict) else {}
+        why = ", ".join(f"{k} {v}" for k, v in sorted(reasons.items()) if isinstance(v, int) and v > 0)
+        if w.get("failed"):
+            out.append((str(name), f"{name}: its worker was given up after {n} restart(s) ({why or 'crash'}): "
+                                   f"{str(w['failed'])[:200]}"))
+        elif n > 0:
+            out.append((str(name), f"{name}: its worker was restarted {n} time(s)" + (f" ({why})" if why else "")))
+    return out
 
 
 def _installed_spec(env_name: str) -> Any:
