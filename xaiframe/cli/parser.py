@@ -276,10 +276,14 @@ def build_parser() -> argparse.ArgumentParser:
     export_options(p)
     p.set_defaults(func="xaiframe.cli.export:cmd_export")
 
-    p = add("explain-dataset", ("explain every state of a CSV/parquet file or a run folder with one method, in resumable parquet shards, "
-        "in this process or on Ray"))
+    p = add("explain-dataset", ("explain every state of a CSV/parquet file, a run folder or a robot log (--map) with one "
+                                "method, in resumable parquet shards, in this process or on Ray"))
     dataset_options(p)
     p.set_defaults(func="xaiframe.cli.dataset:run")
+    p = add("map-bag", "list a robot log's topics, message types and numeric fields (rosbag2, MCAP, ROS 1 bag) and "
+                       "write a starting MAP.yaml for explain-dataset --map")
+    map_bag_options(p)
+    p.set_defaults(func="xaiframe.cli.map_bag:cmd_map_bag")
 
     def register(name: str, help: str, configure: Callable[[argparse.ArgumentParser], None],
                  run: Callable[[argparse.Namespace], int] | str) -> None:
@@ -396,9 +400,13 @@ def check_serve_options(args: argparse.Namespace) -> None:
 def dataset_options(p: argparse.ArgumentParser) -> None:
     """Arguments of ``xaiframe explain-dataset``."""
 
-    p.add_argument("states", metavar="STATES", type=text("a states file or run folder"),
-                   help="a CSV or parquet file with one column per feature (extra columns ignored), or a run folder "
-                        "(its trajectory.csv)")
+    p.add_argument("states", metavar="STATES", type=text("a states file, run folder or robot log"),
+                   help="a CSV or parquet file with one column per feature (extra columns ignored; each named once, "
+                        "one value per column in every row), a run folder (its trajectory.csv), or with --map a "
+                        "robot log (rosbag2 folder, .mcap, .db3 or ROS 1 .bag)")
+    p.add_argument("--map", type=text("a map file"), default=None, metavar="MAP.yaml",
+                   help="STATES is a robot log and MAP.yaml says how its topics make the states (write a starting "
+                        "one with 'xaiframe map-bag'; default: none)")
     p.add_argument("--env", type=text("an environment name"), default=None,
                    help="environment name or gymnasium id of an installed environment (default: the run's with a "
                         "run folder, else pendulum, unless --gym-id/--agent give your own)")
@@ -422,8 +430,31 @@ def dataset_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--retries", type=count(0, 100), default=1, metavar="N",
                    help="times a failed shard (e.g. a lost worker) is retried before it is recorded as failed, "
                         "0 to 100 (default 1)")
+    p.add_argument("--batch", action="store_true",
+                   help="explain each shard at once where the method has a vectorised path (lmt): the same "
+                        "attributions, the agent called once per shard (its predictions may differ in the last "
+                        "bits); default: one state at a time")
     add_backend_options(p)
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def map_bag_options(p: argparse.ArgumentParser) -> None:
+    """Arguments of ``xaiframe map-bag``."""
+    p.add_argument("bag", metavar="BAG", type=text("a robot log"),
+                   help="a rosbag2 folder, or a .mcap, .db3 or ROS 1 .bag file")
+    p.add_argument("--out", type=text("a path"), default=None, metavar="MAP.yaml",
+                   help="the starting map to write; '-' prints it instead (default: the log's name + .map.yaml in "
+                        "the current folder)")
+    p.add_argument("--env", type=text("an environment name"), default=None,
+                   help="name the features after this environment's, with TODO placeholders (default: one feature "
+                        "per numeric field)")
+    p.add_argument("--msg-path", action="append", type=text("a path"), default=None, metavar="PATH",
+                   help="custom .msg files or folders (PACKAGE/msg/NAME.msg) for types the log does not define "
+                        "(repeatable; default: none)")
+    p.add_argument("--max-fields", type=count(1, 10_000), default=40, metavar="N",
+                   help="numeric fields listed and mapped per topic, 1 to 10,000")
+    p.add_argument("--force", action="store_true",
+                   help="write over an existing --out file, also inside the installed package")
 
 
 def export_options(parser: argparse.ArgumentParser) -> None:
