@@ -235,6 +235,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--report", action="store_true", help="also write report.html into the run folder")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_serve_options(p)  # --serve, --port, --open, --serve-host, --serve-token: the live page
+    add_foxglove_options(p)  # --foxglove [PORT], --foxglove-host: the channels of the MCAP export, live
     p.set_defaults(func="xaiframe.cli.live:cmd_live")
 
     p = add("explain", "explain one state with one method")
@@ -395,6 +396,32 @@ def check_serve_options(args: argparse.Namespace) -> None:
         one = len(given) == 1
         raise UsageError(f"{', '.join(given)} go{'es' if one else ''} with --serve (the live page): add --serve or "
                          f"leave {'it' if one else 'them'} out")
+
+
+#: Foxglove's usual WebSocket port: ``--foxglove`` without a number
+FOXGLOVE_PORT = 8765
+
+
+def add_foxglove_options(parser: argparse.ArgumentParser) -> None:
+    """``--foxglove [PORT] [--foxglove-host H]`` for ``xaiframe live`` (docs/robots.md, "Live: Foxglove").
+
+    ``--foxglove-host`` is absent from the namespace unless given, so it is refused without ``--foxglove``
+    (:func:`check_foxglove_options`). There is no token option: the Foxglove server has no authentication,
+    so the host must be a loopback address (checked when the server starts)."""
+    g = parser.add_argument_group("Foxglove")
+    g.add_argument("--foxglove", nargs="?", type=port_number, const=FOXGLOVE_PORT, default=None, metavar="PORT",
+                   help=f"publish the run live over the Foxglove WebSocket protocol on PORT (default "
+                        f"{FOXGLOVE_PORT}; 0 = a free one): the topics of 'xaiframe export --mcap', plus the "
+                        f"environment's scene for the 3D panel")
+    g.add_argument("--foxglove-host", dest="foxglove_host", default=argparse.SUPPRESS, metavar="HOST",
+                   help="with --foxglove: the loopback address to bind (default 127.0.0.1); the Foxglove server has "
+                        "no authentication, so any other address is refused (tunnel it: ssh -L)")
+
+
+def check_foxglove_options(args: argparse.Namespace) -> None:
+    """Refuse ``--foxglove-host`` without ``--foxglove`` (it would do nothing)."""
+    if hasattr(args, "foxglove_host") and getattr(args, "foxglove", None) is None:
+        raise UsageError("--foxglove-host goes with --foxglove (the Foxglove server): add --foxglove or leave it out")
 
 
 def dataset_options(p: argparse.ArgumentParser) -> None:

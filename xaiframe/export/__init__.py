@@ -5,11 +5,13 @@ writes every explanation, prediction, trust flag, gap, staleness and counterfact
 JSON messages on one topic per method and kind (:mod:`.topics`). Every message is stamped with the
 state's own time (:mod:`.timeline`), so Foxglove lines the file up with the robot's bag.
 :func:`~xaiframe.export.mcap.write_mcap` is the format-independent writer underneath, for tables that
-are not run folders. The layout and the timestamp rule are documented in docs/robots.md.
+are not run folders. :class:`~xaiframe.export.foxglove.FoxgloveSink` publishes the same topics live
+over the Foxglove WebSocket protocol, as a sink of a live session. The layout and the timestamp rule are
+documented in docs/robots.md.
 
 May import: :mod:`xaiframe.run` (the run folder's readers) and :mod:`xaiframe.core`. Not the other
-modes (live, viz, server, dataset, distributed), not the command line. ``mcap`` (the writer) is imported
-only when a file is written.
+modes (live, viz, server, dataset, distributed; the Foxglove sink is handed to a live session, never
+imported by it), not the command line. ``mcap`` and ``foxglove`` are imported only when used.
 """
 from __future__ import annotations
 

@@ -40,19 +40,18 @@ import numpy as np
 
 from xaiframe.export.timeline import TimeRule, run_start_ns, time_rule
 from xaiframe.export.topics import (
+    PUBLISH_NOTE,
+    STATE_TIME_NOTE,
     Topic,
-    action_topic,
-    attribution_topic,
-    counterfactual_topic,
     fallback_topic,
     json_safe,
+    record_topics,
     run_schema,
     run_topic,
-    staleness_topic,
-    state_topic,
-    trust_topic,
+    trajectory_topics,
+    units_json,
 )
-from xaiframe.run.records import LIVE_FIELDS, read_fallbacks, read_run
+from xaiframe.run.records import read_fallbacks, read_run
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -244,55 +243,26 @@ def _remove(p: Path) -> None:
 
 
 # --------------------------------------------------------------------------- a run folder
-def _units(names: Sequence[str], units: Any) -> str:
-    units = units if isinstance(units, list) and len(units) == len(names) else [None] * len(names)
-    return json.dumps({n: (u or "") for n, u in zip(names, units)}, ensure_ascii=False)
-
-
-def _has(df: pd.DataFrame, cols: Sequence[str]) -> bool:
-    return all(c in df.columns for c in cols)
-
-
 def run_sources(meta: Mapping[str, Any], trajectory: pd.DataFrame, records: Mapping[str, pd.DataFrame],
                 fallbacks: Mapping[str, pd.DataFrame], rule: TimeRule) -> list[Source]:
     """The sources of a run (run.json, its tables as :func:`read_run` and :func:`read_fallbacks` give them)."""
     features, outputs = list(meta["feature_names"]), list(meta["action_names"])
-    time_note = {"state": "log_time = the state's recorded time (state_time_ns)",
-                 "sim": f"log_time = {rule.t0_ns} ns + episode offset + sim_time_s"}[rule.base]
-    f_units, a_units = _units(features, meta.get("feature_units")), _units(outputs, meta.get("action_units"))
+    time_note = STATE_TIME_NOTE if rule.base == "state" else f"log_time = {rule.t0_ns} ns + episode offset + sim_time_s"
+    a_units = units_json(outputs, meta.get("action_units"))
     t_traj = rule.times(trajectory, "trajectory.csv")
     traj_note = time_note if rule.base == "sim" else (
         "log_time = the step's records' state_time_ns; interpolated by step between explained steps")
-    sources = [Source(trajectory, t_traj, t_traj, [state_topic(features), action_topic(outputs)],
-                      [{"time": traj_note, "units": f_units}, {"time": traj_note, "units": a_units}])]
+    traj = trajectory_topics(meta, traj_note)
+    sources = [Source(trajectory, t_traj, t_traj, [t for t, _ in traj], [m for _, m in traj])]
     for method, df in records.items():
-        info = meta["methods"][method]
-        kind = info["kind"]
-        what = f"records/{method}.csv"
-        tags = info.get("tags") if isinstance(info.get("tags"), dict) else {}
-        base = {"method": method, "kind": kind, "time": time_note,
-                "publish_time": "wall_end_ns (when the explanation ended)"}
-        if kind == "attribution":
-            topics = [attribution_topic(method, features, outputs)]
-            metas = [{**base, "units": a_units}]
-        else:
-            topics = [counterfactual_topic(method, features, outputs)]
-            metas = [{**base, "units": json.dumps({"cf_state": json.loads(f_units), "cf_action": json.loads(a_units)},
-                                                  ensure_ascii=False)}]
-        cf_trust = kind == "counterfactual" and _has(df, [f"cf_gap.{o}" for o in outputs])
-        trust = trust_topic(method, outputs, counterfactual=cf_trust)
-        if (tags.get("surrogate") or _has(df, [f"gap.{o}" for o in outputs])) and _has(df, trust.columns):
-            topics.append(trust)
-            metas.append({**base, "threshold": str(meta.get("trust_threshold", ""))})
-        if _has(df, LIVE_FIELDS):
-            topics.append(staleness_topic(method))
-            metas.append(base)
-        sources.append(Source(df, rule.times(df, what), df["wall_end_ns"].to_numpy(dtype=np.int64), topics, metas))
+        pairs = record_topics(meta, method, list(df.columns), time_note)
+        sources.append(Source(df, rule.times(df, f"records/{method}.csv"), df["wall_end_ns"].to_numpy(dtype=np.int64),
+                              [t for t, _ in pairs], [m for _, m in pairs]))
     fb_method = (meta.get("fallback") or {}).get("method", "")
     for surrogate, df in fallbacks.items():
         t = fallback_topic(surrogate, features, outputs)
         m = {"method": str(fb_method), "surrogate": surrogate, "kind": "attribution", "time": time_note,
-             "publish_time": "wall_end_ns (when the explanation ended)", "units": a_units}
+             "publish_time": PUBLISH_NOTE, "units": a_units}
         sources.append(Source(df, rule.times(df, f"records/{surrogate}_fallback.csv"),
                               df["wall_end_ns"].to_numpy(dtype=np.int64), [t], [m]))
     return sources

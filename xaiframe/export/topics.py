@@ -26,14 +26,18 @@ Field kinds (:data:`KINDS`):
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass
 from typing import Any, Mapping, Sequence
 
 import numpy as np
 
+from xaiframe.run.records import LIVE_FIELDS
+
 __all__ = ["PREFIX", "KINDS", "Field", "Topic", "state_topic", "action_topic", "run_topic", "attribution_topic",
            "counterfactual_topic", "trust_topic", "staleness_topic", "fallback_topic", "topic_name",
-           "run_schema", "RECORD_HEAD", "json_safe"]
+           "run_schema", "RECORD_HEAD", "json_safe", "STATE_TIME_NOTE", "PUBLISH_NOTE", "units_json",
+           "trajectory_topics", "record_topics"]
 
 #: every topic's prefix
 PREFIX = "/xaiframe"
@@ -115,6 +119,17 @@ class Topic:
     def schema_bytes(self) -> bytes:
         return json.dumps(self.schema(), separators=(",", ":"), ensure_ascii=False).encode("utf-8")
 
+    def message(self, row: Mapping[str, Any]) -> bytes:
+        """The message of one row: ``row`` maps each of :attr:`columns` to its value, a number or the CSV
+        field's text (``""`` is an empty field: a float column's NaN). The same bytes :meth:`messages`
+        makes of that row in a table (a live view sends these; an export writes those)."""
+        msg = {}
+        for f in self.fields:
+            v = _row_value(f, row)
+            if v is not None:
+                msg[f.key] = v
+        return _DUMPS(msg).encode("ascii")
+
     def messages(self, cols: Mapping[str, np.ndarray]) -> list[bytes]:
         """One JSON message (ASCII bytes; non-ASCII names escaped) per row of ``cols`` (column -> a 1-D
         array, every array the same length)."""
@@ -128,6 +143,43 @@ class Topic:
             msg = {k: v for k, v in zip(keys, row) if v is not None} if optional else dict(zip(keys, row))
             out.append(dumps(msg).encode("ascii"))
         return out
+
+
+#: the messages' encoder: no NaN (left out), no cycles (plain trees), compact, ASCII
+_DUMPS = json.JSONEncoder(separators=(",", ":"), allow_nan=False, check_circular=False).encode
+
+
+def _float(v: Any) -> float:
+    """A float column's value: a number, or the CSV's text (empty: NaN)."""
+    if isinstance(v, str):
+        return float(v) if v.strip() else math.nan
+    return float(v)
+
+
+def _row_value(f: Field, row: Mapping[str, Any]) -> Any:
+    """The field's JSON value in one row (``None``: left out), exactly as :func:`_values` makes it in a table."""
+    k = f.kind
+    if k == "int":
+        return int(row[f.columns[0]])
+    if k == "bool":
+        return int(row[f.columns[0]]) != 0
+    if k == "text":
+        v = row[f.columns[0]]
+        return "" if v is None else str(v)
+    if k == "numbers":
+        vals = [_float(row[c]) for c in f.columns]
+        return {n: v for n, v in zip(f.names, vals) if math.isfinite(v)}
+    if k == "table":
+        nf = len(f.inner)
+        vals = [_float(row[c]) for c in f.columns]
+        return {o: {n: v for n, v in zip(f.inner, vals[i * nf:(i + 1) * nf]) if math.isfinite(v)}
+                for i, o in enumerate(f.names)}
+    v = _float(row[f.columns[0]])
+    if not math.isfinite(v):
+        return None
+    if k == "number":
+        return v
+    return int(v) if k == "count" else v != 0  # count, flag
 
 
 def _floats(a: Any) -> np.ndarray:
@@ -327,3 +379,50 @@ def fallback_topic(surrogate: str, features: Sequence[str], outputs: Sequence[st
                  a.fields[:1] + (Field("method", "text", ("method",), "the fallback method"),) + a.fields[1:]
                  + (Field("trust_reason", "text", ("trust_reason",), "why the surrogate was untrusted"),),
                  "the fallback's attribution on a step where the surrogate was untrusted")
+
+
+# --------------------------------------------------------------------------- the channels of a run, shared
+#: the timestamp rule of a message stamped with its state's recorded time (a live run, or ``time_base="state"``)
+STATE_TIME_NOTE = "log_time = the state's recorded time (state_time_ns)"
+#: what an explanation's publish time is
+PUBLISH_NOTE = "wall_end_ns (when the explanation ended)"
+
+
+def units_json(names: Sequence[str], units: Any) -> str:
+    """``{"name": "unit"}`` as JSON (a channel's ``units`` metadata); units missing or of another length: ``""``."""
+    units = units if isinstance(units, list) and len(units) == len(names) else [None] * len(names)
+    return json.dumps({n: (u or "") for n, u in zip(names, units)}, ensure_ascii=False)
+
+
+def trajectory_topics(meta: Mapping[str, Any], time_note: str) -> list[tuple[Topic, dict[str, str]]]:
+    """``/xaiframe/state`` and ``/xaiframe/action`` of a run (``meta``: its run.json) with their channel metadata."""
+    features, outputs = list(meta["feature_names"]), list(meta["action_names"])
+    return [(state_topic(features), {"time": time_note, "units": units_json(features, meta.get("feature_units"))}),
+            (action_topic(outputs), {"time": time_note, "units": units_json(outputs, meta.get("action_units"))})]
+
+
+def record_topics(meta: Mapping[str, Any], method: str, columns: Sequence[str],
+                  time_note: str) -> list[tuple[Topic, dict[str, str]]]:
+    """The topics of one method's records (``columns``: its records table's columns) with their channel
+    metadata: its attributions or counterfactuals; its trust when it is a surrogate (or has gap columns) and
+    has the trust columns; its staleness when the records are live ones."""
+    features, outputs = list(meta["feature_names"]), list(meta["action_names"])
+    have = set(columns)
+    info = meta["methods"][method]
+    kind = info["kind"]
+    tags = info.get("tags") if isinstance(info.get("tags"), dict) else {}
+    base = {"method": method, "kind": kind, "time": time_note, "publish_time": PUBLISH_NOTE}
+    f_units = units_json(features, meta.get("feature_units"))
+    a_units = units_json(outputs, meta.get("action_units"))
+    if kind == "attribution":
+        out = [(attribution_topic(method, features, outputs), {**base, "units": a_units})]
+    else:
+        units = json.dumps({"cf_state": json.loads(f_units), "cf_action": json.loads(a_units)}, ensure_ascii=False)
+        out = [(counterfactual_topic(method, features, outputs), {**base, "units": units})]
+    cf_trust = kind == "counterfactual" and have.issuperset(f"cf_gap.{o}" for o in outputs)
+    trust = trust_topic(method, outputs, counterfactual=cf_trust)
+    if (tags.get("surrogate") or have.issuperset(f"gap.{o}" for o in outputs)) and have.issuperset(trust.columns):
+        out.append((trust, {**base, "threshold": str(meta.get("trust_threshold", ""))}))
+    if have.issuperset(LIVE_FIELDS):
+        out.append((staleness_topic(method), base))
+    return out

@@ -5,7 +5,8 @@ feeds the newest state to one worker process per explainer and collects their
 records (:mod:`.session`, its argument checks :mod:`.inputs`, its collector
 thread :mod:`.collector`, :mod:`.slot`, :mod:`.worker`), what keeps the
 workers in bounds - parent death, hangs, memory (:mod:`.watchdog`) - and what
-it hands back (:mod:`.result`). The run folder, its records and the live run's figures come
+it hands back (:mod:`.result`), and the sinks it feeds as records arrive (:mod:`.sinks`,
+e.g. :class:`xaiframe.export.foxglove.FoxgloveSink`, given by the caller). The run folder, its records and the live run's figures come
 from :mod:`xaiframe.run`.
 
 May import: :mod:`xaiframe.run`, :mod:`xaiframe.core` and the plugin host; not

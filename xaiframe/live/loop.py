@@ -71,6 +71,7 @@ from xaiframe.core.limits import DEFAULT_DURATION_S, MAX_BASELINE_S, MAX_DURATIO
 from xaiframe.core.rollout import rollout_states
 from xaiframe.core.validation import error_text
 from xaiframe.live import LiveSession
+from xaiframe.live.sinks import check_sinks
 from xaiframe.live.watchdog import check_hang_timeout, check_rss_limit
 from xaiframe.plugins import get_environment
 from xaiframe.run.config import RunConfig, resolve_config
@@ -277,7 +278,8 @@ def run_live(env: str | EnvSpec = "pendulum", explainers: Iterable[str] | None =
              out_dir: str | Path | None = None, log: Callable[[str], Any] | None = None,
              threads_per_worker: int = 1, close_timeout: float = 10.0, agent_threads: int | None = 1,
              loop_cpu: int | None = None, hang_timeout_s: float | str | None = "auto",
-             max_worker_rss_mb: float | str | None = "auto", **options: Any) -> tuple[dict[str, Any], Path]:
+             max_worker_rss_mb: float | str | None = "auto", sinks: Iterable[Any] | None = None,
+             **options: Any) -> tuple[dict[str, Any], Path]:
     """Run an environment's agent on a wall clock with explainers attached live (module docstring).
 
     ``env``: an installed environment's name or its :class:`EnvSpec`; ``explainers``: plugin names (default:
@@ -296,7 +298,8 @@ def run_live(env: str | EnvSpec = "pendulum", explainers: Iterable[str] | None =
     control loop (Linux): the loop (baseline and attached alike) runs pinned to it and the explainer workers
     and the session's collector on the process's other CPUs (``None``, the default: all share every CPU,
     the loop winning by priority). ``hang_timeout_s``, ``max_worker_rss_mb``: the session's watchdog
-    (:class:`~xaiframe.live.LiveSession`, :mod:`xaiframe.live.watchdog`). Returns
+    (:class:`~xaiframe.live.LiveSession`, :mod:`xaiframe.live.watchdog`). ``sinks``: the session's sinks
+    (:mod:`xaiframe.live.sinks`, e.g. a :class:`~xaiframe.export.foxglove.FoxgloveSink`). Returns
     ``(summary, run_dir)``. Raises ``ValueError`` for bad arguments before any work (a
     :class:`LiveFitError` when no explainer could be fitted), the runner's ``AgentStepError`` when the agent
     or environment fails, and re-raises ``KeyboardInterrupt`` after closing the session.
@@ -322,6 +325,7 @@ def run_live(env: str | EnvSpec = "pendulum", explainers: Iterable[str] | None =
     if agent_threads is not None:
         agent_threads = check_count(agent_threads, "agent_threads", 1, 256)
     worker_cpus = None if loop_cpu is None else reserve_loop_cpu(loop_cpu)
+    sinks = check_sinks(sinks)
     say = log or (lambda msg: print(msg, file=sys.stderr))
 
     spec = env if isinstance(env, EnvSpec) else get_environment(env)
@@ -387,7 +391,8 @@ def run_live(env: str | EnvSpec = "pendulum", explainers: Iterable[str] | None =
                            threads_per_worker=threads_per_worker, n_fit=n_fit, close_timeout=close_timeout,
                            agent_threads=agent_threads, extra_meta=extra_meta, loop_cpu=loop_cpu,
                            worker_cpus=worker_cpus, watchdog={"hang_timeout_s": hang_timeout_s,
-                                                              "max_worker_rss_mb": max_worker_rss_mb})
+                                                              "max_worker_rss_mb": max_worker_rss_mb},
+                           sinks=sinks)
     finally:
         if old_affinity is not None:
             os.sched_setaffinity(0, old_affinity)
@@ -404,7 +409,8 @@ def _run_phases(environment: Any, black_box: BlackBox, spec: EnvSpec, fitted: di
                 threads_per_worker: int, n_fit: int, close_timeout: float,
                 agent_threads: int | None, extra_meta: Mapping[str, Any] | None = None, loop_cpu: int | None = None,
                 worker_cpus: tuple[int, ...] | None = None,
-                watchdog: Mapping[str, Any] | None = None) -> tuple[dict[str, Any], Path]:
+                watchdog: Mapping[str, Any] | None = None,
+                sinks: list[Any] | None = None) -> tuple[dict[str, Any], Path]:
 
     # the agent's first one-state call may compile or load its kernel (xaiframe.core.jit: up to a second the first time
     # on a machine): before any clock starts, and before the workers fork, so that they inherit it
@@ -436,7 +442,7 @@ def _run_phases(environment: Any, black_box: BlackBox, spec: EnvSpec, fitted: di
                           control_period_s=float(environment.control_period_s), trajectory_states=traj, seed=seed,
                           env_name=spec.name, agent_name=spec.agent_description or black_box.name,
                           trust_threshold=trust_threshold, threads_per_worker=threads_per_worker, log=say,
-                          on_result=on_result, cpus=worker_cpus, **(watchdog or {}))
+                          on_result=on_result, cpus=worker_cpus, sinks=sinks, **(watchdog or {}))
     meta = session.meta
     if meta is not None:
         meta["live"]["loop_cpu"] = loop_cpu

@@ -10,8 +10,10 @@ newest state (latest wins; the states it skipped are counted), explains it,
 and sends back the finished record; a collector thread here writes it to the
 run folder (the offline runner's format plus the live columns of
 :mod:`xaiframe.run.records`), keeps the newest explanation per method for
-:meth:`latest`, wakes :meth:`wait` and :meth:`results`, and calls
-``on_result``. A worker that dies is restarted (the step it was explaining
+:meth:`latest`, wakes :meth:`wait` and :meth:`results`, calls
+``on_result`` and hands the record to the ``sinks`` (:mod:`xaiframe.live.sinks`,
+e.g. a Foxglove server; a sink that fails is dropped, the session goes on).
+A worker that dies is restarted (the step it was explaining
 gets an error record; restarts are counted in ``run.json`` and the summary)
 and the session goes on; so is one whose explanation runs past
 ``hang_timeout_s`` (killed: a ``hang``) and one that grew past
@@ -47,6 +49,7 @@ thread that forked.
 """
 from __future__ import annotations
 
+import copy
 import multiprocessing as mp
 import os
 import sys
@@ -55,7 +58,7 @@ import time
 from collections import OrderedDict, deque
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any, Callable, Iterator, Mapping
+from typing import Any, Callable, Iterator, Mapping, Sequence
 
 import numpy as np
 
@@ -67,6 +70,7 @@ from xaiframe.core.validation import error_text
 from xaiframe.live.collector import RESULTS_KEPT, RING, Collector, WorkerHandle
 from xaiframe.live.inputs import check_action, check_label, check_reward, state_time_ns
 from xaiframe.live.result import LiveResult, auto_budget, usable_cpu_count
+from xaiframe.live.sinks import LiveStep, SinkHub, check_sinks
 from xaiframe.live.slot import StateSlot
 from xaiframe.live.watchdog import check_hang_timeout, check_rss_limit, hang_timeout_for
 from xaiframe.live.worker import WorkerConfig
@@ -112,6 +116,10 @@ class LiveSession(Collector):
         replaced by a fresh one; ``"auto"`` (default): twice its RSS at start, at least 1024 MB; ``None``: none.
     on_result:
         ``callable(LiveResult)`` called (in the collector thread: keep it quick) for every finished record.
+    sinks:
+        objects with ``open(meta)``, ``steps(steps)``, ``write(result, record)`` and ``close()`` that get the
+        run's steps and records as they come (e.g. :class:`xaiframe.export.foxglove.FoxgloveSink`); when, from
+        which thread and what a failing one does: :mod:`xaiframe.live.sinks`.
     auto_budget_share:
         the share of a period ``time_budget_s="auto"`` hands out (see :func:`auto_budget`).
     """
@@ -124,7 +132,8 @@ class LiveSession(Collector):
                  env_name: str = "", agent_name: str = "", trust_threshold: float = DEFAULT_TRUST_THRESHOLD,
                  auto_budget_share: float = 0.8, log: Callable[[str], Any] | None = None,
                  ready_timeout: float = 60.0, worker_nice: int = 10, hang_timeout_s: float | str | None = "auto",
-                 max_worker_rss_mb: float | str | None = "auto") -> None:
+                 max_worker_rss_mb: float | str | None = "auto", sinks: Sequence[Any] | None = None) -> None:
+        sink_list = check_sinks(sinks)
         if not isinstance(black_box, BlackBox):
             raise TypeError(f"black_box must be an xaiframe BlackBox, got {type(black_box).__name__}")
         if not isinstance(explainers, Mapping) or not explainers:
@@ -167,7 +176,11 @@ class LiveSession(Collector):
         self.black_box, self.domain = black_box, domain
         self.features, self.outputs = black_box.feature_names, black_box.output_names
         self._say = log or (lambda msg: print(msg, file=sys.stderr))
-        self._on_result = on_result
+        self._user_on_result = on_result
+        self._hub = SinkHub(sink_list, self._say) if sink_list else None
+        self._on_result = self._dispatch if self._hub is not None else on_result
+        self._sink_rows: dict[str, str | bytes] = {}
+        self._formatters: dict[str, RecordWriter] = {}
         self._max_restarts = max_restarts
         self._threads, self._cpus = threads_per_worker, tuple(cpus) if cpus else None
         self._closed = False
@@ -214,6 +227,8 @@ class LiveSession(Collector):
             if not self._workers:
                 raise ValueError("no explainer could be fitted: " + "; ".join(
                     f"{n}: {e['fit_error']}" for n, e in (self.meta or {}).get("methods", {}).items()))
+            if self._hub is not None:  # before the workers fork: a sink's server starts here, once
+                self._open_sinks(env_name, agent_name or black_box.name, seed, trust_threshold)
             # ------------------------------------------------------------ the workers
             self._slot = StateSlot(len(self.features), len(self.outputs), self._ctx)
             self._spawned = threading.Event()
@@ -282,6 +297,48 @@ class LiveSession(Collector):
                 "max_worker_rss_mb": self._rss_limit}  # "auto" until the worker says what it came to
             self._save_meta()
 
+    def _open_sinks(self, env_name: str, agent_name: str, seed: int, trust_threshold: float) -> None:
+        """Open the sinks with run.json as it is now (built alike without a run folder) and each method's columns."""
+        assert self._hub is not None
+        if self.meta is not None:
+            meta = copy.deepcopy(self.meta)  # the sinks' own: the session (and run_live) go on changing theirs
+        else:
+            meta = base_run_meta(self.domain, env_name=env_name, agent_name=agent_name, seed=seed,
+                                 control_period_s=self.control_period_s, trust_threshold=trust_threshold)
+            meta["live"] = {"period_s": self.period_s, "speed": self.control_period_s / self.period_s}
+            meta["methods"] = {n: {"kind": w.config.kind, "tags": dict(vars(w.explainer.tags))}
+                               for n, w in self._workers.items()}
+        for n, w in self._workers.items():
+            c = w.config
+            self._formatters[n] = RecordWriter(None, n, c.kind, c.feature_names, c.output_names,
+                                               surrogate=c.surrogate, live=True)
+        self._hub.open(meta, {n: f.columns for n, f in self._formatters.items()})
+
+    def _write_row(self, w: WorkerHandle, text: str | bytes) -> None:
+        if self._hub is not None:  # the row the next result of w.method goes with (_dispatch)
+            self._sink_rows[w.method] = text
+        super()._write_row(w, text)
+
+    def _dispatch(self, result: LiveResult) -> None:
+        """``on_result`` with sinks: the sinks get the result and its row, then the user's callback."""
+        assert self._hub is not None
+        row = self._sink_rows.pop(result.method, None)
+        if row is None:  # a lost step's error record in a session without a run folder: formatted here
+            item = self._ring.get(result.seq)
+            fmt = self._formatters.get(result.method)
+            if item is not None and fmt is not None:
+                episode, step, x, a, t_wall, _ = item
+                end = time.time_ns()
+                try:
+                    row = fmt.format_row(episode, step, step * self.control_period_s,
+                                         end - int(result.latency_s * 1e9), end, result.latency_s, x, a, None,
+                                         result.error, live=(t_wall, result.staleness_s, 0, result.worker))
+                except (TypeError, ValueError):  # pragma: no cover - the same fields _lost_step formats
+                    row = None
+        self._hub.result(result, row)
+        if self._user_on_result is not None:
+            self._user_on_result(result)
+
     # ------------------------------------------------------------------ the control loop's side
     def submit(self, state: Any, t: float | None = None, *, action: Any = None, reward: float = float("nan"),
                episode: int = 0, step: int | None = None) -> int:
@@ -322,6 +379,9 @@ class LiveSession(Collector):
         self._ring[seq] = (key[0], key[1], x, a, t_wall, t_mono)
         if len(self._ring) > RING:
             self._ring.popitem(last=False)
+        if self._hub is not None:  # a deque append (copies: the caller may reuse its buffer); sent by the collector
+            self._hub.add_step(LiveStep(seq, key[0], key[1], key[1] * self.control_period_s, x.copy(), a.copy(), reward,
+                                        t_wall))
         if self._traj is not None and not self._storage_error:
             try:
                 self._traj.write(key[0], key[1], key[1] * self.control_period_s, reward, x, a)
@@ -429,6 +489,8 @@ class LiveSession(Collector):
             self._release(w)
         with self._cond:
             self._cond.notify_all()
+        if self._hub is not None:  # every record is handed over: the sinks' last steps, then their close()
+            self._hub.close()
         self._summary = self._finish(killed, live_info)
         return self._summary
 
@@ -446,6 +508,8 @@ class LiveSession(Collector):
             live["killed_at_close"] = killed
             if self._storage_error:
                 live["storage_error"] = self._storage_error
+            if self._hub is not None:
+                live["sinks"] = self._hub.report()
             if live_info:
                 live.update(dict(live_info))
             self.meta["finished"] = True
@@ -474,6 +538,9 @@ class LiveSession(Collector):
                 w.writer.close()
         if self._traj is not None:
             self._traj.close()
+        hub = getattr(self, "_hub", None)
+        if hub is not None:
+            hub.close()
         if self._lock is not None:
             self._lock.release()
             self._lock = None
