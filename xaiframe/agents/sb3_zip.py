@@ -22,7 +22,7 @@ import re
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 #: algorithms this module knows, with the policy class each one's MlpPolicy is
 ALGOS = {"ppo": "ActorCriticPolicy", "a2c": "ActorCriticPolicy", "sac": "SACPolicy", "td3": "TD3Policy",
@@ -127,6 +127,38 @@ _PUT_OPS = {"BINPUT", "LONG_BINPUT", "PUT"}
 _TUPLE_OPS = {"EMPTY_TUPLE": 0, "TUPLE1": 1, "TUPLE2": 2, "TUPLE3": 3}
 
 
+class _PickleStack(list):
+    """A pickle machine's stack as both readers here walk it (:func:`scan_pickle`, :func:`pickle_data`)."""
+
+    def pop_n(self, n: int = 1) -> list[Any]:
+        """The top ``n`` items, removed (``ValueError`` when there are fewer)."""
+        if n > len(self):
+            raise ValueError("stack underflow")
+        out = self[len(self) - n:]
+        del self[len(self) - n:]
+        return out
+
+    def pop_mark(self) -> list[Any]:
+        """The items above the topmost MARK, removed with it (``ValueError`` without one)."""
+        for i in range(len(self) - 1, -1, -1):
+            if self[i] is _MARK:
+                out = self[i + 1:]
+                del self[i:]
+                return out
+        raise ValueError("no MARK on the stack")
+
+    def generic_effect(self, op: Any, make: Callable[[], Any]) -> None:
+        """``op``'s stack effect from pickletools' description of it, pushing ``make()`` for each result."""
+        before = op.stack_before
+        if pickletools.markobject in before:
+            below = before.index(pickletools.markobject)
+            self.pop_mark()
+            self.pop_n(below)
+        else:
+            self.pop_n(len(before))
+        self.extend(make() for _ in op.stack_after)
+
+
 def _call(fn: _Tag, args: _Tag) -> _Tag:
     """The value a call (REDUCE/NEWOBJ/OBJ) makes, or ``ValueError`` when it would run code."""
     items = args.value if args.kind == "tuple" else None
@@ -167,23 +199,9 @@ def scan_pickle(payload: bytes) -> list[tuple[str, str]]:
     or extension codes.
     """
     found: list[tuple[str, str]] = []
-    stack: list[_Tag] = []
+    stack = _PickleStack()
     memo: dict[Any, _Tag] = {}
-
-    def pop(n: int = 1) -> list[_Tag]:
-        if n > len(stack):
-            raise ValueError("stack underflow")
-        out = stack[len(stack) - n:]
-        del stack[len(stack) - n:]
-        return out
-
-    def pop_mark() -> list[_Tag]:
-        for i in range(len(stack) - 1, -1, -1):
-            if stack[i] is _MARK:
-                out = stack[i + 1:]
-                del stack[i:]
-                return out
-        raise ValueError("no MARK on the stack")
+    pop, pop_mark = stack.pop_n, stack.pop_mark
 
     def imported(module: str, name: str) -> _Tag:
         if not _allowed(module, name):
@@ -244,14 +262,7 @@ def scan_pickle(payload: bytes) -> list[tuple[str, str]]:
             elif name in ("PROTO", "FRAME", "STOP"):
                 pass
             else:  # generic stack effect from pickletools' description of the opcode
-                before = op.stack_before
-                if pickletools.markobject in before:
-                    below = before.index(pickletools.markobject)
-                    pop_mark()
-                    pop(below)
-                else:
-                    pop(len(before))
-                stack.extend([_OBJ] * len(op.stack_after))
+                stack.generic_effect(op, lambda: _OBJ)
     except ValueError:
         raise
     except Exception as exc:  # noqa: BLE001 - pickletools raises various errors on garbage
@@ -287,24 +298,10 @@ def pickle_data(payload: bytes) -> tuple[Any, list[tuple[PickleGlobal, Any]]]:
     call (``REDUCE``) of an import with its arguments. Nothing is imported, no code runs; ``ValueError``
     for a stream that is not a readable pickle.
     """
-    stack: list[Any] = []
+    stack = _PickleStack()
     memo: dict[Any, Any] = {}
     calls: list[tuple[PickleGlobal, Any]] = []
-
-    def pop(n: int = 1) -> list[Any]:
-        if n > len(stack):
-            raise ValueError("stack underflow")
-        out = stack[len(stack) - n:]
-        del stack[len(stack) - n:]
-        return out
-
-    def pop_mark() -> list[Any]:
-        for i in range(len(stack) - 1, -1, -1):
-            if stack[i] is _MARK:
-                out = stack[i + 1:]
-                del stack[i:]
-                return out
-        raise ValueError("no MARK on the stack")
+    pop, pop_mark = stack.pop_n, stack.pop_mark
 
     try:
         for op, arg, _pos in pickletools.genops(payload):
@@ -376,14 +373,7 @@ def pickle_data(payload: bytes) -> tuple[Any, list[tuple[PickleGlobal, Any]]]:
             elif name == "DUP":
                 stack.append(stack[-1])
             else:  # objects (NEWOBJ, OBJ, INST, sets, buffers, ...): the generic stack effect, an opaque value
-                before = op.stack_before
-                if pickletools.markobject in before:
-                    below = before.index(pickletools.markobject)
-                    pop_mark()
-                    pop(below)
-                else:
-                    pop(len(before))
-                stack.extend(PickleOpaque() for _ in op.stack_after)
+                stack.generic_effect(op, PickleOpaque)
     except ValueError:
         raise
     except Exception as exc:  # noqa: BLE001 - pickletools raises various errors on garbage
