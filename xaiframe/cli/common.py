@@ -3,9 +3,10 @@ and the check that output stays out of the installed package."""
 from __future__ import annotations
 
 import argparse
+import importlib
 import sys
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 from xaiframe.agents.options import CONFIRMING, given_own_agent_options, own_agent_requested, resolve_args
 from xaiframe.agents.own_agent import RecordedCodeError, resolve_recorded
@@ -221,3 +222,12 @@ def seed_list(text: str) -> list[int]:
             raise argparse.ArgumentTypeError(f"seed {v} is given twice (each seed is one episode)")
         seen.add(v)
     return seeds
+
+
+def command_function(func: str | Callable[[argparse.Namespace], int]) -> Callable[[argparse.Namespace], int]:
+    """A command's function: the parser names the built-in ones ``"module:function"`` (imported only now, when
+    the command runs, so ``--help`` imports no mode); plugin commands are given as functions."""
+    if isinstance(func, str):
+        module, _, name = func.partition(":")
+        return getattr(importlib.import_module(module), name)
+    return func

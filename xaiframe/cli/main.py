@@ -5,13 +5,11 @@ line on stderr with exit code 2, never a traceback; ``--debug`` shows it.
 """
 from __future__ import annotations
 
-import argparse
-import importlib
 import os
 import sys
-from typing import Callable, Sequence
+from typing import Sequence
 
-from xaiframe.cli.common import EXIT_INTERNAL, EXIT_USAGE
+from xaiframe.cli.common import EXIT_INTERNAL, EXIT_USAGE, command_function
 from xaiframe.cli.parser import build_parser
 from xaiframe.core.errors import UsageError
 from xaiframe.core.threads import limit_threads
@@ -42,15 +40,6 @@ def _one_line_warnings(message, category, filename, lineno, file=None, line=None
 
 def _one_line(exc: BaseException) -> str:
     return " ".join(str(exc).split()) or type(exc).__name__
-
-
-def command_function(func: str | Callable[[argparse.Namespace], int]) -> Callable[[argparse.Namespace], int]:
-    """A command's function: the parser names the built-in ones ``"module:function"`` (imported only now, when
-    the command runs, so ``--help`` imports no mode); plugin commands are given as functions."""
-    if isinstance(func, str):
-        module, _, name = func.partition(":")
-        return getattr(importlib.import_module(module), name)
-    return func
 
 
 def main(argv: Sequence[str] | None = None) -> int:

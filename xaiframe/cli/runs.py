@@ -7,8 +7,7 @@ import sys
 from pathlib import Path
 from typing import Any, Sequence
 
-from xaiframe.cli.common import EXIT_OK, EXIT_PLUGIN_FAILED, check_not_in_package, explainer_class
-from xaiframe.cli.viz import report_run_folder
+from xaiframe.cli.common import EXIT_OK, EXIT_PLUGIN_FAILED, check_not_in_package, command_function, explainer_class
 from xaiframe.core.argtypes import parse_set_value, writable_dir
 from xaiframe.core.errors import UsageError
 from xaiframe.plugins import explainers as installed
@@ -105,6 +104,7 @@ def finish_run(args: argparse.Namespace, summary: dict[str, Any], run_dir: Path,
               f"{EXIT_PLUGIN_FAILED})", file=sys.stderr)
         code = EXIT_PLUGIN_FAILED
     if getattr(args, "report", False):
-        rc = report_run_folder(run_dir, args.no_progress)
+        # the report's module (matplotlib, the figures) is imported only when a report is asked for
+        rc = command_function("xaiframe.cli.viz:report_run_folder")(run_dir, args.no_progress)
         code = code or rc
     return code

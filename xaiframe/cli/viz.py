@@ -10,7 +10,6 @@ import sys
 from pathlib import Path
 
 from xaiframe.cli.common import check_not_in_package
-from xaiframe.cli.parser import Parser, report_options
 from xaiframe.core.argtypes import writable_file
 from xaiframe.core.errors import UsageError
 from xaiframe.core.names import is_valid_name
@@ -68,6 +67,4 @@ def run_animate(args: argparse.Namespace) -> int:
 
 def report_run_folder(run_dir: str | Path, quiet: bool) -> int:
     """``xaiframe report RUN_DIR`` on a run just written (``compare --report``, ``live --report``)."""
-    parser = Parser(prog="xaiframe report")
-    report_options(parser)
-    return int(run_report(parser.parse_args([str(run_dir)] + (["--no-progress"] if quiet else []))) or 0)
+    return int(run_report(argparse.Namespace(run_dir=str(run_dir), out=None, no_progress=quiet)) or 0)
