@@ -449,11 +449,7 @@ def test_the_cli_summary_names_the_skips_and_the_trust_line(pendulum, tmp_path):
 
 
 def test_the_cli_explains_a_log_when_the_parser_takes_map(pendulum, tmp_path, capsys):
-    """The command line end to end (needs cli/dataset.py's --map, applied by the CLI's owner)."""
-    from xaiframe.cli.parser import build_parser
-
-    if "--map" not in build_parser()._subparsers._group_actions[0].choices["explain-dataset"].format_help():
-        pytest.skip("explain-dataset has no --map yet")
+    """The command line end to end."""
     env, agent, explainer, run, X, A = pendulum
     bag = _log(tmp_path, "mcap", rb.pendulum_messages(X, A))
     m = _map(tmp_path, rb.PENDULUM_MAP)

@@ -26,8 +26,10 @@ from xaiframe.cli.common import (
     parse_sets,
     spec_of_run,
 )
+from xaiframe.cli.export import check_mcap_out, export_dataset_folder
 from xaiframe.cli.map_bag import bag_states, bag_summary_lines
 from xaiframe.cli.runs import checked_config
+from xaiframe.core.budget import control_period_of
 from xaiframe.core.errors import UsageError
 from xaiframe.core.explainer import FitData
 from xaiframe.core.rollout import rollout_states
@@ -79,9 +81,10 @@ def _run_meta(path: Path) -> dict[str, Any] | None:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Fit the explainer once, explain every state on the backend, exit 3 when a shard failed."""
+    """Fit the explainer once, explain every state on the backend (then ``--mcap``), exit 3 when a shard failed."""
 
     check_not_in_package(args.out, False)
+    mcap = None if args.mcap is None else check_mcap_out(args.mcap, bool(args.overwrite))  # before any work
     spec, env, X, source = _spec_and_states(args)
     explainer_class(args.method)
     sets = parse_sets(args.set)
@@ -129,6 +132,8 @@ def run(args: argparse.Namespace) -> int:
     n_done_rows = sum(s["rows"][1] - s["rows"][0] for s in shards if s["status"] == "done")
     print(f"{n_done_rows:,} of {manifest['n_rows']:,} states explained in {len(shards) - len(failed)} of "
           f"{len(shards)} shards ({n_done_rows - n_ok:,} states with an error: ok = false) -> {args.out}")
+    if mcap is not None:  # the done shards, a shard at a time (failed ones are not in it: a rerun redoes them)
+        print(export_dataset_folder(Path(args.out), mcap, True, control_period_of(env)), file=sys.stderr)
     if failed:
         first = failed[0]
         print(f"xaiframe: {len(failed)} shard(s) failed after {first['attempts']} attempt(s), e.g. shard "

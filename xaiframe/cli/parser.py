@@ -461,6 +461,10 @@ def dataset_options(p: argparse.ArgumentParser) -> None:
                    help="explain each shard at once where the method has a vectorised path (lmt): the same "
                         "attributions, the agent called once per shard (its predictions may differ in the last "
                         "bits); default: one state at a time")
+    p.add_argument("--mcap", type=text("a path"), default=None, metavar="OUT.mcap",
+                   help="also write the results as an MCAP file for Foxglove when done, each message stamped with "
+                        "its state's own time (a robot log's; else row x control period); an existing file is "
+                        "replaced only with --overwrite (default: none)")
     add_backend_options(p)
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 

@@ -72,6 +72,7 @@ __all__ = [
     "DEFAULT_CHUNK",
     "FORMAT",
     "FORMAT_VERSION",
+    "MANIFEST",
     "MAX_CHUNK",
     "DatasetFolderError",
     "StateStream",

@@ -29,12 +29,13 @@ readers' own peak RSS on a 200 000-step run in ``benchmarks/bench_export_mcap.py
 from __future__ import annotations
 
 import heapq
+import itertools
 import json
 import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Iterator, Mapping, Sequence
+from typing import TYPE_CHECKING, Any, Iterable, Iterator, Mapping, Sequence
 
 import numpy as np
 
@@ -56,7 +57,7 @@ from xaiframe.run.records import read_fallbacks, read_run
 if TYPE_CHECKING:
     import pandas as pd
 
-__all__ = ["ExportError", "Source", "OnceMessage", "export_run", "write_mcap", "run_sources", "DEFAULT_CHUNK_ROWS"]
+__all__ = ["ExportError", "Source", "StreamSource", "OnceMessage", "export_run", "write_mcap", "run_sources", "DEFAULT_CHUNK_ROWS"]
 
 #: rows turned into messages at a time, per table
 DEFAULT_CHUNK_ROWS = 4096
@@ -80,6 +81,20 @@ class Source:
     columns: Any
     log_ns: np.ndarray
     publish_ns: np.ndarray
+    topics: Sequence[Topic]
+    metadata: Sequence[Mapping[str, str]] = field(default_factory=list)
+
+
+@dataclass
+class StreamSource:
+    """Rows that arrive chunk by chunk (a dataset's shards), never all in memory; the topics made of them.
+
+    ``chunks`` yields ``(columns, log_ns, publish_ns)`` as :class:`Source` holds them; the chunks must come
+    in log-time order (each chunk's first time no earlier than the previous chunk's last; within a chunk
+    any order), as a robot log's states do. A chunk out of order is an :class:`ExportError`.
+    """
+
+    chunks: Iterable[tuple[Any, np.ndarray, np.ndarray]]
     topics: Sequence[Topic]
     metadata: Sequence[Mapping[str, str]] = field(default_factory=list)
 
@@ -126,13 +141,12 @@ def _column(table: Any, name: str, n: int) -> np.ndarray:
     return a
 
 
-def _rows(i: int, src: Source, channels: Sequence[int], chunk_rows: int) -> Iterator[tuple]:
+def _rows(i: int, src: Source, channels: Sequence[int], chunk_rows: int, seq: int = 0) -> Iterator[tuple]:
     """``(log_ns, source, seq, channel, publish_ns, payload)`` for every row and topic, in log-time order."""
     n = len(src.log_ns)
     order = np.argsort(src.log_ns, kind="stable")
     names = list(dict.fromkeys(c for t in src.topics for c in t.columns))
     cols = {c: _column(src.columns, c, n) for c in names}
-    seq = 0
     for start in range(0, n, chunk_rows):
         idx = order[start:start + chunk_rows]
         chunk = {c: a[idx] for c, a in cols.items()}
@@ -144,7 +158,34 @@ def _rows(i: int, src: Source, channels: Sequence[int], chunk_rows: int) -> Iter
                 seq += 1
 
 
-def write_mcap(out_path: str | Path, sources: Sequence[Source], *, once: Sequence[OnceMessage] = (),
+def _check_times(log_ns: np.ndarray, out: Path) -> None:
+    if len(log_ns) and (int(log_ns.min()) < 0 or int(log_ns.max()) > 2**63 - 1):
+        raise ExportError(f"cannot write {out}: log times must be 0 to 2^63-1 ns, got {int(log_ns.min())} .. "
+                          f"{int(log_ns.max())}")
+
+
+def _stream_rows(i: int, chunks: Iterator[tuple[Any, np.ndarray, np.ndarray]], topics: Sequence[Topic],
+                 channels: Sequence[int], chunk_rows: int, out: Path) -> Iterator[tuple]:
+    """:func:`_rows` over a :class:`StreamSource`'s chunks, one chunk in memory at a time."""
+    seq, last = 0, None
+    for k, (columns, log_ns, publish_ns) in enumerate(chunks):
+        log_ns, publish_ns = np.asarray(log_ns, dtype=np.int64), np.asarray(publish_ns, dtype=np.int64)
+        if len(log_ns) != len(publish_ns):
+            raise ValueError(f"chunk {k} has {len(log_ns)} log times and {len(publish_ns)} publish times")
+        if not len(log_ns):
+            continue
+        _check_times(log_ns, out)
+        if last is not None and int(log_ns.min()) < last:
+            raise ExportError(f"cannot write {out}: chunk {k} starts at {int(log_ns.min())} ns, before the previous "
+                              f"chunk's last time {last} ns (the rows must come in time order)")
+        last = int(log_ns.max())
+        src = Source(columns, log_ns, publish_ns, topics)
+        for row in _rows(i, src, channels, chunk_rows, seq):
+            yield row
+        seq += len(log_ns) * len(channels)
+
+
+def write_mcap(out_path: str | Path, sources: Sequence[Source | StreamSource], *, once: Sequence[OnceMessage] = (),
                overwrite: bool = False, metadata: Mapping[str, Mapping[str, str]] | None = None,
                chunk_rows: int = DEFAULT_CHUNK_ROWS, compression: str = "zstd",
                once_ns: int | None = None) -> dict[str, Any]:
@@ -169,16 +210,29 @@ def write_mcap(out_path: str | Path, sources: Sequence[Source], *, once: Sequenc
         raise ValueError(f"chunk_rows must be a positive integer, got {chunk_rows!r}")
     out = Path(out_path)
     _check_out(out, overwrite)
-    for s in sources:
+    lows: list[int] = []
+    streams_in: dict[int, Iterator[tuple[Any, np.ndarray, np.ndarray]]] = {}
+    for k, s in enumerate(sources):
+        if isinstance(s, StreamSource):  # its first chunk read now: the once messages go at the first time
+            it = iter(s.chunks)
+            head = []
+            for chunk in it:
+                head.append(chunk)
+                if len(chunk[1]):
+                    lows.append(int(np.min(chunk[1])))
+                    break
+            streams_in[k] = itertools.chain(head, it)
+            continue
         if len(s.log_ns) != len(s.publish_ns):
             raise ValueError(f"a source has {len(s.log_ns)} log times and {len(s.publish_ns)} publish times")
-    lows = [int(s.log_ns.min()) for s in sources if len(s.log_ns)]
-    highs = [int(s.log_ns.max()) for s in sources if len(s.log_ns)]
+        _check_times(s.log_ns, out)
+        if len(s.log_ns):
+            lows.append(int(s.log_ns.min()))
     first = min(lows) if lows else (0 if once_ns is None else int(once_ns))
     once_at = first if once_ns is None else int(once_ns)
-    top = max(highs + [once_at])
-    if min(first, once_at) < 0 or top > 2**63 - 1:
-        raise ExportError(f"cannot write {out}: log times must be 0 to 2^63-1 ns, got {min(first, once_at)} .. {top}")
+    if min(first, once_at) < 0 or once_at > 2**63 - 1:
+        raise ExportError(f"cannot write {out}: log times must be 0 to 2^63-1 ns, got {min(first, once_at)}")
+    top = once_at if once else None
     tmp = out.with_name(f".{out.name}.{os.getpid()}.partial")
     counts: dict[str, int] = {}
     try:
@@ -213,13 +267,18 @@ def write_mcap(out_path: str | Path, sources: Sequence[Source], *, once: Sequenc
                 meta = list(s.metadata) + [{}] * (len(s.topics) - len(s.metadata))
                 chans = [channel(t, t.schema_bytes(), m) for t, m in zip(s.topics, meta)]
                 names.update({c: t.name for c, t in zip(chans, s.topics)})
-                streams.append(_rows(i, s, chans, chunk_rows))
+                streams.append(_stream_rows(i, streams_in[i], s.topics, chans, chunk_rows, out) if i in streams_in
+                               else _rows(i, s, chans, chunk_rows))
             seqs = dict.fromkeys(names, 0)
+            last = None
             for log, _, _, ch, pub, payload in heapq.merge(*streams):
                 writer.add_message(ch, log_time=log, data=payload, publish_time=pub, sequence=seqs[ch])
                 seqs[ch] = (seqs[ch] + 1) & 0xFFFFFFFF
                 counts[names[ch]] += 1
                 written += 1
+                last = log
+            if last is not None:
+                top = last if top is None else max(top, last)
             for name, data in (metadata or {}).items():
                 writer.add_metadata(name, {str(k): str(v) for k, v in data.items()})
             writer.finish()
@@ -232,7 +291,7 @@ def write_mcap(out_path: str | Path, sources: Sequence[Source], *, once: Sequenc
         _remove(tmp)
         raise
     return {"path": str(out), "messages": written, "topics": counts, "start_ns": min(first, once_at) if once else first,
-            "end_ns": top if once else (max(highs) if highs else first), "bytes": out.stat().st_size}
+            "end_ns": first if top is None else top, "bytes": out.stat().st_size}
 
 
 def _remove(p: Path) -> None:
