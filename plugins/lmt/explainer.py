@@ -129,7 +129,7 @@ class LMTExplainer(Explainer):
 
     name: ClassVar[str] = "lmt"
     tags: ClassVar[ExplainerTags] = ExplainerTags(kind="attribution", surrogate=True, model_agnostic=True,
-                                                   deterministic=True, efficiency=False)
+                                                   deterministic=True, efficiency=False, light=True)
 
     def __init__(self, tree_path: str | None = None, max_leaves: int = 128, min_samples_leaf: int = 20,
                  n_samples: int = 40_000, ofs: Any = None, exclude_features: Sequence[str] | None = None,

@@ -11,7 +11,8 @@ After FastSHAP (Jethani et al. 2022). ``fit`` builds ``shap_kernel``'s game - it
   equal) with this recipe; or
 * trains the network (:mod:`xaiframe_shap_amortized.train`): every coalition's value for ``n_train_states``
   states (or, beyond 11 players, ``coalitions`` of them sampled from the Shapley kernel in pairs) and
-  FastSHAP's objective, with a progress bar (``progress``; ``None`` = on a terminal only).
+  FastSHAP's objective, with its progress shown (``progress``: a bar on a terminal, a line every 10 s in a log,
+  and, before a stage expected to take over 30 s, what it is and how long it should take).
 
 ``explain(x)`` is then one black-box call for ``f(x)`` and one small NumPy forward: the attributions are the
 network's, shifted by FastSHAP's additive efficient normalisation so that they sum to ``f(x) - E[f]`` exactly,
@@ -121,14 +122,15 @@ class AmortizedShapExplainer(Explainer):
     use_shipped:
         load the shipped weights for ``FitData.env_name`` when they match (agent, background, recipe).
     progress:
-        training progress bars: ``True``, ``False`` or ``None`` (on a terminal only).
+        training progress: ``True`` or ``None`` (a bar on a terminal, a line every 10 s in a log, and a
+        stage expected to take over 30 s announced with its expected time), ``False`` (silent).
     time_budget_s:
         ``None``, seconds or ``"auto"``; reported, never needed (see the module docstring).
     """
 
     name = "shap_amortized"
     tags = ExplainerTags(kind="attribution", needs_background=True, deterministic=True, model_agnostic=True,
-                         efficiency=True, surrogate=False)
+                         efficiency=True, surrogate=False, trains_model=True, light=True)
 
     def __init__(self, n_background: int = 100, n_background_states: int = 2000,
                  use_trajectory_states: bool = False, random_state: int | None = None, width: int = 128,

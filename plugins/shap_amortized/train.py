@@ -23,6 +23,9 @@ from typing import Any
 
 import numpy as np
 
+from xaiframe.core.progress import announce
+from xaiframe.core.progress import progress_bar as core_progress_bar
+
 from .game import (
     MAX_ROWS_PER_CALL,
     ShapleyGame,
@@ -77,13 +80,14 @@ class TrainedExplainer:
 
 
 def progress_bar(total: int, desc: str, enabled: bool | None, unit: str) -> Any:
-    """A tqdm bar on stderr; ``enabled=None`` shows it only on a terminal (library use stays quiet)."""
-    import sys
+    """A tqdm bar on a terminal, a line every 10 s in a log (:func:`xaiframe.core.progress.progress_bar`)."""
+    return core_progress_bar(total, desc, enabled, unit)
 
-    from tqdm.auto import tqdm
 
-    return tqdm(total=total, desc=desc, unit=unit, file=sys.stderr, leave=False,
-                disable=None if enabled is None else not enabled)
+def _announce_after_first(desc: str, what: str, first_s: float, done: int, total: int, enabled: bool | None) -> None:
+    """After the first of ``total`` units (``done`` of them in ``first_s``): say what the rest will take when long."""
+    if done and total > done:
+        announce(f"{desc}: {what}", first_s * (total - done) / done, enabled)
 
 
 def coalition_targets(game: ShapleyGame, X: np.ndarray, progress: bool | None = None,
@@ -93,10 +97,16 @@ def coalition_targets(game: ShapleyGame, X: np.ndarray, progress: bool | None = 
     phi = np.empty((len(X), game.m, len(game.expected_value)))
     delta = np.asarray(game.black_box(X), dtype=np.float64) - game.expected_value
     chunk = max(1, MAX_ROWS_PER_CALL // max(1, len(game.Z) * len(game.background)))
+    rows = len(X) * len(game.Z) * len(game.background)
     with progress_bar(len(X), desc, progress, "state") as bar:
         for lo in range(0, len(X), chunk):
             hi = min(len(X), lo + chunk)
+            t0 = time.perf_counter()
             phi[lo:hi] = game.exact(game.values(X[lo:hi]), delta[lo:hi])
+            if lo == 0:
+                _announce_after_first(desc, f"{len(X):,} states x {len(game.Z):,} coalitions x {len(game.background)} "
+                                      f"background centres = {rows:,} agent rows", time.perf_counter() - t0, hi,
+                                      len(X), progress)
             bar.update(hi - lo)
     return phi, delta
 
@@ -115,10 +125,17 @@ def sampled_targets(game: ShapleyGame, X: np.ndarray, n_coalitions: int, rng: np
     V = np.empty((len(X), Z.shape[1], len(game.expected_value)))
     delta = np.asarray(game.black_box(X), dtype=np.float64) - game.expected_value
     chunk = max(1, MAX_ROWS_PER_CALL // max(1, Z.shape[1] * len(game.background)))
-    with progress_bar(len(X), "amortized SHAP: coalition values", progress, "state") as bar:
+    desc = "amortized SHAP: coalition values"
+    rows = len(X) * Z.shape[1] * len(game.background)
+    with progress_bar(len(X), desc, progress, "state") as bar:
         for lo in range(0, len(X), chunk):
             hi = min(len(X), lo + chunk)
+            t0 = time.perf_counter()
             V[lo:hi] = game.coalition_values(X[lo:hi], Z[lo:hi])
+            if lo == 0:
+                _announce_after_first(desc, f"{len(X):,} states x {Z.shape[1]:,} sampled coalitions x "
+                                      f"{len(game.background)} background centres = {rows:,} agent rows",
+                                      time.perf_counter() - t0, hi, len(X), progress)
             bar.update(hi - lo)
     return Z, V, delta
 
@@ -169,7 +186,8 @@ def train_network(X: np.ndarray, delta: np.ndarray, game: ShapleyGame, recipe: R
                                                     total_steps=max(1, recipe.epochs * per_epoch))
         losses: list[float] = []
         with progress_bar(recipe.epochs, "amortized SHAP: training", progress, "epoch") as bar:
-            for _ in range(recipe.epochs):
+            for epoch in range(recipe.epochs):
+                t_epoch = time.perf_counter()
                 perm = torch.randperm(n, generator=gen)
                 total = 0.0
                 for lo in range(0, n, recipe.batch_size):
@@ -181,6 +199,9 @@ def train_network(X: np.ndarray, delta: np.ndarray, game: ShapleyGame, recipe: R
                     sched.step()
                     total += float(loss.detach()) * len(j)
                 losses.append(total / n)
+                if epoch == 0:
+                    _announce_after_first("amortized SHAP: training", f"{recipe.epochs} epochs over {n:,} states",
+                                          time.perf_counter() - t_epoch, 1, recipe.epochs, progress)
                 bar.update(1)
                 bar.set_postfix(loss=f"{losses[-1]:.3g}")
         layers = [(lin.weight.detach().numpy().T.copy(), lin.bias.detach().numpy().copy())

@@ -201,6 +201,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "shap_kernel.time_budget_s=auto: a share of the period per explanation (default: none)")
     p.add_argument("--tree", type=text("a tree file"),
                    help="saved tree for the surrogate explainers lmt and cfe (default: fit one)")
+    p.add_argument("--from-run", type=text("a run folder"), default=None, metavar="RUN",
+                   help="reuse the fitted state (trees, trained weights) that a compare or live run of the same "
+                        "agent saved in RUN/fitted, instead of fitting again; --set and --tree still win "
+                        "(default: fit every method)")
     p.add_argument("--speed", type=bounded_float(0.0, MAX_SPEED, low_open=True), default=1.0, metavar="X",
                    help=f"simulated seconds per wall-clock second, in (0, {MAX_SPEED:g}]: the loop ticks every "
                         f"control period / X (1 = real time)")

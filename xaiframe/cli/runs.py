@@ -58,8 +58,25 @@ def failed_methods(summary: dict[str, Any]) -> list[str]:
     return out
 
 
-def run_explainers(args: argparse.Namespace, spec) -> list[str]:
-    """``--explainers`` (default: every installed one), each a known explainer, for an environment with an agent."""
+def _path_params(items: Sequence[str] | None) -> set[str]:
+    """Methods given a saved model on the command line: ``--set NAME.<something>_path=...``."""
+    out = set()
+    for item in items or ():
+        key = item.partition("=")[0].strip()
+        method, dot, param = key.partition(".")
+        if dot and param.endswith("_path"):
+            out.add(method)
+    return out
+
+
+def run_explainers(args: argparse.Namespace, spec, saved: Sequence[str] = ()) -> list[str]:
+    """``--explainers`` (default: every installed one), each a known explainer, for an environment with an agent.
+
+    An own agent's default leaves out the methods whose fit trains a model for it (``tags.trains_model``:
+    ``shap_amortized``, minutes of training before the first explanation) unless their weights are at hand:
+    in ``saved`` (a run's fitted state being reused) or given with ``--set NAME.weights_path=...``. Naming
+    them in ``--explainers`` always includes them. What is left out is said on stderr, with how to include it.
+    """
     if spec.load_agent is None:
         raise UsageError(f"environment {spec.name!r} ships no agent to explain")
     names = args.explainers or sorted(installed())
@@ -67,6 +84,15 @@ def run_explainers(args: argparse.Namespace, spec) -> list[str]:
         raise UsageError("no explainers installed (check XAIFRAME_PLUGINS / XAIFRAME_DISABLE_PLUGIN_AUTOLOAD)")
     for n in names:
         explainer_class(n)
+    if not args.explainers and getattr(args, "own_agent_meta", None):
+        have = set(saved) | _path_params(getattr(args, "set", None))
+        left = [n for n in names if getattr(explainer_class(n).tags, "trains_model", False) and n not in have]
+        if left:
+            names = [n for n in names if n not in left]
+            print(f"note: left out of your agent's default methods, since they train a model for this agent before "
+                  f"their first explanation (minutes): {', '.join(left)}. Name them in --explainers to include them; "
+                  f"a run that trained one keeps its weights in fitted/ (live --from-run RUN reuses them)",
+                  file=sys.stderr)
     return names
 
 

@@ -49,6 +49,10 @@ class ExplainerTags:
     efficiency: attributions sum to ``prediction - base_values`` (SHAP's
     efficiency/local accuracy); ``check_explainer`` verifies it when set.
     surrogate: explanations come from a surrogate model (the LMT).
+    trains_model: ``fit`` trains a model for the agent (minutes) unless it loads saved or shipped weights; an
+    own agent's default methods leave it out (``compare``/``live`` without ``--explainers``).
+    light: an explanation takes microseconds whatever its budget (a tree look-up, a network forward); a live
+    worker of it leaves its core to the others, so ``time_budget_s="auto"`` does not count it.
     """
 
     kind: Literal["attribution", "counterfactual"] = "attribution"
@@ -57,6 +61,8 @@ class ExplainerTags:
     model_agnostic: bool = True
     efficiency: bool = False
     surrogate: bool = False
+    trains_model: bool = False
+    light: bool = False
 
 
 @dataclass

@@ -57,7 +57,8 @@ def auto_budget(period_s: float, n_workers: int, n_cpus: int | None = None, shar
     With ``w`` workers on ``c`` cores, ``ceil(w / c)`` share each core; each
     gets ``share * period_s / ceil(w / c)`` of wall time per explanation, so
     all of them can finish every period; the rest of the period (20 %) is the
-    margin for waking, sending and the control loop itself.
+    margin for waking, sending and the control loop itself. A live session
+    counts as ``w`` only the workers that keep a core busy (not those tagged ``light``).
     """
     n_cpus = n_cpus or usable_cpu_count()
     return share * float(period_s) / max(1, math.ceil(n_workers / max(1, n_cpus)))

@@ -56,6 +56,7 @@ import sys
 import threading
 import time
 from collections import OrderedDict, deque
+from dataclasses import replace
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Callable, Iterator, Mapping, Sequence
@@ -198,7 +199,9 @@ class LiveSession(Collector):
         self._traj: TrajectoryWriter | None = None
         self.meta: dict[str, Any] | None = None
         n_cpus = len(set(self._cpus)) if self._cpus else usable_cpu_count()  # the cores the workers get
-        self.auto_budget_s = auto_budget(self.period_s, len(explainers), n_cpus, float(auto_budget_share))
+        self._n_cpus, self._share = n_cpus, float(auto_budget_share)
+        # every worker counted until the fits say which keep a core busy (_share_budgets)
+        self.auto_budget_s = auto_budget(self.period_s, len(explainers), n_cpus, self._share)
 
         # ------------------------------------------------------------ the run folder, fitting
         if not env_name:
@@ -227,6 +230,7 @@ class LiveSession(Collector):
             if not self._workers:
                 raise ValueError("no explainer could be fitted: " + "; ".join(
                     f"{n}: {e['fit_error']}" for n, e in (self.meta or {}).get("methods", {}).items()))
+            self._share_budgets()
             if self._hub is not None:  # before the workers fork: a sink's server starts here, once
                 self._open_sinks(env_name, agent_name or black_box.name, seed, trust_threshold)
             # ------------------------------------------------------------ the workers
@@ -276,7 +280,7 @@ class LiveSession(Collector):
             writer = RecordWriter(self.out / "records" / f"{name}.csv", name, kind, self.features, self.outputs,
                                   surrogate=surrogate, live=True)
         budget = getattr(explainer, "time_budget_s", None)
-        auto = self.auto_budget_s if budget == "auto" else None
+        auto = self.auto_budget_s if budget == "auto" else None  # shared out again by _share_budgets
         if auto is not None:
             entry["time_budget_s"] = auto
         budget_s = auto if auto is not None else (float(budget) if isinstance(budget, (int, float)) and
@@ -295,6 +299,35 @@ class LiveSession(Collector):
                 "restarts": 0, "restart_reasons": {}, "crashes": [], "memory_restarts": [], "pids": [],
                 "hang_timeout_s": w.hang_timeout_s,
                 "max_worker_rss_mb": self._rss_limit}  # "auto" until the worker says what it came to
+            self._save_meta()
+
+    def _share_budgets(self) -> None:
+        """``time_budget_s="auto"``: the period shared among the workers that keep a core busy, not all of them.
+
+        A worker whose explainer is tagged ``light`` (an explanation is a tree look-up or a network forward:
+        microseconds, ``lmt``, ``shap_amortized``) leaves its core to the others and is not counted. When the
+        busy workers and the control loop outnumber the cores, the log says so and what the session does.
+        Kept in ``run.json``'s ``live`` (``busy_workers``, ``light_workers``, ``auto_budget_s``).
+        """
+        busy = [n for n, w in self._workers.items() if not getattr(w.explainer.tags, "light", False)]
+        light = [n for n in self._workers if n not in busy]
+        self.auto_budget_s = auto_budget(self.period_s, max(1, len(busy)), self._n_cpus, self._share)
+        if len(busy) + 1 > self._n_cpus:  # the loop needs a core too
+            self._say(f"warning: {len(busy)} busy explainer worker(s) ({', '.join(busy)}) and the control loop on "
+                      f"{self._n_cpus} core(s): the workers run at lower priority (nice +{self._nice}) and share the "
+                      f"cores, so the loop keeps its period; an auto budget is {self.auto_budget_s * 1e3:.1f} ms of "
+                      f"the {self.period_s * 1e3:.1f} ms period, and a worker still busy skips to the newest state. "
+                      f"Fewer explainers, or a core kept for the loop (--loop-cpu), leave it more room")
+        for name, w in self._workers.items():
+            if getattr(w.explainer, "time_budget_s", None) != "auto":
+                continue
+            w.config = replace(w.config, auto_budget_s=self.auto_budget_s)
+            w.hang_timeout_s = hang_timeout_for(self._hang_timeout, budget_s=self.auto_budget_s, period_s=self.period_s)
+            if self.meta is not None:
+                self.meta["methods"][name]["time_budget_s"] = self.auto_budget_s
+                self.meta["live"]["workers"][name]["hang_timeout_s"] = w.hang_timeout_s
+        if self.meta is not None:
+            self.meta["live"].update(auto_budget_s=self.auto_budget_s, busy_workers=busy, light_workers=light)
             self._save_meta()
 
     def _open_sinks(self, env_name: str, agent_name: str, seed: int, trust_threshold: float) -> None:

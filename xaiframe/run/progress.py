@@ -1,10 +1,11 @@
-"""Progress of long work: a bar on a terminal (tqdm), nothing when it is turned off."""
+"""Progress of a run: a bar on a terminal, plain lines in a log file (:mod:`xaiframe.core.progress`), or nothing."""
 from __future__ import annotations
 
-import sys
+from typing import Any
+
+from xaiframe.core.progress import progress_bar as core_progress_bar
 
 
-def progress_bar(total: int | None, enabled: bool, desc: str):
-    from tqdm.auto import tqdm
-
-    return tqdm(total=total, disable=not enabled, desc=desc, unit="step", file=sys.stderr, leave=False)
+def progress_bar(total: int | None, enabled: bool, desc: str) -> Any:
+    """The run's steps: a tqdm bar on a terminal, a line every 10 s when stderr is a log, nothing when off."""
+    return core_progress_bar(total, desc, bool(enabled), "step")
