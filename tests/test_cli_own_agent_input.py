@@ -98,12 +98,12 @@ def test_gym_ids_that_cannot_be_made(capsys, tmp_path, zips, monkeypatch):
     monkeypatch.syspath_prepend(str(tmp_path))
     (tmp_path / "xaiframe_raising_env_mod.py").write_text("raise RuntimeError('this module fails on import')\n")
     cases = [("nosuchmod:Env-v0", "cannot import nosuchmod"), ("NoSuchEnv-v0", "doesn't exist"),
-             ("Pendulum-v99", "v99"), ("a:b:c", "module:EnvId"), ("CartPole-v1", "Box actions"),
+             ("Pendulum-v99", "v99"), ("a:b:c", "module:EnvId"), ("CartPole-v1", "SACPolicy acts on Box actions"),
              ("xaiframe_raising_env_mod:Pendulum-v1", "RuntimeError: this module fails on import")]
     for gym_id, says in cases:
         code, lines = _run(capsys, "compare", "--gym-id", gym_id, "--agent", zips / "sac.zip", "--steps", "2",
                            "--metrics", "none", "--out", tmp_path / "run", *QUICK)
-        _one_error(code, lines, repr(gym_id) if gym_id != "CartPole-v1" else gym_id, says)
+        _one_error(code, lines, repr(gym_id) if gym_id != "CartPole-v1" else "sac.zip", says)
 
 
 def test_agents_whose_own_code_fails(capsys, tmp_path, monkeypatch):

@@ -87,8 +87,10 @@ def test_control_period_required_and_positive():
 
 
 def test_refuses_what_it_cannot_wrap():
-    with pytest.raises(GymAdapterError, match="Box actions"):
-        GymAdapter("CartPole-v1")
+    multi = Drift()
+    multi.action_space = spaces.MultiDiscrete([2, 3])  # Discrete actions (CartPole-v1) are wrapped since issue 26
+    with pytest.raises(GymAdapterError, match="Box or Discrete actions"):
+        GymAdapter(multi, control_period_s=0.1)
     with pytest.raises(GymAdapterError, match="state_bounds"):
         GymAdapter("Pendulum-v1", state_bounds="box")
 
@@ -249,7 +251,7 @@ def test_cli_options_and_checks(tmp_path):
         resolve_args(p.parse_args(["--agent", "a.zip"]))
     with pytest.raises(UsageError, match="--algo needs"):
         resolve_args(p.parse_args(["--algo", "td3"]))
-    for bad in (["--control-period", "0"], ["--control-period", "nan"], ["--algo", "dqn"],
+    for bad in (["--control-period", "0"], ["--control-period", "nan"], ["--algo", "qrdqn"],
                 ["--state-bounds", "box"], ["--features", "a,,b"]):
         with pytest.raises(SystemExit):
             p.parse_args(bad)

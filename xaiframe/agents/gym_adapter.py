@@ -1,4 +1,4 @@
-"""Any gymnasium environment with Box observations and Box actions as an :class:`xaiframe.XaiEnv`.
+"""Any gymnasium environment with Box observations and Box or Discrete actions as an :class:`xaiframe.XaiEnv`.
 
 :class:`GymAdapter` wraps the environment (an instance, or an id for
 ``gymnasium.make``) and adds what explainers need, following the conventions
@@ -10,6 +10,12 @@ of the shipped environments (``envs/pendulum.py``):
   ``action_space``); :meth:`scale_action` maps them (clipped first) to the
   wrapped environment's own action space, the *physical* units black boxes
   report (``action_low``/``action_high`` are its bounds, which must be finite).
+* **discrete actions** (``Discrete(n)``): the black box gives ``n`` continuous outputs (Q-values,
+  probabilities or log-probabilities, :mod:`xaiframe.agents.discrete`) named ``<kind>.<action>``
+  (``action_names`` name the actions, default their numbers ``0, 1, ...``); ``step`` applies the argmax
+  of its ``n`` values (never clipped), ``discrete_actions`` are the actions' labels (``None`` for Box
+  actions). ``action_low``/``action_high`` are the outputs' range: ``[0, 1]`` for probabilities, else
+  :meth:`fit_output_range` (the agent's own rollouts) or ``output_range``.
 * **control period**: ``control_period_s`` given (it wins), else
   ``env.unwrapped.dt``, else ``1 / metadata["render_fps"]``; else an error. It
   must be a positive finite number of seconds; ``control_period_source`` says
@@ -37,6 +43,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from xaiframe.agents.discrete import OUTPUT_KINDS, chosen, observed_range, output_names
 from xaiframe.core.environment import XaiEnv
 from xaiframe.core.rollout import run_episode
 
@@ -119,7 +126,8 @@ def control_period_of(env: gym.Env, given: float | None = None) -> tuple[float, 
 
 
 class GymAdapter(XaiEnv):
-    """A gymnasium environment with Box observations and actions as an xaiframe environment (module docstring).
+    """A gymnasium environment with Box observations and Box or Discrete actions as an xaiframe environment
+    (module docstring).
 
     ``env``: a ``gymnasium.Env`` or an id for ``gymnasium.make`` (``make_kwargs`` passed on).
     ``state_low``/``state_high``: fixed valid ranges (NaN entries are filled by :meth:`fit_state_bounds`);
@@ -131,7 +139,8 @@ class GymAdapter(XaiEnv):
     def __init__(self, env: gym.Env | str, *, feature_names: Sequence[str] | None = None,
                  action_names: Sequence[str] | None = None, control_period_s: float | None = None,
                  state_bounds: str = "space", state_low: Any = None, state_high: Any = None,
-                 make_kwargs: dict[str, Any] | None = None) -> None:
+                 make_kwargs: dict[str, Any] | None = None, discrete_output: str | None = None,
+                 output_range: tuple[float, float] | None = None) -> None:
         if state_bounds not in STATE_BOUNDS:
             raise GymAdapterError(f"state_bounds must be one of {', '.join(STATE_BOUNDS)}, got {state_bounds!r}")
         if isinstance(env, str):
@@ -145,19 +154,40 @@ class GymAdapter(XaiEnv):
         obs_space, act_space = env.observation_space, env.action_space
         if not isinstance(obs_space, spaces.Box) or len(obs_space.shape) != 1:
             raise GymAdapterError(f"the adapter needs flat Box observations, the environment has {obs_space}")
-        if not isinstance(act_space, spaces.Box) or len(act_space.shape) != 1:
-            raise GymAdapterError(f"the adapter needs flat Box actions, the environment has {act_space}")
-        a_low = np.asarray(act_space.low, dtype=np.float64)
-        a_high = np.asarray(act_space.high, dtype=np.float64)
-        if not (np.isfinite(a_low).all() and np.isfinite(a_high).all()) or np.any(a_high <= a_low):
-            raise GymAdapterError(f"the action space needs finite bounds with low < high to scale policy outputs in "
-                                  f"[-1, 1] to, got {a_low.tolist()} .. {a_high.tolist()}")
-        n_obs, n_act = int(obs_space.shape[0]), int(act_space.shape[0])
+        n_obs = int(obs_space.shape[0])
         self.feature_names = _names(feature_names, n_obs, "obs", "feature_names")
-        self.action_names = _names(action_names, n_act, "act", "action_names")
+        self.discrete_actions: tuple[str, ...] | None = None
+        self.discrete_output: str | None = None
+        self.needs_output_range = False
+        if isinstance(act_space, spaces.Discrete):
+            n_act = int(act_space.n)
+            if n_act < 2:
+                raise GymAdapterError(f"a Discrete action space needs at least 2 actions, the environment has "
+                                      f"{act_space}")
+            self._discrete_start = int(act_space.start)
+            labels = [str(self._discrete_start + i) for i in range(n_act)]
+            self.discrete_actions = _names(action_names if action_names is not None else labels, n_act, "",
+                                           "action_names")
+            self.action_names = self.discrete_actions  # until set_discrete_output names the outputs
+            a_low, a_high = np.zeros(n_act), np.ones(n_act)
+        elif not isinstance(act_space, spaces.Box) or len(act_space.shape) != 1:
+            raise GymAdapterError(f"the adapter needs flat Box or Discrete actions, the environment has {act_space}")
+        else:
+            a_low = np.asarray(act_space.low, dtype=np.float64)
+            a_high = np.asarray(act_space.high, dtype=np.float64)
+            if not (np.isfinite(a_low).all() and np.isfinite(a_high).all()) or np.any(a_high <= a_low):
+                raise GymAdapterError(f"the action space needs finite bounds with low < high to scale policy outputs "
+                                      f"in [-1, 1] to, got {a_low.tolist()} .. {a_high.tolist()}")
+            n_act = int(act_space.shape[0])
+            self.action_names = _names(action_names, n_act, "act", "action_names")
+            if discrete_output is not None or output_range is not None:
+                raise GymAdapterError(f"discrete_output/output_range go with a Discrete action space, the "
+                                      f"environment's is {act_space}")
         self.feature_units = ("",) * n_obs
         self.action_units = ("",) * n_act
         self.action_low, self.action_high = a_low, a_high
+        if self.discrete_actions is not None:
+            self.set_discrete_output(discrete_output or "probs", output_range)
         self.control_period_s, self.control_period_source = control_period_of(env, control_period_s)
         self.state_bounds = state_bounds
         self.observation_space = obs_space
@@ -187,6 +217,45 @@ class GymAdapter(XaiEnv):
         self.bounds_source: list[str] = source
         self._check_bounds()
         self._obs: np.ndarray | None = None
+
+    # ------------------------------------------------------------ discrete
+    def set_discrete_output(self, kind: str, output_range: tuple[float, float] | None = None) -> None:
+        """Name the outputs ``<kind>.<action>`` and set their range (``[0, 1]`` for probabilities; else
+        ``output_range``, or :meth:`fit_output_range` later, ``needs_output_range`` until then)."""
+        if self.discrete_actions is None:
+            raise GymAdapterError("set_discrete_output: the environment's actions are not Discrete")
+        if kind not in OUTPUT_KINDS:
+            raise GymAdapterError(f"discrete_output must be one of {', '.join(OUTPUT_KINDS)}, got {kind!r}")
+        n = len(self.discrete_actions)
+        self.discrete_output = kind
+        self.action_names = output_names(kind, self.discrete_actions)
+        if kind == "probs":
+            lo, hi = 0.0, 1.0
+        elif output_range is not None:
+            try:
+                lo, hi = (float(v) for v in output_range)
+            except (TypeError, ValueError):
+                raise GymAdapterError(f"output_range must be (low, high), got {output_range!r}") from None
+            if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+                raise GymAdapterError(f"output_range must be finite with low < high, got {output_range!r}")
+        else:
+            lo, hi = 0.0, 1.0  # provisional: the argmax the environment applies does not depend on it
+        self.needs_output_range = kind != "probs" and output_range is None
+        self.action_low, self.action_high = np.full(n, lo), np.full(n, hi)
+
+    def fit_output_range(self, black_box: Any, *, seed: int = 0, episodes: int = BOUNDS_EPISODES,
+                         max_steps: int = BOUNDS_MAX_STEPS) -> dict[str, Any]:
+        """The discrete outputs' range from the agent's own seeded episodes (those of :meth:`fit_state_bounds`):
+        the lowest and highest value any output takes on the states visited (:func:`observed_range`)."""
+        if self.discrete_actions is None or not self.needs_output_range:
+            return {}
+        states = [run_episode(self, black_box, seed + BOUNDS_SEED_OFFSET + i, max_steps).states
+                  for i in range(int(episodes))]
+        X = np.concatenate(states)
+        lo, hi = observed_range(black_box(X))
+        self.set_discrete_output(str(self.discrete_output), (lo, hi))
+        return {"output_range": [lo, hi], "episodes": int(episodes), "steps": len(X),
+                "seeds": [seed + BOUNDS_SEED_OFFSET, seed + BOUNDS_SEED_OFFSET + int(episodes) - 1]}
 
     # ------------------------------------------------------------------ bounds
     def _check_bounds(self) -> None:
@@ -242,7 +311,8 @@ class GymAdapter(XaiEnv):
         return obs, info
 
     def step(self, action: Any):
-        """One step with ``action`` in policy units ``[-1, 1]`` (clipped), applied in physical units."""
+        """One step with ``action`` in policy units ``[-1, 1]`` (clipped), applied in physical units; for
+        Discrete actions the argmax of the ``n`` outputs (in policy units, not clipped) is the action taken."""
         if self._obs is None:
             raise RuntimeError("call reset() before step()")
         a = np.asarray(action, dtype=np.float64).reshape(-1)
@@ -251,7 +321,10 @@ class GymAdapter(XaiEnv):
                              f"got shape {np.shape(action)}")
         if not np.isfinite(a).all():
             raise ValueError(f"action must be finite, got {a}")
-        physical = self.scale_action(a).astype(self._physical_dtype)
+        if self.discrete_actions is not None:
+            physical = np.asarray(self._discrete_start + int(chosen(a)[0]), dtype=self._physical_dtype)
+        else:
+            physical = self.scale_action(a).astype(self._physical_dtype)
         obs, reward, terminated, truncated, info = self.env.step(physical)
         self._obs = np.asarray(obs)
         return obs, float(reward), bool(terminated), bool(truncated), info
@@ -286,4 +359,6 @@ class GymAdapter(XaiEnv):
         return {"gym_id": getattr(spec, "id", None), "class": type(self.env.unwrapped).__name__,
                 "control_period_s": self.control_period_s, "control_period_source": self.control_period_source,
                 "state_bounds": self.state_bounds, "bounds_source": list(self.bounds_source),
-                "max_episode_steps": getattr(spec, "max_episode_steps", None)}
+                "max_episode_steps": getattr(spec, "max_episode_steps", None),
+                **({"discrete_actions": list(self.discrete_actions), "discrete_output": self.discrete_output}
+                   if self.discrete_actions is not None else {})}

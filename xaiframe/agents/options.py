@@ -1,10 +1,11 @@
 """The own-agent options of every command (``--gym-id --agent --algo --features --actions --control-period
---state-bounds --obs-norm --trust-agent``): added to a parser, checked, and resolved to an environment and agent."""
+--state-bounds --obs-norm --trust-agent --discrete-output``): added to a parser, checked, and resolved to an environment and agent."""
 from __future__ import annotations
 
 import argparse
 from pathlib import Path
 
+from xaiframe.agents.discrete import OUTPUT_KINDS
 from xaiframe.agents.gym_adapter import STATE_BOUNDS, GymAdapter
 from xaiframe.agents.own_agent import ALGO_CHOICES, MODULE_FUNCTION_PATTERN, resolve
 from xaiframe.core.argtypes import bounded_float, names, readable_file, text
@@ -16,15 +17,17 @@ from xaiframe.core.errors import UsageError
 # ---------------------------------------------------------------------------------------------- command line
 def add_own_agent_options(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     """Add ``--gym-id --agent --algo --features --actions --control-period --state-bounds --obs-norm
-    --trust-agent`` to a command's parser (all default to "not given"; check with :func:`resolve_args`)."""
+    --trust-agent --discrete-output`` to a command's parser (all default to "not given"; check with :func:`resolve_args`)."""
     g = parser.add_argument_group("your own agent (instead of --env)")
     g.add_argument("--gym-id", type=text("a gymnasium id"), default=None, metavar="ID",
-                   help="a gymnasium environment with Box observations and actions, e.g. Pendulum-v1 (with "
+                   help="a gymnasium environment with Box observations and Box or Discrete actions, e.g. "
+                        "Pendulum-v1 or CartPole-v1 (with "
                         "--agent; default: none, use --env)")
     g.add_argument("--agent", type=text("an agent"), default=None, metavar="PATH|MODULE:FUNCTION",
-                   help="the agent: a stable-baselines3 .zip (read without unpickling), a torch policy .json "
-                        "(+ state dict) or module:function returning a callable obs -> action (with --gym-id; default: "
-                        "none, the environment's shipped agent)")
+                   help="the agent: a stable-baselines3/sb3-contrib .zip (read without unpickling), an .onnx model, "
+                        "a TorchScript .pt (with --trust-agent: it is code), a torch policy .json (+ state dict) or "
+                        "module:function returning a callable obs -> action (with --gym-id; default: none, the "
+                        "environment's shipped agent)")
     g.add_argument("--algo", choices=ALGO_CHOICES, default=None,
                    help="algorithm of an SB3 zip (default: inferred from the zip)")
     g.add_argument("--features", type=names, default=None, metavar="A,B,...",
@@ -41,6 +44,11 @@ def add_own_agent_options(parser: argparse.ArgumentParser) -> argparse.ArgumentP
     g.add_argument("--obs-norm", type=text("a file"), default=None, metavar="FILE",
                    help="observation statistics of an agent trained under VecNormalize: .npz or .json with mean, "
                         "var (optional clip_obs, epsilon); a .pkl only with --trust-agent (default: none)")
+    g.add_argument("--discrete-output", choices=OUTPUT_KINDS, default=None,
+                   help="a Discrete-action agent's explained outputs: probs (action probabilities) or logits "
+                        "(log-probabilities) of a PPO/A2C agent; a DQN's are always its Q-values (q); a deployed "
+                        "model or callable says which its outputs are (default: probs for PPO/A2C, q for DQN, the "
+                        "sidecar's for a deployed model)")
     g.add_argument("--trust-agent", action="store_true",
                    help="load an SB3 zip (and a .pkl --obs-norm) with stable-baselines3's own loader, which "
                         "unpickles (runs) code in the file: only for files you made or trust; a run folder's "
@@ -49,7 +57,7 @@ def add_own_agent_options(parser: argparse.ArgumentParser) -> argparse.ArgumentP
 
 
 OWN_AGENT_OPTIONS = ("gym_id", "agent", "algo", "features", "actions", "control_period", "state_bounds", "obs_norm",
-            "trust_agent")
+            "trust_agent", "discrete_output")
 
 
 #: the options that may confirm a run folder's recipe (:func:`check_recorded`); the others come from the recipe
@@ -86,6 +94,6 @@ def resolve_args(args: argparse.Namespace, seed: int | None = None,
                        state_bounds=args.state_bounds or "space", trust_agent=bool(args.trust_agent),
                        seed=int(seed if seed is not None else getattr(args, "seed", None) or 0),
                        actions=getattr(args, "actions", None), obs_norm=getattr(args, "obs_norm", None),
-                       register=register)
+                       register=register, discrete_output=getattr(args, "discrete_output", None))
     except ValueError as exc:
         raise UsageError(str(exc)) from None

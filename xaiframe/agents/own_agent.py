@@ -1,7 +1,7 @@
 """Explain your own agent without writing a plugin: a gymnasium environment plus an agent file.
 
 :func:`from_gym` (exported as ``xaiframe.from_gym``) wraps a gymnasium
-environment with Box observations and actions in a
+environment with Box observations and Box or Discrete actions in a
 :class:`xaiframe.agents.gym_adapter.GymAdapter` and loads the agent as a
 :class:`xaiframe.BlackBox` in the environment's physical action units::
 
@@ -10,10 +10,13 @@ environment with Box observations and actions in a
 
 ``agent`` is one of
 
-* a stable-baselines3 zip: loaded by :mod:`xaiframe.agents.sb3_safe` without
-  unpickling anything (``algo`` inferred from the zip); ``trust_agent=True``
-  uses SB3's own ``ALGO.load`` instead, which unpickles (and so runs) code in
-  the file, after a warning;
+* a stable-baselines3 (or sb3-contrib TQC) zip: loaded by
+  :mod:`xaiframe.agents.sb3_safe` without unpickling anything (``algo``
+  inferred from the zip); ``trust_agent=True`` uses SB3's own ``ALGO.load``
+  instead, which unpickles (and so runs) code in the file, after a warning;
+* a deployed model: ``.onnx`` (onnxruntime) or a TorchScript ``.pt``
+  (``trust_agent`` only: it is code), with an optional sidecar
+  (:mod:`xaiframe.agents.deployed`);
 * a torch state dict with an architecture description: the path of a JSON
   file (or of the ``.pt``/``.pth`` with the JSON beside it, same stem) of
   format ``xaiframe-torch-policy`` version 1 (:data:`TORCH_POLICY_DOC`);
@@ -24,6 +27,12 @@ environment with Box observations and actions in a
 A policy given as a callable maps observations ``(n, n_features)`` to
 physical actions ``(n, n_actions)`` (the environment's own action space); the
 black box clips them to the action bounds, as the environment applies them.
+On a ``Discrete`` action space the black box gives one continuous output per
+action (:mod:`xaiframe.agents.discrete`: a DQN's Q-values, a PPO/A2C
+policy's probabilities or, with ``discrete_output="logits"``,
+log-probabilities; a callable or deployed model says which with
+``discrete_output`` or its sidecar), never clipped; the environment takes
+their argmax.
 
 An :class:`xaiframe.EnvSpec` is built on the fly (:func:`spec_name` of the
 gymnasium id, e.g. ``gym_pendulum_v1``) and, unless ``register=False``,
@@ -40,7 +49,6 @@ named again (:func:`check_recorded`, docs/own-agent.md).
 """
 from __future__ import annotations
 
-import hashlib
 import importlib
 import inspect
 import os
@@ -56,8 +64,10 @@ import gymnasium as gym
 import numpy as np
 
 from xaiframe import plugins
+from xaiframe.agents import deployed
+from xaiframe.agents.discrete import OUTPUT_KINDS
 from xaiframe.agents.gym_adapter import STATE_BOUNDS, GymAdapter, GymAdapterError
-from xaiframe.core.artifacts import read_json_artifact
+from xaiframe.agents.torch_policy import TORCH_POLICY_DOC, TORCH_POLICY_FORMAT, load_torch_policy, sha256_of
 from xaiframe.core.blackbox import BlackBox
 from xaiframe.core.environment import EnvSpec
 from xaiframe.core.limits import MAX_SEED, check_count
@@ -69,20 +79,7 @@ __all__ = ["ALGO_CHOICES", "TORCH_POLICY_DOC", "TORCH_POLICY_FORMAT", "OwnAgentE
            "check_recorded", "from_gym", "load_agent",
            "resolve", "resolve_recorded", "spec_name", "unregister"]
 
-ALGO_CHOICES = ("ppo", "a2c", "sac", "td3", "ddpg")
-TORCH_POLICY_FORMAT = "xaiframe-torch-policy"
-TORCH_POLICY_VERSION = 1
-#: the architecture description of a torch state-dict agent
-TORCH_POLICY_DOC = """\
-{"format": "xaiframe-torch-policy", "format_version": 1,
- "weights": "actor.pt",             # the state dict (torch.save(module.state_dict())), relative to this file
- "layers": ["net.0", "net.2"],      # optional: the Linear layers in order, as state-dict prefixes
-                                    #   (default: every 2-D '*.weight' in the file's order)
- "activation": "tanh",              # between layers: a torch.nn name (tanh, relu, elu, leakyrelu, gelu, silu, ...)
- "output": "tanh",                  # on the last layer: "tanh" or "none"
- "units": "policy",                 # "policy": outputs in [-1, 1], clipped and scaled to the action space;
-                                    # "physical": outputs in the action space's units, clipped to its bounds
- "obs_mean": [...], "obs_std": [...]}   # optional: the network sees (obs - obs_mean) / obs_std"""
+ALGO_CHOICES = ("ppo", "a2c", "sac", "td3", "ddpg", "dqn", "tqc")
 MODULE_FUNCTION_PATTERN = re.compile(r"[A-Za-z_][\w.]*:[A-Za-z_][\w.]*")
 
 
@@ -100,7 +97,7 @@ def _why(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {msg.splitlines()[0][:200]}" if msg else type(exc).__name__
 
 
-_AGENT_SUFFIXES = (".zip", ".json", ".pt", ".pth")  # read as files (never imported), found or not
+_AGENT_SUFFIXES = (".zip", ".json", ".pt", ".pth", ".onnx")  # read as files (never imported), found or not
 
 
 def _agent_kind(agent: Any) -> str:
@@ -124,11 +121,7 @@ def spec_name(gym_id: str) -> str:
 
 # ---------------------------------------------------------------------------------------------- agents
 def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with path.open("rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
+    return sha256_of(path)
 
 
 def _clipped(fn: Callable[[np.ndarray], Any], low: np.ndarray, high: np.ndarray,
@@ -146,82 +139,11 @@ def _clipped(fn: Callable[[np.ndarray], Any], low: np.ndarray, high: np.ndarray,
 
 
 def _load_torch_policy(path: Path, env: GymAdapter) -> tuple[Callable[[np.ndarray], np.ndarray], str]:
-    import torch
-
-    if path.suffix.lower() in (".pt", ".pth"):
-        doc_path = path.with_suffix(".json")
-        if not doc_path.exists():
-            raise OwnAgentError(f"{path}: a torch state dict needs its architecture description {doc_path.name} "
-                                f"beside it:\n{TORCH_POLICY_DOC}")
-    else:
-        doc_path = path
-    doc = read_json_artifact(doc_path, what="agent description", format=TORCH_POLICY_FORMAT,
-                             versions={TORCH_POLICY_VERSION})
-    weights = doc.get("weights")
-    if not isinstance(weights, str) or not weights:
-        raise OwnAgentError(f"{doc_path}: weights: the state-dict file name is required")
-    wpath = (doc_path.parent / weights) if not Path(weights).is_absolute() else Path(weights)
-    if not wpath.is_file():
-        raise OwnAgentError(f"{doc_path}: weights: {wpath} not found")
     try:
-        state = torch.load(wpath, map_location="cpu", weights_only=True)
-    except Exception as exc:  # noqa: BLE001 - weights_only refuses anything but tensors
-        raise OwnAgentError(f"{wpath}: not a plain tensor state dict (torch.load weights_only=True: "
-                            f"{str(exc).strip().splitlines()[0][:200] if str(exc).strip() else type(exc).__name__})")
-    if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
-        raise OwnAgentError(f"{wpath}: expected a state dict (name -> tensor)")
-    layers = doc.get("layers")
-    if layers is None:
-        layers = [k[:-len(".weight")] for k, v in state.items() if k.endswith(".weight") and v.ndim == 2]
-    if not isinstance(layers, list) or not layers or not all(isinstance(s, str) for s in layers):
-        raise OwnAgentError(f"{doc_path}: layers: a non-empty list of state-dict prefixes")
-    act_name = str(doc.get("activation", "tanh")).lower()
-    from xaiframe.agents.sb3_safe import ACTIVATIONS  # lazy: the SB3 loader (pickletools, zip checks) costs start-up
-
-    acts = {a.lower(): a for a in ACTIVATIONS}
-    if act_name not in acts:
-        raise OwnAgentError(f"{doc_path}: activation {act_name!r} unknown; known: {', '.join(sorted(acts))}")
-    output = doc.get("output", "none")
-    units = doc.get("units", "policy")
-    if output not in ("tanh", "none") or units not in ("policy", "physical"):
-        raise OwnAgentError(f"{doc_path}: output must be 'tanh' or 'none', units 'policy' or 'physical'")
-    Ws = []
-    for prefix in layers:
-        W, b = state.get(f"{prefix}.weight"), state.get(f"{prefix}.bias")
-        if W is None or W.ndim != 2:
-            raise OwnAgentError(f"{doc_path}: layers: {prefix}.weight is not a 2-D tensor in {wpath.name}")
-        Ws.append((W.detach().float(), None if b is None else b.detach().float()))
-    n_in, n_out = len(env.feature_names), len(env.action_names)
-    dim = n_in
-    for W, b in Ws:
-        if W.shape[1] != dim or (b is not None and tuple(b.shape) != (W.shape[0],)):
-            raise OwnAgentError(f"{doc_path}: layers do not chain from {n_in} observations ({W.shape[1]} after "
-                                f"{dim})")
-        dim = W.shape[0]
-    if dim != n_out:
-        raise OwnAgentError(f"{doc_path}: the network outputs {dim} actions, the environment takes {n_out}")
-    mean = np.asarray(doc.get("obs_mean", np.zeros(n_in)), dtype=np.float64)
-    std = np.asarray(doc.get("obs_std", np.ones(n_in)), dtype=np.float64)
-    if mean.shape != (n_in,) or std.shape != (n_in,) or not (std > 0).all():
-        raise OwnAgentError(f"{doc_path}: obs_mean/obs_std need {n_in} entries, obs_std > 0")
-    act = getattr(torch.nn, acts[act_name])()
-    import torch.nn.functional as F
-
-    def policy(X: np.ndarray) -> np.ndarray:
-        with torch.no_grad():
-            t = torch.as_tensor((X - mean) / std).float()
-            for i, (W, b) in enumerate(Ws):
-                t = F.linear(t, W, b)
-                if i < len(Ws) - 1:
-                    t = act(t)
-            if output == "tanh":
-                t = torch.tanh(t)
-            out = t.double().numpy()
-        return env.scale_action(out) if units == "policy" else out
-
-    desc = (f"torch MLP from {wpath.name} (sha256 {_sha256(wpath)[:12]}; {[n_in] + [int(W.shape[0]) for W, _ in Ws]}, "
-            f"{acts[act_name]}, output {output}, {units} units)")
-    return policy, desc
+        fn, desc, _net = load_torch_policy(path, env)
+    except ValueError as exc:
+        raise OwnAgentError(str(exc)) from None
+    return fn, desc
 
 
 def _import_callable(spec: str) -> Any:
@@ -266,15 +188,24 @@ def _no_obs_norm(obs_norm: Any, what: str) -> None:  # obs_norm is not silently 
                             f"not {what}: a torch policy's JSON has obs_mean/obs_std, a callable normalises itself")
 
 
-def _sb3_object(model: Any, env: GymAdapter, obs_norm: Any, trust: bool, where: str = "") -> Callable[..., Any]:
-    """An SB3 model object as ``obs -> action``, its observation shape checked, ``obs_norm`` applied when given."""
+def _sb3_object(model: Any, env: GymAdapter, obs_norm: Any, trust: bool, where: str = "",
+                discrete_output: str | None = None) -> Callable[..., Any]:
+    """An SB3 model object as ``obs -> action`` (a Discrete one's outputs: ``fn.output`` says which), its
+    observation shape checked, ``obs_norm`` applied when given."""
     from xaiframe.agents import sb3_safe  # lazy: the SB3 loader (pickletools, zip checks) costs start-up
 
     shape, want = getattr(getattr(model, "observation_space", None), "shape", None), env.observation_space.shape
     if shape is not None and tuple(shape) != tuple(want):
         raise OwnAgentError(f"{where}the agent was trained on observations of shape {tuple(shape)}, the "
                             f"environment's are {tuple(want)}")
-    fn = sb3_safe.sb3_model_callable(model)
+    if env.discrete_actions is not None:
+        try:
+            fn = sb3_safe.sb3_discrete_callable(model, discrete_output)
+        except ValueError as exc:
+            raise OwnAgentError(f"{where}{exc}") from None
+        env.set_discrete_output(fn.output)
+    else:
+        fn = sb3_safe.sb3_model_callable(model)
     if obs_norm is None:
         return fn
     try:
@@ -287,9 +218,23 @@ def _sb3_object(model: Any, env: GymAdapter, obs_norm: Any, trust: bool, where: 
     return lambda X: fn(norm(X))
 
 
+def _outputs_box(fn: Callable[[np.ndarray], Any], env: GymAdapter, name: str) -> BlackBox:
+    """The black box of a Discrete agent's outputs (never clipped: the environment takes their argmax)."""
+    return BlackBox.from_callable(fn, env.feature_names, env.action_names, name=name)
+
+
 def load_agent(agent: Any, env: GymAdapter, *, algo: str | None = None, trust_agent: bool = False,
-               obs_norm: Any = None) -> BlackBox:
-    """``agent`` (module docstring) as a BlackBox on ``env``'s names, in physical units; its name describes it."""
+               obs_norm: Any = None, discrete_output: str | None = None) -> BlackBox:
+    """``agent`` (module docstring) as a BlackBox on ``env``'s names, in physical units; its name describes it.
+
+    On a Discrete action space this also names ``env``'s outputs after what the agent gives
+    (``env.set_discrete_output``)."""
+    discrete = env.discrete_actions is not None
+    if discrete_output is not None and not discrete:
+        raise OwnAgentError(f"discrete_output (--discrete-output {discrete_output}) goes with a Discrete action "
+                            f"space; the environment's actions are Box")
+    if discrete_output is not None and discrete_output not in OUTPUT_KINDS:
+        raise OwnAgentError(f"discrete_output must be one of {', '.join(OUTPUT_KINDS)}, got {discrete_output!r}")
     features, actions = env.feature_names, env.action_names
     low, high = env.action_low, env.action_high
     n_out = len(actions)
@@ -302,6 +247,19 @@ def load_agent(agent: Any, env: GymAdapter, *, algo: str | None = None, trust_ag
         path = Path(agent)
         if not path.is_file():
             raise OwnAgentError(f"agent file {path} not found")
+        if path.suffix.lower() == ".onnx" or (path.suffix.lower() in (".pt", ".pth") and
+                                              not path.with_suffix(".json").exists() and
+                                              deployed.is_torchscript(path)):
+            _no_obs_norm(obs_norm, "a deployed model")
+            try:
+                fn, out_kind, desc, _sidecar = deployed.load_deployed(path, env, trust_agent=trust_agent,
+                                                                      discrete_output=discrete_output)
+            except ValueError as exc:
+                raise OwnAgentError(str(exc)) from None
+            if discrete:
+                env.set_discrete_output(out_kind)
+                return _outputs_box(fn, env, desc)
+            return BlackBox.from_callable(fn, features, actions, name=desc)
         if path.suffix.lower() == ".zip":
             if trust_agent:
                 try:
@@ -311,31 +269,46 @@ def load_agent(agent: Any, env: GymAdapter, *, algo: str | None = None, trust_ag
                 except Exception as exc:  # noqa: BLE001 - SB3's own loader on a file it cannot read
                     raise OwnAgentError(f"{path}: stable-baselines3 cannot load it (trust_agent): "
                                         f"{_why(exc)}") from None
-                fn = _sb3_object(model, env, obs_norm, trust=True, where=f"{path}: ")
+                fn = _sb3_object(model, env, obs_norm, trust=True, where=f"{path}: ", discrete_output=discrete_output)
                 desc = (f"{type(model).__name__} from {path.name} (sha256 {_sha256(path)[:12]}; stable-baselines3 "
                         f"load, trusted: unpickled)")
+                if discrete:
+                    return _outputs_box(fn, env, desc)
                 return BlackBox.from_callable(_clipped(fn, low, high, n_out), features, actions, name=desc)
             try:
                 policy = sb3_safe.load_sb3_safe(path, env.observation_space, env.env.action_space, algo=algo,
-                                                obs_norm=obs_norm)
+                                                obs_norm=obs_norm, discrete_output=discrete_output)
             except sb3_safe.Sb3AgentError as exc:
                 raise OwnAgentError(str(exc)) from None
             d = policy.describe()
             desc = (f"{policy.algo.upper()} from {path.name} (sha256 {policy.sha256[:12]}; stable-baselines3 "
                     f"{policy.sb3_version or '?'} MlpPolicy {d['layers']} {policy.activation}, {d['output']}; "
                     f"safe loader, nothing unpickled)")
+            if discrete:
+                env.set_discrete_output(policy.output)
+                return _outputs_box(lambda X: policy(X).astype(np.float64), env, desc)
             return BlackBox.from_callable(lambda X: policy(X).astype(np.float64), features, actions, name=desc)
+        if discrete:
+            raise OwnAgentError(f"{path}: a torch state-dict policy (xaiframe-torch-policy) acts on Box actions; for "
+                                f"a Discrete one export it to ONNX with a sidecar saying what its outputs are")
         _no_obs_norm(obs_norm, "a torch policy")  # torch files are read with weights_only, trusted or not
         fn, desc = _load_torch_policy(path, env)
         return BlackBox.from_callable(_clipped(fn, low, high, n_out), features, actions, name=desc)
     if kind == "module":
         obj = _import_callable(agent)
-        bb = load_agent(obj, env, algo=algo, trust_agent=trust_agent, obs_norm=obs_norm)
+        bb = load_agent(obj, env, algo=algo, trust_agent=trust_agent, obs_norm=obs_norm,
+                        discrete_output=discrete_output)
         bb.name = f"{agent} ({bb.name})" if bb.name not in ("callable",) else agent
         return bb
     if kind == "other":
         raise OwnAgentError(f"agent {str(agent)!r} is neither a file (an SB3 .zip, a torch policy .json/.pt) nor "
                             f"module:function")
+    if discrete and not (hasattr(agent, "predict") and hasattr(agent, "policy")):
+        if discrete_output is None:  # a BlackBox or a callable: its outputs cannot be told apart
+            raise OwnAgentError(f"on a Discrete action space say what the agent's {n_out} outputs are: "
+                                f"discrete_output={' | '.join(OUTPUT_KINDS)} (CLI --discrete-output)")
+        env.set_discrete_output(discrete_output)
+        features, actions = env.feature_names, env.action_names
     if isinstance(agent, BlackBox):
         _no_obs_norm(obs_norm, "a BlackBox")
         if agent.n_features != len(features) or agent.n_outputs != n_out:
@@ -345,10 +318,16 @@ def load_agent(agent: Any, env: GymAdapter, *, algo: str | None = None, trust_ag
             return agent
         return BlackBox.from_callable(agent, features, actions, name=agent.name)
     if hasattr(agent, "predict") and hasattr(agent, "policy") and hasattr(agent, "action_space"):
-        return BlackBox.from_callable(_clipped(_sb3_object(agent, env, obs_norm, trust_agent), low, high, n_out),
+        fn = _sb3_object(agent, env, obs_norm, trust_agent, discrete_output=discrete_output)
+        if discrete:
+            return _outputs_box(fn, env, f"{type(agent).__name__} model object")
+        return BlackBox.from_callable(_clipped(fn, low, high, n_out),
                                       features, actions, name=f"{type(agent).__name__} model object")
     if callable(agent):
         _no_obs_norm(obs_norm, "a callable policy")
+        if discrete:
+            return _outputs_box(_clipped(agent, np.full(n_out, -np.inf), np.full(n_out, np.inf), n_out), env,
+                                getattr(agent, "__qualname__", None) or type(agent).__name__)
         return BlackBox.from_callable(_clipped(agent, low, high, n_out), features, actions,
                                       name=getattr(agent, "__qualname__", None) or type(agent).__name__)
     raise OwnAgentError(f"agent must be a file path, module:function, a BlackBox or a callable, got "
@@ -369,6 +348,18 @@ def _gym_make(gym_id: str) -> gym.Env:
                             f"({str(exc).split('. ')[0]})") from None
     except Exception as exc:  # noqa: BLE001 - the environment's (or its module's) own code failed
         raise OwnAgentError(f"gymnasium cannot make {gym_id!r}: {_why(exc)}") from None
+
+
+def _sidecar_names(path: Path, features: Any, actions: Any) -> tuple[Any, Any]:
+    """The feature and action names a deployed model's sidecar gives, where the caller gave none."""
+    sp = deployed.sidecar_path(path)
+    if not sp.is_file() or (features is not None and actions is not None):
+        return features, actions
+    try:
+        sc = deployed.read_sidecar(sp)
+    except ValueError as exc:
+        raise OwnAgentError(str(exc)) from None
+    return (sc.feature_names if features is None else features), (sc.action_names if actions is None else actions)
 
 
 def _make_env_factory(env_id_or_env: Any) -> tuple[Callable[[], gym.Env], str | None]:
@@ -429,11 +420,13 @@ def unregister(name: str | None = None) -> list[str]:
 def resolve(gym_id: Any, agent_path: Any, algo: str | None = None, features: Sequence[str] | str | None = None,
             control_period_s: float | None = None, state_bounds: str = "space", trust_agent: bool = False,
             seed: int = 0, *, actions: Sequence[str] | str | None = None, obs_norm: Any = None,
-            register: bool = True) -> tuple[GymAdapter, BlackBox, EnvSpec]:
+            register: bool = True, discrete_output: str | None = None) -> tuple[GymAdapter, BlackBox, EnvSpec]:
     """``(env, black_box, spec)`` for a gymnasium id (or env) and an agent; see the module docstring.
 
     ``state_bounds``: ``"space"`` (finite observation-space bounds, the agent's rollout percentiles for the
-    rest) or ``"rollouts"`` (rollout percentiles for every feature); ``seed`` seeds those rollouts. Every
+    rest) or ``"rollouts"`` (rollout percentiles for every feature); ``seed`` seeds those rollouts, and on a
+    Discrete action space the range of logits or Q-values (:meth:`GymAdapter.fit_output_range`). A deployed
+    model's sidecar names the features and actions when ``features``/``actions`` are not given. Every
     problem is an :class:`OwnAgentError` (a ``ValueError``) naming the input.
     """
     if state_bounds not in STATE_BOUNDS:
@@ -443,28 +436,39 @@ def resolve(gym_id: Any, agent_path: Any, algo: str | None = None, features: Seq
     except ValueError as exc:
         raise OwnAgentError(str(exc)) from None
     make_inner, gid = _make_env_factory(gym_id)
+    given = (features, actions)
+    if _agent_kind(agent_path) == "file" and str(agent_path).lower().endswith((".onnx", ".pt", ".pth")):
+        features, actions = _sidecar_names(Path(agent_path), features, actions)
     inner = make_inner()
     try:
         env = GymAdapter(inner, feature_names=features, action_names=actions, control_period_s=control_period_s,
                          state_bounds=state_bounds)
     except GymAdapterError as exc:
-        raise OwnAgentError(f"{gid or type(inner).__name__}: {exc}") from None
-    black_box = load_agent(agent_path, env, algo=algo, trust_agent=trust_agent, obs_norm=obs_norm)
+        where = " (names from the agent's sidecar)" if (features, actions) != given else ""
+        raise OwnAgentError(f"{gid or type(inner).__name__}: {exc}{where}") from None
+    black_box = load_agent(agent_path, env, algo=algo, trust_agent=trust_agent, obs_norm=obs_norm,
+                           discrete_output=discrete_output)
     bounds_info: dict[str, Any] = {}
-    if env.needs_state_bounds:
-        try:
+    output_info: dict[str, Any] = {}
+    try:
+        if env.needs_state_bounds:
             bounds_info = env.fit_state_bounds(black_box, seed=seed)
-        except Exception as exc:  # noqa: BLE001 - the agent or the environment failed: say where
-            raise OwnAgentError(f"the agent's rollouts for the state bounds failed: {type(exc).__name__}: "
-                                f"{exc}") from None
+        if env.needs_output_range:
+            output_info = env.fit_output_range(black_box, seed=seed)
+    except Exception as exc:  # noqa: BLE001 - the agent or the environment failed: say where
+        raise OwnAgentError(f"the agent's rollouts for the state bounds failed: {type(exc).__name__}: "
+                            f"{exc}") from None
     name = spec_name(gid or type(inner.unwrapped).__name__)
 
     existing = environments().get(name)
     if existing is not None and not existing.plugin.startswith(_PLUGIN_PREFIX):
         name = (name[:58] + "_agent")
-    fixed = dict(feature_names=env.feature_names, action_names=env.action_names,
+    fixed = dict(feature_names=env.feature_names, action_names=env.discrete_actions or env.action_names,
                  control_period_s=env.control_period_s if env.control_period_source == "argument" else None,
                  state_bounds=state_bounds, state_low=env.state_low.copy(), state_high=env.state_high.copy())
+    if env.discrete_actions is not None:
+        fixed.update(discrete_output=env.discrete_output,
+                     output_range=(float(env.action_low[0]), float(env.action_high[0])))
     sources = list(env.bounds_source)
 
     def __init__(self: GymAdapter, _inner: gym.Env | None = None) -> None:
@@ -488,6 +492,10 @@ def resolve(gym_id: Any, agent_path: Any, algo: str | None = None, features: Seq
                           f"{bounds_info['percentiles'][1]:g} %)")
     else:
         black_box_desc = ""
+    if env.discrete_actions is not None:
+        black_box_desc += (f"; {len(env.discrete_actions)} discrete actions, explained as {env.discrete_output} "
+                           f"(range {env.action_low[0]:.6g}..{env.action_high[0]:.6g}"
+                           f"{' observed over the agent episodes' if output_info else ''})")
     d = env_out.describe()
     spec = EnvSpec(
         name=name, make_env=cls, load_agent=lambda: black_box, gym_id=gid,
@@ -501,11 +509,12 @@ def resolve(gym_id: Any, agent_path: Any, algo: str | None = None, features: Seq
     # what resolve() was given, JSON-ready: a command can store it in run.json and resolve() again later
     env_out.own_agent_args = {
         "gym_id": gid, "agent": _recorded_path(agent_path),
-        "algo": algo, "features": list(env_out.feature_names), "actions": list(env_out.action_names),
+        "algo": algo, "features": list(env_out.feature_names),
+        "actions": list(env_out.discrete_actions or env_out.action_names),
         "control_period_s": control_period_s, "state_bounds": state_bounds, "trust_agent": bool(trust_agent),
-        "seed": seed, "obs_norm": _recorded_path(obs_norm),
+        "seed": seed, "obs_norm": _recorded_path(obs_norm), "discrete_output": discrete_output,
         "state_low": env_out.state_low.tolist(), "state_high": env_out.state_high.tolist(),
-        "bounds": bounds_info}
+        "bounds": bounds_info, **({"output_range": output_info} if output_info else {})}
     if register:
         _register(spec)
         if environments().get(name) is None or environments()[name].obj is not spec:
@@ -588,7 +597,8 @@ def check_recorded(recipe: Mapping[str, Any], *, gym_id: str | None = None, agen
     return {"gym_id": gym_id if gym_id is not None else rec_gym, "agent_path": agent, "algo": recipe.get("algo"),
             "features": recipe.get("features"), "actions": recipe.get("actions"),
             "control_period_s": recipe.get("control_period_s"), "state_bounds": recipe.get("state_bounds") or "space",
-            "trust_agent": bool(trust_agent), "seed": seed, "obs_norm": obs_norm if obs_norm is not None else rec_norm}
+            "trust_agent": bool(trust_agent), "seed": seed, "obs_norm": obs_norm if obs_norm is not None else rec_norm,
+            "discrete_output": recipe.get("discrete_output")}
 
 
 def resolve_recorded(recipe: Mapping[str, Any], *, gym_id: str | None = None, agent: Any = None,
@@ -607,7 +617,7 @@ def from_gym(env_id_or_env: Any, agent: Any, *, algo: str | None = None,
              features: Sequence[str] | str | None = None, control_period_s: float | None = None,
              state_bounds: str = "space", trust_agent: bool = False, seed: int = 0,
              actions: Sequence[str] | str | None = None, obs_norm: Any = None,
-             register: bool = True) -> tuple[GymAdapter, BlackBox]:
+             register: bool = True, discrete_output: str | None = None) -> tuple[GymAdapter, BlackBox]:
     """``(env, black_box)`` for ``run_explained``: your gymnasium environment and agent (module docstring).
 
     The environment's :class:`xaiframe.EnvSpec` is ``env.own_agent_spec`` (registered for ``compare`` unless
@@ -616,7 +626,7 @@ def from_gym(env_id_or_env: Any, agent: Any, *, algo: str | None = None,
     env, black_box, _spec = resolve(env_id_or_env, agent, algo=algo, features=features,
                                     control_period_s=control_period_s, state_bounds=state_bounds,
                                     trust_agent=trust_agent, seed=seed, actions=actions, obs_norm=obs_norm,
-                                    register=register)
+                                    register=register, discrete_output=discrete_output)
     return env, black_box
 
 

@@ -29,9 +29,12 @@ code the file carries. This module never does:
   the readable shapes and bounds in ``data``).
 
 Supported (:func:`load_sb3_safe`): PPO and A2C with ``MlpPolicy``
-(``ActorCriticPolicy``; Gaussian or gSDE, ``squash_output`` with gSDE), SAC
-(``SACPolicy``, also with gSDE and ``clip_mean``), TD3 and DDPG
-(``TD3Policy``), with any ``net_arch`` (a list, or a dict with ``pi``/``vf`` or
+(``ActorCriticPolicy``; Gaussian or gSDE, ``squash_output`` with gSDE; on a
+``Discrete`` action space the ``Categorical`` distribution's probabilities or
+log-probabilities), SAC (``SACPolicy``, also with gSDE and ``clip_mean``) and
+sb3-contrib's TQC (``TQCPolicy``, the same actor), TD3 and DDPG
+(``TD3Policy``), DQN (``DQNPolicy``: the Q-values of a ``Discrete`` action
+space, :mod:`xaiframe.agents.discrete`), with any ``net_arch`` (a list, or a dict with ``pi``/``vf`` or
 ``pi``/``qf``) and a parameter-free activation (:data:`ACTIVATIONS`). The
 deterministic action is SB3's ``model.predict(obs, deterministic=True)``: the
 observation cast to float32, the actor's mean (``tanh`` of it for squashed
@@ -45,7 +48,8 @@ optional ``clip_obs`` and ``epsilon``).
 
 Refused with :class:`UnsupportedAgentError` (each message suggests
 ``trust_agent``): CNN and MultiInput policies, custom feature extractors,
-images, Dict or non-1-D observations, non-Box actions, unknown activations,
+images, Dict or non-1-D observations, actions neither Box nor Discrete, recurrent
+(LSTM) policies (also with ``trust_agent``: no function states -> actions), unknown activations,
 layers other than Linear (LayerNorm, BatchNorm), a ``vecnormalize.pkl`` next
 to the zip without ``obs_norm``. :func:`load_sb3_trusted` is SB3's own
 ``ALGO.load`` behind a :class:`UserWarning` that says it unpickles code.
@@ -61,8 +65,11 @@ from typing import Any
 
 import numpy as np
 
+from xaiframe.agents.discrete import DISCRETE_OUTPUTS, output_meaning
+from xaiframe.agents.mlp import MlpNetwork
 from xaiframe.agents.sb3_zip import (
     ALGOS,
+    RECURRENT_REFUSAL,
     TRUST_HINT,
     Sb3AgentError,
     Sb3Archive,
@@ -98,7 +105,8 @@ __all__ = [
 #: activation class names (``torch.nn``) accepted: parameter-free, built with their defaults as SB3 does
 ACTIVATIONS = ("Tanh", "ReLU", "ELU", "LeakyReLU", "GELU", "SiLU", "Mish", "SELU", "CELU", "Sigmoid", "Softplus",
                "Softsign", "Hardtanh", "ReLU6", "Hardswish", "Hardsigmoid", "Tanhshrink", "LogSigmoid", "Identity")
-_DEFAULT_ACTIVATION = {"ActorCriticPolicy": "Tanh", "SACPolicy": "ReLU", "TD3Policy": "ReLU"}
+_DEFAULT_ACTIVATION = {"ActorCriticPolicy": "Tanh", "SACPolicy": "ReLU", "TD3Policy": "ReLU", "DQNPolicy": "ReLU",
+                       "TQCPolicy": "ReLU"}
 
 
 # ---------------------------------------------------------------------------------------------- obs normalisation
@@ -168,13 +176,15 @@ class SafeSb3Policy:
     """The deterministic actor of an SB3 policy, rebuilt from its weights: observations -> physical actions.
 
     ``__call__(obs)`` takes ``(n, n_obs)`` (or ``(n_obs,)``) and returns ``(n, n_actions)`` float32, equal to
-    ``model.predict(obs, deterministic=True)``. ``describe()`` says what was rebuilt.
+    ``model.predict(obs, deterministic=True)``; for a Discrete action space (``output`` ``q``, ``probs`` or
+    ``logits``) the ``n`` Q-values, probabilities or log-probabilities whose argmax that action is.
+    ``describe()`` says what was rebuilt.
     """
 
     def __init__(self, *, algo: str, policy_class: str, hidden: list[tuple[Any, Any]], head: tuple[Any, Any],
                  activation: str, squash: bool, mean_clip: float | None, action_low: np.ndarray,
                  action_high: np.ndarray, obs_norm: ObsNorm | None = None, source: str = "",
-                 sb3_version: str = "", sha256: str = "") -> None:
+                 sb3_version: str = "", sha256: str = "", output: str = "action") -> None:
         import torch
 
         self.algo = algo
@@ -186,6 +196,7 @@ class SafeSb3Policy:
         self.source = source
         self.sb3_version = sb3_version
         self.sha256 = sha256
+        self.output = output
         self._hidden = [(W.detach().to(torch.float32).contiguous(), None if b is None else
                          b.detach().to(torch.float32).contiguous()) for W, b in hidden]
         self._head = (head[0].detach().to(torch.float32).contiguous(),
@@ -202,7 +213,8 @@ class SafeSb3Policy:
 
     def describe(self) -> dict[str, Any]:
         return {"algo": self.algo, "policy_class": self.policy_class, "layers": self.layer_sizes,
-                "activation": self.activation, "output": "tanh, rescaled to the action space" if self.squash
+                "activation": self.activation, "output": output_meaning(self.output) if self.output != "action"
+                else "tanh, rescaled to the action space" if self.squash
                 else "mean, clipped to the action space", "obs_norm": self.obs_norm is not None,
                 "file": self.source, "sha256": self.sha256, "sb3_version": self.sb3_version,
                 "loader": "xaiframe.agents.sb3_safe (nothing unpickled)"}
@@ -226,10 +238,30 @@ class SafeSb3Policy:
                 t = F.hardtanh(t, -self.mean_clip, self.mean_clip)
             if self.squash:
                 t = torch.tanh(t)
+            elif self.output in ("probs", "logits"):  # torch's Categorical(logits=...).probs / .logits
+                t = t - t.logsumexp(dim=-1, keepdim=True)  # torch's normalised logits, then its probs of them
+                t = torch.softmax(t, dim=-1) if self.output == "probs" else t
             return t.numpy()
+
+    def network(self) -> MlpNetwork:
+        """This actor as data, for the ONNX export (:mod:`xaiframe.agents.onnx_export`)."""
+        discrete = self.output != "action"
+        head = {"probs": "softmax", "logits": "log_softmax", "q": "none"}.get(self.output, "none")
+        if not discrete and self.squash:
+            head = "hardtanh_tanh" if self.mean_clip is not None else "tanh"
+        norm = self.obs_norm
+        return MlpNetwork(
+            layers=[(W.numpy(), None if b is None else b.numpy()) for W, b in self._hidden + [self._head]],
+            activation=self.activation, head=head, mean_clip=self.mean_clip,
+            action_map="none" if discrete else "scale" if self.squash else "clip",
+            action_low=None if discrete else self.action_low, action_high=None if discrete else self.action_high,
+            obs_mean=None if norm is None else norm.mean, obs_clip=None if norm is None else norm.clip_obs,
+            obs_std=None if norm is None else np.sqrt(norm.var + norm.epsilon), output=self.output)
 
     def __call__(self, obs: Any) -> np.ndarray:
         a = self.policy_output(obs)
+        if self.output != "action":
+            return a
         if self.squash:  # SB3's BasePolicy.unscale_action, in the action space's float32
             return self.action_low + (0.5 * (a + 1.0) * (self.action_high - self.action_low))
         return np.clip(a, self.action_low, self.action_high)
@@ -251,9 +283,15 @@ def _check_space(archive: Sb3Archive, key: str, space: Any, what: str) -> None:
     if not isinstance(saved, dict):
         return
     t = str(saved.get(":type:", ""))
+    if "Discrete" in t and "MultiDiscrete" not in t and hasattr(space, "n"):
+        n = str(saved.get("n", ""))
+        if n.isdigit() and int(n) != int(space.n):
+            raise Sb3AgentError(f"{archive.path}: the agent was trained with {n} discrete {what}s, the environment "
+                                f"has {int(space.n)}")
+        return
     if t and "Box" not in t:
-        raise UnsupportedAgentError(f"{archive.path}: the agent's {what} space is {t}; the safe loader supports "
-                                    f"Box spaces only. {TRUST_HINT}")
+        raise UnsupportedAgentError(f"{archive.path}: the agent's {what} space is {t}, the environment's is {space} "
+                                    f"(the safe loader supports Box, and Discrete actions). {TRUST_HINT}")
     shape = saved.get("_shape")
     if isinstance(shape, list) and tuple(shape) != tuple(space.shape):
         raise Sb3AgentError(f"{archive.path}: the agent was trained on {what}s of shape {tuple(shape)}, the "
@@ -308,13 +346,14 @@ def _activation(archive: Sb3Archive) -> str:
 _KNOWN_KWARGS = {"net_arch", "activation_fn", "use_sde", "log_std_init", "squash_output", "full_std", "use_expln",
                  "clip_mean", "ortho_init", "optimizer_class", "optimizer_kwargs", "n_critics",
                  "share_features_extractor", "normalize_images", "features_extractor_class",
-                 "features_extractor_kwargs", "lr_schedule", "sde_net_arch"}
+                 "features_extractor_kwargs", "lr_schedule", "sde_net_arch", "n_quantiles"}
 
 
 #: the actor's hidden layers SB3 builds for an MlpPolicy when ``policy_kwargs`` has no ``net_arch``
 #: (``ActorCriticPolicy``: ``dict(pi=[64, 64], vf=[64, 64])``; ``SACPolicy``: ``[256, 256]``; ``TD3Policy``, also
 #: DDPG's: ``[400, 300]``)
-DEFAULT_PI = {"ActorCriticPolicy": [64, 64], "SACPolicy": [256, 256], "TD3Policy": [400, 300]}
+DEFAULT_PI = {"ActorCriticPolicy": [64, 64], "SACPolicy": [256, 256], "TD3Policy": [400, 300], "DQNPolicy": [64, 64],
+              "TQCPolicy": [256, 256]}
 
 
 def _layer_list(v: Any) -> bool:
@@ -348,30 +387,66 @@ def recorded_pi(archive: Sb3Archive) -> tuple[list[int], str]:
     return list(pi), "the zip's policy_kwargs.net_arch"
 
 
+def _discrete_kind(p: Path, pc: str, discrete: bool, discrete_output: str | None) -> str:
+    """What the actor outputs: ``action`` (Box), ``q`` (DQN), ``probs``/``logits`` (Categorical)."""
+    if discrete_output is not None and discrete_output not in DISCRETE_OUTPUTS:
+        raise Sb3AgentError(f"discrete_output must be one of {', '.join(DISCRETE_OUTPUTS)}, got {discrete_output!r}")
+    if pc == "DQNPolicy":
+        if not discrete:
+            raise Sb3AgentError(f"{p}: a DQN agent needs a Discrete action space")
+        if discrete_output is not None:
+            raise Sb3AgentError(f"{p}: a DQN agent's outputs are its Q-values; discrete_output "
+                                f"(--discrete-output {discrete_output}) is for PPO/A2C agents (Categorical)")
+        return "q"
+    if not discrete:
+        if discrete_output is not None:
+            raise Sb3AgentError(f"discrete_output (--discrete-output) goes with a Discrete action space; {p} acts "
+                                f"on a Box one")
+        return "action"
+    if pc != "ActorCriticPolicy":
+        raise Sb3AgentError(f"{p}: {pc} acts on Box actions, the environment's are Discrete (an agent for them is a "
+                            f"DQN, or a PPO/A2C with a Categorical distribution)")
+    return discrete_output or "probs"
+
+
 def load_sb3_safe(path: str | Path, observation_space: Any, action_space: Any, *, algo: str | None = None,
-                  obs_norm: str | Path | ObsNorm | None = None) -> SafeSb3Policy:
+                  obs_norm: str | Path | ObsNorm | None = None, discrete_output: str | None = None) -> SafeSb3Policy:
     """The deterministic actor of the SB3 zip at ``path`` for these spaces, without unpickling anything.
 
-    ``algo`` (``ppo``, ``a2c``, ``sac``, ``td3``, ``ddpg``) is inferred from the zip when ``None`` and must
-    agree with it otherwise. Raises :class:`UnsafeAgentError`, :class:`UnsupportedAgentError` or
-    :class:`Sb3AgentError` (all ``ValueError``).
+    ``algo`` (``ppo``, ``a2c``, ``sac``, ``td3``, ``ddpg``, ``dqn``, ``tqc``) is inferred from the zip when
+    ``None`` and must agree with it otherwise. On a Discrete action space a PPO/A2C actor gives
+    ``discrete_output`` (``probs``, the default, or ``logits``), a DQN its Q-values. Raises
+    :class:`UnsafeAgentError`, :class:`UnsupportedAgentError` or :class:`Sb3AgentError` (all ``ValueError``).
     """
     from gymnasium import spaces
 
-    archive = read_sb3_zip(path)
+    try:
+        archive = read_sb3_zip(path)
+    except UnsafeAgentError:
+        try:  # a recurrent policy's pickles hold its LSTM states: say what it is instead
+            infer_algo_from_json(Path(path))
+        except UnsupportedAgentError:
+            raise
+        except Sb3AgentError:
+            pass
+        raise
     p = archive.path
     if not isinstance(observation_space, spaces.Box) or len(observation_space.shape) != 1:
         raise UnsupportedAgentError(f"{p}: the safe loader supports flat Box observations only, the environment's "
                                     f"are {observation_space}. {TRUST_HINT}")
-    if not isinstance(action_space, spaces.Box) or len(action_space.shape) != 1:
-        raise UnsupportedAgentError(f"{p}: the safe loader supports flat Box actions only, the environment's are "
-                                    f"{action_space}. {TRUST_HINT}")
+    discrete = isinstance(action_space, spaces.Discrete)
+    if not discrete and (not isinstance(action_space, spaces.Box) or len(action_space.shape) != 1):
+        raise UnsupportedAgentError(f"{p}: the safe loader supports flat Box and Discrete actions only, the "
+                                    f"environment's are {action_space}. {TRUST_HINT}")
     pc = archive.policy_class
+    if pc.startswith("Recurrent"):
+        raise UnsupportedAgentError(f"{p}: {pc} is {RECURRENT_REFUSAL}")
     if pc not in _DEFAULT_ACTIVATION:
         what = "a CNN policy" if "Cnn" in pc else "a MultiInput (Dict observation) policy" if "MultiInput" in pc \
             else f"policy class {pc!r}"
-        raise UnsupportedAgentError(f"{p}: {what}; the safe loader rebuilds MlpPolicy of PPO, A2C, SAC, TD3 and "
-                                    f"DDPG only. {TRUST_HINT}")
+        raise UnsupportedAgentError(f"{p}: {what}; the safe loader rebuilds MlpPolicy of PPO, A2C, SAC, TQC, TD3, "
+                                    f"DDPG and DQN only. {TRUST_HINT}")
+    output = _discrete_kind(p, pc, discrete, discrete_output)
     inferred = infer_algo(archive)
     if algo is not None:
         algo = str(algo).lower()
@@ -408,9 +483,14 @@ def load_sb3_safe(path: str | Path, observation_space: Any, action_space: Any, *
     if pc == "ActorCriticPolicy":
         hidden = _sequential(state, "mlp_extractor.policy_net", used, p)
         head = _linear(state, "action_net", used, p)
-        squash = bool(use_sde and kw.get("squash_output", False))
+        squash = bool(use_sde and kw.get("squash_output", False)) and output == "action"
         allowed = ("mlp_extractor.value_net.", "value_net.", "log_std")
-    elif pc == "SACPolicy":
+    elif pc == "DQNPolicy":  # q_net = Linear, act, ..., Linear (no activation on the Q-values)
+        layers = _sequential(state, "q_net.q_net", used, p)
+        hidden, head = layers[:-1], layers[-1]
+        squash = False
+        allowed = ("q_net_target.",)
+    elif pc in ("SACPolicy", "TQCPolicy"):
         hidden = _sequential(state, "actor.latent_pi", used, p)
         if use_sde and "actor.mu.0.weight" in state:
             head = _linear(state, "actor.mu.0", used, p)
@@ -430,7 +510,7 @@ def load_sb3_safe(path: str | Path, observation_space: Any, action_space: Any, *
                                     f"({', '.join(leftover[:5])}{', ...' if len(leftover) > 5 else ''}): a custom "
                                     f"features extractor or layer. {TRUST_HINT}")
     # shapes chain from the observation to the action
-    n_obs, n_act = int(observation_space.shape[0]), int(action_space.shape[0])
+    n_obs, n_act = int(observation_space.shape[0]), int(action_space.n if discrete else action_space.shape[0])
     dims = [n_obs]
     for W, _ in hidden + [head]:
         if int(W.shape[1]) != dims[-1]:
@@ -448,20 +528,28 @@ def load_sb3_safe(path: str | Path, observation_space: Any, action_space: Any, *
         for t in (W, b):
             if t is not None and not bool(np.isfinite(t.detach().cpu().numpy()).all()):
                 raise Sb3AgentError(f"{p}: the actor's weights contain NaN or inf")
-    low, high = np.asarray(action_space.low), np.asarray(action_space.high)
+    low, high = (np.zeros(n_act), np.ones(n_act)) if discrete else (np.asarray(action_space.low),
+                                                                     np.asarray(action_space.high))
     if squash and not (np.isfinite(low).all() and np.isfinite(high).all()):
         raise UnsupportedAgentError(f"{p}: a squashed policy needs finite action bounds, the environment's are "
                                     f"{low}..{high}")
     return SafeSb3Policy(algo=algo, policy_class=pc, hidden=hidden, head=head, activation=activation, squash=squash,
                          mean_clip=mean_clip, action_low=low, action_high=high, obs_norm=obs_norm, source=str(p),
-                         sb3_version=archive.sb3_version, sha256=archive.sha256)
+                         sb3_version=archive.sb3_version, sha256=archive.sha256, output=output)
 
 
 # ---------------------------------------------------------------------------------------------- trusted path
 def _algo_class(algo: str) -> Any:
     import stable_baselines3 as sb3
 
-    return {"ppo": sb3.PPO, "a2c": sb3.A2C, "sac": sb3.SAC, "td3": sb3.TD3, "ddpg": sb3.DDPG}[algo]
+    if algo == "tqc":
+        try:
+            from sb3_contrib import TQC
+        except ImportError:
+            raise Sb3AgentError("a TQC agent needs sb3-contrib (pip install sb3-contrib) for trust_agent; the safe "
+                                "loader needs none") from None
+        return TQC
+    return {"ppo": sb3.PPO, "a2c": sb3.A2C, "sac": sb3.SAC, "td3": sb3.TD3, "ddpg": sb3.DDPG, "dqn": sb3.DQN}[algo]
 
 
 def load_sb3_trusted(path: str | Path, algo: str | None = None, env: Any = None) -> Any:
@@ -482,6 +570,27 @@ def load_sb3_trusted(path: str | Path, algo: str | None = None, env: Any = None)
                   f"cloudpickled parts of the file, which runs any code they carry; only do this for files you "
                   f"made or trust", UserWarning, stacklevel=2)
     return _algo_class(algo).load(str(p), env=env, device="cpu")
+
+
+def sb3_discrete_callable(model: Any, discrete_output: str | None = None) -> Callable[[np.ndarray], np.ndarray]:
+    """A Discrete-action SB3 model object's outputs: a DQN's Q-values (``model.q_net``), a PPO/A2C policy's
+    probabilities or log-probabilities (``policy.get_distribution``), ``(n, n_actions)``."""
+    import torch
+
+    is_dqn = hasattr(model, "q_net")
+    kind = _discrete_kind(Path(type(model).__name__), "DQNPolicy" if is_dqn else "ActorCriticPolicy", True,
+                          discrete_output)
+
+    def fn(X: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            t = torch.as_tensor(np.asarray(X, dtype=np.float32))
+            if is_dqn:
+                return model.q_net(t).numpy()
+            dist = model.policy.get_distribution(t).distribution
+            return (dist.probs if kind == "probs" else dist.logits).numpy()
+
+    fn.output = kind  # type: ignore[attr-defined]
+    return fn
 
 
 def sb3_model_callable(model: Any) -> Callable[[np.ndarray], np.ndarray]:

@@ -26,7 +26,12 @@ from typing import Any, Callable
 
 #: algorithms this module knows, with the policy class each one's MlpPolicy is
 ALGOS = {"ppo": "ActorCriticPolicy", "a2c": "ActorCriticPolicy", "sac": "SACPolicy", "td3": "TD3Policy",
-         "ddpg": "TD3Policy"}
+         "ddpg": "TD3Policy", "dqn": "DQNPolicy", "tqc": "TQCPolicy"}
+#: why a recurrent policy (sb3-contrib's RecurrentPPO) is refused, and what to do instead
+RECURRENT_REFUSAL = ("a recurrent (LSTM) policy: its action depends on a hidden state carried from step to step, "
+                     "not on the observation alone, so it is no function states -> actions that an explainer or a "
+                     "surrogate tree can explain; train a feed-forward policy (PPO, A2C, SAC, TQC, ...; give it "
+                     "memory through observations, e.g. VecFrameStack) and explain that")
 
 #: largest member of the zip read into memory (a zip bomb is refused before it is inflated)
 MAX_MEMBER_BYTES = 256 * 1024 * 1024
@@ -647,6 +652,10 @@ def infer_algo(archive: Sb3Archive) -> str:
                 archive.policy_kwargs.get("n_critics") == 1:
             return "ddpg"
         return "td3"
+    if pc in ("DQNPolicy", "TQCPolicy"):
+        return pc[:3].lower()
+    if pc.startswith("Recurrent"):
+        raise UnsupportedAgentError(f"{archive.path}: {pc} is {RECURRENT_REFUSAL}")
     if pc.endswith(("ActorCriticPolicy", "ActorCriticCnnPolicy")):
         return "ppo" if "clip_range" in d or "n_epochs" in d else "a2c"
     raise UnsupportedAgentError(f"{archive.path}: policy class {pc!r} is not one the safe loader knows "
@@ -665,6 +674,10 @@ def infer_algo_from_json(p: Path) -> str:
         return "sac"
     if ".td3." in module:
         return "ddpg" if data.get("policy_delay") == 1 and data.get("target_noise_clip") == 0.0 else "td3"
+    if ".dqn." in module or ".tqc." in module:
+        return "dqn" if ".dqn." in module else "tqc"
+    if ".recurrent." in module:
+        raise UnsupportedAgentError(f"{p}: {RECURRENT_REFUSAL}")
     if module.startswith("stable_baselines3.common"):
         return "ppo" if "clip_range" in data else "a2c"
     raise Sb3AgentError(f"{p}: cannot tell the algorithm from policy module {module!r}; give it (algo=..., "

@@ -12,6 +12,8 @@ from typing import Any, Callable
 from xaiframe import __version__
 from xaiframe.agents.options import add_own_agent_options
 from xaiframe.cli.common import EXIT_PLUGIN_FAILED, seed_list
+from xaiframe.cli.export_agent import HELP as EXPORT_AGENT_HELP
+from xaiframe.cli.export_agent import export_agent_options
 from xaiframe.core.argtypes import bounded_float, count, text
 from xaiframe.core.argtypes import names as _names
 from xaiframe.core.argtypes import seed as _seed_type
@@ -280,6 +282,10 @@ def build_parser() -> argparse.ArgumentParser:
                       "state's own time (docs/robots.md)")
     export_options(p)
     p.set_defaults(func="xaiframe.cli.export:cmd_export")
+
+    p = add("export-agent", EXPORT_AGENT_HELP)
+    export_agent_options(p)
+    p.set_defaults(func="xaiframe.cli.export_agent:cmd_export_agent")
 
     p = add("explain-dataset", ("explain every state of a CSV/parquet file, a run folder or a robot log (--map) with one "
                                 "method, in resumable parquet shards, in this process or on Ray"))

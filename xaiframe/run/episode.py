@@ -20,7 +20,7 @@ from xaiframe.run.faithfulness import FaithfulnessConfig, evaluate_state
 from xaiframe.run.folder import RunStorageError, storage_error
 from xaiframe.run.records import METRICS_FILE, MetricsWriter, RecordWriter, TrajectoryWriter
 from xaiframe.run.summary import FAITHFULNESS_METRICS
-from xaiframe.run.trust import assess
+from xaiframe.run.trust import assess, choice_extras
 
 
 class AgentStepError(ValueError):
@@ -189,6 +189,7 @@ def explain_episode(s: EpisodeSetup, ep: int, reset_seed: int, sink: FileSink | 
     env, black_box, fitted, kinds = s.env, s.black_box, s.fitted, s.kinds
     features, outputs = black_box.feature_names, black_box.output_names
     a_low, a_high = np.asarray(env.action_low, dtype=np.float64), np.asarray(env.action_high, dtype=np.float64)
+    discrete = getattr(env, "discrete_actions", None) is not None  # outputs per action, the argmax acts
     to_csv = {v: k for k, v in FAITHFULNESS_METRICS.items()}  # summary name -> faithfulness module name
 
     def explain_timed(name: str, explainer: Explainer, kind: str, x: np.ndarray) -> tuple[Any, str, int, int,
@@ -275,6 +276,8 @@ def explain_episode(s: EpisodeSetup, ep: int, reset_seed: int, sink: FileSink | 
             expl, err, wall0, wall1, latency = explain_timed(name, explainer, kinds[name], x)
             args = (*row, wall0, wall1, latency, x, action)
             if name not in s.surrogates:
+                if discrete and expl is not None:
+                    expl.extras = {**expl.extras, **choice_extras(action, outputs)}
                 sink.record(name, False, args, expl, err, {})
                 if measured and not err and kinds[name] == "attribution":
                     explained[name] = expl
@@ -283,9 +286,11 @@ def explain_episode(s: EpisodeSetup, ep: int, reset_seed: int, sink: FileSink | 
             verdict = None
             if not err:
                 try:
-                    verdict = assess(expl, action, a_low, a_high, outputs, s.trust_threshold)
+                    verdict = assess(expl, action, a_low, a_high, outputs, s.trust_threshold, discrete=discrete)
                 except Exception as exc:  # noqa: BLE001 - what cannot be checked is not trusted
                     expl, err = None, f"{name}: its gap to the agent could not be computed: {error_text(exc)}"
+            if discrete and expl is not None:
+                expl.extras = {**expl.extras, **choice_extras(action, outputs, verdict)}
             sink.record(name, False, args, expl, err, {"assessment": verdict})
             if measured and not err and kinds[name] == "attribution":
                 explained[name] = expl

@@ -22,6 +22,14 @@ Per step and output ``o``:
     empty when trusted, else e.g. ``"a2 off by 47.9 % of range (threshold
     5 %)"``, the outputs over the threshold worst first.
 
+For a discrete-action agent (its outputs are one Q-value, probability or
+log-probability per action, :mod:`xaiframe.agents.discrete`; ``assess(...,
+discrete=True)``) a step is trusted only when, besides the gaps, the
+surrogate's argmax is the agent's: the action it would pick is the one the
+agent picked (``Assessment.agent_choice``/``surrogate_choice``; the reason
+says e.g. ``"picks p.1, the agent p.0"``); :func:`choice_extras` is what a
+record's ``extras`` carries of it. Continuous agents are assessed as before.
+
 For a counterfactual surrogate (``cfe``) the factual gap is the tree's
 prediction at the factual state (``extras["surrogate_action"]``) against the
 agent's action, and ``cf_gap.<o>``/``cf_gap_pct.<o>`` compare the tree's
@@ -41,7 +49,7 @@ from typing import Any, Sequence
 import numpy as np
 
 __all__ = ["DEFAULT_TRUST_THRESHOLD", "Assessment", "check_trust_threshold", "action_span", "gaps", "verdict",
-           "assess", "untrusted_label", "record_gaps", "format_pct"]
+           "assess", "untrusted_label", "record_gaps", "format_pct", "choice_extras"]
 
 #: default threshold: a surrogate is trusted on a step when it is within 5 % of every action's range
 DEFAULT_TRUST_THRESHOLD = 0.05
@@ -105,6 +113,9 @@ class Assessment:
     reason: str
     cf_gap: np.ndarray | None = None
     cf_gap_pct: np.ndarray | None = None
+    #: discrete agents only: the agent's chosen output (its argmax) and the surrogate's (None: no prediction)
+    agent_choice: int | None = None
+    surrogate_choice: int | None = None
 
     @property
     def worst(self) -> tuple[int, float]:
@@ -123,14 +134,15 @@ def _vector_or_nan(v: Any, n: int) -> np.ndarray:
 
 
 def assess(explanation: Any, action: Any, low: Any, high: Any, output_names: Sequence[str],
-           threshold: float) -> Assessment:
+           threshold: float, discrete: bool = False) -> Assessment:
     """The trust columns of one surrogate explanation of a step whose agent action was ``action``.
 
     An attribution explanation's ``prediction`` is the surrogate's output; a
     counterfactual explanation's factual surrogate output is
     ``extras["surrogate_action"]`` and its best counterfactual's
     ``surrogate_action``/``cf_action`` give the cf gap. A missing prediction
-    gives NaN gaps and an untrusted step.
+    gives NaN gaps and an untrusted step. ``discrete``: the outputs are a discrete agent's per-action values
+    and the surrogate must also pick the agent's action (module docstring).
     """
     n = len(output_names)
     if getattr(explanation, "kind", None) == "counterfactual":
@@ -150,7 +162,25 @@ def assess(explanation: Any, action: Any, low: Any, high: Any, output_names: Seq
     if not np.any(np.isfinite(pred)):
         reason = ("the explanation carries no surrogate prediction to compare with the agent's action "
                   f"(threshold {100.0 * threshold:g} %)")
-    return Assessment(gap, pct, trusted, reason, cf_gap, cf_pct)
+    if not discrete:
+        return Assessment(gap, pct, trusted, reason, cf_gap, cf_pct)
+    agent = int(np.argmax(np.asarray(action, dtype=np.float64).reshape(-1)))
+    own = int(np.argmax(pred)) if np.all(np.isfinite(pred)) else None
+    if own is not None and own != agent:
+        picks = f"picks {output_names[own]}, the agent {output_names[agent]}"
+        reason = picks if trusted else f"{reason}; {picks}"
+        trusted = False
+    return Assessment(gap, pct, trusted, reason, cf_gap, cf_pct, agent, own)
+
+
+def choice_extras(action: Any, output_names: Sequence[str], assessment: Assessment | None = None) -> dict[str, Any]:
+    """What a discrete agent's record marks: ``chosen_action`` (the agent's argmax output), and for a surrogate
+    ``surrogate_choice`` and ``choice_agrees`` (its argmax, and whether it is the agent's)."""
+    out: dict[str, Any] = {"chosen_action": output_names[int(np.argmax(np.asarray(action, dtype=np.float64)))]}
+    if assessment is not None and assessment.surrogate_choice is not None:
+        out["surrogate_choice"] = output_names[assessment.surrogate_choice]
+        out["choice_agrees"] = assessment.surrogate_choice == assessment.agent_choice
+    return out
 
 
 def untrusted_label(method: str, output: str, pct: float) -> str:
