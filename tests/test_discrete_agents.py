@@ -239,3 +239,50 @@ def test_cfe_runs_on_a_discrete_agent(agents, tmp_path):
     df = pd.read_csv(tmp_path / "cfe" / "records" / "cfe.csv")
     assert summary["methods"]["cfe"]["n"] == len(df) == 4 and (df.ok == 1).all()
     assert all(json.loads(e)["chosen_action"] in ("p.0", "p.1") for e in df.extras)
+
+
+# ------------------------------------------------------------------------------ live: the argmax check too
+def test_a_live_surrogate_that_picks_another_action_is_untrusted(tmp_path):
+    """In a live session of a discrete agent the worker checks the surrogate's argmax, as the offline runner does."""
+    import json as _json
+
+    from toy import ToyCartEnv
+
+    from xaiframe import AttributionExplanation, BlackBox, Explainer, ExplainerTags
+    from xaiframe.live import LiveSession
+
+    class TwoActions(ToyCartEnv):
+        action_names = ("p.left", "p.right")
+        action_units = ("", "")
+        action_low, action_high = np.zeros(2), np.ones(2)
+        discrete_actions = ("left", "right")
+
+    agent = BlackBox.from_callable(lambda X: np.column_stack([0.5 + 0.01 * X[:, 0], 0.5 - 0.01 * X[:, 0]]),
+                                   ("p", "v"), ("p.left", "p.right"), name="toy discrete")
+
+    class Swapped(Explainer):
+        """A surrogate off by 2 % of the range on each output (trusted by its gaps) whose argmax is always wrong."""
+
+        name = "toy_swapped"
+        tags = ExplainerTags(kind="attribution", surrogate=True)
+
+        def _fit(self, black_box, data):
+            pass
+
+        def _explain(self, x):
+            pred = self.black_box_(x[None])[0][::-1].copy()
+            return AttributionExplanation(self.name, x, np.zeros((2, 2)), pred, self.feature_names_,
+                                          self.output_names_, prediction=pred)
+
+    s = LiveSession(agent, TwoActions(), {"swapped": Swapped()}, tmp_path / "run", period_s=0.5)
+    try:
+        got = s.wait(s.submit(np.array([1.0, 0.0])), timeout=60.0)
+        assert got["swapped"] is not None and got["swapped"].error == ""
+    finally:
+        s.close(timeout=60.0)
+    import pandas as pd
+
+    rec = pd.read_csv(tmp_path / "run" / "records" / "swapped.csv")
+    assert rec["trusted"].tolist() == [0]
+    assert rec["trust_reason"].iloc[0] == "picks p.right, the agent p.left"
+    assert _json.loads((tmp_path / "run" / "run.json").read_text())["methods"]["swapped"]["kind"] == "attribution"

@@ -289,7 +289,8 @@ class LiveSession(Collector):
                               output_names=self.outputs, action_low=a_low, action_high=a_high,
                               control_period_s=self.control_period_s, trust_threshold=trust_threshold,
                               threads=self._threads, auto_budget_s=auto, nice=self._nice, parent_pid=os.getpid(),
-                              max_rss_mb=self._rss_limit)
+                              max_rss_mb=self._rss_limit,
+                              discrete=getattr(self.domain, "discrete_actions", None) is not None)
         w = WorkerHandle(name, explainer, config, writer)
         w.hang_timeout_s = hang_timeout_for(self._hang_timeout, budget_s=budget_s, period_s=self.period_s)
         self._workers[name] = w

@@ -92,6 +92,8 @@ class WorkerConfig:
     auto_budget_s: float | None = None
     #: the session's process: the worker exits when it is no longer its parent
     parent_pid: int = 0
+    #: the outputs are a discrete agent's per-action values: a surrogate must also pick the agent's action
+    discrete: bool = False
     #: the worker's memory limit in MB (``"auto"``: from its RSS at start, :func:`auto_rss_limit_mb`; ``None``: none)
     max_rss_mb: float | str | None = "auto"
 
@@ -187,7 +189,7 @@ def _serve(config: WorkerConfig, explainer: Any, slot: StateSlot, wake: WakePipe
         if config.surrogate and not err:
             try:
                 verdict = assess(expl, item.action, config.action_low, config.action_high, config.output_names,
-                                 config.trust_threshold)
+                                 config.trust_threshold, discrete=config.discrete)
             except Exception as exc:  # noqa: BLE001 - what cannot be checked is not trusted
                 expl, err = None, f"{config.method}: its gap to the agent could not be computed: {error_text(exc)}"
         staleness = (end_mono - item.t_mono_ns) * 1e-9
