@@ -35,6 +35,7 @@ nav:
   - Scale-out: scale-out.md
   - Robot logs in (rosbag2, MCAP, ROS 1): robot-logs.md
   - Robots (MCAP, Foxglove): robots.md
+  - A running robot (ROS bridge): ros.md
   - The run folder: run-folder.md
   - Writing a plugin: plugins.md
   - CLI reference: cli.md

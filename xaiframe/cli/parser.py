@@ -14,6 +14,7 @@ from xaiframe.agents.options import add_own_agent_options
 from xaiframe.cli.common import EXIT_PLUGIN_FAILED, seed_list
 from xaiframe.cli.export_agent import HELP as EXPORT_AGENT_HELP
 from xaiframe.cli.export_agent import export_agent_options
+from xaiframe.cli.ros_options import ROS_HELP, ros_options
 from xaiframe.core.argtypes import bounded_float, count, text
 from xaiframe.core.argtypes import names as _names
 from xaiframe.core.argtypes import seed as _seed_type
@@ -295,6 +296,9 @@ def build_parser() -> argparse.ArgumentParser:
                        "write a starting MAP.yaml for explain-dataset --map")
     map_bag_options(p)
     p.set_defaults(func="xaiframe.cli.map_bag:cmd_map_bag")
+    p = add("ros", ROS_HELP)
+    ros_options(p)
+    p.set_defaults(func="xaiframe.cli.ros:cmd_ros")
 
     def register(name: str, help: str, configure: Callable[[argparse.ArgumentParser], None],
                  run: Callable[[argparse.Namespace], int] | str) -> None:

@@ -45,7 +45,8 @@ from xaiframe.dataset.bag_map import ActionSpec, BagMap, BagMapError, FeatureSpe
 from xaiframe.dataset.bag_scaffold import describe_bag, scaffold_map
 
 __all__ = ["TIME_COLUMN", "BagChunk", "BagError", "BagMap", "BagMapError", "BagStates", "action_trust",
-           "describe_bag", "logged_column", "open_bag", "read_bag_states", "scaffold_map", "skip_summary"]
+           "compile_map", "compute_feature", "describe_bag", "logged_column", "open_bag", "read_bag_states",
+           "scaffold_map", "skip_summary"]
 
 #: the results column of each state's time (the time-base message's record time, ns)
 TIME_COLUMN = "state_time_ns"
@@ -103,8 +104,8 @@ def _leaves(spec: FeatureSpec, meta: TopicMeta, defs: Mapping[str, Any], where: 
     return [path]
 
 
-def _compute(spec: FeatureSpec, v: np.ndarray) -> np.ndarray:
-    """A feature's values from its leaves ``v`` (n, k): convert, scale, offset, wrap."""
+def compute_feature(spec: FeatureSpec, v: np.ndarray) -> np.ndarray:
+    """A feature's values from its leaves ``v`` (n, k): convert, scale, offset, wrap (a log's and the ROS bridge's)."""
     c = spec.convert
     if c is None:
         out = v[:, 0].copy()
@@ -157,10 +158,12 @@ class _Topic:
             return self.extractor.extract(b.buf, b.start[idx], b.length[idx])
 
 
-def _compile(reader: BagReader, bag_map: BagMap, feature_names: Sequence[str],
-             output_names: Sequence[str] | None) -> tuple[list[_Topic], list[tuple[FeatureSpec, int, list[int]]],
-                                                         list[tuple[FeatureSpec, int, list[int]]]]:
-    """The topics (time base first, then features', then the action's) and each feature's and output's leaves."""
+def compile_map(reader: BagReader, bag_map: BagMap, feature_names: Sequence[str],
+                output_names: Sequence[str] | None) -> tuple[list[_Topic], list[tuple[FeatureSpec, int, list[int]]],
+                                                            list[tuple[FeatureSpec, int, list[int]]]]:
+    """The topics (time base first, then features', then the action's) and each feature's and output's leaves.
+
+    Also the ROS bridge's (:mod:`xaiframe.ros`): it makes states from live messages with the same code."""
     where = bag_map.where
     names = bag_map.topics()
     for t in names:
@@ -210,7 +213,7 @@ class _Aligner:
     def __init__(self, reader: BagReader, bag_map: BagMap, feature_names: Sequence[str],
                  output_names: Sequence[str] | None) -> None:
         self.reader, self.map = reader, bag_map
-        self.topics, self.feats, self.outs = _compile(reader, bag_map, feature_names, output_names)
+        self.topics, self.feats, self.outs = compile_map(reader, bag_map, feature_names, output_names)
         self.action: ActionSpec | None = bag_map.action if self.outs else None
         self.action_k = self.topics.index(next(t for t in self.topics if t.name == self.action.topic)) \
             if self.action is not None else -1
@@ -291,7 +294,7 @@ class _Aligner:
         X = np.empty((n, len(self.feats)))
         for c, (spec, k, cols) in enumerate(self.feats):
             with np.errstate(all="ignore"):
-                X[:, c] = _compute(spec, leaf[k][:, cols])
+                X[:, c] = compute_feature(spec, leaf[k][:, cols])
             bad = valid & ~np.isfinite(X[:, c])
             if bad.any():
                 nf = self.stats["skipped_not_finite"]
@@ -329,7 +332,7 @@ class _Aligner:
             v = vals[inv[okr]]
             with np.errstate(all="ignore"):
                 for c, (spec, _, cols) in enumerate(self.outs):
-                    A[rows, c] = _compute(spec, v[:, cols])
+                    A[rows, c] = compute_feature(spec, v[:, cols])
             st["logged"] += int(np.count_nonzero(np.isfinite(A[rows]).all(axis=1)))
         return A
 
