@@ -12,6 +12,11 @@
         [--radius 0.01] [--variants 1:0,20:0,20:0.01] [--json out.json]
 
 ``--variants COPIES:RADIUS,...`` repeats step 2-3 for each setting (one ~30 s build each) to compare them.
+
+Since issue 25 the docking default is on-policy: at seed 0 step 1 loads the shipped on-policy tree and each
+repair rebuilds it on-policy with the untrusted states added (the rollouts take minutes); the figures in
+benchmarks/README.md are of the sampled-state default before it (``benchmarks/bench_lmt_on_policy.py``
+measures the on-policy trees).
 """
 from __future__ import annotations
 

@@ -116,7 +116,8 @@ def test_docking_lmt_defaults_fit_the_shipped_agent_weighted_and_clipped():
     env = DOCKING_SPEC.make_env()
     agent = DOCKING_SPEC.load_agent()
     traj = rollout_states(env, agent, 1, seed=5, max_steps=150)
-    params = {**DOCKING_SPEC.explainer_defaults["lmt"], "n_samples": 3000, "max_leaves": 16}
+    # without the on-policy rollouts (1 200 episodes; tests/test_lmt_on_policy.py covers them): weights and clipping
+    params = {**DOCKING_SPEC.explainer_defaults["lmt"], "n_samples": 3000, "max_leaves": 16, "on_policy": None}
     lmt = get_explainer("lmt")(**params).fit(agent, FitData(env, trajectory_states=traj, env_name="docking"))
     tree = lmt.tree_model_
     assert tree.output_weights == [1.0, 1.0, 1.0, 4.0, 8.0]  # the azimuth angles a1, a2 weigh more

@@ -19,7 +19,7 @@ from xaiframe import BlackBox, FitData
 from xaiframe.core.limits import MAX_ITERATIONS, MAX_JOBS, MAX_LEAVES, MAX_SAMPLES, MAX_TREES
 from xaiframe.plugins import get_environment
 from xaiframe_cfe import CounterfactualExplainer
-from xaiframe_cfe.explainer import MAX_CANDIDATES_PER_LEAF, MAX_FEATURES_CHANGED
+from xaiframe_cfe.explainer import MAX_CANDIDATES_PER_LEAF, MAX_CORRECTION_ROUNDS, MAX_FEATURES_CHANGED
 from xaiframe_lime.explainer import LimeExplainer
 from xaiframe_lmt.explainer import MAX_EXTRA_COPIES, LMTExplainer
 from xaiframe_lmt.tree import MAX_THRESHOLDS
@@ -73,6 +73,8 @@ BAD: dict[str, dict[str, list]] = {
         "multi_output": ["", "JOINT", "sep", 1, None, True, ["joint"], {"joint": 1}, NAN],
         "trajectory_fraction": floats(-0.1, 1.0, 1.5),
         "test_fraction": floats(-0.1, 1.0, 1.5),
+        "on_policy": ["yes", 1, 0, 0.5, NAN, [1], {"nope": 1}, {"episodes": 0}, {"episodes": 1.5},
+                      {"action_noise": 2.0}, {"rounds": True}, {"max_steps": 0}, {"threshold": 0}],
         "output_weights": [5, 2.0, "a2=4", [], [0], [-1], [NAN], [INF], ["a"], [True], [None], [[1]], [1e7],
                            {"a2": 0}, {"a2": "4"}, {"a2": NAN}, {"a2": 1e7}, {"a2": None}, {1: 4}, {"": 1},
                            True, NAN, np.ones((2, 2))],
@@ -91,6 +93,8 @@ BAD: dict[str, dict[str, list]] = {
         "max_features_changed": ints(1, MAX_FEATURES_CHANGED),
         "max_leaves_searched": ints(1, MAX_LEAVES),
         "candidates_per_leaf": ints(1, MAX_CANDIDATES_PER_LEAF),
+        "correction_rounds": ints(0, MAX_CORRECTION_ROUNDS),
+        "correction_leaves": ints(0, MAX_LEAVES),
         "target": ["abc", "1.0", [], ["a"], [NAN], [INF], [[1.0]], [True], [None], {"torque": 1}, True, NAN, INF,
                    10**400],
         "constraints": ["no_such", ["no_such"], [1], 5, {"pendulum_circle": 1}, True, NAN, [None],
@@ -158,11 +162,13 @@ GOOD: dict[str, dict[str, list]] = {
             "exclude_features": [[], ["l"], ("l", 0)], "n_jobs": [None, -1, 2], "random_state": [None, 0, 2**32 - 1],
             "feature_groups": [{"A": ["x", 1]}], "jitter": [0, 0.5], "multi_output": ["separate"],
             "output_weights": [{"a2": 8}, {}, [1, 2.5], np.array([1.0, 4.0])], "trajectory_fraction": [0, 0.99],
-            "clip_to_action_range": [np.bool_(False)], "time_budget_s": [None, "auto", 0.001, 3600]},
+            "clip_to_action_range": [np.bool_(False)], "time_budget_s": [None, "auto", 0.001, 3600],
+            "on_policy": [None, False, True, {}, {"episodes": 5, "action_noise": 0.2, "max_steps": 10}]},
     "cfe": {"target": [1.5, [0.0], (1, -1), np.array([0.5])], "constraints": ["pendulum_circle", ["pendulum_circle"],
                                                                               [], None],
             "feature_map": [None, "none", "NONE", "pendulum_angle"], "n_samples": [0], "validity_threshold": [1],
-            "distance_weight": [0], "num_exp": [64], "max_features_changed": [MAX_FEATURES_CHANGED]},
+            "distance_weight": [0], "num_exp": [64], "max_features_changed": [MAX_FEATURES_CHANGED],
+            "correction_rounds": [0, MAX_CORRECTION_ROUNDS], "correction_leaves": [0, MAX_LEAVES]},
     "shap_kernel": {"nsamples": ["auto", 1, MAX_SAMPLES], "l1_reg": [False, 0, 0.0, 0.01, "aic", "bic",
                                                                      "num_features(2)", np.False_],
                     "n_background": [2000], "time_budget_s": [None, "auto", 0.05, np.float64(0.5)],

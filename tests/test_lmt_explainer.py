@@ -195,6 +195,30 @@ def test_shipped_pendulum_tree_matches_the_shipped_agent():
     assert e.fidelity_["outputs"]["torque"]["mae_pct"] < 2.0
 
 
+def test_shipped_docking_tree_is_what_compare_uses_for_the_docking_defaults():
+    """If this fails, the docking agent or its LMT defaults changed: rebuild the tree with the command in its
+    metadata (``xaiframe build-tree --env docking --out plugins/lmt/trees/docking.json --force``)."""
+    from xaiframe.cli.common import make_explainer
+    from xaiframe.plugins import get_environment
+    from xaiframe_lmt.serialize import read_metadata
+
+    spec = get_environment("docking")
+    env = spec.make_env()
+    e = make_explainer(spec, "lmt", {}, seed=0, domain=env)  # as compare --env docking builds it
+    e.fit(spec.load_agent(), FitData(env, None, env_name="docking"))
+    assert e.source_ == "shipped", "the shipped docking tree is stale (agent fingerprint or defaults changed)"
+    meta = read_metadata(lmt_explainer.SHIPPED_TREE_DIR / "docking.json")
+    assert meta["explainer_params"]["on_policy"] == spec.explainer_defaults["lmt"]["on_policy"]
+    assert meta["command"].startswith("xaiframe build-tree --env docking")
+    assert meta["on_policy"]["rows"]["agent"]["episodes"] == spec.explainer_defaults["lmt"]["on_policy"]["episodes"]
+    assert e.tree_model_.structure()["leaves"] == spec.explainer_defaults["lmt"]["max_leaves"]
+    # a run at another seed uses it too (the tree has its own build seed); other parameters are another build
+    other = make_explainer(spec, "lmt", {}, seed=1_000_000, domain=env)
+    other.fit(spec.load_agent(), FitData(env, None, env_name="docking"))
+    assert other.source_ == "shipped"
+    assert not make_explainer(spec, "lmt", {"max_leaves": 999}, seed=0, domain=env)._default_params("docking")
+
+
 def test_predictions_are_clipped_to_the_action_range_and_flagged(bb, data):
     narrow = BoxDomain(FEATURES, ("y", "k"), [-1.0] * 3, [1.0] * 3, [-3.0, 0.0], [2.0, 5.0])
     fd = FitData(narrow, trajectory_states=data.trajectory_states)

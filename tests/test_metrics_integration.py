@@ -414,20 +414,20 @@ def test_cli_end_to_end_on_the_pendulum(tmp_path):
                    "--set", "lime.num_samples=300", "--set", "shap_kernel.n_background=10")
     out = proc.stdout
     assert "faithfulness on the black box (fast, every 2 steps: 3 steps)" in out
-    assert "metrics cost per measured step: 119 black-box rows" in out
+    assert "metrics cost per measured step: 122 black-box rows" in out
     block = out[out.index("faithfulness on the black box"):].split("\n\n")[0].splitlines()
     head = block[1].split()
     assert head == ["method", "p50", "Δφ", "mean", "corr", "infid", "infid~", "del", "maxsens", "track", "still"]
-    rows = {ln.split()[0]: ln for ln in block[3:7]}
-    assert set(rows) == {"lime", "lmt", "shap_amortized", "shap_kernel"}  # attribution methods only, not cfe
+    rows = {ln.split()[0]: ln for ln in block[3:8]}
+    assert set(rows) == {"lime", "lmt", "lmt_shap", "shap_amortized", "shap_kernel"}  # attribution methods, not cfe
     assert max(len(ln) for ln in block) <= 100
     assert "p95" in out.splitlines()[1]  # the first table keeps its columns
     s = json.loads((tmp_path / "summary.json").read_text())
     m = _metrics(tmp_path)
-    assert sorted(m["step"].unique()) == [0, 2, 4] and set(m["method"]) == {"lime", "lmt", "shap_amortized",
-                                                                            "shap_kernel"}
-    # pendulum: 1 + 6 subsets + 100 perturbations + 4 methods x 3 deletion states
-    assert (m["n_evaluations"] == 119).all()
+    assert sorted(m["step"].unique()) == [0, 2, 4] and set(m["method"]) == {"lime", "lmt", "lmt_shap",
+                                                                            "shap_amortized", "shap_kernel"}
+    # pendulum: 1 + 6 subsets + 100 perturbations + 5 methods x 3 deletion states
+    assert (m["n_evaluations"] == 122).all()
     assert f"{s['methods']['shap_kernel']['faithfulness']['correlation']:.3f}" in rows["shap_kernel"]
     meta = json.loads((tmp_path / "run.json").read_text())
     assert meta["metrics"]["level"] == "fast" and meta["metrics"]["every"] == 2

@@ -69,7 +69,7 @@ def fitted(env_name: str, params: dict | None = None):
 
 @pytest.fixture(scope="module")
 def docking():
-    env, agent, explainer = fitted("docking", {"max_leaves": 24, "n_samples": 3000})
+    env, agent, explainer = fitted("docking", {"max_leaves": 24, "n_samples": 3000, "on_policy": None})  # no rollouts
     X = rollout_states(env, agent, 1, seed=7, max_steps=30)
     return env, agent, explainer, X, np.asarray(agent(X), dtype=np.float64)
 

@@ -55,6 +55,10 @@ def _agent_description() -> str:
         return "PPO (stable-baselines3); no shipped weights found"
 
 
+#: the LMT's on-policy data for docking (fields of xaiframe_lmt.on_policy.OnPolicySpec; the rest its defaults)
+DOCKING_ON_POLICY = {"episodes": 800, "noise_episodes": 200, "kick_episodes": 200, "rounds": 1,
+                     "validation_episodes": 20}
+
 DOCKING_SPEC = EnvSpec(
     name="docking",
     make_env=DockingEnv,
@@ -77,9 +81,13 @@ DOCKING_SPEC = EnvSpec(
         # The azimuth angles switch steeply between their limits and get too few leaves from an unweighted
         # joint loss (a2 MAE ~3.5 % of range vs ~1 % for the thrusts): weighting them 4x / 8x evens the
         # errors out. benchmarks/bench_docking_fidelity.py --unweighted / --traj-share 0.2 show both effects.
-        "lmt": {"ofs": DOCKING_OFS, "exclude_features": ["l"], "max_leaves": 300, "n_samples": 150_000,
+        # On-policy training data (issue 25, xaiframe_lmt.on_policy): 800 agent episodes, 200 with action noise,
+        # 200 kicked off course and recovering, a jittered copy of each state, one refinement round, next to
+        # 100 000 random states; the shipped tree (plugins/lmt/trees/docking.json) is this build, and
+        # benchmarks/bench_lmt_on_policy.py gives the leaves -> untrusted-share curve it was picked from.
+        "lmt": {"ofs": DOCKING_OFS, "exclude_features": ["l"], "max_leaves": 1000, "n_samples": 100_000,
                 "trajectory_fraction": 1 / 3, "output_weights": {"a1": 4.0, "a2": 8.0},
-                "feature_groups": DOCKING_FEATURE_GROUPS},
+                "feature_groups": DOCKING_FEATURE_GROUPS, "on_policy": DOCKING_ON_POLICY},
         # Paper B §3.2–3.5: k-means-100 summary of 2000 background states; LIME: 5000 samples, 2000 states
         "shap_kernel": {"n_background": 100, "n_background_states": 2000, "use_trajectory_states": True},
         "lime": {"num_samples": 5000, "n_background": 2000, "use_trajectory_states": True},

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import shlex
 import sys
 import time
 from datetime import datetime, timezone
@@ -26,7 +27,7 @@ from xaiframe.distributed import open_backend
 from xaiframe.plugins import UnknownPluginError, environment_with_agent
 from xaiframe.run.records import load_run_json
 
-from .cli import parse_weights
+from .cli import parse_on_policy, parse_weights
 from .explainer import LMTExplainer, agent_fingerprint, json_roundtrip
 from .fanout import TreeJobsFailed, trees_on
 from .fidelity import format_fidelity
@@ -44,7 +45,7 @@ from .repair import (
 from .rules import export_text
 from .serialize import load_tree, save_tree
 
-__all__ = ["build_tree", "run"]
+__all__ = ["build_tree", "reproduce_command", "run"]
 
 
 def build_tree(env_name: str, params: dict[str, Any], episodes: int | None, seed: int, progress: bool,
@@ -60,7 +61,13 @@ def build_tree(env_name: str, params: dict[str, Any], episodes: int | None, seed
     except (UnknownPluginError, ValueError) as exc:
         raise UsageError(str(exc)) from None
     env = spec.make_env()
-    kwargs = {**spec.explainer_defaults.get("lmt", {}), **params, "use_shipped": False, "progress": progress}
+    defaults = spec.explainer_defaults.get("lmt", {})
+    kwargs = {**defaults, **params, "use_shipped": False, "progress": progress}
+    if isinstance(defaults.get("on_policy"), dict) and (params.get("on_policy") is True
+                                                          or isinstance(params.get("on_policy"), dict)):
+        # --on-policy [K=V,...] over the environment's own settings
+        kwargs["on_policy"] = {**defaults["on_policy"], **(params["on_policy"] if params["on_policy"] is not True
+                                                           else {})}
     try:
         explainer = LMTExplainer(**kwargs)
         explainer.validate_params(env)  # also the names inside --exclude/--ofs/--weights, before any work
@@ -124,6 +131,12 @@ def run(args: argparse.Namespace) -> int:
         params["trajectory_fraction"] = args.traj_share
     if args.no_clip:
         params["clip_to_action_range"] = False
+    if args.on_policy is not None:
+        if repair is not None:
+            raise UsageError("--on-policy builds a new training set; a repair (--add-states) rebuilds the old one")
+        params["on_policy"] = parse_on_policy(args.on_policy) or True
+    elif args.no_on_policy:
+        params["on_policy"] = None
     out = None
     if args.out is not None:
         out = writable_file(args.out, (".json",), "--out tree file")
@@ -176,7 +189,12 @@ def run(args: argparse.Namespace) -> int:
             "trajectory_episodes": episodes,
             "build_seconds": elapsed,
             "created": datetime.now(timezone.utc).isoformat(),
+            "command": reproduce_command(args, spec.name),
         }
+        if explainer.training_rows_ is not None:
+            meta["training_rows"] = explainer.training_rows_  # keeps a reload's held-out states off them
+        if explainer.on_policy_ is not None:
+            meta["on_policy"] = explainer.on_policy_
         if repair_info is not None:
             # the states the tree was repaired with travel with it: a later repair round adds to them (Algorithm 2)
             meta["repair"] = repair_info
@@ -218,3 +236,25 @@ def _prepare_repair(args: argparse.Namespace) -> dict[str, Any]:
             "extra_copies": args.extra_copies if args.extra_copies is not None else DEFAULT_EXTRA_COPIES,
             "extra_radius": args.extra_radius if args.extra_radius is not None else DEFAULT_EXTRA_RADIUS,
             "seed": int(first.get("seed") or 0), "fit_episodes": first.get("fit_episodes")}
+
+
+#: build-tree options that change the tree, in the order a reproducing command lists them
+_TREE_FLAGS = ("leaves", "min_samples", "samples", "ofs", "exclude", "iterations", "seeds", "seed", "episodes",
+               "traj_share", "weights")
+
+
+def reproduce_command(args: argparse.Namespace, env_name: str) -> str:
+    """The ``xaiframe build-tree`` command line that builds this tree again (recorded in its metadata)."""
+    parts = ["xaiframe", "build-tree", "--env", env_name]
+    for flag in _TREE_FLAGS:
+        v = getattr(args, flag, None)
+        if v is not None:
+            parts += [f"--{flag.replace('_', '-')}", str(v)]
+    for flag in ("separate", "no_clip", "no_on_policy"):
+        if getattr(args, flag, False):
+            parts.append(f"--{flag.replace('_', '-')}")
+    if getattr(args, "on_policy", None) is not None:
+        parts += ["--on-policy", args.on_policy] if args.on_policy else ["--on-policy"]
+    if getattr(args, "out", None) is not None:
+        parts += ["--out", str(args.out)] + (["--force"] if getattr(args, "force", False) else [])
+    return shlex.join(parts)

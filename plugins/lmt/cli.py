@@ -5,6 +5,7 @@
     xaiframe build-tree --env pendulum --leaves 220 --out tree.json
     xaiframe build-tree --env docking --ofs "0:x~,y~,psi~;3:d_obs,psi~_obs;6:u,v,r" --seeds 4 --jobs 2
     xaiframe build-tree --env docking --add-states runs/docking-1 --out repaired.json   # trust-driven repair
+    xaiframe build-tree --env pendulum --on-policy 'episodes=100,rounds=3' --out tree.json   # on-policy data
 
 With ``--add-states RUN_DIR`` (repeatable) the tree is rebuilt with the run's
 untrusted states added to its training data (``xaiframe_lmt.repair``): same
@@ -38,9 +39,10 @@ from xaiframe.core.limits import (
 from xaiframe.distributed import add_backend_options
 
 from .explainer import MAX_EXTRA_COPIES
+from .on_policy import check_on_policy
 from .repair import DEFAULT_EXTRA_COPIES, DEFAULT_EXTRA_RADIUS, DEFAULT_TRUST_THRESHOLD_PCT
 
-__all__ = ["HELP", "configure", "parse_weights"]
+__all__ = ["HELP", "configure", "parse_weights", "parse_on_policy"]
 
 HELP = "build a linear model tree of an environment's agent, print its fidelity and save it (JSON)"
 
@@ -79,6 +81,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="output weights in the split loss, e.g. 'a1=4,a2=8' (others weigh 1; "
                                           "default: the environment's)")
     parser.add_argument("--no-clip", action="store_true", help="do not clip tree actions to the action range")
+    pol = parser.add_mutually_exclusive_group()
+    pol.add_argument("--on-policy", nargs="?", const="", default=None, type=str, metavar="K=V,...",
+                     help="train on the agent's own (and perturbed) rollouts and refine where the tree misses on "
+                          "them (xaiframe_lmt.on_policy); optional settings over the environment's, e.g. "
+                          "'episodes=200,rounds=4' (default: the environment's, e.g. docking's; else off)")
+    pol.add_argument("--no-on-policy", action="store_true", help="sampled and trajectory states only, even where "
+                                                                 "the environment's default is on-policy")
     parser.add_argument("--out", type=text("a path"),
                         help="where to save the tree (JSON; default: do not save); inside the installed "
                                       "package only with --force")
@@ -123,3 +132,27 @@ def parse_weights(spec: str) -> dict[str, float]:
     return out
 
 
+
+
+def parse_on_policy(spec: str) -> dict[str, int | float]:
+    """``'episodes=200,rounds=4'`` -> ``{"episodes": 200, "rounds": 4}`` (the :class:`OnPolicySpec` fields);
+    checked there, so an unknown name or a bad value is named."""
+    out: dict[str, int | float] = {}
+    for part in (p.strip() for p in spec.split(",")):
+        if not part:
+            continue
+        name, sep, value = part.partition("=")
+        name = name.strip()
+        if name in ("max_steps", "episodes", "noise_episodes", "kick_episodes", "kick_steps", "state_copies", "rounds",
+                    "refine_episodes", "refine_copies", "validation_episodes") and value.strip().isdigit():
+            out[name] = int(value)
+            continue
+        v = parse_float(value)
+        if not sep or not name or v is None:
+            raise UsageError(f"--on-policy: {part!r} is not NAME=NUMBER (e.g. 'episodes=200,rounds=4')")
+        out[name] = v
+    try:
+        check_on_policy(out, "--on-policy")
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    return out

@@ -13,7 +13,11 @@ A saved tree can be used instead of fitting (``tree_path``). For an
 environment that ships a tree (``trees/<env>.json``) built with this class's
 default parameters for the very agent being explained (checked with a
 fingerprint of the agent's actions on probe states), the default ``fit``
-loads it instead of rebuilding.
+loads it instead of rebuilding. The defaults are the environment's own
+(``EnvSpec.explainer_defaults["lmt"]`` over this class's), as ``compare``
+builds the explainer. A loaded tree's held-out states never include its
+training rows (:mod:`xaiframe_lmt.heldout`). With ``on_policy`` the tree is
+fitted where the agent goes (:mod:`xaiframe_lmt.on_policy`).
 
 Time budget: ``time_budget_s`` (seconds, or ``"auto"`` = the domain's control
 period) changes nothing in the answer, a tree look-up being microseconds:
@@ -23,7 +27,6 @@ so every built-in answers the same questions about its deadline.
 """
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any, ClassVar, Mapping, Sequence
 
@@ -33,8 +36,7 @@ from xaiframe.core.blackbox import BlackBox, validate_states
 from xaiframe.core.budget import (Deadline, budget_extras, check_budget_param, control_period_of, resolve_budget,
                                   within_budget)
 from xaiframe.core.explainer import (Explainer, ExplainerTags, FitData, check_bool_param, check_choice_param,
-                                     check_int_param, check_number_param, check_path_param, check_seed_param,
-                                     short_repr)
+                                     check_int_param, check_number_param, check_path_param, check_seed_param)
 from xaiframe.core.explanation import AttributionExplanation
 from xaiframe.core.jit import warm_kernels
 from xaiframe.core.limits import MAX_ITERATIONS, MAX_JOBS, MAX_LEAVES, MAX_SAMPLES, MAX_TREES
@@ -42,49 +44,37 @@ from xaiframe.plugins import get_environment
 
 from .attributions import CompiledTree, FeatureGroups, explain_packed
 from .fidelity import fidelity_table, format_fidelity
+from .heldout import decode_row_hashes, drop_training_rows, encode_row_hashes, held_out_rng, row_hashes
 from .iterative import build_iteratively
 from .ofs import check_feature_items, check_ofs_spec, parse_ofs, resolve_features
+from .on_policy import build_on_policy, check_on_policy, resolve_on_policy
+from .param_checks import (MAX_OUTPUT_WEIGHT, MIN_OUTPUT_WEIGHT, check_extra_states, check_feature_groups,
+                           check_output_weights)
 from .rules import leaf_function_text
 from .serialize import check_tree_file, load_tree, save_tree
+from .shipped import agent_fingerprint, env_lmt_defaults, fingerprint_matches, json_roundtrip, same_value
 from .tree import MAX_THRESHOLDS, LinearModelTree
 
-__all__ = ["LMTExplainer", "SHIPPED_TREE_DIR", "TREE_AFFECTING_PARAMS", "agent_fingerprint", "fingerprint_matches",
-           "json_roundtrip"]
+__all__ = ["LMTExplainer", "SHIPPED_TREE_DIR", "TREE_AFFECTING_PARAMS", "MAX_EXTRA_COPIES", "MIN_OUTPUT_WEIGHT",
+           "MAX_OUTPUT_WEIGHT", "agent_fingerprint", "fingerprint_matches", "json_roundtrip"]
 
 SHIPPED_TREE_DIR = Path(__file__).parent / "trees"
 #: parameters that change which tree ``fit`` builds (the shipped tree must match them)
 TREE_AFFECTING_PARAMS = ("max_leaves", "min_samples_leaf", "n_samples", "ofs", "exclude_features", "iterations",
                          "n_trees", "random_state", "n_thresholds", "n_thresholds_psv", "jitter", "multi_output",
-                         "trajectory_fraction", "test_fraction", "output_weights")
+                         "trajectory_fraction", "test_fraction", "output_weights", "on_policy")
+#: the parameters a shipped tree must match: all of those but ``random_state``. A shipped tree was built with its
+#: own seed (in its metadata) and stands for the agent whatever seed a run uses; ``use_shipped=False`` builds one
+#: from ``random_state`` (for docking an on-policy build of minutes)
+SHIPPED_MATCH_PARAMS = tuple(k for k in TREE_AFFECTING_PARAMS if k != "random_state")
 #: share of trajectory states in the fidelity test set, whatever the training mix (Paper D §5.2: 80 % random)
 TEST_TRAJECTORY_SHARE = 0.2
-_FINGERPRINT_SEED = 20240601
-_FINGERPRINT_N = 64
-#: range of one output weight: the weights rescale the normalised outputs, so beyond this the split loss over- or
-#: underflows long before the weight means anything
-MIN_OUTPUT_WEIGHT, MAX_OUTPUT_WEIGHT = 1e-6, 1e6
 #: most times one extra state may be counted (itself plus neighbours or copies)
 MAX_EXTRA_COPIES = 10_000
 
 
 def _test_trajectory_count(n_random: int) -> int:
     return int(round(n_random * TEST_TRAJECTORY_SHARE / (1.0 - TEST_TRAJECTORY_SHARE)))
-
-
-def agent_fingerprint(black_box: BlackBox, domain: Any) -> dict[str, Any]:
-    """Probe states (fixed seed) and the black box's actions there: identifies an agent without its files."""
-    X = np.atleast_2d(domain.sample_states(_FINGERPRINT_N, np.random.default_rng(_FINGERPRINT_SEED)))
-    return {"states": X.tolist(), "actions": black_box(X).tolist()}
-
-
-def fingerprint_matches(fp: Any, black_box: BlackBox, atol: float = 1e-5) -> bool:
-    try:
-        X = np.asarray(fp["states"], dtype=np.float64)
-        A = np.asarray(fp["actions"], dtype=np.float64)
-        return bool(X.ndim == 2 and X.shape[1] == black_box.n_features and
-                    np.allclose(black_box(X), A, atol=atol, rtol=0))
-    except (KeyError, TypeError, ValueError):
-        return False
 
 
 class LMTExplainer(Explainer):
@@ -105,14 +95,20 @@ class LMTExplainer(Explainer):
     (``{"a2": 4, ...}`` or one number per output: that output's share of the
     joint split loss; unnamed outputs weigh 1), ``clip_to_action_range``
     (predictions clipped to the environment's action bounds, default on),
-    ``use_shipped`` (allow the shipped tree for default parameters), ``progress``;
+    ``use_shipped`` (allow the shipped tree for default parameters, at any ``random_state``), ``progress``;
     ``extra_states`` (states added to the training data, labelled by the black
     box: the untrusted states of a run, see ``xaiframe_lmt.repair``), each
     counted ``extra_copies`` times: itself plus ``extra_copies - 1`` neighbours
     drawn around it with a standard deviation of ``extra_radius`` times each
     used feature's spread over the random training states (exact copies when
     ``extra_radius`` is 0); ``time_budget_s`` (None, seconds or ``"auto"``: the
-    explanation reports elapsed time against it; read at explain time).
+    explanation reports elapsed time against it; read at explain time);
+    ``on_policy`` (None/False: off; True or a mapping of
+    ``xaiframe_lmt.on_policy.OnPolicySpec`` fields: the trajectory rows of the
+    training data are replaced by the agent's own and perturbed rollouts, with
+    refinement rounds where the tree misses on them; needs an environment; the
+    ``n_samples`` random states stay; ``training_provenance_`` and
+    ``on_policy_`` record where every row came from).
 
     ``validate_params()`` checks every parameter before any work: counts are
     integers within ``xaiframe.core.limits`` (``max_leaves`` 1..``MAX_LEAVES``,
@@ -140,7 +136,7 @@ class LMTExplainer(Explainer):
                  output_weights: Mapping[str, float] | Sequence[float] | None = None,
                  clip_to_action_range: bool = True, use_shipped: bool = True, progress: bool = False,
                  extra_states: Any = None, extra_copies: int = 1, extra_radius: float = 0.0,
-                 time_budget_s: float | str | None = None) -> None:
+                 time_budget_s: float | str | None = None, on_policy: bool | Mapping[str, Any] | None = None) -> None:
         self.tree_path = tree_path
         self.max_leaves = max_leaves
         self.min_samples_leaf = min_samples_leaf
@@ -166,6 +162,7 @@ class LMTExplainer(Explainer):
         self.extra_copies = extra_copies
         self.extra_radius = extra_radius
         self.time_budget_s = time_budget_s
+        self.on_policy = on_policy
 
     # ------------------------------------------------------------ params
     def _validate_params(self) -> None:
@@ -185,20 +182,24 @@ class LMTExplainer(Explainer):
                 raise ValueError("n_jobs must be None or a non-zero integer (joblib: -1 = every core), got 0")
         check_seed_param(self.random_state)
         if self.feature_groups is not None:
-            _check_feature_groups(self.feature_groups)
+            check_feature_groups(self.feature_groups)
         check_int_param(self.n_thresholds, "n_thresholds", 2, MAX_THRESHOLDS)
         check_int_param(self.n_thresholds_psv, "n_thresholds_psv", 2, MAX_THRESHOLDS)
         check_number_param(self.jitter, "jitter", 0.0, 0.5)
         check_choice_param(self.multi_output, "multi_output", ("joint", "separate"))
         check_number_param(self.trajectory_fraction, "trajectory_fraction", 0.0, 1.0, high_open=True)
         check_number_param(self.test_fraction, "test_fraction", 0.0, 1.0, high_open=True)
-        _check_output_weights(self.output_weights)
+        check_output_weights(self.output_weights)
         for name in ("clip_to_action_range", "use_shipped", "progress"):
             check_bool_param(getattr(self, name), name)
-        _check_extra_states(self.extra_states)
+        check_extra_states(self.extra_states)
         check_int_param(self.extra_copies, "extra_copies", 1, MAX_EXTRA_COPIES)
         check_number_param(self.extra_radius, "extra_radius", 0.0, 1.0)
         check_budget_param(self.time_budget_s)
+        check_on_policy(self.on_policy)
+        if self.on_policy not in (None, False) and int(self.iterations) > 1:
+            raise ValueError("on_policy has its own refinement rounds (on_policy={'rounds': N}); use iterations=1 "
+                             "with it")
         if self.extra_states is not None:
             n = len(self.extra_states)
             if n * int(self.extra_copies) > MAX_SAMPLES:
@@ -242,10 +243,12 @@ class LMTExplainer(Explainer):
                                feature_names=feature_names, output_names=output_names, random_state=seed,
                                progress=self.progress)
 
-    def _default_params(self) -> bool:
-        defaults = type(self)().get_params()
+    def _default_params(self, env_name: str | None = None) -> bool:
+        """Whether the tree-affecting parameters are the defaults: the environment's own LMT defaults
+        (``EnvSpec.explainer_defaults["lmt"]``) over this class's, as ``compare --env`` builds it."""
+        defaults = type(self)(**env_lmt_defaults(env_name)).get_params()
         mine = self.get_params()
-        return all(_same(mine[k], defaults[k]) for k in TREE_AFFECTING_PARAMS)
+        return all(same_value(json_roundtrip(mine[k]), json_roundtrip(defaults[k])) for k in SHIPPED_MATCH_PARAMS)
 
     # --------------------------------------------------------------- data
     def _datasets(self, black_box: BlackBox, data: FitData, rng: np.random.Generator) -> dict[str, np.ndarray]:
@@ -283,29 +286,53 @@ class LMTExplainer(Explainer):
         self.source_ = "fitted"
         self.history_ = []
         self.n_extra_ = 0
+        self.n_test_dropped_ = 0
+        self.on_policy_: dict[str, Any] | None = None
+        self.training_provenance_: dict[str, np.ndarray] | None = None
         tree = None
         if self.tree_path is not None:
             tree, meta = load_tree(self.tree_path, with_metadata=True)
             self.source_ = "loaded"
-        elif self.use_shipped and data.env_name and self.extra_states is None and self._default_params():
+        elif (self.use_shipped and data.env_name and self.extra_states is None
+              and self._default_params(data.env_name)):
             tree, meta = self._shipped(black_box, data)
         if tree is not None:
             if tuple(tree.feature_names_) != fn or tuple(tree.output_names_) != on:
                 raise ValueError(f"lmt: tree {self.tree_path or self.shipped_path_} has features "
                                  f"{tree.feature_names_} -> {tree.output_names_}, but the black box has {fn} -> {on}")
             self.tree_metadata_ = meta
-            sets = self._datasets_test_only(black_box, data, rng)
+            sets = self._datasets_test_only(black_box, data, meta)
+            self.training_rows_ = meta.get("training_rows")
         else:
             self.tree_metadata_ = {}
             sets = self._datasets(black_box, data, rng)
             seed = None if self.random_state is None else int(self.random_state)
+            n_rand = int(self.n_samples)
+            spec = resolve_on_policy(self.on_policy)
+            if spec is not None:  # on-policy rows take the trajectory rows' place (those stay test states)
+                sets["X_train"], sets["Y_train"] = sets["X_train"][:n_rand], sets["Y_train"][:n_rand]
             if self.extra_states is not None:
                 # drawn after (and apart from) the training and test states, so those are the same as without extras
-                X_e = self._extra_training_states(black_box, sets["X_train"][:int(self.n_samples)], fn)
+                X_e = self._extra_training_states(black_box, sets["X_train"][:n_rand], fn)
                 sets["X_train"] = np.concatenate([sets["X_train"], X_e])
                 sets["Y_train"] = np.concatenate([sets["Y_train"], black_box(X_e)])
                 self.n_extra_ = int(len(X_e))
-            if self.iterations > 1:
+            # rows a caller could hand in again as trajectory states: their hashes keep a reload's held-out set clean
+            # (on-policy rows need none: their episode seeds lie in a range no run or fit episode uses)
+            self.training_rows_ = encode_row_hashes(sets["X_train"][n_rand:])
+            if spec is not None:
+                env = self._rollout_env(data)
+                frozen = resolve_features(self.exclude_features or [], fn, "exclude_features")
+                res = build_on_policy(black_box, env, lambda: self.make_tree(fn, on, seed, bounds), spec, seed,
+                                      sets["X_train"], sets["Y_train"], frozen=frozen, progress=self.progress)
+                tree = res.tree
+                self.history_ = res.history
+                self.best_iteration_ = res.best_round
+                self.training_provenance_ = {"kind": res.data.kind, "seed": res.data.seed, "step": res.data.step,
+                                             "row_hash": row_hashes(res.data.X)}
+                self.on_policy_ = {"spec": res.spec, "best_round": res.best_round, "rows": res.data.summary()}
+                sets["X_train"] = res.data.X
+            elif self.iterations > 1:
                 env = None
                 if data.env_name:
                     try:
@@ -333,6 +360,12 @@ class LMTExplainer(Explainer):
         self._test = (sets["X_test"], sets["Y_test"], np.asarray(dom.action_low), np.asarray(dom.action_high))
         self.control_period_s_ = control_period_of(dom)
         self._compile()
+
+    @property
+    def test_states_(self) -> np.ndarray:
+        """The held-out states the fidelity table was measured on (for a loaded tree: never its training rows)."""
+        self._check_fitted()
+        return self._test[0]
 
     def test_fidelity(self, tree: LinearModelTree) -> dict[str, Any]:
         """Fidelity of another tree (e.g. the one before a repair) on this explainer's held-out test states."""
@@ -371,17 +404,48 @@ class LMTExplainer(Explainer):
             return None
         return low, high
 
-    def _datasets_test_only(self, black_box: BlackBox, data: FitData, rng: np.random.Generator) -> dict[str, np.ndarray]:
+    def _datasets_test_only(self, black_box: BlackBox, data: FitData, meta: Mapping[str, Any]
+                            ) -> dict[str, np.ndarray]:
+        """Held-out states of a loaded tree: never its training rows (see :mod:`xaiframe_lmt.heldout`).
+
+        Random states from the held-out stream (not ``default_rng(random_state)``, which a build draws its
+        training states from); trajectory states from the last ``test_fraction`` of the given ones (the part a
+        build holds out), minus any row whose hash the tree's ``training_rows`` metadata lists.
+        """
+        rng = held_out_rng(self.random_state)
         n_test = max(1, int(round(int(self.n_samples) * (self.test_fraction or 0.2))))
         X = [np.atleast_2d(data.domain.sample_states(n_test, rng))]
+        self.n_test_dropped_ = 0
         if data.trajectory_states is not None and len(data.trajectory_states):
             traj = np.atleast_2d(np.asarray(data.trajectory_states, dtype=np.float64))
+            n_tail = int(round(len(traj) * (self.test_fraction or 0.2))) if len(traj) > 1 else len(traj)
+            traj = traj[len(traj) - n_tail:]
+            rows = meta.get("training_rows")
+            try:
+                hashes = decode_row_hashes(rows) if rows is not None else None
+            except ValueError as exc:
+                raise ValueError(f"lmt: tree {self.tree_path or self.shipped_path_}: {exc}") from None
+            traj, self.n_test_dropped_ = drop_training_rows(traj, hashes)
             want = _test_trajectory_count(n_test) if self.trajectory_fraction > 0 else 0
             if len(traj) > want:
                 traj = traj[np.sort(rng.choice(len(traj), want, replace=False))]
             X.append(traj)
         X_test = np.concatenate(X)
         return {"X_test": X_test, "Y_test": black_box(X_test)}
+
+    def _rollout_env(self, data: FitData) -> Any:
+        """An environment to roll the agent in for ``on_policy``: the fit domain when it is one, else a new one."""
+        dom = data.domain
+        if all(hasattr(dom, a) for a in ("reset", "step", "unscale_action", "action_low", "action_high")):
+            return dom
+        if data.env_name:
+            try:
+                return get_environment(data.env_name).make_env()
+            except Exception as exc:  # noqa: BLE001 - named below
+                raise ValueError(f"lmt: on_policy needs an environment to roll the agent in; {data.env_name!r} "
+                                 f"gave none ({exc})") from None
+        raise ValueError("lmt: on_policy needs an environment to roll the agent in: fit on an environment "
+                         "(FitData(domain=env)) or name one (FitData(env_name=...))")
 
     def _shipped(self, black_box: BlackBox, data: FitData) -> tuple[LinearModelTree | None, dict[str, Any]]:
         path = SHIPPED_TREE_DIR / f"{data.env_name}.json"
@@ -390,7 +454,7 @@ class LMTExplainer(Explainer):
         tree, meta = load_tree(path, with_metadata=True)
         params = meta.get("explainer_params", {})
         mine = self.get_params()
-        if not all(_same(params.get(k), json_roundtrip(mine[k])) for k in TREE_AFFECTING_PARAMS):
+        if not all(same_value(params.get(k), json_roundtrip(mine[k])) for k in SHIPPED_MATCH_PARAMS):
             return None, {}
         if not fingerprint_matches(meta.get("agent_fingerprint"), black_box):
             return None, {}
@@ -535,8 +599,13 @@ class LMTExplainer(Explainer):
         meta = {"saved_by": f"{type(self).__name__}.save_fitted", "source": self.source_,
                 "explainer_params": {k: json_roundtrip(v) for k, v in self.get_params().items()},
                 "fidelity": self.fidelity_, "n_train": self.n_train_, "history": self.history_}
+        if self.training_rows_ is not None:
+            meta["training_rows"] = self.training_rows_
+        if self.on_policy_ is not None:
+            meta["on_policy"] = self.on_policy_
         if self.tree_metadata_:
-            meta["original_metadata"] = {k: v for k, v in self.tree_metadata_.items() if k != "agent_fingerprint"}
+            meta["original_metadata"] = {k: v for k, v in self.tree_metadata_.items()
+                                         if k not in ("agent_fingerprint", "training_rows")}
         save_tree(path, self.tree_model_, metadata=meta)
         out: dict[str, Any] = {"tree_path": str(path), "clip_to_action_range": bool(self.clip_to_action_range)}
         if self.feature_groups is not None:
@@ -559,6 +628,10 @@ class LMTExplainer(Explainer):
             info["fit_time_s"] = float(getattr(self.tree_model_, "fit_time_s_", float("nan")))
         if self.history_:
             info["iterations"] = self.history_
+        if self.on_policy_ is not None:
+            info["on_policy"] = self.on_policy_
+        if self.n_test_dropped_:
+            info["held_out_rows_dropped"] = self.n_test_dropped_  # trajectory rows the loaded tree was trained on
         return {"fidelity": self.fidelity_, "tree": info}
 
     def surrogate_black_box(self) -> BlackBox:
@@ -605,67 +678,3 @@ def _overflow_message(x: np.ndarray) -> str:
             "eq. 8 has no finite attributions there (the state is far outside anything the tree was built on)")
 
 
-def _check_feature_groups(groups: Any) -> None:
-    """``{"Group": ["feature", ...], ...}``: a non-empty mapping of names to non-empty feature lists."""
-    if not isinstance(groups, Mapping) or not groups:
-        raise ValueError(f"feature_groups must be None or a non-empty mapping group name -> features, "
-                         f"got {short_repr(groups)}")
-    for name, members in groups.items():
-        if not (isinstance(name, str) and name.strip()):
-            raise ValueError(f"feature_groups: group names must be non-empty strings, got {short_repr(name)}")
-        check_feature_items(members, f"feature_groups group {name!r}", allow_empty=False)
-
-
-def _check_output_weights(w: Any) -> None:
-    """None, ``{"output": weight}`` or one weight per output; each a number in the weight range."""
-    if w is None:
-        return
-    if isinstance(w, Mapping):
-        items = list(w.items())
-        for k, _ in items:
-            if not (isinstance(k, str) and k):
-                raise ValueError(f"output_weights: keys must be output names, got {short_repr(k)}")
-    elif isinstance(w, (list, tuple, np.ndarray)) and not (isinstance(w, np.ndarray) and w.ndim != 1):
-        if len(w) == 0:
-            raise ValueError("output_weights must be None, a mapping output -> weight or one weight per output, "
-                             "got an empty list")
-        items = [(str(i), v) for i, v in enumerate(w)]
-    else:
-        raise ValueError(f"output_weights must be None, a mapping output -> weight or a list of one weight per "
-                         f"output, got {short_repr(w)}")
-    for k, v in items:
-        check_number_param(v, f"output_weights[{k}]", MIN_OUTPUT_WEIGHT, MAX_OUTPUT_WEIGHT)
-
-
-def _check_extra_states(X: Any) -> None:
-    """None or a non-empty 2-D array of finite numbers (its width is checked against the black box in fit)."""
-    if X is None:
-        return
-    if isinstance(X, (str, bytes, Mapping)):
-        raise ValueError(f"extra_states must be None or a 2-D array of states, got {short_repr(X)}")
-    try:
-        arr = np.asarray(X, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise ValueError(f"extra_states must be None or a 2-D array of numbers, got {short_repr(X)}") from None
-    if arr.ndim != 2 or arr.shape[0] == 0 or arr.shape[1] == 0:
-        raise ValueError(f"extra_states must be a non-empty 2-D array (n_states, n_features), got shape {arr.shape}")
-    if arr.shape[0] > MAX_SAMPLES:
-        raise ValueError(f"extra_states has {arr.shape[0]:,} states, more than {MAX_SAMPLES:,}")
-    if not np.isfinite(arr).all():
-        i = int(np.argmax(~np.isfinite(arr).all(axis=1)))
-        raise ValueError(f"extra_states row {i} is not finite: {short_repr(arr[i].tolist())}")
-
-
-def json_roundtrip(v: Any) -> Any:
-    """``v`` as it reads back from JSON (tuples become lists, ...); ``repr(v)`` when JSON cannot hold it."""
-    try:
-        return json.loads(json.dumps(v))
-    except (TypeError, ValueError):
-        return repr(v)
-
-
-def _same(a: Any, b: Any) -> bool:
-    try:
-        return bool(a is b or a == b)
-    except Exception:  # noqa: BLE001
-        return False
