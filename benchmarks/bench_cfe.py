@@ -8,7 +8,11 @@ constraint only checked. The states explained are drawn from the agent's own
 trajectories (seeds not used for fitting). A docking-shaped case: a 300-leaf
 tree over 9 features and 5 outputs fitted to the random 9-400-400-5 MLP of
 ``bench_lmt_data.py`` (standing in for the docking policy), explaining states
-drawn uniformly in its box.
+drawn uniformly in its box. Docking with the shipped agent (issue 25 item 3): the
+cfe as ``xaiframe compare --env docking`` fits it (the environment's defaults,
+its 200 fit episodes from seed 100 000), explaining ``--states`` states drawn
+from the held-out episodes 2 000 000-2 000 019, once with the local
+correction (the default) and once without (``correction_rounds=0``).
 
 Figures per set-up: wall-clock latency per ``explain(x)`` with one valid
 counterfactual requested (p50/p95/p99/max over the states, after a warm-up;
@@ -20,7 +24,12 @@ counterfactual action equals the black box's at the counterfactual state.
 Thesis reference (Paper E Table 1): 0.21 s (pendulum, 220 leaves) and
 0.036 s (docking, 312 leaves) per counterfactual on an i9-9980HK.
 
-    python benchmarks/bench_cfe.py [--states 200] [--leaves 220]
+Also printed: the distance of the best counterfactual (L1 in units of each
+feature's range, the objective's, in the black box's features) and which stage
+found it (``tree``: the leaf's own function; ``correction``: the local model of
+the black box, :mod:`xaiframe_cfe.correction`).
+
+    python benchmarks/bench_cfe.py [--states 200] [--leaves 220] [--no-docking]
 """
 from __future__ import annotations
 
@@ -44,12 +53,17 @@ from xaiframe.core.rollout import rollout_states  # noqa: E402
 from xaiframe_cfe import CounterfactualExplainer  # noqa: E402
 
 TARGET_P50_MS, TARGET_P95_MS, TARGET_VALIDITY = 5.0, 20.0, 0.95
+#: issue 25 item 3: docking counterfactual validity (today 43-47 %) and latency
+TARGET_DOCKING_VALIDITY, TARGET_DOCKING_P50_MS = 0.90, 5.0
 
 
 def run(est: CounterfactualExplainer, black_box: BlackBox, X: np.ndarray, warmup: int = 20) -> dict:
     for x in X[:warmup]:
         est.explain(x)
     wall, cpu, found, feasible, leaves, own, on_circle, moves_tip = [], [], [], [], [], [], [], []
+    dist, stage, bb_states = [], [], []
+    span = np.asarray(black_box_span(est), dtype=np.float64)
+    atol = np.maximum(1e-5 * (est.action_high_ - est.action_low_), 1e-6)
     for x in X:
         t0, c0 = time.perf_counter(), time.process_time()
         ex = est.explain(x)
@@ -57,8 +71,14 @@ def run(est: CounterfactualExplainer, black_box: BlackBox, X: np.ndarray, warmup
         cpu.append(time.process_time() - c0)
         found.append(ex.found)
         leaves.append(ex.extras["leaves_searched"])
+        bb_states.append(ex.extras["black_box_states"])
+        if ex.found:
+            dist.append(float(np.sum(np.abs(ex.best.delta_state) / span)))
+            stage.append(ex.extras["details"][0]["stage"])
         for c in ex.counterfactuals:
-            own.append(np.allclose(c.cf_action, black_box(c.cf_state)[0], rtol=1e-5, atol=1e-6))
+            # to 1e-5 of the action range: the float32 docking agent's answer depends on the batch it is in
+            # (up to 1.5e-6 of the range between a one-row and a batched call)
+            own.append(np.allclose(c.cf_action, black_box(c.cf_state)[0], rtol=1e-5, atol=atol))
         if ex.found:
             feasible.append(ex.best.feasible)
             if black_box.n_features == 3:
@@ -72,7 +92,15 @@ def run(est: CounterfactualExplainer, black_box: BlackBox, X: np.ndarray, warmup
             "on_circle": np.mean(on_circle) if on_circle else float("nan"), "leaves": np.mean(leaves),
             "moves_tip": np.mean(moves_tip) if moves_tip else float("nan"),
             "tip_on_circle": (np.mean(np.array(on_circle)[np.array(moves_tip)]) if any(moves_tip) else float("nan")),
-            "black_box_own": bool(all(own)), "n": len(X), "n_cf": len(own)}
+            "black_box_own": bool(all(own)), "n": len(X), "n_cf": len(own),
+            "dist_median": float(np.median(dist)) if dist else float("nan"),
+            "corrected": float(np.mean([s == "correction" for s in stage])) if stage else float("nan"),
+            "bb_states": float(np.mean(bb_states))}
+
+
+def black_box_span(est: CounterfactualExplainer) -> np.ndarray:
+    """Each black-box feature's range (the domain's box), the unit of the reported distances."""
+    return np.maximum(est.state_high_ - est.state_low_, 1e-12)
 
 
 def report(name: str, r: dict, n_leaves: int, check_latency: bool = True) -> list[tuple[str, bool]]:
@@ -82,6 +110,8 @@ def report(name: str, r: dict, n_leaves: int, check_latency: bool = True) -> lis
     print(f"  leaves searched (mean) {r['leaves']:.2f}; valid {100 * r['validity']:.1f} %; "
           f"feasible (flag) {100 * r['feasibility']:.1f} %"
           + (f"; on the circle within 1e-6 {100 * r['on_circle']:.1f} %" if np.isfinite(r["on_circle"]) else ""))
+    print(f"  distance (L1, feature ranges) median {r['dist_median']:.3f}; found by the local correction "
+          f"{100 * r['corrected']:.1f} %; black-box states per explanation {r['bb_states']:.1f}")
     print(f"  every reported counterfactual action is the black box's own: {r['black_box_own']} ({r['n_cf']} checked)")
     checks = [(f"{name}: black-box actions", r["black_box_own"])]
     if check_latency:
@@ -95,6 +125,7 @@ def main() -> int:
     ap.add_argument("--states", type=int, default=200)
     ap.add_argument("--leaves", type=int, default=220)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--no-docking", action="store_true", help="skip the docking agent (200 fit episodes, ~1 min)")
     args = ap.parse_args()
     print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores (single-threaded run)")
     checks: list[tuple[str, bool]] = []
@@ -140,10 +171,36 @@ def main() -> int:
     r = run(est, mlp, Xm)
     checks += report(f"9 -> 5 random MLP, fit {fit_s:.1f} s", r, est.index_.n_leaves)
 
+    if not args.no_docking:
+        checks += docking(args)
+
     print()
     for what, ok in checks:
         print(f"{'PASS' if ok else 'FAIL'}  {what}")
     return 0 if all(ok for _, ok in checks) else 1
+
+
+def docking(args) -> list[tuple[str, bool]]:
+    """The shipped docking agent, cfe fitted as ``compare`` fits it; with and without the local correction."""
+    spec = get_environment("docking")
+    env, bb = spec.make_env(), spec.load_agent()
+    t0 = time.perf_counter()
+    data = FitData(env, rollout_states(env, bb, spec.fit_episodes, seed=100_000), "docking")
+    pool = rollout_states(env, bb, 20, seed=2_000_000)
+    X = pool[np.random.default_rng(args.seed).choice(len(pool), min(args.states, len(pool)), replace=False)]
+    est = CounterfactualExplainer(random_state=args.seed, **spec.explainer_defaults.get("cfe", {})).fit(bb, data)
+    print(f"\ndocking: {spec.fit_episodes} fit episodes and the fit took {time.perf_counter() - t0:.1f} s; states "
+          f"outside the domain's box in some feature: {100 * np.mean(np.any((X < env.state_low) | (X > env.state_high), axis=1)):.0f} %")
+    checks: list[tuple[str, bool]] = []
+    r = run(est, bb, X)
+    checks += report("docking agent, local correction on (default)", r, est.index_.n_leaves, check_latency=False)
+    checks += [(f"docking: validity >= {100 * TARGET_DOCKING_VALIDITY:g} %", r["validity"] >= TARGET_DOCKING_VALIDITY),
+               (f"docking: p50 <= {TARGET_DOCKING_P50_MS:g} ms", r["p50"] <= TARGET_DOCKING_P50_MS)]
+    est.set_params(correction_rounds=0)
+    r0 = run(est, bb, X)
+    checks += report("docking agent, correction off (correction_rounds=0)", r0, est.index_.n_leaves,
+                     check_latency=False)
+    return checks
 
 
 if __name__ == "__main__":

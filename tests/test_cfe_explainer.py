@@ -118,7 +118,11 @@ def test_no_valid_counterfactual_is_said_explicitly(toy_bb, toy_data):
     assert not ex.found
     assert "no valid counterfactual" in ex.message and "3 leaves" in ex.message
     assert ex.extras["leaves_searched"] == 3
-    assert len(ex.counterfactuals) == 1 and not ex.counterfactuals[0].valid  # the closest miss, flagged
+    # only counterfactuals the black box confirms are reported; the closest miss is described, not returned
+    assert ex.counterfactuals == [] and ex.best is None
+    miss = ex.extras["closest_miss"]
+    assert 0.0 <= miss["change"] < 1.0 and f"{miss['change']:.1%}" in ex.message
+    assert ex.extras["corrected_leaves"] >= 1 and "local correction" in ex.message
     assert est.summary_extras()["validity_rate"] == 0.0
 
 

@@ -106,6 +106,8 @@ def format_explanation(expl: CounterfactualExplanation, env: Any = None) -> str:
         where = f"leaf {cf.leaf}"
         if i < len(details) and "tree_distance" in details[i]:
             where += f", {details[i]['tree_distance']} level(s) up the tree"
+        if i < len(details) and details[i].get("stage") == "correction":
+            where += ", found by correcting the leaf with the black box's own values"
         lines.append(f"counterfactual {i + 1} ({where}; {', '.join(flags)}):")
         lines.append("  " + describe(expl, f_units, a_units, which=i))
         lines.append(f"  cf state:  {_fmt_vec(expl.feature_names, cf.cf_state, f_units)}")

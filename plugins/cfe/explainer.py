@@ -9,11 +9,24 @@ counterfactual is *valid* when the black box's action really changed by at
 least ``validity_threshold`` of an action's range (towards the target, in
 contrast mode), and *feasible* when it satisfies every known constraint.
 
+Only valid counterfactuals are reported. When the tree's candidates fail on
+the black box, the failed leaves are solved again with a local linear model
+of the black box in place of the leaf's function (:mod:`xaiframe_cfe.correction`;
+``details[i]["stage"]`` says ``"tree"`` or ``"correction"``, and
+``stage_black_box_states`` counts each stage's queries). When that fails
+too, ``found=False``, no counterfactual, and a message that says why (the
+budget, no admissible leaf, or none confirmed; ``extras["closest_miss"]``
+tells how close the best miss came). The leaves' boxes are the domain's
+state box widened to contain the factual state (:mod:`xaiframe_cfe.boxes`), so a
+feature the counterfactual does not change keeps its value even where the
+agent goes beyond the box its states are sampled in.
+
 Time budget: with ``time_budget_s`` (seconds, or ``"auto"`` = the domain's
 control period) the leaf search stops when its next batch of leaves would
 not fit in the budget (see :meth:`xaiframe_cfe.search.LeafIndex.search`); the
 best valid counterfactual found so far is returned (``found=False`` with a
-message when there is none yet). ``extras`` then carry ``complete`` and
+message when there is none yet); the correction stage runs only on what is
+left of the budget, a round at a time. ``extras`` then carry ``complete`` and
 ``time_budget_s``, ``elapsed_s``, ``budget_met``, ``quality = {"complete",
 "leaves_searched", "leaves_total"}`` (:mod:`xaiframe.core.budget`). ``None`` (the
 default) searches as before.
@@ -38,13 +51,14 @@ from xaiframe_lmt.structure import TreeArrays
 from xaiframe_lmt.tree import LinearModelTree
 
 from .constraints import CONSTRAINTS, check_consistent, enforce, max_residual, resolve_constraints
+from .correction import correct
 from .describe import format_explanation as format_counterfactuals
 from .feature_maps import FEATURE_MAPS, resolve_feature_map
 from .search import Evaluation, LeafIndex
 from .solver import NORMS, Objective
 
 __all__ = ["CounterfactualExplainer", "MAX_FEATURES_CHANGED", "MAX_CANDIDATES_PER_LEAF", "MAX_WEIGHT",
-           "MAX_CONSTRAINT_TOL"]
+           "MAX_CONSTRAINT_TOL", "MAX_CORRECTION_ROUNDS"]
 
 #: the exact solver enumerates every box corner of up to this many changed features (3**k of them): beyond it a
 #: search is no longer real time, and an explanation changing more features is no longer short
@@ -55,6 +69,8 @@ MAX_CANDIDATES_PER_LEAF = 1_000
 MAX_WEIGHT = 1e6
 #: largest constraint residual still called "satisfied"
 MAX_CONSTRAINT_TOL = 1e3
+#: most correction rounds per leaf (each costs n_features + candidates_per_leaf black-box states)
+MAX_CORRECTION_ROUNDS = 20
 
 
 class CounterfactualExplainer(Explainer):
@@ -97,6 +113,10 @@ class CounterfactualExplainer(Explainer):
     time_budget_s [None]: seconds per explanation, ``"auto"`` (the domain's control period; none when
         unknown) or None (no budget): the search stops early when the budget ends and says so
         (``complete: false``). Read at explain time, so ``set_params`` on a fitted explainer works.
+    correction_rounds [2], correction_leaves [8]: when fewer than ``num_exp`` leaves gave a counterfactual
+        the black box confirms, the failed leaves (up to ``correction_leaves`` of them, in the search's
+        order) are solved again with a local linear model of the black box in place of the leaf's function,
+        up to ``correction_rounds`` times each (:mod:`xaiframe_cfe.correction`); 0 turns the stage off.
 
     ``validate_params()`` checks all of them before any work: counts are integers (``num_exp`` and
     ``max_leaves_searched`` 1..``MAX_LEAVES`` with ``num_exp <= max_leaves_searched``,
@@ -106,7 +126,9 @@ class CounterfactualExplainer(Explainer):
     ``validity_threshold`` in (0, 1], ``constraint_tol`` in (0, :data:`MAX_CONSTRAINT_TOL`], ``norm`` and the
     names of constraints and feature maps known (``feature_map`` None or ``"none"``: the black box's own
     features), ``target`` None or finite numbers, ``tree_path`` an existing file, ``random_state`` None or
-    0..2**32 - 1, ``progress`` true/false, ``time_budget_s`` None, ``"auto"`` or a number in (0, 3600]. The target's length and bounds and the names inside constraints
+    0..2**32 - 1, ``progress`` true/false, ``time_budget_s`` None, ``"auto"`` or a number in (0, 3600],
+    ``correction_rounds`` 0..:data:`MAX_CORRECTION_ROUNDS`, ``correction_leaves`` 0..``MAX_LEAVES``. The target's
+    length and bounds and the names inside constraints
     and maps need the black box and are checked in ``fit``.
 
     A ``tree_path`` tree over the black box's own features is used as it is even when a ``feature_map`` is
@@ -126,7 +148,8 @@ class CounterfactualExplainer(Explainer):
                  constraint_tol: float = 1e-6, feature_map: Any = None, tree_path: str | None = None,
                  max_leaves: int = 64, min_samples_leaf: int = 20, n_samples: int = 20000,
                  random_state: int | None = 0, progress: bool = False,
-                 time_budget_s: float | str | None = None) -> None:
+                 time_budget_s: float | str | None = None, correction_rounds: int = 2,
+                 correction_leaves: int = 8) -> None:
         self.num_exp = num_exp
         self.validity_threshold = validity_threshold
         self.distance_weight = distance_weight
@@ -148,6 +171,8 @@ class CounterfactualExplainer(Explainer):
         self.random_state = random_state
         self.progress = progress
         self.time_budget_s = time_budget_s
+        self.correction_rounds = correction_rounds
+        self.correction_leaves = correction_leaves
 
     # ------------------------------------------------------------ validation
     def _validate_params(self) -> None:
@@ -177,6 +202,8 @@ class CounterfactualExplainer(Explainer):
         check_seed_param(self.random_state)
         check_bool_param(self.progress, "progress")
         check_budget_param(self.time_budget_s)
+        check_int_param(self.correction_rounds, "correction_rounds", 0, MAX_CORRECTION_ROUNDS)
+        check_int_param(self.correction_leaves, "correction_leaves", 0, MAX_LEAVES)
 
     def _validate_names(self, feature_names: tuple[str, ...], output_names: tuple[str, ...]) -> None:
         if self.target is not None:
@@ -388,50 +415,62 @@ class CounterfactualExplainer(Explainer):
         res = self.index_.search(z, y, y_ref, objective, evaluate, int(self.num_exp), int(self.max_leaves_searched),
                                  int(self.max_features_changed), int(self.candidates_per_leaf), enforce=project,
                                  leaf0=extras["factual_leaf"], deadline=deadline)
+        tree_states = res.black_box_states
+        if res.complete:
+            correct(self.index_, res, z, y, y_ref, objective, evaluate, int(self.num_exp),
+                    int(self.max_features_changed), int(self.candidates_per_leaf), int(self.correction_rounds),
+                    int(self.correction_leaves), enforce=project, deadline=deadline)
         chosen = res.ranked(int(self.num_exp))
         found = bool(chosen)
-        if not found and res.leaf:
-            chosen = [int(np.argmax(res.change))]  # report the closest miss, marked invalid
         every = self.constraints_ + self.check_constraints_
         cfs, eng = [], []
-        for i in chosen:
+        for i in chosen:  # only counterfactuals the black box confirmed
             xs, a = res.state[i], res.action[i]
             feasible = bool(max_residual(xs[None, :], every)[0] <= self.constraint_tol) if every else True
             cfs.append(Counterfactual(cf_state=xs, cf_action=a, delta_state=xs - x, delta_action=a - y,
                                       valid=res.valid[i], feasible=feasible, surrogate_action=res.surrogate_action[i],
                                       leaf=res.leaf[i], cost=res.cost[i]))
             eng.append({"tree_distance": res.level[i], "surrogate_cost": res.surrogate_cost[i],
-                        "change": res.change[i]})
+                        "change": res.change[i], "stage": res.stage[i]})
             if self.map_ is not None:
                 zs = res.tree_state[i]
                 eng[-1].update({"engineered_state": zs.tolist(), "engineered_delta": (zs - z).tolist()})
         extras.update({"leaves_searched": res.leaves_searched, "leaves_with_candidates": res.leaves_with_candidates,
                        "black_box_states": res.black_box_states, "details": eng,
-                       "validity_threshold": tau})
+                       "stage_black_box_states": {"tree": tree_states, "correction": res.correction_states},
+                       "corrected_leaves": res.corrected_leaves, "validity_threshold": tau})
+        if not found and res.change:
+            k = int(np.argmax(res.change))
+            extras["closest_miss"] = {"leaf": res.leaf[k], "change": res.change[k], "stage": res.stage[k]}
         if deadline is not None:
             extras.update({"complete": bool(res.complete), "leaves_total": int(res.leaves_total)})
         if self.map_ is not None:
             extras.update({"engineered_names": list(self.map_.names), "engineered_units": list(self.map_.units),
                            "engineered_factual": z.tolist()})
-        message = ""
-        if not found:
-            what = "moved towards the target" if contrast else "changed"
-            if not res.complete:
-                message = (f"the time budget ({deadline.budget_s * 1e3:.3g} ms) ended after {res.leaves_searched} of "
-                           f"{res.leaves_total} leaves with no valid counterfactual yet"
-                           + ("; the closest miss so far is reported, marked invalid" if res.leaf else ""))
-            elif res.leaf:
-                message = (f"no valid counterfactual in the {res.leaves_searched} leaves searched "
-                           f"(max_leaves_searched={self.max_leaves_searched}): the black box's action {what} by at "
-                           f"most {max(res.change):.1%} of its range, below the validity threshold {tau:.0%}; "
-                           "the closest miss is reported, marked invalid")
-            else:
-                message = (f"no admissible candidate in the {res.leaves_searched} leaves searched "
-                           f"(max_leaves_searched={self.max_leaves_searched}): every leaf needed more than "
-                           f"max_features_changed={self.max_features_changed} changes, lay outside the bounds "
-                           "or could not satisfy the constraints")
+        message = "" if found else self._none_found(res, contrast, tau, deadline)
         return self._record(CounterfactualExplanation(self.name, x, y, cfs, self.feature_names_, self.output_names_,
                                                       found=found, message=message, extras=extras))
+
+    def _none_found(self, res: Any, contrast: bool, tau: float, deadline: Deadline | None) -> str:
+        """Why no counterfactual is reported: the budget, no admissible leaf, or none the black box confirmed."""
+        what = "moved towards the target" if contrast else "changed"
+        tried = (f"; the local correction of {res.corrected_leaves} failed leaves ({res.correction_states} black-box "
+                 "states) found none either" if res.corrected_leaves else "")
+        miss = (f" (at the closest miss the black box's action {what} by {max(res.change):.1%} of its range, below "
+                f"the validity threshold {tau:.0%})" if res.change else "")
+        if not res.complete:
+            return (f"the time budget ({deadline.budget_s * 1e3:.3g} ms) ended after {res.leaves_searched} of "
+                    f"{res.leaves_total} leaves" + (f" and the correction of {res.corrected_leaves} failed leaves"
+                                                    if res.corrected_leaves else "")
+                    + f" with no counterfactual the black box confirms{miss}")
+        if res.leaf:
+            return (f"no valid counterfactual in the {res.leaves_searched} leaves searched "
+                    f"(max_leaves_searched={self.max_leaves_searched}): the black box confirmed none of the "
+                    f"{res.leaves_with_candidates} leaves' candidates{miss}{tried}")
+        return (f"no admissible candidate in the {res.leaves_searched} leaves searched "
+                f"(max_leaves_searched={self.max_leaves_searched}): every leaf needed more than "
+                f"max_features_changed={self.max_features_changed} changes, lay outside the bounds "
+                "or could not satisfy the constraints")
 
     def _record(self, expl: CounterfactualExplanation) -> CounterfactualExplanation:
         s = self._stats

@@ -6,7 +6,9 @@ input bounds, right branches nudged past their threshold so the box's points
 really reach the leaf), its linear function and its range over the box,
 which action bounds can be active in it (a leaf whose outputs stay within
 the bounds over its whole box needs no output faces) or whether the bounds
-exclude it entirely.
+exclude it entirely (:mod:`.boxes`). For a state outside the input bounds the
+boxes of the leaves the search visits are recomputed with the bounds widened
+to contain it (:meth:`LeafIndex.boxes_for`).
 
 :meth:`LeafIndex.search` walks the ordered leaves in growing batches (4, 8,
 16, ...), solves every leaf of a batch exactly (:mod:`.solver`; all leaves of
@@ -29,10 +31,11 @@ import numpy as np
 
 from xaiframe.core.budget import Deadline
 
+from .boxes import LeafBoxes, prepare_boxes, region_boxes
 from .ordering import LeafOrder
 from .solver import Objective, box_vertex_choices, face_candidates
 
-__all__ = ["LeafIndex", "Evaluation", "SearchResult"]
+__all__ = ["LeafIndex", "Evaluation", "SearchResult", "top_per_group"]
 
 #: leaves solved before the first black-box call; later batches double
 FIRST_BATCH = 4
@@ -74,6 +77,14 @@ class SearchResult:
     leaves_total: int = 0
     #: False when a deadline stopped the search before its own end
     complete: bool = True
+    #: per entry: which stage found it, ``"tree"`` (the leaf's own function) or ``"correction"`` (:mod:`.correction`)
+    stage: list[str] = field(default_factory=list)
+    #: black-box states the correction stage queried (included in ``black_box_states``) and the leaves it tried
+    correction_states: int = 0
+    corrected_leaves: int = 0
+    #: the leaf boxes the search used (:meth:`LeafIndex.boxes_for`) and each ordered leaf's tree distance
+    boxes: LeafBoxes | None = None
+    level_of: dict = field(default_factory=dict)
 
     def ranked(self, num_exp: int) -> list[int]:
         """Indices of the ``num_exp`` best valid entries (lowest black-box cost first)."""
@@ -101,34 +112,38 @@ class LeafIndex:
         self.b = np.asarray(tree.intercept, dtype=np.float64)
         self.out_tol = 1e-9 * np.maximum(self.out_high - self.out_low, 1.0)
         n = tree.n_nodes
-        self.lo = np.full((n, m), np.nan)
-        self.hi = np.full((n, m), np.nan)
-        self.usable = np.zeros(n, dtype=bool)
-        self.ymin = np.full((n, n_out), np.nan)  # leaf function's range over the leaf's box
-        self.ymax = np.full((n, n_out), np.nan)
-        self.bound_up = np.zeros((n, n_out), dtype=bool)  # the upper action bound can be active in the leaf
-        self.bound_down = np.zeros((n, n_out), dtype=bool)
-        for leaf in tree.leaves:
-            self._prepare_leaf(int(leaf))
+        self.region_lo, self.region_hi = region_boxes(tree)
+        self.boxes = LeafBoxes(np.full((n, m), np.nan), np.full((n, m), np.nan), np.zeros(n, dtype=bool),
+                               np.full((n, n_out), np.nan), np.full((n, n_out), np.nan),
+                               np.zeros((n, n_out), dtype=bool), np.zeros((n, n_out), dtype=bool), self.W, self.b)
+        leaves = np.asarray(tree.leaves, dtype=np.int64)
+        self._prepare(self.boxes, leaves, self.in_low, self.in_high)
 
-    def _prepare_leaf(self, leaf: int) -> None:
-        lo_r, hi_r = self.tree.region(leaf)
-        # x_f > t on right branches: the smallest float above t still reaches the leaf
-        lo = np.where(np.isfinite(lo_r), np.nextafter(lo_r, np.inf), -np.inf)
-        lo = np.maximum(lo, self.in_low)
-        hi = np.minimum(hi_r, self.in_high)
-        self.lo[leaf], self.hi[leaf] = lo, hi
-        if np.any(lo > hi):
-            return  # the region lies outside the input bounds
-        W, b = self.W[leaf], self.b[leaf]
-        ymin = b + np.minimum(W * lo, W * hi).sum(axis=1)
-        ymax = b + np.maximum(W * lo, W * hi).sum(axis=1)
-        if np.any(ymin > self.out_high + self.out_tol) or np.any(ymax < self.out_low - self.out_tol):
-            return  # the leaf's function cannot produce an admissible action anywhere in its box
-        self.usable[leaf] = True
-        self.ymin[leaf], self.ymax[leaf] = ymin, ymax
-        self.bound_up[leaf] = ymax > self.out_high + self.out_tol
-        self.bound_down[leaf] = ymin < self.out_low - self.out_tol
+    def _prepare(self, bx: LeafBoxes, leaves: np.ndarray, in_low: np.ndarray, in_high: np.ndarray) -> LeafBoxes:
+        return prepare_boxes(bx, leaves, self.region_lo[leaves], self.region_hi[leaves], in_low, in_high,
+                             self.out_low, self.out_high, self.out_tol)
+
+    # the boxes for states inside the search bounds (the attributes the tests and callers read)
+    lo = property(lambda self: self.boxes.lo)
+    hi = property(lambda self: self.boxes.hi)
+    usable = property(lambda self: self.boxes.usable)
+    ymin = property(lambda self: self.boxes.ymin)
+    ymax = property(lambda self: self.boxes.ymax)
+    bound_up = property(lambda self: self.boxes.bound_up)
+    bound_down = property(lambda self: self.boxes.bound_down)
+
+    def search_bounds(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The search bounds of one explanation: the input bounds widened to contain the factual ``z``."""
+        return np.minimum(self.in_low, z), np.maximum(self.in_high, z)
+
+    def boxes_for(self, z: np.ndarray, leaves: np.ndarray) -> LeafBoxes:
+        """The leaf boxes of an explanation at ``z`` (see :mod:`.boxes`): the precomputed ones when ``z`` lies
+        inside the input bounds, else ``leaves``' rows recomputed for the bounds widened to contain ``z``."""
+        if np.all(z >= self.in_low) and np.all(z <= self.in_high):
+            return self.boxes
+        lo, hi = self.search_bounds(z)
+        bx = self.boxes.copy()
+        return self._prepare(bx, np.asarray(leaves, dtype=np.int64), lo, hi)
 
     @property
     def n_leaves(self) -> int:
@@ -139,7 +154,7 @@ class LeafIndex:
 
     # ------------------------------------------------------------ candidates
     def candidates(self, z: np.ndarray, leaves: np.ndarray, y_ref: np.ndarray, y_fact: np.ndarray,
-                   objective: Objective, max_changed: int, keep_best: int = 1
+                   objective: Objective, max_changed: int, keep_best: int = 1, bx: LeafBoxes | None = None
                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Feasible candidate states of ``leaves`` with their leaf position and surrogate cost.
 
@@ -156,19 +171,21 @@ class LeafIndex:
         feature (``sparsity_weight * size`` + the distance to the box on the
         features that must change - the largest output term the leaf can
         reach); what is skipped could never rank among its best ``keep_best``.
+        ``bx`` are the leaf boxes and functions to use (default: the precomputed ones, :meth:`boxes_for`).
         """
+        bx = self.boxes if bx is None else bx
         m = len(z)
         leaves = np.asarray(leaves, dtype=np.int64)
-        leaves = leaves[self.usable[leaves]] if len(leaves) else leaves
+        leaves = leaves[bx.usable[leaves]] if len(leaves) else leaves
         empty = (np.zeros((0, m)), np.zeros(0, dtype=np.int64), np.zeros(0), np.zeros(0, dtype=bool), leaves)
         if not len(leaves):
             return empty
         L = len(leaves)
-        lo, hi = self.lo[leaves], self.hi[leaves]
+        lo, hi = bx.lo[leaves], bx.hi[leaves]
         required = (z < lo) | (z > hi)  # (L, m): features that must change to enter the leaf
         n_req = required.sum(axis=1)
-        faces = self._faces(z, leaves, y_fact, y_ref, objective)
-        bound = self._cost_bound(z, leaves, y_fact, y_ref, objective)  # (L,) without the sparsity term
+        faces = self._faces(z, leaves, y_fact, y_ref, objective, bx)
+        bound = self._cost_bound(z, leaves, y_fact, y_ref, objective, bx)  # (L,) without the sparsity term
         C = box_vertex_choices(m, max_changed)
         size = (C > 0).sum(axis=1)
         alive = np.ones(L, dtype=bool)
@@ -181,11 +198,11 @@ class LeafIndex:
                 misses = (Cs == 0).astype(np.float64) @ required[idx].T.astype(np.float64)  # (V_s, |idx|)
                 Li, Vi = np.nonzero(misses.T < 0.5)
                 Zs, Ps = [Zc[Li, Vi]], [idx[Li]]
-                Zf, Pf = self._face_candidates(z, leaves, idx, faces, y_ref, objective, s)
+                Zf, Pf = self._face_candidates(z, leaves, idx, faces, y_ref, objective, s, bx)
                 Zs.append(Zf)
                 Ps.append(Pf)
                 Zn, Pn, cn, vn = self._admissible(np.concatenate(Zs), np.concatenate(Ps), leaves, z, y_ref, y_fact,
-                                                  objective)
+                                                  objective, bx)
                 for lst, v in zip(out, (Zn, Pn, cn, vn)):
                     lst.append(v)
             if s == min(max_changed, m):
@@ -210,19 +227,19 @@ class LeafIndex:
         Z, P, cost, pv = (np.concatenate(v) for v in out)
         return Z, P.astype(np.int64), cost, pv.astype(bool), leaves
 
-    def _cost_bound(self, z, leaves, y_fact, y_ref, objective: Objective) -> np.ndarray:
+    def _cost_bound(self, z, leaves, y_fact, y_ref, objective: Objective, bx: LeafBoxes) -> np.ndarray:
         """A lower bound on any candidate's cost in each leaf, before the sparsity term."""
-        lo, hi = self.lo[leaves], self.hi[leaves]
+        lo, hi = bx.lo[leaves], bx.hi[leaves]
         gap = np.maximum(lo - z, 0.0) + np.maximum(z - hi, 0.0)  # distance to the box, per feature
         dist = objective.distance(gap)
         if objective.contrast:
             return objective.distance_weight * dist  # the output and output-sparsity terms are >= 0
-        ymax = np.minimum(self.ymax[leaves], self.out_high)
-        ymin = np.maximum(self.ymin[leaves], self.out_low)
+        ymax = np.minimum(bx.ymax[leaves], self.out_high)
+        ymin = np.maximum(bx.ymin[leaves], self.out_low)
         reach = np.maximum(np.abs(ymax - y_fact), np.abs(ymin - y_fact)) / objective.out_scale
         return objective.distance_weight * dist - objective.output_weight * np.square(reach).sum(axis=1)
 
-    def _faces(self, z, leaves, y_fact, y_ref, objective: Objective) -> dict:
+    def _faces(self, z, leaves, y_fact, y_ref, objective: Objective, bx: LeafBoxes) -> dict:
         """Hyperplanes (in ``d = x' - z``) that can bound each leaf's problem, as padded arrays.
 
         The action bounds that the leaf's function can cross, and the validity
@@ -230,13 +247,13 @@ class LeafIndex:
         towards the target) that cross the leaf's box.
         """
         n_out = len(y_fact)
-        W, b = self.W[leaves], self.b[leaves]  # (L, n_out, m), (L, n_out)
+        W, b = bx.W[leaves], bx.b[leaves]  # (L, n_out, m), (L, n_out)
         c0 = np.einsum("lom,m->lo", W, z) + b
-        lo, hi = self.lo[leaves], self.hi[leaves]
+        lo, hi = bx.lo[leaves], bx.hi[leaves]
         tau = objective.output_change_fraction
         rows = [W, W]
         rhs = [self.out_high - c0, self.out_low - c0]
-        active = [self.bound_up[leaves], self.bound_down[leaves]]
+        active = [bx.bound_up[leaves], bx.bound_down[leaves]]
         group = [np.arange(n_out), np.arange(n_out)]
         validity = [np.zeros(2 * n_out, dtype=bool)]
         if not objective.contrast:
@@ -244,7 +261,7 @@ class LeafIndex:
                 v = y_fact + sign * tau * objective.out_scale
                 rows.append(W)
                 rhs.append(v - c0)
-                active.append((v > self.ymin[leaves]) & (v < self.ymax[leaves])
+                active.append((v > bx.ymin[leaves]) & (v < bx.ymax[leaves])
                               & (v >= self.out_low) & (v <= self.out_high))
                 group.append(np.arange(n_out))
             validity.append(np.ones(2 * n_out, dtype=bool))
@@ -263,10 +280,10 @@ class LeafIndex:
                 "active": np.concatenate(active, axis=1), "group": np.concatenate(group),
                 "validity": np.concatenate(validity)}
 
-    def _face_candidates(self, z, leaves, idx, faces: dict, y_ref, objective: Objective, s: int):
+    def _face_candidates(self, z, leaves, idx, faces: dict, y_ref, objective: Objective, s: int, bx: LeafBoxes):
         """Face solutions with supports of size ``s`` for leaves ``leaves[idx]``."""
         m = len(z)
-        lo, hi = self.lo[leaves], self.hi[leaves]
+        lo, hi = bx.lo[leaves], bx.hi[leaves]
         act = faces["active"]
         required = (z < lo) | (z > hi)
         Zs, Ps = [np.zeros((0, m))], [np.zeros(0, dtype=np.int64)]
@@ -284,14 +301,14 @@ class LeafIndex:
         Ps.append(idx[lf[good]])
         return np.concatenate(Zs), np.concatenate(Ps)
 
-    def _admissible(self, Z, P, leaves, z, y_ref, y_fact, objective):
+    def _admissible(self, Z, P, leaves, z, y_ref, y_fact, objective, bx: LeafBoxes):
         """Keep candidates inside their box and the action bounds (clamped against rounding), with costs."""
-        lo, hi = self.lo[leaves[P]], self.hi[leaves[P]]
+        lo, hi = bx.lo[leaves[P]], bx.hi[leaves[P]]
         span = np.maximum(self.in_high - self.in_low, 1e-12)
         tol = 1e-9 * span
         inside = np.all((Z >= lo - tol) & (Z <= hi + tol), axis=1)
         Z = np.clip(Z, lo, hi)
-        Yc = self.predict_in(Z, leaves[P])
+        Yc = self.predict_in(Z, leaves[P], bx)
         within = np.all((Yc >= self.out_low - self.out_tol) & (Yc <= self.out_high + self.out_tol), axis=1)
         D = Z - z
         moved = objective.n_changed(D) > 0
@@ -300,17 +317,19 @@ class LeafIndex:
         predicted_valid = objective.valid(Yc, y_fact, y_ref, rtol=1e-9)
         return Z, P, objective.cost(D, Yc, y_ref, y_fact), predicted_valid
 
-    def predict_in(self, Z: np.ndarray, leaves: np.ndarray) -> np.ndarray:
-        """Leaf-function outputs of rows ``Z`` using the given leaves' functions (not ``apply``)."""
+    def predict_in(self, Z: np.ndarray, leaves: np.ndarray, bx: LeafBoxes | None = None) -> np.ndarray:
+        """Leaf-function outputs of rows ``Z`` using the given leaves' functions (not ``apply``; ``bx``'s
+        functions when given, else the tree's)."""
+        W, b = (self.W, self.b) if bx is None else (bx.W, bx.b)
         leaves = np.asarray(leaves, dtype=np.int64)
-        out = np.empty((len(Z), self.W.shape[1]))
+        out = np.empty((len(Z), W.shape[1]))
         if len(Z) <= 64:
-            return np.einsum("nof,nf->no", self.W[leaves], Z, out=out) + self.b[leaves]
+            return np.einsum("nof,nf->no", W[leaves], Z, out=out) + b[leaves]
         order = np.argsort(leaves, kind="stable")
         cuts = np.flatnonzero(np.diff(leaves[order])) + 1
         for idx in np.split(order, cuts):  # one matrix product per leaf
             leaf = leaves[idx[0]]
-            out[idx] = Z[idx] @ self.W[leaf].T + self.b[leaf]
+            out[idx] = Z[idx] @ W[leaf].T + b[leaf]
         return out
 
     # ---------------------------------------------------------------- search
@@ -328,6 +347,8 @@ class LeafIndex:
         order, levels = self.order.order(leaf0, max_leaves)
         res.leaves_total = int(len(order))
         level_of = dict(zip(order.tolist(), levels.tolist()))
+        res.level_of = level_of
+        bx = res.boxes = self.boxes_for(z, order)
         pos, batch, n_valid_leaves = 0, FIRST_BATCH, 0
         spent = 0.0
         while pos < len(order) and n_valid_leaves < num_exp:
@@ -347,9 +368,9 @@ class LeafIndex:
             batch *= 2
             res.leaves_searched += len(chunk)
             Z, P, cost, pv, leaves = self.candidates(z, chunk, y_ref, y_fact, objective, max_changed,
-                                                     keep_best=candidates_per_leaf)
+                                                     keep_best=candidates_per_leaf, bx=bx)
             if enforce is not None and len(Z):
-                Z, ok = enforce(Z, self.lo[leaves[P]], self.hi[leaves[P]])
+                Z, ok = enforce(Z, bx.lo[leaves[P]], bx.hi[leaves[P]])
                 Z, P = Z[ok], P[ok]
                 D = Z - z
                 moved = objective.n_changed(D) > 0
@@ -361,7 +382,7 @@ class LeafIndex:
                 if clock is not None:
                     spent += clock.elapsed()
                 continue
-            sel = _top_per_group(P, cost, Z, candidates_per_leaf, pv)
+            sel = top_per_group(P, cost, Z, candidates_per_leaf, pv)
             Z, P, cost = Z[sel], P[sel], cost[sel]
             ev = evaluate(Z)
             res.black_box_states += len(Z)
@@ -383,6 +404,7 @@ class LeafIndex:
                 res.valid.append(bool(ev.valid[i]))
                 res.cost.append(float(ev.cost[i]))
                 res.change.append(float(ev.change[i]))
+                res.stage.append("tree")
                 res.leaves_with_candidates += 1
                 n_valid_leaves += bool(ev.valid[i])
             if clock is not None:
@@ -390,7 +412,7 @@ class LeafIndex:
         return res
 
 
-def _top_per_group(group: np.ndarray, cost: np.ndarray, Z: np.ndarray, k: int,
+def top_per_group(group: np.ndarray, cost: np.ndarray, Z: np.ndarray, k: int,
                    preferred: np.ndarray | None = None) -> np.ndarray:
     """Indices of the ``k`` best distinct rows of every group: ``preferred`` rows first, then by cost."""
     pref = np.zeros(len(cost), dtype=bool) if preferred is None else preferred
