@@ -129,10 +129,13 @@ def test_build_tree_on_ray_saves_the_local_file(tmp_path, ray_backend, capsys):
     assert main([*common, "--backend", "ray", "--out", str(tmp_path / "ray.json")]) == 0, capsys.readouterr().err
     docs = [json.loads((tmp_path / f).read_text()) for f in ("local.json", "ray.json")]
     assert len(docs[0]["metadata"]["history"]) == 2
-    for d in docs:
+    for d, name in zip(docs, ("local.json", "ray.json")):
         for f in TIMING_FIELDS:
             d["metadata"].pop(f)
         d.pop("checksum")
+        # the command that rebuilds it: the same but for its own --out (the backend changes nothing, so it is not in it)
+        command = d["metadata"].pop("command")
+        assert command.endswith(f"--out {tmp_path / name}") and "--backend" not in command
     assert docs[0] == docs[1]
     local, ray_tree = load_tree(tmp_path / "local.json"), load_tree(tmp_path / "ray.json")
     X = np.random.default_rng(1).uniform([-1, -1, -8], [1, 1, 8], (1000, 3))
