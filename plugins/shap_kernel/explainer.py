@@ -5,8 +5,10 @@ Two backends compute the same attributions. ``backend="native"`` (the default) i
 solution, a fixed linear map of the coalition values precomputed at fit, applied to the outputs of *one*
 batched black-box call (every coalition row with every background centre; ``f(x)`` is a one-row call, as in
 shap, since a float32 model's output for a row may change in the last bit with its batch); the same values as shap's full enumeration (tested to 1e-9 relative). Otherwise
-paired coalitions sampled from the Shapley kernel (seeded per state, as below; at least the ``2M``
-singletons and their complements plus ``2 * MIN_PAIRS`` sampled ones are evaluated whatever ``nsamples``).
+the estimator of :mod:`xaiframe_shap.estimators` that measured best per black-box row
+(:func:`~xaiframe_shap.estimators.default_estimator`: each background centre's game on its own paired,
+size-stratified draw without replacement, Neyman-allocated; ``nsamples × n_background`` black-box rows, seeded
+per state as below; see docs/benchmarks.md, "Shapley estimators per black-box row").
 ``backend="shap"`` is the ``shap.KernelExplainer`` wrapper described next, kept as the reference. Feature
 selection (``l1_reg`` other than false) is shap's own: with it the native backend hands the explanation to
 shap (``extras["backend"]`` says which one ran).
@@ -64,6 +66,7 @@ from xaiframe.core.limits import MAX_SAMPLES
 from xaiframe.core.seeding import state_seed
 
 from .background import kmeans_background
+from .estimators import default_estimator, per_background
 from .sampled import AnytimeKernelShap, ExactKernelShap, varying_features
 
 __all__ = ["KernelShapExplainer", "MAX_L1_ALPHA", "BACKENDS", "MAX_JOBS", "check_background_params"]
@@ -219,6 +222,7 @@ class KernelShapExplainer(Explainer):
             self.background_ = kmeans_background(states, int(self.n_background))  # shap.kmeans, without shap
             w = np.asarray(self.background_.weights, dtype=np.float64)
             y0 = black_box(self.background_.data)
+            self.background_outputs_ = np.asarray(y0, dtype=np.float64).reshape(len(w), -1)
             self.expected_value_ = np.sum((y0.T * (w / w.sum())).T, 0)
         self.n_features_ = black_box.n_features
         self.max_coalitions_ = 2 ** self.n_features_ - 2
@@ -280,17 +284,37 @@ class KernelShapExplainer(Explainer):
             attributions = np.zeros((len(prediction), self.n_features_))
             attributions[:, idx] = phi_v.T
             coalitions, exact = 2 ** m - 2, True
-        else:  # nothing to enumerate (m <= 1) or more coalitions than nsamples: the estimator of sampled.py
+        elif m > 1:  # more coalitions than nsamples: the measured-best estimator of estimators.py
             seed = None if self.random_state is None else state_seed(self.random_state, x)
             prediction = self.black_box_(x[None, :])[0]
-            cap = None if self.nsamples == "auto" else int(self.nsamples)
-            res = self.anytime_.explain(x, prediction, Deadline(None), np.random.default_rng(seed), max_coalitions=cap)
+            res = self._sampled(x, idx, prediction, wanted, np.random.default_rng(seed))
+            attributions = np.zeros((len(prediction), self.n_features_))
+            attributions[:, idx] = res.phi
+            coalitions, exact = res.n_coalitions, res.exact
+        else:  # nothing to enumerate (m <= 1): sampled.py's closed form
+            prediction = self.black_box_(x[None, :])[0]
+            res = self.anytime_.explain(x, prediction, Deadline(None), np.random.default_rng(0))
             attributions, coalitions, exact = res.attributions, res.n_coalitions, res.exact
         return AttributionExplanation(
             method=self.name, state=x, attributions=attributions, base_values=self.expected_value_,
             feature_names=self.feature_names_, output_names=self.output_names_, prediction=prediction,
             extras={"nsamples": int(coalitions), "exact_enumeration": bool(exact), "n_varying_features": m,
                     "n_background": int(self.n_background), "backend": "native"})
+
+    def _sampled(self, x: np.ndarray, idx: np.ndarray, prediction: np.ndarray, n_coalitions: int,
+                 rng: np.random.Generator):
+        """:func:`~xaiframe_shap.estimators.per_background` on the varying features ``idx``, ``n_coalitions`` × k rows."""
+        bg = self.background_.data
+        y0 = self.background_outputs_
+
+        def rows_game(masks: np.ndarray, rows: np.ndarray) -> np.ndarray:
+            X = bg[rows].copy()
+            X[:, idx] = np.where(masks, x[idx], X[:, idx])
+            return np.asarray(self._evaluate(X), dtype=np.float64).reshape(len(X), -1) - y0[rows]
+
+        deltas = np.asarray(prediction, dtype=np.float64)[None, :] - y0
+        return per_background(default_estimator(len(idx)), rows_game, len(idx), self.background_.weights, deltas,
+                              n_coalitions, rng)
 
     def _evaluate(self, rows: np.ndarray) -> np.ndarray:
         """The black box on ``rows``: one call, or ``n_jobs`` blocks at once on a thread pool."""

@@ -1,0 +1,513 @@
+"""Shapley-value estimators of one cooperative game at a fixed number of coalition evaluations.
+
+A *game* is a callable ``game(masks) -> values``: ``masks`` ``(n, m)`` bool (True = the feature comes from the
+explained state), ``values`` ``(n, n_out)`` = ``v(S) - v(∅)``; ``delta = v(N) - v(∅)`` is given. Every
+estimator here spends at most ``n_coalitions`` game rows (the budget the benchmark holds equal; one row costs
+``k`` black-box rows with a ``k``-state background), returns ``φ`` ``(n_out, m)`` with ``Σ φ = delta`` exactly
+and a standard error per attribution, and depends on nothing but the generator it is given.
+
+``kernel`` / ``leverage`` / ``neyman`` (:func:`stratified_kernel_shap`) are one estimator with three ways of
+sharing the budget among coalition sizes. Kernel SHAP's weighted least squares ``min Σ k(S)(v(S) - 1_S·φ)²``
+with ``Σ φ = delta`` (solved exactly by the Lagrangian) is written as a sum over *strata*, the size pairs
+``{s, m - s}``; each stratum's term is estimated from distinct coalitions drawn uniformly *without replacement*
+in complementary pairs ``(S, N∖S)`` (paired sampling, Covert & Lee 2021: the pair makes the regression exact
+for games with interactions of order ≤ 2) and weighted by the stratum's total kernel weight over the number
+drawn. A stratum whose share of the budget covers all of its coalitions is enumerated and adds no variance.
+
+* ``kernel``: shares ∝ the strata's kernel weight (Kernel SHAP's own sampling distribution, stratified);
+* ``leverage``: equal shares per size (Musco & Witter, ICLR 2025: the leverage scores of Kernel SHAP's
+  regression are equal within a size and sum to the same value for every size, so leverage-score sampling
+  without replacement draws sizes uniformly);
+* ``neyman``: a pilot of :data:`PILOT_SHARE` of the budget with ``leverage`` shares, then the rest allocated
+  ∝ ``W_h S_h`` (Neyman's optimal allocation: ``W_h`` the stratum weight, ``S_h`` the spread of its pairs'
+  influence on ``φ`` measured on the pilot), the variance-minimising split for this game.
+
+The standard error is the stratified sandwich: ``Cov φ = P (Σ_h W_h² (1 - n_h/N_h) Cov_h(u) / n_h) P`` with ``u``
+a pair's influence ``z e + z̄ ē`` (``e`` the residuals of the fit) and ``P`` the constrained inverse; enumerated
+strata add nothing (finite-population correction).
+
+``permutation`` (:func:`antithetic_permutation_shap`): the average marginal contribution along random feature
+orders, each order followed by its reverse (antithetic: exact for order-2 games too). An order costs ``m - 1``
+rows (``v(∅)`` and ``v(N)`` are known); efficiency holds for each order; the standard error is the spread of
+the order pairs' estimates.
+"""
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from itertools import combinations
+from math import comb
+
+import numpy as np
+
+from xaiframe.core.budget import Deadline
+
+__all__ = [
+    "COST_MARGIN",
+    "ESTIMATORS",
+    "MAX_FEATURES",
+    "PILOT_SHARE",
+    "EstimateResult",
+    "Game",
+    "RowsGame",
+    "antithetic_permutation_shap",
+    "default_estimator",
+    "estimate",
+    "per_background",
+    "stratified_kernel_shap",
+]
+
+Game = Callable[[np.ndarray], np.ndarray]
+
+#: the estimator names :func:`estimate` accepts
+ESTIMATORS = ("kernel", "leverage", "neyman", "permutation")
+#: share of the budget the ``neyman`` pilot spends (with ``leverage`` shares) before re-allocating the rest
+PILOT_SHARE = 0.3
+#: most players: a coalition is drawn as ``m`` uniforms, and beyond this the regression's m×m solve dominates
+MAX_FEATURES = 2000
+#: the first phase's cost per pair is inflated by this before deciding how much more fits a deadline
+COST_MARGIN = 1.2
+#: pairs per block when the standard error is accumulated
+CHUNK = 2048
+
+
+@dataclass
+class EstimateResult:
+    """``φ`` ``(n_out, m)``, its standard errors, the game rows spent and whether the answer is exact."""
+
+    phi: np.ndarray
+    std_errors: np.ndarray
+    n_coalitions: int
+    exact: bool
+    #: the deadline stopped the draw before ``n_coalitions`` was reached
+    budget_limited: bool = False
+
+
+# ------------------------------------------------------------------------------------------ strata
+#: stratum sizes are capped here (C(105, 52) ~ 1e30 does not fit an int64; no budget comes near 2^40 pairs)
+MAX_STRATUM = 1 << 40
+
+
+def _strata(m: int) -> list[tuple[int, int, float]]:
+    """``(s, n_pairs_total, kernel_weight_total)`` of each size pair ``{s, m - s}``, ``1 <= s <= m / 2``."""
+    out = []
+    for s in range(1, m // 2 + 1):
+        w_size = (m - 1.0) / (s * (m - s))  # total kernel weight of one size: C(m,s) k(s)
+        if 2 * s == m:
+            out.append((s, min(comb(m, s) // 2, MAX_STRATUM), w_size))
+        else:
+            out.append((s, min(comb(m, s), MAX_STRATUM), 2.0 * w_size))
+    return out
+
+
+def _water_fill(target: np.ndarray, cap: np.ndarray, total: int) -> np.ndarray:
+    """Integer counts ``≤ cap`` summing to ``min(total, Σ cap)``, proportional to ``target`` among the uncapped."""
+    n = np.zeros(len(cap), dtype=np.int64)
+    free = np.ones(len(cap), dtype=bool)
+    left = min(int(total), int(cap.sum()))
+    target = np.maximum(np.asarray(target, dtype=np.float64), 1e-300)
+    while left > 0 and free.any():
+        share = left * target[free] / target[free].sum()
+        idx = np.flatnonzero(free)
+        over = share >= cap[idx] - n[idx]
+        if over.any():  # strata that the share would fill are enumerated; the rest is shared again
+            fill = idx[over]
+            left -= int((cap[fill] - n[fill]).sum())
+            n[fill] = cap[fill]
+            free[fill] = False
+            continue
+        base = np.floor(share).astype(np.int64)
+        n[idx] += base
+        left -= int(base.sum())
+        if left > 0:  # largest remainders
+            order = np.argsort(-(share - base), kind="stable")[:left]
+            n[idx[order]] += 1
+            left = 0
+    return n
+
+
+def _draw_pairs(m: int, s: int, n: int, total: int, rng: np.random.Generator, seen: set[bytes]) -> np.ndarray:
+    """``n`` distinct coalitions of size ``s`` (one per complementary pair, not in ``seen``), ``(n, m)`` bool."""
+    if n <= 0:
+        return np.zeros((0, m), dtype=bool)
+    if n + len(seen) >= total and total <= 1 << 20:  # the whole stratum (or what is left of it): enumerate
+        rows = []
+        for c in combinations(range(m), s):
+            if 2 * s == m and 0 not in c:
+                continue  # a self-complementary size: one of each pair, the one holding feature 0
+            z = np.zeros(m, dtype=bool)
+            z[list(c)] = True
+            if np.packbits(z).tobytes() not in seen:
+                rows.append(z)
+        out = np.array(rows, dtype=bool).reshape(-1, m)
+        return out[rng.permutation(len(out))[:n]]
+    out = []
+    while len(out) < n:
+        k = max(2 * (n - len(out)), 8)
+        rank = np.argsort(rng.random((k, m)), axis=1)
+        z = np.zeros((k, m), dtype=bool)
+        np.put_along_axis(z, rank[:, :s], True, axis=1)
+        if 2 * s == m:
+            z[~z[:, 0]] = ~z[~z[:, 0]]  # the pair's representative holds feature 0
+        for row in z:
+            key = np.packbits(row).tobytes()
+            if key not in seen:
+                seen.add(key)
+                out.append(row)
+                if len(out) == n:
+                    break
+    return np.array(out, dtype=bool)
+
+
+# ------------------------------------------------------------------------------------------ regression
+def _constrained_solve(Z: np.ndarray, y: np.ndarray, w: np.ndarray, delta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``min Σ w (y - Zφ)²`` with ``Σ φ = delta`` exactly: ``(φ (m, n_out), P (m, m))``, ``P`` the constrained inverse."""
+    A = Z.T @ (w[:, None] * Z)
+    b = Z.T @ (w[:, None] * y)
+    ones = np.ones(len(A))
+    A_inv = np.linalg.pinv(A, hermitian=True)
+    a1 = A_inv @ ones
+    denom = float(ones @ a1)
+    P = A_inv - np.outer(a1, a1) / denom
+    phi = P @ b + np.outer(a1 / denom, delta)
+    phi += (delta - phi.sum(axis=0)) / len(phi)  # rounding: efficiency to the last bit
+    return phi, P
+
+
+def _check(m: int, n_coalitions: int, delta: np.ndarray) -> None:
+    if not 2 <= m <= MAX_FEATURES:
+        raise ValueError(f"the game must have 2 to {MAX_FEATURES} players, got {m}")
+    if int(n_coalitions) < 1:
+        raise ValueError(f"n_coalitions must be a positive integer, got {n_coalitions}")
+    if not np.all(np.isfinite(delta)):
+        raise ValueError("delta = v(N) - v(∅) must be finite")
+
+
+class _Design:
+    """One game's stratified draw: the coalitions drawn per stratum, their values, and the regression on them."""
+
+    def __init__(self, game: Game, m: int, delta: np.ndarray, rng: np.random.Generator) -> None:
+        self.game, self.m, self.delta, self.rng = game, m, delta, rng
+        strata = _strata(m)
+        self.s = np.array([h[0] for h in strata])
+        self.cap = np.array([h[1] for h in strata], dtype=np.int64)  # pairs in each stratum
+        self.W = np.array([h[2] for h in strata])
+        self.sizes_n = np.where(2 * self.s == m, 1.0, 2.0)  # sizes per stratum: the leverage (per size) share
+        self.seen: list[set[bytes]] = [set() for _ in strata]
+        self.drawn: list[list[np.ndarray]] = [[] for _ in strata]
+        self.values: list[list[np.ndarray]] = [[] for _ in strata]
+
+    def have(self) -> np.ndarray:
+        """Pairs drawn so far in each stratum."""
+        return np.array([sum(len(z) for z in d) for d in self.drawn], dtype=np.int64)
+
+    def shares(self, allocation: str) -> np.ndarray:
+        """The strata's relative shares of the budget under a fixed allocation."""
+        return self.W if allocation == "kernel" else self.sizes_n
+
+    def draw(self, counts: np.ndarray) -> None:
+        """Draw ``counts[h]`` more distinct pairs in each stratum ``h`` and evaluate them (one game call each)."""
+        for h, z in self.propose(counts):
+            batch = np.concatenate([z, ~z])
+            self.accept(h, z, np.asarray(self.game(batch), dtype=np.float64).reshape(len(batch), -1))
+
+    def propose(self, counts: np.ndarray) -> list[tuple[int, np.ndarray]]:
+        """``counts[h]`` more distinct pairs per stratum, not yet evaluated: ``[(h, z)]``, each pair ``z`` and ``~z``."""
+        out = []
+        for h, c in enumerate(counts):
+            if c > 0:
+                z = _draw_pairs(self.m, int(self.s[h]), int(c), int(self.cap[h]), self.rng, self.seen[h])
+                for row in z:
+                    self.seen[h].add(np.packbits(row).tobytes())
+                out.append((h, z))
+        return out
+
+    def accept(self, h: int, z: np.ndarray, values: np.ndarray) -> None:
+        """Record the values ``(2n, n_out)`` of the pairs ``z`` (then their complements) of stratum ``h``."""
+        self.drawn[h].append(z)
+        self.values[h].append(values)
+
+    def fit(self, with_var: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
+        """The stratified regression over what was drawn: ``(φ (m, n_out), P, variance (m, n_out), exact)``."""
+        return _fit(self.drawn, self.values, self.W, self.cap, self.m, self.delta, with_var)
+
+    def spread(self) -> np.ndarray:
+        """``S_h`` per stratum on a pilot fit; strata with fewer than two pairs get the largest one measured."""
+        phi, P = self.fit()[:2]
+        spread = _stratum_spread(self.drawn, self.values, phi, P, self.m)
+        fallback = float(np.max(spread)) if np.any(spread > 0) else 1.0
+        return np.where(self.have() >= 2, np.maximum(spread, 1e-12 * fallback), fallback)
+
+    def result(self) -> EstimateResult:
+        phi, _, var, exact = self.fit(with_var=True)
+        return EstimateResult(phi.T, np.sqrt(np.maximum(var, 0.0)).T, 2 * int(self.have().sum()), exact)
+
+
+def stratified_kernel_shap(game: Game, m: int, delta: np.ndarray, n_coalitions: int, rng: np.random.Generator,
+                           allocation: str = "leverage") -> EstimateResult:
+    """Paired, size-stratified Kernel SHAP without replacement (see the module docstring) in ``n_coalitions`` rows."""
+    delta = np.asarray(delta, dtype=np.float64).reshape(-1)
+    _check(m, n_coalitions, delta)
+    _check_allocation(allocation)
+    d = _Design(game, m, delta, rng)
+    pairs_budget = max(int(n_coalitions) // 2, 1)
+    if allocation == "neyman" and pairs_budget < d.cap.sum():
+        d.draw(np.minimum(_water_fill(d.sizes_n, d.cap, _pilot_pairs(pairs_budget, len(d.cap), m)), pairs_budget))
+        d.draw(_top_up(d.W * d.spread(), d.cap, d.have(), pairs_budget))
+    else:
+        d.draw(_water_fill(d.shares(allocation), d.cap, pairs_budget))
+    return d.result()
+
+
+def _check_allocation(allocation: str) -> None:
+    if allocation not in ("kernel", "leverage", "neyman"):
+        raise ValueError(f"allocation must be 'kernel', 'leverage' or 'neyman', got {allocation!r}")
+
+
+def _top_up(target: np.ndarray, cap: np.ndarray, have: np.ndarray, total: int) -> np.ndarray:
+    """Pairs to add so the counts approach the allocation ∝ ``target`` (total ``total``) without exceeding it."""
+    ideal = _water_fill(target, cap, total)
+    extra = np.maximum(ideal - have, 0)
+    left = max(int(total) - int(have.sum()), 0)
+    if extra.sum() > left:  # the pilot overshot some cells: share what is left in proportion to the shortfalls
+        extra = _water_fill(extra.astype(np.float64), cap - have, left)
+    return extra
+
+
+def _pilot_pairs(pairs_budget: int, n_strata: int, m: int) -> int:
+    """Pairs of the ``neyman`` pilot: :data:`PILOT_SHARE` of the budget, at least two per stratum and ``2m`` in all.
+
+    ``2m``: every design keeps at least the pilot, and with fewer than about ``m`` pairs its regression is
+    singular (measured at 105 players: 104 pilot pairs and no top-up gave a relative error of 2.6).
+    """
+    return min(max(int(PILOT_SHARE * pairs_budget), 2 * n_strata, 2 * m), pairs_budget)
+
+
+def _fit(drawn: list[list[np.ndarray]], values: list[list[np.ndarray]], W: np.ndarray, cap: np.ndarray, m: int,
+         delta: np.ndarray, with_var: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
+    """The stratified regression over what was drawn: ``(φ (m, n_out), P, variance (m, n_out), exact)``."""
+    Zs, ys, ws = [], [], []
+    for h, d in enumerate(drawn):
+        if not d:
+            continue
+        z = np.concatenate(d)
+        n = len(z)
+        vz, vc = _split(values[h], d)
+        Zs.append(np.concatenate([z, ~z]).astype(np.float64))
+        ys.append(np.concatenate([vz, vc]))
+        ws.append(np.full(2 * n, W[h] / (2.0 * n)))
+    Z, y, w = np.concatenate(Zs), np.concatenate(ys), np.concatenate(ws)
+    phi, P = _constrained_solve(Z, y, w, delta)
+    n_have = np.array([sum(len(z) for z in d) for d in drawn])
+    exact = bool(np.all(n_have >= cap))
+    if not with_var:
+        return phi, P, np.zeros_like(phi), exact
+    per_pair: dict[int, np.ndarray] = {}  # each sampled stratum's covariance of one pair's influence
+    for h, d in enumerate(drawn):
+        n = int(n_have[h])
+        if n < 2 or n >= cap[h]:
+            continue  # enumerated: no sampling variance; a single pair: below
+        z = np.concatenate(d).astype(np.float64)
+        vz, vc = _split(values[h], d)
+        s1 = np.zeros((m, phi.shape[1]))
+        s2 = np.zeros((m, m, phi.shape[1]))
+        for a in range(0, n, CHUNK):  # in chunks: (n, m, n_out) influences of a large draw would not fit memory
+            u = _influence(z[a:a + CHUNK], vz[a:a + CHUNK], vc[a:a + CHUNK], phi)
+            s1 += u.sum(axis=0)
+            for o in range(u.shape[2]):  # one BLAS product per output (einsum would not use BLAS here)
+                s2[:, :, o] += u[:, :, o].T @ u[:, :, o]
+        per_pair[h] = (s2 - np.einsum("io,jo->ijo", s1, s1) / n) / (n - 1)
+    # a stratum sampled with one pair has no spread of its own: it gets the widest per-pair spread measured
+    widest = max(per_pair.values(), key=lambda c: float(np.trace(c.sum(axis=2)))) if per_pair else None
+    cov = np.zeros((m, m, phi.shape[1]))
+    for h in range(len(drawn)):
+        n = int(n_have[h])
+        if n < 1 or n >= cap[h]:
+            continue
+        c = per_pair.get(h, widest)
+        if c is None:
+            return phi, P, np.full_like(phi, np.nan), exact  # nothing sampled twice: no error estimate
+        cov += (W[h] / 2.0) ** 2 * (1.0 - n / float(cap[h])) * c / n
+    var = np.einsum("ai,ijo,aj->ao", P, cov, P)
+    return phi, P, var, exact
+
+
+def _split(values: list[np.ndarray], drawn: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """The values of the drawn coalitions and of their complements, batch by batch (each batch is ``[z; z̄]``)."""
+    vz, vc = [], []
+    for v, z in zip(values, drawn):
+        vz.append(v[: len(z)])
+        vc.append(v[len(z):])
+    return np.concatenate(vz), np.concatenate(vc)
+
+
+def _influence(z: np.ndarray, vz: np.ndarray, vc: np.ndarray, phi: np.ndarray) -> np.ndarray:
+    """A pair's term ``z e + z̄ ē`` of the normal equations at ``φ``: ``(n, m, n_out)``."""
+    zc = 1.0 - z
+    e, ec = vz - z @ phi, vc - zc @ phi
+    return z[:, :, None] * e[:, None, :] + zc[:, :, None] * ec[:, None, :]
+
+
+def _stratum_spread(drawn: list[list[np.ndarray]], values: list[list[np.ndarray]], phi: np.ndarray, P: np.ndarray,
+                    m: int) -> np.ndarray:
+    """``S_h``: the root mean square (over features and outputs) spread of ``P u`` within each stratum."""
+    out = np.zeros(len(drawn))
+    for h, d in enumerate(drawn):
+        if sum(len(z) for z in d) < 2:
+            continue
+        z = np.concatenate(d).astype(np.float64)
+        vz, vc = _split(values[h], d)
+        u = np.einsum("ij,njo->nio", P, _influence(z, vz, vc, phi))
+        out[h] = float(np.sqrt(np.mean(np.var(u, axis=0, ddof=1))))
+    return out
+
+
+# ------------------------------------------------------------------------------------------ permutations
+def antithetic_permutation_shap(game: Game, m: int, delta: np.ndarray, n_coalitions: int,
+                                rng: np.random.Generator) -> EstimateResult:
+    """Antithetic permutation sampling: order pairs (π, reversed π) within ``n_coalitions`` rows (``m - 1`` per order)."""
+    delta = np.asarray(delta, dtype=np.float64).reshape(-1)
+    _check(m, n_coalitions, delta)
+    n_pairs = max(int(n_coalitions) // (2 * (m - 1)), 1)
+    n_out = len(delta)
+    tri = np.tril(np.ones((m - 1, m), dtype=bool))  # prefix j holds the first j + 1 features of the order
+    orders = np.empty((2 * n_pairs, m), dtype=np.int64)
+    orders[0::2] = np.argsort(rng.random((n_pairs, m)), axis=1)
+    orders[1::2] = orders[0::2, ::-1]  # each order followed by its reverse
+    masks = np.zeros((2 * n_pairs, m - 1, m), dtype=bool)
+    np.put_along_axis(masks, np.broadcast_to(orders[:, None, :], masks.shape), np.broadcast_to(tri, masks.shape),
+                      axis=2)
+    v = np.asarray(game(masks.reshape(-1, m)), dtype=np.float64).reshape(2 * n_pairs, m - 1, -1)
+    chain = np.concatenate([np.zeros((2 * n_pairs, 1, n_out)), v, np.broadcast_to(delta, (2 * n_pairs, 1, n_out))],
+                           axis=1)  # v(∅) = 0 .. v(N) = delta along each order
+    marg = np.diff(chain, axis=1)  # (orders, position, n_out): the marginal of orders[:, j]
+    per_order = np.zeros((2 * n_pairs, m, n_out))
+    np.put_along_axis(per_order, np.broadcast_to(orders[:, :, None], marg.shape), marg, axis=1)
+    est = 0.5 * (per_order[0::2] + per_order[1::2])  # (n_pairs, m, n_out)
+    phi = est.mean(axis=0)
+    se = est.std(axis=0, ddof=1) / np.sqrt(n_pairs) if n_pairs > 1 else np.full_like(phi, np.nan)
+    return EstimateResult(phi.T, se.T, 2 * n_pairs * (m - 1), False)
+
+
+def default_estimator(m: int) -> str:
+    """The estimator used for a game of ``m`` players by :func:`per_background` in ``shap_kernel``'s sampled mode.
+
+    Chosen by ``benchmarks/bench_shapley_estimators.py`` (docs/benchmarks.md): ``neyman`` per background row had
+    the lowest error of the estimators here at every measured size (11, 17, 27 and 105 players) and budget.
+    """
+    if m < 2:
+        raise ValueError(f"a game needs at least 2 players, got {m}")
+    return "neyman"
+
+
+def estimate(name: str, game: Game, m: int, delta: np.ndarray, n_coalitions: int,
+             rng: np.random.Generator) -> EstimateResult:
+    """Run the estimator ``name`` (one of :data:`ESTIMATORS`) on the game."""
+    if name == "permutation":
+        return antithetic_permutation_shap(game, m, delta, n_coalitions, rng)
+    if name in ESTIMATORS:
+        return stratified_kernel_shap(game, m, delta, n_coalitions, rng, allocation=name)
+    raise ValueError(f"unknown estimator {name!r}; expected one of {', '.join(ESTIMATORS)}")
+
+
+# ------------------------------------------------------------------------------------------ per background row
+RowsGame = Callable[[np.ndarray, np.ndarray], np.ndarray]
+
+
+def per_background(name: str, rows_game: RowsGame, m: int, weights: np.ndarray, deltas: np.ndarray,
+                   n_coalitions: int, rng: np.random.Generator, deadline: Deadline | None = None) -> EstimateResult:
+    """``φ = Σ_k w_k φ_k``, each background row's game ``v_k(S) = f(x_S, c_k) - f(c_k)`` estimated on its own draw.
+
+    ``rows_game(masks, rows)`` is ``f(x_S, c_rows) - f(c_rows)`` ``(n, n_out)`` (one black-box row per
+    coalition; ``rows`` ``(n,)`` the background row of each mask), ``deltas[k] = f(x) - f(c_k)``. At the
+    black-box rows of ``n_coalitions`` shared coalitions (``n × k`` rows) every row's game gets ``n``
+    coalitions of its own: the same cost, but the rows' sampling errors are independent instead of the shared
+    draw's, which are correlated across rows (the same coalitions miss the same interactions). With ``neyman``
+    the strata of all rows are allocated jointly (``n_kh ∝ w_k W_h S_kh`` after a pilot), so rows whose game is
+    nearly additive (a centre close to ``x``) give their budget to the others. ``kernel``, ``leverage`` and
+    ``neyman`` make one ``rows_game`` call per phase for all rows. Efficiency holds for each row, hence for
+    the mix; the variances add with weights ``w_k²``. The result's ``n_coalitions`` is in shared-coalition
+    units (single-row evaluations / ``k``), the benchmark's currency.
+
+    ``deadline`` (:class:`xaiframe.core.budget.Deadline`; not for ``permutation``): the draw is made in two
+    phases, the first (:data:`PILOT_SHARE` of the budget, at least two pairs per stratum: the minimum done
+    whatever the deadline) timed, the second cut to the pairs that the measured cost says fit in what is left
+    (with :data:`COST_MARGIN`); ``budget_limited`` then says whether it was cut.
+    """
+    w = np.asarray(weights, dtype=np.float64).reshape(-1)
+    if len(w) < 1 or not np.all(np.isfinite(w)) or np.any(w < 0) or w.sum() <= 0:
+        raise ValueError("weights must be finite, non-negative and not all zero")
+    w = w / w.sum()
+    deltas = np.asarray(deltas, dtype=np.float64).reshape(len(w), -1)
+    if name not in ESTIMATORS:
+        raise ValueError(f"unknown estimator {name!r}; expected one of {', '.join(ESTIMATORS)}")
+    _check(m, n_coalitions, deltas)
+    seeds = rng.integers(0, 2 ** 63 - 1, size=len(w))  # one stream per row: the same answer whatever the order
+    if name == "permutation":
+        if deadline is not None:
+            raise ValueError("a deadline needs a stratified estimator ('kernel', 'leverage' or 'neyman')")
+        results = [antithetic_permutation_shap(lambda z, k=k: rows_game(z, np.full(len(z), k)), m, deltas[k],
+                                               n_coalitions, np.random.default_rng(int(seeds[k])))
+                   for k in range(len(w))]
+    else:
+        results = _joint_designs(name, rows_game, m, w, deltas, n_coalitions, seeds, deadline)
+    phi = sum(w[k] * r.phi for k, r in enumerate(results))
+    var = sum((w[k] * r.std_errors) ** 2 for k, r in enumerate(results))
+    spent = sum(r.n_coalitions for r in results)
+    return EstimateResult(phi, np.sqrt(var), int(round(spent / len(w))), all(r.exact for r in results),
+                          any(r.budget_limited for r in results))
+
+
+def _evaluate_all(designs: list[_Design], proposals: list[list[tuple[int, np.ndarray]]], rows_game: RowsGame) -> None:
+    """Evaluate every design's proposed pairs in one ``rows_game`` call and hand each its values."""
+    masks, rows, spans = [], [], []
+    for k, props in enumerate(proposals):
+        for h, z in props:
+            batch = np.concatenate([z, ~z])
+            masks.append(batch)
+            rows.append(np.full(len(batch), k))
+            spans.append((k, h, z, len(batch)))
+    if not masks:
+        return
+    values = np.asarray(rows_game(np.concatenate(masks), np.concatenate(rows)), dtype=np.float64)
+    values = values.reshape(sum(sp[3] for sp in spans), -1)
+    at = 0
+    for k, h, z, n in spans:
+        designs[k].accept(h, z, values[at:at + n])
+        at += n
+
+
+def _joint_designs(name: str, rows_game: RowsGame, m: int, w: np.ndarray, deltas: np.ndarray, n_coalitions: int,
+                   seeds: np.ndarray, deadline: Deadline | None = None) -> list[EstimateResult]:
+    """Each row's design; ``neyman``: the pilot per row, then the rest of all rows' budget over (row, stratum)."""
+    designs = [_Design(lambda z: None, m, deltas[k], np.random.default_rng(int(seeds[k]))) for k in range(len(w))]
+    pairs_budget = max(int(n_coalitions) // 2, 1)
+    cap = designs[0].cap
+    one_phase = pairs_budget >= cap.sum() or name != "neyman"
+    if one_phase and deadline is None:
+        counts = _water_fill(designs[0].shares(name), cap, pairs_budget)
+        _evaluate_all(designs, [d.propose(counts) for d in designs], rows_game)
+        return [d.result() for d in designs]
+    shares = designs[0].sizes_n if name == "neyman" else designs[0].shares(name)
+    first = np.minimum(_water_fill(shares, cap, _pilot_pairs(pairs_budget, len(cap), m)), pairs_budget)
+    clock = Deadline(None)
+    _evaluate_all(designs, [d.propose(first) for d in designs], rows_game)
+    per_pair = clock.elapsed() / max(int(first.sum()) * len(designs), 1)
+    total = pairs_budget * len(designs)
+    limited = False
+    if deadline is not None:  # what the first phase's cost says fits in what is left
+        fit = int(max(deadline.remaining(), 0.0) / max(COST_MARGIN * per_pair, 1e-12))
+        have_now = int(first.sum()) * len(designs)
+        limited = have_now + fit < min(total, int(cap.sum()) * len(designs))
+        total = min(total, have_now + fit)
+    if name == "neyman":
+        target = np.stack([w[k] * d.W * d.spread() for k, d in enumerate(designs)])  # (rows, strata)
+    else:
+        target = np.tile(shares, (len(designs), 1))
+    have = np.concatenate([d.have() for d in designs])
+    extra = _top_up(target.ravel(), np.tile(cap, len(designs)), have, total)
+    _evaluate_all(designs, [d.propose(extra.reshape(target.shape)[k]) for k, d in enumerate(designs)], rows_game)
+    results = [d.result() for d in designs]
+    for r in results:
+        r.budget_limited = limited
+    return results
