@@ -360,3 +360,18 @@ def test_bad_background_file_and_bad_state(tmp_path, bb, data):
         e.explain(np.array([0.0, np.nan, 0.0]))
     with pytest.raises(ValueError, match="3 features"):
         e.explain_batch(np.zeros((2, 4)))
+
+
+def test_the_coefficient_tables_hold_for_a_hundred_features_and_more():
+    """The factorials behind them are exact integers: as floats, 171! overflows (a 105-feature agent's tables)."""
+    import math
+
+    from xaiframe_lmt_shap.model import _tables
+
+    t = _tables(120)
+    assert all(np.isfinite(v).all() for v in t.values())
+    p, q = 60, 61
+    assert t["Atab"][p, q] == pytest.approx(math.factorial(p - 1) * math.factorial(q) / math.factorial(p + q), rel=1e-12)
+    # the Shapley weights of one player over m players sum to 1 over the coalition sizes, times C(m-1, s)
+    m = 110
+    assert sum(math.comb(m - 1, s) * t["wtab"][s, m] for s in range(m)) == pytest.approx(1.0, rel=1e-9)

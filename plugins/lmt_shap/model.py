@@ -36,7 +36,9 @@ COUNT_NAMES = ("closed_form_terms", "constant_terms", "enumerated_points", "chec
 def _tables(F: int) -> dict[str, np.ndarray]:
     """Shapley coefficients of the indicator games and the Shapley (interaction) weights, for up to ``F + 1`` players."""
     n = F + 2
-    fact = np.array([float(math.factorial(k)) for k in range(2 * n + 2)])
+    # Python integers, divided once per coefficient (exact, and no factorial is ever a float: 171! overflows one,
+    # which 105 features reach)
+    fact = [math.factorial(k) for k in range(2 * n + 2)]
     A = np.zeros((n, n))
     B = np.zeros((n, n))
     SAA = np.zeros((n, n))
