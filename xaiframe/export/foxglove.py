@@ -48,6 +48,7 @@ import numpy as np
 from xaiframe.core.validation import error_text
 from xaiframe.export.timeline import run_start_ns
 from xaiframe.export.topics import (
+    step_row,
     STATE_TIME_NOTE,
     Topic,
     json_safe,
@@ -314,10 +315,7 @@ class FoxgloveSink:
         (st, st_ch), (at, at_ch) = self._traj
         features, outputs = self._step_cols
         for s in steps:
-            row: dict[str, Any] = {"episode": s.episode, "step": s.step, "sim_time_s": s.sim_time_s,
-                                   "reward": s.reward}
-            row.update(zip(features, s.state.tolist()))
-            row.update(zip(outputs, s.action.tolist()))
+            row = step_row(s, features, outputs)
             t = int(s.time_ns)
             if st_ch.has_sinks():  # nobody subscribed: no message made (the collector thread's time)
                 st_ch.log(st.message(row), log_time=t)

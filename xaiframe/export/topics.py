@@ -37,7 +37,7 @@ from xaiframe.run.records import LIVE_FIELDS
 __all__ = ["PREFIX", "KINDS", "Field", "Topic", "state_topic", "action_topic", "run_topic", "attribution_topic",
            "counterfactual_topic", "trust_topic", "staleness_topic", "fallback_topic", "topic_name",
            "run_schema", "RECORD_HEAD", "json_safe", "STATE_TIME_NOTE", "PUBLISH_NOTE", "units_json",
-           "trajectory_topics", "record_topics"]
+           "trajectory_topics", "record_topics", "step_row"]
 
 #: every topic's prefix
 PREFIX = "/xaiframe"
@@ -386,6 +386,16 @@ def fallback_topic(surrogate: str, features: Sequence[str], outputs: Sequence[st
 STATE_TIME_NOTE = "log_time = the state's recorded time (state_time_ns)"
 #: what an explanation's publish time is
 PUBLISH_NOTE = "wall_end_ns (when the explanation ended)"
+
+
+def step_row(step: Any, features: Sequence[str], outputs: Sequence[str]) -> dict[str, Any]:
+    """A live step (:class:`xaiframe.live.sinks.LiveStep`) as the row :func:`state_topic` and
+    :func:`action_topic` make their messages of (``features``/``outputs``: those topics' columns)."""
+    row: dict[str, Any] = {"episode": step.episode, "step": step.step, "sim_time_s": step.sim_time_s,
+                           "reward": step.reward}
+    row.update(zip(features, step.state.tolist()))
+    row.update(zip(outputs, step.action.tolist()))
+    return row
 
 
 def units_json(names: Sequence[str], units: Any) -> str:

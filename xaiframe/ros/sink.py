@@ -19,6 +19,7 @@ import numpy as np
 
 from xaiframe.core.validation import error_text
 from xaiframe.export.topics import (
+    step_row,
     PREFIX,
     STATE_TIME_NOTE,
     Topic,
@@ -188,10 +189,7 @@ class RosSink:
         (st, st_name), (at, at_name) = self._traj
         features, outputs = self._step_cols
         for s in steps:
-            row: dict[str, Any] = {"episode": s.episode, "step": s.step, "sim_time_s": s.sim_time_s,
-                                   "reward": s.reward}
-            row.update(zip(features, s.state.tolist()))
-            row.update(zip(outputs, s.action.tolist()))
+            row = step_row(s, features, outputs)
             self._publish(st_name, StringPayload(st.message(row).decode("ascii")))
             self._publish(at_name, StringPayload(at.message(row).decode("ascii")))
 
