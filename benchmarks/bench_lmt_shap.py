@@ -40,7 +40,6 @@ from xaiframe.plugins import get_environment  # noqa: E402
 from xaiframe.run.runner import compare  # noqa: E402
 from xaiframe_lmt import load_tree  # noqa: E402
 
-BACKGROUND_KEYS = ("n_background", "n_background_states", "use_trajectory_states")
 
 
 def shapley_from_game(v: np.ndarray, F: int) -> np.ndarray:
@@ -92,17 +91,9 @@ def game_check(run_dir: Path, env: str, rec: dict, n_check: int, threshold: floa
 
 
 def params_for(env: str, tree: str | None) -> dict[str, dict]:
-    """``lmt_shap``: the environment's ``lmt`` defaults plus its ``shap_kernel`` background (unless it declares
-    ``lmt_shap`` defaults of its own)."""
-    d = get_environment(env).explainer_defaults
-    own = dict(d.get("lmt_shap", {}))
-    if not own:
-        own = {**d.get("lmt", {}), **{k: v for k, v in d.get("shap_kernel", {}).items() if k in BACKGROUND_KEYS}}
-    out = {"lmt_shap": own}
-    if tree is not None:
-        out["lmt_shap"]["tree_path"] = tree
-        out["lmt"] = {"tree_path": tree}
-    return out
+    """Parameters over the environment's defaults: ``lmt_shap`` already shares ``lmt``'s tree and
+    ``shap_kernel``'s background there (``EnvSpec.defaults_for``); ``--tree`` gives both tree methods one file."""
+    return {} if tree is None else {"lmt_shap": {"tree_path": tree}, "lmt": {"tree_path": tree}}
 
 
 def attributions(rec: pd.DataFrame, outputs: list[str], features: list[str]) -> np.ndarray:

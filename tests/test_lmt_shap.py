@@ -375,3 +375,26 @@ def test_the_coefficient_tables_hold_for_a_hundred_features_and_more():
     # the Shapley weights of one player over m players sum to 1 over the coalition sizes, times C(m-1, s)
     m = 110
     assert sum(math.comb(m - 1, s) * t["wtab"][s, m] for s in range(m)) == pytest.approx(1.0, rel=1e-9)
+
+
+@pytest.mark.parametrize("env", ["docking", "pendulum"])
+def test_an_environment_gives_lmt_shap_lmts_tree_and_shap_kernels_background(env):
+    # compare --explainers lmt_shap on docking used to build a default 128-leaf tree (untrusted on 59 % of the
+    # steps) instead of the shipped 1000-leaf one lmt loads, because only an "lmt" section held the tree's defaults
+    from xaiframe.cli.common import make_explainer
+    from xaiframe.plugins import get_environment
+    from xaiframe.run.runner import build_explainers
+    from xaiframe_lmt.explainer import SHIPPED_MATCH_PARAMS
+
+    spec = get_environment(env)
+    built = build_explainers(spec, ["lmt", "lmt_shap", "shap_kernel"], None, seed=7)
+    cli = make_explainer(spec, "lmt_shap", {}, seed=7)
+    lmt, sk = built["lmt"].get_params(), built["shap_kernel"].get_params()
+    for e in (built["lmt_shap"], cli):
+        mine = e.get_params()
+        assert all(mine[k] == lmt[k] for k in SHIPPED_MATCH_PARAMS)
+        assert all(mine[k] == sk[k] for k in ("n_background", "n_background_states", "use_trajectory_states"))
+    if spec.explainer_defaults.get("lmt"):
+        assert mine["max_leaves"] == spec.explainer_defaults["lmt"].get("max_leaves", mine["max_leaves"])
+    # a parameter given for lmt_shap still wins over the shared sections
+    assert build_explainers(spec, ["lmt_shap"], {"lmt_shap": {"max_leaves": 9}}, seed=7)["lmt_shap"].max_leaves == 9

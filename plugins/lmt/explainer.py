@@ -245,8 +245,8 @@ class LMTExplainer(Explainer):
 
     def _default_params(self, env_name: str | None = None) -> bool:
         """Whether the tree-affecting parameters are the defaults: the environment's own LMT defaults
-        (``EnvSpec.explainer_defaults["lmt"]``) over this class's, as ``compare --env`` builds it."""
-        defaults = type(self)(**env_lmt_defaults(env_name)).get_params()
+        (``EnvSpec.defaults_for``) over this class's, as ``compare --env`` builds it."""
+        defaults = type(self)(**env_lmt_defaults(env_name, type(self))).get_params()
         mine = self.get_params()
         return all(same_value(json_roundtrip(mine[k]), json_roundtrip(defaults[k])) for k in SHIPPED_MATCH_PARAMS)
 

@@ -58,6 +58,8 @@ class LMTShapExplainer(LMTExplainer):
     name: ClassVar[str] = "lmt_shap"
     tags: ClassVar[ExplainerTags] = ExplainerTags(kind="attribution", surrogate=True, model_agnostic=True,
                                                    deterministic=True, efficiency=True)
+    #: an environment's tree (``lmt``: the shipped tree where it has one) and background (``shap_kernel``)
+    shares_defaults_with: ClassVar[tuple[str, ...]] = ("lmt", "shap_kernel")
 
     def __init__(self, n_background: int = 100, n_background_states: int = 2000, use_trajectory_states: bool = False,
                  background_path: str | None = None, interactions: bool = False, max_enumerated: int = 12,

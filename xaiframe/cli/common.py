@@ -114,7 +114,7 @@ def check_set_names(sets: dict[str, dict[str, Any]], methods: Sequence[str], whe
 def make_explainer(spec, name: str, params: dict[str, Any], seed: int | None = None, domain: Any = None):
     """The explainer with the environment's defaults under ``params``, its parameters validated before any work."""
     cls = explainer_class(name)
-    kwargs = {**spec.explainer_defaults.get(name, {}), **params}
+    kwargs = {**spec.defaults_for(name, cls), **params}
     if seed is not None and "random_state" in cls.param_names():
         kwargs.setdefault("random_state", seed)
     try:

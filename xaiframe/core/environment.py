@@ -176,6 +176,18 @@ class EnvSpec:
     #: the page's counterfactual style)
     scene_shapes: Callable[..., list] | None = None
 
+    def defaults_for(self, name: str, explainer_cls: Any = None) -> dict[str, Any]:
+        """This environment's keyword arguments for explainer ``name``: the sections of the explainers it
+        shares defaults with (``explainer_cls.shares_defaults_with``, only the parameters it takes), then its own."""
+        out: dict[str, Any] = {}
+        shared = getattr(explainer_cls, "shares_defaults_with", ()) if explainer_cls is not None else ()
+        if shared:
+            valid = set(explainer_cls.param_names())
+            for other in shared:
+                out.update({k: v for k, v in self.explainer_defaults.get(other, {}).items() if k in valid})
+        out.update(self.explainer_defaults.get(name, {}))
+        return out
+
 
 #: The shape vocabulary of :attr:`EnvSpec.scene` / :attr:`EnvSpec.scene_shapes` (documented in the class).
 SCENE_SHAPE_TYPES = ("line", "polyline", "polygon", "circle", "arrow", "text", "trace")

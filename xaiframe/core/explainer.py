@@ -95,6 +95,11 @@ class Explainer:
 
     name: ClassVar[str] = ""
     tags: ClassVar[ExplainerTags] = ExplainerTags()
+    #: other explainers whose environment defaults (``EnvSpec.explainer_defaults``) this one shares, in order,
+    #: before its own: a method built on another's model (``lmt_shap`` on ``lmt``'s tree and ``shap_kernel``'s
+    #: background) then gets the same tree and background on every environment without a section of its own.
+    #: Only the parameters this class takes are used.
+    shares_defaults_with: ClassVar[tuple[str, ...]] = ()
 
     # ------------------------------------------------------------ parameters
     @classmethod

@@ -502,7 +502,7 @@ def build_explainers(spec: EnvSpec, names: Iterable[str] | None, params: Mapping
         raise ValueError(f"parameters given for explainers not in the {where}: {', '.join(sorted(unknown))}")
     out: dict[str, Explainer] = {}
     for n, cls in classes.items():
-        kwargs = {**spec.explainer_defaults.get(n, {}), **dict(params.get(n, {}))}
+        kwargs = {**spec.defaults_for(n, cls), **dict(params.get(n, {}))}
         if "random_state" in cls.param_names():
             kwargs.setdefault("random_state", seed)
         try:
