@@ -64,6 +64,10 @@ def _agent_description() -> str:
         return "PPO (stable-baselines3); no shipped weights found"
 
 
+#: the LMT's on-policy data for the pendulum (fields of xaiframe_lmt.on_policy.OnPolicySpec; the rest its defaults)
+PENDULUM_ON_POLICY = {"episodes": 50, "noise_episodes": 15, "kick_episodes": 15, "rounds": 1,
+                      "validation_episodes": 5}
+
 PENDULUM_SPEC = EnvSpec(
     name="pendulum",
     make_env=PendulumEnv,
@@ -81,7 +85,13 @@ PENDULUM_SPEC = EnvSpec(
     # features (theta, theta_dot) so every one is feasible (Paper E §4); the
     # tip-on-the-circle constraint is still checked and reported.
     explainer_defaults={"cfe": {"feature_map": "pendulum_angle", "check_constraints": ["pendulum_circle"],
-                                "max_leaves": 220}},
+                                "max_leaves": 220},
+                        # On-policy training data (issue 25): 50 agent episodes, 15 with action noise, 15 kicked
+                        # off course and recovering, a jittered copy of each state, one refinement round, next to
+                        # the 40 000 random states. Same 128 leaves as before, untrusted on 0.9 % of 20 held-out
+                        # episodes instead of 2.4 % (benchmarks/bench_lmt_on_policy.py --env pendulum); the
+                        # shipped tree (plugins/lmt/trees/pendulum.json) is this build.
+                        "lmt": {"on_policy": PENDULUM_ON_POLICY}},
 )
 
 #: specs that are always importable

@@ -164,10 +164,13 @@ def test_build_tree_cli_on_pendulum(tmp_path, capsys):
     out = tmp_path / "p.json"
     code = cli_main(["build-tree", "--env", "pendulum", "--leaves", "12", "--samples", "2000", "--episodes", "1",
                      "--iterations", "2", "--seeds", "2", "--ofs", "0:theta_dot;1:x,y,theta_dot", "--out", str(out),
-                     "--no-progress"])
+                     "--no-progress", "--no-on-policy"])
     assert code == 0
     text = capsys.readouterr().out
     assert "torque" in text and "12 leaves" in text and "saved" in text
+    # without --no-on-policy the environment's on-policy default and --iterations clash: the error says how out
+    assert cli_main(["build-tree", "--env", "pendulum", "--iterations", "2", "--out", str(tmp_path / "q.json")]) == 2
+    assert "--no-on-policy" in capsys.readouterr().err
     est, meta = load_tree(out, with_metadata=True)
     assert est.structure()["leaves"] == 12 and meta["env"] == "pendulum"
     assert meta["explainer_params"]["max_leaves"] == 12 and "agent_fingerprint" in meta
@@ -185,12 +188,12 @@ def test_build_tree_cli_bad_input(capsys):
 
 def test_shipped_pendulum_tree_matches_the_shipped_agent():
     """If this fails, the pendulum agent changed: rebuild the tree with
-    ``xaiframe build-tree --env pendulum --episodes 20 --out plugins/lmt/trees/pendulum.json``."""
+    ``xaiframe build-tree --env pendulum --out plugins/lmt/trees/pendulum.json --force``."""
     from xaiframe.plugins import get_environment
 
     spec = get_environment("pendulum")
     env = spec.make_env()
-    e = LMTExplainer().fit(spec.load_agent(), FitData(env, None, env_name="pendulum"))
+    e = LMTExplainer(**spec.explainer_defaults["lmt"]).fit(spec.load_agent(), FitData(env, None, env_name="pendulum"))
     assert e.source_ == "shipped", "the shipped pendulum tree is stale (agent fingerprint or defaults changed)"
     assert e.fidelity_["outputs"]["torque"]["mae_pct"] < 2.0
 

@@ -72,7 +72,10 @@ def build_tree(env_name: str, params: dict[str, Any], episodes: int | None, seed
         explainer = LMTExplainer(**kwargs)
         explainer.validate_params(env)  # also the names inside --exclude/--ofs/--weights, before any work
     except (TypeError, ValueError) as exc:
-        raise UsageError(f"bad LMT parameters: {exc}") from None
+        hint = ""
+        if "on_policy" in str(exc) and "on_policy" not in params and defaults.get("on_policy"):
+            hint = f" ({env_name} builds on-policy by default; --no-on-policy builds from sampled states)"
+        raise UsageError(f"bad LMT parameters: {exc}{hint}") from None
     try:
         agent = spec.load_agent()
     except (OSError, ValueError) as exc:
