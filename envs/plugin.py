@@ -66,7 +66,7 @@ def _agent_description() -> str:
 
 #: the LMT's on-policy data for the pendulum (fields of xaiframe_lmt.on_policy.OnPolicySpec; the rest its defaults)
 PENDULUM_ON_POLICY = {"episodes": 50, "noise_episodes": 15, "kick_episodes": 15, "rounds": 1,
-                      "validation_episodes": 5}
+                      "validation_episodes": 5, "hybrid_rows": 40_000}
 
 PENDULUM_SPEC = EnvSpec(
     name="pendulum",
@@ -87,11 +87,13 @@ PENDULUM_SPEC = EnvSpec(
     explainer_defaults={"cfe": {"feature_map": "pendulum_angle", "check_constraints": ["pendulum_circle"],
                                 "max_leaves": 220},
                         # On-policy training data (issue 25): 50 agent episodes, 15 with action noise, 15 kicked
-                        # off course and recovering, a jittered copy of each state, one refinement round, next to
-                        # the 40 000 random states. Same 128 leaves as before, untrusted on 0.9 % of 20 held-out
-                        # episodes instead of 2.4 % (benchmarks/bench_lmt_on_policy.py --env pendulum); the
-                        # shipped tree (plugins/lmt/trees/pendulum.json) is this build.
-                        "lmt": {"on_policy": PENDULUM_ON_POLICY}},
+                        # off course and recovering, a jittered copy of each state, one refinement round, and
+                        # 40 000 interventional hybrids (rollout states with a random coalition of features from a
+                        # sampled state: where lmt_shap's game queries the tree), next to the 40 000 random states.
+                        # 256 leaves: untrusted on 0.7 % of 20 held-out episodes' steps (the sampled-state 128-leaf
+                        # tree before it: 2.4 %), lmt_shap within 3.6 % of shap_kernel (60 % before); the shipped
+                        # tree (plugins/lmt/trees/pendulum.json) is this build (docs/trust.md has the figures).
+                        "lmt": {"max_leaves": 256, "on_policy": PENDULUM_ON_POLICY}},
 )
 
 #: specs that are always importable

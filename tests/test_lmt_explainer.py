@@ -299,7 +299,8 @@ def test_huge_states_on_the_shipped_pendulum_tree():
     torch.set_num_threads(1)
     spec = get_environment("pendulum")
     env = spec.make_env()
-    e = LMTExplainer().fit(spec.load_agent(), FitData(env, None, env_name="pendulum"))
+    e = LMTExplainer(**spec.explainer_defaults["lmt"]).fit(spec.load_agent(), FitData(env, None, env_name="pendulum"))
+    assert e.source_ == "shipped"
     for x in ([1e308, -1e308, 1e308], [1e308, 0.0, 0.0], [-1e308, 1e308, -1e308]):
         with np.errstate(all="ignore"), pytest.raises(ValueError, match="^lmt: the leaf function overflows"):
             e.explain(np.array(x))

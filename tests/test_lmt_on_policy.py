@@ -84,6 +84,33 @@ def test_training_states_come_from_rollouts_of_the_agent(pendulum):
     assert data.seed.min() >= SEED_BASE > MAX_SEED + 100_000 + MAX_FIT_EPISODES
 
 
+def test_hybrid_rows_mix_a_rollout_state_with_a_sampled_one(pendulum):
+    # the points lmt_shap's game queries: each hybrid row keeps a coalition (1 .. F-1 features) of the rollout
+    # state its provenance names and takes the other features from a sampled state inside the domain
+    env, agent = pendulum
+    spec = OnPolicySpec(**{**SMALL, "hybrid_rows": 400})
+    data, _ = collect_on_policy(env, agent, spec, 3)
+    hyb = np.flatnonzero(data.of_kind("hybrid"))
+    assert len(hyb) == 400
+    roll = np.flatnonzero(np.isin(data.kind, [KINDS.index(k) for k in ("agent", "action_noise", "kick")]))
+    where = {(int(data.seed[r]), int(data.step[r]), int(data.kind[r])): r for r in roll}
+    F = data.X.shape[1]
+    kept_sizes = []
+    low, high = np.asarray(env.state_low, float), np.asarray(env.state_high, float)
+    for h in hyb:
+        sources = [r for (s, t, _), r in where.items() if s == data.seed[h] and t == data.step[h]]
+        assert sources, "a hybrid row names a rollout row"
+        kept = max(int((data.X[h] == data.X[r]).sum()) for r in sources)
+        kept_sizes.append(kept)
+        other = data.X[h] != data.X[sources[0]]
+        assert np.all((data.X[h][other] >= low[other]) & (data.X[h][other] <= high[other]))
+    assert min(kept_sizes) >= 1 and max(kept_sizes) <= F - 1  # a proper coalition: never all, never none
+    assert len(set(kept_sizes)) > 1  # coalition sizes vary
+    assert not collect_on_policy(env, agent, OnPolicySpec(**SMALL), 3)[0].of_kind("hybrid").any()  # off by default
+    # the same seed gives the same hybrids
+    np.testing.assert_array_equal(collect_on_policy(env, agent, spec, 3)[0].X[hyb], data.X[hyb])
+
+
 def test_explainer_records_provenance_and_random_rows(pendulum):
     env, agent = pendulum
     e = small(on_policy=SMALL).fit(agent, FitData(env, env_name="pendulum"))
@@ -142,7 +169,9 @@ def test_build_tree_on_policy_records_provenance_command_and_reloads(tmp_path, c
                      "--seed", "5", "--on-policy", spec, "--out", str(out), "--no-progress"])
     assert code == 0, capsys.readouterr().err
     _, meta = load_tree(out, with_metadata=True)
-    assert meta["explainer_params"]["on_policy"] == SMALL
+    # --on-policy settings go over the environment's own (pendulum's hybrid rows stay)
+    env_own = get_environment("pendulum").explainer_defaults["lmt"]["on_policy"]
+    assert meta["explainer_params"]["on_policy"] == {**env_own, **SMALL}
     assert meta["on_policy"]["rows"]["agent"]["episodes"] == 3
     assert meta["command"].startswith("xaiframe build-tree --env pendulum --leaves 10 --samples 1000")
     assert "--on-policy" in meta["command"] and "--seed 5" in meta["command"]

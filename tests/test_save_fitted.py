@@ -103,7 +103,7 @@ def test_lmt_separate_unclipped_round_trip(pendulum, tmp_path):
 
 def test_lmt_shipped_tree_round_trip(pendulum, tmp_path, no_building):
     spec, env, agent, data, states = pendulum
-    est = LMTExplainer().fit(agent, FitData(env, None, env_name="pendulum"))
+    est = LMTExplainer(**spec.explainer_defaults["lmt"]).fit(agent, FitData(env, None, env_name="pendulum"))
     assert est.source_ == "shipped"
     params = est.save_fitted(tmp_path / "fitted" / "lmt")
     again, seconds = _reload(est, params, agent, env)

@@ -39,7 +39,7 @@ from xaiframe.core.limits import (
 from xaiframe.distributed import add_backend_options
 
 from .explainer import MAX_EXTRA_COPIES
-from .on_policy import check_on_policy
+from .on_policy import INTEGER_FIELDS, check_on_policy
 from .repair import DEFAULT_EXTRA_COPIES, DEFAULT_EXTRA_RADIUS, DEFAULT_TRUST_THRESHOLD_PCT
 
 __all__ = ["HELP", "configure", "parse_weights", "parse_on_policy"]
@@ -143,8 +143,7 @@ def parse_on_policy(spec: str) -> dict[str, int | float]:
             continue
         name, sep, value = part.partition("=")
         name = name.strip()
-        if name in ("max_steps", "episodes", "noise_episodes", "kick_episodes", "kick_steps", "state_copies", "rounds",
-                    "refine_episodes", "refine_copies", "validation_episodes") and value.strip().isdigit():
+        if name in INTEGER_FIELDS and value.strip().isdigit():
             out[name] = int(value)
             continue
         v = parse_float(value)

@@ -8,6 +8,10 @@ The explained steps lie on the agent's own trajectories, so the training set is 
 * ``kick``: DAgger-style recovery: from a random step the agent's actions are replaced by random ones for a
   few steps, then the agent recovers; the states from the kick on are kept;
 * ``state_noise``: a jittered copy of each rollout state (a tube around the trajectories);
+* ``hybrid`` (``hybrid_rows``, off by default): a rollout state whose features in a random coalition (of a
+  uniformly drawn size, as the Shapley kernel weighs sizes alike) are replaced by those of a sampled state: the
+  hybrid points ``(x_S, b_~S)`` at which interventional SHAP of the tree queries it, so ``lmt_shap`` explains
+  a tree that is right there too, not only on the trajectories;
 
 every state labelled by the black box. Then ``rounds`` of refinement driven by trajectory gaps (the iterative
 H-LMT of Paper C Algorithm 2 with on-trajectory candidates instead of uniform ones): build the tree, roll
@@ -32,11 +36,11 @@ from xaiframe.core.blackbox import BlackBox
 
 from .tree import LinearModelTree
 
-__all__ = ["KINDS", "OnPolicySpec", "OnPolicyData", "OnPolicyResult", "check_on_policy", "resolve_on_policy",
+__all__ = ["KINDS", "INTEGER_FIELDS", "OnPolicySpec", "OnPolicyData", "OnPolicyResult", "check_on_policy", "resolve_on_policy",
            "episode_seed", "collect_on_policy", "trajectory_gap_pct", "build_on_policy"]
 
 KINDS = ("random", "agent", "action_noise", "kick", "state_noise", "refine_agent", "refine_dagger", "refine_noise",
-         "validation")
+         "validation", "hybrid")
 _KIND = {k: i for i, k in enumerate(KINDS)}
 #: first episode seed of the on-policy rollouts; seed(kind, i) = base + random_state * 10**6 + kind * 10**5 + i
 SEED_BASE = 10**10
@@ -62,12 +66,17 @@ class OnPolicySpec:
     validation_episodes: int = 10  #: episodes that pick the best round
     threshold: float = 0.05  #: trust threshold for the validation share (fraction of an action's range)
     max_steps: int | None = None  #: episode length cap (None: the environment's)
+    #: interventional hybrids: rollout states with a random subset of their features taken from a sampled state,
+    #: the points where SHAP of the tree (``lmt_shap``) evaluates it; 0: none
+    hybrid_rows: int = 0
 
 
 _LIMITS = {"episodes": (1, MAX_ON_POLICY_EPISODES), "noise_episodes": (0, MAX_ON_POLICY_EPISODES),
            "kick_episodes": (0, MAX_ON_POLICY_EPISODES), "kick_steps": (1, 10_000), "state_copies": (0, 100),
            "rounds": (0, 50), "refine_episodes": (1, MAX_ON_POLICY_EPISODES), "refine_copies": (1, 1_000),
-           "validation_episodes": (1, MAX_ON_POLICY_EPISODES)}
+           "validation_episodes": (1, MAX_ON_POLICY_EPISODES), "hybrid_rows": (0, 10_000_000)}
+#: the integer fields of OnPolicySpec (a parser reads ``NAME=DIGITS`` for these as int)
+INTEGER_FIELDS = (*_LIMITS, "max_steps")
 _FLOATS = {"action_noise": (0.0, 1.0), "state_noise": (0.0, 1.0), "refine_fraction": (0.0, 1.0),
            "threshold": (1e-6, 1.0)}
 
@@ -226,8 +235,25 @@ def collect_on_policy(env: Any, agent: BlackBox, spec: OnPolicySpec, random_stat
     if spec.state_copies and spec.state_noise > 0:
         data = data.concat(_jitter(data, spec.state_copies, spec.state_noise * scale,
                                    _noise_rng(random_state, "state_noise", 0), "state_noise"))
+    if spec.hybrid_rows:
+        data = data.concat(_hybrids(env, data, spec.hybrid_rows, _noise_rng(random_state, "hybrid", 0)))
     say(f"on-policy: {len(data)} training states in {time.perf_counter() - t0:.1f} s")
     return data, scale
+
+
+def _hybrids(env: Any, data: OnPolicyData, n: int, rng: np.random.Generator) -> OnPolicyData:
+    """``n`` hybrid rows: a rollout row (agent, action-noise or kick) with a random coalition of its features
+    kept and the rest taken from a state of ``env.sample_states``; provenance of the rollout row."""
+    src = np.flatnonzero(np.isin(data.kind, [_KIND["agent"], _KIND["action_noise"], _KIND["kick"]]))
+    if n < 1 or len(src) == 0:
+        return OnPolicyData.empty(data.X.shape[1])
+    F = data.X.shape[1]
+    pick = src[rng.integers(0, len(src), size=n)]
+    B = np.asarray(env.sample_states(n, rng), dtype=np.float64).reshape(n, F)
+    size = rng.integers(1, F, size=n) if F > 1 else np.ones(n, dtype=np.int64)  # 1 .. F-1 features kept
+    keep = np.argsort(rng.random((n, F)), axis=1) < size[:, None]
+    X = np.where(keep, data.X[pick], B)
+    return OnPolicyData(X, np.full(n, _KIND["hybrid"], np.uint8), data.seed[pick], data.step[pick])
 
 
 def trajectory_gap_pct(tree: LinearModelTree, X: np.ndarray, A: np.ndarray, low: np.ndarray,
