@@ -398,3 +398,65 @@ def test_an_environment_gives_lmt_shap_lmts_tree_and_shap_kernels_background(env
         assert mine["max_leaves"] == spec.explainer_defaults["lmt"].get("max_leaves", mine["max_leaves"])
     # a parameter given for lmt_shap still wins over the shared sections
     assert build_explainers(spec, ["lmt_shap"], {"lmt_shap": {"max_leaves": 9}}, seed=7)["lmt_shap"].max_leaves == 9
+
+
+# ------------------------------------------------------------------ the walk pass against the scan pass and brute force
+
+@pytest.mark.parametrize("seed", range(36))
+@pytest.mark.parametrize("dense_max", [0, 7, 20])
+def test_walk_equals_scan_and_brute_force(seed, dense_max):
+    """The default pass without interactions (``path="walk"``) against the scan it replaced and brute force: the same
+    values to 1e-10 and the same counts, with every clipped game folded (``dense_max`` 20) or searched (0)."""
+    trees, bounds, bg, w, X = _case(seed)
+    model = TreeShapModel(trees, bg, w, bounds, dense_max=dense_max)
+    assert model.path == "walk"
+    walk = model.explain(X)
+    model.path = "scan"
+    scan = model.explain(X)
+    np.testing.assert_array_equal(walk["counts"], scan["counts"])
+    np.testing.assert_array_equal(walk["prediction"], scan["prediction"])
+    np.testing.assert_allclose(walk["attributions"], scan["attributions"], atol=1e-10, rtol=0)
+    for r, x in enumerate(X):
+        phi, _, _ = brute_force(trees, bounds, bg, w, x)
+        np.testing.assert_allclose(walk["attributions"][r], phi, atol=1e-10, rtol=0)
+        eff = walk["attributions"][r].sum(axis=1) - (walk["prediction"][r] - walk["base_values"][r])
+        assert np.abs(eff).max() <= 1e-12
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_walk_with_saturating_bounds_nan_and_more_than_64_background_points(seed):
+    """Tight bounds (most games clipped), a NaN a leaf function ignores, 130 background points (a bit set of three
+    words) and features tied with the thresholds: the walk against brute force."""
+    rng = np.random.default_rng(100 + seed)
+    F, O = 6, 2
+    grid = np.array([-0.5, 0.0, 0.5])
+    tree = random_tree(rng, F, O, 20, const_prob=0.1, zero_prob=0.2, thresholds=grid)
+    tree.coef[:, :, 2] = 0.0  # feature 2 only splits
+    bg = np.round(rng.normal(size=(130, F)), 1)
+    w = rng.random(130) + 0.05
+    bounds = (np.array([-0.4, -1.0]), np.array([0.3, -0.2]))
+    X = np.round(rng.normal(size=(3, F)), 1)
+    X[0, 2] = np.nan
+    X[1, 2] = 0.0  # on a threshold
+    model = TreeShapModel(trees := [tree], bg, w, bounds)
+    walk = model.explain(X)
+    model.path = "scan"
+    scan = model.explain(X)
+    assert walk["counts"][:, 2].sum() > 0  # clipped games enumerated
+    np.testing.assert_array_equal(walk["counts"], scan["counts"])
+    for r, x in enumerate(X):
+        phi, _, v = brute_force(trees, bounds, bg, w, x)
+        np.testing.assert_allclose(walk["attributions"][r], phi, atol=1e-10, rtol=0)
+        np.testing.assert_allclose(walk["prediction"][r], v[-1], atol=1e-12, rtol=0)
+
+
+def test_walk_beyond_max_enumerated_matches_the_scan():
+    """The inexact points (rescaled closed form) are the same in both passes."""
+    trees, bounds, bg, w, X = _case(1)
+    model = TreeShapModel(trees, bg, w, bounds, max_enumerated=0)
+    walk = model.explain(X)
+    model.path = "scan"
+    scan = model.explain(X)
+    assert walk["counts"][:, 4].sum() > 0
+    np.testing.assert_array_equal(walk["counts"], scan["counts"])
+    np.testing.assert_allclose(walk["attributions"], scan["attributions"], atol=1e-12, rtol=0)

@@ -198,6 +198,64 @@ class TreeShapModel:
         self._arrays.update(_tables(F))
         self.n_leaves = len(leaf_row0)
         self.n_groups = int(self._arrays["g_ptr"][-1])
+        self._build_walk(trees, bg, g_mask)
+
+    def _build_walk(self, trees: list[TreeArrays], bg: np.ndarray, g_masks: list[np.ndarray]) -> None:
+        """The walk pass's arrays (``kernels.shap_rows_walk``): the trees' nodes in one forest, per node the bit set
+        of the background points its parent's split sends to it, and per group its member points."""
+        a, i64 = self._arrays, np.int64
+        K = len(bg)
+        nW = (K + 63) // 64
+        roots, pfeat, pthr, isleft, left, right, leaf_of, side = [], [], [], [], [], [], [], []
+        off = L = 0
+        for t in trees:
+            n = t.n_nodes
+            roots.append(off)
+            pf_t = np.zeros(n, dtype=i64)
+            pt_t = np.zeros(n)
+            il_t = np.zeros(n, dtype=i64)
+            sd = np.ones((n, K), dtype=bool)
+            for nd in range(n):
+                par = int(t.parent[nd])
+                if par >= 0:
+                    pf_t[nd], pt_t[nd] = t.feature[par], t.threshold[par]
+                    il_t[nd] = int(t.left[par] == nd)
+                    sd[nd] = (bg[:, pf_t[nd]] <= pt_t[nd]) == bool(il_t[nd])
+            lf = np.full(n, -1, dtype=i64)
+            for leaf in t.leaves.tolist():  # the leaf order of _build
+                lf[leaf] = L
+                L += 1
+            is_int = t.feature >= 0
+            left.append(np.where(is_int, t.left + off, -1))
+            right.append(np.where(is_int, t.right + off, -1))
+            pfeat.append(pf_t), pthr.append(pt_t), isleft.append(il_t), leaf_of.append(lf), side.append(sd)
+            off += n
+        sd = np.concatenate(side)
+        padded = np.zeros((len(sd), nW * 64), dtype=np.uint64)
+        padded[:, :K] = sd
+        words = (padded.reshape(len(sd), nW, 64) << np.arange(64, dtype=np.uint64)).sum(axis=2, dtype=np.uint64)
+        # group members: the background points of each group, in the groups' order
+        g_pptr, g_pts = [0], []
+        for L, uniq in enumerate(g_masks):
+            inv = np.searchsorted(uniq, a["bm"][L])
+            order = np.argsort(inv, kind="stable")
+            g_pts.append(order)
+            g_pptr.extend((g_pptr[-1] + np.cumsum(np.bincount(inv, minlength=len(uniq)))).tolist())
+        nsub = 1 << min(self.dense_max, self.max_enumerated, self.n_features)
+        pc = np.array([v.bit_count() for v in range(nsub)], dtype=i64)
+        c = np.ascontiguousarray
+        self._walk_ints = (np.array(roots, dtype=i64), c(np.concatenate(pfeat)), c(np.concatenate(left), dtype=i64),
+                           c(np.concatenate(right), dtype=i64), c(np.concatenate(leaf_of)), c(np.concatenate(isleft)),
+                           c(words.view(i64)), a["leaf_row0"], a["leaf_nout"], a["leaf_out0"], a["pf_ptr"], a["pf"],
+                           a["g_ptr"], a["g_mask"], np.array(g_pptr, dtype=i64),
+                           c(np.concatenate(g_pts), dtype=i64), a["bm"], pc)
+        lo, hi = (a["low"], a["high"]) if a["has_bounds"] else (np.zeros(0), np.zeros(0))
+        self._walk_floats = (c(np.concatenate(pthr)), a["g_w"], a["g_v"], a["g_wv"], a["coef"], a["intercept"],
+                             a["bg"], a["bw"], a["bbase"], a["hiB"], a["loB"], lo, hi)
+        self._walk_tabs = (a["Atab"], a["Btab"], a["SAA"], a["SAB"], a["SBB"], a["wtab"])
+        #: ``"walk"`` (default) or ``"scan"``: the pass without interactions (the scan is the reference the walk is
+        #: tested against; interactions always take it)
+        self.path = "walk"
 
     def predict(self, X: Any) -> np.ndarray:
         """The trees' (clipped) outputs ``(n, O)``, with the trees' own arithmetic (``TreeArrays.predict``)."""
@@ -231,12 +289,18 @@ class TreeShapModel:
         inter = np.empty((n, O, F, F) if interactions else (0, 0, 0, 0))
         counts = np.zeros((n, len(COUNT_NAMES)), dtype=np.int64)
         a = self._arrays
-        shap_rows(X, a["leaf_row0"], a["leaf_nout"], a["leaf_out0"], a["st_ptr"], a["st_feat"], a["st_thr"],
-                  a["st_left"], a["st_bit"], a["pf_ptr"], a["pf"], a["g_ptr"], a["g_mask"], a["g_w"], a["g_v"],
-                  a["g_wv"], a["coef"], a["intercept"], a["bm"], a["bg"], a["bw"], a["bbase"], a["hiB"], a["loB"],
-                  a["low"], a["high"], a["has_bounds"], a["Atab"], a["Btab"], a["SAA"], a["SAB"], a["SBB"],
-                  a["wtab"], a["w2tab"], self.max_enumerated, self.dense_max, bool(interactions), phi, pred, inter,
-                  counts)
+        if not interactions and self.path == "walk":
+            from .kernels import shap_rows_walk
+
+            shap_rows_walk(X, self._walk_ints, self._walk_floats, self._walk_tabs, self.max_enumerated,
+                           self.dense_max, phi, pred, counts)
+        else:
+            shap_rows(X, a["leaf_row0"], a["leaf_nout"], a["leaf_out0"], a["st_ptr"], a["st_feat"], a["st_thr"],
+                      a["st_left"], a["st_bit"], a["pf_ptr"], a["pf"], a["g_ptr"], a["g_mask"], a["g_w"], a["g_v"],
+                      a["g_wv"], a["coef"], a["intercept"], a["bm"], a["bg"], a["bw"], a["bbase"], a["hiB"],
+                      a["loB"], a["low"], a["high"], a["has_bounds"], a["Atab"], a["Btab"], a["SAA"], a["SAB"],
+                      a["SBB"], a["wtab"], a["w2tab"], self.max_enumerated, self.dense_max, bool(interactions), phi,
+                      pred, inter, counts)
         out = {"attributions": phi, "base_values": np.broadcast_to(self.base_values, (n, O)).copy(),
                "prediction": pred, "counts": counts}
         if interactions:
