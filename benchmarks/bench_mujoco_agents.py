@@ -1,6 +1,6 @@
 """Train the small MuJoCo PPO agents the Shapley-estimator benchmark explains (issue 26).
 
-Four tasks give four game sizes: Hopper-v5 (11 observations), HalfCheetah-v5 (17), Ant-v5 without
+Five tasks give four game sizes: Hopper-v5 (11 observations), HalfCheetah-v5 and Walker2d-v5 (17), Ant-v5 without
 contact forces (27) and Ant-v5 with them (105). Each agent is SB3 PPO with a fixed seed, trained on
 CPU with one thread until a wall-time cap, then evaluated; a weak agent is fine, since the estimator
 benchmark needs a realistic policy network, not a good walker. The zips go to ``benchmarks/agents/``
@@ -31,6 +31,7 @@ AGENTS_DIR = Path(__file__).resolve().parent / "agents"
 TASKS: dict[str, tuple[str, dict[str, Any]]] = {
     "hopper": ("Hopper-v5", {}),
     "halfcheetah": ("HalfCheetah-v5", {}),
+    "walker2d": ("Walker2d-v5", {}),
     "ant27": ("Ant-v5", {"include_cfrc_ext_in_observation": False}),
     "ant105": ("Ant-v5", {"include_cfrc_ext_in_observation": True}),
 }
