@@ -19,7 +19,7 @@ from xaiframe_cfe import CounterfactualExplainer
 from xaiframe_lime.explainer import LimeExplainer, min_budget_samples, weighted_ridge
 from xaiframe_lmt.explainer import LMTExplainer
 from xaiframe_shap.explainer import KernelShapExplainer
-from xaiframe_shap.sampled import MIN_PAIRS
+from xaiframe_shap.sampled import min_pairs
 from xaiframe_shap_amortized.explainer import AmortizedShapExplainer
 
 torch.set_num_threads(1)
@@ -140,7 +140,7 @@ def test_shap_generous_budget_is_exact_and_equals_shap(docking_shap):
 
 def test_shap_tiny_budget_is_sampled_efficient_and_its_error_estimate_is_honest(docking_shap):
     est, X, exact = docking_shap
-    est.set_params(time_budget_s=1e-4)  # below the minimum work: singletons, complements, MIN_PAIRS pairs
+    est.set_params(time_budget_s=1e-4)  # below the minimum work: min_pairs(m) sampled pairs, two rows each
     try:
         ratios = []
         for x, ref in zip(X, exact):
@@ -148,7 +148,9 @@ def test_shap_tiny_budget_is_sampled_efficient_and_its_error_estimate_is_honest(
             q, ex = e.extras["quality"], e.extras
             m = ex["n_varying_features"]
             assert not q["exact"] and not ex["exact_enumeration"]
-            assert q["n_coalitions"] == 2 * m + 2 * MIN_PAIRS < 2 ** m - 2
+            # the minimum, and said to be over the budget (sampled.py's "rows" design)
+            assert q["design"] == "rows" and q["minimum_only"] and not q["minimum_fits"] and "budget_note" in ex
+            assert min_pairs(m) <= q["n_pairs"] <= min_pairs(m) + m and q["n_rows"] == 2 * q["n_pairs"]
             assert q["std_error"] > 0 and len(q["std_error_per_output"]) == 5
             assert math.isclose(q["std_error"], math.sqrt(np.mean(np.square(q["std_error_per_output"]))))
             # efficiency holds exactly whatever was sampled

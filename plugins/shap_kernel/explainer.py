@@ -36,11 +36,18 @@ attributions sum to ``f(x) - E[f]``.
 Time budget: with ``time_budget_s`` (seconds, or ``"auto"`` = the domain's
 control period) explanations come from :mod:`xaiframe_shap.sampled`
 instead of shap: the exact answer when every coalition fits in the budget
-(the same values as shap's enumeration), else paired coalitions sampled in
-batches until the budget ends, with a standard error per attribution.
-``extras`` then carry ``time_budget_s``, ``elapsed_s``, ``budget_met`` and
-``quality = {"exact", "n_coalitions", "std_error", "std_error_per_output"}``
-(see :mod:`xaiframe.core.budget`). ``None`` (the default) is the shap path below.
+(the same values as shap's enumeration), else pairs of a kernel-drawn coalition
+and its complement, each with one background centre, sampled in batches until
+the predicted cost of the next batch and of the final solve no longer fits, with a standard error
+per attribution. Under ``"auto"`` the estimator *aims* at :data:`~xaiframe.core.budget.AUTO_BUDGET_FRACTION`
+(80 %) of the period (:func:`~xaiframe.core.budget.aim_budget`), leaving the rest to the runner's own
+work in the step; ``time_budget_s`` and ``budget_met`` stay the period's. ``extras`` then carry
+``time_budget_s``, ``elapsed_s``, ``budget_met``, ``budget_target_s`` (the time aimed at),
+``budget_auto_fraction`` (0.8 under ``"auto"``, 1.0 for a number) and ``quality = {"exact",
+"n_coalitions", "std_error", "std_error_per_output", "n_pairs", "n_rows", "minimum_only",
+"minimum_fits"}`` (``n_coalitions`` in coalitions over the whole background: black-box rows / ``k``;
+``minimum_fits`` false, with a ``budget_note``, when the budget cannot hold even the minimum estimate,
+which is then the answer; see :mod:`xaiframe.core.budget`). ``None`` (the default) is the shap path below.
 
 Seeding: shap samples coalitions with NumPy's global generator. Each
 explanation seeds it from ``(random_state, x)`` and restores the previous
@@ -58,7 +65,8 @@ from typing import Any
 import numpy as np
 
 from xaiframe.core.blackbox import BlackBox
-from xaiframe.core.budget import Deadline, budget_extras, check_budget_param, control_period_of, resolve_budget, within_budget
+from xaiframe.core.budget import (AUTO_BUDGET_FRACTION, Deadline, aim_budget, budget_extras, check_budget_param, control_period_of,
+                                  resolve_budget, within_budget)
 from xaiframe.core.explainer import (Explainer, ExplainerTags, FitData, check_bool_param, check_int_param,
                                 check_choice_param, check_number_param, check_seed_param, short_repr)
 from xaiframe.core.explanation import AttributionExplanation
@@ -129,10 +137,11 @@ class KernelShapExplainer(Explainer):
         ``n_jobs=1`` to float32 precision, not bitwise. Ignored by the shap backend and the sampled path.
     time_budget_s:
         ``None`` (no budget, shap's estimate), a number of seconds per explanation or ``"auto"`` (the
-        domain's control period; no budget when unknown): the anytime estimator of
-        :mod:`xaiframe_shap.sampled`, read at explain time (``set_params`` on a fitted explainer
-        works). ``nsamples`` then caps the coalitions (at least the ``2M`` singletons and their
-        complements plus ``2 * MIN_PAIRS`` sampled ones are evaluated whatever the budget).
+        domain's control period, of which the estimator aims at 80 %; no budget when unknown): the
+        anytime estimator of :mod:`xaiframe_shap.sampled`, read at explain time (``set_params`` on a
+        fitted explainer works). ``nsamples`` then caps the work at ``nsamples × n_background`` black-box
+        rows (at least :func:`~xaiframe_shap.sampled.min_pairs` sampled pairs, two rows each, are
+        evaluated whatever the budget).
 
     ``validate_params()`` checks them before any work: ``backend`` ``"native"`` or ``"shap"``, ``n_jobs`` an integer from 1 to :data:`MAX_JOBS`, ``n_background`` and ``n_background_states`` integers
     from 1 to ``xaiframe.core.limits.MAX_SAMPLES`` with ``n_background <= n_background_states``, ``nsamples``
@@ -228,7 +237,8 @@ class KernelShapExplainer(Explainer):
         self.max_coalitions_ = 2 ** self.n_features_ - 2
         self.control_period_s_ = control_period_of(data.domain)
         self.anytime_ = AnytimeKernelShap(black_box, self.background_.data, self.background_.weights,
-                                          self.expected_value_)
+                                          self.expected_value_, getattr(self, "background_outputs_", None)
+                                          if self.backend_ == "native" else None)
         if self.backend_ == "native":
             self.exact_ = ExactKernelShap(self.background_.data, self.background_.weights, self.expected_value_)
             if self.n_features_ > 1 and self._coalitions() >= self.max_coalitions_:
@@ -243,7 +253,7 @@ class KernelShapExplainer(Explainer):
     def _explain(self, x: np.ndarray) -> AttributionExplanation:
         budget = resolve_budget(self.time_budget_s, self.control_period_s_)
         if budget is not None:
-            return self._explain_budgeted(x, budget)
+            return self._explain_budgeted(x, budget, aim_budget(self.time_budget_s, self.control_period_s_))
         if self.backend_ == "native":
             return self._explain_native(x)
         saved = np.random.get_state()
@@ -332,9 +342,10 @@ class KernelShapExplainer(Explainer):
         state.pop("_pools", None)  # threads do not travel (Ray, copies); the copy starts its own on first use
         return state
 
-    def _explain_budgeted(self, x: np.ndarray, budget: float) -> AttributionExplanation:
-        """The anytime estimate within ``budget`` seconds (:mod:`xaiframe_shap.sampled`)."""
-        deadline = Deadline(budget)
+    def _explain_budgeted(self, x: np.ndarray, budget: float, target: float | None = None) -> AttributionExplanation:
+        """The anytime estimate aiming at ``target`` seconds (default ``budget``), judged against ``budget``."""
+        target = budget if target is None else float(target)
+        deadline = Deadline(target)
         seed = None if self.random_state is None else state_seed(self.random_state, x)
         rng = np.random.default_rng(seed)
         prediction = self.black_box_(x[None, :])[0]
@@ -344,6 +355,12 @@ class KernelShapExplainer(Explainer):
                                   "n_varying_features": res.n_varying, "n_background": int(self.n_background)}
         elapsed = deadline.elapsed()
         extras.update(budget_extras(budget, elapsed, within_budget(budget, elapsed), res.quality()))
+        extras["budget_target_s"] = target
+        extras["budget_auto_fraction"] = AUTO_BUDGET_FRACTION if isinstance(self.time_budget_s, str) else 1.0
+        if not res.minimum_fits:
+            extras["budget_note"] = (f"the budget ({target * 1e3:.3g} ms aimed at) cannot hold the minimum estimate "
+                                     f"({res.n_pairs} sampled pairs and their solve took {elapsed * 1e3:.3g} ms); "
+                                     f"this is that minimum, over the budget")
         return AttributionExplanation(method=self.name, state=x, attributions=res.attributions,
                                       base_values=self.expected_value_, feature_names=self.feature_names_,
                                       output_names=self.output_names_, prediction=prediction, extras=extras)

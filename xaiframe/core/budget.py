@@ -14,6 +14,18 @@ With a budget in force an explanation's ``extras`` carry
 own time on the monotonic clock), ``budget_met`` and ``quality`` (a
 method-specific dict saying how good the answer is).
 
+Aiming below the period. ``"auto"`` offline resolves to the whole control
+period, but the runner's own work on a step (the agent's call, recording the
+explanation) is inside the same period, so an explainer that spends all of it
+misses the deadline (measured: ``shap_kernel`` on Hopper-v5's 8 ms). An
+explainer may therefore *aim* at :func:`aim_budget`: for ``"auto"``
+:data:`AUTO_BUDGET_FRACTION` (80 %) of the period, for a number the number
+itself (a live engine that sets one has already allowed for its own
+overhead). ``time_budget_s`` in the extras stays the budget of
+:func:`resolve_budget` (the deadline, against which ``budget_met`` is
+judged); an explainer that aims lower says so in its extras
+(``shap_kernel``: ``budget_target_s`` and ``budget_auto_fraction``).
+
 Tolerance. A budget is *met* when ``elapsed <= budget * (1 + BUDGET_REL_TOL)
 + BUDGET_ABS_TOL_S`` (10 % + 2 ms). An anytime explainer decides between
 batches of work, from the time the batches so far took, whether one more
@@ -33,8 +45,8 @@ from typing import Any
 
 from xaiframe.core.validation import short_repr
 
-__all__ = ["MAX_BUDGET_S", "BUDGET_REL_TOL", "BUDGET_ABS_TOL_S", "check_budget_param", "resolve_budget",
-           "control_period_of", "within_budget", "Deadline", "budget_extras"]
+__all__ = ["MAX_BUDGET_S", "BUDGET_REL_TOL", "BUDGET_ABS_TOL_S", "AUTO_BUDGET_FRACTION", "check_budget_param",
+           "resolve_budget", "aim_budget", "control_period_of", "within_budget", "Deadline", "budget_extras"]
 
 #: longest budget accepted, in seconds (an hour: beyond it a "budget" is a typo)
 MAX_BUDGET_S = 3600.0
@@ -42,6 +54,9 @@ MAX_BUDGET_S = 3600.0
 BUDGET_REL_TOL = 0.10
 #: absolute part of the tolerance of :func:`within_budget`, seconds
 BUDGET_ABS_TOL_S = 0.002
+#: share of the control period :func:`aim_budget` gives an explainer under offline ``"auto"`` (the rest is the
+#: runner's: the agent's call and recording the explanation happen inside the same period)
+AUTO_BUDGET_FRACTION = 0.8
 
 _clock = time.perf_counter  # monotonic, the finest clock Python has
 
@@ -93,6 +108,21 @@ def resolve_budget(value: Any, control_period_s: float | None) -> float | None:
     if isinstance(value, str):
         return None if control_period_s is None else float(control_period_s)
     return float(value)
+
+
+def aim_budget(value: Any, control_period_s: float | None, fraction: float = AUTO_BUDGET_FRACTION) -> float | None:
+    """The seconds an explainer should aim at for ``time_budget_s=value``, or ``None`` for no budget.
+
+    ``"auto"`` is ``fraction`` (default :data:`AUTO_BUDGET_FRACTION`, 80 %) of ``control_period_s``
+    (``None`` when that is unknown); a number is itself; ``None`` is ``None``. The deadline an explanation
+    reports and is judged against stays :func:`resolve_budget`'s.
+    """
+    budget = resolve_budget(value, control_period_s)
+    if budget is None or not isinstance(value, str):
+        return budget
+    if not (isinstance(fraction, (int, float)) and 0.0 < float(fraction) <= 1.0):
+        raise ValueError(f"fraction must be a number in (0, 1], got {short_repr(fraction)}")
+    return float(fraction) * budget
 
 
 def within_budget(budget_s: float, elapsed_s: float) -> bool:
