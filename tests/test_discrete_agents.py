@@ -103,7 +103,7 @@ def test_dqn_explains_each_actions_q_value(agents):
 @pytest.mark.parametrize("output", ["probs", "logits"])
 def test_categorical_policies_explain_probabilities_or_logits(agents, name, output):
     if name not in agents:
-        pytest.skip("LunarLander-v3 needs Box2D: pip install 'gymnasium[box2d]'")
+        pytest.skip("LunarLander-v3 needs Box2D: pip install box2d")
     model, gid, path = agents[name]
     kwargs = {} if output == "probs" else {"discrete_output": "logits"}
     env, bb, _ = resolve(gid, path, register=False, **kwargs)
