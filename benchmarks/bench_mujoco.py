@@ -40,8 +40,8 @@ import numpy as np
 import pandas as pd
 
 AGENTS = Path(__file__).resolve().parent / "agents"
-TASKS = {"hopper": "Hopper-v5", "halfcheetah": "HalfCheetah-v5", "ant27": "xaiframe_bench/Ant27-v5",
-         "ant105": "Ant-v5"}
+TASKS = {"hopper": "Hopper-v5", "halfcheetah": "HalfCheetah-v5", "walker2d": "Walker2d-v5",
+         "ant27": "xaiframe_bench/Ant27-v5", "ant105": "Ant-v5"}
 METHODS = ("lmt", "lmt_shap", "shap_kernel", "lime", "cfe")
 BUDGETED = ("shap_kernel", "lime", "cfe")
 ON_POLICY = {"episodes": 60, "noise_episodes": 20, "kick_episodes": 20, "rounds": 1, "validation_episodes": 5}
