@@ -201,7 +201,7 @@ class TreeShapModel:
         self._build_walk(trees, bg, g_mask)
 
     def _build_walk(self, trees: list[TreeArrays], bg: np.ndarray, g_masks: list[np.ndarray]) -> None:
-        """The walk pass's arrays (``kernels.shap_rows_walk``): the trees' nodes in one forest, per node the bit set
+        """The walk pass's arrays (``walk.shap_rows_walk``): the trees' nodes in one forest, per node the bit set
         of the background points its parent's split sends to it, and per group its member points."""
         a, i64 = self._arrays, np.int64
         K = len(bg)
@@ -290,7 +290,7 @@ class TreeShapModel:
         counts = np.zeros((n, len(COUNT_NAMES)), dtype=np.int64)
         a = self._arrays
         if not interactions and self.path == "walk":
-            from .kernels import shap_rows_walk
+            from .walk import shap_rows_walk  # lazy as shap_rows: numba
 
             shap_rows_walk(X, self._walk_ints, self._walk_floats, self._walk_tabs, self.max_enumerated,
                            self.dense_max, phi, pred, counts)
