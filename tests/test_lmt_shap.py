@@ -269,13 +269,25 @@ def test_registered_and_listed(capsys):
     assert set(LMTExplainer.param_names()) < set(LMTShapExplainer.param_names())  # every lmt parameter
 
 
-def test_check_explainer_passes():
-    # check_explainer holds an efficiency=True explainer's prediction to the black box's: a linear black box, which
-    # the tree fits exactly, keeps that check meaningful for a surrogate (efficiency itself is tested above to 1e-12)
-    linear = BlackBox.from_callable(lambda X: X @ np.array([[1.0, 0.5], [-2.0, 0.0], [0.25, 1.0]]) + [0.1, 0.0],
-                                    FEATURES, ("y", "k"), name="linear")
-    wide = FitData(BoxDomain(FEATURES, ("y", "k"), [-1.0] * 3, [1.0] * 3, [-9.0, -9.0], [9.0, 9.0]))
-    check_explainer(small(n_background=10, n_background_states=200), linear, wide, efficiency_atol=1e-6)
+def test_check_explainer_passes(bb, data):
+    # check_explainer holds a surrogate's prediction to its own model (surrogate_black_box()): on a nonlinear black
+    # box the tree is not exact, and efficiency is still checked tightly against the tree it explains
+    check_explainer(small(n_background=10, n_background_states=200), bb, data, efficiency_atol=1e-9)
+
+
+def test_check_explainer_catches_a_surrogate_that_misreports_its_prediction(bb, data):
+    from xaiframe.testing import ComplianceError
+
+    class Lying(LMTShapExplainer):
+        def _explain(self, x):
+            expl = super()._explain(x)
+            expl.prediction = expl.prediction + 0.5  # not the tree's (nor the black box's) prediction
+            expl.base_values = expl.base_values + 0.5  # keeps sum(phi) = prediction - base: only the source is wrong
+            return expl
+
+    with pytest.raises(ComplianceError, match="surrogate's"):
+        check_explainer(Lying(n_samples=2000, max_leaves=8, random_state=3, n_background=10, n_background_states=200),
+                        bb, data, efficiency_atol=1e-9)
 
 
 def test_same_tree_as_lmt_and_same_background_as_shap_kernel(bb, data):

@@ -133,6 +133,7 @@ def _clone(explainer: Explainer) -> Explainer:
 
 def _check_explanation(explainer: Explainer, expl: Any, black_box: BlackBox, x: np.ndarray,
                        efficiency_atol: float) -> None:
+    """One explanation's contract; ``explainer`` is the fitted instance (a surrogate's own model is checked)."""
     tags = explainer.tags
     names = (black_box.feature_names, black_box.output_names)
     if tags.kind == "attribution":
@@ -147,9 +148,12 @@ def _check_explanation(explainer: Explainer, expl: Any, black_box: BlackBox, x: 
         if tags.efficiency:
             if expl.prediction is None:
                 _fail(explainer, "efficiency", "tagged efficiency=True but the explanation has no prediction")
-            fx = black_box(x)[0]
+            # a surrogate explains its own model: its prediction is the surrogate's, not the black box's
+            own = tags.surrogate and callable(getattr(explainer, "surrogate_black_box", None))
+            fx = (explainer.surrogate_black_box() if own else black_box)(x)[0]
             if not np.allclose(expl.prediction, fx, atol=efficiency_atol, rtol=0):
-                _fail(explainer, "efficiency", f"prediction {expl.prediction} is not the black box's {fx}")
+                whose = "surrogate's (surrogate_black_box())" if own else "black box's"
+                _fail(explainer, "efficiency", f"prediction {expl.prediction} is not the {whose} {fx}")
             gap = expl.attributions.sum(axis=1) - (expl.prediction - expl.base_values)
             if np.max(np.abs(gap)) > efficiency_atol:
                 _fail(explainer, "efficiency", f"attributions miss prediction - base_values by {np.max(np.abs(gap)):.3g}")
@@ -252,18 +256,18 @@ def check_explainer(explainer: Explainer, black_box: BlackBox, data: FitData, n_
     single = [_call(explainer, "explain on valid states", est.explain, x) for x in X]
     batch = _call(explainer, "explain_batch on valid states", est.explain_batch, X)
     for x, expl in zip(X, single):
-        _check_explanation(explainer, expl, black_box, x, efficiency_atol)
+        _check_explanation(est, expl, black_box, x, efficiency_atol)
     if len(batch) != len(X):
         _fail(explainer, "explain_batch", f"returned {len(batch)} explanations for {len(X)} states")
     for x, b in zip(X, batch):
-        _check_explanation(explainer, b, black_box, x, efficiency_atol)
+        _check_explanation(est, b, black_box, x, efficiency_atol)
 
     # repeated calls: an explainer that keeps state between calls must not break on a later one
     for i in range(REPEATED_CALLS):
         x = X[i % len(X)]
         again = _call(explainer, f"explain, call {len(X) + i + 1} (repeated calls on the same fitted instance)",
                       est.explain, x)
-        _check_explanation(explainer, again, black_box, x, efficiency_atol)
+        _check_explanation(est, again, black_box, x, efficiency_atol)
         if explainer.tags.deterministic and not _explanations_equal(again, single[i % len(X)]):
             _fail(explainer, "determinism", f"call {len(X) + i + 1} explained state {i % len(X)} differently "
                                             f"than the first call did")
@@ -329,7 +333,7 @@ def check_time_budget(explainer: Explainer, black_box: BlackBox, data: FitData, 
             wall = time.perf_counter() - t0
             walls.append(wall)
             _check_budget_extras(explainer, expl, float(time_budget_s), wall)
-            _check_explanation(explainer, expl, black_box, x, efficiency_atol)
+            _check_explanation(est, expl, black_box, x, efficiency_atol)
             if within_budget(float(time_budget_s), wall):
                 break
         else:
