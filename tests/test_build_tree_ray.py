@@ -124,7 +124,7 @@ def test_ray_builds_the_local_tree(ray_backend):
 def test_build_tree_on_ray_saves_the_local_file(tmp_path, ray_backend, capsys):
     """Pendulum, 3 seeds and 2 Algorithm 2 rounds (the rounds stay in the driver, each round's trees fan out)."""
     common = ["build-tree", "--env", "pendulum", "--leaves", "16", "--samples", "1500", "--episodes", "1",
-              "--seeds", "3", "--iterations", "2", "--no-progress"]
+              "--seeds", "3", "--iterations", "2", "--no-on-policy", "--no-progress"]
     assert main([*common, "--out", str(tmp_path / "local.json")]) == 0, capsys.readouterr().err
     assert main([*common, "--backend", "ray", "--out", str(tmp_path / "ray.json")]) == 0, capsys.readouterr().err
     docs = [json.loads((tmp_path / f).read_text()) for f in ("local.json", "ray.json")]
