@@ -5,7 +5,10 @@ seeded deterministic episode gives the explained states and a ``k``-state backgr
 same episode); the game is ``v(S) = mean_k f(x_S, c_k)`` with ``f`` the clipped action mean (NumPy copy of
 the actor, ``shapley_game.py``). At each budget of coalitions (game rows; ``k`` black-box rows each) it runs
 
-* ours (``xaiframe_shap.estimators``): ``kernel``, ``leverage``, ``neyman``, ``permutation``;
+* ours (``xaiframe_shap.estimators``): ``kernel``, ``leverage``, ``neyman``, ``cubic`` (``neyman`` draws with the
+  cubic regression adjustment), ``permutation``; each told which players are null (``active``: a feature equal
+  to the background state's value, per background state for ``/bg``, in every state for the shared draw;
+  shap's ``KernelExplainer`` drops the latter too);
 * shap's ``KernelExplainer`` (``nsamples``, ``l1_reg=False``: its default feature selection below 20 % of the coalitions made it worse) and ``PermutationExplainer`` (``max_evals``), rows counted at the
   model;
 * shapiq's ``KernelSHAP``, ``UnbiasedKernelSHAP``, ``PermutationSamplingSV``, ``SVARM`` in their own venv
@@ -14,7 +17,7 @@ the actor, ``shapley_game.py``). At each budget of coalitions (game rows; ``k`` 
 
 and prints the mean relative L2 error ``‖φ̂ - φ‖ / ‖φ‖`` (all actions and features of a state; mean over
 states and seeds) against a reference: exact enumeration up to 17 features, else the mean of ``--ref-reps``
-independent ``leverage`` runs of ``--ref-coalitions`` each (its standard error from their spread is printed).
+independent ``cubic/bg`` runs of ``--ref-coalitions`` each (its standard error from their spread is printed).
 Then the ratio of our default to the best peer at 2 000 and 20 000 coalitions, and a plot (``--plot``).
 
     OMP_NUM_THREADS=1 nice -n 10 .venv/bin/python benchmarks/bench_shapley_estimators.py --plot docs/shapley_estimators.png
@@ -79,10 +82,12 @@ def make_game(task: str, n_states: int, k: int, out: Path, agents: Path, seed: i
 
 
 def reference(game, rows_game, m: int, delta: np.ndarray, deltas: np.ndarray, n_ref: int, reps: int,
-              seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """``(φ, its standard error)``: exact up to 17 players, else the mean of ``reps`` ``neyman/bg`` runs of ``n_ref``.
+              seed: int, active: np.ndarray | None = None, estimator: str = "cubic") -> tuple[np.ndarray, np.ndarray]:
+    """``(φ, its standard error)``: exact up to 17 players, else the mean of ``reps`` ``estimator``/bg runs of
+    ``n_ref`` (``--ref-estimator``: ``cubic``, the most accurate measured, or e.g. ``neyman``, a reference that
+    shares nothing with the winner's regression adjustment).
 
-    The most accurate estimator measured, on seeds no benchmarked run uses; its standard error is the spread of
+    On seeds no benchmarked run uses; its standard error is the spread of
     the replicates over ``√reps``. Errors are also reported with the reference's variance taken out
     (``‖φ̂ - φ_ref‖² - ‖se_ref‖²``: the two are independent).
     """
@@ -91,8 +96,8 @@ def reference(game, rows_game, m: int, delta: np.ndarray, deltas: np.ndarray, n_
         phi = (L @ game(Z) + np.outer(a, delta)).T
         return phi, np.zeros_like(phi)
     k = len(deltas)
-    runs = [per_background("neyman", rows_game, m, np.ones(k), deltas, n_ref,
-                           np.random.default_rng(10_000 + seed * 100 + r)).phi for r in range(reps)]
+    runs = [per_background(estimator, rows_game, m, np.ones(k), deltas, n_ref,
+                           np.random.default_rng(10_000 + seed * 100 + r), active=active).phi for r in range(reps)]
     R = np.stack(runs)
     return R.mean(axis=0), R.std(axis=0, ddof=1) / np.sqrt(reps)
 
@@ -146,6 +151,7 @@ def main() -> None:
     ap.add_argument("--budgets", default="500,1000,2000,5000,10000,20000")
     ap.add_argument("--ref-coalitions", type=int, default=100_000)
     ap.add_argument("--ref-reps", type=int, default=6)
+    ap.add_argument("--ref-estimator", default="cubic", help="estimator of the reference beyond 17 features")
     ap.add_argument("--shapiq-python", default="/tmp/shapiq-venv/bin/python", help="'' skips shapiq")
     ap.add_argument("--shapiq-variants", default="", help="comma-separated (shapiq_runner.VARIANTS); '' = all")
     ap.add_argument("--agents", default=str(AGENTS), help="where the agents' zips and JSON sidecars are")
@@ -182,7 +188,9 @@ def main() -> None:
         for i, x in enumerate(states):
             game, delta = shapley_game.value_function(f, x, bg)
             rows_game, deltas = shapley_game.row_games(f, x, bg)
-            ref, ref_sd = reference(game, rows_game, m, delta, deltas, args.ref_coalitions, args.ref_reps, i)
+            active = x[None, :] != bg  # (k, m): a feature equal to the background state's value is a null player
+            ref, ref_sd = reference(game, rows_game, m, delta, deltas, args.ref_coalitions, args.ref_reps, i, active,
+                                    args.ref_estimator)
             refs.append(ref)
             ref_se.append(float(np.linalg.norm(ref_sd) / np.linalg.norm(ref)))
             print(f"{task}: state {i + 1}/{len(states)}: reference done ({time.perf_counter() - t0:.0f} s)", flush=True)
@@ -191,9 +199,10 @@ def main() -> None:
                     for meth in OURS:
                         rng = np.random.default_rng(1000 * s + i)
                         if meth.endswith("/bg"):
-                            r = per_background(meth[:-3], rows_game, m, np.ones(len(bg)), deltas, b, rng)
+                            r = per_background(meth[:-3], rows_game, m, np.ones(len(bg)), deltas, b, rng,
+                                               active=active)
                         else:
-                            r = estimate(meth, game, m, delta, b, rng)
+                            r = estimate(meth, game, m, delta, b, rng, active=active.any(axis=0))
                         err[meth][b].append(rel_err(r.phi, ref))
                         err_c[meth][b].append(corrected(err[meth][b][-1], ref_se[-1]))
                         spent[meth][b].append(r.n_coalitions)

@@ -196,7 +196,7 @@ def test_shap_kernel_sampled_mode_beats_the_previous_estimator_per_row():
     kw = dict(n_background=6, n_background_states=200, random_state=0)
     exact = KernelShapExplainer(**kw).fit(bb, data)
     sampled = KernelShapExplainer(nsamples=200, **kw).fit(bb, data)
-    assert default_estimator(10) == "neyman"
+    assert default_estimator(10) == "cubic"
     X = data.domain.sample_states(8, np.random.default_rng(4))
     new, old = [], []
     for x in X:

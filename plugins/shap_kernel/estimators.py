@@ -26,6 +26,17 @@ The standard error is the stratified sandwich: ``Cov φ = P (Σ_h W_h² (1 - n_h
 a pair's influence ``z e + z̄ ē`` (``e`` the residuals of the fit) and ``P`` the constrained inverse; enumerated
 strata add nothing (finite-population correction).
 
+``cubic``: the ``neyman`` draw with a regression adjustment (:func:`fit_cubic`): the pairs' odd parts are
+fitted on the linear terms plus the triple interactions of the features with the largest attributions (±1
+coding, triples ridge-shrunk), and ``φ`` is the exact Shapley value of that cubic, which equals the cubic's
+Shapley value plus Kernel SHAP of the residual game (Frisch-Waugh): a control variate for the order-3
+interactions that paired Kernel SHAP leaks, fitted on the coalitions already evaluated (no extra rows),
+efficient and exact when enumerated. The Neyman allocation then uses the residuals' spreads.
+
+Null players (``active`` of :func:`estimate` / :func:`per_background`): a feature equal to a background row's
+value cannot change that row's game; its attribution there is 0 and that row's game is played on the others
+(fewer strata, smaller regressions; the budget a small row cannot use goes to the other rows).
+
 ``permutation`` (:func:`antithetic_permutation_shap`): the average marginal contribution along random feature
 orders, each order followed by its reverse (antithetic: exact for order-2 games too). An order costs ``m - 1``
 rows (``v(∅)`` and ``v(N)`` are known); efficiency holds for each order; the standard error is the spread of
@@ -41,6 +52,8 @@ from math import comb
 import numpy as np
 
 from xaiframe.core.budget import Deadline
+
+from .paired_fit import fit_cubic, fit_paired, stratum_spread
 
 __all__ = [
     "COST_MARGIN",
@@ -60,15 +73,13 @@ __all__ = [
 Game = Callable[[np.ndarray], np.ndarray]
 
 #: the estimator names :func:`estimate` accepts
-ESTIMATORS = ("kernel", "leverage", "neyman", "permutation")
+ESTIMATORS = ("kernel", "leverage", "neyman", "cubic", "permutation")
 #: share of the budget the ``neyman`` pilot spends (with ``leverage`` shares) before re-allocating the rest
 PILOT_SHARE = 0.3
 #: most players: a coalition is drawn as ``m`` uniforms, and beyond this the regression's m×m solve dominates
 MAX_FEATURES = 2000
 #: the first phase's cost per pair is inflated by this before deciding how much more fits a deadline
 COST_MARGIN = 1.2
-#: pairs per block when the standard error is accumulated
-CHUNK = 2048
 
 
 @dataclass
@@ -160,18 +171,6 @@ def _draw_pairs(m: int, s: int, n: int, total: int, rng: np.random.Generator, se
 
 
 # ------------------------------------------------------------------------------------------ regression
-def _constrained_solve(Z: np.ndarray, y: np.ndarray, w: np.ndarray, delta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``min Σ w (y - Zφ)²`` with ``Σ φ = delta`` exactly: ``(φ (m, n_out), P (m, m))``, ``P`` the constrained inverse."""
-    A = Z.T @ (w[:, None] * Z)
-    b = Z.T @ (w[:, None] * y)
-    ones = np.ones(len(A))
-    A_inv = np.linalg.pinv(A, hermitian=True)
-    a1 = A_inv @ ones
-    denom = float(ones @ a1)
-    P = A_inv - np.outer(a1, a1) / denom
-    phi = P @ b + np.outer(a1 / denom, delta)
-    phi += (delta - phi.sum(axis=0)) / len(phi)  # rounding: efficiency to the last bit
-    return phi, P
 
 
 def _check(m: int, n_coalitions: int, delta: np.ndarray) -> None:
@@ -186,8 +185,10 @@ def _check(m: int, n_coalitions: int, delta: np.ndarray) -> None:
 class _Design:
     """One game's stratified draw: the coalitions drawn per stratum, their values, and the regression on them."""
 
-    def __init__(self, game: Game, m: int, delta: np.ndarray, rng: np.random.Generator) -> None:
-        self.game, self.m, self.delta, self.rng = game, m, delta, rng
+    def __init__(self, game: Game, m: int, delta: np.ndarray, rng: np.random.Generator, cubic: bool = False,
+                 index: np.ndarray | None = None) -> None:
+        self.game, self.m, self.delta, self.rng, self.cubic = game, m, delta, rng, cubic
+        self.index = np.arange(m) if index is None else index  # the players' columns in the caller's game
         strata = _strata(m)
         self.s = np.array([h[0] for h in strata])
         self.cap = np.array([h[1] for h in strata], dtype=np.int64)  # pairs in each stratum
@@ -229,12 +230,17 @@ class _Design:
 
     def fit(self, with_var: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
         """The stratified regression over what was drawn: ``(φ (m, n_out), P, variance (m, n_out), exact)``."""
-        return _fit(self.drawn, self.values, self.W, self.cap, self.m, self.delta, with_var)
+        if self.cubic:
+            return fit_cubic(self.drawn, self.values, self.W, self.cap, self.m, self.delta, with_var)[:4]
+        return fit_paired(self.drawn, self.values, self.W, self.cap, self.m, self.delta, with_var)
 
     def spread(self) -> np.ndarray:
         """``S_h`` per stratum on a pilot fit; strata with fewer than two pairs get the largest one measured."""
-        phi, P = self.fit()[:2]
-        spread = _stratum_spread(self.drawn, self.values, phi, P, self.m)
+        if self.cubic:
+            spread = fit_cubic(self.drawn, self.values, self.W, self.cap, self.m, self.delta, True)[4]
+        else:
+            phi, P = self.fit()[:2]
+            spread = stratum_spread(self.drawn, self.values, phi, P, self.m)
         fallback = float(np.max(spread)) if np.any(spread > 0) else 1.0
         return np.where(self.have() >= 2, np.maximum(spread, 1e-12 * fallback), fallback)
 
@@ -245,13 +251,16 @@ class _Design:
 
 def stratified_kernel_shap(game: Game, m: int, delta: np.ndarray, n_coalitions: int, rng: np.random.Generator,
                            allocation: str = "leverage") -> EstimateResult:
-    """Paired, size-stratified Kernel SHAP without replacement (see the module docstring) in ``n_coalitions`` rows."""
+    """Paired, size-stratified Kernel SHAP without replacement (see the module docstring) in ``n_coalitions`` rows.
+
+    ``allocation="cubic"``: the ``neyman`` draw with the cubic regression adjustment of :func:`fit_cubic`.
+    """
     delta = np.asarray(delta, dtype=np.float64).reshape(-1)
     _check(m, n_coalitions, delta)
     _check_allocation(allocation)
-    d = _Design(game, m, delta, rng)
+    d = _Design(game, m, delta, rng, cubic=allocation == "cubic")
     pairs_budget = max(int(n_coalitions) // 2, 1)
-    if allocation == "neyman" and pairs_budget < d.cap.sum():
+    if allocation in ("neyman", "cubic") and pairs_budget < d.cap.sum():
         d.draw(np.minimum(_water_fill(d.sizes_n, d.cap, _pilot_pairs(pairs_budget, len(d.cap), m)), pairs_budget))
         d.draw(_top_up(d.W * d.spread(), d.cap, d.have(), pairs_budget))
     else:
@@ -260,8 +269,8 @@ def stratified_kernel_shap(game: Game, m: int, delta: np.ndarray, n_coalitions: 
 
 
 def _check_allocation(allocation: str) -> None:
-    if allocation not in ("kernel", "leverage", "neyman"):
-        raise ValueError(f"allocation must be 'kernel', 'leverage' or 'neyman', got {allocation!r}")
+    if allocation not in ("kernel", "leverage", "neyman", "cubic"):
+        raise ValueError(f"allocation must be 'kernel', 'leverage', 'neyman' or 'cubic', got {allocation!r}")
 
 
 def _top_up(target: np.ndarray, cap: np.ndarray, have: np.ndarray, total: int) -> np.ndarray:
@@ -281,85 +290,6 @@ def _pilot_pairs(pairs_budget: int, n_strata: int, m: int) -> int:
     singular (measured at 105 players: 104 pilot pairs and no top-up gave a relative error of 2.6).
     """
     return min(max(int(PILOT_SHARE * pairs_budget), 2 * n_strata, 2 * m), pairs_budget)
-
-
-def _fit(drawn: list[list[np.ndarray]], values: list[list[np.ndarray]], W: np.ndarray, cap: np.ndarray, m: int,
-         delta: np.ndarray, with_var: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
-    """The stratified regression over what was drawn: ``(φ (m, n_out), P, variance (m, n_out), exact)``."""
-    Zs, ys, ws = [], [], []
-    for h, d in enumerate(drawn):
-        if not d:
-            continue
-        z = np.concatenate(d)
-        n = len(z)
-        vz, vc = _split(values[h], d)
-        Zs.append(np.concatenate([z, ~z]).astype(np.float64))
-        ys.append(np.concatenate([vz, vc]))
-        ws.append(np.full(2 * n, W[h] / (2.0 * n)))
-    Z, y, w = np.concatenate(Zs), np.concatenate(ys), np.concatenate(ws)
-    phi, P = _constrained_solve(Z, y, w, delta)
-    n_have = np.array([sum(len(z) for z in d) for d in drawn])
-    exact = bool(np.all(n_have >= cap))
-    if not with_var:
-        return phi, P, np.zeros_like(phi), exact
-    per_pair: dict[int, np.ndarray] = {}  # each sampled stratum's covariance of one pair's influence
-    for h, d in enumerate(drawn):
-        n = int(n_have[h])
-        if n < 2 or n >= cap[h]:
-            continue  # enumerated: no sampling variance; a single pair: below
-        z = np.concatenate(d).astype(np.float64)
-        vz, vc = _split(values[h], d)
-        s1 = np.zeros((m, phi.shape[1]))
-        s2 = np.zeros((m, m, phi.shape[1]))
-        for a in range(0, n, CHUNK):  # in chunks: (n, m, n_out) influences of a large draw would not fit memory
-            u = _influence(z[a:a + CHUNK], vz[a:a + CHUNK], vc[a:a + CHUNK], phi)
-            s1 += u.sum(axis=0)
-            for o in range(u.shape[2]):  # one BLAS product per output (einsum would not use BLAS here)
-                s2[:, :, o] += u[:, :, o].T @ u[:, :, o]
-        per_pair[h] = (s2 - np.einsum("io,jo->ijo", s1, s1) / n) / (n - 1)
-    # a stratum sampled with one pair has no spread of its own: it gets the widest per-pair spread measured
-    widest = max(per_pair.values(), key=lambda c: float(np.trace(c.sum(axis=2)))) if per_pair else None
-    cov = np.zeros((m, m, phi.shape[1]))
-    for h in range(len(drawn)):
-        n = int(n_have[h])
-        if n < 1 or n >= cap[h]:
-            continue
-        c = per_pair.get(h, widest)
-        if c is None:
-            return phi, P, np.full_like(phi, np.nan), exact  # nothing sampled twice: no error estimate
-        cov += (W[h] / 2.0) ** 2 * (1.0 - n / float(cap[h])) * c / n
-    var = np.einsum("ai,ijo,aj->ao", P, cov, P)
-    return phi, P, var, exact
-
-
-def _split(values: list[np.ndarray], drawn: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-    """The values of the drawn coalitions and of their complements, batch by batch (each batch is ``[z; z̄]``)."""
-    vz, vc = [], []
-    for v, z in zip(values, drawn):
-        vz.append(v[: len(z)])
-        vc.append(v[len(z):])
-    return np.concatenate(vz), np.concatenate(vc)
-
-
-def _influence(z: np.ndarray, vz: np.ndarray, vc: np.ndarray, phi: np.ndarray) -> np.ndarray:
-    """A pair's term ``z e + z̄ ē`` of the normal equations at ``φ``: ``(n, m, n_out)``."""
-    zc = 1.0 - z
-    e, ec = vz - z @ phi, vc - zc @ phi
-    return z[:, :, None] * e[:, None, :] + zc[:, :, None] * ec[:, None, :]
-
-
-def _stratum_spread(drawn: list[list[np.ndarray]], values: list[list[np.ndarray]], phi: np.ndarray, P: np.ndarray,
-                    m: int) -> np.ndarray:
-    """``S_h``: the root mean square (over features and outputs) spread of ``P u`` within each stratum."""
-    out = np.zeros(len(drawn))
-    for h, d in enumerate(drawn):
-        if sum(len(z) for z in d) < 2:
-            continue
-        z = np.concatenate(d).astype(np.float64)
-        vz, vc = _split(values[h], d)
-        u = np.einsum("ij,njo->nio", P, _influence(z, vz, vc, phi))
-        out[h] = float(np.sqrt(np.mean(np.var(u, axis=0, ddof=1))))
-    return out
 
 
 # ------------------------------------------------------------------------------------------ permutations
@@ -392,22 +322,61 @@ def antithetic_permutation_shap(game: Game, m: int, delta: np.ndarray, n_coaliti
 def default_estimator(m: int) -> str:
     """The estimator used for a game of ``m`` players by :func:`per_background` in ``shap_kernel``'s sampled mode.
 
-    Chosen by ``benchmarks/bench_shapley_estimators.py`` (docs/benchmarks.md): ``neyman`` per background row had
-    the lowest error of the estimators here at every measured size (11, 17, 27 and 105 players) and budget.
+    Chosen by ``benchmarks/bench_shapley_estimators.py`` (docs/benchmarks.md): ``cubic`` per background row had
+    the lowest error measured at 17 players (HalfCheetah, exact reference: 0.27× / 0.20× of ``neyman/bg``'s
+    error at 2 000 / 20 000 coalitions); below 3 players it is ``neyman`` (no triples to fit).
     """
     if m < 2:
         raise ValueError(f"a game needs at least 2 players, got {m}")
-    return "neyman"
+    return "cubic" if m >= 3 else "neyman"
 
 
 def estimate(name: str, game: Game, m: int, delta: np.ndarray, n_coalitions: int,
-             rng: np.random.Generator) -> EstimateResult:
-    """Run the estimator ``name`` (one of :data:`ESTIMATORS`) on the game."""
+             rng: np.random.Generator, active: np.ndarray | None = None) -> EstimateResult:
+    """Run the estimator ``name`` (one of :data:`ESTIMATORS`) on the game.
+
+    ``active`` ``(m,)`` bool: the caller's promise that the other players are null (their feature equals
+    every background value, so including it changes no coalition's value); they get exactly 0 and the game
+    is played on the active ones. ``None``: all are active.
+    """
+    if name not in ESTIMATORS:
+        raise ValueError(f"unknown estimator {name!r}; expected one of {', '.join(ESTIMATORS)}")
+    if active is not None:
+        idx = np.flatnonzero(np.asarray(active, dtype=bool).reshape(m))
+        delta = np.asarray(delta, dtype=np.float64).reshape(-1)
+        if len(idx) < m:
+            _check(m, n_coalitions, delta)
+            if len(idx) <= 1:
+                return _trivial(m, idx, delta)
+
+            def sub(masks: np.ndarray, idx=idx) -> np.ndarray:
+                full = np.zeros((len(masks), m), dtype=bool)
+                full[:, idx] = masks
+                return game(full)
+
+            r = estimate(name, sub, len(idx), delta, n_coalitions, rng)
+            return EstimateResult(_expand(r.phi, idx, m), _expand(r.std_errors, idx, m), r.n_coalitions, r.exact,
+                                  r.budget_limited)
     if name == "permutation":
         return antithetic_permutation_shap(game, m, delta, n_coalitions, rng)
-    if name in ESTIMATORS:
-        return stratified_kernel_shap(game, m, delta, n_coalitions, rng, allocation=name)
-    raise ValueError(f"unknown estimator {name!r}; expected one of {', '.join(ESTIMATORS)}")
+    return stratified_kernel_shap(game, m, delta, n_coalitions, rng, allocation=name)
+
+
+def _expand(a: np.ndarray, idx: np.ndarray, m: int) -> np.ndarray:
+    """``(n_out, len(idx))`` attributions of the active players as ``(n_out, m)``, zeros for the null ones."""
+    out = np.zeros((a.shape[0], m))
+    out[:, idx] = a
+    return out
+
+
+def _trivial(m: int, idx: np.ndarray, delta: np.ndarray) -> EstimateResult:
+    """At most one active player: it gets ``delta`` (efficiency), the null players 0; exact, no rows."""
+    phi = np.zeros((len(delta), m))
+    if len(idx):
+        phi[:, idx[0]] = delta
+    else:  # no player moves the game, so delta should be 0: shared evenly, efficiency still exact
+        phi[:] = (delta / m)[:, None]
+    return EstimateResult(phi, np.zeros_like(phi), 0, True)
 
 
 # ------------------------------------------------------------------------------------------ per background row
@@ -415,7 +384,8 @@ RowsGame = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
 
 def per_background(name: str, rows_game: RowsGame, m: int, weights: np.ndarray, deltas: np.ndarray,
-                   n_coalitions: int, rng: np.random.Generator, deadline: Deadline | None = None) -> EstimateResult:
+                   n_coalitions: int, rng: np.random.Generator, deadline: Deadline | None = None,
+                   active: np.ndarray | None = None) -> EstimateResult:
     """``φ = Σ_k w_k φ_k``, each background row's game ``v_k(S) = f(x_S, c_k) - f(c_k)`` estimated on its own draw.
 
     ``rows_game(masks, rows)`` is ``f(x_S, c_rows) - f(c_rows)`` ``(n, n_out)`` (one black-box row per
@@ -423,11 +393,18 @@ def per_background(name: str, rows_game: RowsGame, m: int, weights: np.ndarray, 
     black-box rows of ``n_coalitions`` shared coalitions (``n × k`` rows) every row's game gets ``n``
     coalitions of its own: the same cost, but the rows' sampling errors are independent instead of the shared
     draw's, which are correlated across rows (the same coalitions miss the same interactions). With ``neyman``
-    the strata of all rows are allocated jointly (``n_kh ∝ w_k W_h S_kh`` after a pilot), so rows whose game is
-    nearly additive (a centre close to ``x``) give their budget to the others. ``kernel``, ``leverage`` and
-    ``neyman`` make one ``rows_game`` call per phase for all rows. Efficiency holds for each row, hence for
-    the mix; the variances add with weights ``w_k²``. The result's ``n_coalitions`` is in shared-coalition
-    units (single-row evaluations / ``k``), the benchmark's currency.
+    and ``cubic`` the strata of all rows are allocated jointly (``n_kh ∝ w_k W_h S_kh`` after a pilot), so rows
+    whose game is nearly additive (a centre close to ``x``) give their budget to the others. ``kernel``,
+    ``leverage``, ``neyman`` and ``cubic`` make one ``rows_game`` call per phase for all rows. Efficiency holds
+    for each row, hence for the mix; the variances add with weights ``w_k²``. The result's ``n_coalitions`` is
+    in shared-coalition units (single-row evaluations / ``k``), the benchmark's currency.
+
+    ``active`` ``(k, m)`` bool: ``active[k, i]`` False is the caller's promise that player ``i`` is null in row
+    ``k``'s game (``x_i`` equals ``c_k``'s value: putting it in a coalition changes no input). Row ``k``'s game
+    is then played on its active players only (the null ones get exactly 0, no rows are spent on them; a row
+    with at most one active player is exact for free), and the rows' pairs budget (``n_coalitions / 2`` each)
+    is shared over all rows: what a small row cannot use (its game enumerated) goes to the others. ``None``:
+    all active. On Ant with contact forces (105 observations) a row has 34-51 active players.
 
     ``deadline`` (:class:`xaiframe.core.budget.Deadline`; not for ``permutation``): the draw is made in two
     phases, the first (:data:`PILOT_SHARE` of the budget, at least two pairs per stratum: the minimum done
@@ -442,15 +419,29 @@ def per_background(name: str, rows_game: RowsGame, m: int, weights: np.ndarray, 
     if name not in ESTIMATORS:
         raise ValueError(f"unknown estimator {name!r}; expected one of {', '.join(ESTIMATORS)}")
     _check(m, n_coalitions, deltas)
+    act = np.ones((len(w), m), dtype=bool) if active is None else np.asarray(active, dtype=bool).reshape(len(w), m)
     seeds = rng.integers(0, 2 ** 63 - 1, size=len(w))  # one stream per row: the same answer whatever the order
     if name == "permutation":
         if deadline is not None:
-            raise ValueError("a deadline needs a stratified estimator ('kernel', 'leverage' or 'neyman')")
-        results = [antithetic_permutation_shap(lambda z, k=k: rows_game(z, np.full(len(z), k)), m, deltas[k],
-                                               n_coalitions, np.random.default_rng(int(seeds[k])))
-                   for k in range(len(w))]
+            raise ValueError("a deadline needs a stratified estimator ('kernel', 'leverage', 'neyman' or 'cubic')")
+        results = []
+        for k in range(len(w)):
+            idx = np.flatnonzero(act[k])
+            if len(idx) <= 1:
+                results.append(_trivial(m, idx, deltas[k]))
+                continue
+
+            def one_row(z: np.ndarray, k=k, idx=idx) -> np.ndarray:
+                full = np.zeros((len(z), m), dtype=bool)
+                full[:, idx] = z
+                return rows_game(full, np.full(len(z), k))
+
+            r = antithetic_permutation_shap(one_row, len(idx), deltas[k], n_coalitions,
+                                            np.random.default_rng(int(seeds[k])))
+            results.append(EstimateResult(_expand(r.phi, idx, m), _expand(r.std_errors, idx, m), r.n_coalitions,
+                                          False))
     else:
-        results = _joint_designs(name, rows_game, m, w, deltas, n_coalitions, seeds, deadline)
+        results = _joint_designs(name, rows_game, m, w, deltas, n_coalitions, seeds, deadline, act)
     phi = sum(w[k] * r.phi for k, r in enumerate(results))
     var = sum((w[k] * r.std_errors) ** 2 for k, r in enumerate(results))
     spent = sum(r.n_coalitions for r in results)
@@ -458,56 +449,90 @@ def per_background(name: str, rows_game: RowsGame, m: int, weights: np.ndarray, 
                           any(r.budget_limited for r in results))
 
 
-def _evaluate_all(designs: list[_Design], proposals: list[list[tuple[int, np.ndarray]]], rows_game: RowsGame) -> None:
-    """Evaluate every design's proposed pairs in one ``rows_game`` call and hand each its values."""
-    masks, rows, spans = [], [], []
-    for k, props in enumerate(proposals):
+def _evaluate_all(designs: list[_Design], proposals: list[list[tuple[int, np.ndarray]]], rows_game: RowsGame,
+                  rows: list[int], m: int) -> None:
+    """Evaluate every design's proposed pairs in one ``rows_game`` call and hand each its values.
+
+    ``designs[j]`` plays background row ``rows[j]`` on its players ``designs[j].index`` of the ``m``.
+    """
+    masks, which, spans = [], [], []
+    for j, props in enumerate(proposals):
         for h, z in props:
             batch = np.concatenate([z, ~z])
-            masks.append(batch)
-            rows.append(np.full(len(batch), k))
-            spans.append((k, h, z, len(batch)))
+            full = np.zeros((len(batch), m), dtype=bool)
+            full[:, designs[j].index] = batch
+            masks.append(full)
+            which.append(np.full(len(batch), rows[j]))
+            spans.append((j, h, z, len(batch)))
     if not masks:
         return
-    values = np.asarray(rows_game(np.concatenate(masks), np.concatenate(rows)), dtype=np.float64)
+    values = np.asarray(rows_game(np.concatenate(masks), np.concatenate(which)), dtype=np.float64)
     values = values.reshape(sum(sp[3] for sp in spans), -1)
     at = 0
-    for k, h, z, n in spans:
-        designs[k].accept(h, z, values[at:at + n])
+    for j, h, z, n in spans:
+        designs[j].accept(h, z, values[at:at + n])
         at += n
 
 
 def _joint_designs(name: str, rows_game: RowsGame, m: int, w: np.ndarray, deltas: np.ndarray, n_coalitions: int,
-                   seeds: np.ndarray, deadline: Deadline | None = None) -> list[EstimateResult]:
-    """Each row's design; ``neyman``: the pilot per row, then the rest of all rows' budget over (row, stratum)."""
-    designs = [_Design(lambda z: None, m, deltas[k], np.random.default_rng(int(seeds[k]))) for k in range(len(w))]
+                   seeds: np.ndarray, deadline: Deadline | None = None,
+                   act: np.ndarray | None = None) -> list[EstimateResult]:
+    """Each row's design; ``neyman``/``cubic``: the pilot per row, then the rest of all rows' budget over (row, stratum)."""
+    if act is None:
+        act = np.ones((len(w), m), dtype=bool)
+    results: list[EstimateResult | None] = [None] * len(w)
+    rows, designs = [], []
+    for k in range(len(w)):
+        idx = np.flatnonzero(act[k])
+        if len(idx) <= 1:
+            results[k] = _trivial(m, idx, deltas[k])
+        else:
+            rows.append(k)
+            designs.append(_Design(lambda z: None, len(idx), deltas[k], np.random.default_rng(int(seeds[k])),
+                                   cubic=name == "cubic", index=idx))
+    if not designs:
+        return results
     pairs_budget = max(int(n_coalitions) // 2, 1)
-    cap = designs[0].cap
-    one_phase = pairs_budget >= cap.sum() or name != "neyman"
+    total = pairs_budget * len(w)  # every row's pairs, the trivial rows' too (they spend none)
+    caps = [d.cap for d in designs]
+    cap_all = np.concatenate(caps)
+    adaptive = name in ("neyman", "cubic")
+    split = np.cumsum([len(c) for c in caps])[:-1]
+
+    def expand(d: _Design, r: EstimateResult) -> EstimateResult:
+        return EstimateResult(_expand(r.phi, d.index, m), _expand(r.std_errors, d.index, m), r.n_coalitions,
+                              r.exact)
+
+    def fixed_shares(d: _Design) -> np.ndarray:
+        sh = d.sizes_n if adaptive else d.shares(name)
+        return sh / sh.sum()  # each row the same total share; capped (enumerated) rows pass the rest on
+
+    one_phase = total >= cap_all.sum() or not adaptive
     if one_phase and deadline is None:
-        counts = _water_fill(designs[0].shares(name), cap, pairs_budget)
-        _evaluate_all(designs, [d.propose(counts) for d in designs], rows_game)
-        return [d.result() for d in designs]
-    shares = designs[0].sizes_n if name == "neyman" else designs[0].shares(name)
-    first = np.minimum(_water_fill(shares, cap, _pilot_pairs(pairs_budget, len(cap), m)), pairs_budget)
+        counts = _water_fill(np.concatenate([fixed_shares(d) for d in designs]), cap_all, total)
+        _evaluate_all(designs, [d.propose(c) for d, c in zip(designs, np.split(counts, split))], rows_game, rows, m)
+        for k, d in zip(rows, designs):
+            results[k] = expand(d, d.result())
+        return results
+    first = [np.minimum(_water_fill(fixed_shares(d), d.cap, _pilot_pairs(pairs_budget, len(d.cap), d.m)),
+                        pairs_budget) for d in designs]
     clock = Deadline(None)
-    _evaluate_all(designs, [d.propose(first) for d in designs], rows_game)
-    per_pair = clock.elapsed() / max(int(first.sum()) * len(designs), 1)
-    total = pairs_budget * len(designs)
+    _evaluate_all(designs, [d.propose(f) for d, f in zip(designs, first)], rows_game, rows, m)
+    have_now = int(sum(int(f.sum()) for f in first))
+    per_pair = clock.elapsed() / max(have_now, 1)
     limited = False
     if deadline is not None:  # what the first phase's cost says fits in what is left
         fit = int(max(deadline.remaining(), 0.0) / max(COST_MARGIN * per_pair, 1e-12))
-        have_now = int(first.sum()) * len(designs)
-        limited = have_now + fit < min(total, int(cap.sum()) * len(designs))
+        limited = have_now + fit < min(total, int(cap_all.sum()))
         total = min(total, have_now + fit)
-    if name == "neyman":
-        target = np.stack([w[k] * d.W * d.spread() for k, d in enumerate(designs)])  # (rows, strata)
+    if adaptive:
+        target = np.concatenate([w[k] * d.W * d.spread() for k, d in zip(rows, designs)])  # (row, stratum)
     else:
-        target = np.tile(shares, (len(designs), 1))
+        target = np.concatenate([fixed_shares(d) for d in designs])
     have = np.concatenate([d.have() for d in designs])
-    extra = _top_up(target.ravel(), np.tile(cap, len(designs)), have, total)
-    _evaluate_all(designs, [d.propose(extra.reshape(target.shape)[k]) for k, d in enumerate(designs)], rows_game)
-    results = [d.result() for d in designs]
-    for r in results:
-        r.budget_limited = limited
+    extra = _top_up(target, cap_all, have, total)
+    _evaluate_all(designs, [d.propose(e) for d, e in zip(designs, np.split(extra, split))], rows_game, rows, m)
+    for k, d in zip(rows, designs):
+        results[k] = expand(d, d.result())
+        results[k].budget_limited = limited
     return results

@@ -323,8 +323,10 @@ class KernelShapExplainer(Explainer):
             return np.asarray(self._evaluate(X), dtype=np.float64).reshape(len(X), -1) - y0[rows]
 
         deltas = np.asarray(prediction, dtype=np.float64)[None, :] - y0
+        # a feature where a background state equals x is a null player of that state's game: no rows spent on it
+        active = bg[:, idx] != x[idx][None, :]
         return per_background(default_estimator(len(idx)), rows_game, len(idx), self.background_.weights, deltas,
-                              n_coalitions, rng)
+                              n_coalitions, rng, active=active)
 
     def _evaluate(self, rows: np.ndarray) -> np.ndarray:
         """The black box on ``rows``: one call, or ``n_jobs`` blocks at once on a thread pool."""
