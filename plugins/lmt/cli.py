@@ -85,7 +85,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     pol.add_argument("--on-policy", nargs="?", const="", default=None, type=str, metavar="K=V,...",
                      help="train on the agent's own (and perturbed) rollouts and refine where the tree misses on "
                           "them (xaiframe_lmt.on_policy); optional settings over the environment's, e.g. "
-                          "'episodes=200,rounds=4' (default: the environment's, e.g. docking's; else off)")
+                          "'episodes=200,rounds=4' or 'hybrid_rows=300000' (interventional hybrids, for lmt_shap) "
+                          "(default: the environment's, e.g. docking's and the pendulum's; else off)")
     pol.add_argument("--no-on-policy", action="store_true", help="sampled and trajectory states only, even where "
                                                                  "the environment's default is on-policy")
     parser.add_argument("--out", type=text("a path"),
