@@ -1,13 +1,14 @@
 """The indicator games' compiled pieces both explanation passes share (:mod:`xaiframe_lmt_shap.kernels`'s scan and
-:mod:`xaiframe_lmt_shap.walk`): one background group's closed form (Shapley and interaction values), and one
+:mod:`xaiframe_lmt_shap.walk`): one leaf-output's aggregated closed form over its groups (inlined into both
+passes), one background group's closed form (Shapley and interaction values), and one
 background point's clipped game by enumeration (dense, or sparse around a closed-form reference). The maths is
 in :mod:`xaiframe_lmt_shap.kernels`' docstring."""
 from __future__ import annotations
 
-from xaiframe.core.jit import njit
+from xaiframe.core.jit import njit, njit_inline
 
-__all__ = ["add_pair_interactions", "clip", "clipped_dense_game", "clipped_sparse_game", "enumerate_game",
-           "group_game", "popcount"]
+__all__ = ["add_pair_interactions", "aggregated_leaf_output", "clip", "clipped_dense_game", "clipped_sparse_game",
+           "enumerate_game", "gather_members", "group_game", "outside_sums", "popcount"]
 
 
 @njit
@@ -17,6 +18,25 @@ def popcount(m):
         m &= m - 1
         c += 1
     return c
+
+
+@njit
+def gather_members(members, Fm, xm, pf, p0, d):
+    """The features of a point's ``F`` and ``B`` (path bits ``Fm``/``xm``) into ``members`` in path order; returns
+    ``(count, local bits of F's members, local bits of B's members)`` for the interaction passes."""
+    n_mem = 0
+    fbits = 0
+    bbits = 0
+    for t in range(d):
+        if (Fm >> t) & 1:
+            members[n_mem] = pf[p0 + t]
+            fbits |= 1 << n_mem
+            n_mem += 1
+        elif (xm >> t) & 1:
+            members[n_mem] = pf[p0 + t]
+            bbits |= 1 << n_mem
+            n_mem += 1
+    return n_mem, fbits, bbits
 
 
 @njit
@@ -83,16 +103,7 @@ def group_game(phi_o, inter_o, want_inter, Fm, xm, nb, W, V, w, c, linear, x, pf
     if not want_inter:
         return
     # members of F and B (local bit set = in A)
-    n_mem = 0
-    amask = 0
-    for t in range(d):
-        if (Fm >> t) & 1:
-            members[n_mem] = pf[p0 + t]
-            amask |= 1 << n_mem
-            n_mem += 1
-        elif (xm >> t) & 1:
-            members[n_mem] = pf[p0 + t]
-            n_mem += 1
+    n_mem, amask, _ = gather_members(members, Fm, xm, pf, p0, d)
     add_pair_interactions(inter_o, members, n_mem, amask, T, k, nb, SAA, SAB, SBB)
     if linear:
         for f in range(F):
@@ -157,18 +168,7 @@ def enumerate_game(phi_o, inter_o, want_inter, Fm, xm, nb, wb, start, dl, free, 
     if not want_inter or n_all < 2:
         return
     # generic enumeration over all players R = F + B + M (local bits: F members, B members, then M)
-    n_mem = 0
-    fbits = 0
-    bbits = 0
-    for t in range(d):
-        if (Fm >> t) & 1:
-            members[n_mem] = pf[p0 + t]
-            fbits |= 1 << n_mem
-            n_mem += 1
-        elif (xm >> t) & 1:
-            members[n_mem] = pf[p0 + t]
-            bbits |= 1 << n_mem
-            n_mem += 1
+    n_mem, fbits, bbits = gather_members(members, Fm, xm, pf, p0, d)
     off = n_mem
     for u in range(m):
         members[off + u] = free[u]
@@ -344,3 +344,75 @@ def clipped_sparse_game(phi_o, Fm, xm, nb, wb, Vb, w, c, x, start, dn, up, dl, f
             phi_o[f] += wb * accF
         elif (xm >> t) & 1:
             phi_o[f] += wb * accB
+
+
+@njit_inline
+def aggregated_leaf_output(phi_o, linear, w, c, x, y, F, SA, SV, reach, nreach, g_mask, g_w, g_v, g_wv, j, Atab, Btab,
+                           nb, xm, pf, p0, d):
+    """The closed form of one leaf-output over its reachable groups (``reach[:nreach]``) into ``phi_o``: the
+    features outside ``F`` and ``B`` first (``SA``/``SV``: the output-independent sums over the groups, read only
+    when ``linear``), then per group ``F`` and ``B``. ``y`` is scratch (``F``). Inlined into both passes."""
+    wxs = 0.0
+    if linear:
+        for f in range(F):
+            wf = w[f]
+            if wf != 0.0:
+                y[f] = wf * x[f]
+                wxs += y[f]
+                phi_o[f] += y[f] * SA - wf * SV[f]
+            else:
+                y[f] = 0.0
+    sB = 0.0
+    for u in range(nreach):
+        g = reach[u]
+        Fm = g_mask[g]
+        k = popcount(Fm)
+        a0 = Atab[k, nb]
+        a1 = Atab[k + 1, nb]
+        Wg = g_w[g]
+        T = Wg * c
+        R = 0.0
+        if linear:
+            sumF = 0.0
+            sumB = 0.0
+            for t in range(d):
+                f = pf[p0 + t]
+                wf = w[f]
+                if wf == 0.0:
+                    continue
+                if (Fm >> t) & 1:
+                    lin = Wg * y[f] - wf * g_v[g, f]
+                    sumF += lin
+                    phi_o[f] -= a1 * lin
+                elif (xm >> t) & 1:
+                    lin = Wg * y[f] - wf * g_v[g, f]
+                    sumB += lin
+                    phi_o[f] -= a1 * lin
+            wv = g_wv[g, j]
+            T += wv + sumF
+            R = Wg * wxs - wv - sumF - sumB
+        vF = T * a0 + R * a1
+        for t in range(d):
+            if (Fm >> t) & 1:
+                phi_o[pf[p0 + t]] += vF
+        sB += T * Btab[k, nb] + R * Btab[k + 1, nb]
+    if nb > 0:
+        for t in range(d):
+            if (xm >> t) & 1:
+                phi_o[pf[p0 + t]] += sB
+
+
+@njit_inline
+def outside_sums(SV, reach, nreach, g_mask, g_w, g_v, Atab, nb, F):
+    """The output-independent sums over a leaf's reachable groups for the features outside ``F`` and ``B``:
+    ``SV`` (``F``) filled in place, ``SA`` returned (what :func:`aggregated_leaf_output` reads). Inlined."""
+    SA = 0.0
+    for f in range(F):
+        SV[f] = 0.0
+    for u in range(nreach):
+        g = reach[u]
+        a1 = Atab[popcount(g_mask[g]) + 1, nb]
+        SA += a1 * g_w[g]
+        for f in range(F):
+            SV[f] += a1 * g_v[g, f]
+    return SA

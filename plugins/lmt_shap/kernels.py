@@ -29,7 +29,8 @@ import numpy as np
 
 from xaiframe.core.jit import njit
 
-from .games import clip, clipped_dense_game, clipped_sparse_game, enumerate_game, group_game, popcount
+from .games import (aggregated_leaf_output, clip, clipped_dense_game, clipped_sparse_game, enumerate_game, group_game,
+                    outside_sums, popcount)
 
 __all__ = ["DENSE_MAX", "shap_rows"]
 
@@ -119,15 +120,7 @@ def shap_rows(X, leaf_row0, leaf_nout, leaf_out0, st_ptr, st_feat, st_thr, st_le
             for t in range(d):
                 inpath[pf[p0 + t]] = t
             # output-independent sums over the reachable groups, for the features outside F and B
-            SA = 0.0
-            for f in range(F):
-                SV[f] = 0.0
-            for u in range(nreach):
-                g = reach[u]
-                a1 = Atab[popcount(g_mask[g]) + 1, nb]
-                SA += a1 * g_w[g]
-                for f in range(F):
-                    SV[f] += a1 * g_v[g, f]
+            SA = outside_sums(SV, reach, nreach, g_mask, g_w, g_v, Atab, nb, F)
             for j in range(leaf_nout[L]):
                 r = leaf_row0[L] + j
                 o = leaf_out0[L] + j
@@ -180,55 +173,8 @@ def shap_rows(X, leaf_row0, leaf_nout, leaf_out0, st_ptr, st_feat, st_thr, st_le
                                        SBB, inpath, members)
                     continue
                 # the aggregated closed form: features outside F and B first, then per group F and B
-                phi_o = phi[i, o]
-                wxs = 0.0
-                if linear:
-                    for f in range(F):
-                        wf = w[f]
-                        if wf != 0.0:
-                            y[f] = wf * x[f]
-                            wxs += y[f]
-                            phi_o[f] += y[f] * SA - wf * SV[f]
-                        else:
-                            y[f] = 0.0
-                sB = 0.0
-                for u in range(nreach):
-                    g = reach[u]
-                    Fm = g_mask[g]
-                    k = popcount(Fm)
-                    a0 = Atab[k, nb]
-                    a1 = Atab[k + 1, nb]
-                    Wg = g_w[g]
-                    T = Wg * c
-                    R = 0.0
-                    if linear:
-                        sumF = 0.0
-                        sumB = 0.0
-                        for t in range(d):
-                            f = pf[p0 + t]
-                            wf = w[f]
-                            if wf == 0.0:
-                                continue
-                            if (Fm >> t) & 1:
-                                lin = Wg * y[f] - wf * g_v[g, f]
-                                sumF += lin
-                                phi_o[f] -= a1 * lin
-                            elif (xm >> t) & 1:
-                                lin = Wg * y[f] - wf * g_v[g, f]
-                                sumB += lin
-                                phi_o[f] -= a1 * lin
-                        wv = g_wv[g, j]
-                        T += wv + sumF
-                        R = Wg * wxs - wv - sumF - sumB
-                    vF = T * a0 + R * a1
-                    for t in range(d):
-                        if (Fm >> t) & 1:
-                            phi_o[pf[p0 + t]] += vF
-                    sB += T * Btab[k, nb] + R * Btab[k + 1, nb]
-                if nb > 0:
-                    for t in range(d):
-                        if (xm >> t) & 1:
-                            phi_o[pf[p0 + t]] += sB
+                aggregated_leaf_output(phi[i, o], linear, w, c, x, y, F, SA, SV, reach, nreach, g_mask, g_w, g_v, g_wv,
+                                       j, Atab, Btab, nb, xm, pf, p0, d)
             for t in range(d):
                 inpath[pf[p0 + t]] = -1
         if want_inter:  # main effects: each row of Phi sums to phi

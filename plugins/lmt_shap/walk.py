@@ -16,7 +16,7 @@ import numpy as np
 
 from xaiframe.core.jit import njit
 
-from .games import clip, clipped_sparse_game, group_game, popcount
+from .games import aggregated_leaf_output, clip, clipped_sparse_game, group_game, outside_sums, popcount
 
 __all__ = ["shap_rows_walk"]
 
@@ -371,65 +371,12 @@ def shap_rows_walk(X, ints, floats, tabs, max_enum, dense_max, phi, pred, counts
                     elif mode == 2:
                         c = hi
                     cnt[0 if linear else 1] += 1
-                    # the aggregated closed form (as shap_rows): features outside F and B first, then per group F and B
-                    wxs = 0.0
-                    if linear:
-                        if not have_sv:  # output-independent sums over the reachable groups, for the features outside F and B
-                            have_sv = True
-                            for f in range(F):
-                                SV[f] = 0.0
-                            for u in range(nreach):
-                                g = reach[u]
-                                a1 = Atab[popcount(g_mask[g]) + 1, nb]
-                                SA += a1 * g_w[g]
-                                for f in range(F):
-                                    SV[f] += a1 * g_v[g, f]
-                        for f in range(F):
-                            wf = w[f]
-                            if wf != 0.0:
-                                y[f] = wf * x[f]
-                                wxs += y[f]
-                                phi_o[f] += y[f] * SA - wf * SV[f]
-                            else:
-                                y[f] = 0.0
-                    sB = 0.0
-                    for u in range(nreach):
-                        g = reach[u]
-                        Fm = g_mask[g]
-                        k = popcount(Fm)
-                        a0 = Atab[k, nb]
-                        a1 = Atab[k + 1, nb]
-                        Wg = g_w[g]
-                        T = Wg * c
-                        R = 0.0
-                        if linear:
-                            sumF = 0.0
-                            sumB = 0.0
-                            for t in range(d):
-                                f = pf[p0 + t]
-                                wf = w[f]
-                                if wf == 0.0:
-                                    continue
-                                if (Fm >> t) & 1:
-                                    lin = Wg * y[f] - wf * g_v[g, f]
-                                    sumF += lin
-                                    phi_o[f] -= a1 * lin
-                                elif (xm >> t) & 1:
-                                    lin = Wg * y[f] - wf * g_v[g, f]
-                                    sumB += lin
-                                    phi_o[f] -= a1 * lin
-                            wv = g_wv[g, j]
-                            T += wv + sumF
-                            R = Wg * wxs - wv - sumF - sumB
-                        vF = T * a0 + R * a1
-                        for t in range(d):
-                            if (Fm >> t) & 1:
-                                phi_o[pf[p0 + t]] += vF
-                        sB += T * Btab[k, nb] + R * Btab[k + 1, nb]
-                    if nb > 0:
-                        for t in range(d):
-                            if (xm >> t) & 1:
-                                phi_o[pf[p0 + t]] += sB
+                    # the aggregated closed form (shared with shap_rows, inlined)
+                    if linear and not have_sv:  # once per leaf, only when a linear output needs them
+                        have_sv = True
+                        SA = outside_sums(SV, reach, nreach, g_mask, g_w, g_v, Atab, nb, F)
+                    aggregated_leaf_output(phi_o, linear, w, c, x, y, F, SA, SV, reach, nreach, g_mask, g_w, g_v,
+                                           g_wv, j, Atab, Btab, nb, xm, pf, p0, d)
                 for t in range(d):
                     inpath[pf[p0 + t]] = -1
             while cur > 0:

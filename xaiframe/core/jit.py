@@ -32,7 +32,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-__all__ = ["njit", "warm_kernels"]
+__all__ = ["njit", "njit_inline", "warm_kernels"]
 
 
 def njit(fn: Callable[..., Any]) -> Any:
@@ -40,6 +40,14 @@ def njit(fn: Callable[..., Any]) -> Any:
     import numba
 
     return numba.njit(cache=True, nogil=True, error_model="numpy")(fn)
+
+
+def njit_inline(fn: Callable[..., Any]) -> Any:
+    """:func:`njit` that numba inlines into each compiled caller (``inline="always"``): one piece of kernel code
+    shared by several kernels without the cost of a compiled call with dozens of array arguments on a hot path."""
+    import numba
+
+    return numba.njit(inline="always", cache=True, nogil=True, error_model="numpy")(fn)
 
 
 def warm_kernels(call: Callable[[np.ndarray], Any], X: Any) -> None:
