@@ -40,17 +40,15 @@ def json_roundtrip(v: Any) -> Any:
         return repr(v)
 
 
-def env_lmt_defaults(env_name: str | None, explainer_cls: Any = None) -> dict[str, Any]:
-    """The environment's own parameters for ``explainer_cls`` (an LMT explainer or a subclass; ``lmt`` when
-    ``None``), as ``compare --env`` passes them (:meth:`EnvSpec.defaults_for`); none for an unknown environment."""
+def env_lmt_defaults(env_name: str | None, explainer_cls: Any) -> dict[str, Any]:
+    """The environment's own parameters for ``explainer_cls`` (an LMT explainer or a subclass), as ``compare
+    --env`` passes them (:meth:`EnvSpec.defaults_for`); none for an unknown environment."""
     if not env_name:
         return {}
     try:
         spec = get_environment(env_name)
     except Exception:  # noqa: BLE001 - an unregistered name (e.g. a test's) has no defaults
         return {}
-    if explainer_cls is None:
-        return dict(spec.explainer_defaults.get("lmt", {}))
     return spec.defaults_for(explainer_cls.name, explainer_cls)
 
 
