@@ -7,8 +7,9 @@ batched black-box call (every coalition row with every background centre; ``f(x)
 shap, since a float32 model's output for a row may change in the last bit with its batch); the same values as shap's full enumeration (tested to 1e-9 relative). Otherwise
 the estimator of :mod:`xaiframe_shap.estimators` that measured best per black-box row
 (:func:`~xaiframe_shap.estimators.default_estimator`: each background centre's game on its own paired,
-size-stratified draw without replacement, Neyman-allocated; ``nsamples × n_background`` black-box rows, seeded
-per state as below; see docs/benchmarks.md, "Shapley estimators per black-box row").
+size-stratified draw without replacement, with the cubic regression adjustment and the centre's null players
+(features equal to ``x``'s) left out; ``nsamples × n_background`` black-box rows, seeded per state as below;
+see docs/benchmarks.md, "Shapley estimators per black-box row").
 ``backend="shap"`` is the ``shap.KernelExplainer`` wrapper described next, kept as the reference. Feature
 selection (``l1_reg`` other than false) is shap's own: with it the native backend hands the explanation to
 shap (``extras["backend"]`` says which one ran).
