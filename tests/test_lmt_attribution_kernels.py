@@ -207,7 +207,8 @@ def _explainer(separate: bool) -> tuple[LMTExplainer, np.ndarray]:
 
     bb = BlackBox.from_callable(f, names, outs, name="kinks")
     dom = BoxDomain(names, outs, [-1.0] * 3, [1.0] * 3, [-1.0, -0.8], [1.2, 1.5])
-    params = {"max_leaves": 8, "n_samples": 3000, "random_state": 0}
+    params = {"max_leaves": 8, "n_samples": 3000, "random_state": 0,
+              "feature_groups": {"ab": ["a", "b"], "c": ["c"], "ca": ["c", "a"]}}
     if separate:
         params["multi_output"] = "separate"
     e = LMTExplainer(**params).fit(bb, FitData(dom))
@@ -236,8 +237,16 @@ def test_explain_explain_batch_and_explain_arrays_agree_bit_for_bit(separate):
             assert ex.extras["saturated"] == arr["saturated"][i].tolist()
             assert ex.extras["zero_attribution"] == arr["zero_attribution"][i].tolist()
             assert ex.extras["constant_leaf"] == arr["constant_leaf"][i].tolist()
+            groups = ex.extras["groups"]
+            assert groups["names"] == ["ab", "c", "ca"]
+            np.testing.assert_array_equal(bits(groups["attributions"]), bits(arr["group_attributions"][i]))
+            np.testing.assert_array_equal(bits(groups["combined"]), bits(arr["group_combined"][i]))
         leaf = arr["leaf"][i].tolist()
         assert one.extras["leaf"] == (leaf if len(leaf) > 1 else leaf[0])
+    # the groups' sums are their members' attributions summed in feature order (a, b, c), from 0.0
+    I = arr["attributions"]
+    ref = np.stack([(0.0 + I[..., 0]) + I[..., 1], 0.0 + I[..., 2], (0.0 + I[..., 0]) + I[..., 2]], axis=-1)
+    np.testing.assert_array_equal(bits(arr["group_attributions"]), bits(ref))
 
 
 def test_importing_the_lmt_plugin_does_not_load_numba():

@@ -23,9 +23,9 @@ from typing import NamedTuple, Sequence
 
 import numpy as np
 
-from xaiframe.core.jit import njit
+from xaiframe.core.jit import njit, njit_inline
 
-__all__ = ["PackedTrees", "pack_trees", "explain_rows", "apply_rows", "predict_rows"]
+__all__ = ["PackedTrees", "pack_trees", "explain_rows", "explain_state", "apply_rows", "predict_rows"]
 
 
 class PackedTrees(NamedTuple):
@@ -120,6 +120,45 @@ def predict_rows(X, feature, threshold, left, right, coef, intercept, out):
             out[i, o] = s + intercept[g, o]
 
 
+@njit_inline
+def _leaf_output(xrow, r, o, coef, intercept, low, high, has_bounds, terms, coef_row, I_row, comb_row):
+    """One leaf function ``r`` at state ``xrow`` as output ``o``: its coefficients into ``coef_row``, eq. 8 into
+    ``I_row``, eq. 12's terms added to ``comb_row``; returns ``(intercept, denominator, zero, prediction,
+    saturated)``. The arithmetic order of the module docstring; every kernel here calls this one (inlined)."""
+    F = xrow.shape[0]
+    b = intercept[r]
+    s = 0.0
+    d = 0.0
+    for k in range(F):
+        w = coef[r, k]
+        coef_row[k] = w
+        c = w * xrow[k]
+        terms[k] = c
+        if k == 0:
+            s = c
+        else:
+            s += c
+        d += abs(c)
+    denom = d
+    z = d <= 0.0
+    if z:
+        d = 1.0
+    for k in range(F):
+        v = terms[k] / d
+        I_row[k] = v
+        comb_row[k] += abs(v)
+    raw = s + b
+    p = raw
+    sat = False
+    if has_bounds:
+        if p < low[o]:
+            p = low[o]
+        if p > high[o]:
+            p = high[o]
+        sat = p != raw
+    return b, denom, z, p, sat
+
+
 @njit
 def explain_rows(X, feature, threshold, left, right, rowstart, trees, coef, intercept, constant, low, high,
                  has_bounds, leaf, coef_out, base, const_out, I, pred, zero, comb, saturated, denom):
@@ -140,39 +179,65 @@ def explain_rows(X, feature, threshold, left, right, rowstart, trees, coef, inte
             for j in range(trees[t, 3]):
                 r = r0 + j
                 o = trees[t, 2] + j
-                b = intercept[r]
+                b, d, z, p, sat = _leaf_output(X[i], r, o, coef, intercept, low, high, has_bounds, terms,
+                                               coef_out[i, o], I[i, o], comb[i])
                 base[i, o] = b
                 const_out[i, o] = constant[r]
-                s = 0.0
-                d = 0.0
-                for k in range(F):
-                    w = coef[r, k]
-                    coef_out[i, o, k] = w
-                    c = w * X[i, k]
-                    terms[k] = c
-                    if k == 0:
-                        s = c
-                    else:
-                        s += c
-                    d += abs(c)
                 if want_denom:
                     denom[i, o] = d
-                z = d <= 0.0
                 zero[i, o] = z
-                if z:
-                    d = 1.0
-                for k in range(F):
-                    v = terms[k] / d
-                    I[i, o, k] = v
-                    comb[i, k] += abs(v)
-                raw = s + b
-                p = raw
-                if has_bounds:
-                    if p < low[o]:
-                        p = low[o]
-                    if p > high[o]:
-                        p = high[o]
-                    saturated[i, o] = p != raw
-                else:
-                    saturated[i, o] = False
+                saturated[i, o] = sat
                 pred[i, o] = p
+
+
+@njit
+def explain_state(X, feature, threshold, left, right, rowstart, trees, coef, intercept, constant, bounds, groups,
+                  coef_out, base, I, pred, comb, g_I, g_comb, flags):
+    """One state (``X`` (1, F)): :func:`explain_rows`'s outputs of its row with the same arithmetic, plus the
+    feature-group sums, in one compiled call for the per-step explanation (whose cost is the call's set-up).
+
+    ``bounds`` (2, O) low/high rows, or (0, O) for none; ``groups`` the (F, G) 0/1 membership matrix ((F, 0):
+    none), ``g_I[o, g]`` / ``g_comb[g]`` the members' sums in feature order. ``flags`` (T + 3 O + 1,) int64:
+    each tree's leaf, then per output its constant-leaf, zero-attribution and saturated flags, then 1 if a
+    denominator ``sum |w x|`` is not finite (overflow or NaN), else 0.
+    """
+    F = X.shape[1]
+    T = trees.shape[0]
+    O = base.shape[0]
+    G = groups.shape[1]
+    has_bounds = bounds.shape[0] > 0
+    low = bounds[0] if has_bounds else base
+    high = bounds[1] if has_bounds else base
+    terms = np.empty(F)
+    for k in range(F):
+        comb[k] = 0.0
+    bad = 0
+    for t in range(T):
+        g = _descend(X, 0, feature, threshold, left, right, trees[t, 0])
+        flags[t] = g - trees[t, 1]
+        r0 = rowstart[g]
+        for j in range(trees[t, 3]):
+            r = r0 + j
+            o = trees[t, 2] + j
+            b, d, z, p, sat = _leaf_output(X[0], r, o, coef, intercept, low, high, has_bounds, terms, coef_out[o],
+                                           I[o], comb)
+            base[o] = b
+            pred[o] = p
+            flags[T + o] = constant[r]
+            flags[T + O + o] = z
+            flags[T + 2 * O + o] = sat
+            if not d < np.inf:
+                bad = 1
+    flags[T + 3 * O] = bad
+    for q in range(G):
+        for o in range(O):
+            s = 0.0
+            for k in range(F):
+                if groups[k, q] != 0.0:
+                    s += I[o, k]
+            g_I[o, q] = s
+        s = 0.0
+        for k in range(F):
+            if groups[k, q] != 0.0:
+                s += comb[k]
+        g_comb[q] = s

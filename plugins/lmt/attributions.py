@@ -34,8 +34,8 @@ from .structure import TreeArrays
 if TYPE_CHECKING:
     from .attribution_kernels import PackedTrees
 
-__all__ = ["leaf_attributions", "combined_attributions", "FeatureGroups", "CompiledTree", "explain_arrays",
-           "explain_packed"]
+__all__ = ["leaf_attributions", "combined_attributions", "FeatureGroups", "CompiledTree", "StateKernel",
+           "explain_arrays", "explain_packed"]
 
 def leaf_attributions(coef: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Eq. 8 for leaf coefficients ``coef`` (O, F) at ``x`` (F,) -> ``(I (O, F), zero (O,) bool)``.
@@ -85,12 +85,23 @@ class FeatureGroups:
             for i in resolve_features(list(members), feature_names, f"feature group {name!r}"):
                 self.matrix[i, g] = 1.0
 
+        self._members = [np.flatnonzero(self.matrix[:, g]).tolist() for g in range(len(self.names))]
+
     def apply(self, I: np.ndarray) -> np.ndarray:
-        """Group attributions ``(..., O, G)`` from ``(..., O, F)``."""
-        return I @ self.matrix
+        """Group attributions ``(..., O, G)`` from ``(..., O, F)``: each group's members summed in feature order
+        from 0.0, as the per-state kernel does (the same bits)."""
+        return self._sums(I)
 
     def apply_combined(self, comb: np.ndarray) -> np.ndarray:
-        return comb @ self.matrix
+        """Group sums ``(..., G)`` of combined attributions ``(..., F)``."""
+        return self._sums(comb)
+
+    def _sums(self, A: np.ndarray) -> np.ndarray:
+        out = np.zeros(A.shape[:-1] + (len(self.names),))
+        for g, members in enumerate(self._members):
+            for f in members:
+                out[..., g] += A[..., f]
+        return out
 
 
 class CompiledTree:
@@ -173,6 +184,43 @@ def explain_packed(packed: "PackedTrees", X: np.ndarray, bounds: tuple[np.ndarra
     if denominators:
         out["denominator"] = denom
     return out
+
+
+class StateKernel:
+    """The per-step explanation of packed trees: one compiled call
+    (:func:`~xaiframe_lmt.attribution_kernels.explain_state`) with the trees, bounds and group matrix bound once.
+
+    Why: a step's explanation costs a few microseconds of arithmetic inside tens of microseconds of call set-up
+    (argument checks, ten output arrays, a matrix product per feature-group sum); bound here once, a step pays
+    one call and seven small arrays. The values are :func:`explain_packed`'s and
+    :meth:`FeatureGroups.apply`'s, bit for bit.
+    """
+
+    def __init__(self, packed: "PackedTrees", bounds: tuple[np.ndarray, np.ndarray] | None,
+                 groups: FeatureGroups | None) -> None:
+        O, F = packed.n_outputs, packed.n_features
+        self._packed = packed
+        self._bounds = np.empty((0, O)) if bounds is None else np.ascontiguousarray(
+            np.vstack([_bound(bounds[0], O), _bound(bounds[1], O)]))
+        self._groups = np.zeros((F, 0)) if groups is None else np.ascontiguousarray(groups.matrix, dtype=np.float64)
+        self._shapes = ((O, F), (O,), (O, self._groups.shape[1]), (self._groups.shape[1],), (F,))
+        self._n_flags = len(packed.trees) + 3 * O + 1
+
+    def __call__(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray,
+                                                np.ndarray, np.ndarray, list[int]]:
+        """``X`` (1, F) C-contiguous float64 -> ``(coef, base, attributions, prediction, combined,
+        group_attributions, group_combined, flags)``; ``flags`` the kernel's (leaves, per-output constant, zero
+        and saturated flags, then 1 when a denominator overflowed) as a list."""
+        from .attribution_kernels import explain_state  # lazy: numba, at the first tree pass
+
+        OF, O, OG, G, F = self._shapes
+        empty = np.empty
+        W, I, b, p, comb, gI, gc = empty(OF), empty(OF), empty(O), empty(O), empty(F), empty(OG), empty(G)
+        flags = empty(self._n_flags, dtype=np.int64)
+        pk = self._packed
+        explain_state(X, pk.feature, pk.threshold, pk.left, pk.right, pk.rowstart, pk.trees, pk.coef, pk.intercept,
+                      pk.constant, self._bounds, self._groups, W, b, I, p, comb, gI, gc, flags)
+        return W, b, I, p, comb, gI, gc, flags.tolist()
 
 
 def _bound(b: Any, O: int) -> np.ndarray:

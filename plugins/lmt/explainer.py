@@ -42,7 +42,7 @@ from xaiframe.core.jit import warm_kernels
 from xaiframe.core.limits import MAX_ITERATIONS, MAX_JOBS, MAX_LEAVES, MAX_SAMPLES, MAX_TREES
 from xaiframe.plugins import get_environment
 
-from .attributions import CompiledTree, FeatureGroups, explain_packed
+from .attributions import CompiledTree, FeatureGroups, StateKernel, explain_packed
 from .fidelity import fidelity_table, format_fidelity
 from .heldout import decode_row_hashes, drop_training_rows, encode_row_hashes, held_out_rng, row_hashes
 from .iterative import build_iteratively
@@ -472,9 +472,11 @@ class LMTExplainer(Explainer):
         b = tree.bounds()  # writable float64 copies: the kernel takes them as they are, every call
         self._bounds = None if b is None else (np.array(b[0], dtype=np.float64), np.array(b[1], dtype=np.float64))
         self._packed: Any = None  # the trees packed for the kernels, on first use (that imports numba)
+        self._state: StateKernel | None = None  # the per-step call, bound on first use
         # the kernel compiles (or loads) now, at fit/load, not in the first explanation the runner or live mode records
         warm_kernels(lambda w: explain_packed(self._packed_trees(), w, self._bounds, denominators=True),
                      np.zeros((1, self._n_features)))
+        warm_kernels(self._state_kernel(), np.zeros((1, self._n_features)))
 
     def _packed_trees(self) -> Any:
         if self._packed is None:
@@ -482,6 +484,11 @@ class LMTExplainer(Explainer):
 
             self._packed = pack_trees(self.trees_)
         return self._packed
+
+    def _state_kernel(self) -> StateKernel:
+        if self._state is None:
+            self._state = StateKernel(self._packed_trees(), self._bounds, self._groups)
+        return self._state
 
     # ----------------------------------------------------------- explain
     def _explain(self, x: np.ndarray) -> AttributionExplanation:
@@ -498,27 +505,24 @@ class LMTExplainer(Explainer):
         return expl
 
     def _explain_tree(self, x: np.ndarray) -> AttributionExplanation:
-        # the batch kernel on one row: the same bits as explain_arrays/explain_batch (see attribution_kernels)
-        a = explain_packed(self._packed_trees(), x[None], self._bounds, denominators=True)
-        if not all(d < _INF for d in a["denominator"][0].tolist()):  # sum |w x| overflowed (or is NaN)
+        # one compiled call on the row: the same bits as explain_arrays/explain_batch (see attribution_kernels)
+        W, b, I, pred, comb, g_att, g_comb, flags = self._state_kernel()(x[None])
+        T, O = len(self.trees_), len(b)
+        if flags[-1]:  # sum |w x| overflowed (or is NaN)
             raise ValueError(_overflow_message(x))
         if self._joint:
-            leaf_out: Any = int(a["leaf"][0, 0])
+            leaf_out: Any = flags[0]
             path: Any = self._compiled[0].path(leaf_out)
         else:
-            leaf_out = a["leaf"][0].tolist()
+            leaf_out = flags[:T]
             path = [ct.path(lf) for ct, lf in zip(self._compiled, leaf_out)]
-        W, b, I, comb, pred = (a["coef"][0], a["base_values"][0], a["attributions"][0], a["combined"][0],
-                               a["prediction"][0])
-        const = a["constant_leaf"][0].tolist()
-        zero = a["zero_attribution"][0].tolist()
-        saturated = a["saturated"][0].tolist()
         extras: dict[str, Any] = {"leaf": leaf_out, "path": path, "coef": W, "intercept": b, "combined": comb,
-                                  "constant_leaf": list(const), "zero_attribution": zero, "saturated": saturated,
+                                  "constant_leaf": [v != 0 for v in flags[T:T + O]],
+                                  "zero_attribution": [v != 0 for v in flags[T + O:T + 2 * O]],
+                                  "saturated": [v != 0 for v in flags[T + 2 * O:T + 3 * O]],
                                   "prediction_source": "lmt"}
         if self._groups is not None:
-            extras["groups"] = {"names": list(self._groups.names), "attributions": self._groups.apply(I),
-                                "combined": self._groups.apply_combined(comb)}
+            extras["groups"] = {"names": list(self._groups.names), "attributions": g_att, "combined": g_comb}
         return AttributionExplanation(self.name, x, I, b, self.feature_names_, self.output_names_,
                                       prediction=pred, extras=extras)
 
