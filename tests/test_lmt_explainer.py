@@ -8,6 +8,7 @@ import pytest
 
 from xaiframe import BlackBox, BoxDomain, FitData
 from xaiframe.cli.main import main as cli_main
+from xaiframe.core.fingerprint import fingerprint_mismatch
 from xaiframe.plugins import get_explainer
 from xaiframe.testing import check_explainer
 from xaiframe_lmt import explainer as lmt_explainer
@@ -131,7 +132,32 @@ def test_shipped_tree_used_only_for_matching_agent_and_defaults(tmp_path, monkey
     assert LMTExplainer(use_shipped=False).fit(bb, data_named).source_ == "fitted"
     other = BlackBox.from_callable(lambda X: _f(X) * 2, FEATURES, ("y", "k"))
     assert not fingerprint_matches(agent_fingerprint(bb, data.domain), other)
-    assert LMTExplainer().fit(other, data_named).source_ == "fitted"  # default parameters, other agent: rebuild
+    with pytest.warns(UserWarning, match="built for another agent: on its probe state .* differs by"):  # said, not silent
+        rebuilt = LMTExplainer().fit(other, data_named)  # default parameters, other agent: rebuild
+    assert rebuilt.source_ == "fitted"
+    assert "built for another agent" in rebuilt.summary_extras()["tree"]["shipped_skipped"]
+    assert "shipped_skipped" not in e.summary_extras()["tree"]
+
+
+def test_a_fingerprint_allows_float32_rounding_of_each_outputs_scale_and_no_more():
+    """Actions of up to 100 that move by 1e-6 of that (a float32 network on two BLAS threads: docking's moved
+    8.4e-5 kN) are the same agent; 1 % of the scale on one output is another, and the reason names it."""
+    X = np.random.default_rng(0).uniform(-1, 1, (64, 2))
+    A = np.column_stack([100 * X[:, 0], 0.01 * X[:, 1]])  # outputs of very different scales
+    fp = {"states": X.tolist(), "actions": A.tolist()}
+
+    def agent(scale0: float, shift1: float) -> BlackBox:
+        return BlackBox.from_callable(lambda Z: np.column_stack([100 * Z[:, 0] * scale0, 0.01 * Z[:, 1] + shift1]),
+                                      ("p", "q"), ("big", "small"))
+
+    assert fingerprint_mismatch(fp, agent(1 + 1e-6, 0.0)) is None
+    assert fingerprint_mismatch(fp, agent(1.0, 1e-8)) is None  # 1e-6 of the small output's scale
+    why = fingerprint_mismatch(fp, agent(1.01, 0.0))
+    assert why is not None and "'big' differs by" in why
+    why = fingerprint_mismatch(fp, agent(1.0, 1e-4))  # 1 % of the small output: an absolute 1e-5 would pass it
+    assert why is not None and "'small' differs by" in why
+    assert "no readable fingerprint" in fingerprint_mismatch({"states": X.tolist()}, agent(1.0, 0.0))
+    assert "takes 2 features" in fingerprint_mismatch({"states": [[0.0]], "actions": [[0.0, 0.0]]}, agent(1.0, 0.0))
 
 
 @pytest.mark.parametrize("params, match", [({"n_samples": 0}, "n_samples"), ({"iterations": 0}, "iterations"),
@@ -221,6 +247,34 @@ def test_shipped_docking_tree_is_what_compare_uses_for_the_docking_defaults():
     assert other.source_ == "shipped"
     assert not make_explainer(spec, "lmt", {"max_leaves": 999}, seed=0, domain=env)._default_params("docking")
 
+
+def test_the_shipped_docking_tree_is_found_with_torch_on_two_threads():
+    """torch on two threads moves the docking agent's actions in their last bits (8.4e-5 kN on this machine,
+    where the tree was built on one); the shipped tree must still be used, not rebuilt for 12 minutes. A fresh
+    process without the suite's OMP_NUM_THREADS=1, which pins torch's pool whatever set_num_threads says."""
+    import os
+    import subprocess
+    import sys
+
+    code = (
+        "import json, numpy as np, torch\n"
+        "torch.set_num_threads(2)\n"
+        "from xaiframe import FitData\n"
+        "from xaiframe.cli.common import make_explainer\n"
+        "from xaiframe.plugins import get_environment\n"
+        "from xaiframe_lmt import explainer as m\n"
+        "spec = get_environment('docking'); env = spec.make_env(); bb = spec.load_agent()\n"
+        "fp = json.load(open(m.SHIPPED_TREE_DIR / 'docking.json'))['metadata']['agent_fingerprint']\n"
+        "diff = float(np.abs(bb(np.array(fp['states'])) - np.array(fp['actions'])).max())\n"
+        "e = make_explainer(spec, 'lmt', {}, seed=0, domain=env)\n"
+        "e.fit(bb, FitData(env, None, env_name='docking'))\n"
+        "print(e.source_, diff)\n")
+    env = {k: v for k, v in os.environ.items() if k not in ("OMP_NUM_THREADS", "MKL_NUM_THREADS")}
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=600)
+    assert res.returncode == 0, res.stderr[-2000:]
+    source, diff = res.stdout.split()
+    assert source == "shipped", (diff, res.stderr[-2000:])
+    assert float(diff) < 1e-3  # float32 rounding, not another agent
 
 def test_predictions_are_clipped_to_the_action_range_and_flagged(bb, data):
     narrow = BoxDomain(FEATURES, ("y", "k"), [-1.0] * 3, [1.0] * 3, [-3.0, 0.0], [2.0, 5.0])

@@ -27,6 +27,7 @@ so every built-in answers the same questions about its deadline.
 """
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 from typing import Any, ClassVar, Mapping, Sequence
 
@@ -52,7 +53,8 @@ from .param_checks import (MAX_OUTPUT_WEIGHT, MIN_OUTPUT_WEIGHT, check_extra_sta
                            check_output_weights)
 from .rules import leaf_function_text
 from .serialize import check_tree_file, load_tree, save_tree
-from .shipped import agent_fingerprint, env_lmt_defaults, fingerprint_matches, json_roundtrip, same_value
+from .shipped import (agent_fingerprint, env_lmt_defaults, fingerprint_matches, fingerprint_mismatch, json_roundtrip,
+                      same_value)
 from .tree import MAX_THRESHOLDS, LinearModelTree
 
 __all__ = ["LMTExplainer", "SHIPPED_TREE_DIR", "TREE_AFFECTING_PARAMS", "MAX_EXTRA_COPIES", "MIN_OUTPUT_WEIGHT",
@@ -284,6 +286,7 @@ class LMTExplainer(Explainer):
         self._weights_for(on)  # unknown output names fail before any work
         bounds = self._action_bounds(data.domain, len(on))
         self.source_ = "fitted"
+        self.shipped_skipped_: str | None = None
         self.history_ = []
         self.n_extra_ = 0
         self.n_test_dropped_ = 0
@@ -454,9 +457,13 @@ class LMTExplainer(Explainer):
         tree, meta = load_tree(path, with_metadata=True)
         params = meta.get("explainer_params", {})
         mine = self.get_params()
-        if not all(same_value(params.get(k), json_roundtrip(mine[k])) for k in SHIPPED_MATCH_PARAMS):
-            return None, {}
-        if not fingerprint_matches(meta.get("agent_fingerprint"), black_box):
+        differ = [k for k in SHIPPED_MATCH_PARAMS if not same_value(params.get(k), json_roundtrip(mine[k]))]
+        why = (f"it was built with other parameters ({', '.join(differ)})" if differ
+               else fingerprint_mismatch(meta.get("agent_fingerprint"), black_box))
+        if why is not None:
+            # said, not silent: building instead can take minutes (docking's tree: 12 of them)
+            self.shipped_skipped_ = f"{path}: not used, {why}; building a tree instead"
+            warnings.warn(f"lmt: the shipped tree {self.shipped_skipped_}", UserWarning, stacklevel=2)
             return None, {}
         self.source_ = "shipped"
         self.shipped_path_ = str(path)
@@ -630,6 +637,8 @@ class LMTExplainer(Explainer):
             info["path"] = self.shipped_path_
         else:
             info["fit_time_s"] = float(getattr(self.tree_model_, "fit_time_s_", float("nan")))
+        if self.shipped_skipped_:
+            info["shipped_skipped"] = self.shipped_skipped_
         if self.history_:
             info["iterations"] = self.history_
         if self.on_policy_ is not None:

@@ -54,9 +54,9 @@ from xaiframe.core.explainer import (
     short_repr,
 )
 from xaiframe.core.explanation import AttributionExplanation
+from xaiframe.core.fingerprint import agent_fingerprint, fingerprint_mismatch
 from xaiframe.core.jit import warm_kernels
 from xaiframe.core.limits import MAX_SAMPLES
-from xaiframe_lmt.explainer import agent_fingerprint
 from xaiframe_shap.explainer import KernelShapExplainer, check_background_params
 
 from .game import ShapleyGame, game_players
@@ -384,27 +384,10 @@ def _mismatch(meta: dict[str, Any], black_box: BlackBox, data: FitData) -> str |
         return f"trained for features {meta.get('feature_names')}, the black box has {list(black_box.feature_names)}"
     if tuple(meta.get("output_names", ())) != black_box.output_names:
         return f"trained for outputs {meta.get('output_names')}, the black box has {list(black_box.output_names)}"
-    if not _fingerprint_matches(meta.get("agent_fingerprint"), black_box):
-        return "trained for another agent (its fingerprint, the actions on probe states, does not match)"
+    why = fingerprint_mismatch(meta.get("agent_fingerprint"), black_box)
+    if why is not None:
+        return f"trained for another agent ({why})"
     return None
-
-
-#: relative tolerance of the fingerprint: a float32 network's actions move in their last bits with the BLAS
-#: thread count and batch (measured on docking: up to 8e-5 kN on actions of up to 100 kN, 1e-6 relative)
-FINGERPRINT_RTOL = 1e-4
-
-
-def _fingerprint_matches(fp: Any, black_box: BlackBox) -> bool:
-    """The black box's actions on the fingerprint's probe states, to :data:`FINGERPRINT_RTOL` of each output's scale."""
-    try:
-        X = np.asarray(fp["states"], dtype=np.float64)
-        A = np.asarray(fp["actions"], dtype=np.float64)
-        if X.ndim != 2 or X.shape[1] != black_box.n_features or A.shape != (len(X), black_box.n_outputs):
-            return False
-        scale = np.maximum(np.abs(A).max(axis=0), 1e-12)
-        return bool(np.all(np.abs(black_box(X) - A) <= FINGERPRINT_RTOL * scale))
-    except (KeyError, TypeError, ValueError):
-        return False
 
 
 def weights_metadata(explainer: AmortizedShapExplainer, black_box: BlackBox, env_name: str | None,
