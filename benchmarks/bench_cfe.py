@@ -196,11 +196,29 @@ def docking(args) -> list[tuple[str, bool]]:
     checks += report("docking agent, local correction on (default)", r, est.index_.n_leaves, check_latency=False)
     checks += [(f"docking: validity >= {100 * TARGET_DOCKING_VALIDITY:g} %", r["validity"] >= TARGET_DOCKING_VALIDITY),
                (f"docking: p50 <= {TARGET_DOCKING_P50_MS:g} ms", r["p50"] <= TARGET_DOCKING_P50_MS)]
+    print(f"  tree: {est.summary_extras()['tree_source']}, {untrusted_share(est, bb, env, X):.1f} % of the states "
+          "untrusted (tree off the agent by > 5 % of an action's range)")
     est.set_params(correction_rounds=0)
     r0 = run(est, bb, X)
     checks += report("docking agent, correction off (correction_rounds=0)", r0, est.index_.n_leaves,
                      check_latency=False)
+    # the tree cfe searched before it took lmt's shipped one: 64 leaves of sampled and trajectory states
+    own = CounterfactualExplainer(random_state=args.seed, use_shipped=False,
+                                  **spec.explainer_defaults.get("cfe", {})).fit(bb, data)
+    r1 = run(own, bb, X)
+    report("docking agent, its own 64-leaf tree (use_shipped=False; the default before)", r1, own.index_.n_leaves,
+           check_latency=False)
+    print(f"  tree: {own.summary_extras()['tree_source']}, {untrusted_share(own, bb, env, X):.1f} % of the states "
+          "untrusted")
     return checks
+
+
+def untrusted_share(est: CounterfactualExplainer, bb, env, X: np.ndarray) -> float:
+    """% of the states where the searched tree (clipped to the action range) is off the agent by more than 5 % of
+    an action's range: the trust monitor's test at the factual state."""
+    lo, hi = np.asarray(env.action_low), np.asarray(env.action_high)
+    gap = np.abs(np.clip(est.tree_.predict(X), lo, hi) - bb(X)) / (hi - lo)
+    return 100 * float(np.mean(gap.max(axis=1) > 0.05))
 
 
 if __name__ == "__main__":

@@ -269,3 +269,50 @@ def test_cli_explain_prints_the_counterfactual(capsys):
     out = capsys.readouterr().out
     assert code == 0
     assert "counterfactual 1" in out and "would have been" in out and "(black box)" in out
+
+
+def test_on_docking_cfe_searches_the_tree_lmt_uses_and_the_agent_confirms_it():
+    """compare --env docking gives cfe the shipped on-policy tree (the lmt's, 1 000 leaves), not a 64-leaf tree of
+    sampled states that was off the agent at 41 % of its factual states; a tree parameter, a feature map or
+    use_shipped=False asks for a tree of its own."""
+    from xaiframe.cli.common import make_explainer
+    from xaiframe_lmt import load_tree, shipped_tree
+    from xaiframe_lmt import explainer as lmt_explainer
+
+    spec = get_environment("docking")
+    env = spec.make_env()
+    bb = spec.load_agent()
+    data = FitData(env, None, env_name="docking")
+    e = make_explainer(spec, "cfe", {}, seed=1_000_000, domain=env).fit(bb, data)
+    extras = e.summary_extras()
+    assert extras["tree_source"] == "shipped" and extras["tree_leaves"] == 1000
+    shipped = load_tree(lmt_explainer.SHIPPED_TREE_DIR / "docking.json")
+    np.testing.assert_array_equal(e.tree_.threshold, shipped.tree_.threshold)
+    assert shipped_tree("docking", bb)[0] is not None
+    X = rollout_states(env, bb, 1, seed=2_000_000)[::40][:6]
+    n_valid = 0
+    for x in X:
+        ex = e.explain(x)
+        n_valid += sum(cf.valid for cf in ex.counterfactuals)
+        for cf in ex.counterfactuals:
+            np.testing.assert_allclose(cf.cf_action, bb(cf.cf_state[None])[0], atol=1e-3)  # float32, batched
+            if cf.valid:
+                gap = np.abs(cf.cf_action - bb(x[None])[0]) / (env.action_high - env.action_low)
+                assert gap.max() >= e.validity_threshold
+    assert n_valid >= len(X) - 1
+    own = make_explainer(spec, "cfe", {"max_leaves": 16, "n_samples": 2000}, seed=0, domain=env).fit(bb, data)
+    assert own.summary_extras()["tree_source"] == "fitted" and own.summary_extras()["tree_leaves"] <= 16
+    off = make_explainer(spec, "cfe", {"use_shipped": False}, seed=0, domain=env).fit(bb, data)
+    assert off.summary_extras()["tree_source"] == "fitted" and off.summary_extras()["tree_leaves"] == 64
+    # another agent: the shipped tree does not fit, cfe says why and builds its own
+    other = BlackBox.from_callable(lambda S: bb(S) * 0.5, bb.feature_names, bb.output_names)
+    mine = make_explainer(spec, "cfe", {}, seed=0, domain=env).fit(other, data)
+    assert mine.summary_extras()["tree_source"] == "fitted"
+    assert "built for another agent" in mine.summary_extras()["shipped_skipped"]
+
+
+def test_a_feature_map_keeps_cfe_on_its_own_tree(pendulum):
+    env, bb, data, _ = pendulum
+    e = CounterfactualExplainer(feature_map="pendulum_angle", n_samples=2000, max_leaves=16)
+    e.fit(bb, FitData(env, data.trajectory_states, env_name="pendulum"))
+    assert e.summary_extras()["tree_source"] == "fitted" and e.summary_extras()["feature_map"] is not None

@@ -46,6 +46,7 @@ from xaiframe.core.explainer import (check_bool_param, check_choice_param, check
                                      check_path_param, check_seed_param, short_repr)
 from xaiframe.core.jit import warm_kernels
 from xaiframe.core.limits import MAX_LEAVES, MAX_SAMPLES
+from xaiframe_lmt.explainer import shipped_tree
 from xaiframe_lmt.serialize import check_tree_file, load_tree, save_tree
 from xaiframe_lmt.structure import TreeArrays
 from xaiframe_lmt.tree import LinearModelTree
@@ -71,6 +72,8 @@ MAX_WEIGHT = 1e6
 MAX_CONSTRAINT_TOL = 1e3
 #: most correction rounds per leaf (each costs n_features + candidates_per_leaf black-box states)
 MAX_CORRECTION_ROUNDS = 20
+#: the parameters of the tree cfe builds: any of them set away from its default asks for that tree, not a shipped one
+_TREE_PARAMS = ("max_leaves", "min_samples_leaf", "n_samples")
 
 
 class CounterfactualExplainer(Explainer):
@@ -105,6 +108,10 @@ class CounterfactualExplainer(Explainer):
         black box is always queried in its own features.
     tree_path [None]: a saved tree (``xaiframe_lmt`` JSON) to use instead of fitting one; it must be in
         the same space the search runs in (engineered when ``feature_map`` is set).
+    use_shipped [True]: search the tree ``lmt`` uses when the environment ships one built for this agent
+        (``xaiframe_lmt.shipped_tree``: docking's on-policy tree, trusted on 95 % of the agent's steps where a
+        64-leaf tree of sampled states was on 59 %), as long as no ``tree_path``, no feature map and the tree
+        parameters below at their defaults ask for another tree; else build one.
     max_leaves [64], min_samples_leaf [20]: the linear model tree built in ``fit``.
     n_samples [20000]: states drawn with ``data.domain.sample_states`` (plus the trajectory states)
         and labelled by the black box to build the tree.
@@ -146,7 +153,7 @@ class CounterfactualExplainer(Explainer):
                  max_features_changed: int = 2, max_leaves_searched: int = 64, candidates_per_leaf: int = 3,
                  target: Any = None, constraints: Any = None, check_constraints: Any = None,
                  constraint_tol: float = 1e-6, feature_map: Any = None, tree_path: str | None = None,
-                 max_leaves: int = 64, min_samples_leaf: int = 20, n_samples: int = 20000,
+                 use_shipped: bool = True, max_leaves: int = 64, min_samples_leaf: int = 20, n_samples: int = 20000,
                  random_state: int | None = 0, progress: bool = False,
                  time_budget_s: float | str | None = None, correction_rounds: int = 2,
                  correction_leaves: int = 8) -> None:
@@ -165,6 +172,7 @@ class CounterfactualExplainer(Explainer):
         self.constraint_tol = constraint_tol
         self.feature_map = feature_map
         self.tree_path = tree_path
+        self.use_shipped = use_shipped
         self.max_leaves = max_leaves
         self.min_samples_leaf = min_samples_leaf
         self.n_samples = n_samples
@@ -201,6 +209,7 @@ class CounterfactualExplainer(Explainer):
         check_int_param(self.n_samples, "n_samples", 0, MAX_SAMPLES)
         check_seed_param(self.random_state)
         check_bool_param(self.progress, "progress")
+        check_bool_param(self.use_shipped, "use_shipped")
         check_budget_param(self.time_budget_s)
         check_int_param(self.correction_rounds, "correction_rounds", 0, MAX_CORRECTION_ROUNDS)
         check_int_param(self.correction_leaves, "correction_leaves", 0, MAX_LEAVES)
@@ -255,8 +264,15 @@ class CounterfactualExplainer(Explainer):
         self.map_note_ = ""
 
         loaded = None
+        self.tree_source_ = "fitted"
+        self.shipped_skipped_: str | None = None
         if self.tree_path is not None:
             loaded = self._load_tree(self.tree_path, names)
+            self.tree_source_ = "loaded"
+        elif self._wants_shipped(data):
+            shipped, self.shipped_skipped_ = shipped_tree(data.env_name, black_box)
+            if shipped is not None and shipped.tree_ is not None:
+                loaded, self.tree_source_ = shipped, "shipped"
         rng = np.random.default_rng(self.random_state)
         parts = []
         if loaded is None:  # with a saved tree the states would only feed the consistency probe below
@@ -309,6 +325,13 @@ class CounterfactualExplainer(Explainer):
         self.control_period_s_ = control_period_of(dom)
         # the tree's compiled kernels (xaiframe_lmt.attribution_kernels) load now, not in the first explanation
         warm_kernels(lambda w: (tree.apply(w), tree.predict(w)), np.zeros((1, tree.n_features)))
+
+    def _wants_shipped(self, data: FitData) -> bool:
+        """No other tree asked for: an environment, no feature map, the tree parameters at their defaults."""
+        if not (self.use_shipped and data.env_name and self.map_ is None):
+            return False
+        defaults = type(self)().get_params()
+        return all(self.get_params()[k] == defaults[k] for k in _TREE_PARAMS)
 
     def _objective(self, contrast: bool) -> Objective:
         return Objective(float(self.distance_weight), float(self.output_weight), float(self.sparsity_weight),
@@ -496,10 +519,13 @@ class CounterfactualExplainer(Explainer):
             "feasibility_rate": s["feasible"] / s["found"] if s["found"] else float("nan"),
             "leaves_searched": s["leaves"] / n if n else float("nan"),
             "tree_leaves": int(self.index_.n_leaves),
+            "tree_source": self.tree_source_,
             "feature_map": None if self.map_ is None else self.map_.label,
         }
         if self.map_note_:
             out["note"] = self.map_note_
+        if self.shipped_skipped_:
+            out["shipped_skipped"] = self.shipped_skipped_
         return out
 
     # ------------------------------------------------------------- saving

@@ -58,7 +58,7 @@ from .shipped import (agent_fingerprint, env_lmt_defaults, fingerprint_matches, 
 from .tree import MAX_THRESHOLDS, LinearModelTree
 
 __all__ = ["LMTExplainer", "SHIPPED_TREE_DIR", "TREE_AFFECTING_PARAMS", "MAX_EXTRA_COPIES", "MIN_OUTPUT_WEIGHT",
-           "MAX_OUTPUT_WEIGHT", "agent_fingerprint", "fingerprint_matches", "json_roundtrip"]
+           "MAX_OUTPUT_WEIGHT", "agent_fingerprint", "fingerprint_matches", "json_roundtrip", "shipped_tree"]
 
 SHIPPED_TREE_DIR = Path(__file__).parent / "trees"
 #: parameters that change which tree ``fit`` builds (the shipped tree must match them)
@@ -451,19 +451,12 @@ class LMTExplainer(Explainer):
                          "(FitData(domain=env)) or name one (FitData(env_name=...))")
 
     def _shipped(self, black_box: BlackBox, data: FitData) -> tuple[LinearModelTree | None, dict[str, Any]]:
-        path = SHIPPED_TREE_DIR / f"{data.env_name}.json"
-        if not path.is_file():
-            return None, {}
-        tree, meta = load_tree(path, with_metadata=True)
-        params = meta.get("explainer_params", {})
-        mine = self.get_params()
-        differ = [k for k in SHIPPED_MATCH_PARAMS if not same_value(params.get(k), json_roundtrip(mine[k]))]
-        why = (f"it was built with other parameters ({', '.join(differ)})" if differ
-               else fingerprint_mismatch(meta.get("agent_fingerprint"), black_box))
+        tree, meta, path, why = _find_shipped(self.get_params(), black_box, data.env_name)
         if why is not None:
             # said, not silent: building instead can take minutes (docking's tree: 12 of them)
             self.shipped_skipped_ = f"{path}: not used, {why}; building a tree instead"
             warnings.warn(f"lmt: the shipped tree {self.shipped_skipped_}", UserWarning, stacklevel=2)
+        if tree is None:
             return None, {}
         self.source_ = "shipped"
         self.shipped_path_ = str(path)
@@ -680,6 +673,36 @@ class LMTExplainer(Explainer):
             lines.append("groups: " + ", ".join(f"{g} {v:.3f}" for g, v in zip(ex["groups"]["names"],
                                                                               ex["groups"]["combined"])))
         return "\n".join(lines)
+
+
+def _find_shipped(params: Mapping[str, Any], black_box: BlackBox, env_name: str | None
+                  ) -> tuple[LinearModelTree | None, dict[str, Any], Path, str | None]:
+    """``(tree, metadata, path, None)`` when ``env_name`` ships a tree built with ``params`` (the tree-affecting
+    ones) for this black box; ``(None, {}, path, why)`` when it ships one that does not fit; ``why`` ``None``
+    and no tree when it ships none."""
+    path = SHIPPED_TREE_DIR / f"{env_name}.json"
+    if not env_name or not path.is_file():
+        return None, {}, path, None
+    tree, meta = load_tree(path, with_metadata=True)
+    built = meta.get("explainer_params", {})
+    differ = [k for k in SHIPPED_MATCH_PARAMS if not same_value(built.get(k), json_roundtrip(params[k]))]
+    why = (f"it was built with other parameters ({', '.join(differ)})" if differ
+           else fingerprint_mismatch(meta.get("agent_fingerprint"), black_box))
+    if why is None and (tuple(tree.feature_names_) != black_box.feature_names
+                        or tuple(tree.output_names_) != black_box.output_names):
+        why = (f"it maps {list(tree.feature_names_)} -> {list(tree.output_names_)}, the agent "
+               f"{list(black_box.feature_names)} -> {list(black_box.output_names)}")
+    return (None, {}, path, why) if why is not None else (tree, meta, path, None)
+
+
+def shipped_tree(env_name: str | None, black_box: BlackBox) -> tuple[LinearModelTree | None, str | None]:
+    """The tree ``compare --env ENV`` gives ``lmt`` for this agent, when the environment ships one that fits:
+    built with the environment's LMT defaults for this agent (its fingerprint). ``(tree, None)``, or ``(None,
+    why)``: ``why`` says what does not fit, ``None`` when the environment ships no tree. Other explainers that
+    search a tree (``cfe``) use it to work on the same tree as ``lmt``."""
+    params = LMTExplainer(**env_lmt_defaults(env_name, LMTExplainer)).get_params()
+    tree, _meta, path, why = _find_shipped(params, black_box, env_name)
+    return tree, (None if why is None else f"{path}: {why}")
 
 
 _INF = float("inf")
