@@ -11,10 +11,11 @@ from xaiframe.cli.main import main as cli_main
 from xaiframe.core.limits import MAX_FIT_EPISODES, MAX_SEED
 from xaiframe.core.rollout import run_episode
 from xaiframe.plugins import get_environment
+from xaiframe_lmt.cli import parse_on_policy
 from xaiframe_lmt.explainer import LMTExplainer
 from xaiframe_lmt.heldout import row_hashes
 from xaiframe_lmt.on_policy import (KINDS, SEED_BASE, OnPolicySpec, check_on_policy, collect_on_policy, episode_seed,
-                                    trajectory_gap_pct)
+                                    resolve_on_policy, trajectory_gap_pct)
 from xaiframe_lmt.serialize import load_tree
 
 #: a few short rollouts of each kind: seconds, not minutes
@@ -109,6 +110,31 @@ def test_hybrid_rows_mix_a_rollout_state_with_a_sampled_one(pendulum):
     assert not collect_on_policy(env, agent, OnPolicySpec(**SMALL), 3)[0].of_kind("hybrid").any()  # off by default
     # the same seed gives the same hybrids
     np.testing.assert_array_equal(collect_on_policy(env, agent, spec, 3)[0].X[hyb], data.X[hyb])
+
+
+def test_hybrid_donors_from_the_rollouts_are_rollout_rows(pendulum):
+    # a background of trajectory states (docking's, with use_trajectory_states) lies where the agent went, far
+    # outside the domain's box: the donors of the features not kept are then rollout rows, whole
+    env, agent = pendulum
+    spec = OnPolicySpec(**{**SMALL, "hybrid_rows": 300, "hybrid_donors": "rollouts"})
+    data, _ = collect_on_policy(env, agent, spec, 3)
+    hyb = np.flatnonzero(data.of_kind("hybrid"))
+    roll = np.flatnonzero(np.isin(data.kind, [KINDS.index(k) for k in ("agent", "action_noise", "kick")]))
+    R = data.X[roll]
+    for h in hyb:
+        src = [r for r in roll if data.seed[r] == data.seed[h] and data.step[r] == data.step[h]
+               and np.any(data.X[h] == data.X[r])]
+        assert src
+        kept = data.X[h] == data.X[src[0]]
+        # some rollout row holds every feature that was not kept (one donor, not a mix of several)
+        donor_ok = np.all(R[:, ~kept] == data.X[h][~kept], axis=1)
+        assert donor_ok.any()
+    sampled = collect_on_policy(env, agent, OnPolicySpec(**{**SMALL, "hybrid_rows": 300}), 3)[0]
+    assert not np.array_equal(sampled.X[hyb], data.X[hyb])
+    with pytest.raises(ValueError, match="hybrid_donors must be one of"):
+        resolve_on_policy({"hybrid_donors": "box"})
+    assert parse_on_policy("hybrid_rows=10,hybrid_donors=rollouts") == {"hybrid_rows": 10,
+                                                                        "hybrid_donors": "rollouts"}
 
 
 def test_explainer_records_provenance_and_random_rows(pendulum):

@@ -39,7 +39,7 @@ from xaiframe.core.limits import (
 from xaiframe.distributed import add_backend_options
 
 from .explainer import MAX_EXTRA_COPIES
-from .on_policy import INTEGER_FIELDS, check_on_policy
+from .on_policy import CHOICE_FIELDS, INTEGER_FIELDS, check_on_policy
 from .repair import DEFAULT_EXTRA_COPIES, DEFAULT_EXTRA_RADIUS, DEFAULT_TRUST_THRESHOLD_PCT
 
 __all__ = ["HELP", "configure", "parse_weights", "parse_on_policy"]
@@ -135,15 +135,18 @@ def parse_weights(spec: str) -> dict[str, float]:
 
 
 
-def parse_on_policy(spec: str) -> dict[str, int | float]:
+def parse_on_policy(spec: str) -> dict[str, int | float | str]:
     """``'episodes=200,rounds=4'`` -> ``{"episodes": 200, "rounds": 4}`` (the :class:`OnPolicySpec` fields);
     checked there, so an unknown name or a bad value is named."""
-    out: dict[str, int | float] = {}
+    out: dict[str, int | float | str] = {}
     for part in (p.strip() for p in spec.split(",")):
         if not part:
             continue
         name, sep, value = part.partition("=")
         name = name.strip()
+        if name in CHOICE_FIELDS and sep:
+            out[name] = value.strip()
+            continue
         if name in INTEGER_FIELDS and value.strip().isdigit():
             out[name] = int(value)
             continue

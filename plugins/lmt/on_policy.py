@@ -36,7 +36,7 @@ from xaiframe.core.blackbox import BlackBox
 
 from .tree import LinearModelTree
 
-__all__ = ["KINDS", "INTEGER_FIELDS", "OnPolicySpec", "OnPolicyData", "OnPolicyResult", "check_on_policy", "resolve_on_policy",
+__all__ = ["KINDS", "INTEGER_FIELDS", "CHOICE_FIELDS", "OnPolicySpec", "OnPolicyData", "OnPolicyResult", "check_on_policy", "resolve_on_policy",
            "episode_seed", "collect_on_policy", "trajectory_gap_pct", "build_on_policy"]
 
 KINDS = ("random", "agent", "action_noise", "kick", "state_noise", "refine_agent", "refine_dagger", "refine_noise",
@@ -66,9 +66,13 @@ class OnPolicySpec:
     validation_episodes: int = 10  #: episodes that pick the best round
     threshold: float = 0.05  #: trust threshold for the validation share (fraction of an action's range)
     max_steps: int | None = None  #: episode length cap (None: the environment's)
-    #: interventional hybrids: rollout states with a random subset of their features taken from a sampled state,
+    #: interventional hybrids: rollout states with a random subset of their features taken from a donor state,
     #: the points where SHAP of the tree (``lmt_shap``) evaluates it; 0: none
     hybrid_rows: int = 0
+    #: where the donors come from, as the background ``lmt_shap`` explains against: ``"sampled"`` (states of the
+    #: domain's box: ``shap_kernel``'s default background) or ``"rollouts"`` (other rollout states: a background
+    #: of trajectory states, ``use_trajectory_states=True``, as docking's)
+    hybrid_donors: str = "sampled"
 
 
 _LIMITS = {"episodes": (1, MAX_ON_POLICY_EPISODES), "noise_episodes": (0, MAX_ON_POLICY_EPISODES),
@@ -77,6 +81,8 @@ _LIMITS = {"episodes": (1, MAX_ON_POLICY_EPISODES), "noise_episodes": (0, MAX_ON
            "validation_episodes": (1, MAX_ON_POLICY_EPISODES), "hybrid_rows": (0, 10_000_000)}
 #: the integer fields of OnPolicySpec (a parser reads ``NAME=DIGITS`` for these as int)
 INTEGER_FIELDS = (*_LIMITS, "max_steps")
+#: the string fields and their choices
+CHOICE_FIELDS = {"hybrid_donors": ("sampled", "rollouts")}
 _FLOATS = {"action_noise": (0.0, 1.0), "state_noise": (0.0, 1.0), "refine_fraction": (0.0, 1.0),
            "threshold": (1e-6, 1.0)}
 
@@ -108,6 +114,9 @@ def resolve_on_policy(value: Any, name: str = "on_policy") -> OnPolicySpec | Non
             lo, hi = _FLOATS[k]
             if isinstance(v, bool) or not isinstance(v, (int, float, np.number)) or not lo <= float(v) <= hi:
                 raise ValueError(f"{name}.{k} must be a number in [{lo}, {hi}], got {v!r}")
+        elif k in CHOICE_FIELDS:
+            if v not in CHOICE_FIELDS[k]:
+                raise ValueError(f"{name}.{k} must be one of {list(CHOICE_FIELDS[k])}, got {v!r}")
         elif k == "max_steps" and v is not None and (isinstance(v, bool) or not isinstance(v, (int, np.integer))
                                                      or int(v) < 1):
             raise ValueError(f"{name}.max_steps must be None or a positive integer, got {v!r}")
@@ -236,20 +245,26 @@ def collect_on_policy(env: Any, agent: BlackBox, spec: OnPolicySpec, random_stat
         data = data.concat(_jitter(data, spec.state_copies, spec.state_noise * scale,
                                    _noise_rng(random_state, "state_noise", 0), "state_noise"))
     if spec.hybrid_rows:
-        data = data.concat(_hybrids(env, data, spec.hybrid_rows, _noise_rng(random_state, "hybrid", 0)))
+        data = data.concat(_hybrids(env, data, spec.hybrid_rows, _noise_rng(random_state, "hybrid", 0),
+                                    spec.hybrid_donors))
     say(f"on-policy: {len(data)} training states in {time.perf_counter() - t0:.1f} s")
     return data, scale
 
 
-def _hybrids(env: Any, data: OnPolicyData, n: int, rng: np.random.Generator) -> OnPolicyData:
+def _hybrids(env: Any, data: OnPolicyData, n: int, rng: np.random.Generator, donors: str = "sampled"
+             ) -> OnPolicyData:
     """``n`` hybrid rows: a rollout row (agent, action-noise or kick) with a random coalition of its features
-    kept and the rest taken from a state of ``env.sample_states``; provenance of the rollout row."""
+    kept and the rest taken from a donor: a state of ``env.sample_states`` (``donors="sampled"``) or another
+    rollout row (``"rollouts"``); provenance of the kept rollout row."""
     src = np.flatnonzero(np.isin(data.kind, [_KIND["agent"], _KIND["action_noise"], _KIND["kick"]]))
     if n < 1 or len(src) == 0:
         return OnPolicyData.empty(data.X.shape[1])
     F = data.X.shape[1]
     pick = src[rng.integers(0, len(src), size=n)]
-    B = np.asarray(env.sample_states(n, rng), dtype=np.float64).reshape(n, F)
+    if donors == "rollouts":
+        B = data.X[src[rng.integers(0, len(src), size=n)]]
+    else:
+        B = np.asarray(env.sample_states(n, rng), dtype=np.float64).reshape(n, F)
     size = rng.integers(1, F, size=n) if F > 1 else np.ones(n, dtype=np.int64)  # 1 .. F-1 features kept
     keep = np.argsort(rng.random((n, F)), axis=1) < size[:, None]
     X = np.where(keep, data.X[pick], B)
