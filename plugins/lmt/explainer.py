@@ -53,7 +53,7 @@ from .param_checks import (MAX_OUTPUT_WEIGHT, MIN_OUTPUT_WEIGHT, check_extra_sta
                            check_output_weights)
 from .rules import leaf_function_text
 from .serialize import check_tree_file, load_tree, save_tree
-from .shipped import (agent_fingerprint, env_lmt_defaults, fingerprint_matches, fingerprint_mismatch, json_roundtrip,
+from .shipped import (agent_fingerprint, env_lmt_defaults, find_shipped_tree, fingerprint_matches, json_roundtrip,
                       same_value)
 from .tree import MAX_THRESHOLDS, LinearModelTree
 
@@ -451,7 +451,8 @@ class LMTExplainer(Explainer):
                          "(FitData(domain=env)) or name one (FitData(env_name=...))")
 
     def _shipped(self, black_box: BlackBox, data: FitData) -> tuple[LinearModelTree | None, dict[str, Any]]:
-        tree, meta, path, why = _find_shipped(self.get_params(), black_box, data.env_name)
+        tree, meta, path, why = find_shipped_tree(SHIPPED_TREE_DIR, data.env_name, self.get_params(),
+                                                  SHIPPED_MATCH_PARAMS, black_box)
         if why is not None:
             # said, not silent: building instead can take minutes (docking's tree: 12 of them)
             self.shipped_skipped_ = f"{path}: not used, {why}; building a tree instead"
@@ -675,33 +676,13 @@ class LMTExplainer(Explainer):
         return "\n".join(lines)
 
 
-def _find_shipped(params: Mapping[str, Any], black_box: BlackBox, env_name: str | None
-                  ) -> tuple[LinearModelTree | None, dict[str, Any], Path, str | None]:
-    """``(tree, metadata, path, None)`` when ``env_name`` ships a tree built with ``params`` (the tree-affecting
-    ones) for this black box; ``(None, {}, path, why)`` when it ships one that does not fit; ``why`` ``None``
-    and no tree when it ships none."""
-    path = SHIPPED_TREE_DIR / f"{env_name}.json"
-    if not env_name or not path.is_file():
-        return None, {}, path, None
-    tree, meta = load_tree(path, with_metadata=True)
-    built = meta.get("explainer_params", {})
-    differ = [k for k in SHIPPED_MATCH_PARAMS if not same_value(built.get(k), json_roundtrip(params[k]))]
-    why = (f"it was built with other parameters ({', '.join(differ)})" if differ
-           else fingerprint_mismatch(meta.get("agent_fingerprint"), black_box))
-    if why is None and (tuple(tree.feature_names_) != black_box.feature_names
-                        or tuple(tree.output_names_) != black_box.output_names):
-        why = (f"it maps {list(tree.feature_names_)} -> {list(tree.output_names_)}, the agent "
-               f"{list(black_box.feature_names)} -> {list(black_box.output_names)}")
-    return (None, {}, path, why) if why is not None else (tree, meta, path, None)
-
-
 def shipped_tree(env_name: str | None, black_box: BlackBox) -> tuple[LinearModelTree | None, str | None]:
     """The tree ``compare --env ENV`` gives ``lmt`` for this agent, when the environment ships one that fits:
     built with the environment's LMT defaults for this agent (its fingerprint). ``(tree, None)``, or ``(None,
     why)``: ``why`` says what does not fit, ``None`` when the environment ships no tree. Other explainers that
     search a tree (``cfe``) use it to work on the same tree as ``lmt``."""
     params = LMTExplainer(**env_lmt_defaults(env_name, LMTExplainer)).get_params()
-    tree, _meta, path, why = _find_shipped(params, black_box, env_name)
+    tree, _meta, path, why = find_shipped_tree(SHIPPED_TREE_DIR, env_name, params, SHIPPED_MATCH_PARAMS, black_box)
     return tree, (None if why is None else f"{path}: {why}")
 
 

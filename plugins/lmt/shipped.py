@@ -4,13 +4,19 @@
 from __future__ import annotations
 
 import json
+from collections.abc import Mapping, Sequence
+from pathlib import Path
 from typing import Any
 
+from xaiframe.core.blackbox import BlackBox
 from xaiframe.core.fingerprint import agent_fingerprint, fingerprint_matches, fingerprint_mismatch
 from xaiframe.plugins import get_environment
 
-__all__ = ["agent_fingerprint", "fingerprint_matches", "fingerprint_mismatch", "json_roundtrip", "env_lmt_defaults",
-           "same_value"]
+from .serialize import load_tree
+
+__all__ = ["agent_fingerprint", "env_lmt_defaults", "find_shipped_tree", "fingerprint_matches", "fingerprint_mismatch",
+           "json_roundtrip", "same_value"]
+
 
 def json_roundtrip(v: Any) -> Any:
     """``v`` as it reads back from JSON (tuples become lists, ...); ``repr(v)`` when JSON cannot hold it."""
@@ -35,3 +41,23 @@ def same_value(a: Any, b: Any) -> bool:
         return bool(a is b or a == b)
     except Exception:  # noqa: BLE001
         return False
+
+
+def find_shipped_tree(directory: Path, env_name: str | None, params: Mapping[str, Any], match_keys: Sequence[str],
+                      black_box: BlackBox) -> tuple[Any, dict[str, Any], Path, str | None]:
+    """``(tree, metadata, path, None)`` when ``directory/<env_name>.json`` was built with ``params`` (the
+    ``match_keys`` among them) for this black box (its fingerprint, its feature and output names);
+    ``(None, {}, path, why)`` when it is there but does not fit; ``(None, {}, path, None)`` when there is none."""
+    path = Path(directory) / f"{env_name}.json"
+    if not env_name or not path.is_file():
+        return None, {}, path, None
+    tree, meta = load_tree(path, with_metadata=True)
+    built = meta.get("explainer_params", {})
+    differ = [k for k in match_keys if not same_value(built.get(k), json_roundtrip(params[k]))]
+    why = (f"it was built with other parameters ({', '.join(differ)})" if differ
+           else fingerprint_mismatch(meta.get("agent_fingerprint"), black_box))
+    if why is None and (tuple(tree.feature_names_) != black_box.feature_names
+                        or tuple(tree.output_names_) != black_box.output_names):
+        why = (f"it maps {list(tree.feature_names_)} -> {list(tree.output_names_)}, the agent "
+               f"{list(black_box.feature_names)} -> {list(black_box.output_names)}")
+    return (None, {}, path, why) if why is not None else (tree, meta, path, None)
