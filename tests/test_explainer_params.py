@@ -104,6 +104,7 @@ BAD: dict[str, dict[str, list]] = {
         "constraint_tol": floats(0, 0.0, -1, 1e4),
         "feature_map": ["no_such", "", 5, [1], {"a": 1}, True, NAN, ["pendulum_angle"]],
         "tree_path": _BAD_PATH,
+        "use_shipped": _NOT_BOOL,
         "max_leaves": ints(1, MAX_LEAVES),
         "min_samples_leaf": ints(1, MAX_SAMPLES),
         "n_samples": ints(0, MAX_SAMPLES),
