@@ -1,9 +1,10 @@
 """``lmt_shap`` on docking: step latency, distance to ``shap_kernel`` (exact, on the agent) and faithfulness.
 
 One ``compare`` run through the library with ``lmt``, ``lmt_shap`` and ``shap_kernel`` on the same episode(s):
-``lmt`` and ``lmt_shap`` get docking's ``lmt`` defaults (so both build, or load with ``--tree``, the same tree),
-``lmt_shap`` also ``shap_kernel``'s docking background parameters (the same weighted k-means background: same
-states, seed and k-means), ``shap_kernel`` enumerates every coalition (its default ``nsamples="auto"`` at 9
+each gets the environment's defaults as ``compare`` gives them: on docking ``lmt`` its shipped 1 000-leaf tree and
+``lmt_shap`` its own shipped tree (5 000 leaves, trained on interventional hybrids too; ``--tree`` gives both one
+file), ``lmt_shap`` also ``shap_kernel``'s docking background parameters (the same weighted k-means background:
+same states, seed and k-means), ``shap_kernel`` enumerates every coalition (its default ``nsamples="auto"`` at 9
 features). Printed, with the machine's load:
 
 * step p50/p95 of each method (the runner's timed ``explain``), and ``lmt_shap`` / ``lmt``, ``shap_kernel`` /
@@ -91,8 +92,9 @@ def game_check(run_dir: Path, env: str, rec: dict, n_check: int, threshold: floa
 
 
 def params_for(env: str, tree: str | None) -> dict[str, dict]:
-    """Parameters over the environment's defaults: ``lmt_shap`` already shares ``lmt``'s tree and
-    ``shap_kernel``'s background there (``EnvSpec.defaults_for``); ``--tree`` gives both tree methods one file."""
+    """Parameters over the environment's defaults: ``lmt_shap`` takes ``lmt``'s tree parameters and
+    ``shap_kernel``'s background there, then its own section (``EnvSpec.defaults_for``; docking: its own shipped
+    tree with hybrids); ``--tree`` gives both tree methods one file."""
     return {} if tree is None else {"lmt_shap": {"tree_path": tree}, "lmt": {"tree_path": tree}}
 
 
@@ -106,7 +108,7 @@ def main() -> None:
     p.add_argument("--seed", type=int, default=1_000_000, help="seed of the first episode and of the explainers")
     p.add_argument("--episodes", type=int, default=1)
     p.add_argument("--steps", type=int, default=None, help="at most this many steps per episode (default: all)")
-    p.add_argument("--tree", default=None, help="a saved tree for lmt and lmt_shap (default: fit docking's)")
+    p.add_argument("--tree", default=None, help="a saved tree for lmt and lmt_shap (default: the environment's)")
     p.add_argument("--threshold", type=float, default=5.0, help="trust threshold, %% of an action's range")
     p.add_argument("--out", default=None, help="run folder (default: a temporary one)")
     p.add_argument("--json", default=None, help="also write the figures to this JSON file")

@@ -402,14 +402,42 @@ def test_an_environment_gives_lmt_shap_lmts_tree_and_shap_kernels_background(env
     built = build_explainers(spec, ["lmt", "lmt_shap", "shap_kernel"], None, seed=7)
     cli = make_explainer(spec, "lmt_shap", {}, seed=7)
     lmt, sk = built["lmt"].get_params(), built["shap_kernel"].get_params()
+    own = spec.explainer_defaults.get("lmt_shap", {})  # docking: a tree of its own (hybrids, 5 000 leaves)
     for e in (built["lmt_shap"], cli):
         mine = e.get_params()
-        assert all(mine[k] == lmt[k] for k in SHIPPED_MATCH_PARAMS)
+        assert all(mine[k] == own.get(k, lmt[k]) for k in SHIPPED_MATCH_PARAMS)
         assert all(mine[k] == sk[k] for k in ("n_background", "n_background_states", "use_trajectory_states"))
     if spec.explainer_defaults.get("lmt"):
-        assert mine["max_leaves"] == spec.explainer_defaults["lmt"].get("max_leaves", mine["max_leaves"])
+        assert mine["max_leaves"] == own.get("max_leaves", spec.explainer_defaults["lmt"].get("max_leaves",
+                                                                                              mine["max_leaves"]))
     # a parameter given for lmt_shap still wins over the shared sections
     assert build_explainers(spec, ["lmt_shap"], {"lmt_shap": {"max_leaves": 9}}, seed=7)["lmt_shap"].max_leaves == 9
+
+
+def test_on_docking_lmt_shap_loads_its_shipped_hybrid_tree_and_lmt_its_own():
+    """docking.lmt_shap.json (hybrid rows from the rollouts, 5 000 leaves) is what lmt_shap's docking defaults build;
+    lmt keeps docking.json. If this fails, rebuild with the command in the tree's metadata."""
+    from xaiframe.cli.common import make_explainer
+    from xaiframe.plugins import get_environment
+    from xaiframe_lmt.serialize import read_metadata
+
+    spec = get_environment("docking")
+    env = spec.make_env()
+    bb = spec.load_agent()
+    data = FitData(env, None, env_name="docking")
+    # a small background: it does not choose the tree, and k-means over 2 000 states costs 10 s
+    e = make_explainer(spec, "lmt_shap", {"n_background_states": 200, "n_background": 10}, seed=0, domain=env)
+    e.fit(bb, data)
+    assert e.source_ == "shipped" and e.shipped_path_.endswith("docking.lmt_shap.json")
+    assert e.tree_model_.structure()["leaves"] == spec.explainer_defaults["lmt_shap"]["max_leaves"]
+    meta = read_metadata(e.shipped_path_)
+    assert meta["explainer_params"]["on_policy"]["hybrid_donors"] == "rollouts"
+    assert meta["on_policy"]["rows"]["hybrid"]["rows"] == spec.explainer_defaults["lmt_shap"]["on_policy"]["hybrid_rows"]
+    assert meta["command"].startswith("xaiframe build-tree --env docking")
+    x = e.fidelity_  # the held-out fidelity of the loaded tree is measured, as for lmt
+    assert x["outputs"]["a2"]["mae_pct"] < 2.8
+    lmt = make_explainer(spec, "lmt", {}, seed=0, domain=env).fit(bb, data)
+    assert lmt.source_ == "shipped" and lmt.shipped_path_.endswith("docking.json")
 
 
 # ------------------------------------------------------------------ the walk pass against the scan pass and brute force

@@ -58,6 +58,11 @@ def _agent_description() -> str:
 #: the LMT's on-policy data for docking (fields of xaiframe_lmt.on_policy.OnPolicySpec; the rest its defaults)
 DOCKING_ON_POLICY = {"episodes": 800, "noise_episodes": 200, "kick_episodes": 200, "rounds": 1,
                      "validation_episodes": 20}
+#: lmt_shap's tree (issue 25): the same rollouts plus 300 000 interventional hybrids whose other features come from
+#: rollout states, as its background of trajectory states does, and 5 000 leaves to hold them; shipped as
+#: plugins/lmt/trees/docking.lmt_shap.json
+DOCKING_SHAP_ON_POLICY = {**DOCKING_ON_POLICY, "hybrid_rows": 300_000, "hybrid_donors": "rollouts"}
+DOCKING_SHAP_LEAVES = 5000
 
 DOCKING_SPEC = EnvSpec(
     name="docking",
@@ -90,6 +95,9 @@ DOCKING_SPEC = EnvSpec(
                 "feature_groups": DOCKING_FEATURE_GROUPS, "on_policy": DOCKING_ON_POLICY},
         # Paper B §3.2–3.5: k-means-100 summary of 2000 background states; LIME: 5000 samples, 2000 states
         "shap_kernel": {"n_background": 100, "n_background_states": 2000, "use_trajectory_states": True},
+        # lmt_shap takes lmt's and shap_kernel's sections (shares_defaults_with), then these: a tree right at the
+        # hybrid points its game queries (relative L1 to shap_kernel 7.2 % instead of 38.4 % with lmt's tree)
+        "lmt_shap": {"max_leaves": DOCKING_SHAP_LEAVES, "on_policy": DOCKING_SHAP_ON_POLICY},
         "lime": {"num_samples": 5000, "n_background": 2000, "use_trajectory_states": True},
         # d_obs follows from the pose: flag counterfactuals whose obstacle distance the harbour contradicts
         "cfe": {"check_constraints": [OBSTACLE_CONSISTENCY]},

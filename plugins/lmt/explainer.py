@@ -452,11 +452,11 @@ class LMTExplainer(Explainer):
 
     def _shipped(self, black_box: BlackBox, data: FitData) -> tuple[LinearModelTree | None, dict[str, Any]]:
         tree, meta, path, why = find_shipped_tree(SHIPPED_TREE_DIR, data.env_name, self.get_params(),
-                                                  SHIPPED_MATCH_PARAMS, black_box)
+                                                  SHIPPED_MATCH_PARAMS, black_box, self.name)
         if why is not None:
             # said, not silent: building instead can take minutes (docking's tree: 12 of them)
             self.shipped_skipped_ = f"{path}: not used, {why}; building a tree instead"
-            warnings.warn(f"lmt: the shipped tree {self.shipped_skipped_}", UserWarning, stacklevel=2)
+            warnings.warn(f"{self.name}: the shipped tree {self.shipped_skipped_}", UserWarning, stacklevel=2)
         if tree is None:
             return None, {}
         self.source_ = "shipped"

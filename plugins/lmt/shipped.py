@@ -44,20 +44,36 @@ def same_value(a: Any, b: Any) -> bool:
 
 
 def find_shipped_tree(directory: Path, env_name: str | None, params: Mapping[str, Any], match_keys: Sequence[str],
-                      black_box: BlackBox) -> tuple[Any, dict[str, Any], Path, str | None]:
-    """``(tree, metadata, path, None)`` when ``directory/<env_name>.json`` was built with ``params`` (the
+                      black_box: BlackBox, name: str = "lmt") -> tuple[Any, dict[str, Any], Path, str | None]:
+    """``(tree, metadata, path, None)`` for the first of ``directory/<env>.<name>.json`` (a tree shipped for the
+    explainer ``name``) and ``directory/<env>.json`` (the environment's) that was built with ``params`` (the
     ``match_keys`` among them) for this black box (its fingerprint, its feature and output names);
-    ``(None, {}, path, why)`` when it is there but does not fit; ``(None, {}, path, None)`` when there is none."""
-    path = Path(directory) / f"{env_name}.json"
-    if not env_name or not path.is_file():
-        return None, {}, path, None
-    tree, meta = load_tree(path, with_metadata=True)
+    ``(None, {}, path, why)`` when there are trees but none fits (``why`` names each one's problem);
+    ``(None, {}, path, None)`` when there is none."""
+    base = Path(directory) / f"{env_name}.json"
+    if not env_name:
+        return None, {}, base, None
+    found = [p for p in (Path(directory) / f"{env_name}.{name}.json", base) if p.is_file()]
+    reasons = []
+    for path in found:
+        tree, meta = load_tree(path, with_metadata=True)
+        why = _mismatch(tree, meta, params, match_keys, black_box)
+        if why is None:
+            return tree, meta, path, None
+        reasons.append(why if len(found) == 1 else f"{path.name}: {why}")
+    return None, {}, (found[0] if found else base), ("; ".join(reasons) if reasons else None)
+
+
+def _mismatch(tree: Any, meta: Mapping[str, Any], params: Mapping[str, Any], match_keys: Sequence[str],
+              black_box: BlackBox) -> str | None:
+    """Why a saved tree is not the one ``params`` would build for this black box, or ``None``."""
     built = meta.get("explainer_params", {})
     differ = [k for k in match_keys if not same_value(built.get(k), json_roundtrip(params[k]))]
-    why = (f"it was built with other parameters ({', '.join(differ)})" if differ
-           else fingerprint_mismatch(meta.get("agent_fingerprint"), black_box))
+    if differ:
+        return f"it was built with other parameters ({', '.join(differ)})"
+    why = fingerprint_mismatch(meta.get("agent_fingerprint"), black_box)
     if why is None and (tuple(tree.feature_names_) != black_box.feature_names
                         or tuple(tree.output_names_) != black_box.output_names):
         why = (f"it maps {list(tree.feature_names_)} -> {list(tree.output_names_)}, the agent "
                f"{list(black_box.feature_names)} -> {list(black_box.output_names)}")
-    return (None, {}, path, why) if why is not None else (tree, meta, path, None)
+    return why
