@@ -17,7 +17,7 @@ from hypothesis import strategies as st
 
 from xaiframe import BlackBox, FitData
 from xaiframe.core.limits import MAX_ITERATIONS, MAX_JOBS, MAX_LEAVES, MAX_SAMPLES, MAX_TREES
-from xaiframe.plugins import get_environment
+from xaiframe.plugins import get_environment, get_explainer
 from xaiframe_cfe import CounterfactualExplainer
 from xaiframe_cfe.explainer import MAX_CANDIDATES_PER_LEAF, MAX_CORRECTION_ROUNDS, MAX_FEATURES_CHANGED
 from xaiframe_lime.explainer import LimeExplainer
@@ -213,9 +213,11 @@ def test_defaults_validate(method):
 
 @pytest.mark.parametrize("env", ["pendulum", "docking"])
 def test_environment_defaults_validate(env):
+    # each section as compare merges it (a section may only add to the ones it shares: docking's lmt_shap)
     spec = get_environment(env)
-    for method, params in spec.explainer_defaults.items():
-        assert EXPLAINERS[method](**params).validate_params() is None, (env, method)
+    for method in spec.explainer_defaults:
+        cls = get_explainer(method)
+        assert cls(**spec.defaults_for(method, cls)).validate_params() is None, (env, method)
 
 
 @pytest.mark.parametrize("method,param,value", _cases(BAD))
