@@ -109,9 +109,9 @@ class CounterfactualExplainer(Explainer):
     tree_path [None]: a saved tree (``xaiframe_lmt`` JSON) to use instead of fitting one; it must be in
         the same space the search runs in (engineered when ``feature_map`` is set).
     use_shipped [True]: search the tree ``lmt`` uses when the environment ships one built for this agent
-        (``xaiframe_lmt.shipped_tree``: docking's on-policy tree, trusted on 95 % of the agent's steps where a
-        64-leaf tree of sampled states was on 59 %), as long as no ``tree_path``, no feature map and the tree
-        parameters below at their defaults ask for another tree; else build one.
+        (``xaiframe_lmt.shipped_tree``: docking's on-policy tree, off the agent at 10.5 % of 200 held-out
+        factual states where a 64-leaf tree of sampled states was at 41 %), as long as no ``tree_path``, no
+        feature map and the tree parameters below at their defaults ask for another tree; else build one.
     max_leaves [64], min_samples_leaf [20]: the linear model tree built in ``fit``.
     n_samples [20000]: states drawn with ``data.domain.sample_states`` (plus the trajectory states)
         and labelled by the black box to build the tree.
