@@ -17,7 +17,8 @@ describe the leaf function, i.e. what pushed the action to its limit. Combined o
 
 :func:`explain_arrays` is the batch form: one compiled pass over the rows
 (:mod:`xaiframe_lmt.attribution_kernels`, imported on first use). The
-per-state explanation calls the same kernel, and :func:`leaf_attributions` /
+per-state explanation (:class:`StateKernel`) runs the same per-output
+arithmetic in a one-row kernel, and :func:`leaf_attributions` /
 :func:`combined_attributions` sum in the same order (features left to right,
 outputs in order), so every path gives the same bits. :class:`CompiledTree`
 keeps a tree's decision paths for the records.
@@ -192,7 +193,7 @@ class StateKernel:
 
     Why: a step's explanation costs a few microseconds of arithmetic inside tens of microseconds of call set-up
     (argument checks, ten output arrays, a matrix product per feature-group sum); bound here once, a step pays
-    one call and seven small arrays. The values are :func:`explain_packed`'s and
+    one call and eight small arrays. The values are :func:`explain_packed`'s and
     :meth:`FeatureGroups.apply`'s, bit for bit.
     """
 
