@@ -2,8 +2,9 @@
 
 Why: :func:`xaiframe_lmt.attributions.explain_arrays` as a chain of whole-array NumPy passes wrote and
 re-read every ``(n, O, F)`` array several times; one loop over the rows descends the tree(s), gathers the
-leaf functions and writes each output exactly once. The per-state explanation, ``TreeArrays.apply`` and
-``TreeArrays.predict`` call the same kernels, so every path gives the same bits.
+leaf functions and writes each output exactly once. The per-state explanation (:func:`explain_state`, the
+batch's per-output arithmetic inlined into a one-row kernel that also sums the feature groups),
+``TreeArrays.apply`` and ``TreeArrays.predict`` use the same code, so every path gives the same bits.
 
 The arithmetic order, the definition every path shares (no fastmath, so the compiled code follows it):
 
