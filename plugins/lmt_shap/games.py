@@ -8,7 +8,7 @@ from __future__ import annotations
 from xaiframe.core.jit import njit, njit_inline
 
 __all__ = ["add_pair_interactions", "aggregated_leaf_output", "clip", "clipped_dense_game", "clipped_sparse_game",
-           "enumerate_game", "gather_members", "group_game", "outside_sums", "popcount"]
+           "enumerate_game", "gather_members", "group_coefficients", "group_game", "outside_sums", "popcount"]
 
 
 @njit
@@ -18,6 +18,15 @@ def popcount(m):
         m &= m - 1
         c += 1
     return c
+
+
+@njit_inline
+def group_coefficients(Fm, nb, Atab, Btab):
+    """A group's indicator-game coefficients: ``(k, a0, a1, b0, b1)`` for its ``k = |F|`` (bits ``Fm``) and
+    ``nb = |B|``, ``a`` for F's players and ``b`` for B's, ``0`` for the constant term and ``1`` for a linear term
+    joined to ``F`` (the ``Atab``/``Btab`` tables the model precomputes). Inlined."""
+    k = popcount(Fm)
+    return k, Atab[k, nb], Atab[k + 1, nb], Btab[k, nb], Btab[k + 1, nb]
 
 
 @njit
@@ -66,11 +75,7 @@ def add_pair_interactions(inter_o, members, n_mem, p_mask_local, value, p, q, SA
 def group_game(phi_o, inter_o, want_inter, Fm, xm, nb, W, V, w, c, linear, x, pf, p0, d, F,
                    Atab, Btab, SAA, SAB, SBB, inpath, members):
     """One background group (``W`` weight, ``V`` weighted feature sums, fail set ``Fm``) of one leaf, non-aggregated."""
-    k = popcount(Fm)
-    a0 = Atab[k, nb]
-    a1 = Atab[k + 1, nb]
-    b0 = Btab[k, nb]
-    b1 = Btab[k + 1, nb]
+    k, a0, a1, b0, b1 = group_coefficients(Fm, nb, Atab, Btab)
     T = W * c
     R = 0.0
     if linear:
@@ -366,9 +371,7 @@ def aggregated_leaf_output(phi_o, linear, w, c, x, y, F, SA, SV, reach, nreach, 
     for u in range(nreach):
         g = reach[u]
         Fm = g_mask[g]
-        k = popcount(Fm)
-        a0 = Atab[k, nb]
-        a1 = Atab[k + 1, nb]
+        _, a0, a1, b0, b1 = group_coefficients(Fm, nb, Atab, Btab)
         Wg = g_w[g]
         T = Wg * c
         R = 0.0
@@ -395,7 +398,7 @@ def aggregated_leaf_output(phi_o, linear, w, c, x, y, F, SA, SV, reach, nreach, 
         for t in range(d):
             if (Fm >> t) & 1:
                 phi_o[pf[p0 + t]] += vF
-        sB += T * Btab[k, nb] + R * Btab[k + 1, nb]
+        sB += T * b0 + R * b1
     if nb > 0:
         for t in range(d):
             if (xm >> t) & 1:

@@ -16,7 +16,8 @@ import numpy as np
 
 from xaiframe.core.jit import njit
 
-from .games import aggregated_leaf_output, clip, clipped_sparse_game, group_game, outside_sums, popcount
+from .games import (aggregated_leaf_output, clip, clipped_sparse_game, group_coefficients, group_game, outside_sums,
+                    popcount)
 
 __all__ = ["shap_rows_walk"]
 
@@ -250,11 +251,7 @@ def shap_rows_walk(X, ints, floats, tabs, max_enum, dense_max, phi, pred, counts
                         for u in range(nreach):
                             g = reach[u]
                             Fm = g_mask[g]
-                            k = popcount(Fm)
-                            a0 = Atab[k, nb]
-                            a1 = Atab[k + 1, nb]
-                            b0 = Btab[k, nb]
-                            b1 = Btab[k + 1, nb]
+                            k, a0, a1, b0, b1 = group_coefficients(Fm, nb, Atab, Btab)
                             cF = c  # the intercept and the terms of the group's fail features (z_f = x_f)
                             nfr = 0
                             for q in range(nOl):
