@@ -473,11 +473,11 @@ class LMTExplainer(Explainer):
         b = tree.bounds()  # writable float64 copies: the kernel takes them as they are, every call
         self._bounds = None if b is None else (np.array(b[0], dtype=np.float64), np.array(b[1], dtype=np.float64))
         self._packed: Any = None  # the trees packed for the kernels, on first use (that imports numba)
-        self._state: StateKernel | None = None  # the per-step call, bound on first use
-        # the kernel compiles (or loads) now, at fit/load, not in the first explanation the runner or live mode records
+        # the kernels compile (or load) now, at fit/load, not in the first explanation the runner or live mode records
         warm_kernels(lambda w: explain_packed(self._packed_trees(), w, self._bounds, denominators=True),
                      np.zeros((1, self._n_features)))
-        warm_kernels(self._state_kernel(), np.zeros((1, self._n_features)))
+        self._state = StateKernel(self._packed_trees(), self._bounds, self._groups)  # the per-step call
+        warm_kernels(self._state, np.zeros((1, self._n_features)))
 
     def _packed_trees(self) -> Any:
         if self._packed is None:
@@ -485,11 +485,6 @@ class LMTExplainer(Explainer):
 
             self._packed = pack_trees(self.trees_)
         return self._packed
-
-    def _state_kernel(self) -> StateKernel:
-        if self._state is None:
-            self._state = StateKernel(self._packed_trees(), self._bounds, self._groups)
-        return self._state
 
     # ----------------------------------------------------------- explain
     def _explain(self, x: np.ndarray) -> AttributionExplanation:
@@ -507,7 +502,7 @@ class LMTExplainer(Explainer):
 
     def _explain_tree(self, x: np.ndarray) -> AttributionExplanation:
         # one compiled call on the row: the same bits as explain_arrays/explain_batch (see attribution_kernels)
-        W, b, I, pred, comb, g_att, g_comb, flags = self._state_kernel()(x[None])
+        W, b, I, pred, comb, g_att, g_comb, flags = self._state(x[None])
         T, O = len(self.trees_), len(b)
         if flags[-1]:  # sum |w x| overflowed (or is NaN)
             raise ValueError(_overflow_message(x))
