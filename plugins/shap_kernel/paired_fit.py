@@ -9,8 +9,8 @@ from math import comb
 
 import numpy as np
 
-__all__ = ["CHUNK", "CUBIC_RIDGE", "MAX_TRIPLES", "TRIPLE_SHARE", "constrained_solve", "fit_cubic", "fit_paired",
-           "influence", "n_screened", "split_pairs", "stratum_spread"]
+__all__ = ["CHUNK", "CUBIC_RIDGE", "MAX_TRIPLES", "TRIPLE_SHARE", "constrained_inverse", "constrained_solve", "fit_cubic",
+           "fit_paired", "influence", "n_screened", "split_pairs", "stratum_spread"]
 
 #: pairs per block when the standard error is accumulated
 CHUNK = 2048
@@ -22,16 +22,20 @@ MAX_TRIPLES = 800
 TRIPLE_SHARE = 0.35
 
 
-def constrained_solve(Z: np.ndarray, y: np.ndarray, w: np.ndarray, delta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``min Σ w (y - Zφ)²`` with ``Σ φ = delta`` exactly: ``(φ (m, n_out), P (m, m))``, ``P`` the constrained inverse."""
-    A = Z.T @ (w[:, None] * Z)
-    b = Z.T @ (w[:, None] * y)
+def constrained_inverse(A: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For the normal matrix ``A`` of a fit under ``Σ θ = c``: ``(P, g)`` with ``θ = P b + g c`` (``b`` the
+    right-hand side), ``P`` the constrained inverse."""
     ones = np.ones(len(A))
     A_inv = np.linalg.pinv(A, hermitian=True)
     a1 = A_inv @ ones
     denom = float(ones @ a1)
-    P = A_inv - np.outer(a1, a1) / denom
-    phi = P @ b + np.outer(a1 / denom, delta)
+    return A_inv - np.outer(a1, a1) / denom, a1 / denom
+
+
+def constrained_solve(Z: np.ndarray, y: np.ndarray, w: np.ndarray, delta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``min Σ w (y - Zφ)²`` with ``Σ φ = delta`` exactly: ``(φ (m, n_out), P (m, m))``, ``P`` the constrained inverse."""
+    P, g = constrained_inverse(Z.T @ (w[:, None] * Z))
+    phi = P @ (Z.T @ (w[:, None] * y)) + np.outer(g, delta)
     phi += (delta - phi.sum(axis=0)) / len(phi)  # rounding: efficiency to the last bit
     return phi, P
 
@@ -136,12 +140,8 @@ def fit_cubic(drawn: list[list[np.ndarray]], values: list[list[np.ndarray]], W: 
         A = F.T @ (w[:, None] * F)
         if ridge > 0 and F.shape[1] > m:
             A[m:, m:] += ridge * float(np.trace(A[:m, :m])) / m * np.eye(F.shape[1] - m)
-        ones = np.ones(len(A))
-        A_inv = np.linalg.pinv(A, hermitian=True)
-        a1 = A_inv @ ones
-        denom = float(ones @ a1)
-        P = A_inv - np.outer(a1, a1) / denom
-        return P @ (F.T @ (w[:, None] * o)) + np.outer(a1 / denom, 0.5 * delta), P
+        P, g = constrained_inverse(A)
+        return P @ (F.T @ (w[:, None] * o)) + np.outer(g, 0.5 * delta), P
 
     theta, P = solve(X, 0.0)
     G = 2.0 * np.eye(m)
