@@ -350,9 +350,7 @@ def estimate(name: str, game: Game, m: int, delta: np.ndarray, n_coalitions: int
                 return _trivial(m, idx, delta)
 
             def sub(masks: np.ndarray, idx=idx) -> np.ndarray:
-                full = np.zeros((len(masks), m), dtype=bool)
-                full[:, idx] = masks
-                return game(full)
+                return game(_embed(masks, idx, m))
 
             r = estimate(name, sub, len(idx), delta, n_coalitions, rng)
             return EstimateResult(_expand(r.phi, idx, m), _expand(r.std_errors, idx, m), r.n_coalitions, r.exact,
@@ -360,6 +358,13 @@ def estimate(name: str, game: Game, m: int, delta: np.ndarray, n_coalitions: int
     if name == "permutation":
         return antithetic_permutation_shap(game, m, delta, n_coalitions, rng)
     return stratified_kernel_shap(game, m, delta, n_coalitions, rng, allocation=name)
+
+
+def _embed(masks: np.ndarray, idx: np.ndarray, m: int) -> np.ndarray:
+    """Coalitions over the active players ``idx`` as coalitions of all ``m`` (the null players never in)."""
+    full = np.zeros((len(masks), m), dtype=bool)
+    full[:, idx] = masks
+    return full
 
 
 def _expand(a: np.ndarray, idx: np.ndarray, m: int) -> np.ndarray:
@@ -432,9 +437,7 @@ def per_background(name: str, rows_game: RowsGame, m: int, weights: np.ndarray, 
                 continue
 
             def one_row(z: np.ndarray, k=k, idx=idx) -> np.ndarray:
-                full = np.zeros((len(z), m), dtype=bool)
-                full[:, idx] = z
-                return rows_game(full, np.full(len(z), k))
+                return rows_game(_embed(z, idx, m), np.full(len(z), k))
 
             r = antithetic_permutation_shap(one_row, len(idx), deltas[k], n_coalitions,
                                             np.random.default_rng(int(seeds[k])))
@@ -459,9 +462,7 @@ def _evaluate_all(designs: list[_Design], proposals: list[list[tuple[int, np.nda
     for j, props in enumerate(proposals):
         for h, z in props:
             batch = np.concatenate([z, ~z])
-            full = np.zeros((len(batch), m), dtype=bool)
-            full[:, designs[j].index] = batch
-            masks.append(full)
+            masks.append(_embed(batch, designs[j].index, m))
             which.append(np.full(len(batch), rows[j]))
             spans.append((j, h, z, len(batch)))
     if not masks:
