@@ -36,8 +36,9 @@ from xaiframe.core.blackbox import BlackBox
 
 from .tree import LinearModelTree
 
-__all__ = ["KINDS", "INTEGER_FIELDS", "CHOICE_FIELDS", "OnPolicySpec", "OnPolicyData", "OnPolicyResult", "check_on_policy", "resolve_on_policy",
-           "episode_seed", "collect_on_policy", "trajectory_gap_pct", "build_on_policy"]
+__all__ = ["KINDS", "INTEGER_FIELDS", "CHOICE_FIELDS", "OnPolicySpec", "OnPolicyData", "OnPolicyResult",
+           "check_on_policy", "resolve_on_policy", "episode_seed", "collect_on_policy", "trajectory_gap_pct",
+           "build_on_policy"]
 
 KINDS = ("random", "agent", "action_noise", "kick", "state_noise", "refine_agent", "refine_dagger", "refine_noise",
          "validation", "hybrid")

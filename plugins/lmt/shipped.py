@@ -25,6 +25,7 @@ def json_roundtrip(v: Any) -> Any:
     except (TypeError, ValueError):
         return repr(v)
 
+
 def env_lmt_defaults(env_name: str | None, explainer_cls: Any) -> dict[str, Any]:
     """The environment's own parameters for ``explainer_cls`` (an LMT explainer or a subclass), as ``compare
     --env`` passes them (:meth:`EnvSpec.defaults_for`); none for an unknown environment."""
@@ -35,6 +36,7 @@ def env_lmt_defaults(env_name: str | None, explainer_cls: Any) -> dict[str, Any]
     except Exception:  # noqa: BLE001 - an unregistered name (e.g. a test's) has no defaults
         return {}
     return spec.defaults_for(explainer_cls.name, explainer_cls)
+
 
 def same_value(a: Any, b: Any) -> bool:
     try:
