@@ -50,6 +50,7 @@ torch.set_num_threads(1)
 from xaiframe import BlackBox, BoxDomain, FitData  # noqa: E402
 from xaiframe.plugins import get_environment  # noqa: E402
 from xaiframe.core.rollout import rollout_states  # noqa: E402
+from xaiframe.run.trust import gaps  # noqa: E402
 from xaiframe_cfe import CounterfactualExplainer  # noqa: E402
 
 TARGET_P50_MS, TARGET_P95_MS, TARGET_VALIDITY = 5.0, 20.0, 0.95
@@ -217,8 +218,8 @@ def untrusted_share(est: CounterfactualExplainer, bb, env, X: np.ndarray) -> flo
     """% of the states where the searched tree (clipped to the action range) is off the agent by more than 5 % of
     an action's range: the trust monitor's test at the factual state."""
     lo, hi = np.asarray(env.action_low), np.asarray(env.action_high)
-    gap = np.abs(np.clip(est.tree_.predict(X), lo, hi) - bb(X)) / (hi - lo)
-    return 100 * float(np.mean(gap.max(axis=1) > 0.05))
+    _, pct = gaps(np.clip(est.tree_.predict(X), lo, hi), bb(X), lo, hi)
+    return 100 * float(np.mean(pct.max(axis=1) > 5.0))
 
 
 if __name__ == "__main__":
